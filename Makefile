@@ -1,0 +1,48 @@
+# tiltscan: two commands set everything up on a fresh Debian machine.
+#   make run    the operator console on the simulator (until the console lands: a simulator run)
+#   make test   the whole test suite (fast tests, then the slow closed-loop and browser ones)
+SHELL := /bin/bash
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+# Debian packages the wheels need at run time (open3d loads libusb-1.0).
+APT_PACKAGES := libusb-1.0-0
+OUT ?= out/sim
+
+.PHONY: run test test-fast sysdeps clean
+
+sysdeps:
+	@missing=""; \
+	for pkg in $(APT_PACKAGES); do \
+	  dpkg-query -W -f='$${Status}' $$pkg 2>/dev/null | grep -q "install ok installed" || missing="$$missing $$pkg"; \
+	done; \
+	if [ -n "$$missing" ]; then \
+	  if [ "$$(id -u)" = "0" ] && command -v apt-get >/dev/null; then \
+	    echo "installing system packages:$$missing"; \
+	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $$missing; \
+	  else \
+	    echo "missing system packages:$$missing"; \
+	    echo "run: sudo apt-get update && sudo apt-get install -y$$missing"; \
+	    exit 1; \
+	  fi; \
+	fi
+
+$(STAMP): pyproject.toml
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -e '.[test]'
+	@touch $(STAMP)
+
+run: sysdeps $(STAMP)
+	$(VENV)/bin/tiltscan sim --scenario pool --seconds 20 --out $(OUT) --json
+	@echo "sonar images written to $(OUT)/"
+
+test: sysdeps $(STAMP)
+	$(PY) -m pytest -q
+
+test-fast: sysdeps $(STAMP)
+	$(PY) -m pytest -q -m "not slow"
+
+clean:
+	rm -rf $(VENV) out .pytest_cache

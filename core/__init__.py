@@ -1,0 +1,1 @@
+"""tiltscan core: the pipeline itself (pure computation, no threads, sockets or UI)."""

@@ -1,0 +1,430 @@
+"""Every tunable of tiltscan, grouped by stage, with the paper's defaults and units.
+
+A parameter has one name, one unit and one place: this module. Scenario files, the console's
+controls and saved TOML files all use these section and field names. Each field carries metadata
+(unit, bounds, choices, a one-line description), which ``validate()`` checks and which a UI can
+read to build a control. Angles are in degrees here (``_deg`` fields, the edge of the system) and
+are converted to radians once, by the properties or by the stage that reads them.
+
+Defaults follow Zhi et al. 2025 (Tables 3-5, Algorithm 1) where the paper gives a value; where it
+is silent the choice is ours and the description says so.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import tomli_w
+
+__all__ = [
+    "SonarConfig",
+    "PanTiltConfig",
+    "RaycastConfig",
+    "FrontierConfig",
+    "SyncConfig",
+    "MappingConfig",
+    "PlannerConfig",
+    "MpcConfig",
+    "EstimatorConfig",
+    "OdometryConfig",
+    "VehicleConfig",
+    "SimConfig",
+    "Config",
+    "ConfigError",
+    "load_config",
+    "save_config",
+]
+
+
+class ConfigError(ValueError):
+    """A bad configuration value; the message names the section, field and (if any) the file."""
+
+
+def _f(default, doc: str, *, unit: str = "", lo=None, hi=None, choices=None, length=None):
+    """A config field with its metadata. ``lo``/``hi`` are inclusive bounds on every element."""
+    meta = {"doc": doc, "unit": unit, "lo": lo, "hi": hi, "choices": choices, "length": length}
+    if isinstance(default, list):
+        return field(default_factory=lambda: list(default), metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+@dataclass
+class SonarConfig:
+    """The forward-looking sonar (paper section 4.1)."""
+
+    range_m: float = _f(10.0, "maximum range R_max (paper: 10 m)", unit="m", lo=0.5, hi=200.0)
+    range_min_m: float = _f(0.0, "nearest range of the polar image", unit="m", lo=0.0, hi=50.0)
+    hfov_deg: float = _f(70.0, "horizontal aperture (paper: 70 deg)", unit="deg", lo=1.0, hi=170.0)
+    vfov_deg: float = _f(12.0, "vertical aperture (paper: 12 deg)", unit="deg", lo=0.5, hi=60.0)
+    n_beams: int = _f(512, "number of beams (paper: 512)", lo=2, hi=4096)
+    beam_width_deg: float = _f(0.6, "horizontal beam width (paper: 0.6 deg)", unit="deg", lo=0.01, hi=10.0)
+    n_bins: int = _f(512, "range bins of the polar image (ours)", lo=16, hi=4096)
+    fan_height_px: int = _f(512, "height H of the fan image; W follows from the aperture (ours)", unit="px", lo=16, hi=4096)
+    frame_rate_hz: float = _f(10.0, "ping rate (ours; the paper does not give it)", unit="Hz", lo=0.1, hi=100.0)
+    sound_speed_m_s: float = _f(1500.0, "speed of sound", unit="m/s", lo=1300.0, hi=1700.0)
+
+    def spec(self):
+        """The :class:`core.types.SonarSpec` these settings describe (even bearing table)."""
+        from core.types import SonarSpec
+
+        return SonarSpec(
+            range_max_m=self.range_m,
+            range_min_m=self.range_min_m,
+            hfov_rad=math.radians(self.hfov_deg),
+            vfov_rad=math.radians(self.vfov_deg),
+            n_beams=self.n_beams,
+            beam_width_rad=math.radians(self.beam_width_deg),
+            n_bins=self.n_bins,
+            sound_speed_m_s=self.sound_speed_m_s,
+        )
+
+
+@dataclass
+class PanTiltConfig:
+    """The one-motor pitch head that swings the sonar (paper section 2.1)."""
+
+    mode: str = _f("triangle", "sweep between min and max, or hold one angle", choices=("triangle", "hold"))
+    sweep_min_deg: float = _f(-30.0, "lower end of the sweep (paper: -30 deg)", unit="deg", lo=-90.0, hi=90.0)
+    sweep_max_deg: float = _f(5.0, "upper end of the sweep (paper: +5 deg)", unit="deg", lo=-90.0, hi=90.0)
+    rate_deg_s: float = _f(10.0, "sweep rate (ours; not in the paper)", unit="deg/s", lo=0.1, hi=180.0)
+    hold_deg: float = _f(0.0, "angle held in hold mode", unit="deg", lo=-90.0, hi=90.0)
+    mech_min_deg: float = _f(-60.0, "mechanical lower limit (75 deg of travel in all)", unit="deg", lo=-90.0, hi=90.0)
+    mech_max_deg: float = _f(15.0, "mechanical upper limit", unit="deg", lo=-90.0, hi=90.0)
+    max_rate_deg_s: float = _f(30.0, "motor rate limit", unit="deg/s", lo=0.1, hi=360.0)
+    mount_m: list = _f([0.25, 0.0, 0.15], "tilt axis position in the body frame (ours)", unit="m", lo=-2.0, hi=2.0, length=3)
+    offset_m: list = _f([0.05, 0.0, 0.0], "sonar position from the tilt axis, in the head frame (ours)", unit="m", lo=-1.0, hi=1.0, length=3)
+    report_rate_hz: float = _f(20.0, "rate of the head's angle reports", unit="Hz", lo=0.5, hi=500.0)
+
+
+@dataclass
+class RaycastConfig:
+    """The simulator's acoustic model: how ray hits become echo intensities (ours)."""
+
+    elevation_rays: int = _f(16, "rays per beam across the vertical aperture", lo=1, hi=64)
+    incidence_exponent: float = _f(2.0, "backscatter ~ cos(incidence)^n (Lambert: 2)", lo=0.0, hi=20.0)
+    spreading_exponent: float = _f(1.0, "residual spreading loss ~ r^-n after the sonar's TVG", lo=0.0, hi=4.0)
+    absorption_db_per_m: float = _f(0.1, "two-way absorption", unit="dB/m", lo=0.0, hi=5.0)
+    vertical_beam_sigma: float = _f(0.5, "vertical beam pattern: Gaussian sigma as a fraction of the half aperture", lo=0.05, hi=10.0)
+    reflectivity: float = _f(1.0, "reflectivity of obstacles unless the scenario says otherwise", lo=0.0, hi=10.0)
+    wall_reflectivity: float = _f(0.7, "reflectivity of pool walls", lo=0.0, hi=10.0)
+    floor_reflectivity: float = _f(0.35, "reflectivity of the floor", lo=0.0, hi=10.0)
+    gain: float = _f(1.0, "display gain: echo of a unit target at 1 m, facing the sonar, maps to gain*255 before compression", lo=0.0, hi=100.0)
+    speckle: bool = _f(True, "multiplicative Rayleigh speckle")
+    background_level: float = _f(14.0, "mean of the additive background noise", unit="grey levels", lo=0.0, hi=255.0)
+    background_std: float = _f(7.0, "std of the additive background noise", unit="grey levels", lo=0.0, hi=255.0)
+    azimuth_blur: bool = _f(True, "blur across beams standing in for the beam pattern (width = beam_width_deg)")
+    range_blur_bins: float = _f(0.7, "Gaussian sigma of the pulse along range", unit="bins", lo=0.0, hi=20.0)
+    multipath_gain: float = _f(0.0, "relative strength of a surface-bounce ghost (0 = off, as in the paper)", lo=0.0, hi=1.0)
+
+
+@dataclass
+class FrontierConfig:
+    """Polar frontier extraction (Algorithm 1, eq. 4-5)."""
+
+    method: str = _f("threshold", "direct threshold (the paper) or a CFAR detector along each ray", choices=("threshold", "ca_cfar", "soca_cfar"))
+    threshold: int = _f(180, "I_th (paper: 180)", unit="grey level", lo=0, hi=255)
+    angle_min_deg: float = _f(25.0, "first scan angle, image polar angle (paper: 25 deg)", unit="deg", lo=0.0, hi=180.0)
+    angle_max_deg: float = _f(155.0, "last scan angle (paper: 155 deg)", unit="deg", lo=0.0, hi=180.0)
+    angle_step_deg: float = _f(1.0, "scan angle step (paper: 1 deg)", unit="deg", lo=0.01, hi=10.0)
+    min_range_m: float = _f(0.0, "skip returns nearer than this (near-field ring)", unit="m", lo=0.0, hi=100.0)
+    smoothing: str = _f("none", "pre-smoothing of the image", choices=("none", "median", "gaussian"))
+    smoothing_kernel_px: int = _f(3, "pre-smoothing kernel size (odd)", unit="px", lo=1, hi=31)
+    cfar_guard_px: int = _f(2, "CFAR guard cells on each side", unit="px", lo=0, hi=64)
+    cfar_train_px: int = _f(10, "CFAR training cells on each side", unit="px", lo=1, hi=256)
+    cfar_scale: float = _f(3.0, "CFAR threshold factor over the noise estimate", lo=0.1, hi=100.0)
+
+
+@dataclass
+class SyncConfig:
+    """Odometry smoothing and time synchronisation of images with poses (paper section 2.2)."""
+
+    odom_smoothing_sigma_s: float = _f(0.15, "Gaussian smoothing of recent odometry (ours; the paper gives no width)", unit="s", lo=0.0, hi=10.0)
+    odom_window_s: float = _f(2.0, "odometry history kept for smoothing and interpolation", unit="s", lo=0.1, hi=60.0)
+    max_odom_gap_s: float = _f(0.1, "drop an image whose nearest odometry is further away in time", unit="s", lo=0.001, hi=10.0)
+    max_tilt_gap_s: float = _f(0.1, "drop an image whose nearest tilt sample is further away in time", unit="s", lo=0.001, hi=10.0)
+
+
+@dataclass
+class MappingConfig:
+    """The accumulated cloud and its filters (eq. 10-12)."""
+
+    voxel_m: float = _f(0.1, "voxel edge of the point store", unit="m", lo=0.005, hi=5.0)
+    max_points_per_voxel: int = _f(8, "cap of points kept per voxel", lo=1, hi=1000)
+    outlier_k: int = _f(20, "k nearest neighbours of eq. 10", lo=1, hi=200)
+    outlier_alpha: float = _f(1.0, "alpha of eq. 11: keep d_i < mu + alpha sigma", lo=0.0, hi=10.0)
+    depth_filter: bool = _f(True, "apply eq. 12")
+    depth_min_z_m: float = _f(-9.6, "eq. 12 threshold: keep points with z >= this", unit="m", lo=-1000.0, hi=0.0)
+
+
+@dataclass
+class PlannerConfig:
+    """The EGO-style local planner (Table 4)."""
+
+    map_size_m: list = _f([30.0, 30.0, 15.0], "local map size (Table 4)", unit="m", lo=1.0, hi=1000.0, length=3)
+    resolution_m: float = _f(0.2, "occupancy grid resolution (ours)", unit="m", lo=0.02, hi=2.0)
+    inflation_m: float = _f(0.6, "obstacle inflation (Table 4)", unit="m", lo=0.0, hi=10.0)
+    local_map_margin_m: float = _f(10.0, "local map margin (Table 4)", unit="m", lo=0.0, hi=100.0)
+    ground_height_m: float = _f(-10.0, "ground height (Table 4)", unit="m", lo=-1000.0, hi=0.0)
+    max_vel_m_s: float = _f(0.45, "velocity limit (Table 4)", unit="m/s", lo=0.01, hi=5.0)
+    max_acc_m_s2: float = _f(0.2, "acceleration limit (Table 4)", unit="m/s^2", lo=0.01, hi=5.0)
+    planning_horizon_m: float = _f(30.0, "planning horizon (Table 4)", unit="m", lo=1.0, hi=200.0)
+    lambda_smooth: float = _f(1.0, "smoothness weight (Table 4)", lo=0.0, hi=100.0)
+    lambda_collision: float = _f(0.7, "collision weight (Table 4)", lo=0.0, hi=100.0)
+    lambda_feasibility: float = _f(0.1, "feasibility weight (Table 4)", lo=0.0, hi=100.0)
+    replan_rate_hz: float = _f(2.0, "periodic replanning rate (ours)", unit="Hz", lo=0.05, hi=50.0)
+
+
+@dataclass
+class MpcConfig:
+    """The nonlinear MPC (eq. 20, Table 5)."""
+
+    horizon_s: float = _f(1.0, "prediction horizon (Table 5)", unit="s", lo=0.05, hi=20.0)
+    steps: int = _f(100, "shooting intervals over the horizon (Table 5)", lo=2, hi=400)
+    q_diag: list = _f([200.0, 200.0, 300.0, 0.0, 0.0, 150.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+                      "state weights (x, y, z, phi, theta, psi, u, v, w, p, q, r) (Table 5)", lo=0.0, hi=1e6, length=12)
+    r_diag: list = _f([0.008, 0.008, 0.001, 0.008], "input weights (Table 5)", lo=0.0, hi=1e6, length=4)
+    u_min: list = _f([-100.0, -100.0, -200.0, -150.0], "input lower bounds, N and N m (Table 5)", lo=-1e4, hi=0.0, length=4)
+    u_max: list = _f([150.0, 150.0, 200.0, 150.0], "input upper bounds, N and N m (Table 5)", lo=0.0, hi=1e4, length=4)
+    qp_solver: str = _f("osqp", "QP solver of the SQP-RTI step", choices=("osqp", "qrqp", "qpoases", "daqp", "highs", "proxqp", "fatrop"))
+    max_failures: int = _f(5, "consecutive solver failures before holding position", lo=1, hi=1000)
+    rate_hz: float = _f(20.0, "control rate (ours)", unit="Hz", lo=1.0, hi=500.0)
+
+
+@dataclass
+class EstimatorConfig:
+    """The Kalman filter fusing odometry with DVL velocity and yaw (ours)."""
+
+    enabled: bool = _f(False, "use the filter as the pose source (off = the paper's smoothed raw odometry)")
+    process_accel_std_m_s2: float = _f(0.05, "process noise: random acceleration", unit="m/s^2", lo=1e-6, hi=100.0)
+    position_std_m: float = _f(0.25, "assumed odometry position noise", unit="m", lo=1e-4, hi=100.0)
+    velocity_std_m_s: float = _f(0.02, "assumed DVL velocity noise", unit="m/s", lo=1e-5, hi=10.0)
+    gate_chi2: float = _f(16.0, "Mahalanobis gate (chi-square, 2 dof)", lo=0.1, hi=1e4)
+
+
+@dataclass
+class OdometryConfig:
+    """The navigation the vehicle reports (in the simulator: how it is corrupted)."""
+
+    rate_hz: float = _f(20.0, "odometry rate (ours)", unit="Hz", lo=0.5, hi=500.0)
+    noise: str = _f("white", "white: independent Gaussian on x, y per sample (the paper); drift: Gauss-Markov", choices=("white", "drift"))
+    sigma_m: float = _f(0.0, "std of the x and y error (paper: 0, 0.25, 0.5 m)", unit="m", lo=0.0, hi=20.0)
+    correlation_s: float = _f(30.0, "correlation time of the drift model", unit="s", lo=0.01, hi=1e5)
+    dvl_sigma_m_s: float = _f(0.01, "std of the body velocity noise (DVL-like)", unit="m/s", lo=0.0, hi=5.0)
+
+
+@dataclass
+class VehicleConfig:
+    """The ROV (Table 3) and the hydrodynamic coefficients the paper does not publish.
+
+    Damping and added mass are our estimates for a 0.61 x 0.73 x 0.55 m open-frame box: quadratic
+    drag 0.5 rho Cd A with Cd ~ 1.0 for a bluff open frame (Hoerner, Fluid-Dynamic Drag, ch. 3) on
+    each face area; linear terms and added mass scaled from the BlueROV2 Heavy identification of
+    von Benzon et al. (JMSE 2022, 10, 1898) by face area and volume. See core/control/rov_model.py.
+    """
+
+    mass_kg: float = _f(68.0, "dry mass (Table 3)", unit="kg", lo=0.1, hi=10000.0)
+    length_m: float = _f(0.61, "hull length (Table 3)", unit="m", lo=0.05, hi=20.0)
+    width_m: float = _f(0.73, "hull width (Table 3)", unit="m", lo=0.05, hi=20.0)
+    height_m: float = _f(0.55, "hull height (Table 3)", unit="m", lo=0.05, hi=20.0)
+    net_buoyancy_kg: float = _f(0.20, "buoyancy minus weight, as a mass (Table 3)", unit="kg", lo=-100.0, hi=100.0)
+    gravity_m_s2: float = _f(9.81, "g (Table 3)", unit="m/s^2", lo=9.7, hi=9.9)
+    water_density_kg_m3: float = _f(1025.0, "sea water density", unit="kg/m^3", lo=990.0, hi=1050.0)
+    cg_m: list = _f([0.0, 0.0, -0.06], "centre of gravity in B (below the centre of buoyancy, for passive roll/pitch stability)", unit="m", lo=-1.0, hi=1.0, length=3)
+    cb_m: list = _f([0.0, 0.0, 0.0], "centre of buoyancy in B", unit="m", lo=-1.0, hi=1.0, length=3)
+    added_mass: list = _f([22.0, 38.0, 55.0, 2.0, 2.0, 2.0],
+                          "added mass -X_udot, -Y_vdot, -Z_wdot [kg], -K_pdot, -M_qdot, -N_rdot [kg m^2]", lo=0.0, hi=1e4, length=6)
+    linear_damping: list = _f([25.0, 30.0, 40.0, 8.0, 8.0, 6.0],
+                              "linear damping -X_u, -Y_v, -Z_w [N s/m], -K_p, -M_q, -N_r [N m s/rad]", lo=0.0, hi=1e5, length=6)
+    quadratic_damping: list = _f([205.0, 172.0, 228.0, 10.0, 10.0, 8.0],
+                                 "quadratic damping -X_uu, -Y_vv, -Z_ww [N s^2/m^2], -K_pp, -M_qq, -N_rr [N m s^2/rad^2]", lo=0.0, hi=1e6, length=6)
+    thruster_max_n: float = _f(120.0, "per-thruster saturation, both directions (ours)", unit="N", lo=1.0, hi=10000.0)
+
+
+@dataclass
+class SimConfig:
+    """The simulator itself."""
+
+    physics_hz: float = _f(200.0, "rigid-body integration rate", unit="Hz", lo=50.0, hi=5000.0)
+    collision_hz: float = _f(50.0, "rate of hull collision checks", unit="Hz", lo=1.0, hi=1000.0)
+    current_m_s: list = _f([0.0, 0.0, 0.0], "constant water current in W", unit="m/s", lo=-5.0, hi=5.0, length=3)
+    force_noise_n: float = _f(0.0, "std of a random disturbance force per axis, held 1 s", unit="N", lo=0.0, hi=1000.0)
+    seed: int = _f(0, "seed of every random process of the simulator", lo=0, hi=2**63 - 1)
+
+
+SECTIONS: dict[str, type] = {
+    "sonar": SonarConfig,
+    "pantilt": PanTiltConfig,
+    "raycast": RaycastConfig,
+    "frontier": FrontierConfig,
+    "sync": SyncConfig,
+    "mapping": MappingConfig,
+    "planner": PlannerConfig,
+    "mpc": MpcConfig,
+    "estimator": EstimatorConfig,
+    "odometry": OdometryConfig,
+    "vehicle": VehicleConfig,
+    "sim": SimConfig,
+}
+
+
+def _check_value(where: str, f: dataclasses.Field, value: Any) -> Any:
+    """Type- and range-check one value against its field; return it normalised (ints to floats...)."""
+    meta = f.metadata
+    default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
+    if isinstance(default, bool):
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where}: expected true or false, got {value!r}")
+        return value
+    if isinstance(default, str):
+        if not isinstance(value, str):
+            raise ConfigError(f"{where}: expected a string, got {value!r}")
+        if meta["choices"] and value not in meta["choices"]:
+            raise ConfigError(f"{where}: must be one of {list(meta['choices'])}, got {value!r}")
+        return value
+    if isinstance(default, list):
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{where}: expected a list of {meta['length']} numbers, got {value!r}")
+        if meta["length"] is not None and len(value) != meta["length"]:
+            raise ConfigError(f"{where}: expected {meta['length']} numbers, got {len(value)}")
+        return [_check_number(f"{where}[{i}]", meta, v, float) for i, v in enumerate(value)]
+    kind = int if isinstance(default, int) else float
+    return _check_number(where, meta, value, kind)
+
+
+def _check_number(where: str, meta, value, kind):
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ConfigError(f"{where}: expected a number, got {value!r}")
+    if kind is int:
+        if int(value) != value:
+            raise ConfigError(f"{where}: expected an integer, got {value!r}")
+        value = int(value)
+    else:
+        value = float(value)
+        if not math.isfinite(value):
+            raise ConfigError(f"{where}: must be finite, got {value!r}")
+    if meta["lo"] is not None and value < meta["lo"]:
+        raise ConfigError(f"{where}: must be >= {meta['lo']}, got {value}")
+    if meta["hi"] is not None and value > meta["hi"]:
+        raise ConfigError(f"{where}: must be <= {meta['hi']}, got {value}")
+    return value
+
+
+@dataclass
+class Config:
+    """All sections. Build with defaults, then override from TOML, a scenario or the console."""
+
+    sonar: SonarConfig = field(default_factory=SonarConfig)
+    pantilt: PanTiltConfig = field(default_factory=PanTiltConfig)
+    raycast: RaycastConfig = field(default_factory=RaycastConfig)
+    frontier: FrontierConfig = field(default_factory=FrontierConfig)
+    sync: SyncConfig = field(default_factory=SyncConfig)
+    mapping: MappingConfig = field(default_factory=MappingConfig)
+    planner: PlannerConfig = field(default_factory=PlannerConfig)
+    mpc: MpcConfig = field(default_factory=MpcConfig)
+    estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
+    odometry: OdometryConfig = field(default_factory=OdometryConfig)
+    vehicle: VehicleConfig = field(default_factory=VehicleConfig)
+    sim: SimConfig = field(default_factory=SimConfig)
+
+    def validate(self) -> "Config":
+        """Check every field's type and bounds and the cross-field rules; raise ConfigError naming
+        the first bad ``section.field``. Returns self, so ``Config().validate()`` chains."""
+        for section in SECTIONS:
+            obj = getattr(self, section)
+            for f in dataclasses.fields(obj):
+                setattr(obj, f.name, _check_value(f"{section}.{f.name}", f, getattr(obj, f.name)))
+        p = self.pantilt
+        if p.sweep_min_deg > p.sweep_max_deg:
+            raise ConfigError(f"pantilt.sweep_min_deg: must be <= sweep_max_deg ({p.sweep_min_deg} > {p.sweep_max_deg})")
+        if p.mech_min_deg >= p.mech_max_deg:
+            raise ConfigError(f"pantilt.mech_min_deg: must be < mech_max_deg ({p.mech_min_deg} >= {p.mech_max_deg})")
+        if self.sonar.range_min_m >= self.sonar.range_m:
+            raise ConfigError(f"sonar.range_min_m: must be < sonar.range_m ({self.sonar.range_min_m} >= {self.sonar.range_m})")
+        fr = self.frontier
+        if fr.angle_min_deg > fr.angle_max_deg:
+            raise ConfigError(f"frontier.angle_min_deg: must be <= angle_max_deg ({fr.angle_min_deg} > {fr.angle_max_deg})")
+        if fr.smoothing_kernel_px % 2 == 0:
+            raise ConfigError(f"frontier.smoothing_kernel_px: must be odd, got {fr.smoothing_kernel_px}")
+        for i, (lo, hi) in enumerate(zip(self.mpc.u_min, self.mpc.u_max)):
+            if lo >= hi:
+                raise ConfigError(f"mpc.u_min[{i}]: must be < mpc.u_max[{i}] ({lo} >= {hi})")
+        return self
+
+    def to_dict(self) -> dict[str, dict[str, Any]]:
+        return {section: dataclasses.asdict(getattr(self, section)) for section in SECTIONS}
+
+    def copy(self) -> "Config":
+        return Config.from_dict(self.to_dict())
+
+    def updated(self, overrides: dict[str, dict[str, Any]], *, source: str = "overrides") -> "Config":
+        """A validated copy with ``{section: {field: value}}`` applied; unknown names are errors
+        that name ``source``, the section and the key."""
+        data = self.to_dict()
+        for section, values in overrides.items():
+            if section not in SECTIONS:
+                raise ConfigError(f"{source}: unknown section [{section}] (known: {', '.join(SECTIONS)})")
+            if not isinstance(values, dict):
+                raise ConfigError(f"{source}: [{section}] must be a table, got {values!r}")
+            known = {f.name for f in dataclasses.fields(SECTIONS[section])}
+            for key, value in values.items():
+                if key not in known:
+                    raise ConfigError(f"{source}: [{section}] unknown key '{key}' (known: {', '.join(sorted(known))})")
+                data[section][key] = value
+        try:
+            return Config.from_dict(data)
+        except ConfigError as exc:
+            raise ConfigError(f"{source}: {exc}") from None
+
+    def set(self, path: str, value: Any) -> "Config":
+        """A validated copy with one ``"section.field"`` changed (what a console control does)."""
+        section, _, key = path.partition(".")
+        return self.updated({section: {key: value}}, source=path)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, dict[str, Any]]) -> "Config":
+        unknown = set(data) - set(SECTIONS)
+        if unknown:
+            raise ConfigError(f"unknown section [{sorted(unknown)[0]}] (known: {', '.join(SECTIONS)})")
+        sections = {}
+        for name, kind in SECTIONS.items():
+            values = dict(data.get(name, {}))
+            known = {f.name for f in dataclasses.fields(kind)}
+            bad = set(values) - known
+            if bad:
+                raise ConfigError(f"[{name}] unknown key '{sorted(bad)[0]}' (known: {', '.join(sorted(known))})")
+            sections[name] = kind(**values)
+        return cls(**sections).validate()
+
+    @staticmethod
+    def describe(path: str) -> dict[str, Any]:
+        """The metadata of ``"section.field"``: doc, unit, lo, hi, choices, length."""
+        section, _, key = path.partition(".")
+        if section not in SECTIONS:
+            raise ConfigError(f"{path}: unknown section '{section}'")
+        for f in dataclasses.fields(SECTIONS[section]):
+            if f.name == key:
+                return dict(f.metadata)
+        raise ConfigError(f"{path}: unknown field '{key}' in [{section}]")
+
+
+def load_config(path: str | Path) -> Config:
+    """Read a TOML file of ``[section] field = value`` overrides on top of the defaults."""
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such file") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+    return Config().updated(data, source=str(path))
+
+
+def save_config(config: Config, path: str | Path) -> None:
+    """Write every field of every section as TOML; :func:`load_config` reads it back equal."""
+    config.validate()
+    Path(path).write_text(tomli_w.dumps(config.to_dict()), encoding="utf-8")
