@@ -32,7 +32,7 @@ __all__ = [
     "MpcConfig",
     "EstimatorConfig",
     "OdometryConfig",
-    "VehicleConfig",
+    "RovConfig",
     "SimConfig",
     "Config",
     "ConfigError",
@@ -218,7 +218,7 @@ class OdometryConfig:
 
 
 @dataclass
-class VehicleConfig:
+class RovConfig:
     """The ROV (Table 3) and the hydrodynamic coefficients the paper does not publish.
 
     Damping and added mass are our estimates for a 0.61 x 0.73 x 0.55 m open-frame box: quadratic
@@ -267,7 +267,7 @@ SECTIONS: dict[str, type] = {
     "mpc": MpcConfig,
     "estimator": EstimatorConfig,
     "odometry": OdometryConfig,
-    "vehicle": VehicleConfig,
+    "rov": RovConfig,
     "sim": SimConfig,
 }
 
@@ -328,7 +328,7 @@ class Config:
     mpc: MpcConfig = field(default_factory=MpcConfig)
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     odometry: OdometryConfig = field(default_factory=OdometryConfig)
-    vehicle: VehicleConfig = field(default_factory=VehicleConfig)
+    rov: RovConfig = field(default_factory=RovConfig)
     sim: SimConfig = field(default_factory=SimConfig)
 
     def validate(self) -> "Config":

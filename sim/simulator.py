@@ -1,0 +1,194 @@
+"""The simulator: a :class:`core.vehicle.Vehicle` built from a scenario.
+
+It composes the PyBullet world (:mod:`sim.world`), the sonar raycaster (:mod:`sim.sonar`), the
+pan-tilt head (:mod:`sim.pantilt`), the vehicle dynamics (:mod:`sim.dynamics`) and the odometry
+(:mod:`sim.odometry`) on one clock that advances in physics ticks of ``1 / sim.physics_hz``.
+Sensors fire on the first tick at or after their due time, so every message carries a tick time.
+
+Hull collisions: the hull is checked against every body at ``sim.collision_hz``. A new contact
+with a body counts one collision and raises a ``VehicleEvent("collision")``; the vehicle is then
+put back to its last contact-free pose with its velocity zeroed (an inelastic stop), so it cannot
+pass through a wall.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from core.config import Config
+from core.geometry import quat_from_euler, sonar_pose
+from core.types import Message, SonarFrame, ThrustCommand, TiltAngle, TiltCommand, VehicleEvent
+from core.vehicle import Vehicle
+from sim.dynamics import VehicleDynamics
+from sim.odometry import OdometrySensor
+from sim.pantilt import PanTilt
+from sim.scenario import Scenario
+from sim.sonar import SonarRaycaster
+from sim.world import World
+
+__all__ = ["Simulator", "Truth"]
+
+
+@dataclass(frozen=True)
+class Truth:
+    """Ground truth at ``t_s``: the 12-state, the head angle and the sonar's pose in W."""
+
+    t_s: float
+    state: np.ndarray
+    tilt_rad: float
+    sonar_position_m: np.ndarray
+    sonar_quat_wxyz: np.ndarray
+
+
+def _seed(base: int, stream: int) -> int:
+    """Independent, reproducible seeds for each random process from one scenario seed."""
+    return int(np.random.SeedSequence([base, stream]).generate_state(1)[0])
+
+
+class Simulator(Vehicle):
+    """The stand-in ROV. ``config`` defaults to the scenario's configuration."""
+
+    def __init__(self, scenario: Scenario, *, config: Config | None = None, seed: int | None = None):
+        self.scenario = scenario
+        self.config = config if config is not None else scenario.config()
+        self.config.validate()
+        c = self.config
+        self.seed = c.sim.seed if seed is None else int(seed)
+        self.world = World(scenario, c)
+        self._spec = c.sonar.spec()
+        self.sonar = SonarRaycaster(
+            self.world.client,
+            spec=self._spec,
+            config=c.raycast,
+            reflectivity=self.world.reflectivity,
+            default_reflectivity=c.raycast.reflectivity,
+            fan_height_px=c.sonar.fan_height_px,
+            seed=_seed(self.seed, 1),
+            ignore_body_ids=(self.world.hull_id,),
+        )
+        self.pantilt = PanTilt(c.pantilt)
+        self.dynamics = VehicleDynamics(
+            c, start_m=scenario.start_m, start_yaw_rad=math.radians(scenario.start_yaw_deg), seed=_seed(self.seed, 2)
+        )
+        self.odometry = OdometrySensor(c.odometry, seed=_seed(self.seed, 3))
+        self._mount_m = np.asarray(c.pantilt.mount_m, dtype=float)
+        self._offset_m = np.asarray(c.pantilt.offset_m, dtype=float)
+        self.dt_s = self.dynamics.dt_s
+        self._tick = 0
+        self._next_ping_s = 0.0
+        self._next_odom_s = 0.0
+        self._next_tilt_s = 0.0
+        self._next_collision_s = 0.0
+        self._ping_period_s = 1.0 / c.sonar.frame_rate_hz
+        self._odom_period_s = 1.0 / c.odometry.rate_hz
+        self._tilt_period_s = 1.0 / c.pantilt.report_rate_hz
+        self._collision_period_s = 1.0 / c.sim.collision_hz
+        self._in_contact: set[str] = set()
+        self._safe_state = self.dynamics.state.copy()
+        self.collisions = 0
+        self.collisions_by_body: dict[str, int] = {}
+        self.frames = 0
+        self.sonar_ms: list[float] = []
+        self.physics_wall_s = 0.0
+        self.rejected_commands = 0
+
+    # -- Vehicle interface -------------------------------------------------------------------
+
+    @property
+    def time_s(self) -> float:
+        return self._tick * self.dt_s
+
+    @property
+    def sonar_spec(self):
+        return self._spec
+
+    def command_thrust(self, command: ThrustCommand) -> None:
+        if not self.dynamics.set_thrusts(command.thrusts_n):
+            self.rejected_commands += 1
+
+    def command_tilt(self, command: TiltCommand) -> None:
+        self.pantilt.command(command)
+
+    def step(self, dt_s: float) -> list[Message]:
+        if not dt_s >= 0.0 or not math.isfinite(dt_s):
+            raise ValueError(f"dt_s: must be a finite number >= 0, got {dt_s}")
+        end_tick = int(round((self.time_s + dt_s) / self.dt_s))
+        out: list[Message] = []
+        while self._tick < end_tick:
+            t0 = time.perf_counter()
+            self.dynamics.step()
+            self.pantilt.step(self.dt_s)
+            self._tick += 1
+            t = self.time_s
+            eps = 1e-9
+            if t + eps >= self._next_collision_s:
+                self._next_collision_s += self._collision_period_s
+                out.extend(self._check_collisions(t))
+            if t + eps >= self._next_odom_s:
+                self._next_odom_s += self._odom_period_s
+                out.append(self.odometry.measure(t, self.dynamics.state))
+            if t + eps >= self._next_tilt_s:
+                self._next_tilt_s += self._tilt_period_s
+                out.append(TiltAngle(t_s=t, angle_rad=self.pantilt.angle_rad))
+            self.physics_wall_s += time.perf_counter() - t0
+            if t + eps >= self._next_ping_s:
+                self._next_ping_s += self._ping_period_s
+                out.append(self._ping(t))
+        return out
+
+    def close(self) -> None:
+        self.world.close()
+
+    # -- internals ---------------------------------------------------------------------------
+
+    def _base_pose(self):
+        s = self.dynamics.state
+        return s[0:3].copy(), quat_from_euler(s[3], s[4], s[5])
+
+    def _sonar_pose(self):
+        position, quat = self._base_pose()
+        return sonar_pose(position, quat, self.pantilt.angle_rad, mount_m=self._mount_m, offset_m=self._offset_m)
+
+    def _ping(self, t_s: float) -> SonarFrame:
+        position, quat = self._sonar_pose()
+        t0 = time.perf_counter()
+        polar, fan = self.sonar.ping(position, quat)
+        self.sonar_ms.append(1e3 * (time.perf_counter() - t0))
+        self.frames += 1
+        return SonarFrame(t_s=t_s, image=fan, spec=self._spec, polar=polar, frame_id=self.frames)
+
+    def _check_collisions(self, t_s: float) -> list[VehicleEvent]:
+        position, quat = self._base_pose()
+        contacts = self.world.contacts(position, quat)
+        names = {c.body for c in contacts}
+        events = []
+        for contact in contacts:
+            if contact.body not in self._in_contact:
+                self.collisions += 1
+                self.collisions_by_body[contact.body] = self.collisions_by_body.get(contact.body, 0) + 1
+                speed = float(np.linalg.norm(self.dynamics.state[6:9]))
+                events.append(VehicleEvent(t_s, "collision", f"hull hit {contact.body} at {speed:.2f} m/s"))
+        self._in_contact = names
+        if contacts:
+            self.dynamics.state = self._safe_state.copy()
+            self.dynamics.state[6:12] = 0.0
+        else:
+            self._safe_state = self.dynamics.state.copy()
+        return events
+
+    def truth(self) -> Truth:
+        """The true state now (for evaluation and views; never fed to the autonomy)."""
+        position, quat = self._sonar_pose()
+        return Truth(self.time_s, self.dynamics.state.copy(), self.pantilt.angle_rad, position, quat)
+
+    def reset_vehicle(self, position_m, yaw_rad: float) -> None:
+        """Put the vehicle at rest at a pose (the console's reset)."""
+        self.dynamics.state[:] = 0.0
+        self.dynamics.state[0:3] = position_m
+        self.dynamics.state[5] = yaw_rad
+        self._safe_state = self.dynamics.state.copy()
+        self._in_contact = set()
