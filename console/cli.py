@@ -1,0 +1,110 @@
+"""The ``tiltscan`` command line.
+
+Exit codes: 0 when a command ran to completion (whatever a run's outcome), 2 on bad arguments,
+a bad scenario or a bad config file, with a message naming what is wrong.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+__all__ = ["main", "build_parser"]
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str):  # argparse's own exit code for usage errors is 2 as well
+        self.print_usage(sys.stderr)
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def _cmd_sim(args) -> int:
+    from sim.openloop import run_open_loop
+    from sim.scenario import load_scenario
+
+    scenario = load_scenario(args.scenario, seed=args.seed)
+    summary = run_open_loop(scenario, seconds=args.seconds, out_dir=args.out, max_images=args.images, seed=args.seed)
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    else:
+        s = summary
+        print(
+            f"{s['scenario']}: {s['sim_time_s']:.1f} s simulated in {s['wall_time_s']:.1f} s; "
+            f"{s['frames']} frames of {s['rays_per_frame']} rays, sonar median {s['sonar_frame_ms']['median']:.1f} ms, "
+            f"physics {s['physics_realtime_factor']:.0f}x real time, {s['collisions']} collisions"
+        )
+        if s["images"]:
+            print(f"{len(s['images'])} fan images in {s['out_dir']}/")
+    return 0
+
+
+def _cmd_scenario(args) -> int:
+    from sim.scenario import list_scenarios, load_scenario
+
+    if args.action == "list":
+        for name in list_scenarios():
+            s = load_scenario(name)
+            print(f"{name:10s} {len(s.obstacles)} obstacles, {'hold' if s.hold else f'{len(s.waypoints_m)} waypoints'}")
+        return 0
+    scenario = load_scenario(args.file, seed=args.seed)
+    info = {
+        "name": scenario.name,
+        "source": scenario.source,
+        "world_size_m": scenario.world_size_m,
+        "floor_depth_m": scenario.floor_depth_m,
+        "obstacles": len(scenario.obstacles),
+        "waypoints": len(scenario.waypoints_m),
+        "hold": scenario.hold,
+        "config_overrides": scenario.config_overrides,
+    }
+    print(json.dumps(info, indent=2))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(
+        prog="tiltscan",
+        description="3D sight, planning and control for an ROV from a tilting 2D forward-looking sonar.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+
+    p = sub.add_parser("sim", help="run the simulator with the head sweeping, no autonomy; write fan images")
+    p.add_argument("--scenario", required=True, help="a shipped scenario name (pool, piers, random) or a TOML file")
+    p.add_argument("--seconds", type=float, default=10.0, help="simulated time [s] (default 10)")
+    p.add_argument("--out", default=None, help="folder for a sample of the fan images (PNG)")
+    p.add_argument("--images", type=int, default=12, help="how many images to write at most (default 12)")
+    p.add_argument("--seed", type=int, default=None, help="seed of every random process (default: the scenario's)")
+    p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    p.set_defaults(func=_cmd_sim)
+
+    p = sub.add_parser("scenario", help="list the shipped scenarios, or check a scenario file")
+    p.add_argument("action", choices=("list", "check"))
+    p.add_argument("file", nargs="?", help="scenario name or TOML file (check)")
+    p.add_argument("--seed", type=int, default=None)
+    p.set_defaults(func=_cmd_scenario)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    from core.config import ConfigError
+    from sim.scenario import ScenarioError
+
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 2
+    if args.command == "scenario" and args.action == "check" and not args.file:
+        parser.error("scenario check: give a scenario name or file")
+    if getattr(args, "seconds", 1.0) is not None and getattr(args, "seconds", 1.0) <= 0:
+        parser.error(f"--seconds: must be > 0, got {args.seconds}")
+    try:
+        return args.func(args)
+    except (ScenarioError, ConfigError) as exc:
+        print(f"tiltscan {args.command}: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
