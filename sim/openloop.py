@@ -58,7 +58,7 @@ def run_open_loop(
             for message in sim.step(min(step_s, seconds - sim.time_s)):
                 if isinstance(message, SonarFrame):
                     if out_path is not None and (message.frame_id - 1) % every == 0 and len(images) < max_images:
-                        tilt_deg = math.degrees(sim.pantilt.angle_rad)
+                        tilt_deg = math.degrees(tilts[-1]) if tilts else 0.0
                         name = f"fan_{message.frame_id:05d}_t{message.t_s:07.2f}s_tilt{tilt_deg:+06.1f}.png"
                         cv2.imwrite(str(out_path / name), message.image)
                         images.append(str(out_path / name))
