@@ -1,0 +1,63 @@
+"""The command line as a user meets it: help, a short simulator run, clear errors."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from console.cli import main
+
+
+def _tiltscan(*args, timeout=300):
+    exe = Path(sys.executable).with_name("tiltscan")
+    cmd = [str(exe), *args] if exe.exists() else [sys.executable, "-m", "console.cli", *args]
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env={**os.environ, "PYTHONHASHSEED": "0"})
+
+
+def test_help_lists_the_subcommands():
+    result = _tiltscan("--help")
+    assert result.returncode == 0
+    for word in ("sim", "scenario"):
+        assert word in result.stdout
+
+
+def test_sim_json_summary_and_images(tmp_path):
+    out = tmp_path / "imgs"
+    result = _tiltscan("sim", "--scenario", "pool", "--seconds", "1.0", "--out", str(out), "--json", "--images", "3")
+    assert result.returncode == 0, result.stderr
+    summary = json.loads(result.stdout)
+    for key in ("frames", "rays_per_frame", "sonar_frame_ms", "physics_realtime_factor", "collisions"):
+        assert key in summary
+    assert summary["frames"] == 11 and summary["rays_per_frame"] == 512 * 16
+    assert set(summary["sonar_frame_ms"]) == {"min", "median", "max"}
+    assert summary["collisions"] == 0
+    pngs = sorted(out.glob("*.png"))
+    assert len(pngs) == 3 and all(p.stat().st_size > 1000 for p in pngs)
+
+
+def test_bad_scenario_exits_2_naming_the_key(tmp_path, capsys):
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[world]\nsize_m = [10, 10, -5]\n[vehicle]\nstart_m = [0, 0, -1]\n[mission]\nhold = true\n')
+    assert main(["sim", "--scenario", str(bad), "--seconds", "1"]) == 2
+    err = capsys.readouterr().err
+    assert "bad.toml" in err and "[world].size_m[2]" in err
+    assert main(["sim", "--scenario", "nowhere", "--seconds", "1"]) == 2
+    assert "unknown scenario" in capsys.readouterr().err
+
+
+def test_bad_arguments_exit_2():
+    with pytest.raises(SystemExit) as exc:
+        main(["sim", "--scenario", "pool", "--seconds", "-3"])
+    assert exc.value.code == 2
+    with pytest.raises(SystemExit) as exc:
+        main(["sim"])
+    assert exc.value.code == 2
+
+
+def test_scenario_check_prints_the_scenario(capsys):
+    assert main(["scenario", "check", "piers"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["obstacles"] == 3 and info["hold"] is True
