@@ -29,6 +29,8 @@ __all__ = [
     "ThrustCommand",
     "TiltCommand",
     "VehicleEvent",
+    "FrontierPoints",
+    "Cloud",
     "Message",
     "as_array",
 ]
@@ -289,6 +291,60 @@ class VehicleEvent:
         _set(self, "t_s", _finite("VehicleEvent.t_s", self.t_s))
         if not self.kind:
             raise ValueError("VehicleEvent.kind: must not be empty")
+
+
+@dataclass(frozen=True)
+class FrontierPoints:
+    """The frontier of one sonar frame (Algorithm 1): the first echo at or above threshold along
+    each scan angle, at most one point per angle.
+
+    ``pixels_xy`` (N, 2) float64 fan-image pixel coordinates (x right, y down); ``range_m`` and
+    ``bearing_rad`` (N,) the same points in the sonar's polar frame (bearing positive to the left);
+    ``intensity`` (N,) uint8 the grey level there. ``t_s`` is the frame's time, ``frame_id`` its id.
+    """
+
+    t_s: float
+    pixels_xy: np.ndarray
+    range_m: np.ndarray
+    bearing_rad: np.ndarray
+    intensity: np.ndarray
+    frame_id: int = 0
+
+    def __post_init__(self) -> None:
+        _set(self, "t_s", _finite("FrontierPoints.t_s", self.t_s))
+        n = len(np.asarray(self.range_m))
+        _set(self, "pixels_xy", as_array("FrontierPoints.pixels_xy", self.pixels_xy, (n, 2)))
+        _set(self, "range_m", as_array("FrontierPoints.range_m", self.range_m, (n,)))
+        _set(self, "bearing_rad", as_array("FrontierPoints.bearing_rad", self.bearing_rad, (n,)))
+        _set(self, "intensity", as_array("FrontierPoints.intensity", self.intensity, (n,), np.uint8))
+
+    def __len__(self) -> int:
+        return len(self.range_m)
+
+
+@dataclass(frozen=True)
+class Cloud:
+    """World-frame points: ``points_m`` (N, 3) float32 in W, ``t_s`` (N,) float64 the time each
+    was seen, ``intensity`` (N,) uint8 its echo grey level. Used both for a whole map snapshot and
+    for a delta (the points added since the last one)."""
+
+    points_m: np.ndarray
+    t_s: np.ndarray
+    intensity: np.ndarray
+
+    def __post_init__(self) -> None:
+        pts = np.asarray(self.points_m, dtype=np.float32).reshape(-1, 3) if np.size(self.points_m) == 0 else self.points_m
+        _set(self, "points_m", as_array("Cloud.points_m", pts, (-1, 3), np.float32))
+        n = self.points_m.shape[0]
+        _set(self, "t_s", as_array("Cloud.t_s", self.t_s, (n,)))
+        _set(self, "intensity", as_array("Cloud.intensity", self.intensity, (n,), np.uint8))
+
+    def __len__(self) -> int:
+        return self.points_m.shape[0]
+
+    @staticmethod
+    def empty() -> "Cloud":
+        return Cloud(np.zeros((0, 3), np.float32), np.zeros(0), np.zeros(0, np.uint8))
 
 
 Message = Union[SonarFrame, Odometry, TiltAngle, ThrustCommand, TiltCommand, VehicleEvent]
