@@ -1,0 +1,225 @@
+"""From frontier pixels to world points: pose histories, time synchronisation, eq. 6-9 and 1-3.
+
+The base pose at an image's time comes from the odometry stream (raw, or the estimator's output
+when it is on): a Gaussian-weighted local fit of the recent positions (the paper's Gaussian
+smoothing, written as a local *linear* fit so that a moving vehicle's smoothed position does not
+lag behind; for evenly spread samples around the image time it is plain Gaussian smoothing), and
+orientation slerped between the two samples that bracket the image time. The head's angle is
+interpolated linearly between its two bracketing samples.
+
+An image whose nearest odometry or tilt sample lies further than ``sync.max_odom_gap_s`` /
+``sync.max_tilt_gap_s`` from its timestamp is dropped and counted, never projected with a stale
+pose.
+
+Eq. 6 with the paper's z = z0 assumption: a frontier point at range r and bearing b lies at
+(r cos b, r sin b, 0) in the sonar frame, i.e. on the beam's centre plane (elevation 0). Its true
+elevation is unknown within the vertical aperture (+-6 deg for the paper's sonar); the sweep of
+the head is what recovers the third dimension.
+"""
+
+from __future__ import annotations
+
+import bisect
+import math
+from collections import deque
+
+import numpy as np
+
+from core.config import PanTiltConfig, SyncConfig
+from core.geometry import quat_normalize, sonar_pose, transform_points
+from core.types import FrontierPoints, Odometry, TiltAngle
+
+__all__ = ["PoseHistory", "TiltHistory", "frontier_to_sonar", "Projector"]
+
+
+def _slerp(q0: np.ndarray, q1: np.ndarray, a: float) -> np.ndarray:
+    d = float(np.dot(q0, q1))
+    if d < 0.0:
+        q1, d = -q1, -d
+    if d > 0.9995:
+        return quat_normalize(q0 + a * (q1 - q0))
+    theta = math.acos(min(1.0, d))
+    s = math.sin(theta)
+    return (math.sin((1.0 - a) * theta) * q0 + math.sin(a * theta) * q1) / s
+
+
+class _History:
+    """Time-ordered samples kept over a sliding window; refuses non-increasing times."""
+
+    def __init__(self, window_s: float, what: str):
+        self.window_s = window_s
+        self.what = what
+        self.t: deque[float] = deque()
+
+    def _accept_time(self, t_s: float) -> None:
+        if not math.isfinite(t_s):
+            raise ValueError(f"{self.what}.t_s: must be finite, got {t_s}")
+        if self.t and t_s <= self.t[-1]:
+            raise ValueError(f"{self.what}.t_s: {t_s:.6f} is not after the previous sample at {self.t[-1]:.6f}")
+
+    def _trim(self) -> int:
+        n = 0
+        while len(self.t) > 2 and self.t[-1] - self.t[0] > self.window_s:
+            self.t.popleft()
+            n += 1
+        return n
+
+    def nearest_gap_s(self, t_s: float) -> float:
+        if not self.t:
+            return math.inf
+        i = bisect.bisect_left(self.t, t_s)
+        gaps = [abs(self.t[j] - t_s) for j in (i - 1, i) if 0 <= j < len(self.t)]
+        return min(gaps)
+
+    def __len__(self) -> int:
+        return len(self.t)
+
+
+class PoseHistory(_History):
+    """Recent base poses; :meth:`pose_at` smooths and interpolates them at any time."""
+
+    def __init__(self, config: SyncConfig):
+        super().__init__(config.odom_window_s, "Odometry")
+        self.sigma_s = config.odom_smoothing_sigma_s
+        self.max_gap_s = config.max_odom_gap_s
+        self.p: deque[np.ndarray] = deque()
+        self.q: deque[np.ndarray] = deque()
+
+    def add(self, odometry: Odometry) -> None:
+        self._accept_time(odometry.t_s)
+        self.t.append(odometry.t_s)
+        self.p.append(odometry.pose.position_m)
+        self.q.append(odometry.pose.quaternion_wxyz)
+        for _ in range(self._trim()):
+            self.p.popleft()
+            self.q.popleft()
+
+    def pose_at(self, t_s: float) -> tuple[np.ndarray, np.ndarray] | None:
+        """(position_m, quat_wxyz) at ``t_s``, or None when no sample lies within the gap."""
+        if self.nearest_gap_s(t_s) > self.max_gap_s:
+            return None
+        times = np.fromiter(self.t, float, len(self.t))
+        positions = np.array(self.p)
+        i = int(np.searchsorted(times, t_s))
+        if i <= 0:
+            q = self.q[0]
+        elif i >= len(times):
+            q = self.q[-1]
+        else:
+            a = (t_s - times[i - 1]) / (times[i] - times[i - 1])
+            q = _slerp(self.q[i - 1], self.q[i], a)
+        if self.sigma_s <= 0.0 or len(times) < 3:
+            if 0 < i < len(times):
+                a = (t_s - times[i - 1]) / (times[i] - times[i - 1])
+                position = (1.0 - a) * positions[i - 1] + a * positions[i]
+            else:
+                position = positions[min(max(i, 0), len(times) - 1)]
+            return position, quat_normalize(q)
+        dt = times - t_s
+        w = np.exp(-0.5 * (dt / self.sigma_s) ** 2)
+        w[np.abs(dt) > 3.0 * self.sigma_s] = 0.0
+        if np.count_nonzero(w) < 3:
+            k = np.argsort(np.abs(dt))[:3]
+            w[:] = 0.0
+            w[k] = 1.0
+        # Weighted least squares of p(t) = a + b (t - t_s): a is the smoothed position at t_s.
+        sw, swt, swtt = w.sum(), (w * dt).sum(), (w * dt * dt).sum()
+        det = sw * swtt - swt * swt
+        wp = (w[:, None] * positions).sum(axis=0)
+        wtp = ((w * dt)[:, None] * positions).sum(axis=0)
+        if det <= 1e-12 * max(sw * swtt, 1e-300):
+            position = wp / sw
+        else:
+            position = (swtt * wp - swt * wtp) / det
+        return position, quat_normalize(q)
+
+
+class TiltHistory(_History):
+    """Recent head angles; :meth:`angle_at` interpolates linearly between bracketing samples."""
+
+    def __init__(self, config: SyncConfig):
+        super().__init__(max(config.odom_window_s, 1.0), "TiltAngle")
+        self.max_gap_s = config.max_tilt_gap_s
+        self.a: deque[float] = deque()
+
+    def add(self, tilt: TiltAngle) -> None:
+        self._accept_time(tilt.t_s)
+        self.t.append(tilt.t_s)
+        self.a.append(tilt.angle_rad)
+        for _ in range(self._trim()):
+            self.a.popleft()
+
+    def angle_at(self, t_s: float) -> float | None:
+        if self.nearest_gap_s(t_s) > self.max_gap_s:
+            return None
+        times = np.fromiter(self.t, float, len(self.t))
+        return float(np.interp(t_s, times, np.fromiter(self.a, float, len(self.a))))
+
+
+def frontier_to_sonar(points: FrontierPoints) -> np.ndarray:
+    """Eq. 6 in metres: (N, 3) points in the sonar frame S on the beam's centre plane (z = 0)."""
+    r, b = points.range_m, points.bearing_rad
+    return np.column_stack([r * np.cos(b), r * np.sin(b), np.zeros_like(r)])
+
+
+class Projector:
+    """Synchronises frontier points with the pose and tilt streams and maps them into W.
+
+    ``step(message)`` takes Odometry, TiltAngle or FrontierPoints in time order; for
+    FrontierPoints it returns the (N, 3) world points, or None when the frame was dropped (see
+    ``dropped`` and ``last_drop_reason``). A bad message raises ValueError naming its field and
+    leaves the histories as they were.
+    """
+
+    def __init__(self, sync: SyncConfig, pantilt: PanTiltConfig):
+        self.poses = PoseHistory(sync)
+        self.tilts = TiltHistory(sync)
+        self.mount_m = np.asarray(pantilt.mount_m, dtype=float)
+        self.offset_m = np.asarray(pantilt.offset_m, dtype=float)
+        self.dropped = {"no_pose": 0, "no_tilt": 0}
+        self.projected = 0
+        self.last_drop_reason = ""
+        self.last_sonar_pose: tuple[np.ndarray, np.ndarray] | None = None
+
+    def set_config(self, sync: SyncConfig, pantilt: PanTiltConfig) -> None:
+        self.poses.sigma_s = sync.odom_smoothing_sigma_s
+        self.poses.max_gap_s = sync.max_odom_gap_s
+        self.poses.window_s = sync.odom_window_s
+        self.tilts.max_gap_s = sync.max_tilt_gap_s
+        self.mount_m = np.asarray(pantilt.mount_m, dtype=float)
+        self.offset_m = np.asarray(pantilt.offset_m, dtype=float)
+
+    def sonar_pose_at(self, t_s: float) -> tuple[np.ndarray, np.ndarray] | None:
+        base = self.poses.pose_at(t_s)
+        if base is None:
+            self.dropped["no_pose"] += 1
+            gap = self.poses.nearest_gap_s(t_s)
+            self.last_drop_reason = f"frame at {t_s:.3f} s: nearest odometry {gap:.3f} s away (max {self.poses.max_gap_s} s)"
+            return None
+        tilt = self.tilts.angle_at(t_s)
+        if tilt is None:
+            self.dropped["no_tilt"] += 1
+            gap = self.tilts.nearest_gap_s(t_s)
+            self.last_drop_reason = f"frame at {t_s:.3f} s: nearest tilt sample {gap:.3f} s away (max {self.tilts.max_gap_s} s)"
+            return None
+        return sonar_pose(base[0], base[1], tilt, mount_m=self.mount_m, offset_m=self.offset_m)
+
+    def step(self, message):
+        if isinstance(message, Odometry):
+            self.poses.add(message)
+            return None
+        if isinstance(message, TiltAngle):
+            self.tilts.add(message)
+            return None
+        if isinstance(message, FrontierPoints):
+            pose = self.sonar_pose_at(message.t_s)
+            if pose is None:
+                return None
+            self.last_sonar_pose = pose
+            self.projected += 1
+            return transform_points(frontier_to_sonar(message), pose[0], pose[1])
+        raise ValueError(f"message: Projector takes Odometry, TiltAngle or FrontierPoints, got {type(message).__name__}")
+
+    @property
+    def dropped_total(self) -> int:
+        return sum(self.dropped.values())

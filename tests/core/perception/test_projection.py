@@ -1,0 +1,96 @@
+"""Projection: pose and tilt synchronisation, stale poses dropped, eq. 6-9 into the world."""
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from core.config import Config
+from core.geometry import quat_from_euler, quat_to_matrix, sonar_pose
+from core.perception.projection import PoseHistory, Projector, TiltHistory, frontier_to_sonar
+from core.types import FrontierPoints, Odometry, Pose, TiltAngle, Twist
+
+ZERO = Twist([0, 0, 0], [0, 0, 0])
+
+
+def _odom(t, p, yaw=0.0):
+    return Odometry(t, Pose(p, quat_from_euler(0.0, 0.0, yaw)), ZERO)
+
+
+@settings(max_examples=30)
+@given(st.floats(0.0, 0.5), st.floats(-0.5, 0.5), st.floats(0.3, 9.7))
+def test_noiseless_linear_motion_is_recovered_exactly(sigma, velocity, t_query):
+    config = Config().updated({"sync": {"odom_smoothing_sigma_s": sigma, "odom_window_s": 20.0}})
+    history = PoseHistory(config.sync)
+    for k in range(201):
+        t = 0.05 * k
+        history.add(_odom(t, [1.0 + velocity * t, -2.0 + 0.5 * velocity * t, -3.0], yaw=0.1 * t))
+    position, quat = history.pose_at(t_query)
+    np.testing.assert_allclose(position, [1.0 + velocity * t_query, -2.0 + 0.5 * velocity * t_query, -3.0], atol=1e-9)
+    np.testing.assert_allclose(quat, quat_from_euler(0, 0, 0.1 * t_query), atol=1e-6)
+
+
+def test_smoothing_reduces_white_noise():
+    config = Config().updated({"sync": {"odom_smoothing_sigma_s": 0.5, "odom_window_s": 4.0}})
+    history = PoseHistory(config.sync)
+    rng = np.random.default_rng(0)
+    errors = []
+    for k in range(600):
+        t = 0.05 * k
+        history.add(_odom(t, [0.2 * t + rng.normal(0, 0.25), rng.normal(0, 0.25), -2.0]))
+        if k > 60:
+            p, _ = history.pose_at(t - 1.0)  # an image 1 s old: samples on both sides
+            errors.append(p[:2] - [0.2 * (t - 1.0), 0.0])
+    rms = float(np.sqrt(np.mean(np.square(errors))))
+    assert rms < 0.25 / 2.5
+
+
+def test_stale_pose_and_tilt_drop_the_frame():
+    config = Config()
+    projector = Projector(config.sync, config.pantilt)
+    projector.step(_odom(0.0, [0, 0, -2]))
+    projector.step(TiltAngle(0.0, 0.0))
+    points = FrontierPoints(0.5, np.zeros((1, 2)), [3.0], [0.0], [200])
+    assert projector.step(points) is None
+    assert projector.dropped["no_pose"] == 1 and "odometry" in projector.last_drop_reason
+    projector.step(_odom(0.49, [0, 0, -2]))
+    assert projector.step(points) is None
+    assert projector.dropped["no_tilt"] == 1
+    projector.step(TiltAngle(0.5, 0.0))
+    assert projector.step(points) is not None and projector.projected == 1
+
+
+def test_non_monotonic_timestamps_raise_and_keep_the_history():
+    config = Config()
+    history = PoseHistory(config.sync)
+    history.add(_odom(1.0, [0, 0, -1]))
+    with pytest.raises(ValueError, match=r"Odometry.t_s.*not after"):
+        history.add(_odom(0.5, [5, 5, -1]))
+    assert len(history) == 1
+    tilts = TiltHistory(config.sync)
+    tilts.add(TiltAngle(1.0, 0.1))
+    with pytest.raises(ValueError, match=r"TiltAngle.t_s"):
+        tilts.add(TiltAngle(1.0, 0.2))
+    with pytest.raises(ValueError, match="message"):
+        Projector(config.sync, config.pantilt).step("ping")
+
+
+def test_projection_is_eq6_then_the_sonar_pose():
+    config = Config()
+    projector = Projector(config.sync, config.pantilt)
+    yaw, tilt = math.radians(30.0), math.radians(-20.0)
+    base = np.array([2.0, 1.0, -4.0])
+    for t in (0.0, 0.05, 0.1):
+        projector.step(_odom(t, base, yaw))
+        projector.step(TiltAngle(t, tilt))
+    points = FrontierPoints(0.05, np.zeros((2, 2)), [5.0, 4.0], [0.0, math.radians(10.0)], [200, 255])
+    world = projector.step(points)
+    sp, sq = sonar_pose(base, quat_from_euler(0, 0, yaw), tilt, mount_m=config.pantilt.mount_m, offset_m=config.pantilt.offset_m)
+    expected = frontier_to_sonar(points) @ quat_to_matrix(sq).T + sp
+    np.testing.assert_allclose(world, expected, atol=1e-9)
+    # the boresight point lies 5 m from the sonar, 20 deg below its horizontal plane
+    d = world[0] - sp
+    assert np.linalg.norm(d) == pytest.approx(5.0)
+    assert math.degrees(math.asin(d[2] / 5.0)) == pytest.approx(-20.0)
