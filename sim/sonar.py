@@ -1,0 +1,402 @@
+"""The simulated forward-looking sonar: a PyBullet raycaster plus a small acoustic model.
+
+Each beam of the spec is sampled by ``config.elevation_rays`` rays across the vertical aperture;
+the first hit of every ray (which gives acoustic shadows for free) becomes an echo whose
+intensity is (all factors vectorised over the rays)
+
+    I = reflectivity(body) * |cos(incidence)|^incidence_exponent * r^-spreading_exponent
+        * 10^(-absorption_db_per_m * r / 10) * w_vertical(elevation)
+
+with ``r`` the one-way range in metres. ``absorption_db_per_m`` is already the *two-way* figure
+(config.py says so), so the loss over a range ``r`` is ``absorption_db_per_m * r`` dB, not twice
+that. ``r`` is floored at one range bin in the spreading term so a hit at the apex stays finite.
+The vertical beam pattern is a Gaussian in elevation, sigma = ``vertical_beam_sigma`` times the
+half aperture, normalised so that the weights of one beam's rays sum to 1: a unit target facing
+the sonar and filling the beam at 1 m gives an echo of ~1 (the unit of ``config.gain``).
+
+Each ray stands for an elevation slab of width ``vfov / elevation_rays``; on a surface inclined to
+the ray the slab's footprint spans a range interval ``dr = r * de * |n . t_e| / |n . d|`` (``d``
+the ray, ``t_e`` its elevation tangent, ``n`` the surface normal: exact for a plane, to first
+order). The echo is spread evenly over that interval, so a grazing floor is a continuous band, not
+``elevation_rays`` thin arcs. Accumulation uses a difference array: ``np.bincount`` of +density at
+the first bin and -density after the last, then a cumulative sum along range.
+
+Then: pulse blur along range (Gaussian, sigma ``range_blur_bins``), beam-pattern blur across beams
+(Gaussian, FWHM ``spec.beam_width_rad`` in median beam spacings), an optional surface-bounce ghost
+at ``r_g = (r + sqrt(r^2 + 4 d^2)) / 2`` (``d`` the sonar depth) scaled by ``multipath_gain``,
+multiplicative speckle (echo amplitude times a Rayleigh variate of unit mean square, i.e. echo
+power times an Exp(1) variate), the display mapping (see :func:`display_grey`) and additive
+Gaussian background noise in grey levels (its own fields: level and std 0 turn it off; it does
+not depend on ``speckle``). The fan image is rendered with :class:`core.perception.fan.FanRenderer`.
+
+Random numbers: one ``numpy.random.Generator`` made from ``seed`` draws, every ping, the seeds of
+OpenCV's (thread-local) RNG, which then fills the 512 x 512 speckle and noise fields: ``cv2.randn``
+takes ~0.4 ms per field here where ``Generator.standard_normal(dtype=float32)`` takes ~2 ms. The
+same seed and world therefore still give bit-identical images.
+
+Rays: ``pybullet.rayTestBatch`` costs ~1.6 us per ray that hits a GEOM_BOX here and ~0.7 us per
+ray that hits a GEOM_MESH (Bullet's convex cast vs an analytic triangle test): static worlds built
+from triangle meshes ping about twice as fast.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import math
+import time
+from collections.abc import Collection, Mapping
+from operator import itemgetter
+
+import cv2
+import numpy as np
+import pybullet
+
+from core.config import RaycastConfig
+from core.geometry import quat_to_matrix
+from core.perception.fan import FanRenderer
+from core.types import QUATERNION_NORM_TOLERANCE, SonarSpec, as_array
+
+__all__ = ["SonarRaycaster", "display_grey", "MAX_RAYS_PER_BATCH", "DISPLAY_TOP_DB", "DISPLAY_FLOOR_DB"]
+
+MAX_RAYS_PER_BATCH = 16383
+"""rayTestBatch's limit per call: exactly 16384 rays given as numpy silently return nothing."""
+
+DISPLAY_TOP_DB = 5.0
+"""Level ``10 log10(u)`` of the pre-compression value ``u = 255 * gain * echo`` that maps to grey 255."""
+
+DISPLAY_FLOOR_DB = -40.0
+"""Level ``10 log10(u)`` that maps to grey 0 (the display's dynamic range is TOP - FLOOR = 45 dB)."""
+
+_MAX_FOOTPRINT_SLOPE = 20.0  # cap of |n.t_e| / |n.d| (tan of the incidence, ~3 deg from grazing)
+
+
+def display_grey(echo: np.ndarray, *, gain: float, out: np.ndarray | None = None) -> np.ndarray:
+    """Grey levels (float32, 0..255) of echo intensities ``echo`` (float32; unit: the echo of a
+    unit target facing the sonar at 1 m).
+
+    As config.py's ``gain`` says, the echo becomes ``u = 255 * gain * echo`` before compression;
+    the compression is logarithmic (a dB display):
+    ``grey = 255 * (10 log10(u) - FLOOR) / (TOP - FLOOR)``, clipped to 0..255, with
+    ``TOP = DISPLAY_TOP_DB`` (5 dB: u = 3.2, an echo of 0.0124 = -19 dB re the unit target) and
+    ``FLOOR = DISPLAY_FLOOR_DB`` (-40 dB: an echo of 3.9e-7), 5.7 grey levels per dB.
+
+    Measured with the defaults (512 bins over 10 m, gain 1): a reflectivity-1 wall facing the
+    sonar is >= 5 dB over the top per range bin out to 9.5 m, so it saturates even after speckle
+    and its leading edge crosses the frontier threshold 180 (1-2 bins early at short range, where
+    the strong echo blooms through the pulse blur); a floor of reflectivity 0.35 seen 10-30 deg
+    from grazing has a median grey of ~90-130 and few pixels >= 180; echo-free water is 0 here
+    and only the background noise (14 +- 7) remains.
+    """
+    echo = np.asarray(echo)
+    if echo.dtype != np.float32:
+        raise ValueError(f"echo: expected dtype float32, got {echo.dtype}")
+    if not math.isfinite(gain) or gain < 0.0:
+        raise ValueError(f"gain: must be finite and >= 0, got {gain}")
+    span_db = DISPLAY_TOP_DB - DISPLAY_FLOOR_DB
+    scale = 2550.0 / span_db  # grey levels per decade of echo
+    offset = 255.0 * (10.0 * math.log10(max(255.0 * gain, 1e-30)) - DISPLAY_FLOOR_DB) / span_db
+    out = np.maximum(echo, np.float32(1e-30), out=out)
+    np.log10(out, out=out)
+    out *= np.float32(scale)
+    out += np.float32(offset)
+    return np.clip(out, 0.0, 255.0, out=out)
+
+
+class SonarRaycaster:
+    """Simulated FLS pings of the bodies of one PyBullet physics client (DIRECT mode).
+
+    ``reflectivity`` maps body unique id -> reflectivity (callers usually fill it from
+    ``RaycastConfig.reflectivity / wall_reflectivity / floor_reflectivity``); other bodies get
+    ``default_reflectivity``. Hits on ``ignore_body_ids`` (the ROV's own hull) are dropped, so a
+    ray blocked by the hull returns nothing. The RNG is created from ``seed``: the same seed and
+    world give bit-identical images. ``ray_threads`` is rayTestBatch's ``numThreads``: on one core
+    1 and 0 (Bullet decides) measured the same; 0 is ~1.6x faster with two free cores, at the
+    cost of competing with the rest of the pipeline.
+
+    Counters: ``pings``, ``rays_per_ping``, ``last_hits``, ``last_ping_ms`` (wall time of the last
+    :meth:`ping`) and ``last_timing_ms`` (its raycast / model / render split).
+    """
+
+    def __init__(
+        self,
+        client_id: int,
+        *,
+        spec: SonarSpec,
+        config: RaycastConfig,
+        reflectivity: Mapping[int, float],
+        default_reflectivity: float,
+        fan_height_px: int,
+        seed: int,
+        ignore_body_ids: Collection[int] = (),
+        ray_threads: int = 1,
+    ) -> None:
+        _check_int("client_id", client_id, 0)
+        if not pybullet.isConnected(physicsClientId=int(client_id)):
+            raise ValueError(f"client_id: PyBullet client {client_id} is not connected")
+        if not isinstance(spec, SonarSpec):
+            raise ValueError(f"spec: expected SonarSpec, got {type(spec).__name__}")
+        if not isinstance(config, RaycastConfig):
+            raise ValueError(f"config: expected RaycastConfig, got {type(config).__name__}")
+        default_reflectivity = float(default_reflectivity)
+        if not math.isfinite(default_reflectivity) or default_reflectivity < 0.0:
+            raise ValueError(f"default_reflectivity: must be finite and >= 0, got {default_reflectivity}")
+        _check_int("fan_height_px", fan_height_px, 2)
+        _check_int("ray_threads", ray_threads, 0)
+        self._client = int(client_id)
+        self._ray_threads = int(ray_threads)
+        self._spec = spec
+        self._renderer = FanRenderer(spec, height_px=fan_height_px)
+        self._set_reflectivity(reflectivity, default_reflectivity, ignore_body_ids)
+        self.set_config(config)
+        self.reset(seed)
+
+    # ------------------------------------------------------------------ set-up
+
+    def _set_reflectivity(self, reflectivity, default: float, ignore) -> None:
+        if not isinstance(reflectivity, Mapping):
+            raise ValueError(f"reflectivity: expected a mapping body id -> reflectivity, got {type(reflectivity).__name__}")
+        ids = [int(k) for k in reflectivity] + [int(k) for k in ignore]
+        if any(i < 0 for i in ids):
+            raise ValueError("reflectivity: body ids must be >= 0 (ignore_body_ids too)")
+        size = (max(ids) if ids else -1) + 2  # the last entry stands for every body not listed
+        lut = np.full(size, default, dtype=np.float64)
+        for body, value in reflectivity.items():
+            value = float(value)
+            if not math.isfinite(value) or value < 0.0:
+                raise ValueError(f"reflectivity[{body}]: must be finite and >= 0, got {value}")
+            lut[int(body)] = value
+        keep = np.ones(size, dtype=bool)
+        keep[[int(i) for i in ignore]] = False
+        self._refl_lut = lut
+        self._keep_lut = keep
+
+    def set_config(self, config: RaycastConfig) -> None:
+        """Adopt a new acoustic model (a copy of ``config``); rebuilds rays and kernels."""
+        if not isinstance(config, RaycastConfig):
+            raise ValueError(f"config: expected RaycastConfig, got {type(config).__name__}")
+        cfg = dataclasses.replace(config)
+        spec = self._spec
+        n_elev = int(cfg.elevation_rays)
+        if n_elev < 1:
+            raise ValueError(f"config.elevation_rays: must be >= 1, got {cfg.elevation_rays}")
+        half = 0.5 * spec.vfov_rad
+        d_elev = spec.vfov_rad / n_elev
+        elev = -half + (np.arange(n_elev) + 0.5) * d_elev  # slab centres, positive = up
+        b, e = np.meshgrid(spec.bearings_rad, elev, indexing="ij")  # beam-major: ray = beam * n_elev + k
+        ce, se, cb, sb = np.cos(e), np.sin(e), np.cos(b), np.sin(b)
+        self._dirs_s = np.stack([ce * cb, ce * sb, se], axis=-1).reshape(-1, 3)
+        self._tangent_s = np.stack([-se * cb, -se * sb, ce], axis=-1).reshape(-1, 3)
+        w = np.exp(-0.5 * (elev / (cfg.vertical_beam_sigma * half)) ** 2)
+        self._weights = np.tile(w / w.sum(), spec.n_beams)
+        self._ray_beam = np.repeat(np.arange(spec.n_beams), n_elev)
+        self._d_elev = d_elev
+        n_rays = self._dirs_s.shape[0]
+        self._from = np.empty((n_rays, 3))
+        self._to = np.empty((n_rays, 3))
+        self._chunks = [(i, min(i + MAX_RAYS_PER_BATCH, n_rays)) for i in range(0, n_rays, MAX_RAYS_PER_BATCH)]
+
+        # Pulse (range) and beam-pattern (azimuth) blur kernels; [1] = no blur on that axis.
+        self._k_range = _gaussian_kernel(cfg.range_blur_bins)
+        spacing = float(np.median(np.diff(spec.bearings_rad)))
+        sigma_beams = (spec.beam_width_rad / spacing) / (2.0 * math.sqrt(2.0 * math.log(2.0))) if cfg.azimuth_blur else 0.0
+        self._k_beam = _gaussian_kernel(sigma_beams)
+        self._blur = self._k_range.size > 1 or self._k_beam.size > 1
+        self._bin_centres_m = spec.range_min_m + (np.arange(spec.n_bins) + 0.5) * spec.range_resolution_m
+        self._beam_cols = np.broadcast_to(np.arange(spec.n_beams, dtype=np.float32), (spec.n_bins, spec.n_beams)).copy()
+        shape = (spec.n_bins, spec.n_beams)
+        self._speckle_buf = np.empty((2,) + shape, dtype=np.float32)
+        self._speckle_norm = 1.0 / (2.0 * float(np.sum(self._k_beam.astype(np.float64) ** 2))
+                                    * float(np.sum(self._k_range.astype(np.float64) ** 2)))
+        self._noise_buf = np.empty(shape, dtype=np.float32)
+        self._config = cfg
+
+    def reset(self, seed: int) -> None:
+        """Restart the noise from ``seed`` and zero the counters."""
+        _check_int("seed", seed, 0)
+        self._rng = np.random.default_rng(int(seed))
+        self.pings = 0
+        self.last_ping_ms = 0.0
+        self.last_hits = 0
+        self.last_timing_ms = {"raycast": 0.0, "model": 0.0, "render": 0.0}
+
+    # ------------------------------------------------------------------ properties
+
+    @property
+    def spec(self) -> SonarSpec:
+        """The sonar geometry of every ping."""
+        return self._spec
+
+    @property
+    def config(self) -> RaycastConfig:
+        """A copy of the acoustic model in use (change it with :meth:`set_config`)."""
+        return dataclasses.replace(self._config)
+
+    @property
+    def renderer(self) -> FanRenderer:
+        """The fan renderer (its geometry helpers map fan pixels to range and bearing)."""
+        return self._renderer
+
+    @property
+    def rays_per_ping(self) -> int:
+        """n_beams * elevation_rays."""
+        return int(self._dirs_s.shape[0])
+
+    # ------------------------------------------------------------------ the ping
+
+    def ping(self, position_m, quaternion_wxyz) -> tuple[np.ndarray, np.ndarray]:
+        """One ping from the sonar pose in W (frame S rotated into W by ``quaternion_wxyz``).
+
+        ``position_m`` (3,) in metres (depth = -z); ``quaternion_wxyz`` (4,), unit norm. Returns
+        ``(polar, fan)``: polar (n_bins, n_beams) uint8, bin 0 nearest, columns in
+        ``spec.bearings_rad`` order; fan (H, W) uint8 as :class:`FanRenderer` draws it.
+        """
+        t0 = time.perf_counter()
+        pos = as_array("position_m", position_m, (3,))
+        q = as_array("quaternion_wxyz", quaternion_wxyz, (4,))
+        norm = float(np.linalg.norm(q))
+        if abs(norm - 1.0) > QUATERNION_NORM_TOLERANCE:
+            raise ValueError(f"quaternion_wxyz: must have unit norm, got norm {norm:.9f}")
+        rot = quat_to_matrix(q / norm)
+        spec, cfg = self._spec, self._config
+        r_max = spec.range_max_m
+
+        dirs = self._dirs_s @ rot.T
+        np.multiply(dirs, r_max, out=self._to)
+        self._to += pos
+        self._from[:] = pos
+        n_rays = dirs.shape[0]
+        body = np.empty(n_rays, dtype=np.int64)
+        frac = np.empty(n_rays, dtype=np.float64)
+        normal = np.empty(n_rays * 3, dtype=np.float64)
+        for lo, hi in self._chunks:
+            hits = pybullet.rayTestBatch(self._from[lo:hi], self._to[lo:hi], numThreads=self._ray_threads,
+                                         physicsClientId=self._client)
+            if len(hits) != hi - lo:
+                raise RuntimeError(f"rayTestBatch returned {len(hits)} results for {hi - lo} rays")
+            body[lo:hi] = np.fromiter(map(_BODY, hits), dtype=np.int64, count=hi - lo)
+            frac[lo:hi] = np.fromiter(map(_FRACTION, hits), dtype=np.float64, count=hi - lo)
+            normal[3 * lo:3 * hi] = np.fromiter(itertools.chain.from_iterable(map(_NORMAL, hits)),
+                                                dtype=np.float64, count=3 * (hi - lo))
+        t1 = time.perf_counter()
+
+        echo = self._echo(pos, rot, dirs, body, frac, normal.reshape(-1, 3))
+        grey = display_grey(echo, gain=cfg.gain, out=echo)
+        if cfg.background_std > 0.0 or cfg.background_level > 0.0:
+            cv2.setRNGSeed(int(self._rng.integers(0, 2**31 - 1)))
+            cv2.randn(self._noise_buf, cfg.background_level, cfg.background_std)
+            grey += self._noise_buf
+        np.clip(grey, 0.0, 255.0, out=grey)
+        polar = np.rint(grey, out=grey).astype(np.uint8)
+        t2 = time.perf_counter()
+        fan = self._renderer.render(polar)
+        t3 = time.perf_counter()
+
+        self.pings += 1
+        self.last_ping_ms = 1e3 * (t3 - t0)
+        self.last_timing_ms = {"raycast": 1e3 * (t1 - t0), "model": 1e3 * (t2 - t1), "render": 1e3 * (t3 - t2)}
+        return polar, fan
+
+    def _echo(self, pos, rot, dirs, body, frac, normal) -> np.ndarray:
+        """Echo intensity (n_bins, n_beams) float32 before the display mapping and noise."""
+        spec, cfg = self._spec, self._config
+        n_bins, n_beams = spec.n_bins, spec.n_beams
+        res = spec.range_resolution_m
+        r_all = frac * spec.range_max_m
+        lut_last = self._keep_lut.size - 1
+        hit = body >= 0
+        idx = np.minimum(body, lut_last)
+        hit &= self._keep_lut[idx] & (frac < 1.0) & (r_all >= spec.range_min_m)
+        sel = np.flatnonzero(hit)
+        self.last_hits = int(sel.size)
+
+        cells = (n_bins + 1) * n_beams
+        if sel.size:
+            r = r_all[sel]
+            n = normal[sel]
+            d = dirs[sel]
+            cos_d = np.abs(np.einsum("ij,ij->i", n, d))
+            cos_t = np.abs(np.einsum("ij,ij->i", n, self._tangent_s[sel] @ rot.T))
+            intensity = self._refl_lut[idx[sel]] * self._weights[sel]
+            if cfg.incidence_exponent != 0.0:
+                intensity *= cos_d ** cfg.incidence_exponent
+            if cfg.spreading_exponent != 0.0:
+                intensity *= np.maximum(r, res) ** -cfg.spreading_exponent
+            if cfg.absorption_db_per_m != 0.0:
+                intensity *= 10.0 ** (-0.1 * cfg.absorption_db_per_m * r)
+            slope = np.minimum(cos_t / np.maximum(cos_d, 1e-9), _MAX_FOOTPRINT_SLOPE)
+            half_dr = 0.5 * r * self._d_elev * slope
+            first = np.floor((r - half_dr - spec.range_min_m) / res).astype(np.int64)
+            stop = np.floor((r + half_dr - spec.range_min_m) / res).astype(np.int64) + 1
+            density = intensity / (stop - first)
+            beam = self._ray_beam[sel]
+            np.clip(first, 0, n_bins, out=first)
+            np.clip(stop, 0, n_bins, out=stop)
+            flat = np.concatenate([first * n_beams + beam, stop * n_beams + beam])
+            acc = np.bincount(flat, weights=np.concatenate([density, -density]), minlength=cells)
+            acc = acc.reshape(n_bins + 1, n_beams)
+            # Running sum along range, row by row: np.cumsum(axis=0) is strided and ~8x slower.
+            for i in range(1, n_bins):
+                acc[i] += acc[i - 1]
+            echo = acc[:n_bins].astype(np.float32)
+            np.maximum(echo, 0.0, out=echo)  # cancellation leaves tiny negatives
+        else:
+            echo = np.zeros((n_bins, n_beams), dtype=np.float32)
+
+        if self._blur and sel.size:
+            echo = cv2.sepFilter2D(echo, cv2.CV_32F, self._k_beam, self._k_range, borderType=cv2.BORDER_REFLECT_101)
+        depth_m = -float(pos[2])
+        if cfg.multipath_gain > 0.0 and depth_m > 0.0 and sel.size:
+            echo += self._ghost(echo, depth_m, cfg.multipath_gain)
+        if cfg.speckle and sel.size:
+            echo *= self._speckle()
+        return echo
+
+    def _speckle(self) -> np.ndarray:
+        """Speckle power (n_bins, n_beams) float32: |h * z|^2 / E|h * z|^2, z complex white
+        Gaussian, h the same range x beam blur as the echo (standing in for the amplitude PSF).
+        Marginally Exp(1), i.e. a Rayleigh amplitude of unit mean square, with grains about as wide
+        as the beam and as long as the pulse, as on real FLS images."""
+        cv2.setRNGSeed(int(self._rng.integers(0, 2**31 - 1)))
+        re, im = self._speckle_buf
+        cv2.randn(re, 0.0, 1.0)
+        cv2.randn(im, 0.0, 1.0)
+        if self._blur:
+            re = cv2.sepFilter2D(re, cv2.CV_32F, self._k_beam, self._k_range, borderType=cv2.BORDER_REFLECT_101)
+            im = cv2.sepFilter2D(im, cv2.CV_32F, self._k_beam, self._k_range, borderType=cv2.BORDER_REFLECT_101)
+        np.multiply(re, re, out=re)
+        np.multiply(im, im, out=im)
+        re += im
+        re *= np.float32(self._speckle_norm)
+        return re
+
+    def _ghost(self, echo: np.ndarray, depth_m: float, gain: float) -> np.ndarray:
+        """Surface-bounce copy of ``echo``: an echo at range r reappears at
+        ``r_g = (r + sqrt(r^2 + 4 d^2)) / 2``; inverted per output bin, ``r = r_g - d^2 / r_g``."""
+        spec = self._spec
+        r_g = self._bin_centres_m
+        r_src = r_g - depth_m * depth_m / r_g
+        src_row = (r_src - spec.range_min_m) / spec.range_resolution_m - 0.5
+        src_row = np.where(r_src >= spec.range_min_m, src_row, -16.0).astype(np.float32)
+        map_y = np.repeat(src_row[:, None], spec.n_beams, axis=1)
+        ghost = cv2.remap(echo, self._beam_cols, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        ghost *= np.float32(gain)
+        return ghost
+
+
+_BODY, _FRACTION, _NORMAL = itemgetter(0), itemgetter(2), itemgetter(4)  # fields of a rayTestBatch hit
+
+
+def _check_int(name: str, value, lo: int) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < lo:
+        raise ValueError(f"{name}: expected an integer >= {lo}, got {value!r}")
+
+
+def _gaussian_kernel(sigma: float) -> np.ndarray:
+    """Normalised 1-D Gaussian (float32 column) of ``sigma`` samples, +-3 sigma; [1] if sigma < 0.2."""
+    if sigma < 0.2:
+        return np.ones((1, 1), dtype=np.float32)
+    half = int(math.ceil(3.0 * sigma))
+    x = np.arange(-half, half + 1, dtype=np.float64)
+    k = np.exp(-0.5 * (x / sigma) ** 2)
+    return (k / k.sum()).astype(np.float32).reshape(-1, 1)

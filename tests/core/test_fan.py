@@ -1,0 +1,187 @@
+"""FanRenderer: polar -> fan geometry (eq. 4 and 6), uneven bearing tables, map reuse."""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from core.perception.fan import FanRenderer
+from core.types import SonarSpec
+
+SPEC = SonarSpec(n_beams=128, n_bins=256, range_max_m=10.0)
+HEIGHT = 256
+
+
+def uneven_spec(*, n_beams: int = 96, range_min_m: float = 0.0) -> SonarSpec:
+    """Bearings packed towards the edges (a sine table, like real Oculus tables are uneven)."""
+    half = math.radians(65.0) / 2.0
+    bearings = half * np.sin(np.linspace(-math.pi / 2.0, math.pi / 2.0, n_beams))
+    return SonarSpec(n_beams=n_beams, n_bins=200, range_max_m=20.0, range_min_m=range_min_m,
+                     hfov_rad=2.0 * half, bearings_rad=bearings)
+
+
+def blob_centroid(fan: np.ndarray) -> tuple[float, float]:
+    ys, xs = np.nonzero(fan)
+    w = fan[ys, xs].astype(np.float64)
+    return float(np.sum(xs * w) / w.sum()), float(np.sum(ys * w) / w.sum())
+
+
+@pytest.fixture(scope="module")
+def renderer() -> FanRenderer:
+    return FanRenderer(SPEC, height_px=HEIGHT)
+
+
+def test_shape_and_apex(renderer):
+    h, w = renderer.shape
+    assert (h, w) == SPEC.fan_size_px(HEIGHT)
+    assert renderer.apex_px == (w / 2.0, h - 1.0)
+    assert renderer.metres_per_px == pytest.approx(SPEC.range_max_m / h)
+    fan = renderer.render(np.zeros((SPEC.n_bins, SPEC.n_beams), np.uint8))
+    assert fan.shape == (h, w) and fan.dtype == np.uint8
+
+
+@pytest.mark.parametrize("dtype", [np.uint8, np.float32])
+@pytest.mark.parametrize("bin_idx,beam", [(30, 10), (128, 64), (200, 5), (240, 120), (100, 127)])
+def test_single_cell_lands_at_expected_pixel(renderer, dtype, bin_idx, beam):
+    polar = np.zeros((SPEC.n_bins, SPEC.n_beams), dtype)
+    polar[bin_idx, beam] = 255
+    fan = renderer.render(polar)
+    assert fan.max() > 0
+    range_m = SPEC.range_min_m + (bin_idx + 0.5) * SPEC.range_resolution_m
+    x_exp, y_exp = renderer.range_bearing_to_pixel(range_m, SPEC.bearings_rad[beam])
+    x, y = blob_centroid(fan)
+    assert abs(x - x_exp) <= 1.0 and abs(y - y_exp) <= 1.0
+    yb, xb = np.unravel_index(np.argmax(fan), fan.shape)
+    assert abs(xb - x_exp) <= 1.0 and abs(yb - y_exp) <= 1.0
+
+
+def test_single_cell_with_range_min():
+    spec = SonarSpec(n_beams=64, n_bins=128, range_max_m=30.0, range_min_m=5.0)
+    r = FanRenderer(spec, height_px=300)
+    polar = np.zeros((spec.n_bins, spec.n_beams), np.uint8)
+    polar[40, 20] = 255
+    x, y = blob_centroid(r.render(polar))
+    x_exp, y_exp = r.range_bearing_to_pixel(5.0 + 40.5 * spec.range_resolution_m, spec.bearings_rad[20])
+    assert abs(x - x_exp) <= 1.0 and abs(y - y_exp) <= 1.0
+
+
+@settings(max_examples=200, deadline=None)
+@given(x=st.floats(0.0, 400.0), y=st.floats(0.0, 254.0))
+def test_pixel_range_bearing_round_trip(renderer, x, y):
+    r, b = renderer.pixel_to_range_bearing(x, y)
+    x2, y2 = renderer.range_bearing_to_pixel(r, b)
+    assert x2 == pytest.approx(x, abs=1e-9) and y2 == pytest.approx(y, abs=1e-9)
+
+
+@settings(max_examples=200, deadline=None)
+@given(r=st.floats(1e-3, 50.0), b=st.floats(-3.1, 3.1))
+def test_range_bearing_pixel_round_trip(renderer, r, b):
+    x, y = renderer.range_bearing_to_pixel(r, b)
+    r2, b2 = renderer.pixel_to_range_bearing(x, y)
+    assert r2 == pytest.approx(r, rel=1e-9, abs=1e-12) and b2 == pytest.approx(b, abs=1e-9)
+
+
+def test_round_trip_vectorised(renderer):
+    rng = np.random.default_rng(0)
+    r = rng.uniform(0.1, 10.0, (7, 5))
+    b = rng.uniform(-0.6, 0.6, (7, 5))
+    x, y = renderer.range_bearing_to_pixel(r, b)
+    assert x.shape == (7, 5)
+    r2, b2 = renderer.pixel_to_range_bearing(x, y)
+    np.testing.assert_allclose(r2, r, rtol=1e-12)
+    np.testing.assert_allclose(b2, b, atol=1e-12)
+
+
+def test_paper_eq6_sign(renderer):
+    """Eq. 6: y_p = (W/2 - x) * Delta_r, sonar y left; x_p = (cy - y) * Delta_r on the boresight."""
+    cx, cy = renderer.apex_px
+    r, b = renderer.pixel_to_range_bearing(cx - 30.0, cy - 40.0)
+    assert r * math.sin(b) == pytest.approx(30.0 * renderer.metres_per_px)
+    assert r * math.cos(b) == pytest.approx(40.0 * renderer.metres_per_px)
+
+
+def test_positive_bearing_is_left_of_centre(renderer):
+    cx, _ = renderer.apex_px
+    beam = int(np.argmin(np.abs(SPEC.bearings_rad - math.radians(20.0))))
+    polar = np.zeros((SPEC.n_bins, SPEC.n_beams), np.uint8)
+    polar[:, beam] = 255
+    x, _ = blob_centroid(renderer.render(polar))
+    assert x < cx - 20
+    polar = np.zeros((SPEC.n_bins, SPEC.n_beams), np.uint8)
+    polar[:, SPEC.n_beams - 1 - beam] = 255
+    x, _ = blob_centroid(renderer.render(polar))
+    assert x > cx + 20
+
+
+@pytest.mark.parametrize("beam", [3, 10, 30, 70, 90])
+def test_uneven_bearing_table(beam):
+    spec = uneven_spec()
+    r = FanRenderer(spec, height_px=400)
+    polar = np.zeros((spec.n_bins, spec.n_beams), np.float32)
+    polar[150, beam] = 255.0
+    x, y = blob_centroid(r.render(polar))
+    _, bearing = r.pixel_to_range_bearing(x, y)
+    spacing = np.diff(spec.bearings_rad)
+    local = spacing[min(beam, spacing.size - 1)]
+    assert abs(bearing - spec.bearings_rad[beam]) < 0.5 * local
+    # A linear beam -> bearing formula would put it elsewhere: the test can tell the difference.
+    linear = spec.bearings_rad[0] + beam * (spec.bearings_rad[-1] - spec.bearings_rad[0]) / (spec.n_beams - 1)
+    assert abs(linear - spec.bearings_rad[beam]) > 2.0 * local
+
+
+def test_outside_the_fan_is_zero():
+    spec = uneven_spec(range_min_m=3.0)
+    r = FanRenderer(spec, height_px=300)
+    fan = r.render(np.full((spec.n_bins, spec.n_beams), 255, np.uint8))
+    h, w = r.shape
+    ys, xs = np.mgrid[0:h, 0:w]
+    rng_m, bearing = r.pixel_to_range_bearing(xs, ys)
+    outside = (bearing < spec.bearings_rad[0]) | (bearing > spec.bearings_rad[-1]) | (rng_m < 3.0) | (rng_m > 20.0)
+    assert np.all(fan[outside] == 0)
+    assert np.array_equal(r.valid_mask, ~outside)
+    inner = (np.abs(bearing) < 0.9 * spec.bearings_rad[-1]) & (rng_m > 3.5) & (rng_m < 19.5)
+    assert np.all(fan[inner] == 255)
+
+
+def test_maps_are_built_once_and_render_is_fast(renderer):
+    maps = renderer.maps
+    ids = tuple(id(m) for m in maps)
+    polar = np.random.default_rng(1).integers(0, 256, (SPEC.n_bins, SPEC.n_beams), dtype=np.uint8)
+    first = renderer.render(polar)
+    for _ in range(3):
+        assert np.array_equal(renderer.render(polar), first)
+    assert tuple(id(m) for m in renderer.maps) == ids
+    assert renderer.maps[0] is maps[0] and renderer.maps[1] is maps[1]
+    big = FanRenderer(SonarSpec(), height_px=512)
+    frame = np.zeros((512, 512), np.uint8)
+    times = []
+    for _ in range(10):
+        t0 = time.perf_counter()
+        big.render(frame)
+        times.append(time.perf_counter() - t0)
+    assert float(np.median(times)) < 0.02  # ~0.6 ms measured; generous for a busy machine
+
+
+def test_float_input_is_clipped(renderer):
+    polar = np.full((SPEC.n_bins, SPEC.n_beams), 400.0, np.float32)
+    polar[:, : SPEC.n_beams // 2] = -50.0
+    fan = renderer.render(polar)
+    assert fan.max() == 255 and fan.min() == 0
+
+
+def test_bad_input_names_the_argument(renderer):
+    with pytest.raises(ValueError, match="polar"):
+        renderer.render(np.zeros((SPEC.n_bins + 1, SPEC.n_beams), np.uint8))
+    with pytest.raises(ValueError, match="polar"):
+        renderer.render(np.zeros((SPEC.n_bins, SPEC.n_beams), np.float64))
+    with pytest.raises(ValueError, match="height_px"):
+        FanRenderer(SPEC, height_px=1)
+    with pytest.raises(ValueError, match="spec"):
+        FanRenderer("not a spec", height_px=100)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="range_m"):
+        renderer.range_bearing_to_pixel(float("nan"), 0.0)

@@ -1,0 +1,238 @@
+"""SonarRaycaster: geometry of echoes, shadows, determinism, ray chunking, display mapping."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pybullet
+import pytest
+
+from core.config import RaycastConfig
+from core.geometry import quat_from_axis_angle, tilt_quaternion
+from core.perception.fan import FanRenderer
+from core.types import SonarSpec
+from sim.sonar import MAX_RAYS_PER_BATCH, SonarRaycaster, display_grey
+
+SPEC = SonarSpec(n_beams=128, n_bins=256, range_max_m=10.0)
+FAN_H = 200
+IDENTITY = (1.0, 0.0, 0.0, 0.0)
+SONAR_AT = (0.0, 0.0, -5.0)
+CLEAN = dataclasses.replace(RaycastConfig(), speckle=False, background_level=0.0, background_std=0.0)
+
+
+@pytest.fixture
+def client():
+    cid = pybullet.connect(pybullet.DIRECT)
+    yield cid
+    pybullet.disconnect(cid)
+
+
+def add_box(cid: int, half_extents, position, *, yaw_rad: float = 0.0) -> int:
+    shape = pybullet.createCollisionShape(pybullet.GEOM_BOX, halfExtents=list(half_extents), physicsClientId=cid)
+    orn = pybullet.getQuaternionFromEuler([0.0, 0.0, yaw_rad])
+    return pybullet.createMultiBody(baseMass=0, baseCollisionShapeIndex=shape, basePosition=list(position),
+                                    baseOrientation=orn, physicsClientId=cid)
+
+
+def add_wall_ahead(cid: int, range_m: float) -> int:
+    """A large wall whose face is perpendicular to +x at ``range_m`` from the sonar."""
+    return add_box(cid, [0.1, 30.0, 30.0], [SONAR_AT[0] + range_m + 0.1, 0.0, SONAR_AT[2]])
+
+
+def make(cid: int, *, spec: SonarSpec = SPEC, config: RaycastConfig = CLEAN, seed: int = 0,
+         reflectivity=None, **kw) -> SonarRaycaster:
+    return SonarRaycaster(cid, spec=spec, config=config, reflectivity=reflectivity or {},
+                          default_reflectivity=1.0, fan_height_px=FAN_H, seed=seed, **kw)
+
+
+def expected_bin(spec: SonarSpec, range_m):
+    """Continuous bin index (bin centres at integers) of a range."""
+    return (np.asarray(range_m) - spec.range_min_m) / spec.range_resolution_m - 0.5
+
+
+def range_centroid(polar: np.ndarray) -> np.ndarray:
+    """Intensity-weighted bin index per beam (NaN where a beam is empty)."""
+    w = polar.astype(np.float64)
+    total = w.sum(axis=0)
+    rows = np.arange(polar.shape[0])[:, None]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return (w * rows).sum(axis=0) / total
+
+
+def test_wall_ahead_lands_in_the_right_bins(client):
+    add_wall_ahead(client, 6.0)
+    sonar = make(client)
+    polar, fan = sonar.ping(SONAR_AT, IDENTITY)
+    assert polar.shape == (SPEC.n_bins, SPEC.n_beams) and polar.dtype == np.uint8
+    expected = expected_bin(SPEC, 6.0 / np.cos(SPEC.bearings_rad))
+    got = range_centroid(polar)
+    assert np.all(np.isfinite(got)), "every beam sees the wall"
+    np.testing.assert_array_less(np.abs(got - expected), 1.0 + 1e-9)
+    assert np.all(polar.max(axis=0) > 200)
+    # Nothing in front of the wall, nothing behind it (the first hit only). Near the edges the
+    # wall's range changes ~1 bin per beam and the beam-pattern blur mixes neighbours: wider margin.
+    rows = np.arange(SPEC.n_bins)[:, None]
+    margin = np.where(np.abs(SPEC.bearings_rad) < math.radians(20.0), 4.0, 8.0)
+    assert np.all(polar[rows < expected - margin] == 0)
+    assert np.all(polar[rows > expected + margin + 1] == 0)
+
+
+def test_wall_on_the_left_shows_in_high_columns(client):
+    # A wall along the x axis 3 m to the left (+y): beams at bearing >= asin(3/10) reach it.
+    add_box(client, [20.0, 0.1, 30.0], [10.0, 3.1, SONAR_AT[2]])
+    sonar = make(client)
+    polar, _ = sonar.ping(SONAR_AT, IDENTITY)
+    lit = polar.max(axis=0) > 100
+    bearings = SPEC.bearings_rad
+    assert not np.any(lit[bearings < 0.0])
+    assert np.all(lit[bearings > math.radians(19.0)])
+    assert np.flatnonzero(lit).min() > SPEC.n_beams // 2
+    # Range along a beam: 3 / sin(bearing).
+    beam = int(np.argmin(np.abs(bearings - math.radians(30.0))))
+    assert abs(range_centroid(polar)[beam] - expected_bin(SPEC, 3.0 / math.sin(bearings[beam]))) < 1.5
+
+
+def test_yawed_sonar_sees_a_target_on_the_correct_side(client):
+    # A post straight ahead along +x; turning the sonar left (yaw +20 deg) puts it at bearing -20 deg.
+    add_box(client, [0.2, 0.2, 30.0], [5.0, 0.0, SONAR_AT[2]])
+    sonar = make(client)
+    polar, _ = sonar.ping(SONAR_AT, quat_from_axis_angle([0.0, 0.0, 1.0], math.radians(20.0)))
+    col = int(np.argmax(polar.max(axis=0) * (polar.max(axis=0) > 100)))
+    assert polar.max() > 200
+    assert abs(math.degrees(SPEC.bearings_rad[col]) - (-20.0)) < 3.0
+
+
+def test_pillar_casts_a_shadow_on_the_wall(client):
+    add_wall_ahead(client, 8.0)
+    add_box(client, [0.5, 0.5, 30.0], [SONAR_AT[0] + 4.0, 0.0, SONAR_AT[2]])
+    sonar = make(client, config=RaycastConfig())  # speckle and noise on
+    polar, _ = sonar.ping(SONAR_AT, IDENTITY)
+    b = SPEC.bearings_rad
+    wall_bin = expected_bin(SPEC, 8.0 / np.cos(b))
+    rows = np.arange(SPEC.n_bins)[:, None]
+    at_wall = np.where(np.abs(rows - wall_bin) <= 2, polar, 0).max(axis=0)
+    shadow = np.abs(b) < math.radians(4.0)  # through the pillar (it spans +-6.3 deg at least)
+    beside = (np.abs(b) > math.radians(12.0)) & (8.0 / np.cos(b) < SPEC.range_max_m - 0.2)
+    assert np.all(at_wall[shadow] < 60), "only background noise in the shadow"
+    assert np.mean(at_wall[beside] > 180) > 0.95
+    # The pillar's own face (3.5 m) is bright in the shadowed beams.
+    face = np.where(np.abs(rows - expected_bin(SPEC, 3.5 / np.cos(b))) <= 2, polar, 0).max(axis=0)
+    assert np.all(face[shadow] > 200)
+
+
+def test_same_seed_same_images_other_seed_other_speckle(client):
+    add_wall_ahead(client, 5.0)
+    add_box(client, [30.0, 30.0, 0.1], [0.0, 0.0, SONAR_AT[2] - 2.0])
+    q = tilt_quaternion(math.radians(-20.0))
+    a = make(client, config=RaycastConfig(), seed=7)
+    b = make(client, config=RaycastConfig(), seed=7)
+    c = make(client, config=RaycastConfig(), seed=8)
+    pa = [a.ping(SONAR_AT, q) for _ in range(2)]
+    pb = [b.ping(SONAR_AT, q) for _ in range(2)]
+    for (polar_a, fan_a), (polar_b, fan_b) in zip(pa, pb):
+        assert np.array_equal(polar_a, polar_b) and np.array_equal(fan_a, fan_b)
+    assert not np.array_equal(pa[0][0], pa[1][0]), "speckle changes from ping to ping"
+    polar_c, fan_c = c.ping(SONAR_AT, q)
+    assert not np.array_equal(polar_c, pa[0][0]) and not np.array_equal(fan_c, pa[0][1])
+    lit = pa[0][0] > 60
+    assert np.mean(polar_c[lit] != pa[0][0][lit]) > 0.5
+    a.reset(7)
+    assert a.pings == 0
+    polar_r, fan_r = a.ping(SONAR_AT, q)
+    assert np.array_equal(polar_r, pa[0][0]) and np.array_equal(fan_r, pa[0][1])
+
+
+@pytest.mark.parametrize("n_beams,rays", [(512, 32), (1024, 32)])
+def test_more_rays_than_one_batch(client, n_beams, rays):
+    """512 x 32 = 16384 rays exactly (one more than a batch) and 1024 x 32 (three batches)."""
+    add_wall_ahead(client, 6.0)
+    spec = SonarSpec(n_beams=n_beams, n_bins=256, range_max_m=10.0)
+    sonar = make(client, spec=spec, config=dataclasses.replace(CLEAN, elevation_rays=rays))
+    assert sonar.rays_per_ping == n_beams * rays > MAX_RAYS_PER_BATCH
+    polar, _ = sonar.ping(SONAR_AT, IDENTITY)
+    assert sonar.last_hits == n_beams * rays
+    got = range_centroid(polar)
+    assert np.all(np.isfinite(got)), "every beam, including the last batch's, sees the wall"
+    np.testing.assert_array_less(np.abs(got - expected_bin(spec, 6.0 / np.cos(spec.bearings_rad))), 1.0 + 1e-9)
+
+
+def test_fan_shape_and_dark_water(client):
+    sonar = make(client, config=RaycastConfig())  # an empty world: water only
+    polar, fan = sonar.ping(SONAR_AT, IDENTITY)
+    assert fan.shape == FanRenderer(SPEC, height_px=FAN_H).shape and fan.dtype == np.uint8
+    assert sonar.last_hits == 0
+    assert np.mean(polar < 40) > 0.99
+    assert 8.0 < polar.mean() < 20.0  # background_level 14, std 7
+    inside = sonar.renderer.valid_mask
+    assert np.mean(fan[inside] < 40) > 0.99 and np.all(fan[~inside] == 0)
+    assert sonar.pings == 1 and sonar.last_ping_ms > 0.0
+    assert sonar.rays_per_ping == SPEC.n_beams * RaycastConfig().elevation_rays
+
+
+def test_ignored_body_is_invisible(client):
+    hull = add_box(client, [0.3, 0.3, 0.3], [SONAR_AT[0] + 3.0, 0.0, SONAR_AT[2]])
+    sonar = make(client, ignore_body_ids=[hull])
+    polar, _ = sonar.ping(SONAR_AT, IDENTITY)
+    assert polar.max() == 0
+    seen, _ = make(client).ping(SONAR_AT, IDENTITY)
+    assert seen.max() > 200
+
+
+def test_reflectivity_per_body(client):
+    wall = add_wall_ahead(client, 6.0)
+    bright, _ = make(client, reflectivity={wall: 1.0}).ping(SONAR_AT, IDENTITY)
+    dim, _ = make(client, reflectivity={wall: 0.001}).ping(SONAR_AT, IDENTITY)
+    assert dim.astype(int).sum() < bright.astype(int).sum()
+
+
+def test_display_mapping_targets(client):
+    """Gain 1: a unit reflector facing the sonar saturates out to ~10 m; a grazing floor is mid-grey."""
+    wall = add_wall_ahead(client, 9.5)
+    sonar = make(client, config=RaycastConfig(), reflectivity={wall: 1.0})
+    polar, _ = sonar.ping(SONAR_AT, IDENTITY)
+    b = SPEC.bearings_rad
+    in_range = 9.5 / np.cos(b) < SPEC.range_max_m - 0.1
+    assert np.all(polar.max(axis=0)[in_range] > 200)
+    pybullet.resetSimulation(physicsClientId=client)
+    floor = add_box(client, [30.0, 30.0, 0.1], [0.0, 0.0, SONAR_AT[2] - 3.0 - 0.1])
+    sonar = make(client, config=RaycastConfig(), reflectivity={floor: 0.35})
+    polar, _ = sonar.ping(SONAR_AT, tilt_quaternion(math.radians(-25.0)))  # rays 19..31 deg from grazing
+    lit = polar[range_band(polar)]
+    assert 60 < np.median(lit) < 170
+    assert np.mean(lit >= 180) < 0.2
+
+
+def range_band(polar: np.ndarray) -> np.ndarray:
+    """Rows where the mean of the polar image is clearly above the background."""
+    return polar.mean(axis=1) > 45
+
+
+def test_multipath_ghost(client):
+    add_wall_ahead(client, 4.0)
+    depth = -SONAR_AT[2]
+    plain, _ = make(client).ping(SONAR_AT, IDENTITY)
+    ghosted, _ = make(client, config=dataclasses.replace(CLEAN, multipath_gain=0.5)).ping(SONAR_AT, IDENTITY)
+    centre = SPEC.n_beams // 2
+    r_g = (4.0 + math.sqrt(16.0 + 4.0 * depth * depth)) / 2.0
+    g = int(round(expected_bin(SPEC, r_g)))
+    assert plain[g - 2:g + 3, centre].max() == 0
+    assert ghosted[g - 2:g + 3, centre].max() > 100
+
+
+def test_bad_arguments_name_themselves(client):
+    sonar = make(client)
+    with pytest.raises(ValueError, match="quaternion_wxyz"):
+        sonar.ping(SONAR_AT, (1.0, 1.0, 0.0, 0.0))
+    with pytest.raises(ValueError, match="position_m"):
+        sonar.ping((0.0, 0.0), IDENTITY)
+    with pytest.raises(ValueError, match="reflectivity"):
+        make(client, reflectivity={0: -1.0})
+    with pytest.raises(ValueError, match="client_id"):
+        SonarRaycaster(client + 100, spec=SPEC, config=CLEAN, reflectivity={}, default_reflectivity=1.0,
+                       fan_height_px=FAN_H, seed=0)
+    with pytest.raises(ValueError, match="seed"):
+        make(client, seed=-1)
+    with pytest.raises(ValueError, match="echo"):
+        display_grey(np.zeros((4, 4)), gain=1.0)
