@@ -68,7 +68,6 @@ class Simulator(Vehicle):
             default_reflectivity=c.raycast.reflectivity,
             fan_height_px=c.sonar.fan_height_px,
             seed=_seed(self.seed, 1),
-            ignore_body_ids=(self.world.hull_id,),
         )
         self.pantilt = PanTilt(c.pantilt)
         self.dynamics = VehicleDynamics(
