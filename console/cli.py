@@ -39,6 +39,21 @@ def _cmd_sim(args) -> int:
     return 0
 
 
+def _cmd_frontier(args) -> int:
+    from console.frontier_cmd import run_frontier_command
+
+    result = run_frontier_command(
+        args.image, range_m=args.range_m, hfov_deg=args.hfov_deg, threshold=args.threshold, mode=args.mode, out=args.out
+    )
+    if args.json:
+        print(json.dumps(result, indent=2))
+    else:
+        print(f"{result['count']} frontier points in {result['image']} ({result['ms']:.2f} ms)")
+        if result.get("overlay"):
+            print(f"overlay: {result['overlay']}")
+    return 0
+
+
 def _cmd_scenario(args) -> int:
     from sim.scenario import list_scenarios, load_scenario
 
@@ -78,6 +93,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     p.set_defaults(func=_cmd_sim)
 
+    p = sub.add_parser("frontier", help="extract the frontier (Algorithm 1) from a fan image file; print points, draw an overlay")
+    p.add_argument("image", help="a fan image (PNG or JPEG; apex at the bottom centre)")
+    p.add_argument("--range-m", type=float, required=True, help="the sonar range the image spans [m]")
+    p.add_argument("--hfov-deg", type=float, required=True, help="the horizontal aperture [deg]")
+    p.add_argument("--threshold", type=int, default=None, help="I_th (threshold mode, default 180) or the CFAR floor")
+    p.add_argument("--mode", choices=("threshold", "cfar", "ca_cfar", "soca_cfar"), default="threshold")
+    p.add_argument("--out", default=None, help="write an overlay PNG of the points on the image")
+    p.add_argument("--json", action="store_true", help="print the points as JSON")
+    p.set_defaults(func=_cmd_frontier)
+
     p = sub.add_parser("scenario", help="list the shipped scenarios, or check a scenario file")
     p.add_argument("action", choices=("list", "check"))
     p.add_argument("file", nargs="?", help="scenario name or TOML file (check)")
@@ -101,7 +126,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--seconds: must be > 0, got {args.seconds}")
     try:
         return args.func(args)
-    except (ScenarioError, ConfigError) as exc:
+    except (ScenarioError, ConfigError, ValueError) as exc:
         print(f"tiltscan {args.command}: {exc}", file=sys.stderr)
         return 2
 

@@ -116,8 +116,9 @@ class PoseHistory(_History):
                 position = positions[min(max(i, 0), len(times) - 1)]
             return position, quat_normalize(q)
         dt = times - t_s
-        w = np.exp(-0.5 * (dt / self.sigma_s) ** 2)
-        w[np.abs(dt) > 3.0 * self.sigma_s] = 0.0
+        near = np.abs(dt) <= 3.0 * self.sigma_s
+        w = np.zeros_like(dt)
+        w[near] = np.exp(-0.5 * (dt[near] / self.sigma_s) ** 2)
         if np.count_nonzero(w) < 3:
             k = np.argsort(np.abs(dt))[:3]
             w[:] = 0.0

@@ -61,3 +61,18 @@ def test_scenario_check_prints_the_scenario(capsys):
     assert main(["scenario", "check", "piers"]) == 0
     info = json.loads(capsys.readouterr().out)
     assert info["obstacles"] == 3 and info["hold"] is True
+
+
+def test_frontier_command_on_a_simulated_image(tmp_path):
+    image = Path(__file__).resolve().parents[2] / "docs" / "images" / "pool_pillar_shadow.png"
+    overlay = tmp_path / "overlay.png"
+    result = _tiltscan("frontier", str(image), "--range-m", "10", "--hfov-deg", "70", "--out", str(overlay), "--json")
+    assert result.returncode == 0, result.stderr
+    data = json.loads(result.stdout)
+    assert data["count"] == len(data["points"]) > 5
+    # the pillar's face lies about 4.3 m ahead (pillar A at x = -0.5, sonar at x = -4.7)
+    ahead = [p["x_m"] for p in data["points"] if abs(p["bearing_deg"]) < 30]
+    assert min(abs(x - 4.3) for x in ahead) < 0.3
+    assert overlay.stat().st_size > 1000
+    bad = _tiltscan("frontier", str(tmp_path / "missing.png"), "--range-m", "10", "--hfov-deg", "70")
+    assert bad.returncode == 2 and "missing.png" in bad.stderr

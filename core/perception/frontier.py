@@ -1,0 +1,578 @@
+"""Polar frontier extraction from fan sonar images (paper section 3.1: Algorithm 1, eq. 4-6).
+
+For every scan angle ``theta`` (the image polar angle, 90 deg on the boresight) a ray is walked
+outward from the apex ``(cx, cy) = (W / 2, H - 1)`` for ``r = 1 .. H`` pixels (eq. 4)::
+
+    x = cx + r cos(theta),   y = cy - r sin(theta)
+
+and the first pixel whose grey level is ``>= I_th`` is the frontier point of that angle (eq. 5).
+The bearing in the sonar frame is ``theta - 90 deg`` (positive to the left, like the sonar's y
+axis: a pixel left of the apex has ``theta > 90 deg``), the range is ``r * R_max / H`` metres.
+
+Choices where the paper is vague (written down here, pinned by tests/core/perception/test_frontier.py):
+
+- Rounding of eq. 4: each coordinate is rounded to the nearest pixel, halves upward
+  (``floor(v + 0.5)``), evaluated in float64 in the order written above. Both implementations
+  below use exactly this arithmetic, so they agree bit for bit.
+- A sample outside the image ends its ray: the image is convex and the rounded coordinates are
+  monotone in ``r``, so a ray that has left the image never comes back.
+- ``range_m`` and ``bearing_rad`` are the ray's own polar coordinates (step ``r`` and scan angle
+  ``theta``), not those of the rounded pixel centre; ``pixels_xy`` is the pixel that was tested
+  (integer coordinates, x right, y down). They differ by the rounding, at most half a pixel on
+  each axis.
+- At most one point per scan angle, in scan-angle order. Algorithm 1 collects a *set* of pixels,
+  so near the apex, where neighbouring rays hit the same pixel, the paper would merge them; we keep
+  one point per angle (each carries its own bearing) and leave de-duplication to the map.
+- Eq. 6 writes ``x_p = (H - y) * Delta_r``; with the apex at row ``H - 1`` (eq. 4) the forward
+  distance of a pixel is ``(H - 1 - y) * Delta_r``, which is what we use where a pixel is turned
+  into metres (console.frontier_cmd).
+
+Beyond the paper, for real (noisy) images:
+
+- optional pre-smoothing (``median`` or ``gaussian``, ``smoothing_kernel_px``) before the search;
+  the reported intensity is the grey level of the searched (smoothed) image;
+- ``min_range_m`` skips the near-field ring: ray steps with ``r * R_max / H < min_range_m``;
+- CFAR along each ray (``ca_cfar`` / ``soca_cfar``). For a ray sample (cell under test) the noise is
+  estimated from ``cfar_train_px`` training cells on each side beyond ``cfar_guard_px`` guard cells,
+  on the ray's valid samples only (from the minimum range to the image edge). A side near the end
+  of a ray is used when it still holds at least ``ceil(cfar_train_px / 2)`` cells. CA pools the
+  cells of the usable sides; SOCA takes the smaller of the usable side means (it keeps a target's
+  own echo, which lies beyond the leading edge, from masking that edge). A sample is detected when
+  ``sample > cfar_scale * noise`` and ``sample >= cfar_floor`` (a grey-level floor that keeps faint
+  speckle in black areas from firing; not in FrontierConfig, so a keyword of the extractor). The
+  first detection along the ray wins. ``threshold`` is not used in CFAR modes.
+
+The vectorised extractor builds one index table per (image shape, angle set, first step) -- for
+each ray and step the flat index of its pixel -- caches it, and then extracts a frame with one
+gather and a first-hit search (``argmax``); CFAR uses cumulative sums along the ray axis.
+:func:`frontier_reference` is the literal, loop-by-loop Algorithm 1 that the tests and the
+benchmark compare it against.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+import statistics
+import time
+from typing import NamedTuple
+
+import cv2
+import numpy as np
+
+from core.config import Config, FrontierConfig
+from core.types import FrontierPoints, SonarFrame, SonarSpec
+
+__all__ = [
+    "CFAR_FLOOR_DEFAULT",
+    "METHODS",
+    "FrontierExtractor",
+    "extract_frontier",
+    "frontier_reference",
+    "scan_angles_deg",
+    "beam_angles_deg",
+    "first_step_px",
+    "bench_frontier",
+]
+
+METHODS = ("threshold", "ca_cfar", "soca_cfar")
+SMOOTHINGS = ("none", "median", "gaussian")
+
+CFAR_FLOOR_DEFAULT = 32
+"""Default grey-level floor of a CFAR detection (ours; the paper uses no CFAR)."""
+
+# Tolerances of the float -> integer conversions (pixels, degrees): they only keep a value that
+# is an integer up to float noise (1.0 m at 10/512 m per px, 155 deg after 130 steps of 1 deg)
+# from falling to the wrong side.
+_EPS_PX = 1e-9
+_EPS_DEG = 1e-9
+
+
+# --------------------------------------------------------------------------------------------
+# Angle sets and the metric conversion
+# --------------------------------------------------------------------------------------------
+
+
+def scan_angles_deg(*, angle_min_deg: float = 25.0, angle_max_deg: float = 155.0,
+                    angle_step_deg: float = 1.0) -> np.ndarray:
+    """The scan angles ``angle_min_deg, angle_min_deg + step, ... <= angle_max_deg`` [deg], float64.
+
+    Image polar angles (90 deg = boresight, > 90 deg left). The defaults are Algorithm 1's
+    25 .. 155 deg in 1 deg steps (131 angles).
+    """
+    lo, hi, step = float(angle_min_deg), float(angle_max_deg), float(angle_step_deg)
+    for name, value in (("angle_min_deg", lo), ("angle_max_deg", hi), ("angle_step_deg", step)):
+        if not math.isfinite(value):
+            raise ValueError(f"{name}: must be finite, got {value}")
+    if not 0.0 <= lo <= hi <= 180.0:
+        raise ValueError(f"angle_min_deg, angle_max_deg: need 0 <= min <= max <= 180, got {lo}, {hi}")
+    if step <= 0.0:
+        raise ValueError(f"angle_step_deg: must be > 0, got {step}")
+    n = int(math.floor((hi - lo) / step + _EPS_DEG)) + 1
+    return lo + step * np.arange(n, dtype=np.float64)
+
+
+def beam_angles_deg(spec: SonarSpec) -> np.ndarray:
+    """One scan angle per beam of ``spec`` [deg]: ``90 + degrees(spec.bearings_rad)``, ascending.
+
+    Follows the spec's real (possibly uneven) bearing table, so a fan image rendered from a polar
+    image is scanned along its beams' centre lines.
+    """
+    if not isinstance(spec, SonarSpec):
+        raise ValueError(f"spec: expected SonarSpec, got {type(spec).__name__}")
+    return 90.0 + np.degrees(spec.bearings_rad)
+
+
+def first_step_px(min_range_m: float, *, height_px: int, range_max_m: float) -> int:
+    """The first ray step ``r`` [px] (>= 1) whose range ``r * range_max_m / height_px`` is >= ``min_range_m``."""
+    if min_range_m <= 0.0:
+        return 1
+    metres_per_px = range_max_m / height_px
+    return max(1, int(math.ceil(min_range_m / metres_per_px - _EPS_PX)))
+
+
+def _round_half_up(value: float) -> int:
+    """Nearest integer, halves upward: the pixel rounding of eq. 4 (scalar form)."""
+    return math.floor(value + 0.5)
+
+
+# --------------------------------------------------------------------------------------------
+# Input checks
+# --------------------------------------------------------------------------------------------
+
+
+def _check_image(image) -> np.ndarray:
+    if not isinstance(image, np.ndarray):
+        raise ValueError(f"image: expected a numpy array, got {type(image).__name__}")
+    if image.dtype != np.uint8:
+        raise ValueError(f"image: expected dtype uint8, got {image.dtype}")
+    if image.ndim != 2:
+        raise ValueError(f"image: expected a 2-D (H, W) grey image, got shape {image.shape}")
+    if image.shape[0] < 2 or image.shape[1] < 2:
+        raise ValueError(f"image: expected at least 2 x 2 pixels, got shape {image.shape}")
+    return image
+
+
+def _check_positive(name: str, value) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise ValueError(f"{name}: expected a number, got {value!r}")
+    value = float(value)
+    if not math.isfinite(value) or value <= 0.0:
+        raise ValueError(f"{name}: must be finite and > 0, got {value}")
+    return value
+
+
+def _check_grey(name: str, value) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise ValueError(f"{name}: expected an integer grey level 0..255, got {value!r}")
+    if int(value) != value or not 0 <= value <= 255:
+        raise ValueError(f"{name}: expected an integer grey level 0..255, got {value!r}")
+    return int(value)
+
+
+def _check_angles(angles_deg) -> np.ndarray:
+    try:
+        angles = np.array(angles_deg, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"angles_deg: cannot convert to a float array ({exc})") from None
+    if angles.ndim != 1:
+        raise ValueError(f"angles_deg: expected a 1-D array of angles, got shape {angles.shape}")
+    if not np.all(np.isfinite(angles)):
+        raise ValueError("angles_deg: contains non-finite values")
+    if angles.size and (angles.min() < 0.0 or angles.max() > 180.0):
+        raise ValueError(f"angles_deg: must lie in [0, 180] deg, got {angles.min()} .. {angles.max()}")
+    angles.setflags(write=False)
+    return angles
+
+
+def _check_cfar(guard_px, train_px, scale, floor) -> tuple[int, int, float, int]:
+    for name, value, lo in (("cfar_guard_px", guard_px, 0), ("cfar_train_px", train_px, 1)):
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < lo:
+            raise ValueError(f"{name}: expected an integer >= {lo}, got {value!r}")
+    return int(guard_px), int(train_px), _check_positive("cfar_scale", scale), _check_grey("cfar_floor", floor)
+
+
+def _checked_config(config) -> FrontierConfig:
+    """A validated, normalised copy of ``config`` (the same rules as ``Config.validate``)."""
+    if config is None:
+        return FrontierConfig()
+    if not isinstance(config, FrontierConfig):
+        raise ValueError(f"config: expected FrontierConfig, got {type(config).__name__}")
+    copy = dataclasses.replace(config)
+    Config(frontier=copy).validate()  # raises ConfigError (a ValueError) naming frontier.<field>
+    return copy
+
+
+# --------------------------------------------------------------------------------------------
+# The literal Algorithm 1 (reference)
+# --------------------------------------------------------------------------------------------
+
+
+def frontier_reference(image: np.ndarray, *, threshold: int, angles_deg, range_max_m: float,
+                       min_range_m: float = 0.0, method: str = "threshold", cfar_guard_px: int = 2,
+                       cfar_train_px: int = 10, cfar_scale: float = 3.0,
+                       cfar_floor: int = CFAR_FLOOR_DEFAULT, t_s: float = 0.0,
+                       frame_id: int = 0) -> FrontierPoints:
+    """Algorithm 1 as written: for each angle, for r = first step .. H, test one pixel, stop at the first hit.
+
+    Plain Python loops, one pixel at a time; the reference for :class:`FrontierExtractor` in the
+    tests and in :func:`bench_frontier`. No pre-smoothing (smooth the image first if wanted).
+    ``method`` "ca_cfar" / "soca_cfar" runs the CFAR test of the module docstring, also cell by cell.
+    """
+    _check_image(image)
+    if method not in METHODS:
+        raise ValueError(f"method: must be one of {METHODS}, got {method!r}")
+    threshold = _check_grey("threshold", threshold)
+    angles = _check_angles(angles_deg)
+    range_max_m = _check_positive("range_max_m", range_max_m)
+    guard, train, scale, floor = _check_cfar(cfar_guard_px, cfar_train_px, cfar_scale, cfar_floor)
+    h, w = image.shape
+    cx, cy = w / 2.0, h - 1.0
+    metres_per_px = range_max_m / h
+    r_first = first_step_px(float(min_range_m), height_px=h, range_max_m=range_max_m)
+
+    pixels, ranges, bearings, values = [], [], [], []
+    for theta_deg in angles.tolist():
+        c = math.cos(math.radians(theta_deg))
+        s = math.sin(math.radians(theta_deg))
+        if method == "threshold":
+            for r in range(r_first, h + 1):
+                x = _round_half_up(cx + r * c)
+                y = _round_half_up(cy - r * s)
+                if not (0 <= x < w and 0 <= y < h):
+                    break  # left the image: a straight ray never re-enters it
+                value = image.item(y, x)
+                if value >= threshold:
+                    pixels.append((x, y))
+                    ranges.append(r * metres_per_px)
+                    bearings.append(math.radians(theta_deg - 90.0))
+                    values.append(value)
+                    break
+            continue
+        # CFAR: collect the ray's samples, then test them in order.
+        ray = []
+        for r in range(r_first, h + 1):
+            x = _round_half_up(cx + r * c)
+            y = _round_half_up(cy - r * s)
+            if not (0 <= x < w and 0 <= y < h):
+                break
+            ray.append((r, x, y, image.item(y, x)))
+        min_cells = (train + 1) // 2
+        for k, (r, x, y, value) in enumerate(ray):
+            lead = [ray[j][3] for j in range(k - guard - train, k - guard) if 0 <= j < len(ray)]
+            lag = [ray[j][3] for j in range(k + guard + 1, k + guard + 1 + train) if 0 <= j < len(ray)]
+            sides = [side for side in (lead, lag) if len(side) >= max(1, min_cells)]
+            if not sides:
+                continue
+            if method == "ca_cfar":
+                noise = sum(sum(side) for side in sides) / sum(len(side) for side in sides)
+            else:
+                noise = min(sum(side) / len(side) for side in sides)
+            if value >= floor and value > scale * noise:
+                pixels.append((x, y))
+                ranges.append(r * metres_per_px)
+                bearings.append(math.radians(theta_deg - 90.0))
+                values.append(value)
+                break
+    return FrontierPoints(
+        t_s=t_s,
+        pixels_xy=np.asarray(pixels, dtype=np.float64).reshape(-1, 2),
+        range_m=np.asarray(ranges, dtype=np.float64),
+        bearing_rad=np.asarray(bearings, dtype=np.float64),
+        intensity=np.asarray(values, dtype=np.uint8),
+        frame_id=frame_id,
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# The vectorised extractor
+# --------------------------------------------------------------------------------------------
+
+
+class _RayTable(NamedTuple):
+    """Per (image shape, angle set, first step): where each ray's samples are in the image."""
+
+    flat_index: np.ndarray  # (n_angles, L) intp into image.ravel(); 0 past a ray's end
+    n_valid: np.ndarray  # (n_angles,) samples of each ray inside the image (a prefix of its row)
+    steps_px: np.ndarray  # (L,) the ray step r of each column, first_step .. first_step + L - 1
+    bearings_rad: np.ndarray  # (n_angles,) theta - 90 deg
+
+
+@functools.lru_cache(maxsize=32)
+def _ray_table(height_px: int, width_px: int, angles_bytes: bytes, r_first: int) -> _RayTable:
+    angles = np.frombuffer(angles_bytes, dtype=np.float64)
+    # Trigonometry with the same scalar functions as the reference, so the table is bit-identical.
+    cos = np.array([math.cos(math.radians(a)) for a in angles.tolist()], dtype=np.float64)
+    sin = np.array([math.sin(math.radians(a)) for a in angles.tolist()], dtype=np.float64)
+    bearings = np.array([math.radians(a - 90.0) for a in angles.tolist()], dtype=np.float64)
+    cx, cy = width_px / 2.0, height_px - 1.0
+    steps = np.arange(r_first, height_px + 1, dtype=np.int64)
+    r = steps.astype(np.float64)[None, :]
+    x = np.floor(cx + r * cos[:, None] + 0.5)
+    y = np.floor(cy - r * sin[:, None] + 0.5)
+    inside = (x >= 0) & (x < width_px) & (y >= 0) & (y < height_px)
+    # A ray ends at its first sample outside the image (as in the reference).
+    n_valid = np.cumprod(inside, axis=1, dtype=np.int64).sum(axis=1)  # leading in-image samples
+    length = int(n_valid.max()) if n_valid.size else 0
+    in_ray = np.arange(length)[None, :] < n_valid[:, None]
+    flat = np.where(in_ray, y[:, :length] * width_px + x[:, :length], 0).astype(np.intp)
+    for arr in (flat, n_valid, steps, bearings):
+        arr.setflags(write=False)
+    return _RayTable(flat, n_valid, steps[:length], bearings)
+
+
+def _smooth(image: np.ndarray, kind: str, kernel_px: int) -> np.ndarray:
+    if kind == "none" or kernel_px <= 1:
+        return image
+    if kind == "median":
+        return cv2.medianBlur(image, kernel_px)
+    return cv2.GaussianBlur(image, (kernel_px, kernel_px), 0)
+
+
+def _first_threshold(samples: np.ndarray, n_valid: np.ndarray, threshold: int):
+    """(found, k): for each ray, whether and where the first sample >= threshold lies."""
+    hit = samples >= threshold
+    k = np.argmax(hit, axis=1)
+    rows = np.arange(samples.shape[0])
+    # Past a ray's end the table points at pixel 0: a first hit there means no hit inside.
+    return hit[rows, k] & (k < n_valid), k
+
+
+def _first_cfar(samples: np.ndarray, n_valid: np.ndarray, *, guard: int, train: int, scale: float,
+                floor: int, soca: bool):
+    """(found, k) of the first CFAR detection on each ray; windows from cumulative sums."""
+    n_rays, length = samples.shape
+    k = np.arange(length, dtype=np.int64)[None, :]
+    n = n_valid[:, None]
+    in_ray = k < n
+    vals = np.where(in_ray, samples, 0).astype(np.int64)
+    csum = np.zeros((n_rays, length + 1), dtype=np.int64)
+    np.cumsum(vals, axis=1, out=csum[:, 1:])
+
+    def window(lo, hi):
+        lo = np.clip(lo, 0, n)
+        hi = np.clip(hi, 0, n)
+        total = np.take_along_axis(csum, hi, axis=1) - np.take_along_axis(csum, lo, axis=1)
+        return total, hi - lo
+
+    lead_sum, lead_n = window(k - guard - train, k - guard)
+    lag_sum, lag_n = window(k + guard + 1, k + guard + 1 + train)
+    min_cells = max(1, (train + 1) // 2)
+    lead_ok = lead_n >= min_cells
+    lag_ok = lag_n >= min_cells
+    usable = lead_ok | lag_ok
+    with np.errstate(invalid="ignore", divide="ignore"):
+        if soca:
+            lead_mean = lead_sum / lead_n
+            lag_mean = lag_sum / lag_n
+            noise = np.where(lead_ok & lag_ok, np.minimum(lead_mean, lag_mean),
+                             np.where(lead_ok, lead_mean, lag_mean))
+        else:
+            noise = (np.where(lead_ok, lead_sum, 0) + np.where(lag_ok, lag_sum, 0)) / (
+                np.where(lead_ok, lead_n, 0) + np.where(lag_ok, lag_n, 0))
+        detect = in_ray & usable & (samples >= floor) & (samples > scale * noise)
+    first = np.argmax(detect, axis=1)
+    return detect[np.arange(n_rays), first], first
+
+
+class FrontierExtractor:
+    """Frontier points of fan images (Algorithm 1, vectorised), with the options of ``config``.
+
+    ``angles_deg`` overrides the config's scan angles (e.g. :func:`beam_angles_deg` for one scan
+    per beam). With ``clip_to_aperture`` (default) scan angles outside the horizontal aperture are
+    dropped when the aperture is known (``step``: the spec's bearing span; ``extract``: ``hfov_rad``):
+    outside the fan there is no sonar data, only black or, in screenshots, annotations.
+    ``cfar_floor`` is the grey-level floor of a CFAR detection. ``last_ms`` is the wall time of the
+    last ``step``/``extract`` [ms], including smoothing and (on a new image shape) the table build.
+    """
+
+    def __init__(self, config: FrontierConfig | None = None, *, angles_deg=None,
+                 clip_to_aperture: bool = True, cfar_floor: int = CFAR_FLOOR_DEFAULT) -> None:
+        self._config = _checked_config(config)
+        c = self._config
+        if angles_deg is None:
+            angles = scan_angles_deg(angle_min_deg=c.angle_min_deg, angle_max_deg=c.angle_max_deg,
+                                     angle_step_deg=c.angle_step_deg)
+            angles.setflags(write=False)
+        else:
+            angles = _check_angles(angles_deg)
+        self._angles = angles
+        self._clip = bool(clip_to_aperture)
+        self._cfar = _check_cfar(c.cfar_guard_px, c.cfar_train_px, c.cfar_scale, cfar_floor)
+        self._clipped: dict[float, np.ndarray] = {}
+        self.last_ms = 0.0
+
+    @property
+    def config(self) -> FrontierConfig:
+        """The (validated copy of the) configuration in use."""
+        return self._config
+
+    @property
+    def angles_deg(self) -> np.ndarray:
+        """The scan angles [deg] before any clipping to the aperture (read-only)."""
+        return self._angles
+
+    def angles_for(self, hfov_rad: float | None) -> np.ndarray:
+        """The scan angles [deg] used for an image of horizontal aperture ``hfov_rad`` (None: all)."""
+        if hfov_rad is None or not self._clip:
+            return self._angles
+        hfov_rad = _check_positive("hfov_rad", hfov_rad)
+        angles = self._clipped.get(hfov_rad)
+        if angles is None:
+            half_deg = math.degrees(hfov_rad) / 2.0
+            angles = self._angles[np.abs(self._angles - 90.0) <= half_deg + _EPS_DEG]
+            angles.setflags(write=False)
+            self._clipped[hfov_rad] = angles
+        return angles
+
+    def step(self, frame: SonarFrame) -> FrontierPoints:
+        """The frontier of one frame: its fan image, scaled by ``frame.spec.range_max_m / H``."""
+        if not isinstance(frame, SonarFrame):
+            raise ValueError(f"frame: expected SonarFrame, got {type(frame).__name__}")
+        b = frame.spec.bearings_rad
+        hfov_rad = 2.0 * max(abs(float(b[0])), abs(float(b[-1])))
+        return self.extract(frame.image, range_max_m=frame.spec.range_max_m, hfov_rad=hfov_rad,
+                            t_s=frame.t_s, frame_id=frame.frame_id)
+
+    def extract(self, image: np.ndarray, *, range_max_m: float, hfov_rad: float | None = None,
+                t_s: float = 0.0, frame_id: int = 0) -> FrontierPoints:
+        """The frontier of a fan image (H x W uint8, apex at (W/2, H-1), R_max = ``range_max_m``).
+
+        ``hfov_rad`` is the fan's full horizontal aperture [rad], used to clip the scan angles
+        (see the class docstring); None scans every configured angle.
+        """
+        start = time.perf_counter()
+        _check_image(image)
+        range_max_m = _check_positive("range_max_m", range_max_m)
+        angles = self.angles_for(hfov_rad)
+        c = self._config
+        h, w = image.shape
+        r_first = first_step_px(c.min_range_m, height_px=h, range_max_m=range_max_m)
+        table = _ray_table(h, w, angles.tobytes(), r_first)
+        searched = _smooth(np.ascontiguousarray(image), c.smoothing, c.smoothing_kernel_px)
+        flat = searched.reshape(-1)
+        if table.flat_index.shape[1] == 0:
+            found = np.zeros(len(angles), dtype=bool)
+            first = np.zeros(len(angles), dtype=np.int64)
+            samples = np.zeros((len(angles), 1), dtype=np.uint8)
+            flat_index = np.zeros((len(angles), 1), dtype=np.intp)
+            steps = np.ones(1, dtype=np.int64)
+        else:
+            flat_index, steps = table.flat_index, table.steps_px
+            samples = np.take(flat, flat_index)
+            if c.method == "threshold":
+                found, first = _first_threshold(samples, table.n_valid, c.threshold)
+            else:
+                guard, train, scale, floor = self._cfar
+                found, first = _first_cfar(samples, table.n_valid, guard=guard, train=train,
+                                           scale=scale, floor=floor, soca=c.method == "soca_cfar")
+        rays = np.flatnonzero(found)
+        k = first[rays]
+        y_px, x_px = np.divmod(flat_index[rays, k], w)
+        metres_per_px = range_max_m / h
+        points = FrontierPoints(
+            t_s=t_s,
+            pixels_xy=np.column_stack([x_px, y_px]).astype(np.float64),
+            range_m=steps[k] * metres_per_px,
+            bearing_rad=table.bearings_rad[rays],
+            intensity=samples[rays, k],
+            frame_id=frame_id,
+        )
+        self.last_ms = (time.perf_counter() - start) * 1e3
+        return points
+
+
+def extract_frontier(image: np.ndarray, *, range_max_m: float, config: FrontierConfig | None = None,
+                     hfov_rad: float | None = None, angles_deg=None, cfar_floor: int = CFAR_FLOOR_DEFAULT,
+                     t_s: float = 0.0, frame_id: int = 0) -> FrontierPoints:
+    """One-shot :meth:`FrontierExtractor.extract` (the ray tables are cached across calls)."""
+    extractor = FrontierExtractor(config, angles_deg=angles_deg, cfar_floor=cfar_floor)
+    return extractor.extract(image, range_max_m=range_max_m, hfov_rad=hfov_rad, t_s=t_s, frame_id=frame_id)
+
+
+# --------------------------------------------------------------------------------------------
+# Benchmark
+# --------------------------------------------------------------------------------------------
+
+
+def _bench_image(seed: int = 7) -> tuple[np.ndarray, SonarSpec]:
+    """A realistic 512-beam fan (H = 512): Rayleigh speckle, a seabed band, two pier-like arcs."""
+    from core.perception.fan import FanRenderer
+
+    spec = SonarSpec()  # the paper's sonar: 10 m, 70 deg, 512 beams, 512 bins
+    rng = np.random.default_rng(seed)
+    n_bins, n_beams = spec.n_bins, spec.n_beams
+    res = spec.range_resolution_m
+    range_m = spec.range_min_m + (np.arange(n_bins) + 0.5) * res
+    polar = rng.rayleigh(scale=22.0, size=(n_bins, n_beams)) * (1.0 + 1.5 * np.exp(-range_m / 1.0))[:, None]
+    bearings = spec.bearings_rad
+    # A sloping seabed band across most beams, brighter towards the middle.
+    seabed_m = 7.5 + 1.5 * np.sin(3.0 * bearings)
+    for j in range(n_beams):
+        if abs(bearings[j]) < np.radians(30.0):
+            near = range_m - seabed_m[j]
+            polar[:, j] += 210.0 * np.exp(-0.5 * (near / 0.12) ** 2) + 60.0 * (near > 0)
+    # Two pier faces: round arcs at about 3 m and 5 m.
+    for centre_rad, dist_m, radius_m in ((np.radians(-15.0), 3.2, 0.6), (np.radians(12.0), 5.0, 0.9)):
+        across = dist_m * np.sin(bearings - centre_rad)
+        on = np.abs(across) < radius_m
+        face_m = dist_m * np.cos(bearings - centre_rad) - np.sqrt(np.clip(radius_m**2 - across**2, 0.0, None))
+        for j in np.flatnonzero(on):
+            polar[:, j] += 230.0 * np.exp(-0.5 * ((range_m - face_m[j]) / 0.08) ** 2)
+    polar = np.clip(polar, 0.0, 255.0).astype(np.float32)
+    return FanRenderer(spec, height_px=512).render(polar), spec
+
+
+def bench_frontier(*, repeats: int = 50) -> dict:
+    """Time the vectorised extractor against :func:`frontier_reference` on a 512-beam fan image.
+
+    Paper defaults (I_th 180, 25 .. 155 deg by 1 deg, no smoothing, no clipping to the aperture).
+    Returns min / median / max [ms] of the vectorised threshold extraction (table already cached,
+    as in a running pipeline), the reference's median, their ratio, and a SOCA-CFAR median.
+    Both implementations are checked to agree before timing.
+    """
+    if isinstance(repeats, bool) or not isinstance(repeats, int) or repeats < 1:
+        raise ValueError(f"repeats: expected an integer >= 1, got {repeats!r}")
+    image, spec = _bench_image()
+    config = FrontierConfig()
+    extractor = FrontierExtractor(config, clip_to_aperture=False)
+    ref_kwargs = dict(threshold=config.threshold, angles_deg=extractor.angles_deg, range_max_m=spec.range_max_m)
+
+    start = time.perf_counter()
+    points = extractor.extract(image, range_max_m=spec.range_max_m)
+    first_call_ms = (time.perf_counter() - start) * 1e3
+    reference = frontier_reference(image, **ref_kwargs)
+    if not (np.array_equal(points.pixels_xy, reference.pixels_xy) and np.array_equal(points.range_m, reference.range_m)):
+        raise RuntimeError("bench_frontier: vectorised and reference frontiers differ")
+
+    def timed(fn, n):
+        out = []
+        for _ in range(n):
+            t0 = time.perf_counter()
+            fn()
+            out.append((time.perf_counter() - t0) * 1e3)
+        return out
+
+    fast = timed(lambda: extractor.extract(image, range_max_m=spec.range_max_m), repeats)
+    slow = timed(lambda: frontier_reference(image, **ref_kwargs), max(3, min(repeats, 15)))
+    cfar = FrontierExtractor(dataclasses.replace(config, method="soca_cfar"), clip_to_aperture=False)
+    cfar.extract(image, range_max_m=spec.range_max_m)
+    cfar_ms = timed(lambda: cfar.extract(image, range_max_m=spec.range_max_m), repeats)
+    median = statistics.median(fast)
+    reference_median = statistics.median(slow)
+    return {
+        "median_ms": median,
+        "min_ms": min(fast),
+        "max_ms": max(fast),
+        "reference_median_ms": reference_median,
+        "reference_min_ms": min(slow),
+        "reference_max_ms": max(slow),
+        "speedup": reference_median / median,
+        "first_call_ms": first_call_ms,
+        "cfar_median_ms": statistics.median(cfar_ms),
+        "image_shape": list(image.shape),
+        "n_angles": int(len(extractor.angles_deg)),
+        "n_points": len(points),
+        "repeats": repeats,
+    }

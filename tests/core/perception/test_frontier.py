@@ -1,0 +1,404 @@
+"""Frontier extraction (Algorithm 1, eq. 4-5): geometry, the literal reference, CFAR, the CLI function."""
+
+import dataclasses
+import json
+import math
+
+import cv2
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from console.frontier_cmd import run_frontier_command
+from core.config import FrontierConfig
+from core.perception.fan import FanRenderer
+from core.perception.frontier import (
+    FrontierExtractor,
+    beam_angles_deg,
+    bench_frontier,
+    extract_frontier,
+    first_step_px,
+    frontier_reference,
+    scan_angles_deg,
+)
+from core.types import FrontierPoints, SonarFrame, SonarSpec
+
+
+def _ring_image(h, w, r_in_px, width_px=4, value=255):
+    """A fan-centred ring: pixels whose distance to the apex (W/2, H-1) is in [r_in, r_in + width]."""
+    ys, xs = np.mgrid[0:h, 0:w]
+    rho = np.hypot(xs - w / 2.0, (h - 1.0) - ys)
+    return (((rho >= r_in_px) & (rho <= r_in_px + width_px)) * value).astype(np.uint8)
+
+
+def _assert_same(a: FrontierPoints, b: FrontierPoints):
+    assert np.array_equal(a.pixels_xy, b.pixels_xy)
+    assert np.array_equal(a.range_m, b.range_m)
+    assert np.array_equal(a.bearing_rad, b.bearing_rad)
+    assert np.array_equal(a.intensity, b.intensity)
+
+
+# ----------------------------------------------------------------------------------------- geometry
+
+
+def test_default_angles_are_algorithm_1():
+    angles = FrontierExtractor(FrontierConfig()).angles_deg
+    assert len(angles) == 131 and angles[0] == 25.0 and angles[-1] == 155.0
+    assert np.allclose(np.diff(angles), 1.0)
+    fine = scan_angles_deg(angle_min_deg=55.0, angle_max_deg=125.0, angle_step_deg=0.1)
+    assert len(fine) == 701 and math.isclose(fine[-1], 125.0)
+
+
+@pytest.mark.parametrize("r_in_px", [57.0, 123.3, 250.5, 333.0])
+def test_ring_at_known_range_found_within_one_pixel(r_in_px):
+    h, w = 400, 500
+    image = _ring_image(h, w, r_in_px)
+    points = extract_frontier(image, range_max_m=8.0, config=FrontierConfig(angle_step_deg=0.25))
+    m_per_px = 8.0 / h
+    assert len(points) > 300
+    # The first pixel of the ring is centred half a pixel beyond its inner edge.
+    err_px = points.range_m / m_per_px - (r_in_px + 0.5)
+    assert np.all(np.abs(err_px) <= 1.0)
+    # The tested pixel is on the ring, and its own range agrees too.
+    x, y = points.pixels_xy.T
+    assert np.all(image[y.astype(int), x.astype(int)] == 255)
+    assert np.all(points.intensity == 255)
+
+
+def test_fan_rendered_arcs_found_within_one_pixel_one_scan_per_beam():
+    spec = SonarSpec()  # 10 m, 70 deg, 512 beams, 512 bins
+    renderer = FanRenderer(spec, height_px=512)
+    polar = np.zeros((spec.n_bins, spec.n_beams), np.uint8)
+    near = np.arange(spec.n_beams) < spec.n_beams // 2  # right half (negative bearings): 3 m
+    polar[150:154, near] = 255
+    polar[350:354, ~near] = 255  # left half: about 6.8 m
+    frame = SonarFrame(1.5, renderer.render(polar), spec, frame_id=7)
+    extractor = FrontierExtractor(FrontierConfig(), angles_deg=beam_angles_deg(spec))
+    points = extractor.step(frame)
+    # The two outermost beams run along the fan's edge, where rounded pixels may fall outside it.
+    assert len(points) >= spec.n_beams - 4
+    assert points.t_s == 1.5 and points.frame_id == 7 and extractor.last_ms > 0.0
+    expected_m = np.where(points.bearing_rad < 0.0, 150.5, 350.5) * spec.range_resolution_m
+    # Away from the fan's edges and from the step between the halves (where bilinear rendering
+    # blends the two arcs), every beam finds its arc within one pixel.
+    gap = np.abs(points.bearing_rad[:, None] - spec.bearings_rad[None, :])
+    beam = np.argmin(gap, axis=1)
+    inner = (beam >= 2) & (beam < spec.n_beams - 2) & (np.abs(beam - spec.n_beams // 2) > 2)
+    assert inner.sum() >= spec.n_beams - 12
+    assert np.all(np.abs(points.range_m - expected_m)[inner] <= renderer.metres_per_px)
+    # Bearing = theta - 90 deg: the beams' own bearings, positive to the left of the apex.
+    assert np.all(gap.min(axis=1) < 1e-12) and len(np.unique(beam)) == len(points)
+    left = points.bearing_rad > 0.0
+    assert np.all(points.pixels_xy[left, 0] < renderer.apex_px[0])
+    assert np.all(points.pixels_xy[~left, 0] >= renderer.apex_px[0])
+
+
+def test_bearing_sign_left_of_apex_is_positive():
+    h, w = 200, 240
+    image = np.zeros((h, w), np.uint8)
+    cv2.circle(image, (60, 100), 6, 255, -1)  # up and to the left of the apex (120, 199)
+    points = extract_frontier(image, range_max_m=10.0)
+    assert len(points) > 0
+    assert np.all(points.bearing_rad > 0.0)
+    theta_deg = np.degrees(points.bearing_rad) + 90.0
+    expected_deg = math.degrees(math.atan2(199 - 100, 60 - 120))  # image polar angle of the blob
+    assert np.all(np.abs(theta_deg - expected_deg) < 6.0)
+
+
+def test_all_dark_image_gives_no_points_in_every_mode():
+    image = np.zeros((128, 150), np.uint8)
+    for method in ("threshold", "ca_cfar", "soca_cfar"):
+        points = extract_frontier(image, range_max_m=5.0, config=FrontierConfig(method=method))
+        assert len(points) == 0 and points.pixels_xy.shape == (0, 2)
+
+
+def test_saturated_near_field_is_skipped_with_a_minimum_range():
+    h, w = 256, 300
+    m_per_px = 10.0 / h
+    image = _ring_image(h, w, 120.0)
+    ys, xs = np.mgrid[0:h, 0:w]
+    image[np.hypot(xs - w / 2.0, (h - 1.0) - ys) < 30.0] = 255  # a 1.17 m saturated ring
+    raw = extract_frontier(image, range_max_m=10.0)
+    assert np.all(raw.range_m <= 2 * m_per_px)  # every ray stops in the near field
+    config = FrontierConfig(min_range_m=1.5)
+    skipped = extract_frontier(image, range_max_m=10.0, config=config)
+    assert len(skipped) == len(raw) > 0
+    assert np.all(skipped.range_m >= 1.5)
+    assert np.all(np.abs(skipped.range_m / m_per_px - 120.5) <= 1.0)
+    # The conversion uses R_max / H metres per pixel, and a range beyond R_max leaves nothing.
+    assert first_step_px(1.5, height_px=h, range_max_m=10.0) == math.ceil(1.5 / m_per_px)
+    assert len(extract_frontier(image, range_max_m=10.0, config=FrontierConfig(min_range_m=12.0))) == 0
+
+
+def test_clip_to_aperture_ignores_annotations_outside_the_fan():
+    spec = SonarSpec(hfov_rad=math.radians(60.0), n_beams=128, n_bins=256)
+    renderer = FanRenderer(spec, height_px=256)
+    image = renderer.render(np.zeros((256, 128), np.uint8)).copy()
+    # A range label low on the left, beside the fan (bearings 40..50 deg, outside +-30 deg).
+    cv2.putText(image, "10m", (15, 200), cv2.FONT_HERSHEY_SIMPLEX, 0.6, 255, 2)
+    ys, xs = np.nonzero(image)
+    assert np.all(np.degrees(np.arctan2(renderer.apex_px[0] - xs, renderer.apex_px[1] - ys)) > 31.0)
+    frame = SonarFrame(0.0, image, spec)
+    assert len(FrontierExtractor(FrontierConfig()).step(frame)) == 0
+    assert len(FrontierExtractor(FrontierConfig(), clip_to_aperture=False).step(frame)) > 0
+
+
+def test_pre_smoothing_is_applied_before_the_search():
+    rng = np.random.default_rng(1)
+    image = rng.integers(0, 256, (90, 120), dtype=np.uint8)
+    for kind, smoothed in (("median", cv2.medianBlur(image, 5)), ("gaussian", cv2.GaussianBlur(image, (5, 5), 0))):
+        config = FrontierConfig(threshold=140, smoothing=kind, smoothing_kernel_px=5)
+        got = extract_frontier(image, range_max_m=4.0, config=config)
+        want = frontier_reference(smoothed, threshold=140, angles_deg=scan_angles_deg(), range_max_m=4.0)
+        _assert_same(got, want)
+
+
+# ------------------------------------------------------------------------ reference == vectorised
+
+
+_image_cases = st.tuples(
+    st.integers(0, 2**32 - 1),  # seed
+    st.integers(2, 40),  # H
+    st.integers(2, 48),  # W
+    st.floats(0.0, 1.0),  # fraction of bright pixels
+)
+
+
+def _random_image(seed, h, w, bright):
+    rng = np.random.default_rng(seed)
+    low = rng.integers(0, 128, (h, w))
+    high = rng.integers(128, 256, (h, w))
+    return np.where(rng.random((h, w)) < bright, high, low).astype(np.uint8)
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    case=_image_cases,
+    threshold=st.integers(0, 255),
+    angle_min=st.floats(0.0, 180.0),
+    span=st.floats(0.0, 180.0),
+    step=st.floats(0.05, 10.0),
+    min_range_frac=st.sampled_from([0.0, 0.0, 0.1, 0.37, 0.9, 1.5]),
+)
+def test_reference_and_vectorised_agree_exactly_in_threshold_mode(case, threshold, angle_min, span, step, min_range_frac):
+    image = _random_image(*case)
+    range_max_m = 3.7
+    config = FrontierConfig(threshold=threshold, angle_min_deg=angle_min, angle_max_deg=min(180.0, angle_min + span),
+                            angle_step_deg=step, min_range_m=min_range_frac * range_max_m)
+    extractor = FrontierExtractor(config)
+    got = extractor.extract(image, range_max_m=range_max_m)
+    want = frontier_reference(image, threshold=threshold, angles_deg=extractor.angles_deg, range_max_m=range_max_m,
+                              min_range_m=config.min_range_m)
+    _assert_same(got, want)
+    assert np.all(got.intensity >= threshold)
+
+
+@settings(max_examples=60, deadline=None)
+@given(case=_image_cases, angles=st.lists(st.floats(0.0, 180.0), min_size=1, max_size=40), threshold=st.integers(0, 255))
+def test_reference_and_vectorised_agree_on_arbitrary_angle_sets(case, angles, threshold):
+    image = _random_image(*case)
+    got = extract_frontier(image, range_max_m=1.0, angles_deg=angles, config=FrontierConfig(threshold=threshold))
+    want = frontier_reference(image, threshold=threshold, angles_deg=angles, range_max_m=1.0)
+    _assert_same(got, want)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    case=_image_cases,
+    method=st.sampled_from(["ca_cfar", "soca_cfar"]),
+    guard=st.integers(0, 4),
+    train=st.integers(1, 8),
+    scale=st.floats(0.5, 4.0),
+    floor=st.integers(0, 200),
+    min_range_frac=st.sampled_from([0.0, 0.2]),
+)
+def test_cfar_matches_a_cell_by_cell_reference(case, method, guard, train, scale, floor, min_range_frac):
+    image = _random_image(*case)
+    config = FrontierConfig(method=method, cfar_guard_px=guard, cfar_train_px=train, cfar_scale=scale,
+                            min_range_m=min_range_frac * 2.0, angle_step_deg=3.0)
+    extractor = FrontierExtractor(config, cfar_floor=floor)
+    got = extractor.extract(image, range_max_m=2.0)
+    want = frontier_reference(image, threshold=180, angles_deg=extractor.angles_deg, range_max_m=2.0,
+                              min_range_m=config.min_range_m, method=method, cfar_guard_px=guard,
+                              cfar_train_px=train, cfar_scale=scale, cfar_floor=floor)
+    _assert_same(got, want)
+
+
+def test_uneven_beam_table_one_scan_per_beam_agrees_with_reference():
+    bearings = np.radians(np.cumsum(np.r_[-30.0, np.random.default_rng(4).uniform(0.2, 0.3, 255)]))
+    spec = SonarSpec(hfov_rad=math.radians(62.0), n_beams=256, bearings_rad=bearings)
+    angles = beam_angles_deg(spec)
+    assert np.allclose(angles, 90.0 + np.degrees(bearings))
+    image = _random_image(11, 300, 320, 0.02)
+    got = extract_frontier(image, range_max_m=2.0, angles_deg=angles)
+    _assert_same(got, frontier_reference(image, threshold=180, angles_deg=angles, range_max_m=2.0))
+
+
+# ------------------------------------------------------------------------------------------- CFAR
+
+
+def test_cfar_finds_a_weak_target_where_a_fixed_threshold_fails():
+    spec = SonarSpec(range_max_m=10.0, hfov_rad=math.radians(60.0), n_beams=256, n_bins=512)
+    renderer = FanRenderer(spec, height_px=512)
+    rng = np.random.default_rng(3)
+    range_m = (np.arange(spec.n_bins) + 0.5) * spec.range_resolution_m
+    clutter = 20.0 + 130.0 * np.exp(-range_m / 1.5)  # strong near field, quiet far field
+    polar = rng.gamma(4.0, 0.25, size=(spec.n_bins, spec.n_beams)) * clutter[:, None]
+    i0 = int(7.0 / spec.range_resolution_m)
+    polar[i0:i0 + 5] += 90.0  # weak target at 7 m: about 110 grey levels on a background of 20
+    frame = SonarFrame(0.0, renderer.render(np.clip(polar, 0, 255).astype(np.float32)), spec)
+    target_m, tol_m = i0 * spec.range_resolution_m, 3 * renderer.metres_per_px
+
+    def on_target(points):
+        return int(np.sum(np.abs(points.range_m - target_m) <= tol_m))
+
+    n_rays = len(FrontierExtractor(FrontierConfig()).angles_for(spec.hfov_rad))
+    for threshold in (180, 90):  # above the target: misses it (fires on clutter); below: fires on clutter
+        points = FrontierExtractor(FrontierConfig(threshold=threshold)).step(frame)
+        assert on_target(points) == 0
+        assert np.sum(points.range_m < target_m - tol_m) >= 0.75 * n_rays
+    for method in ("soca_cfar", "ca_cfar"):
+        config = FrontierConfig(method=method, smoothing="gaussian", smoothing_kernel_px=5)
+        points = FrontierExtractor(config).step(frame)
+        assert on_target(points) >= 0.9 * n_rays
+
+
+def test_soca_keeps_the_leading_edge_that_ca_masks():
+    # A long bright target right after a dark gap: CA's lagging window sits on the target itself.
+    h, w = 200, 200
+    image = np.full((h, w), 10, np.uint8)
+    ys, xs = np.mgrid[0:h, 0:w]
+    rho = np.hypot(xs - w / 2.0, (h - 1.0) - ys)
+    image[(rho >= 80) & (rho < 84)] = 60  # weak leading edge
+    image[rho >= 84] = 200  # strong extended return behind it
+    base = dict(cfar_guard_px=1, cfar_train_px=8, cfar_scale=2.5, angle_min_deg=60.0, angle_max_deg=120.0)
+    soca = extract_frontier(image, range_max_m=2.0, config=FrontierConfig(method="soca_cfar", **base))
+    ca = extract_frontier(image, range_max_m=2.0, config=FrontierConfig(method="ca_cfar", **base))
+    m_per_px = 2.0 / h
+    assert np.all(np.abs(soca.range_m / m_per_px - 80.5) <= 1.0)
+    assert np.all(ca.range_m / m_per_px > 82.0)
+
+
+# ----------------------------------------------------------------------------------------- errors
+
+
+@pytest.mark.parametrize(
+    "image, word",
+    [
+        (np.zeros((20, 20), np.float32), "uint8"),
+        (np.zeros((20, 20), np.uint16), "uint8"),
+        (np.zeros((20, 20, 3), np.uint8), "2-D"),
+        (np.zeros((1, 20), np.uint8), "2 x 2"),
+        ([[0, 1], [2, 3]], "numpy array"),
+    ],
+)
+def test_bad_images_raise_value_error_naming_the_argument(image, word):
+    with pytest.raises(ValueError, match=rf"image: .*{word}"):
+        extract_frontier(image, range_max_m=1.0)
+    with pytest.raises(ValueError, match=rf"image: .*{word}"):
+        frontier_reference(image, threshold=180, angles_deg=[90.0], range_max_m=1.0)
+
+
+def test_bad_arguments_and_config_raise_value_error_naming_them():
+    image = np.zeros((20, 20), np.uint8)
+    with pytest.raises(ValueError, match="range_max_m"):
+        extract_frontier(image, range_max_m=0.0)
+    with pytest.raises(ValueError, match="frontier.threshold"):
+        FrontierExtractor(FrontierConfig(threshold=300))
+    with pytest.raises(ValueError, match="frontier.method"):
+        FrontierExtractor(FrontierConfig(method="cfar"))
+    with pytest.raises(ValueError, match="frontier.smoothing_kernel_px"):
+        FrontierExtractor(FrontierConfig(smoothing="median", smoothing_kernel_px=4))
+    with pytest.raises(ValueError, match="frontier.angle_min_deg"):
+        FrontierExtractor(FrontierConfig(angle_min_deg=120.0, angle_max_deg=60.0))
+    with pytest.raises(ValueError, match="config"):
+        FrontierExtractor({"threshold": 180})
+    with pytest.raises(ValueError, match="angles_deg"):
+        FrontierExtractor(FrontierConfig(), angles_deg=[90.0, 200.0])
+    with pytest.raises(ValueError, match="cfar_floor"):
+        FrontierExtractor(FrontierConfig(), cfar_floor=300)
+    with pytest.raises(ValueError, match="frame"):
+        FrontierExtractor(FrontierConfig()).step(image)
+    with pytest.raises(ValueError, match="threshold"):
+        frontier_reference(image, threshold=256, angles_deg=[90.0], range_max_m=1.0)
+
+
+# ------------------------------------------------------------------------------ CLI and benchmark
+
+
+def test_cli_function_writes_overlay_and_json(tmp_path):
+    h, w = 240, 280
+    grey = _ring_image(h, w, 150.0, width_px=5)
+    colour = cv2.cvtColor(grey, cv2.COLOR_GRAY2BGR)
+    colour[grey > 0] = (255, 255, 255)
+    colour[10:30, 10:60] = (0, 255, 255)  # a yellow label in the corner, outside a 60 deg fan
+    src = tmp_path / "fan.png"
+    assert cv2.imwrite(str(src), colour)
+    out = tmp_path / "overlay.png"
+
+    result = run_frontier_command(src, range_m=6.0, hfov_deg=60.0, out=out)
+    json.dumps(result)  # JSON-ready
+    for key in ("image", "height_px", "width_px", "range_m", "metres_per_pixel", "points", "count", "ms"):
+        assert key in result
+    assert (result["height_px"], result["width_px"]) == (h, w) and result["image"] == str(src)
+    assert result["metres_per_pixel"] == pytest.approx(6.0 / h)
+    assert result["count"] == len(result["points"]) == 61  # 60..120 deg, clipped to the aperture
+    for p in result["points"]:
+        assert set(p) == {"x_px", "y_px", "range_m", "bearing_deg", "x_m", "y_m", "intensity"}
+        assert abs(p["range_m"] / result["metres_per_pixel"] - 150.5) <= 1.0
+        assert abs(p["bearing_deg"]) <= 30.0 + 1e-9
+        # eq. 6 of the pixel agrees with the ray's polar coordinates up to the pixel rounding
+        b = math.radians(p["bearing_deg"])
+        assert math.hypot(p["x_m"] - p["range_m"] * math.cos(b), p["y_m"] - p["range_m"] * math.sin(b)) <= 0.71 * 6.0 / h
+        assert (p["y_m"] > 0) == (p["x_px"] < w / 2) or p["x_px"] == w / 2
+    assert result["ms"] >= 0.0
+
+    overlay = cv2.imread(str(out), cv2.IMREAD_COLOR)
+    assert overlay is not None and overlay.shape == (h, w, 3)
+    for p in result["points"]:
+        b, g, r = overlay[p["y_px"], p["x_px"]].tolist()
+        assert r > 200 and g < 50 and b < 50  # a red dot at every point
+
+    cfar = run_frontier_command(src, range_m=6.0, hfov_deg=60.0, mode="cfar", threshold=50)
+    assert cfar["mode"] == "cfar" and cfar["threshold"] == 50 and cfar["count"] > 0 and cfar["overlay"] is None
+
+
+def test_cli_function_errors_name_the_file_or_argument(tmp_path):
+    missing = tmp_path / "nope.png"
+    with pytest.raises(ValueError, match="nope.png"):
+        run_frontier_command(missing, range_m=10.0, hfov_deg=70.0)
+    junk = tmp_path / "junk.png"
+    junk.write_bytes(b"not an image at all")
+    with pytest.raises(ValueError, match="junk.png.*decode"):
+        run_frontier_command(junk, range_m=10.0, hfov_deg=70.0)
+    good = tmp_path / "ok.png"
+    cv2.imwrite(str(good), np.zeros((50, 60), np.uint8))
+    with pytest.raises(ValueError, match="range_m"):
+        run_frontier_command(good, range_m=-1.0, hfov_deg=70.0)
+    with pytest.raises(ValueError, match="hfov_deg"):
+        run_frontier_command(good, range_m=10.0, hfov_deg=190.0)
+    with pytest.raises(ValueError, match="mode"):
+        run_frontier_command(good, range_m=10.0, hfov_deg=70.0, mode="magic")
+    with pytest.raises(ValueError, match="threshold"):
+        run_frontier_command(good, range_m=10.0, hfov_deg=70.0, threshold=999)
+    assert run_frontier_command(good, range_m=10.0, hfov_deg=70.0)["count"] == 0
+
+
+def test_bench_reports_timings_and_a_speedup():
+    result = bench_frontier(repeats=3)
+    for key in ("median_ms", "min_ms", "max_ms", "reference_median_ms", "speedup"):
+        assert result[key] > 0.0
+    assert result["min_ms"] <= result["median_ms"] <= result["max_ms"]
+    assert result["image_shape"][0] == 512 and result["n_points"] > 0
+    assert result["speedup"] > 5.0  # about 100x measured; loose here, the machine may be loaded
+    with pytest.raises(ValueError, match="repeats"):
+        bench_frontier(repeats=0)
+
+
+def test_frontier_points_are_the_shared_type():
+    image = _ring_image(64, 80, 30.0)
+    points = extract_frontier(image, range_max_m=3.0, t_s=2.5, frame_id=3)
+    assert isinstance(points, FrontierPoints) and points.t_s == 2.5 and points.frame_id == 3
+    assert points.pixels_xy.dtype == np.float64 and points.intensity.dtype == np.uint8
+    assert dataclasses.is_dataclass(points)
