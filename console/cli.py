@@ -54,6 +54,58 @@ def _cmd_frontier(args) -> int:
     return 0
 
 
+def _cmd_experiment(args) -> int:
+    from sim.scenario import load_scenario
+
+    if args.name == "piers":
+        from sim.experiments.piers import run_piers
+
+        scenario = load_scenario(args.scenario or "piers", seed=args.seed)
+        result = run_piers(scenario, seed=args.seed)
+        if args.json:
+            print(json.dumps(result, indent=2))
+        else:
+            for p in result["piers"]:
+                print(f"{p['name']:10s} diameter true {p['true_diameter_m']:.3f} m  est {p['est_diameter_m']} m  error {p['error_m']} m")
+            for s in result["spacings"]:
+                print(f"{s['between'][0]} - {s['between'][1]}: true {s['true_m']:.3f} m  est {s['est_m']} m  error {s['error_m']} m")
+            print(f"max error {result['max_error_m']} m (paper: {result['paper_max_error_m']} m), {result['cloud_points']} points")
+        return 0
+    raise ValueError(f"experiment: unknown experiment {args.name!r}")
+
+
+def _cmd_bench(args) -> int:
+    result: dict = {}
+    if args.which in ("perception", "all"):
+        from core.perception.frontier import bench_frontier
+        from core.perception.mapping import bench_map
+
+        result["frontier"] = bench_frontier(repeats=20 if args.quick else 50)
+        sizes = (10000, 100000) if args.quick else (10000, 100000, 300000)
+        result["map"] = bench_map(sizes=sizes, frames=10 if args.quick else 50)
+    if args.which in ("control", "all"):
+        from sim.bench_control import bench_control
+
+        result.update(bench_control(quick=args.quick))
+    print(json.dumps(result, indent=2) if args.json else _bench_text(result))
+    return 0
+
+
+def _bench_text(result: dict) -> str:
+    lines = []
+    if "frontier" in result:
+        f = result["frontier"]
+        lines.append(f"frontier: median {f['median_ms']:.3f} ms, reference {f['reference_median_ms']:.2f} ms, speedup {f['speedup']:.0f}x")
+    for size, m in result.get("map", {}).items():
+        lines.append(f"map at {size} points: median {m['median_ms']:.2f} ms, max {m['max_ms']:.2f} ms per frame")
+    if "chosen" in result:
+        c = result["chosen"]
+        lines.append(f"nmpc N={c['N']} {c['solver']}: median {c['median_ms']:.2f} ms, max {c['max_ms']:.2f} ms")
+    if "tracking" in result:
+        lines.append(f"tracking: {json.dumps(result['tracking'])}")
+    return "\n".join(lines)
+
+
 def _cmd_scenario(args) -> int:
     from sim.scenario import list_scenarios, load_scenario
 
@@ -102,6 +154,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default=None, help="write an overlay PNG of the points on the image")
     p.add_argument("--json", action="store_true", help="print the points as JSON")
     p.set_defaults(func=_cmd_frontier)
+
+    p = sub.add_parser("experiment", help="run one of the paper's experiments headless (piers: Table 2)")
+    p.add_argument("name", choices=("piers",))
+    p.add_argument("--scenario", default=None, help="scenario name or TOML file (default: the experiment's own)")
+    p.add_argument("--seed", type=int, default=None)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_cmd_experiment)
+
+    p = sub.add_parser("bench", help="time the stages, each beside its reference, min/median/max")
+    p.add_argument("which", nargs="?", choices=("perception", "control", "all"), default="all")
+    p.add_argument("--quick", action="store_true", help="fewer repeats and sizes (a smoke run)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_cmd_bench)
 
     p = sub.add_parser("scenario", help="list the shipped scenarios, or check a scenario file")
     p.add_argument("action", choices=("list", "check"))
