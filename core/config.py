@@ -147,6 +147,12 @@ class SyncConfig:
     odom_window_s: float = _f(2.0, "odometry history kept for smoothing and interpolation", unit="s", lo=0.1, hi=60.0)
     max_odom_gap_s: float = _f(0.1, "drop an image whose nearest odometry is further away in time", unit="s", lo=0.001, hi=10.0)
     max_tilt_gap_s: float = _f(0.1, "drop an image whose nearest tilt sample is further away in time", unit="s", lo=0.001, hi=10.0)
+    elevation_model: str = _f(
+        "beam_centre",
+        "elevation given to a frontier point: beam_centre (the paper's z = z0) or nearest_horizontal "
+        "(the first echo of a vertical surface comes from the part of the beam nearest the horizontal)",
+        choices=("beam_centre", "nearest_horizontal"),
+    )
 
 
 @dataclass
@@ -190,7 +196,8 @@ class MpcConfig:
     r_diag: list = _f([0.008, 0.008, 0.001, 0.008], "input weights (Table 5)", lo=0.0, hi=1e6, length=4)
     u_min: list = _f([-100.0, -100.0, -200.0, -150.0], "input lower bounds, N and N m (Table 5)", lo=-1e4, hi=0.0, length=4)
     u_max: list = _f([150.0, 150.0, 200.0, 150.0], "input upper bounds, N and N m (Table 5)", lo=0.0, hi=1e4, length=4)
-    qp_solver: str = _f("osqp", "QP solver of the SQP-RTI step", choices=("osqp", "qrqp", "qpoases", "daqp", "highs", "proxqp", "fatrop"))
+    qp_solver: str = _f("hpipm", "QP solver of the SQP-RTI step (hpipm measured fastest: core/control/nmpc.py)", choices=("hpipm", "osqp", "qrqp", "qpoases", "daqp", "highs", "proxqp", "fatrop"))
+    codegen: bool = _f(True, "compile the RTI step to C with gcc at first use, cached per user; off or on failure: CasADi's interpreted functions")
     max_failures: int = _f(5, "consecutive solver failures before holding position", lo=1, hi=1000)
     rate_hz: float = _f(20.0, "control rate (ours)", unit="Hz", lo=1.0, hi=500.0)
 
@@ -200,10 +207,14 @@ class EstimatorConfig:
     """The Kalman filter fusing odometry with DVL velocity and yaw (ours)."""
 
     enabled: bool = _f(False, "use the filter as the pose source (off = the paper's smoothed raw odometry)")
-    process_accel_std_m_s2: float = _f(0.05, "process noise: random acceleration", unit="m/s^2", lo=1e-6, hi=100.0)
+    process_accel_std_m_s2: float = _f(0.5, "process noise: random acceleration (the MPC accelerates the vehicle at up to ~4 m/s^2; 0.05 gated the DVL during steps)", unit="m/s^2", lo=1e-6, hi=100.0)
     position_std_m: float = _f(0.25, "assumed odometry position noise", unit="m", lo=1e-4, hi=100.0)
     velocity_std_m_s: float = _f(0.02, "assumed DVL velocity noise", unit="m/s", lo=1e-5, hi=10.0)
     gate_chi2: float = _f(16.0, "Mahalanobis gate (chi-square, 2 dof)", lo=0.1, hi=1e4)
+    depth_std_m: float = _f(0.05, "assumed depth sensor noise", unit="m", lo=1e-4, hi=100.0)
+    yaw_std_deg: float = _f(1.0, "assumed compass noise", unit="deg", lo=1e-3, hi=90.0)
+    gyro_std_deg_s: float = _f(0.5, "yaw-rate noise integrated into the yaw prediction", unit="deg/s", lo=1e-4, hi=90.0)
+    reset_after_s: float = _f(2.0, "re-initialise the position after every fix for this long was gated (a real jump)", unit="s", lo=0.1, hi=1e4)
 
 
 @dataclass

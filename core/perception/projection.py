@@ -11,10 +11,15 @@ An image whose nearest odometry or tilt sample lies further than ``sync.max_odom
 ``sync.max_tilt_gap_s`` from its timestamp is dropped and counted, never projected with a stale
 pose.
 
-Eq. 6 with the paper's z = z0 assumption: a frontier point at range r and bearing b lies at
-(r cos b, r sin b, 0) in the sonar frame, i.e. on the beam's centre plane (elevation 0). Its true
-elevation is unknown within the vertical aperture (+-6 deg for the paper's sonar); the sweep of
-the head is what recovers the third dimension.
+Eq. 6 with the paper's z = z0 assumption (``sync.elevation_model = "beam_centre"``, the default):
+a frontier point at range r and bearing b lies at (r cos b, r sin b, 0) in the sonar frame, i.e.
+on the beam's centre plane (elevation 0). Its true elevation is unknown within the vertical
+aperture (+-6 deg for the paper's sonar); the sweep of the head is what recovers the third
+dimension. On a vertical surface this places the points of a tilted beam too near: the first
+echo comes from the edge of the aperture nearest the horizontal, at range d / cos(e_edge), and
+projecting it at the beam's centre shortens its horizontal distance by cos(tilt) / cos(e_edge)
+(5 % at a 30 deg tilt). ``"nearest_horizontal"`` gives each point that edge's elevation instead,
+which is exact for vertical structures (piers, pillars, quay walls) and wrong for the floor.
 """
 
 from __future__ import annotations
@@ -26,10 +31,10 @@ from collections import deque
 import numpy as np
 
 from core.config import PanTiltConfig, SyncConfig
-from core.geometry import quat_normalize, sonar_pose, transform_points
+from core.geometry import quat_normalize, quat_to_matrix, sonar_pose, transform_points
 from core.types import FrontierPoints, Odometry, TiltAngle
 
-__all__ = ["PoseHistory", "TiltHistory", "frontier_to_sonar", "Projector"]
+__all__ = ["PoseHistory", "TiltHistory", "frontier_to_sonar", "nearest_horizontal_elevation", "Projector"]
 
 
 def _slerp(q0: np.ndarray, q1: np.ndarray, a: float) -> np.ndarray:
@@ -157,10 +162,22 @@ class TiltHistory(_History):
         return float(np.interp(t_s, times, np.fromiter(self.a, float, len(self.a))))
 
 
-def frontier_to_sonar(points: FrontierPoints) -> np.ndarray:
-    """Eq. 6 in metres: (N, 3) points in the sonar frame S on the beam's centre plane (z = 0)."""
+def frontier_to_sonar(points: FrontierPoints, *, elevation_rad: float = 0.0) -> np.ndarray:
+    """Eq. 6 in metres: (N, 3) points in the sonar frame S at one elevation (0 = the beam's centre
+    plane, the paper's z = z0)."""
     r, b = points.range_m, points.bearing_rad
-    return np.column_stack([r * np.cos(b), r * np.sin(b), np.zeros_like(r)])
+    ce = math.cos(elevation_rad)
+    return np.column_stack([r * ce * np.cos(b), r * ce * np.sin(b), np.full_like(r, r.dtype.type(0)) + r * math.sin(elevation_rad)])
+
+
+def nearest_horizontal_elevation(sonar_quat_wxyz, *, vfov_rad: float) -> float:
+    """The elevation in S, within the vertical aperture, of the ray nearest the horizontal plane of
+    W: where a vertical surface returns its first echo. A beam tilted 30 deg down with a 12 deg
+    aperture gets -24 deg; one that spans the horizontal gets the elevation that is level."""
+    boresight = quat_to_matrix(sonar_quat_wxyz)[:, 0]
+    boresight_elevation = math.asin(max(-1.0, min(1.0, float(boresight[2]))))
+    half = 0.5 * vfov_rad
+    return max(-half, min(half, -boresight_elevation))
 
 
 class Projector:
@@ -172,7 +189,9 @@ class Projector:
     leaves the histories as they were.
     """
 
-    def __init__(self, sync: SyncConfig, pantilt: PanTiltConfig):
+    def __init__(self, sync: SyncConfig, pantilt: PanTiltConfig, *, vfov_rad: float = math.radians(12.0)):
+        self.elevation_model = sync.elevation_model
+        self.vfov_rad = float(vfov_rad)
         self.poses = PoseHistory(sync)
         self.tilts = TiltHistory(sync)
         self.mount_m = np.asarray(pantilt.mount_m, dtype=float)
@@ -183,6 +202,7 @@ class Projector:
         self.last_sonar_pose: tuple[np.ndarray, np.ndarray] | None = None
 
     def set_config(self, sync: SyncConfig, pantilt: PanTiltConfig) -> None:
+        self.elevation_model = sync.elevation_model
         self.poses.sigma_s = sync.odom_smoothing_sigma_s
         self.poses.max_gap_s = sync.max_odom_gap_s
         self.poses.window_s = sync.odom_window_s
@@ -218,7 +238,10 @@ class Projector:
                 return None
             self.last_sonar_pose = pose
             self.projected += 1
-            return transform_points(frontier_to_sonar(message), pose[0], pose[1])
+            elevation = 0.0
+            if self.elevation_model == "nearest_horizontal":
+                elevation = nearest_horizontal_elevation(pose[1], vfov_rad=self.vfov_rad)
+            return transform_points(frontier_to_sonar(message, elevation_rad=elevation), pose[0], pose[1])
         raise ValueError(f"message: Projector takes Odometry, TiltAngle or FrontierPoints, got {type(message).__name__}")
 
     @property

@@ -1,0 +1,1 @@
+"""The paper's experiments, run headless on the simulator."""
