@@ -1,0 +1,445 @@
+"""Structure measurement: vertical cylinders (bridge piers) fitted to a world cloud, and the
+centre-to-centre spacings between neighbours: the paper's Table 2 measurement (sec. 4.1).
+
+Method (our choices; the paper only says "by fitting the point cloud data"):
+
+1. Horizontal slices of thickness ``slice_m`` on a fixed grid in z (``floor(z / slice_m)``).
+2. In each slice, the points are clustered in plan view with DBSCAN (open3d ``cluster_dbscan``,
+   ``cluster_eps_m``); isolated echoes become noise. A cluster wider than ``4 * r_max`` is a floor or
+   a wall, not a pier section, and is skipped.
+3. In each cluster, circles are found by RANSAC (MSAC score) on minimal samples of three points.
+   A forward-looking sonar sees only the near-side arc of a pier (about 90-150 deg), so every
+   estimate works on partial arcs: the consensus set is refitted with Taubin's algebraic fit
+   (nearly unbiased on short arcs, unlike Kasa's), and then refined by geometric least squares
+   (``scipy.optimize.least_squares``, robust ``soft_l1`` loss, analytic Jacobian). A circle is kept
+   when it has ``min_points`` inliers, a radius in ``radius_range_m``, an arc of at least
+   ``min_arc_deg`` and few points inside it (``max_inside_fraction``: a pier is solid, the sonar
+   cannot see into it; a patch of floor is not hollow). Up to three circles per cluster
+   (sequential RANSAC).
+4. Slice circles are grouped by centre in plan view (single linkage within
+   ``merge_distance_m``). Per group, slices whose radius or centre is an outlier against the group's
+   inlier-weighted median (3 scaled MADs) are dropped; the structure's centre is the (per
+   coordinate) median of the remaining slices' centres and its diameter twice the median of their
+   radii. Why the median of slices and not one joint fit of all their points: a forward-looking
+   sonar's artefacts bias each slice by an amount that depends on the tilt it was seen at (the
+   elevation ambiguity of a steep ping pulls its arc towards the sonar and shrinks it; the
+   horizontal beam width widens the arcs of near-horizontal pings), and a joint fit follows the
+   most populated slices while the median ignores the extremes. In the simulator's piers scenario
+   a joint fit measured up to 0.14 m diameter error where the median gives 0.05 m; on unbiased
+   synthetic arcs both are within a few centimetres. ``diameter_spread_m`` reports the scatter of
+   the per-slice diameters.
+5. Structures are ordered along their principal line (the first principal axis of the centres in
+   plan view), and the spacings are the distances between consecutive centres in that order.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import open3d as o3d
+from scipy.optimize import least_squares
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
+
+__all__ = [
+    "SliceCircle",
+    "Structure",
+    "StructureFit",
+    "fit_circle",
+    "fit_circle_ransac",
+    "fit_vertical_cylinders",
+    "measure_structures",
+    "order_along_line",
+    "spacings",
+]
+
+_MAX_CIRCLES_PER_CLUSTER = 3
+_MAX_SCORING_POINTS = 1500  # RANSAC hypotheses are scored on at most this many points of a cluster
+
+
+@dataclass(frozen=True, eq=False)
+class SliceCircle:
+    """One circle found in one slice: ``z_m`` the slice's centre height, ``center_m`` (2,) its
+    centre (x, y) in W, ``radius_m``, ``inliers`` its point count, ``arc_deg`` the angular span of
+    its inliers, ``rms_m`` the RMS radial residual of its inliers."""
+
+    z_m: float
+    center_m: np.ndarray
+    radius_m: float
+    inliers: int
+    arc_deg: float
+    rms_m: float
+    points_m: np.ndarray = field(repr=False, default_factory=lambda: np.empty((0, 3)))
+
+
+@dataclass(frozen=True, eq=False)
+class Structure:
+    """A vertical cylinder: ``center_m`` (2,) its axis (x, y) in W [m], ``diameter_m``,
+    ``inliers`` the points of its slices within ``inlier_tol_m`` of it, ``slices`` the slices that
+    agree on it, ``z_min_m`` .. ``z_max_m`` the height span of those inliers, ``diameter_spread_m``
+    the scatter (1.4826 MAD) of the per-slice diameters, ``rms_m`` the RMS radial residual."""
+
+    center_m: np.ndarray
+    diameter_m: float
+    inliers: int
+    slices: int
+    z_min_m: float
+    z_max_m: float
+    diameter_spread_m: float
+    rms_m: float
+    slice_circles: tuple = field(repr=False, default=())
+
+
+@dataclass(frozen=True, eq=False)
+class StructureFit:
+    """The structures ordered along their principal line, and the ``spacings_m`` between
+    consecutive ones (``len(structures) - 1`` values) [m]."""
+
+    structures: tuple
+    spacings_m: tuple
+
+
+# ---------------------------------------------------------------------- circle fits
+
+
+def _check_xy(xy, name: str = "xy") -> np.ndarray:
+    arr = np.asarray(xy, dtype=np.float64)
+    if arr.ndim != 2 or arr.shape[1] != 2:
+        raise ValueError(f"{name}: expected shape (N, 2), got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name}: contains non-finite values")
+    return arr
+
+
+def _taubin(xy: np.ndarray) -> tuple[np.ndarray, float] | None:
+    """Taubin's algebraic circle fit (SVD form): minimise sum (A z + B x + C y + D)^2 with
+    z = x^2 + y^2 under 4 A^2 mean(z) + B^2 + C^2 = 1, on data centred at its mean."""
+    mean = xy.mean(axis=0)
+    u = xy - mean
+    z = (u * u).sum(axis=1)
+    zm = float(z.mean())
+    if not zm > 0.0:
+        return None
+    s = 2.0 * math.sqrt(zm)
+    m = np.column_stack([(z - zm) / s, u[:, 0], u[:, 1]])
+    _, _, vt = np.linalg.svd(m, full_matrices=False)
+    a_s, b, c = vt[-1]
+    a = a_s / s
+    if abs(a) < 1e-14:
+        return None  # collinear: a line, not a circle
+    d = -a * zm
+    center = mean + np.array([-b / (2.0 * a), -c / (2.0 * a)])
+    disc = b * b + c * c - 4.0 * a * d
+    if not disc > 0.0:
+        return None
+    return center, math.sqrt(disc) / (2.0 * abs(a))
+
+
+def _geometric(xy: np.ndarray, center: np.ndarray, radius: float, *, loss: str = "linear",
+               f_scale: float = 1.0) -> tuple[np.ndarray, float]:
+    """Geometric least squares: minimise sum rho((|p - c| - r)^2) over (c, r)."""
+    ref = xy.mean(axis=0)  # solve in coordinates centred on the data (conditioning)
+    p = xy - ref
+
+    def residual(x):
+        return np.hypot(p[:, 0] - x[0], p[:, 1] - x[1]) - x[2]
+
+    def jacobian(x):
+        dx, dy = p[:, 0] - x[0], p[:, 1] - x[1]
+        dist = np.maximum(np.hypot(dx, dy), 1e-12)
+        return np.column_stack([-dx / dist, -dy / dist, -np.ones(len(p))])
+
+    x0 = np.array([center[0] - ref[0], center[1] - ref[1], radius], dtype=np.float64)
+    sol = least_squares(residual, x0, jac=jacobian, method="trf" if loss != "linear" else "lm",
+                        loss=loss, f_scale=f_scale, xtol=1e-15, ftol=1e-15, gtol=1e-15, max_nfev=200)
+    x = sol.x
+    return np.array([x[0] + ref[0], x[1] + ref[1]]), float(abs(x[2]))
+
+
+def fit_circle(xy, *, loss: str = "linear", f_scale_m: float = 0.05) -> tuple[np.ndarray, float]:
+    """Circle through planar points ``xy`` (N, 2) [m], N >= 3: Taubin's algebraic fit refined by
+    geometric least squares. Returns ``(center (2,), radius)``. ``loss`` is a
+    ``scipy.optimize.least_squares`` loss ("linear" = plain least squares; "soft_l1" or "huber"
+    downweight residuals beyond ``f_scale_m``). Raises ``ValueError`` for fewer than 3 points or
+    collinear ones."""
+    pts = _check_xy(xy)
+    if len(pts) < 3:
+        raise ValueError(f"xy: need at least 3 points, got {len(pts)}")
+    init = _taubin(pts)
+    if init is None:
+        raise ValueError("xy: the points are collinear (or coincident): no circle")
+    return _geometric(pts, init[0], init[1], loss=loss, f_scale=f_scale_m)
+
+
+def _circumcircles(a: np.ndarray, b: np.ndarray, c: np.ndarray):
+    """Circles through point triples (vectorised): centres (n, 2), radii (n,), NaN if collinear."""
+    ax, ay, bx, by, cx, cy = a[:, 0], a[:, 1], b[:, 0], b[:, 1], c[:, 0], c[:, 1]
+    d = 2.0 * (ax * (by - cy) + bx * (cy - ay) + cx * (ay - by))
+    a2, b2, c2 = ax * ax + ay * ay, bx * bx + by * by, cx * cx + cy * cy
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ux = (a2 * (by - cy) + b2 * (cy - ay) + c2 * (ay - by)) / d
+        uy = (a2 * (cx - bx) + b2 * (ax - cx) + c2 * (bx - ax)) / d
+    centers = np.column_stack([ux, uy])
+    radii = np.hypot(ax - ux, ay - uy)
+    radii[~np.isfinite(radii)] = np.nan
+    return centers, radii
+
+
+def _arc_deg(xy: np.ndarray, center: np.ndarray) -> float:
+    """Angular span of points around ``center``: 360 deg minus the largest empty gap."""
+    if len(xy) < 2:
+        return 0.0
+    ang = np.sort(np.arctan2(xy[:, 1] - center[1], xy[:, 0] - center[0]))
+    gaps = np.diff(np.concatenate([ang, [ang[0] + 2.0 * math.pi]]))
+    return math.degrees(2.0 * math.pi - float(gaps.max()))
+
+
+def fit_circle_ransac(xy, *, inlier_tol_m: float = 0.08, radius_range_m=(0.2, 3.0), iterations: int = 400,
+                      seed: int | np.random.Generator = 0):
+    """Robust circle in planar points ``xy`` (N, 2) [m]: RANSAC on three-point circles (MSAC score,
+    radius within ``radius_range_m``), then Taubin and geometric least-squares refits of the
+    consensus set. Returns ``(center (2,), radius, inlier mask (N,))`` or None when no circle in
+    the radius range has at least 3 inliers."""
+    pts = _check_xy(xy)
+    lo, hi = _check_range(radius_range_m)
+    tol = _positive("inlier_tol_m", inlier_tol_m)
+    rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
+    n = len(pts)
+    if n < 3:
+        return None
+    ref = pts.mean(axis=0)
+    p = pts - ref
+    score_idx = np.arange(n) if n <= _MAX_SCORING_POINTS else rng.choice(n, _MAX_SCORING_POINTS, replace=False)
+    ps = p[score_idx]
+    tri = rng.integers(0, n, size=(int(iterations), 3))
+    tri = tri[(tri[:, 0] != tri[:, 1]) & (tri[:, 1] != tri[:, 2]) & (tri[:, 0] != tri[:, 2])]
+    centers, radii = _circumcircles(p[tri[:, 0]], p[tri[:, 1]], p[tri[:, 2]])
+    ok = np.isfinite(radii) & (radii >= lo) & (radii <= hi)
+    if not ok.any():
+        return None
+    centers, radii = centers[ok], radii[ok]
+    best_cost, best = math.inf, None
+    for start in range(0, len(radii), 128):  # bounded memory: 128 hypotheses x scoring points
+        c, r = centers[start:start + 128], radii[start:start + 128]
+        res = np.abs(np.hypot(ps[None, :, 0] - c[:, None, 0], ps[None, :, 1] - c[:, None, 1]) - r[:, None])
+        cost = np.minimum(res, tol) ** 2
+        cost = cost.sum(axis=1)
+        j = int(np.argmin(cost))
+        if cost[j] < best_cost:
+            best_cost, best = float(cost[j]), (c[j], float(r[j]))
+    center, radius = best
+    for _ in range(3):  # consensus -> refit -> consensus
+        inl = np.abs(np.hypot(p[:, 0] - center[0], p[:, 1] - center[1]) - radius) < tol
+        if inl.sum() < 3:
+            return None
+        init = _taubin(p[inl])
+        if init is not None and lo * 0.5 <= init[1] <= hi * 2.0:
+            center, radius = init
+        center, radius = _geometric(p[inl], center, radius, loss="soft_l1", f_scale=0.5 * tol)
+    inl = np.abs(np.hypot(p[:, 0] - center[0], p[:, 1] - center[1]) - radius) < tol
+    if inl.sum() < 3 or not lo <= radius <= hi:
+        return None
+    return center + ref, radius, inl
+
+
+# ---------------------------------------------------------------------- cylinders
+
+
+def _positive(name: str, value) -> float:
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name}: expected a number, got {value!r}") from None
+    if not math.isfinite(v) or v <= 0.0:
+        raise ValueError(f"{name}: must be finite and > 0, got {value!r}")
+    return v
+
+
+def _check_range(radius_range_m) -> tuple[float, float]:
+    try:
+        lo, hi = (float(v) for v in radius_range_m)
+    except (TypeError, ValueError):
+        raise ValueError(f"radius_range_m: expected (min, max) in metres, got {radius_range_m!r}") from None
+    if not (math.isfinite(lo) and math.isfinite(hi) and 0.0 < lo < hi):
+        raise ValueError(f"radius_range_m: need 0 < min < max, got {radius_range_m!r}")
+    return lo, hi
+
+
+def _count(name: str, value, lo: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < lo:
+        raise ValueError(f"{name}: must be an integer >= {lo}, got {value!r}")
+    return int(value)
+
+
+def _weighted_median(values: np.ndarray, weights: np.ndarray) -> float:
+    order = np.argsort(values)
+    v, w = values[order], weights[order]
+    c = np.cumsum(w)
+    return float(v[np.searchsorted(c, 0.5 * c[-1])])
+
+
+def _slice_circles(points: np.ndarray, z_mid: float, *, lo: float, hi: float, tol: float, min_points: int,
+                   eps: float, min_arc: float, max_inside: float, iterations: int, rng) -> list[SliceCircle]:
+    xy0 = np.column_stack([points[:, 0], points[:, 1], np.zeros(len(points))])
+    labels = np.asarray(o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xy0)).cluster_dbscan(
+        eps=eps, min_points=min(5, min_points), print_progress=False))
+    out = []
+    for label in range(int(labels.max()) + 1 if len(labels) else 0):
+        cluster = points[labels == label]
+        if len(cluster) < min_points:
+            continue
+        extent = np.ptp(cluster[:, :2], axis=0)
+        if float(np.hypot(*extent)) > 4.0 * hi:
+            continue  # a floor or a wall, not the section of a pier
+        remaining = cluster
+        for _ in range(_MAX_CIRCLES_PER_CLUSTER):
+            if len(remaining) < min_points:
+                break
+            fit = fit_circle_ransac(remaining[:, :2], inlier_tol_m=tol, radius_range_m=(lo, hi),
+                                    iterations=iterations, seed=rng)
+            if fit is None:
+                break
+            center, radius, inl = fit
+            dist = np.hypot(remaining[:, 0] - center[0], remaining[:, 1] - center[1])
+            n_in = int(inl.sum())
+            inside = int(np.count_nonzero(dist < radius - 2.0 * tol))
+            arc = _arc_deg(remaining[inl, :2], center)
+            if n_in < min_points or arc < min_arc or inside > max_inside * n_in:
+                break
+            res = dist[inl] - radius
+            out.append(SliceCircle(z_m=z_mid, center_m=center, radius_m=radius, inliers=n_in, arc_deg=arc,
+                                   rms_m=float(np.sqrt(np.mean(res * res))), points_m=remaining[inl]))
+            remaining = remaining[~inl & (dist >= radius - 2.0 * tol)]
+    return out
+
+
+def _merge(circles: list[SliceCircle], *, merge_distance: float, tol: float, min_slices: int,
+           lo: float, hi: float) -> list[Structure]:
+    if not circles:
+        return []
+    centers = np.array([c.center_m for c in circles])
+    pairs = cKDTree(centers).query_pairs(merge_distance, output_type="ndarray")
+    n = len(circles)
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n)) if len(pairs) else coo_matrix((n, n))
+    _, group = connected_components(graph, directed=False)
+    out = []
+    for g in np.unique(group):
+        members = [circles[i] for i in np.flatnonzero(group == g)]
+        if len(members) < min_slices:
+            continue
+        r = np.array([c.radius_m for c in members])
+        c = np.array([c.center_m for c in members])
+        w = np.array([c.inliers for c in members], dtype=np.float64)
+        r_med = _weighted_median(r, w)
+        c_med = np.array([_weighted_median(c[:, 0], w), _weighted_median(c[:, 1], w)])
+        r_mad = 1.4826 * float(np.median(np.abs(r - r_med)))
+        c_dev = np.hypot(*(c - c_med).T)
+        c_mad = 1.4826 * float(np.median(c_dev))
+        keep = (np.abs(r - r_med) <= max(3.0 * r_mad, tol)) & (c_dev <= max(3.0 * c_mad, tol))
+        kept = [m for m, k in zip(members, keep) if k]
+        if len(kept) < min_slices:
+            continue
+        pts = np.concatenate([m.points_m for m in kept])
+        rk = np.array([m.radius_m for m in kept])
+        ck = np.array([m.center_m for m in kept])
+        center, radius = np.median(ck, axis=0), float(np.median(rk))
+        if not lo <= radius <= hi:
+            continue
+        res = np.hypot(pts[:, 0] - center[0], pts[:, 1] - center[1]) - radius
+        inl = np.abs(res) < tol
+        out.append(Structure(
+            center_m=center,
+            diameter_m=2.0 * radius,
+            inliers=int(inl.sum()),
+            slices=len(kept),
+            z_min_m=float(pts[inl, 2].min()) if inl.any() else float(pts[:, 2].min()),
+            z_max_m=float(pts[inl, 2].max()) if inl.any() else float(pts[:, 2].max()),
+            diameter_spread_m=2.0 * 1.4826 * float(np.median(np.abs(rk - np.median(rk)))),
+            rms_m=float(np.sqrt(np.mean(res[inl] ** 2))) if inl.any() else float("nan"),
+            slice_circles=tuple(kept),
+        ))
+    return out
+
+
+def order_along_line(structures) -> list[Structure]:
+    """The structures sorted along the first principal axis of their centres (plan view); the
+    axis points towards +x (or +y when it is perpendicular to x), so the order is deterministic."""
+    items = list(structures)
+    if len(items) < 2:
+        return items
+    c = np.array([s.center_m[:2] for s in items], dtype=np.float64)
+    _, _, vt = np.linalg.svd(c - c.mean(axis=0))
+    axis = vt[0]
+    if axis[0] < -1e-12 or (abs(axis[0]) <= 1e-12 and axis[1] < 0):
+        axis = -axis
+    order = np.argsort(c @ axis, kind="stable")
+    return [items[i] for i in order]
+
+
+def spacings(structures) -> list[float]:
+    """Centre-to-centre distances [m] (plan view) between neighbours along the principal line."""
+    ordered = order_along_line(structures)
+    return [float(np.hypot(*(np.asarray(b.center_m[:2]) - np.asarray(a.center_m[:2]))))
+            for a, b in zip(ordered[:-1], ordered[1:])]
+
+
+def fit_vertical_cylinders(points_m, *, slice_m: float = 0.5, min_points: int = 20, radius_range_m=(0.2, 3.0),
+                           seed: int = 0, cluster_eps_m: float = 0.3, inlier_tol_m: float = 0.08,
+                           min_arc_deg: float = 45.0, max_inside_fraction: float = 0.25,
+                           merge_distance_m: float = 0.6, min_slices: int = 2,
+                           ransac_iterations: int = 400) -> list[Structure]:
+    """Vertical cylinders in a world cloud ``points_m`` (N, 3) [m] (z up), ordered along their
+    principal line. See the module docstring for the method and the meaning of each option:
+    ``slice_m`` slice thickness [m]; ``min_points`` inliers per slice circle; ``radius_range_m``
+    (min, max) radius [m]; ``seed`` of the RANSAC sampling (deterministic); ``cluster_eps_m`` DBSCAN
+    radius [m]; ``inlier_tol_m`` RANSAC / inlier radial tolerance [m]; ``min_arc_deg`` least arc per
+    slice circle; ``max_inside_fraction`` points inside a circle allowed, relative to its inliers;
+    ``merge_distance_m`` plan-view distance linking slice circles [m]; ``min_slices`` slices needed
+    for a structure; ``ransac_iterations`` hypotheses per circle."""
+    pts = np.asarray(points_m, dtype=np.float64) if np.asarray(points_m).dtype.kind in "fiu" else None
+    if pts is None:
+        raise ValueError(f"points_m: expected a real numeric array, got dtype {np.asarray(points_m).dtype}")
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise ValueError(f"points_m: expected shape (N, 3), got {pts.shape}")
+    if not np.all(np.isfinite(pts)):
+        raise ValueError("points_m: contains non-finite values")
+    slice_m = _positive("slice_m", slice_m)
+    min_points = _count("min_points", min_points, 3)
+    lo, hi = _check_range(radius_range_m)
+    eps = _positive("cluster_eps_m", cluster_eps_m)
+    tol = _positive("inlier_tol_m", inlier_tol_m)
+    if not 0.0 <= float(min_arc_deg) <= 360.0:
+        raise ValueError(f"min_arc_deg: must be within 0 .. 360, got {min_arc_deg!r}")
+    if not 0.0 <= float(max_inside_fraction) or not math.isfinite(float(max_inside_fraction)):
+        raise ValueError(f"max_inside_fraction: must be finite and >= 0, got {max_inside_fraction!r}")
+    merge = _positive("merge_distance_m", merge_distance_m)
+    min_slices = _count("min_slices", min_slices, 1)
+    iterations = _count("ransac_iterations", ransac_iterations, 1)
+    try:
+        rng = np.random.default_rng(seed)
+    except (TypeError, ValueError):
+        raise ValueError(f"seed: expected a non-negative integer, got {seed!r}") from None
+    if len(pts) < min_points:
+        return []
+    idx = np.floor(pts[:, 2] / slice_m).astype(np.int64)
+    order = np.argsort(idx, kind="stable")
+    bounds = np.flatnonzero(np.diff(idx[order])) + 1
+    circles: list[SliceCircle] = []
+    for part in np.split(order, bounds):
+        if len(part) < min_points:
+            continue
+        z_mid = (float(idx[part[0]]) + 0.5) * slice_m
+        circles += _slice_circles(pts[part], z_mid, lo=lo, hi=hi, tol=tol, min_points=min_points, eps=eps,
+                                  min_arc=float(min_arc_deg), max_inside=float(max_inside_fraction),
+                                  iterations=iterations, rng=rng)
+    structures = _merge(circles, merge_distance=merge, tol=tol, min_slices=min_slices, lo=lo, hi=hi)
+    return order_along_line(structures)
+
+
+def measure_structures(points_m, **options) -> StructureFit:
+    """:func:`fit_vertical_cylinders` and :func:`spacings` in one result (Table 2's rows)."""
+    found = fit_vertical_cylinders(points_m, **options)
+    return StructureFit(structures=tuple(found), spacings_m=tuple(spacings(found)))
