@@ -110,7 +110,7 @@ def scan_angles_deg(*, angle_min_deg: float = 25.0, angle_max_deg: float = 155.0
     if step <= 0.0:
         raise ValueError(f"angle_step_deg: must be > 0, got {step}")
     n = int(math.floor((hi - lo) / step + _EPS_DEG)) + 1
-    return lo + step * np.arange(n, dtype=np.float64)
+    return np.minimum(lo + step * np.arange(n, dtype=np.float64), hi)  # no rounding past the end
 
 
 def beam_angles_deg(spec: SonarSpec) -> np.ndarray:
