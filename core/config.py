@@ -214,7 +214,7 @@ class EstimatorConfig:
     depth_std_m: float = _f(0.05, "assumed depth sensor noise", unit="m", lo=1e-4, hi=100.0)
     yaw_std_deg: float = _f(1.0, "assumed compass noise", unit="deg", lo=1e-3, hi=90.0)
     gyro_std_deg_s: float = _f(0.5, "yaw-rate noise integrated into the yaw prediction", unit="deg/s", lo=1e-4, hi=90.0)
-    reset_after_s: float = _f(2.0, "re-initialise the position after every fix for this long was gated (a real jump)", unit="s", lo=0.1, hi=1e4)
+    reset_after_s: float = _f(2.0, "re-initialise a measured quantity (position, depth, yaw, velocity) once all its fixes for this long were gated (a real jump)", unit="s", lo=0.1, hi=1e4)
 
 
 @dataclass
