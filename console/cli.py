@@ -58,8 +58,13 @@ def _cmd_experiment(args) -> int:
     from sim.scenario import load_scenario
 
     if args.name == "piers":
-        from sim.experiments.piers import run_piers
+        from sim.experiments.piers import run_piers, run_random_layouts
 
+        if args.layouts:
+            result = run_random_layouts(count=args.layouts, seed=args.seed or 0)
+            print(json.dumps(result, indent=2) if args.json else
+                  f"{len(result['layouts'])} layouts: worst error {result['max_error_m']} m, median {result['median_max_error_m']} m")
+            return 0
         scenario = load_scenario(args.scenario or "piers", seed=args.seed)
         result = run_piers(scenario, seed=args.seed)
         if args.json:
@@ -158,6 +163,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("experiment", help="run one of the paper's experiments headless (piers: Table 2)")
     p.add_argument("name", choices=("piers",))
     p.add_argument("--scenario", default=None, help="scenario name or TOML file (default: the experiment's own)")
+    p.add_argument("--layouts", type=int, default=0, help="piers: measure this many random layouts instead (2-5 piers, 1-3 m, 4-9 m apart)")
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_experiment)

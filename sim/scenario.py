@@ -11,6 +11,7 @@ A scenario is a TOML file (the shipped ones live in ``sim/scenarios/``)::
     [mission]    waypoints_m = [[x, y, z], ...]   tolerance_m = 0.5
                  hold = false (true: station-keeping at the start, no waypoints)
                  scan_headings_deg = [...] (hold only: headings to turn to between sweeps)
+                 scan_stations_m = [[x, y, z], ...] (hold only: further stations to scan from)
     [random]     count, seed, kinds, size_range_m, height_m, clearance_m (a seeded generator)
 
 Any section named like a :mod:`core.config` section ([sonar], [pantilt], [odometry], [raycast],
@@ -93,6 +94,7 @@ class Scenario:
     tolerance_m: float
     hold: bool
     scan_headings_deg: tuple[float, ...]
+    scan_stations_m: tuple[tuple[float, float, float], ...] = ()
     config_overrides: dict[str, dict[str, Any]] = field(default_factory=dict)
     description: str = ""
 
@@ -200,7 +202,7 @@ _TOP_KEYS = ("name", "description", "world", "obstacle", "vehicle", "mission", "
 _WORLD_KEYS = ("size_m", "floor_depth_m", "walls")
 _OBSTACLE_KEYS = ("kind", "center_m", "yaw_deg", "size_m", "radius_m", "height_m", "file", "scale", "reflectivity", "name")
 _VEHICLE_KEYS = ("start_m", "start_yaw_deg")
-_MISSION_KEYS = ("waypoints_m", "tolerance_m", "hold", "scan_headings_deg")
+_MISSION_KEYS = ("waypoints_m", "tolerance_m", "hold", "scan_headings_deg", "scan_stations_m")
 _RANDOM_KEYS = ("count", "seed", "kinds", "size_range_m", "height_m", "clearance_m")
 
 
@@ -324,6 +326,15 @@ def parse_scenario(data: dict, *, source: str = "<scenario>", base_dir: Path | N
     if headings and not hold:
         r.fail("[mission].scan_headings_deg", "only a station-keeping mission (hold = true) turns between sweeps")
 
+    raw_stations = mission.get("scan_stations_m", [])
+    if not isinstance(raw_stations, list):
+        r.fail("[mission].scan_stations_m", f"expected a list of [x, y, z], got {raw_stations!r}")
+    stations = tuple(r.element(w, f"[mission].scan_stations_m[{i}]") for i, w in enumerate(raw_stations))
+    for i, w in enumerate(stations):
+        inside(w, f"[mission].scan_stations_m[{i}]", margin=0.3)
+    if stations and not hold:
+        r.fail("[mission].scan_stations_m", "only a station-keeping mission (hold = true) scans from stations")
+
     raw_obstacles = data.get("obstacle", [])
     if not isinstance(raw_obstacles, list):
         r.fail("[[obstacle]]", "must be an array of tables ([[obstacle]])")
@@ -350,6 +361,7 @@ def parse_scenario(data: dict, *, source: str = "<scenario>", base_dir: Path | N
         tolerance_m=tolerance,
         hold=hold,
         scan_headings_deg=tuple(float(h) for h in headings),
+        scan_stations_m=stations,
         config_overrides=overrides,
         description=description,
     )

@@ -1,8 +1,9 @@
 """``tiltscan experiment piers``: the paper's Table 2 measurement in the simulator.
 
 The ROV holds station (the NMPC on a fixed setpoint) while the head sweeps; between sweeps it
-turns in place to each of the scenario's ``scan_headings_deg`` so that every pier falls inside the
-fan. The perception stage builds and filters the cloud; vertical cylinders are then fitted to it
+turns in place to each of the scenario's ``scan_headings_deg`` (or, when it gives none, towards
+each group of piers in range) so that every pier falls inside the fan. A scenario may list
+further ``scan_stations_m``: the ROV moves to each at 0.3 m/s and scans again there. The perception stage builds and filters the cloud; vertical cylinders are then fitted to it
 and compared with the scenario's true cylinders, matched by nearest centre.
 
 Works for any scenario with vertical cylinders: any count, diameters and spacings.
@@ -24,7 +25,7 @@ from core.types import Odometry, SonarFrame, TiltAngle
 from sim.scenario import Scenario, ScenarioError
 from sim.simulator import Simulator
 
-__all__ = ["run_piers", "state_from_odometry"]
+__all__ = ["run_piers", "run_random_layouts", "state_from_odometry", "scan_headings_rad", "pier_layout"]
 
 
 def state_from_odometry(odometry: Odometry) -> np.ndarray:
@@ -37,6 +38,60 @@ def _sweep_period_s(config: Config) -> float:
     p = config.pantilt
     rate = min(p.rate_deg_s, p.max_rate_deg_s)
     return 2.0 * (p.sweep_max_deg - p.sweep_min_deg) / rate
+
+
+def scan_headings_rad(scenario: Scenario, station_m, *, hfov_deg: float, range_m: float) -> list[float]:
+    """The headings to scan from at one station: the scenario's own, or else one per group of the
+    cylinders within range that fit together inside 80 % of the aperture, aimed at the group's middle."""
+    if scenario.scan_headings_deg:
+        return [math.radians(h) for h in scenario.scan_headings_deg]
+    sx, sy = station_m[0], station_m[1]
+    bearings = sorted(
+        math.atan2(o.center_m[1] - sy, o.center_m[0] - sx)
+        for o in scenario.obstacles
+        if o.kind == "cylinder" and math.hypot(o.center_m[0] - sx, o.center_m[1] - sy) - o.radius_m < 0.9 * range_m
+    )
+    if not bearings:
+        return [math.radians(scenario.start_yaw_deg)]
+    span = 0.8 * math.radians(hfov_deg)
+    groups = [[bearings[0]]]
+    for b in bearings[1:]:
+        if b - groups[-1][0] <= span:
+            groups[-1].append(b)
+        else:
+            groups.append([b])
+    return [0.5 * (g[0] + g[-1]) for g in groups]
+
+
+def pier_layout(*, n_piers: int, diameters_m, spacings_m, standoff_m: float = 5.5, depth_m: float = 8.0, name: str = "layout") -> dict:
+    """A scenario (as a dict for :func:`sim.scenario.parse_scenario`) of ``n_piers`` round piers on
+    the line y = 0, and scan stations ``standoff_m`` off it: one at every second pier from the first
+    (and the last), so that every pier lies within about 10 m of a station, as an ROV pilot would
+    work along a bridge."""
+    diameters_m = list(diameters_m)
+    spacings_m = list(spacings_m)
+    if len(diameters_m) != n_piers or len(spacings_m) != n_piers - 1:
+        raise ValueError(f"diameters_m, spacings_m: need {n_piers} diameters and {n_piers - 1} spacings")
+    xs = np.concatenate([[0.0], np.cumsum(spacings_m)])
+    xs -= 0.5 * (xs[0] + xs[-1])
+    if n_piers <= 3:
+        station_xs = [float(xs[n_piers // 2])] if n_piers == 3 else [float(xs.mean())]
+    else:
+        station_xs = [float(0.5 * (xs[i] + xs[min(i + 1, n_piers - 1)])) for i in range(0, n_piers, 2)]
+    stations = [[x, -standoff_m, -3.0] for x in station_xs]
+    half_x = float(abs(xs).max() + 10.0)
+    return {
+        "name": name,
+        "world": {"size_m": [2 * half_x, 2 * (standoff_m + 10.0), depth_m + 1.0], "floor_depth_m": depth_m, "walls": False},
+        "obstacle": [
+            {"name": f"pier {i + 1}", "kind": "cylinder", "center_m": [float(x), 0.0, -depth_m + (depth_m + 1.0) / 2],
+             "radius_m": float(d) / 2.0, "height_m": depth_m + 1.0}
+            for i, (x, d) in enumerate(zip(xs, diameters_m))
+        ],
+        "vehicle": {"start_m": stations[0], "start_yaw_deg": 90.0},
+        "mission": {"hold": True, "scan_stations_m": stations[1:]},
+        "sync": {"elevation_model": "nearest_horizontal"},
+    }
 
 
 def _match(truth: list[dict], estimates: list) -> list[tuple[dict, object | None]]:
@@ -71,32 +126,44 @@ def run_piers(scenario: Scenario, *, seed: int | None = None, config: Config | N
     sim = Simulator(scenario, config=config, seed=seed)
     perception = Perception(config)
     mpc = Nmpc(config.mpc, config.rov)
-    headings = [math.radians(h) for h in (scenario.scan_headings_deg or (scenario.start_yaw_deg,))]
-    station = np.array(scenario.start_m, dtype=float)
+    stations = [np.array(scenario.start_m, dtype=float)] + [np.array(s, dtype=float) for s in scenario.scan_stations_m]
     control_dt = 1.0 / config.mpc.rate_hz
     sweep_s = _sweep_period_s(config)
     state = None
+
+    def tick(reference) -> None:
+        nonlocal state
+        for message in sim.step(control_dt):
+            if isinstance(message, (SonarFrame, TiltAngle, Odometry)):
+                perception.step(message)
+            if isinstance(message, Odometry):
+                state = state_from_odometry(message)
+        if state is not None:
+            sim.command_thrust(mpc.step(t_s=sim.time_s, state=state, reference=reference))
+
     try:
-        for heading in headings:
-            reference = np.array([*station, heading])
-            settled_at = None
-            t_heading = sim.time_s
-            while True:
-                for message in sim.step(control_dt):
-                    if isinstance(message, (SonarFrame, TiltAngle, Odometry)):
-                        perception.step(message)
-                    if isinstance(message, Odometry):
-                        state = state_from_odometry(message)
-                if state is not None:
-                    command = mpc.step(t_s=sim.time_s, state=state, reference=reference)
-                    sim.command_thrust(command)
-                    yaw_error = abs(float(wrap_angle(state[5] - heading)))
-                    if settled_at is None and yaw_error < math.radians(settle_tolerance_deg) and abs(state[11]) < 0.05:
-                        settled_at = sim.time_s
-                if settled_at is not None and sim.time_s - settled_at >= sweep_s:
-                    break
-                if sim.time_s - t_heading > 60.0 + sweep_s:
-                    break  # could not settle: go on with what the map has
+        heading = math.radians(scenario.start_yaw_deg)
+        for i, station in enumerate(stations):
+            if i > 0:  # transit to the next station at a walking pace of 0.3 m/s, then scan
+                start = state[0:3].copy() if state is not None else stations[i - 1]
+                legs = max(1, int(np.linalg.norm(station - start) / (0.3 * control_dt)))
+                for k in range(1, legs + 1):
+                    tick(np.array([*(start + (station - start) * k / legs), heading]))
+            headings = scan_headings_rad(scenario, station, hfov_deg=config.sonar.hfov_deg, range_m=config.sonar.range_m)
+            for heading in headings:
+                reference = np.array([*station, heading])
+                settled_at = None
+                t_heading = sim.time_s
+                while True:
+                    tick(reference)
+                    if state is not None and settled_at is None:
+                        yaw_error = abs(float(wrap_angle(state[5] - heading)))
+                        if yaw_error < math.radians(settle_tolerance_deg) and abs(state[11]) < 0.05:
+                            settled_at = sim.time_s
+                    if settled_at is not None and sim.time_s - settled_at >= sweep_s:
+                        break
+                    if sim.time_s - t_heading > 60.0 + sweep_s:
+                        break  # could not settle: go on with what the map has
         cloud = perception.cloud()
         structures = fit_vertical_cylinders(cloud.points_m, seed=0 if seed is None else seed)
         sim_time = sim.time_s
@@ -159,4 +226,36 @@ def run_piers(scenario: Scenario, *, seed: int | None = None, config: Config | N
         "sim_time_s": round(sim_time, 3),
         "wall_time_s": round(time.perf_counter() - wall0, 3),
         "paper_max_error_m": 0.203,
+    }
+
+
+def run_random_layouts(*, count: int, seed: int = 0) -> dict:
+    """``count`` random layouts (2-5 piers, diameters 1-3 m, spacings 4-9 m), each measured by
+    :func:`run_piers`; returns every layout's result and the worst error over all of them."""
+    from sim.scenario import parse_scenario
+
+    rng = np.random.default_rng(seed)
+    layouts = []
+    for k in range(count):
+        n = int(rng.integers(2, 6))
+        diameters = rng.uniform(1.0, 3.0, n)
+        spacings = rng.uniform(4.0, 9.0, n - 1)
+        scenario = parse_scenario(pier_layout(n_piers=n, diameters_m=diameters, spacings_m=spacings, name=f"layout {k}"), source=f"layout-{k}")
+        result = run_piers(scenario, seed=seed + k)
+        layouts.append(
+            {
+                "piers": n,
+                "diameters_m": [round(float(d), 3) for d in diameters],
+                "spacings_m": [round(float(v), 3) for v in spacings],
+                "max_error_m": result["max_error_m"],
+                "all_found": result["all_found"],
+                "extra_structures": result["extra_structures"],
+            }
+        )
+    errors = [l["max_error_m"] for l in layouts if l["max_error_m"] is not None]
+    return {
+        "layouts": layouts,
+        "all_found": all(l["all_found"] for l in layouts),
+        "max_error_m": max(errors) if errors and len(errors) == len(layouts) else None,
+        "median_max_error_m": float(np.median(errors)) if errors else None,
     }
