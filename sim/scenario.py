@@ -310,12 +310,16 @@ def parse_scenario(data: dict, *, source: str = "<scenario>", base_dir: Path | N
     r.known(mission, _MISSION_KEYS, "[mission]")
     hold = r.boolean(mission, "hold", "[mission]", default=False)
     tolerance = r.number(mission, "tolerance_m", "[mission]", default=0.5, positive=True)
-    raw_wps = mission.get("waypoints_m", [])
-    if not isinstance(raw_wps, list):
-        r.fail("[mission].waypoints_m", f"expected a list of [x, y, z], got {raw_wps!r}")
-    waypoints = tuple(r.element(w, f"[mission].waypoints_m[{i}]") for i, w in enumerate(raw_wps))
-    for i, w in enumerate(waypoints):
-        inside(w, f"[mission].waypoints_m[{i}]", margin=0.3)
+    def points_in_water(key: str) -> tuple:
+        raw = mission.get(key, [])
+        if not isinstance(raw, list):
+            r.fail(f"[mission].{key}", f"expected a list of [x, y, z], got {raw!r}")
+        points = tuple(r.element(w, f"[mission].{key}[{i}]") for i, w in enumerate(raw))
+        for i, w in enumerate(points):
+            inside(w, f"[mission].{key}[{i}]", margin=0.3)
+        return points
+
+    waypoints = points_in_water("waypoints_m")
     if hold and waypoints:
         r.fail("[mission].hold", "a station-keeping mission (hold = true) takes no waypoints_m")
     if not hold and not waypoints:
@@ -326,12 +330,7 @@ def parse_scenario(data: dict, *, source: str = "<scenario>", base_dir: Path | N
     if headings and not hold:
         r.fail("[mission].scan_headings_deg", "only a station-keeping mission (hold = true) turns between sweeps")
 
-    raw_stations = mission.get("scan_stations_m", [])
-    if not isinstance(raw_stations, list):
-        r.fail("[mission].scan_stations_m", f"expected a list of [x, y, z], got {raw_stations!r}")
-    stations = tuple(r.element(w, f"[mission].scan_stations_m[{i}]") for i, w in enumerate(raw_stations))
-    for i, w in enumerate(stations):
-        inside(w, f"[mission].scan_stations_m[{i}]", margin=0.3)
+    stations = points_in_water("scan_stations_m")
     if stations and not hold:
         r.fail("[mission].scan_stations_m", "only a station-keeping mission (hold = true) scans from stations")
 
