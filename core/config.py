@@ -33,6 +33,7 @@ __all__ = [
     "EstimatorConfig",
     "OdometryConfig",
     "RovConfig",
+    "AutonomyConfig",
     "SimConfig",
     "Config",
     "ConfigError",
@@ -183,6 +184,21 @@ class PlannerConfig:
     lambda_collision: float = _f(0.7, "collision weight (Table 4)", lo=0.0, hi=100.0)
     lambda_feasibility: float = _f(0.1, "feasibility weight (Table 4)", lo=0.0, hi=100.0)
     replan_rate_hz: float = _f(2.0, "periodic replanning rate (ours)", unit="Hz", lo=0.05, hi=50.0)
+    map_center_xy_m: list = _f([0.0, 0.0], "x, y of the map's centre in W; z spans ground_height_m .. ground_height_m + map_size_m[2] (ours; EGO centres its map on the origin)", unit="m", lo=-1e5, hi=1e5, length=2)
+    ceiling_z_m: float = _f(0.0, "virtual ceiling (the surface): nothing is planned within inflation_m below it (ours)", unit="m", lo=-1000.0, hi=1000.0)
+    control_point_spacing_m: float = _f(0.4, "B-spline control point spacing at max_vel: knot interval = spacing / max_vel (EGO's default)", unit="m", lo=0.05, hi=5.0)
+    clearance_m: float = _f(0.35, "distance beyond the inflated surface the collision term asks of control points (EGO's dist0; ours)", unit="m", lo=0.01, hi=5.0)
+    max_rebounds: int = _f(15, "optimisation rounds that may add {p, v} pairs for new collisions (ours)", lo=1, hi=50)
+    optimizer_iterations: int = _f(20, "L-BFGS iterations per round (ours)", lo=5, hi=10000)
+    max_time_reallocations: int = _f(3, "rounds of knot-interval stretching (with re-optimisation) when limits are exceeded (ours)", lo=0, hi=20)
+    astar_max_nodes: int = _f(30000, "A* node expansion budget (ours)", lo=10, hi=10_000_000)
+    astar_time_budget_ms: float = _f(30.0, "A* wall-time budget per search (ours)", unit="ms", lo=0.01, hi=60000.0)
+    astar_heuristic_weight: float = _f(1.5, "A* heuristic weight; > 1 trades optimality of the guide path for speed (ours)", lo=1.0, hi=10.0)
+    astar_near_margin_m: float = _f(0.2, "width of the shell outside the inflation where A* moves cost extra (ours)", unit="m", lo=0.0, hi=5.0)
+    astar_near_cost: float = _f(3.0, "extra A* cost (times the move length) in that shell: guide paths avoid slots too narrow for a smooth curve (ours)", lo=0.0, hi=100.0)
+    goal_tolerance_m: float = _f(0.5, "a waypoint counts as reached within this distance (the scenario's mission tolerance_m; ours)", unit="m", lo=0.01, hi=100.0)
+    replan_start_tolerance_m: float = _f(1.0, "replan from the current trajectory's state while odometry is this close to it, else from odometry (ours)", unit="m", lo=0.0, hi=100.0)
+    yaw_min_speed_m_s: float = _f(0.05, "below this horizontal speed the trajectory keeps its previous yaw (ours)", unit="m/s", lo=0.0, hi=5.0)
 
 
 @dataclass
@@ -257,6 +273,17 @@ class RovConfig:
 
 
 @dataclass
+class AutonomyConfig:
+    """The composition of the stages and its failsafes (ArduSub's pilot-input and GCS timeouts
+    are the model: each trips on its own cause, raises an event with its reason and clears when
+    the cause clears)."""
+
+    sonar_timeout_s: float = _f(3.0, "no sonar frame for this long: stop forward motion and hold position", unit="s", lo=0.1, hi=600.0)
+    odometry_timeout_s: float = _f(1.0, "no odometry for this long: thrusters neutral", unit="s", lo=0.05, hi=600.0)
+    map_rebuild_s: float = _f(10.0, "rebuild the planner's occupancy from the filtered cloud this often (the filter also removes points)", unit="s", lo=0.5, hi=3600.0)
+
+
+@dataclass
 class SimConfig:
     """The simulator itself."""
 
@@ -279,6 +306,7 @@ SECTIONS: dict[str, type] = {
     "estimator": EstimatorConfig,
     "odometry": OdometryConfig,
     "rov": RovConfig,
+    "autonomy": AutonomyConfig,
     "sim": SimConfig,
 }
 
@@ -340,6 +368,7 @@ class Config:
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     odometry: OdometryConfig = field(default_factory=OdometryConfig)
     rov: RovConfig = field(default_factory=RovConfig)
+    autonomy: AutonomyConfig = field(default_factory=AutonomyConfig)
     sim: SimConfig = field(default_factory=SimConfig)
 
     def validate(self) -> "Config":

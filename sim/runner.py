@@ -1,0 +1,156 @@
+"""``tiltscan run``: one closed-loop mission, headless, as fast as the machine allows.
+
+The simulator and the :class:`core.autonomy.Autonomy` exchange messages and commands; the runner
+only scores the run against the truth the simulator knows: waypoints reached in order (by the
+true position, within the scenario's tolerance), collisions, clearance to the true obstacles.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from core.autonomy import Autonomy
+from core.config import Config
+from core.geometry import quat_from_euler
+from sim.openloop import stats_ms
+from sim.scenario import Scenario
+from sim.simulator import Simulator
+
+__all__ = ["run_mission", "RunLog", "mission_config"]
+
+
+@dataclass
+class RunLog:
+    """Time series of a run, for plots: 10 Hz samples of truth, odometry-based state, reference
+    and command."""
+
+    t_s: list = field(default_factory=list)
+    truth: list = field(default_factory=list)
+    estimate: list = field(default_factory=list)
+    reference: list = field(default_factory=list)
+    u: list = field(default_factory=list)
+    thrusts: list = field(default_factory=list)
+    tilt_rad: list = field(default_factory=list)
+    events: list = field(default_factory=list)
+
+
+def mission_config(scenario: Scenario, *, sigma_m: float | None = None, noise: str | None = None,
+                   estimator: bool | None = None, base: Config | None = None) -> Config:
+    """The scenario's config with the run's odometry noise and estimator switch applied, and the
+    planner's waypoint tolerance set to the mission's."""
+    overrides: dict = {"planner": {"goal_tolerance_m": scenario.tolerance_m}}
+    if sigma_m is not None:
+        overrides.setdefault("odometry", {})["sigma_m"] = float(sigma_m)
+    if noise is not None:
+        overrides.setdefault("odometry", {})["noise"] = noise
+    if estimator is not None:
+        overrides["estimator"] = {"enabled": bool(estimator)}
+    return scenario.config(base).updated(overrides, source="run options")
+
+
+def run_mission(
+    scenario: Scenario,
+    *,
+    sigma_m: float | None = None,
+    noise: str | None = None,
+    seed: int = 0,
+    estimator: bool | None = None,
+    max_sim_s: float = 300.0,
+    config: Config | None = None,
+    log: RunLog | None = None,
+    recorder=None,
+) -> dict:
+    """Fly the scenario's mission; return the JSON summary of ``tiltscan run``."""
+    if scenario.hold or not scenario.waypoints_m:
+        raise ValueError(f"{scenario.source}: a closed-loop run needs waypoints (this mission holds station)")
+    config = config or mission_config(scenario, sigma_m=sigma_m, noise=noise, estimator=estimator)
+    sim = Simulator(scenario, config=config, seed=seed)
+    autonomy = Autonomy(config, waypoints_m=np.array(scenario.waypoints_m))
+    waypoints = np.array(scenario.waypoints_m)
+    tol = scenario.tolerance_m
+    reached = 0
+    path = 0.0
+    min_clearance = math.inf
+    last_pos = np.array(scenario.start_m, dtype=float)
+    dt = 1.0 / config.mpc.rate_hz
+    clearance_every = max(1, int(round(0.2 / dt)))
+    failsafe_events: list[str] = []
+    wall0 = time.perf_counter()
+    ticks = 0
+    try:
+        while sim.time_s < max_sim_s - 1e-9 and reached < len(waypoints):
+            for message in sim.step(dt):
+                if recorder is not None:
+                    recorder.write(message)
+                out = autonomy.step(message)
+                if out.tilt is not None:
+                    sim.command_tilt(out.tilt)
+                if out.thrust is not None:
+                    sim.command_thrust(out.thrust)
+                    if recorder is not None:
+                        recorder.write(out.thrust)
+                for e in out.events:
+                    if e.active is not None:
+                        failsafe_events.append(f"{e.t_s:.2f}s {e.kind} {'on' if e.active else 'off'}: {e.detail}")
+                    if log is not None:
+                        log.events.append((e.t_s, e.kind, e.detail))
+                if recorder is not None:
+                    recorder.write_step(out)
+            truth = sim.truth()
+            pos = truth.state[0:3]
+            path += float(np.linalg.norm(pos - last_pos))
+            last_pos = pos.copy()
+            while reached < len(waypoints) and np.linalg.norm(pos - waypoints[reached]) <= tol:
+                reached += 1
+            ticks += 1
+            if ticks % clearance_every == 0:
+                q = quat_from_euler(*truth.state[3:6])
+                min_clearance = min(min_clearance, sim.world.clearance_m(pos, q))
+            if log is not None and ticks % max(1, int(round(0.1 / dt))) == 0:
+                log.t_s.append(sim.time_s)
+                log.truth.append(truth.state.copy())
+                log.estimate.append(None if autonomy.state is None else autonomy.state.copy())
+                ref = None
+                if autonomy.trajectory is not None:
+                    ref = autonomy.trajectory.reference(np.array([sim.time_s]))[0]
+                log.reference.append(ref)
+                thrust = autonomy.last_thrust
+                log.u.append(None if thrust is None else thrust.u.copy())
+                log.thrusts.append(None if thrust is None else thrust.thrusts_n.copy())
+                log.tilt_rad.append(truth.tilt_rad)
+        wall = time.perf_counter() - wall0
+        sim_time = sim.time_s
+        collisions = sim.collisions
+        cloud_points = len(autonomy.perception.cloud())
+    finally:
+        sim.close()
+    timings = {k: {"median": v["median"], "max": v["max"]} for k, v in autonomy.timing_summary().items()}
+    timings["sonar_frame"] = {"median": stats_ms(sim.sonar_ms)["median"], "max": stats_ms(sim.sonar_ms)["max"]}
+    return {
+        "scenario": scenario.name,
+        "seed": seed,
+        "sigma_m": config.odometry.sigma_m,
+        "noise": config.odometry.noise,
+        "estimator": config.estimator.enabled,
+        "success": bool(reached == len(waypoints) and collisions == 0 and sim_time <= max_sim_s),
+        "collided": collisions > 0,
+        "collisions": collisions,
+        "waypoints_reached": reached,
+        "waypoints_total": len(waypoints),
+        "sim_time_s": round(sim_time, 3),
+        "wall_time_s": round(wall, 3),
+        "realtime_factor": round(sim_time / max(wall, 1e-9), 2),
+        "path_length_m": round(path, 3),
+        "min_clearance_m": round(min_clearance, 3) if math.isfinite(min_clearance) else None,
+        "cloud_points": cloud_points,
+        "replans": autonomy.planner.replans,
+        "planner_failures": autonomy.planner.failures,
+        "mpc_failures": autonomy.mpc.failures,
+        "rejected_messages": autonomy.rejected,
+        "failsafe_events": failsafe_events,
+        "timings_ms": timings,
+    }
