@@ -54,9 +54,58 @@ def _cmd_frontier(args) -> int:
     return 0
 
 
+def _cmd_run(args) -> int:
+    from sim.runner import run_mission
+    from sim.scenario import load_scenario
+
+    scenario = load_scenario(args.scenario, seed=args.seed)
+    log = None
+    if args.plots:
+        from sim.runner import RunLog
+
+        log = RunLog()
+    estimator = None if args.estimator is None else args.estimator == "on"
+    result = run_mission(scenario, sigma_m=args.sigma, noise=args.noise, seed=args.seed or 0, estimator=estimator,
+                         max_sim_s=args.max_sim_s, log=log)
+    if args.plots:
+        from sim.plots import write_plots
+
+        result["plots"] = write_plots(args.plots, scenario=scenario, log=log)
+    if args.json:
+        print(json.dumps(result, indent=2))
+    else:
+        r = result
+        print(f"{r['scenario']}: {'success' if r['success'] else 'FAILED'}, {r['waypoints_reached']}/{r['waypoints_total']} waypoints, "
+              f"{r['collisions']} collisions, {r['sim_time_s']:.0f} s simulated at {r['realtime_factor']:.1f}x real time, "
+              f"min clearance {r['min_clearance_m']} m")
+    return 0
+
+
+def _floats(text: str) -> list[float]:
+    try:
+        values = [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
+    if not values or any(v < 0 for v in values):
+        raise argparse.ArgumentTypeError(f"expected non-negative numbers, got {text!r}")
+    return values
+
+
 def _cmd_experiment(args) -> int:
     from sim.scenario import load_scenario
 
+    if args.name == "avoidance":
+        from sim.experiments.avoidance import run_avoidance, table_markdown
+
+        load_scenario(args.scenario or "pool")  # a bad scenario fails here, before any worker starts
+        result = run_avoidance(scenario=args.scenario or "pool", sigmas_m=args.sigma, noise=args.noise,
+                               estimator=args.estimator != "off", trials=args.trials, workers=args.workers,
+                               seed=args.seed or 0, out=args.out, max_sim_s=args.max_sim_s)
+        if args.json:
+            print(json.dumps(result, indent=2))
+        if args.markdown or not args.json:
+            print(table_markdown(result))
+        return 0
     if args.name == "piers":
         from sim.experiments.piers import run_piers, run_random_layouts
 
@@ -160,8 +209,27 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print the points as JSON")
     p.set_defaults(func=_cmd_frontier)
 
-    p = sub.add_parser("experiment", help="run one of the paper's experiments headless (piers: Table 2)")
-    p.add_argument("name", choices=("piers",))
+    p = sub.add_parser("run", help="fly one closed-loop mission headless and print its outcome")
+    p.add_argument("--scenario", required=True, help="scenario name or TOML file")
+    p.add_argument("--sigma", type=float, default=None, help="odometry noise std on x and y [m] (default: the scenario's)")
+    p.add_argument("--noise", choices=("white", "drift"), default=None)
+    p.add_argument("--seed", type=int, default=None)
+    p.add_argument("--estimator", choices=("on", "off"), default=None, help="the Kalman filter as the pose source")
+    p.add_argument("--max-sim-s", type=float, default=300.0, help="time limit of the mission [s]")
+    p.add_argument("--plots", default=None, help="write the paper's figures (PNG) into this folder")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_cmd_run)
+
+    p = sub.add_parser("experiment", help="run one of the paper's experiments headless (avoidance: Table 6; piers: Table 2)")
+    p.add_argument("name", choices=("avoidance", "piers"))
+    p.add_argument("--sigma", type=_floats, default=[0.0, 0.25, 0.5], help="avoidance: noise levels, e.g. 0,0.25,0.5")
+    p.add_argument("--noise", choices=("white", "drift"), default="white")
+    p.add_argument("--estimator", choices=("on", "off"), default="on")
+    p.add_argument("--trials", type=int, default=10)
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--max-sim-s", type=float, default=300.0)
+    p.add_argument("--markdown", action="store_true", help="avoidance: print the table as Markdown")
+    p.add_argument("--out", default=None, help="avoidance: write every trial's result as JSON lines")
     p.add_argument("--scenario", default=None, help="scenario name or TOML file (default: the experiment's own)")
     p.add_argument("--layouts", type=int, default=0, help="piers: measure this many random layouts instead (2-5 piers, 1-3 m, 4-9 m apart)")
     p.add_argument("--seed", type=int, default=None)

@@ -36,6 +36,7 @@ class RunLog:
     thrusts: list = field(default_factory=list)
     tilt_rad: list = field(default_factory=list)
     events: list = field(default_factory=list)
+    cloud: object = None  # the final filtered Cloud
 
 
 def mission_config(scenario: Scenario, *, sigma_m: float | None = None, noise: str | None = None,
@@ -125,7 +126,10 @@ def run_mission(
         wall = time.perf_counter() - wall0
         sim_time = sim.time_s
         collisions = sim.collisions
-        cloud_points = len(autonomy.perception.cloud())
+        cloud = autonomy.perception.cloud()
+        cloud_points = len(cloud)
+        if log is not None:
+            log.cloud = cloud
     finally:
         sim.close()
     timings = {k: {"median": v["median"], "max": v["max"]} for k, v in autonomy.timing_summary().items()}
