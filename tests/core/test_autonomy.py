@@ -1,0 +1,110 @@
+"""The Autonomy: bad messages counted and skipped, failsafes that trip and clear, tilt commands."""
+
+import math
+
+import numpy as np
+import pytest
+
+from core.autonomy import Autonomy
+from core.types import Odometry, SonarFrame, TiltAngle
+from sim.scenario import load_scenario
+from sim.simulator import Simulator
+
+SMALL = {"sonar": {"n_beams": 128, "n_bins": 256, "fan_height_px": 256}, "raycast": {"elevation_rays": 4}}
+
+
+def _setup(**overrides):
+    scenario = load_scenario("pool")
+    config = scenario.config().updated({**SMALL, **overrides, "planner": {"goal_tolerance_m": scenario.tolerance_m}})
+    return scenario, config
+
+
+def _drive(sim, autonomy, seconds, *, keep=lambda m: True):
+    outs = []
+    end = sim.time_s + seconds
+    while sim.time_s < end - 1e-9:
+        for message in sim.step(0.05):
+            if not keep(message):
+                continue
+            out = autonomy.step(message)
+            outs.append(out)
+            if out.tilt is not None:
+                sim.command_tilt(out.tilt)
+            if out.thrust is not None:
+                sim.command_thrust(out.thrust)
+    return outs
+
+
+def _events(outs, kind):
+    return [e for o in outs for e in o.events if e.kind == kind]
+
+
+def test_bad_messages_are_counted_and_the_loop_goes_on():
+    scenario, config = _setup()
+    with Simulator(scenario, config=config) as sim:
+        autonomy = Autonomy(config, waypoints_m=scenario.waypoints_m)
+        outs = _drive(sim, autonomy, 1.0)
+        good = [o for o in outs if o.thrust is not None]
+        assert good and autonomy.rejected == 0
+        # a source that bypassed the type checks: a NaN inside an odometry message
+        odom = Odometry(sim.time_s + 0.01, *(lambda o: (o.pose, o.twist))(
+            [m for m in sim.step(0.05) if isinstance(m, Odometry)][-1]))
+        object.__setattr__(odom.pose, "position_m", np.array([np.nan, 0.0, -2.0]))
+        out = autonomy.step(odom)
+        assert autonomy.rejected == 1 and out.thrust is None
+        # a timestamp going backwards, and something that is no message at all
+        back = autonomy.step(TiltAngle(0.001, 0.0))
+        other = autonomy.step("not a message")
+        assert autonomy.rejected == 3
+        assert any("TiltAngle.t_s" in e.detail for e in _events([back], "rejected"))
+        assert any("str" in e.detail for e in _events([other], "rejected"))
+        later = _drive(sim, autonomy, 1.0)
+        assert any(o.thrust is not None for o in later)
+        assert all(np.all(np.isfinite(o.thrust.thrusts_n)) for o in later if o.thrust is not None)
+
+
+def test_sonar_timeout_holds_and_clears():
+    scenario, config = _setup(autonomy={"sonar_timeout_s": 1.0})
+    with Simulator(scenario, config=config) as sim:
+        autonomy = Autonomy(config, waypoints_m=scenario.waypoints_m)
+        _drive(sim, autonomy, 3.0)
+        outs = _drive(sim, autonomy, 3.0, keep=lambda m: not isinstance(m, SonarFrame))
+        trips = [e for e in _events(outs, "sonar_timeout") if e.active]
+        assert trips and "no sonar frame" in trips[0].detail
+        x_at_trip = sim.truth().state[0]
+        outs = _drive(sim, autonomy, 2.0, keep=lambda m: not isinstance(m, SonarFrame))
+        assert abs(sim.truth().state[0] - x_at_trip) < 0.3  # holding, not cruising on
+        outs = _drive(sim, autonomy, 1.0)
+        assert [e for e in _events(outs, "sonar_timeout") if e.active is False]
+        assert "sonar_timeout" not in autonomy.active
+
+
+def test_odometry_timeout_goes_neutral_and_clears():
+    scenario, config = _setup(autonomy={"odometry_timeout_s": 0.5})
+    with Simulator(scenario, config=config) as sim:
+        autonomy = Autonomy(config, waypoints_m=scenario.waypoints_m)
+        _drive(sim, autonomy, 2.0)
+        outs = _drive(sim, autonomy, 1.5, keep=lambda m: not isinstance(m, Odometry))
+        assert [e for e in _events(outs, "odometry_timeout") if e.active]
+        last = [o.thrust for o in outs if o.thrust is not None][-1]
+        assert np.all(last.thrusts_n == 0.0) and np.all(last.u == 0.0)
+        outs = _drive(sim, autonomy, 1.0)
+        assert [e for e in _events(outs, "odometry_timeout") if e.active is False]
+        assert any(np.any(o.thrust.thrusts_n != 0.0) for o in outs if o.thrust is not None)
+
+
+def test_the_head_is_told_to_sweep_and_config_changes_apply_next_step():
+    scenario, config = _setup()
+    with Simulator(scenario, config=config) as sim:
+        autonomy = Autonomy(config, waypoints_m=scenario.waypoints_m)
+        outs = _drive(sim, autonomy, 0.2)
+        tilts = [o.tilt for o in outs if o.tilt is not None]
+        assert len(tilts) == 1 and math.isclose(tilts[0].min_rad, math.radians(-30.0))
+        autonomy.set_config(config.set("pantilt.sweep_min_deg", -20.0).set("frontier.threshold", 150))
+        assert autonomy.config.frontier.threshold == 180  # not yet
+        outs = _drive(sim, autonomy, 0.2)
+        tilts = [o.tilt for o in outs if o.tilt is not None]
+        assert len(tilts) == 1 and math.isclose(tilts[0].min_rad, math.radians(-20.0))
+        assert autonomy.perception.extractor.config.threshold == 150
+        with pytest.raises(ValueError, match="frontier.threshold"):
+            autonomy.set_config(config.set("frontier.threshold", 999))
