@@ -348,3 +348,220 @@ class Cloud:
 
 
 Message = Union[SonarFrame, Odometry, TiltAngle, ThrustCommand, TiltCommand, VehicleEvent]
+
+
+# --------------------------------------------------------------------------------------------
+# Planning: the trajectory the local planner hands to the MPC, and what the planner reports.
+
+__all__ += ["Trajectory", "PlannerEvent", "PlannerStatus", "PlannerOutput", "PLANNER_EVENT_KINDS", "PLANNER_MODES"]
+
+# Power-basis matrix of the uniform cubic B-spline: p(u) = [1, u, u^2, u^3] @ _BSPLINE_BASIS @ Q[s:s+4]
+# for u in [0, 1] on segment s. Kept here (and mirrored by core.planning.bspline, which tests that
+# both agree) so that a Trajectory can be sampled by anyone holding the message.
+_BSPLINE_BASIS = np.array(
+    [[1.0, 4.0, 1.0, 0.0], [-3.0, 0.0, 3.0, 0.0], [3.0, -6.0, 3.0, 0.0], [-1.0, 3.0, -3.0, 1.0]]
+) / 6.0
+_YAW_TABLE_PER_SEGMENT = 8
+
+
+def _bspline_pos_vel(control_points: np.ndarray, dt_s: float, tau_s: np.ndarray):
+    """Position and velocity (N, 3) of a uniform cubic B-spline at local times ``tau_s`` (N,),
+    clamped to [0, duration]."""
+    n_seg = control_points.shape[0] - 3
+    x = np.clip(tau_s / dt_s, 0.0, float(n_seg))
+    seg = np.minimum(x.astype(np.int64), n_seg - 1)
+    u = x - seg
+    ones, zeros = np.ones_like(u), np.zeros_like(u)
+    w_pos = np.stack([ones, u, u * u, u * u * u], axis=1) @ _BSPLINE_BASIS
+    w_vel = np.stack([zeros, ones, 2.0 * u, 3.0 * u * u], axis=1) @ _BSPLINE_BASIS / dt_s
+    window = control_points[seg[:, None] + np.arange(4)]  # (N, 4, 3)
+    return np.einsum("nk,nkd->nd", w_pos, window), np.einsum("nk,nkd->nd", w_vel, window)
+
+
+@dataclass(frozen=True)
+class Trajectory:
+    """A planned trajectory: a uniform cubic B-spline in W, plus the yaw the vehicle should hold.
+
+    ``control_points_m`` (M, 3), M >= 4, with knot interval ``dt_s``; the curve runs from
+    ``t0_s`` to ``t_end_s = t0_s + (M - 3) * dt_s`` (times in the run's clock). ``sample(t)``
+    returns ``(position_m (3,), velocity_m_s (3,), yaw_rad)`` and is defined for every t:
+    before ``t0_s`` it gives the start state, after ``t_end_s`` the final point with zero velocity
+    and the last yaw.
+
+    Yaw follows the direction of horizontal motion, ``atan2(vy, vx)``, so that the forward-looking
+    sonar looks where the vehicle goes; while the horizontal speed is at or below
+    ``yaw_min_speed_m_s`` the previous yaw is kept (``yaw0_rad`` before any motion). The yaw is
+    tabulated once, 8 times per knot interval, and interpolated: sampling is cheap.
+
+    ``hold_reason`` is empty for a planned trajectory; a stop-and-hold trajectory (every control
+    point the same) carries the reason it was issued.
+    """
+
+    control_points_m: np.ndarray
+    dt_s: float
+    t0_s: float
+    yaw0_rad: float = 0.0
+    yaw_min_speed_m_s: float = 0.05
+    hold_reason: str = ""
+
+    def __post_init__(self) -> None:
+        q = np.asarray(self.control_points_m, dtype=np.float64)
+        if q.ndim != 2 or q.shape[1] != 3 or q.shape[0] < 4:
+            raise ValueError(f"Trajectory.control_points_m: expected shape (M >= 4, 3), got {q.shape}")
+        _set(self, "control_points_m", as_array("Trajectory.control_points_m", q, (-1, 3)))
+        dt = _finite("Trajectory.dt_s", self.dt_s)
+        if dt <= 0.0:
+            raise ValueError(f"Trajectory.dt_s: must be > 0, got {dt}")
+        _set(self, "dt_s", dt)
+        _set(self, "t0_s", _finite("Trajectory.t0_s", self.t0_s))
+        _set(self, "yaw0_rad", _finite("Trajectory.yaw0_rad", self.yaw0_rad))
+        if _finite("Trajectory.yaw_min_speed_m_s", self.yaw_min_speed_m_s) < 0.0:
+            raise ValueError(f"Trajectory.yaw_min_speed_m_s: must be >= 0, got {self.yaw_min_speed_m_s}")
+        if not isinstance(self.hold_reason, str):
+            raise ValueError(f"Trajectory.hold_reason: expected a string, got {type(self.hold_reason).__name__}")
+        # The yaw table: forward-filled direction of horizontal motion, unwrapped (continuous).
+        n_seg = self.control_points_m.shape[0] - 3
+        tau = np.linspace(0.0, n_seg * dt, _YAW_TABLE_PER_SEGMENT * n_seg + 1)
+        _, vel = _bspline_pos_vel(self.control_points_m, dt, tau)
+        moving = np.hypot(vel[:, 0], vel[:, 1]) > self.yaw_min_speed_m_s
+        raw = np.arctan2(vel[:, 1], vel[:, 0])
+        last = np.maximum.accumulate(np.where(moving, np.arange(tau.size), -1))
+        yaw = np.where(last >= 0, raw[np.maximum(last, 0)], self.yaw0_rad)
+        yaw = np.unwrap(np.concatenate([[self.yaw0_rad], yaw]))[1:]
+        yaw.setflags(write=False)
+        tau.setflags(write=False)
+        _set(self, "_yaw_tau_s", tau)
+        _set(self, "_yaw_table_rad", yaw)
+
+    @property
+    def duration_s(self) -> float:
+        return (self.control_points_m.shape[0] - 3) * self.dt_s
+
+    @property
+    def t_end_s(self) -> float:
+        return self.t0_s + self.duration_s
+
+    @property
+    def is_hold(self) -> bool:
+        """True for a stop-and-hold trajectory (one with a ``hold_reason``)."""
+        return bool(self.hold_reason)
+
+    @property
+    def end_m(self) -> np.ndarray:
+        """The final point (where the trajectory comes to rest)."""
+        return _bspline_pos_vel(self.control_points_m, self.dt_s, np.array([self.duration_s]))[0][0]
+
+    def sample_many(self, t_s) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Positions (N, 3) [m], velocities (N, 3) [m/s] and yaws (N,) [rad] at times ``t_s`` (N,).
+
+        The yaws are continuous along the samples (unwrapped, no 2 pi jumps between neighbours)
+        with the first one in [-pi, pi): give the times in order, as an MPC horizon does."""
+        t = np.atleast_1d(np.asarray(t_s, dtype=np.float64))
+        if t.ndim != 1:
+            raise ValueError(f"t_s: expected a scalar or shape (N,), got {t.shape}")
+        if not np.all(np.isfinite(t)):
+            raise ValueError("t_s: contains non-finite values")
+        tau = t - self.t0_s
+        pos, vel = _bspline_pos_vel(self.control_points_m, self.dt_s, tau)
+        vel[tau > self.duration_s] = 0.0
+        yaw = np.interp(tau, self._yaw_tau_s, self._yaw_table_rad)
+        if yaw.size:
+            yaw = yaw - 2.0 * np.pi * np.floor((yaw[0] + np.pi) / (2.0 * np.pi))
+        return pos, vel, yaw
+
+    def sample(self, t_s: float) -> tuple[np.ndarray, np.ndarray, float]:
+        """``(position_m (3,), velocity_m_s (3,), yaw_rad)`` at time ``t_s``; yaw in [-pi, pi)."""
+        pos, vel, yaw = self.sample_many(np.array([_finite("t_s", t_s)]))
+        return pos[0], vel[0], float(yaw[0])
+
+    def reference(self, t_s) -> np.ndarray:
+        """(N, 4) rows ``(x, y, z, psi)`` at times ``t_s``, psi continuous along the rows: the MPC's
+        eta_d (eq. 20)."""
+        pos, _, yaw = self.sample_many(t_s)
+        return np.column_stack([pos, yaw])
+
+    @staticmethod
+    def hold(position_m, *, t0_s: float, yaw_rad: float, reason: str) -> "Trajectory":
+        """A stop-and-hold trajectory: stay at ``position_m`` with ``yaw_rad``, for ``reason``."""
+        if not reason:
+            raise ValueError("Trajectory.hold: reason must not be empty")
+        p = as_array("Trajectory.hold position_m", position_m, (3,))
+        return Trajectory(np.repeat(p[None, :], 4, axis=0), 1.0, t0_s, yaw0_rad=yaw_rad, hold_reason=reason)
+
+
+PLANNER_EVENT_KINDS = (
+    "mission",           # a new list of waypoints was taken
+    "waypoint_reached",  # the current waypoint was reached; detail names it
+    "mission_complete",  # the last waypoint was reached
+    "replanned",         # a periodic (or waypoint / mission / config) replan succeeded
+    "collision_replan",  # the current trajectory met newly mapped obstacles and was replaced
+    "escape",            # the start lay inside the inflation: a short move out of it was issued
+    "failure",           # a replan failed; detail says why (the previous trajectory kept if safe)
+    "hold",              # a stop-and-hold trajectory was issued; detail says why
+)
+
+PLANNER_MODES = ("idle", "tracking", "holding", "done")
+
+
+@dataclass(frozen=True)
+class PlannerEvent:
+    """Something the planner did or could not do at ``t_s``: ``kind`` is one of
+    ``PLANNER_EVENT_KINDS``, ``detail`` human-readable."""
+
+    t_s: float
+    kind: str
+    detail: str = ""
+
+    def __post_init__(self) -> None:
+        _set(self, "t_s", _finite("PlannerEvent.t_s", self.t_s))
+        if self.kind not in PLANNER_EVENT_KINDS:
+            raise ValueError(f"PlannerEvent.kind: must be one of {PLANNER_EVENT_KINDS}, got {self.kind!r}")
+
+
+@dataclass(frozen=True)
+class PlannerStatus:
+    """The planner's state after a step at ``t_s``.
+
+    ``mode``: idle (no mission), tracking (following a planned trajectory), holding (stop-and-hold,
+    ``reason`` says why) or done (the mission's last waypoint reached). ``waypoint_index`` is the
+    current waypoint (== ``waypoint_count`` when done); ``local_goal_m`` (3,) the end of the current
+    plan or None; ``replan_ms`` the wall time of the last replan attempt; ``replans`` and
+    ``failures`` count successful and failed attempts since the planner was made."""
+
+    t_s: float
+    mode: str
+    waypoint_index: int = 0
+    waypoint_count: int = 0
+    local_goal_m: np.ndarray | None = None
+    replan_ms: float = 0.0
+    replans: int = 0
+    failures: int = 0
+    reason: str = ""
+
+    def __post_init__(self) -> None:
+        _set(self, "t_s", _finite("PlannerStatus.t_s", self.t_s))
+        if self.mode not in PLANNER_MODES:
+            raise ValueError(f"PlannerStatus.mode: must be one of {PLANNER_MODES}, got {self.mode!r}")
+        if self.local_goal_m is not None:
+            _set(self, "local_goal_m", as_array("PlannerStatus.local_goal_m", self.local_goal_m, (3,)))
+
+
+@dataclass(frozen=True)
+class PlannerOutput:
+    """What one planner step returns: the trajectory to follow now (a planned one or a
+    stop-and-hold one, never one known to collide), the status and the step's events in order."""
+
+    trajectory: Trajectory
+    status: PlannerStatus
+    events: tuple = ()
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.trajectory, Trajectory):
+            raise ValueError(f"PlannerOutput.trajectory: expected Trajectory, got {type(self.trajectory).__name__}")
+        if not isinstance(self.status, PlannerStatus):
+            raise ValueError(f"PlannerOutput.status: expected PlannerStatus, got {type(self.status).__name__}")
+        events = tuple(self.events)
+        for i, e in enumerate(events):
+            if not isinstance(e, PlannerEvent):
+                raise ValueError(f"PlannerOutput.events[{i}]: expected PlannerEvent, got {type(e).__name__}")
+        _set(self, "events", events)

@@ -1,0 +1,199 @@
+"""Uniform cubic B-splines: evaluation, derivatives, boundary conditions and fitting.
+
+A curve is ``M >= 4`` control points ``Q`` (M, 3) [m] and a knot interval ``dt_s``. It has
+``M - 3`` segments and runs over local time ``tau`` in [0, (M - 3) dt]. On segment ``s`` with
+``u = tau / dt - s`` in [0, 1]::
+
+    p(u) = [1, u, u^2, u^3] @ BASIS @ Q[s:s+4]
+
+(the standard matrix form of the uniform cubic B-spline, e.g. Qin, "General matrix
+representations for B-splines", 1998). Derivatives differentiate the power basis and divide by
+``dt`` per order. The derivative curves are again B-splines on the finite differences of ``Q``:
+velocity control points ``V_i = (Q_{i+1} - Q_i) / dt``, acceleration ``A_i = (V_{i+1} - V_i) / dt``;
+the convex-hull property (the curve at any time is a convex combination of 4 consecutive control
+points) then bounds the speed by ``max |V_i|``: the planner's feasibility terms work on those.
+
+At a knot (u = 0 on segment s): ``p = (Q_s + 4 Q_{s+1} + Q_{s+2}) / 6``,
+``v = (Q_{s+2} - Q_s) / (2 dt)``, ``a = (Q_s - 2 Q_{s+1} + Q_{s+2}) / dt^2``;
+:func:`boundary_control_points` inverts these, :func:`fit` solves them in least squares.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = [
+    "BASIS",
+    "UniformBSpline",
+    "evaluate",
+    "segment_weights",
+    "boundary_control_points",
+    "fit",
+    "control_point_derivatives",
+]
+
+BASIS = np.array([[1.0, 4.0, 1.0, 0.0], [-3.0, 0.0, 3.0, 0.0], [3.0, -6.0, 3.0, 0.0], [-1.0, 3.0, -3.0, 1.0]]) / 6.0
+"""Rows: coefficients of u^0 .. u^3; columns: the 4 control points of a segment."""
+
+
+def _check_points(name: str, q) -> np.ndarray:
+    q = np.asarray(q, dtype=np.float64)
+    if q.ndim != 2 or q.shape[1] != 3 or q.shape[0] < 4:
+        raise ValueError(f"{name}: expected shape (M >= 4, 3), got {q.shape}")
+    if not np.all(np.isfinite(q)):
+        raise ValueError(f"{name}: contains non-finite values")
+    return q
+
+
+def _check_dt(dt_s) -> float:
+    dt = float(dt_s)
+    if not math.isfinite(dt) or dt <= 0.0:
+        raise ValueError(f"dt_s: must be a finite number > 0, got {dt_s}")
+    return dt
+
+
+def _check_vec(name: str, value) -> np.ndarray:
+    v = np.asarray(value, dtype=np.float64)
+    if v.shape != (3,):
+        raise ValueError(f"{name}: expected shape (3,), got {v.shape}")
+    if not np.all(np.isfinite(v)):
+        raise ValueError(f"{name}: contains non-finite values")
+    return v
+
+
+def segment_weights(u, derivative: int = 0) -> np.ndarray:
+    """Weights (N, 4) on a segment's 4 control points at parameters ``u`` (N,) for the
+    ``derivative``-th derivative with respect to u (divide by dt**derivative for time)."""
+    u = np.atleast_1d(np.asarray(u, dtype=np.float64))
+    one, zero = np.ones_like(u), np.zeros_like(u)
+    if derivative == 0:
+        powers = [one, u, u * u, u * u * u]
+    elif derivative == 1:
+        powers = [zero, one, 2.0 * u, 3.0 * u * u]
+    elif derivative == 2:
+        powers = [zero, zero, 2.0 * one, 6.0 * u]
+    elif derivative == 3:
+        powers = [zero, zero, zero, 6.0 * one]
+    else:
+        raise ValueError(f"derivative: must be 0, 1, 2 or 3, got {derivative}")
+    return np.stack(powers, axis=1) @ BASIS
+
+
+def evaluate(control_points, dt_s: float, tau_s, *, derivative: int = 0) -> np.ndarray:
+    """The ``derivative``-th time derivative (0 position [m], 1 velocity [m/s], 2 acceleration
+    [m/s^2], 3 jerk [m/s^3]) at local times ``tau_s`` (N,) [s], clamped to [0, duration].
+    Returns (N, 3)."""
+    q = _check_points("control_points", control_points)
+    dt = _check_dt(dt_s)
+    tau = np.atleast_1d(np.asarray(tau_s, dtype=np.float64))
+    if tau.ndim != 1 or not np.all(np.isfinite(tau)):
+        raise ValueError(f"tau_s: expected finite values of shape (N,), got shape {tau.shape}")
+    n_seg = q.shape[0] - 3
+    x = np.clip(tau / dt, 0.0, float(n_seg))
+    seg = np.minimum(x.astype(np.int64), n_seg - 1)
+    w = segment_weights(x - seg, derivative) / dt**derivative
+    return np.einsum("nk,nkd->nd", w, q[seg[:, None] + np.arange(4)])
+
+
+def control_point_derivatives(control_points, dt_s: float, order: int) -> np.ndarray:
+    """The control points of the ``order``-th derivative curve: (M - order, 3) finite differences
+    divided by dt**order (velocity, acceleration, jerk control points)."""
+    q = _check_points("control_points", control_points)
+    dt = _check_dt(dt_s)
+    if order not in (1, 2, 3):
+        raise ValueError(f"order: must be 1, 2 or 3, got {order}")
+    return np.diff(q, n=order, axis=0) / dt**order
+
+
+def boundary_control_points(position_m, velocity_m_s, acceleration_m_s2, dt_s: float) -> np.ndarray:
+    """The 3 control points (3, 3) that give a knot the state (p, v, a): the first three of a
+    curve starting in that state (or, reversed in time, the last three of one ending in it)."""
+    p = _check_vec("position_m", position_m)
+    v = _check_vec("velocity_m_s", velocity_m_s)
+    a = _check_vec("acceleration_m_s2", acceleration_m_s2)
+    dt = _check_dt(dt_s)
+    q1 = p - dt * dt * a / 6.0
+    return np.stack([q1 - dt * v + dt * dt * a / 2.0, q1, q1 + dt * v + dt * dt * a / 2.0])
+
+
+def fit(samples_m, dt_s: float, *, start_velocity_m_s=(0.0, 0.0, 0.0), start_acceleration_m_s2=(0.0, 0.0, 0.0),
+        end_velocity_m_s=(0.0, 0.0, 0.0), end_acceleration_m_s2=(0.0, 0.0, 0.0), boundary_weight: float = 100.0) -> np.ndarray:
+    """Control points (K + 2, 3) of the curve through ``samples_m`` (K >= 2, 3) taken at times
+    ``k * dt_s``, with the given velocity and acceleration at both ends.
+
+    K positions and 4 boundary derivatives give K + 4 equations for K + 2 unknowns; they are solved
+    in least squares with the end positions and derivatives weighted by ``boundary_weight`` (so
+    they hold to about 1/weight^2 of the residual, the interior samples are approximated)."""
+    pts = np.asarray(samples_m, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 3 or pts.shape[0] < 2:
+        raise ValueError(f"samples_m: expected shape (K >= 2, 3), got {pts.shape}")
+    if not np.all(np.isfinite(pts)):
+        raise ValueError("samples_m: contains non-finite values")
+    dt = _check_dt(dt_s)
+    vs = _check_vec("start_velocity_m_s", start_velocity_m_s)
+    as_ = _check_vec("start_acceleration_m_s2", start_acceleration_m_s2)
+    ve = _check_vec("end_velocity_m_s", end_velocity_m_s)
+    ae = _check_vec("end_acceleration_m_s2", end_acceleration_m_s2)
+    k = pts.shape[0]
+    m = k + 2
+    a = np.zeros((k + 4, m))
+    b = np.zeros((k + 4, 3))
+    rows = np.arange(k)
+    a[rows, rows] = 1.0 / 6.0
+    a[rows, rows + 1] = 4.0 / 6.0
+    a[rows, rows + 2] = 1.0 / 6.0
+    b[:k] = pts
+    w = np.ones(k + 4)
+    w[0] = w[k - 1] = boundary_weight
+    # start velocity and acceleration (knot 0), end ones (knot k - 1)
+    a[k, [0, 2]] = [-1.0 / (2.0 * dt), 1.0 / (2.0 * dt)]
+    b[k] = vs
+    a[k + 1, [0, 1, 2]] = [1.0 / dt**2, -2.0 / dt**2, 1.0 / dt**2]
+    b[k + 1] = as_
+    a[k + 2, [k - 1, k + 1]] = [-1.0 / (2.0 * dt), 1.0 / (2.0 * dt)]
+    b[k + 2] = ve
+    a[k + 3, [k - 1, k, k + 1]] = [1.0 / dt**2, -2.0 / dt**2, 1.0 / dt**2]
+    b[k + 3] = ae
+    w[k:] = boundary_weight
+    # scale derivative rows to position units so that the weights mean the same thing
+    w[k:k + 4:2] *= dt
+    w[k + 1:k + 4:2] *= dt * dt
+    sol, *_ = np.linalg.lstsq(a * w[:, None], b * w[:, None], rcond=None)
+    return sol
+
+
+@dataclass(frozen=True)
+class UniformBSpline:
+    """A uniform cubic B-spline: ``control_points_m`` (M >= 4, 3) and knot interval ``dt_s``.
+    Times are local, in [0, ``duration_s``] (clamped outside)."""
+
+    control_points_m: np.ndarray
+    dt_s: float
+
+    def __post_init__(self) -> None:
+        q = _check_points("control_points_m", self.control_points_m).copy()
+        q.setflags(write=False)
+        object.__setattr__(self, "control_points_m", q)
+        object.__setattr__(self, "dt_s", _check_dt(self.dt_s))
+
+    @property
+    def duration_s(self) -> float:
+        return (self.control_points_m.shape[0] - 3) * self.dt_s
+
+    def position(self, tau_s) -> np.ndarray:
+        return evaluate(self.control_points_m, self.dt_s, tau_s, derivative=0)
+
+    def velocity(self, tau_s) -> np.ndarray:
+        return evaluate(self.control_points_m, self.dt_s, tau_s, derivative=1)
+
+    def acceleration(self, tau_s) -> np.ndarray:
+        return evaluate(self.control_points_m, self.dt_s, tau_s, derivative=2)
+
+    def jerk(self, tau_s) -> np.ndarray:
+        return evaluate(self.control_points_m, self.dt_s, tau_s, derivative=3)
+
+    def derivative_control_points(self, order: int) -> np.ndarray:
+        return control_point_derivatives(self.control_points_m, self.dt_s, order)

@@ -1,0 +1,276 @@
+"""The planner's occupancy and inflation grid, built incrementally from the filtered cloud.
+
+The map is a fixed box in W, as EGO-Planner's grid map is (Table 4: 30 x 30 x 15 m): x and y span
+``map_size_m[0:2]`` centred on ``map_center_xy_m``, z spans ``ground_height_m`` ..
+``ground_height_m + map_size_m[2]``. Cells are cubes of edge ``resolution_m``; a cell's index
+along an axis is ``floor((p - origin) / resolution)``.
+
+Three layers (one uint8 array, :meth:`Occupancy.cell_classes`, for the last two):
+
+- *occupied*: a cell holding at least one cloud point. The cloud carries no free-space evidence
+  (no rays), so occupancy only grows; :meth:`Occupancy.rebuild` starts again from a whole cloud
+  (for points the perception map has since rejected).
+- *inflated* (``BLOCKED``): the cells the planner must keep out of. A cell is inflated when some
+  point of it lies closer than ``inflation_m`` to some point of an occupied cell (the distance
+  between the two cubes), so any point of a free cell is at least ``inflation_m`` from every cloud point: the
+  inflation is a guarantee, not an approximation at the cell centres. The effective margin from a
+  point is therefore between ``inflation_m`` and ``inflation_m + 2 sqrt(3) resolution_m``
+  (``+ 2 resolution_m`` along an axis). The floor (``ground_height_m``) and the virtual ceiling
+  (``ceiling_z_m``, the surface) are inflated the same way; everything outside the map counts as
+  occupied.
+- *near* (``NEAR``, A*'s costs only): the shell ``inflation_m .. inflation_m +
+  astar_near_margin_m`` by the same cube distance.
+
+Incremental update (:meth:`Occupancy.add`): the new points' cells are deduplicated, the cells that
+were not yet occupied are marked, and only those are dilated: one vectorised scatter of
+(new cells x ball offsets) flat indices into a padded array per layer (the pad, ``R`` cells wide, is marked
+blocked once, so neither the scatter nor A* needs a bounds check). Cost per delta is proportional
+to the newly occupied cells, not to the map.
+
+Queries are vectorised: :meth:`inflated` / :meth:`occupied` of many points, :meth:`first_hit` (the
+nearest inflated point along many segments), :meth:`nearest_free`.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from core.config import PlannerConfig
+
+__all__ = ["Occupancy", "FREE", "NEAR", "BLOCKED"]
+
+_SCATTER_CHUNK = 2_000_000  # flat indices per scatter call (bounds the temporary memory)
+FREE, NEAR, BLOCKED = 0, 1, 2  # cell classes of the padded grid
+
+
+def _points(name: str, points) -> np.ndarray:
+    p = np.asarray(points, dtype=np.float64)
+    if p.ndim == 1 and p.shape == (3,):
+        p = p[None, :]
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise ValueError(f"{name}: expected shape (N, 3), got {p.shape}")
+    if not np.all(np.isfinite(p)):
+        raise ValueError(f"{name}: contains non-finite values")
+    return p
+
+
+class Occupancy:
+    """Occupancy and inflation over the planner's map (see the module docstring).
+
+    ``Occupancy(config)`` takes a :class:`core.config.PlannerConfig` (map_size_m, resolution_m,
+    inflation_m, ground_height_m, ceiling_z_m, map_center_xy_m). ``version`` increases whenever
+    the inflated layer changes.
+    """
+
+    def __init__(self, config: PlannerConfig):
+        self.config = config
+        self.resolution_m = float(config.resolution_m)
+        self.inflation_m = float(config.inflation_m)
+        self.near_margin_m = float(config.astar_near_margin_m)
+        size = np.asarray(config.map_size_m, dtype=np.float64)
+        cx, cy = (float(v) for v in config.map_center_xy_m)
+        self.origin_m = np.array([cx - size[0] / 2.0, cy - size[1] / 2.0, float(config.ground_height_m)])
+        self.shape = tuple(int(math.ceil(s / self.resolution_m - 1e-9)) for s in size)
+        self.upper_m = self.origin_m + np.asarray(self.shape) * self.resolution_m
+        res, infl = self.resolution_m, self.inflation_m
+        # Ball offsets by cube-to-cube distance: sum(max(|i| - 1, 0)^2) * res^2 < radius^2.
+        outer = infl + self.near_margin_m
+        r = int(math.ceil(outer / res)) + 1
+        self.pad = r
+        rng = np.arange(-r, r + 1)
+        grid = np.stack(np.meshgrid(rng, rng, rng, indexing="ij"), axis=-1).reshape(-1, 3)
+        gap = np.maximum(np.abs(grid) - 1, 0)
+        gap2 = np.sum(gap * gap, axis=1) * res * res
+        centre = np.all(grid == 0, axis=1)
+        self.ball_offsets = grid[(gap2 < infl * infl - 1e-12) | centre]
+        self.padded_shape = tuple(n + 2 * r for n in self.shape)
+        self.strides = (self.padded_shape[1] * self.padded_shape[2], self.padded_shape[2], 1)
+        self._ball_flat = self.ball_offsets @ np.asarray(self.strides)
+        near = grid[(gap2 < outer * outer - 1e-12) & ~((gap2 < infl * infl - 1e-12) | centre)]
+        self._near_flat = near @ np.asarray(self.strides)  # the shell only: the core is inflated anyway
+        # Floor and ceiling bands (z index k): some point of the cell within infl of the plane.
+        k = np.arange(self.shape[2])
+        z_lo = k * res
+        top = float(config.ceiling_z_m) - self.origin_m[2]
+        self._band = (z_lo < infl - 1e-9) | (z_lo + res > top - infl + 1e-9)
+        self._near_band = (z_lo < outer - 1e-9) | (z_lo + res > top - outer + 1e-9)
+        self._occ = np.zeros(self.shape, dtype=bool)
+        self._cls_pad = np.full(self.padded_shape, BLOCKED, dtype=np.uint8)
+        self.version = 0
+        self.dropped_points = 0
+        self.clear()
+
+    # -- building ------------------------------------------------------------------------------
+
+    def clear(self) -> None:
+        """Forget every point (the floor and ceiling bands stay)."""
+        self._occ[:] = False
+        r = self.pad
+        self._cls_pad[:] = BLOCKED
+        band = np.where(self._band, BLOCKED, np.where(self._near_band, NEAR, FREE)).astype(np.uint8)
+        self._cls_pad[r:-r, r:-r, r:-r] = band[None, None, :]
+        self.version += 1
+
+    def rebuild(self, points_m) -> int:
+        """Start again from a whole cloud's points (N, 3); returns the occupied cell count."""
+        self.clear()
+        self.add(points_m)
+        return self.occupied_count
+
+    def add(self, points_m) -> int:
+        """Add points (N, 3) [m] in W (a cloud delta); returns how many cells became occupied.
+        Points outside the map are counted in ``dropped_points`` and otherwise ignored."""
+        p = _points("points_m", points_m)
+        if p.shape[0] == 0:
+            return 0
+        idx = np.floor((p - self.origin_m) / self.resolution_m).astype(np.int64)
+        inside = np.all((idx >= 0) & (idx < np.asarray(self.shape)), axis=1)
+        self.dropped_points += int(p.shape[0] - np.count_nonzero(inside))
+        idx = idx[inside]
+        if idx.shape[0] == 0:
+            return 0
+        flat = np.unique(np.ravel_multi_index(idx.T, self.shape))
+        occ_flat = self._occ.reshape(-1)
+        new = flat[~occ_flat[flat]]
+        if new.size == 0:
+            return 0
+        occ_flat[new] = True
+        cells = np.stack(np.unravel_index(new, self.shape), axis=1) + self.pad
+        base = cells @ np.asarray(self.strides)
+        cls = self._cls_pad.reshape(-1)
+        if self._near_flat.size:  # the shell first (never lowering a cell), then the core
+            chunk = max(1, _SCATTER_CHUNK // self._near_flat.size)
+            for i in range(0, base.size, chunk):
+                idx_near = (base[i:i + chunk, None] + self._near_flat[None, :]).reshape(-1)
+                cls[idx_near] = np.maximum(cls[idx_near], NEAR)
+        chunk = max(1, _SCATTER_CHUNK // self._ball_flat.size)
+        for i in range(0, base.size, chunk):
+            cls[(base[i:i + chunk, None] + self._ball_flat[None, :]).reshape(-1)] = BLOCKED
+        self.version += 1
+        return int(new.size)
+
+    # -- queries -------------------------------------------------------------------------------
+
+    @property
+    def occupied_count(self) -> int:
+        return int(np.count_nonzero(self._occ))
+
+    def cell_index(self, points_m) -> np.ndarray:
+        """Cell indices (N, 3) int64 of points (N, 3); outside the map they fall outside
+        ``[0, shape)``."""
+        p = _points("points_m", points_m)
+        return np.floor((p - self.origin_m) / self.resolution_m).astype(np.int64)
+
+    def cell_centre(self, index) -> np.ndarray:
+        """World centres (N, 3) of cell indices (N, 3)."""
+        return self.origin_m + (np.asarray(index, dtype=np.float64) + 0.5) * self.resolution_m
+
+    def contains(self, points_m) -> np.ndarray:
+        """(N,) bool: the points lie inside the map's box."""
+        p = _points("points_m", points_m)
+        return np.all((p >= self.origin_m) & (p < self.upper_m), axis=1)
+
+    def inflated(self, points_m) -> np.ndarray:
+        """(N,) bool: the points lie in an inflated cell (or outside the map): places the planned
+        trajectory must not go."""
+        idx = self.cell_index(points_m)
+        inside = np.all((idx >= 0) & (idx < np.asarray(self.shape)), axis=1)
+        out = np.ones(idx.shape[0], dtype=bool)
+        if np.any(inside):
+            flat = (idx[inside] + self.pad) @ np.asarray(self.strides)
+            out[inside] = self._cls_pad.reshape(-1)[flat] == BLOCKED
+        return out
+
+    def occupied(self, points_m) -> np.ndarray:
+        """(N,) bool: the points lie in a cell holding a cloud point (or outside the map)."""
+        idx = self.cell_index(points_m)
+        inside = np.all((idx >= 0) & (idx < np.asarray(self.shape)), axis=1)
+        out = np.ones(idx.shape[0], dtype=bool)
+        if np.any(inside):
+            out[inside] = self._occ[tuple(idx[inside].T)]
+        return out
+
+    def first_hit(self, starts_m, ends_m, *, step_m: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """The nearest inflated point along each segment start -> end, for N segments at once.
+
+        Returns ``(hit (N,) bool, distance_m (N,))``: the distance from the start of the first
+        sample (every ``step_m``, default a quarter cell, and the end point) that is inflated;
+        ``inf`` where the whole segment is free."""
+        a = _points("starts_m", starts_m)
+        b = _points("ends_m", ends_m)
+        if a.shape != b.shape:
+            raise ValueError(f"ends_m: expected the shape of starts_m {a.shape}, got {b.shape}")
+        step = self.resolution_m / 4.0 if step_m is None else float(step_m)
+        if not step > 0.0:
+            raise ValueError(f"step_m: must be > 0, got {step_m}")
+        n = a.shape[0]
+        if n == 0:
+            return np.zeros(0, bool), np.zeros(0)
+        d = b - a
+        length = np.linalg.norm(d, axis=1)
+        steps = int(math.ceil(float(length.max()) / step)) + 1
+        s = np.minimum(np.arange(steps)[None, :] * step, length[:, None])  # (N, L) distances
+        frac = np.divide(s, length[:, None], out=np.zeros_like(s), where=length[:, None] > 0)
+        pts = a[:, None, :] + frac[..., None] * d[:, None, :]
+        occ = self.inflated(pts.reshape(-1, 3)).reshape(n, steps)
+        hit = occ.any(axis=1)
+        first = np.argmax(occ, axis=1)
+        dist = np.where(hit, s[np.arange(n), first], np.inf)
+        return hit, dist
+
+    def segment_free(self, starts_m, ends_m) -> np.ndarray:
+        """(N,) bool: the whole segment is free (sampled every quarter cell)."""
+        hit, _ = self.first_hit(starts_m, ends_m)
+        return ~hit
+
+    def nearest_free(self, point_m, *, max_radius_m: float) -> np.ndarray | None:
+        """The centre of the free cell nearest to ``point_m`` (by cell-centre distance) within
+        ``max_radius_m``, or None."""
+        p = _points("point_m", point_m)
+        if p.shape[0] != 1:
+            raise ValueError(f"point_m: expected one point, got {p.shape[0]}")
+        r = int(math.ceil(max_radius_m / self.resolution_m))
+        rng = np.arange(-r, r + 1)
+        grid = np.stack(np.meshgrid(rng, rng, rng, indexing="ij"), axis=-1).reshape(-1, 3)
+        centre_idx = self.cell_index(p)[0]
+        centres = self.cell_centre(centre_idx + grid)
+        dist = np.linalg.norm(centres - p[0], axis=1)
+        ok = dist <= max_radius_m
+        order = np.argsort(dist[ok], kind="stable")
+        cand = centres[ok][order]
+        free = ~self.inflated(cand)
+        if not np.any(free):
+            return None
+        return cand[int(np.argmax(free))]
+
+    def occupied_centres(self) -> np.ndarray:
+        """Centres (K, 3) of the occupied cells."""
+        return self.cell_centre(np.argwhere(self._occ))
+
+    def cell_classes(self) -> np.ndarray:
+        """The padded grid as a flat uint8 array (read it, don't write it): ``FREE`` (0), ``NEAR``
+        (1: the shell ``inflation_m .. inflation_m + astar_near_margin_m``, where A* pays extra so
+        that its guide paths avoid slots too narrow for a smooth curve) or ``BLOCKED`` (2:
+        inflated). Index ``(i + pad) * strides[0] + (j + pad) * strides[1] + (k + pad)``; the pad
+        is blocked, so a move from an interior cell never needs a bounds check."""
+        return self._cls_pad.reshape(-1)
+
+    def blocked_flat(self) -> np.ndarray:
+        """A copy of the inflated layer as a flat bool array in the same indexing."""
+        return self._cls_pad.reshape(-1) == BLOCKED
+
+    def flat_index(self, points_m) -> np.ndarray:
+        """Flat indices (N,) into :meth:`blocked_flat` of points inside the map."""
+        idx = self.cell_index(points_m)
+        if not np.all((idx >= 0) & (idx < np.asarray(self.shape))):
+            raise ValueError("points_m: some points lie outside the map")
+        return (idx + self.pad) @ np.asarray(self.strides)
+
+    def flat_to_world(self, flat) -> np.ndarray:
+        """World cell centres (N, 3) of flat padded indices."""
+        f = np.asarray(flat, dtype=np.int64)
+        i, rem = np.divmod(f, self.strides[0])
+        j, k = np.divmod(rem, self.strides[1])
+        return self.cell_centre(np.stack([i, j, k], axis=-1) - self.pad)

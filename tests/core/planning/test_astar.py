@@ -1,0 +1,80 @@
+"""Budgeted 3D A*: paths through free cells, clear failures, the node and time budgets."""
+
+import time
+
+import numpy as np
+import pytest
+
+from core.planning.astar import astar
+from core.planning.occupancy import Occupancy
+
+
+def _free_along(occ: Occupancy, path: np.ndarray) -> bool:
+    seg = np.linspace(0.0, 1.0, 9)[:, None, None]
+    pts = path[:-1][None] + seg * (path[1:] - path[:-1])[None]
+    return not occ.inflated(pts.reshape(-1, 3)).any()
+
+
+def test_free_map_gives_a_nearly_straight_path(build):
+    occ = Occupancy(build.config())
+    r = astar(occ, [-5.0, -3.0, -4.0], [5.0, 2.0, -6.0], heuristic_weight=1.0, time_budget_ms=5000.0)
+    assert r.ok and r.reason == ""
+    np.testing.assert_allclose(r.path_m[0], [-5.0, -3.0, -4.0])
+    np.testing.assert_allclose(r.path_m[-1], [5.0, 2.0, -6.0])
+    straight = np.linalg.norm([10.0, 5.0, -2.0])
+    assert straight <= r.length_m <= 1.15 * straight  # a 26-connected path is at most ~13 % longer
+    assert _free_along(occ, r.path_m)
+
+
+def test_goes_around_a_pillar_through_free_cells_only(build):
+    occ = Occupancy(build.config())
+    occ.add(build.pillar(0.0, 0.0, 0.5))
+    r = astar(occ, [-4.0, 0.0, -5.0], [4.0, 0.0, -5.0], heuristic_weight=1.5, time_budget_ms=5000.0)
+    assert r.ok
+    assert _free_along(occ, r.path_m)
+    assert np.abs(r.path_m[:, 1]).max() > 1.0  # it had to leave the line y = 0
+    assert np.all(np.linalg.norm(np.diff(r.path_m, axis=0), axis=1) <= np.sqrt(3) * occ.resolution_m + 1e-9)
+
+
+def test_enclosed_goal_fails_with_a_reason_within_the_node_budget(build):
+    occ = Occupancy(build.config())
+    occ.add(build.box_shell([2.0, -1.5, -6.5], [5.0, 1.5, -3.5]))  # a closed box around the goal
+    goal = [3.5, 0.0, -5.0]
+    assert not occ.inflated([goal])[0]
+    r = astar(occ, [-6.0, 0.0, -5.0], goal, max_nodes=2000, time_budget_ms=10000.0)
+    assert not r.ok and "node budget" in r.reason and r.expanded == 2000
+    assert r.path_m.shape == (0, 3)
+
+
+def test_time_budget_stops_the_search(build):
+    occ = Occupancy(build.config())
+    occ.add(build.box_shell([2.0, -1.5, -6.5], [5.0, 1.5, -3.5]))
+    t0 = time.perf_counter()
+    r = astar(occ, [-6.0, 0.0, -5.0], [3.5, 0.0, -5.0], max_nodes=10_000_000, time_budget_ms=20.0)
+    elapsed_ms = 1e3 * (time.perf_counter() - t0)
+    assert not r.ok and "time budget" in r.reason
+    assert 20.0 <= r.elapsed_ms < 200.0 and elapsed_ms < 250.0
+
+
+def test_small_enclosure_is_exhausted_and_reported_as_no_path(build):
+    occ = Occupancy(build.config())
+    occ.add(build.box_shell([-1.5, -1.5, -6.5], [1.5, 1.5, -3.5]))
+    r = astar(occ, [0.0, 0.0, -5.0], [6.0, 0.0, -5.0], max_nodes=100000, time_budget_ms=10000.0)
+    assert not r.ok and "no free path" in r.reason and r.expanded > 0
+
+
+def test_blocked_ends_and_bad_input(build):
+    occ = Occupancy(build.config())
+    occ.add(build.pillar(0.0, 0.0, 0.5))
+    r = astar(occ, [0.8, 0.0, -5.0], [4.0, 0.0, -5.0])
+    assert not r.ok and "start" in r.reason
+    r = astar(occ, [4.0, 0.0, -5.0], [0.0, 0.9, -5.0])
+    assert not r.ok and "goal" in r.reason
+    with pytest.raises(ValueError, match="goal_m.*outside"):
+        astar(occ, [4.0, 0.0, -5.0], [40.0, 0.0, -5.0])
+    with pytest.raises(ValueError, match="start_m.*non-finite"):
+        astar(occ, [np.nan, 0.0, -5.0], [4.0, 0.0, -5.0])
+    with pytest.raises(ValueError, match="max_nodes"):
+        astar(occ, [4.0, 0.0, -5.0], [5.0, 0.0, -5.0], max_nodes=0)
+    with pytest.raises(ValueError, match="time_budget_ms"):
+        astar(occ, [4.0, 0.0, -5.0], [5.0, 0.0, -5.0], time_budget_ms=-1.0)

@@ -1,0 +1,153 @@
+"""The EGO planner: straight when free, around obstacles with clearance, within the limits."""
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.spatial import cKDTree
+
+from core.planning import bspline
+from core.planning.ego import EgoPlanner, lbfgs, trapezoid_profile
+from core.planning.occupancy import Occupancy
+
+
+def _dense(traj, n=4000):
+    t = np.linspace(traj.t0_s, traj.t_end_s, n)
+    pos, vel, yaw = traj.sample_many(t)
+    acc = bspline.evaluate(traj.control_points_m, traj.dt_s, t - traj.t0_s, derivative=2)
+    return t, pos, vel, acc, yaw
+
+
+def _within_limits(traj, cfg):
+    _, _, vel, acc, _ = _dense(traj, 20000)
+    return (np.linalg.norm(vel, axis=1).max() <= cfg.max_vel_m_s * (1 + 1e-6)
+            and np.linalg.norm(acc, axis=1).max() <= cfg.max_acc_m_s2 * (1 + 1e-6))
+
+
+def test_a_straight_line_when_free(build):
+    cfg = build.config()
+    planner = EgoPlanner(cfg, Occupancy(cfg))
+    start, goal = np.array([-6.0, -1.0, -5.0]), np.array([6.0, 2.0, -4.0])
+    r = planner.plan(start_m=start, goal_m=goal, t0_s=3.0)
+    assert r.ok and r.stats["rounds"] == 0 and r.stats["astar_calls"] == 0
+    _, pos, vel, _, _ = _dense(r.trajectory)
+    d = (goal - start) / np.linalg.norm(goal - start)
+    off_line = np.linalg.norm(np.cross(pos - start, d), axis=1)
+    assert off_line.max() < 1e-6
+    np.testing.assert_allclose(pos[0], start, atol=1e-9)
+    np.testing.assert_allclose(pos[-1], goal, atol=1e-9)
+    assert np.all(vel @ d >= -1e-9)  # never backwards
+    assert r.trajectory.t0_s == 3.0
+    # it uses the speed it is allowed: the cruise is at least 85 % of max_vel
+    assert np.linalg.norm(vel, axis=1).max() >= 0.85 * cfg.max_vel_m_s
+
+
+def test_goes_around_a_pillar_with_clearance_of_at_least_the_inflation(build):
+    cfg = build.config()
+    occ = Occupancy(cfg)
+    pillar = build.pillar(0.0, 0.0, 0.5)
+    occ.add(pillar)
+    planner = EgoPlanner(cfg, occ)
+    r = planner.plan(start_m=[-5.0, 0.0, -5.0], goal_m=[5.0, 0.2, -5.0])
+    assert r.ok, r.reason
+    assert r.stats["rounds"] >= 1 and r.stats["pairs"] > 0
+    _, pos, _, _, _ = _dense(r.trajectory, 20000)  # ~1.5 mm apart
+    clearance = cKDTree(pillar).query(pos)[0]
+    assert clearance.min() >= cfg.inflation_m
+    assert not occ.inflated(pos).any()
+    assert np.abs(pos[:, 1]).max() > 1.0  # really went around, not through
+    assert _within_limits(r.trajectory, cfg)
+
+
+def test_respects_max_vel_and_max_acc_from_a_moving_start_and_joins_it(build):
+    cfg = build.config()
+    occ = Occupancy(cfg)
+    occ.add(build.pillar(0.0, 0.5, 0.6))
+    planner = EgoPlanner(cfg, occ)
+    v0, a0 = np.array([0.35, -0.2, 0.05]), np.array([0.05, 0.1, 0.0])
+    start = np.array([-4.0, 1.0, -5.0])
+    r = planner.plan(start_m=start, goal_m=[4.0, -0.5, -6.0], start_velocity_m_s=v0, start_acceleration_m_s2=a0, t0_s=10.0)
+    assert r.ok, r.reason
+    traj = r.trajectory
+    assert _within_limits(traj, cfg)
+    p, v, _ = traj.sample(10.0)
+    a = bspline.evaluate(traj.control_points_m, traj.dt_s, [0.0], derivative=2)[0]
+    np.testing.assert_allclose(p, start, atol=1e-9)
+    if not r.stats["start_velocity_scaled"]:
+        np.testing.assert_allclose(v, v0, atol=1e-9)
+        np.testing.assert_allclose(a, a0, atol=1e-9)
+    _, pos, vel, _, _ = _dense(traj, 10000)
+    assert not occ.inflated(pos).any()
+    assert np.linalg.norm(vel[-1]) < 1e-9  # comes to rest at the goal
+
+
+def test_yaw_follows_the_direction_of_horizontal_motion(build):
+    cfg = build.config()
+    occ = Occupancy(cfg)
+    occ.add(build.pillar(0.0, 0.0, 0.5))
+    r = EgoPlanner(cfg, occ).plan(start_m=[-5.0, 0.0, -5.0], goal_m=[5.0, 0.0, -5.0], yaw0_rad=2.5)
+    assert r.ok
+    t, _, vel, _, yaw = _dense(r.trajectory, 3000)
+    speed_h = np.hypot(vel[:, 0], vel[:, 1])
+    moving = speed_h > 2 * cfg.yaw_min_speed_m_s
+    err = np.angle(np.exp(1j * (yaw[moving] - np.arctan2(vel[moving, 1], vel[moving, 0]))))
+    assert np.abs(err).max() < 0.05
+    assert yaw[0] == pytest.approx(2.5)  # at rest: the previous yaw
+    assert np.abs(np.diff(yaw)).max() < 0.5  # continuous (unwrapped) along the samples
+    assert np.ptp(np.unwrap(np.arctan2(vel[moving, 1], vel[moving, 0]))) > 0.3  # it did turn
+
+
+def test_blocked_or_enclosed_ends_fail_with_a_reason_and_no_trajectory(build):
+    cfg = build.config()
+    occ = Occupancy(cfg)
+    occ.add(build.pillar(0.0, 0.0, 0.5))
+    occ.add(build.box_shell([3.0, -1.5, -6.5], [6.0, 1.5, -3.5]))
+    planner = EgoPlanner(cfg, occ)
+    r = planner.plan(start_m=[-5.0, 0.0, -5.0], goal_m=[0.7, 0.0, -5.0])
+    assert not r.ok and r.trajectory is None and "goal" in r.reason
+    r = planner.plan(start_m=[0.0, 0.8, -5.0], goal_m=[-5.0, 0.0, -5.0])
+    assert not r.ok and "start" in r.reason
+    r = planner.plan(start_m=[-5.0, 3.0, -5.0], goal_m=[4.5, 0.0, -5.0])  # inside the closed box
+    assert not r.ok and r.trajectory is None and r.reason
+
+
+def test_bad_input_gets_a_clear_error(build):
+    cfg = build.config()
+    planner = EgoPlanner(cfg, Occupancy(cfg))
+    with pytest.raises(ValueError, match="goal_m.*finite"):
+        planner.plan(start_m=[0.0, 0.0, -5.0], goal_m=[np.nan, 0.0, -5.0])
+    with pytest.raises(ValueError, match="goal_m.*outside the planner's map"):
+        planner.plan(start_m=[0.0, 0.0, -5.0], goal_m=[30.0, 0.0, -5.0])
+    with pytest.raises(ValueError, match="start_m.*outside"):
+        planner.plan(start_m=[0.0, 0.0, 2.0], goal_m=[1.0, 0.0, -5.0])
+    with pytest.raises(ValueError, match="start_velocity_m_s.*shape"):
+        planner.plan(start_m=[0.0, 0.0, -5.0], goal_m=[1.0, 0.0, -5.0], start_velocity_m_s=[0.0, 0.0])
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.floats(0.01, 40.0), st.floats(-1.0, 1.0), st.floats(0.1, 1.0), st.floats(0.05, 1.0))
+def test_the_initial_speed_profile_stays_within_its_limits(distance, v_start, v_max, a_max):
+    total, s_of_t = trapezoid_profile(distance, v_start, v_max, a_max)
+    t = np.linspace(0.0, total, 4001)
+    s = s_of_t(t)
+    assert s[0] == 0.0 and s[-1] == pytest.approx(distance, rel=1e-9, abs=1e-9)
+    v = np.diff(s) / np.diff(t)
+    assert np.all(v >= -1e-9) and v.max() <= v_max * (1 + 1e-3)
+    acc = np.diff(v) / np.diff(t)[1:]
+    assert np.abs(acc).max() <= a_max * 1.05 + 1e-6
+
+
+def test_own_lbfgs_minimises_the_rosenbrock_function():
+    def rosen(x):
+        f = float(np.sum(100.0 * (x[1:] - x[:-1] ** 2) ** 2 + (1 - x[:-1]) ** 2))
+        g = np.zeros_like(x)
+        g[:-1] = -400.0 * x[:-1] * (x[1:] - x[:-1] ** 2) - 2.0 * (1 - x[:-1])
+        g[1:] += 200.0 * (x[1:] - x[:-1] ** 2)
+        return f, g
+
+    x, iterations, evaluations = lbfgs(rosen, np.full(6, -1.0), max_iterations=500, gtol=1e-9, ftol=0.0)
+    np.testing.assert_allclose(x, np.ones(6), atol=1e-4)
+    assert iterations < 500 and evaluations >= iterations
+    assert math.isfinite(rosen(x)[0])

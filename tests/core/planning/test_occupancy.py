@@ -1,0 +1,102 @@
+"""The occupancy / inflation grid: incremental updates, the inflation guarantee, queries."""
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
+from scipy.spatial import cKDTree
+
+from core.planning.occupancy import Occupancy
+
+points_in_box = arrays(np.float64, st.tuples(st.integers(1, 40), st.just(3)),
+                       elements=st.floats(-3.0, 3.0, allow_nan=False, width=64))
+
+
+@settings(max_examples=30, deadline=None)
+@given(points_in_box, st.lists(st.integers(0, 40), max_size=4))
+def test_incremental_updates_equal_a_rebuild(build, points, cuts):
+    cfg = build.config()
+    shifted = points + np.array([0.0, 0.0, -5.0])
+    inc = Occupancy(cfg)
+    added = 0
+    for chunk in np.split(shifted, sorted(set(min(c, len(points)) for c in cuts))):
+        added += inc.add(chunk)
+    ref = Occupancy(cfg)
+    assert ref.rebuild(shifted) == added == inc.occupied_count
+    assert np.array_equal(inc.blocked_flat(), ref.blocked_flat())
+    assert np.array_equal(inc.cell_classes(), ref.cell_classes())
+    assert inc.add(shifted) == 0  # nothing new the second time
+
+
+@settings(max_examples=25, deadline=None)
+@given(arrays(np.float64, (6, 3), elements=st.floats(-2.0, 2.0, width=64)),
+       arrays(np.float64, (300, 3), elements=st.floats(-4.0, 4.0, width=64)))
+def test_free_space_is_at_least_the_inflation_from_every_point_and_nothing_nearer_is_free(build, cloud, queries):
+    cfg = build.config()
+    occ = Occupancy(cfg)
+    offset = np.array([0.0, 0.0, -5.0])
+    occ.add(cloud + offset)
+    dist, _ = cKDTree(cloud).query(queries)
+    inflated = occ.inflated(queries + offset)
+    assert np.all(dist[~inflated] >= cfg.inflation_m - 1e-9)  # free => clear by the inflation
+    assert np.all(inflated[dist < cfg.inflation_m])  # nearer than the inflation => inflated
+    # and the over-inflation is bounded: by the diagonals of the two cells
+    single = Occupancy(cfg)
+    single.add(cloud[:1] + offset)
+    far = cKDTree(cloud[:1]).query(queries)[0] >= cfg.inflation_m + 2 * np.sqrt(3) * cfg.resolution_m
+    assert not np.any(single.inflated(queries + offset)[far])
+
+
+def test_floor_ceiling_and_outside_of_the_map(build):
+    cfg = build.config()
+    occ = Occupancy(cfg)
+    assert np.allclose(occ.origin_m, [-10.0, -10.0, -10.0]) and np.allclose(occ.upper_m, [10.0, 10.0, 0.0])
+    z = np.array([-9.95, -9.45, -9.35, -5.0, -0.65, -0.5, -0.05])
+    pts = np.column_stack([np.zeros_like(z), np.zeros_like(z), z])
+    # inflation 0.6 from the floor at -10 and from the ceiling (surface) at 0
+    assert occ.inflated(pts).tolist() == [True, True, False, False, False, True, True]
+    outside = np.array([[10.5, 0.0, -5.0], [0.0, -10.01, -5.0], [0.0, 0.0, 0.5], [0.0, 0.0, -10.5]])
+    assert occ.inflated(outside).all() and occ.occupied(outside).all()
+    assert not occ.contains(outside).any()
+    occ.add(outside)  # ignored, counted
+    assert occ.occupied_count == 0 and occ.dropped_points == 4
+
+
+def test_queries_are_vectorised_and_first_hit_finds_the_pillar_surface(build):
+    cfg = build.config()
+    occ = Occupancy(cfg)
+    occ.add(build.pillar(0.0, 0.0, 0.5))
+    starts = np.array([[-5.0, 0.0, -5.0], [-5.0, 3.0, -5.0], [-5.0, -0.3, -5.0]])
+    ends = starts + np.array([10.0, 0.0, 0.0])
+    hit, dist = occ.first_hit(starts, ends)
+    assert hit.tolist() == [True, False, True]
+    surface = 5.0 - 0.5 - cfg.inflation_m  # where the inflation begins along y = 0
+    assert surface - 2 * cfg.resolution_m - 1e-9 <= dist[0] <= surface + 1e-9
+    assert np.isinf(dist[1])
+    assert occ.segment_free(starts, ends).tolist() == [False, True, False]
+    many = np.random.default_rng(0).uniform([-9, -9, -9], [9, 9, -1], size=(10000, 3))
+    assert occ.inflated(many).shape == (10000,) and occ.occupied(many).sum() <= occ.inflated(many).sum()
+
+
+def test_nearest_free_cell(build):
+    cfg = build.config()
+    occ = Occupancy(cfg)
+    occ.add(build.pillar(0.0, 0.0, 0.5))
+    inside = np.array([0.9, 0.0, -5.0])  # inside the inflation, 0.4 m from the surface
+    assert occ.inflated(inside[None])[0]
+    free = occ.nearest_free(inside, max_radius_m=1.0)
+    assert free is not None and not occ.inflated(free[None])[0]
+    assert np.linalg.norm(free - inside) <= 0.6
+    assert free[0] > inside[0]  # outwards
+    assert occ.nearest_free(np.array([0.0, 0.0, -5.0]), max_radius_m=0.5) is None
+
+
+def test_bad_input_names_the_argument(build):
+    occ = Occupancy(build.config())
+    with pytest.raises(ValueError, match="points_m.*shape"):
+        occ.add(np.zeros((4, 2)))
+    with pytest.raises(ValueError, match="points_m.*non-finite"):
+        occ.inflated([[0.0, np.nan, -5.0]])
+    with pytest.raises(ValueError, match="ends_m"):
+        occ.first_hit(np.zeros((2, 3)), np.zeros((3, 3)))

@@ -1,0 +1,194 @@
+"""The planning stage: waypoints in order, local goals, replanning triggers, stop-and-hold."""
+
+import math
+
+import numpy as np
+import pytest
+
+from core.geometry import quat_from_euler
+from core.planning.ego import PlanResult
+from core.planning.replan import Planner, state_from_odometry
+from core.types import Odometry, Pose, Twist
+
+
+def _fly(planner, out, t, seconds, dt=0.1):
+    """Perfect tracking: the vehicle sits on the reference; returns (out, t, the new events)."""
+    events = []
+    end = t + seconds
+    while t < end - 1e-9 and out.status.mode not in ("done",):
+        t += dt
+        pos, vel, _ = out.trajectory.sample(t)
+        out = planner.step(t, position_m=pos, velocity_m_s=vel)
+        events.extend(out.events)
+    return out, t, events
+
+
+def _kinds(events):
+    return [e.kind for e in events]
+
+
+def _collides(planner, traj, t_from=None):
+    t = np.linspace(traj.t0_s if t_from is None else t_from, traj.t_end_s, 4000)
+    return bool(planner.occupancy.inflated(traj.sample_many(t)[0]).any())
+
+
+def test_waypoints_are_taken_in_order_until_the_mission_completes(build):
+    planner = Planner(build.config())
+    wps = [[-2.0, 0.0, -4.0], [-2.0, 2.0, -5.0], [0.0, 2.0, -5.0]]
+    out = planner.step(0.0, position_m=[-4.0, 0.0, -4.0], velocity_m_s=[0, 0, 0], waypoints_m=wps)
+    assert _kinds(out.events) == ["mission", "replanned"]
+    assert out.status.mode == "tracking" and out.status.waypoint_count == 3
+    np.testing.assert_allclose(out.trajectory.end_m, wps[0], atol=1e-9)
+    out, t, events = _fly(planner, out, 0.0, 120.0)
+    reached = [e.detail for e in events if e.kind == "waypoint_reached"]
+    assert [d.split()[1] for d in reached] == ["0", "1", "2"]
+    assert _kinds(events)[-1] == "mission_complete" and out.status.mode == "done"
+    assert out.status.waypoint_index == 3
+    assert np.linalg.norm(out.trajectory.sample(t + 100.0)[0] - wps[-1]) <= planner.config.goal_tolerance_m
+
+
+def test_replans_at_the_configured_rate(build):
+    planner = Planner(build.config(replan_rate_hz=2.0))
+    out = planner.step(0.0, position_m=[-8.0, 0.0, -5.0], velocity_m_s=[0, 0, 0], waypoints_m=[[8.0, 0.0, -5.0]])
+    first = list(out.events)
+    out, t, events = _fly(planner, out, 0.0, 5.0)
+    times = [e.t_s for e in first + events if e.kind == "replanned"]
+    assert len(times) == 11  # t = 0, 0.5, ..., 5.0
+    assert np.allclose(np.diff(times), 0.5)
+    assert "failure" not in _kinds(events)
+
+
+def test_a_newly_mapped_obstacle_on_the_path_triggers_an_immediate_replan_around_it(build):
+    planner = Planner(build.config(replan_rate_hz=0.1))
+    out = planner.step(0.0, position_m=[-8.0, 0.0, -5.0], velocity_m_s=[0, 0, 0], waypoints_m=[[8.0, 0.0, -5.0]])
+    out, t, _ = _fly(planner, out, 0.0, 2.0)
+    pos, vel, _ = out.trajectory.sample(t)
+    unrelated = build.cloud(build.pillar(0.0, 8.0, 0.4))
+    out = planner.step(t, position_m=pos, velocity_m_s=vel, cloud=unrelated)
+    assert out.events == ()  # mapped, but nowhere near the path: no replan before the period
+    old = out.trajectory
+    out = planner.step(t + 0.1, position_m=pos, velocity_m_s=vel, cloud=build.cloud(build.pillar(0.0, 0.0, 0.5)))
+    assert _kinds(out.events) == ["collision_replan"]
+    assert _collides(planner, old, t + 0.1)
+    assert not out.trajectory.is_hold and not _collides(planner, out.trajectory)
+    p_new, v_new, _ = out.trajectory.sample(t + 0.1)
+    p_old, v_old, _ = old.sample(t + 0.1)
+    np.testing.assert_allclose(p_new, p_old, atol=1e-9)  # joins the old reference
+    np.testing.assert_allclose(v_new, v_old, atol=1e-9)
+
+
+def test_stop_and_hold_when_enclosed_never_a_colliding_trajectory(build):
+    planner = Planner(build.config())
+    start = np.array([0.0, 0.0, -5.0])
+    out = planner.step(0.0, position_m=start, velocity_m_s=[0, 0, 0], waypoints_m=[[6.0, 0.0, -5.0]])
+    assert out.status.mode == "tracking"
+    cage = build.cloud(build.box_shell([-2.0, -2.0, -7.0], [2.0, 2.0, -3.0]))
+    out = planner.step(0.1, position_m=start, velocity_m_s=[0, 0, 0], cloud=cage)
+    kinds = _kinds(out.events)
+    assert "failure" in kinds and kinds[-1] == "hold"
+    assert out.trajectory.is_hold and out.status.mode == "holding" and out.status.reason
+    assert out.status.reason == out.trajectory.hold_reason
+    np.testing.assert_allclose(out.trajectory.sample(50.0)[0], out.trajectory.sample(0.1)[0])
+    assert np.linalg.norm(out.trajectory.sample(0.1)[0] - start) < 0.05
+    assert not planner.occupancy.inflated(out.trajectory.sample(0.1)[0][None])[0]
+    # it keeps trying at the replan rate, and keeps holding without repeating the hold event
+    out, _, events = _fly(planner, out, 0.1, 2.0)
+    assert out.trajectory.is_hold and "hold" not in _kinds(events) and _kinds(events).count("failure") >= 3
+
+
+def test_a_failed_periodic_replan_keeps_a_still_safe_trajectory(build, monkeypatch):
+    planner = Planner(build.config())
+    out = planner.step(0.0, position_m=[-8.0, 0.0, -5.0], velocity_m_s=[0, 0, 0], waypoints_m=[[8.0, 0.0, -5.0]])
+    first = out.trajectory
+    monkeypatch.setattr(planner.ego, "plan", lambda **kw: PlanResult(False, None, "simulated failure"))
+    out, _, events = _fly(planner, out, 0.0, 1.0)
+    assert out.trajectory is first and not out.trajectory.is_hold
+    assert [e.detail for e in events if e.kind == "failure"][0] == "simulated failure; keeping the previous trajectory"
+
+
+def test_the_local_goal_is_at_the_horizon_and_clipped_to_free_space(build):
+    planner = Planner(build.config(planning_horizon_m=5.0))
+    out = planner.step(0.0, position_m=[-8.0, 0.0, -5.0], velocity_m_s=[0, 0, 0], waypoints_m=[[8.0, 0.0, -5.0]])
+    np.testing.assert_allclose(out.trajectory.end_m, [-3.0, 0.0, -5.0], atol=1e-9)
+    np.testing.assert_allclose(out.status.local_goal_m, [-3.0, 0.0, -5.0], atol=1e-9)
+    # an obstacle where the horizon point falls: the goal moves back along the path, to free space
+    planner = Planner(build.config(planning_horizon_m=8.0))
+    planner.step(0.0, position_m=[-8.0, 0.0, -5.0], velocity_m_s=[0, 0, 0], cloud=build.cloud(build.pillar(0.0, 0.0, 0.5)))
+    out = planner.step(0.1, position_m=[-8.0, 0.0, -5.0], velocity_m_s=[0, 0, 0], waypoints_m=[[8.0, 0.0, -5.0]])
+    end = out.trajectory.end_m
+    assert not planner.occupancy.inflated(end[None])[0]
+    assert abs(end[1]) < 1e-9 and -1.4 <= end[0] <= -1.1  # just before the inflated pillar on the line
+
+
+def test_a_waypoint_inside_an_obstacle_ends_in_a_hold_that_says_so(build):
+    planner = Planner(build.config())
+    planner.step(0.0, position_m=[-3.0, 0.0, -5.0], velocity_m_s=[0, 0, 0], cloud=build.cloud(build.pillar(0.0, 0.0, 0.5)))
+    out = planner.step(0.1, position_m=[-3.0, 0.0, -5.0], velocity_m_s=[0, 0, 0], waypoints_m=[[0.0, 0.0, -5.0]])
+    out, _, events = _fly(planner, out, 0.1, 40.0)
+    assert out.trajectory.is_hold and "inside an inflated obstacle" in out.status.reason
+    assert "hold" in _kinds(events)
+
+
+def test_escape_from_inside_the_inflation(build):
+    planner = Planner(build.config())
+    planner.step(0.0, position_m=[-5.0, 0.0, -5.0], velocity_m_s=[0, 0, 0], cloud=build.cloud(build.pillar(0.0, 0.0, 0.5)))
+    inside = np.array([-0.95, 0.0, -5.0])  # 0.45 m from the surface: inside the 0.6 m inflation
+    assert planner.occupancy.inflated(inside[None])[0]
+    out = planner.step(0.1, position_m=inside, velocity_m_s=[0, 0, 0], waypoints_m=[[-5.0, 0.0, -5.0]])
+    assert _kinds(out.events)[-1] == "escape"
+    traj = out.trajectory
+    assert not planner.occupancy.inflated(traj.end_m[None])[0]
+    pts = traj.sample_many(np.linspace(traj.t0_s, traj.t_end_s, 500))[0]
+    assert not planner.occupancy.occupied(pts).any()
+    out, _, events = _fly(planner, out, 0.1, 60.0)
+    assert out.status.mode == "done"
+
+
+def test_no_mission_is_an_idle_hold_with_the_given_yaw(build):
+    planner = Planner(build.config())
+    out = planner.step(0.0, position_m=[1.0, 2.0, -3.0], velocity_m_s=[0, 0, 0], yaw_rad=0.7)
+    assert out.status.mode == "idle" and out.trajectory.is_hold and out.events == ()
+    pos, vel, yaw = out.trajectory.sample(10.0)
+    np.testing.assert_allclose(pos, [1.0, 2.0, -3.0])
+    assert np.all(vel == 0.0) and yaw == pytest.approx(0.7)
+
+
+def test_bad_input_gets_a_clear_error(build):
+    planner = Planner(build.config())
+    with pytest.raises(ValueError, match=r"waypoints_m\[1\].*finite"):
+        planner.step(0.0, position_m=[0, 0, -5], velocity_m_s=[0, 0, 0], waypoints_m=[[1, 0, -5], [np.nan, 0, -5]])
+    with pytest.raises(ValueError, match=r"waypoints_m\[0\].*outside the planner's map"):
+        planner.step(0.0, position_m=[0, 0, -5], velocity_m_s=[0, 0, 0], waypoints_m=[[50.0, 0, -5]])
+    with pytest.raises(ValueError, match="waypoints_m.*shape"):
+        planner.step(0.0, position_m=[0, 0, -5], velocity_m_s=[0, 0, 0], waypoints_m=[1.0, 2.0])
+    with pytest.raises(ValueError, match="position_m"):
+        planner.step(0.0, position_m=[0, np.nan, -5], velocity_m_s=[0, 0, 0])
+    with pytest.raises(ValueError, match="t_s"):
+        planner.step(math.inf, position_m=[0, 0, -5], velocity_m_s=[0, 0, 0])
+    with pytest.raises(ValueError, match="cloud"):
+        planner.step(0.0, position_m=[0, 0, -5], velocity_m_s=[0, 0, 0], cloud=np.zeros((3, 3)))
+
+
+def test_state_from_odometry_turns_the_body_velocity_into_the_world():
+    q = quat_from_euler(0.0, 0.0, math.pi / 2)
+    odo = Odometry(1.0, Pose([1.0, 2.0, -3.0], q), Twist([0.3, 0.0, 0.1], [0.0, 0.0, 0.0]))
+    pos, vel, yaw = state_from_odometry(odo)
+    np.testing.assert_allclose(pos, [1.0, 2.0, -3.0])
+    np.testing.assert_allclose(vel, [0.0, 0.3, 0.1], atol=1e-12)
+    assert yaw == pytest.approx(math.pi / 2)
+
+
+def test_config_changes_regrid_the_map_and_reset_map_rebuilds_it(build):
+    import dataclasses
+
+    planner = Planner(build.config())
+    planner.step(0.0, position_m=[-5.0, 0.0, -5.0], velocity_m_s=[0, 0, 0], cloud=build.cloud(build.pillar(0.0, 0.0, 0.5)))
+    probe = np.array([[1.25, 0.0, -5.0]])  # 0.75 m from the pillar's surface
+    assert not planner.occupancy.inflated(probe)[0]
+    planner.set_config(dataclasses.replace(planner.config, inflation_m=1.0))
+    assert planner.occupancy.inflation_m == 1.0 and planner.occupancy.inflated(probe)[0]
+    assert planner.ego.occupancy is planner.occupancy
+    planner.reset_map()
+    assert planner.occupancy.occupied_count == 0 and not planner.occupancy.inflated(probe)[0]
+    planner.reset_map(build.cloud(build.pillar(0.0, 0.0, 0.5)))
+    assert planner.occupancy.inflated(probe)[0]
