@@ -104,6 +104,7 @@ class Autonomy:
         self._tilt_sent = False
         self._waypoints_sent = False
         self._hold_here: np.ndarray | None = None
+        self._last_arrival_t: float | None = None
 
     # -- configuration and mission --------------------------------------------------------------
 
@@ -204,11 +205,25 @@ class Autonomy:
 
     def _on_odometry(self, odom: Odometry, out: StepOutput) -> None:
         self.counts["odometry"] += 1
+        arrived = self._last_arrival_t is None or odom.t_s > self._last_arrival_t
+        arrived = arrived and all(
+            np.all(np.isfinite(a)) for a in (odom.pose.position_m, odom.pose.quaternion_wxyz, odom.twist.linear_m_s, odom.twist.angular_rad_s)
+        )
         filtered = self.pose_source.step(odom)
         if filtered is None:
-            out.events.append(AutonomyEvent(odom.t_s, "rejected", "odometry refused by the pose source (gated or out of order)"))
+            out.events.append(AutonomyEvent(odom.t_s, "rejected", "odometry refused by the pose source (gated, non-finite or out of order)"))
             self.rejected += 1
-            return
+            if not arrived:
+                return
+            # A finite, in-order message some of whose measurements the filter gated: the
+            # odometry is alive, and control rides on the filter's prediction through the gate.
+            estimate = getattr(self.pose_source, "estimate", None)
+            filtered = estimate() if estimate is not None else None
+            self._last_arrival_t = odom.t_s
+            if filtered is None:
+                return
+        else:
+            self._last_arrival_t = odom.t_s
         # Perception projects with the filter's poses when it is on, else with the raw odometry,
         # which it smooths itself (the paper's protocol).
         self.perception.step(filtered if self.config.estimator.enabled else odom)

@@ -168,6 +168,20 @@ class Estimator:
         )
         return self.latest
 
+    def estimate(self) -> Odometry | None:
+        """The filter's present estimate, at the time of the last message it took in: after a
+        message whose groups were (partly) gated this is the prediction plus what was fused, which
+        a controller may use to ride through the gate instead of stopping. None before the first."""
+        if not self._initialised or self._last_t is None or self._last_inputs is None:
+            return None
+        phi, theta, rates = self._last_inputs
+        x = self._ekf.x
+        return Odometry(
+            t_s=self._last_t,
+            pose=Pose(x[_P].copy(), quat_from_euler(phi, theta, float(wrap_angle(x[_PSI])))),
+            twist=Twist(x[_V].copy(), np.asarray(rates, dtype=np.float64).copy()),
+        )
+
     # -- internals ---------------------------------------------------------------------------
 
     def _refuse(self, reason: str) -> None:

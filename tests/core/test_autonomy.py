@@ -108,3 +108,27 @@ def test_the_head_is_told_to_sweep_and_config_changes_apply_next_step():
         assert autonomy.perception.extractor.config.threshold == 150
         with pytest.raises(ValueError, match="frontier.threshold"):
             autonomy.set_config(config.set("frontier.threshold", 999))
+
+
+def test_gated_odometry_keeps_control_alive_on_the_filters_prediction():
+    from core.types import Pose
+
+    scenario, config = _setup(estimator={"enabled": True}, autonomy={"odometry_timeout_s": 0.5})
+    with Simulator(scenario, config=config) as sim:
+        autonomy = Autonomy(config, waypoints_m=scenario.waypoints_m)
+        _drive(sim, autonomy, 2.0)
+        outs = []
+        end = sim.time_s + 1.0
+        while sim.time_s < end - 1e-9:  # one second of odometry jumping 5 m sideways
+            for m in sim.step(0.05):
+                if isinstance(m, Odometry):
+                    m = Odometry(m.t_s, Pose(m.pose.position_m + [0.0, 5.0, 0.0], m.pose.quaternion_wxyz), m.twist)
+                out = autonomy.step(m)
+                outs.append(out)
+                if out.thrust is not None:
+                    sim.command_thrust(out.thrust)
+        assert autonomy.rejected >= 15
+        assert not _events(outs, "odometry_timeout")
+        commands = [o.thrust for o in outs if o.thrust is not None]
+        assert len(commands) >= 15 and all(np.all(np.isfinite(c.thrusts_n)) for c in commands)
+        assert abs(autonomy.state[1] - sim.truth().state[1]) < 0.3  # the jump never reached the state
