@@ -25,6 +25,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from core.types import as_array
+
 from core.planning.occupancy import BLOCKED, Occupancy
 
 __all__ = ["AStarResult", "astar"]
@@ -45,12 +47,8 @@ class AStarResult:
 
 
 def _point(name: str, value) -> np.ndarray:
-    p = np.asarray(value, dtype=np.float64)
-    if p.shape != (3,):
-        raise ValueError(f"{name}: expected shape (3,), got {p.shape}")
-    if not np.all(np.isfinite(p)):
-        raise ValueError(f"{name}: contains non-finite values")
-    return p
+    """A finite 3-vector as a writable float64 array, or a ValueError naming ``name``."""
+    return np.array(as_array(name, value, (3,)))
 
 
 def astar(occupancy: Occupancy, start_m, goal_m, *, max_nodes: int = 30000, time_budget_ms: float = 30.0,

@@ -25,6 +25,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from core.types import as_array
+
 __all__ = [
     "BASIS",
     "UniformBSpline",
@@ -56,12 +58,8 @@ def _check_dt(dt_s) -> float:
 
 
 def _check_vec(name: str, value) -> np.ndarray:
-    v = np.asarray(value, dtype=np.float64)
-    if v.shape != (3,):
-        raise ValueError(f"{name}: expected shape (3,), got {v.shape}")
-    if not np.all(np.isfinite(v)):
-        raise ValueError(f"{name}: contains non-finite values")
-    return v
+    """A finite 3-vector as a writable float64 array, or a ValueError naming ``name``."""
+    return np.array(as_array(name, value, (3,)))
 
 
 def segment_weights(u, derivative: int = 0) -> np.ndarray:

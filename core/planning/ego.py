@@ -75,7 +75,7 @@ from core.config import PlannerConfig
 from core.planning import bspline
 from core.planning.astar import astar
 from core.planning.occupancy import Occupancy
-from core.types import Trajectory
+from core.types import Trajectory, as_array
 
 __all__ = ["EgoPlanner", "PlanResult", "lbfgs", "trapezoid_profile"]
 
@@ -106,12 +106,8 @@ class PlanResult:
 
 
 def _vec(name: str, value) -> np.ndarray:
-    v = np.asarray(value, dtype=np.float64)
-    if v.shape != (3,):
-        raise ValueError(f"{name}: expected shape (3,), got {v.shape}")
-    if not np.all(np.isfinite(v)):
-        raise ValueError(f"{name}: must be finite, got {v.tolist()}")
-    return v
+    """A finite 3-vector as a writable float64 array, or a ValueError naming ``name``."""
+    return np.array(as_array(name, value, (3,)))
 
 
 def _clip_norm(v: np.ndarray, limit: float) -> np.ndarray:

@@ -51,7 +51,7 @@ from core.config import PlannerConfig
 from core.planning import bspline
 from core.planning.ego import EgoPlanner
 from core.planning.occupancy import Occupancy
-from core.types import Cloud, Odometry, PlannerEvent, PlannerOutput, PlannerStatus, Trajectory
+from core.types import Cloud, Odometry, PlannerEvent, PlannerOutput, PlannerStatus, Trajectory, as_array
 
 __all__ = ["Planner", "state_from_odometry"]
 
@@ -70,12 +70,8 @@ def state_from_odometry(message: Odometry) -> tuple[np.ndarray, np.ndarray, floa
 
 
 def _vec(name: str, value) -> np.ndarray:
-    v = np.asarray(value, dtype=np.float64)
-    if v.shape != (3,):
-        raise ValueError(f"{name}: expected shape (3,), got {v.shape}")
-    if not np.all(np.isfinite(v)):
-        raise ValueError(f"{name}: must be finite, got {v.tolist()}")
-    return v
+    """A finite 3-vector as a writable float64 array, or a ValueError naming ``name``."""
+    return np.array(as_array(name, value, (3,)))
 
 
 class Planner:
