@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from core.config import Config
-from core.control.estimator import make_pose_source, state_from_odometry
+from core.control.estimator import finite_message, make_pose_source, state_from_odometry
 from core.control.nmpc import Nmpc
 from core.control.rov_model import allocate
 from core.geometry import euler_to_matrix
@@ -205,10 +205,7 @@ class Autonomy:
 
     def _on_odometry(self, odom: Odometry, out: StepOutput) -> None:
         self.counts["odometry"] += 1
-        arrived = self._last_arrival_t is None or odom.t_s > self._last_arrival_t
-        arrived = arrived and all(
-            np.all(np.isfinite(a)) for a in (odom.pose.position_m, odom.pose.quaternion_wxyz, odom.twist.linear_m_s, odom.twist.angular_rad_s)
-        )
+        arrived = (self._last_arrival_t is None or odom.t_s > self._last_arrival_t) and finite_message(odom)
         filtered = self.pose_source.step(odom)
         if filtered is None:
             out.events.append(AutonomyEvent(odom.t_s, "rejected", "odometry refused by the pose source (gated, non-finite or out of order)"))

@@ -41,7 +41,7 @@ from core.config import Config, EstimatorConfig, SyncConfig
 from core.geometry import euler_to_matrix, quat_from_euler, quat_to_euler, wrap_angle
 from core.types import Odometry, Pose, Twist
 
-__all__ = ["Estimator", "OdometrySmoother", "make_pose_source", "state_from_odometry", "PoseSource"]
+__all__ = ["Estimator", "OdometrySmoother", "make_pose_source", "state_from_odometry", "finite_message", "PoseSource"]
 
 # state indices
 _P = slice(0, 3)
@@ -65,7 +65,8 @@ def state_from_odometry(message: Odometry) -> np.ndarray:
     return np.concatenate([message.pose.position_m, euler, message.twist.linear_m_s, message.twist.angular_rad_s])
 
 
-def _finite_message(message) -> bool:
+def finite_message(message) -> bool:
+    """True when every number of an Odometry-like message is finite."""
     try:
         parts = (message.t_s, message.pose.position_m, message.pose.quaternion_wxyz,
                  message.twist.linear_m_s, message.twist.angular_rad_s)
@@ -127,7 +128,7 @@ class Estimator:
     def step(self, message: Odometry) -> Odometry | None:
         """Fuse one odometry message; the filtered pose and twist at its time, or None if (part
         of) it was refused."""
-        if not _finite_message(message):
+        if not finite_message(message):
             return self._refuse("nonfinite")
         t = float(message.t_s)
         if self._last_t is not None and t <= self._last_t:
@@ -276,7 +277,7 @@ class OdometrySmoother:
         self.latest = None
 
     def step(self, message: Odometry) -> Odometry | None:
-        if not _finite_message(message):
+        if not finite_message(message):
             self.gate_counts["nonfinite"] += 1
             self.gated += 1
             return None

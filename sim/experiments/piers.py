@@ -17,21 +17,16 @@ import time
 import numpy as np
 
 from core.config import Config
+from core.control.estimator import state_from_odometry
 from core.control.nmpc import Nmpc
-from core.geometry import quat_to_euler, wrap_angle
+from core.geometry import wrap_angle
 from core.perception.pipeline import Perception
 from core.perception.structures import fit_vertical_cylinders
 from core.types import Odometry, SonarFrame, TiltAngle
 from sim.scenario import Scenario, ScenarioError
 from sim.simulator import Simulator
 
-__all__ = ["run_piers", "run_random_layouts", "state_from_odometry", "scan_headings_rad", "pier_layout"]
-
-
-def state_from_odometry(odometry: Odometry) -> np.ndarray:
-    """The 12-state the controller sees: pose from the odometry, body velocity from its twist."""
-    eta = np.concatenate([odometry.pose.position_m, quat_to_euler(odometry.pose.quaternion_wxyz)])
-    return np.concatenate([eta, odometry.twist.linear_m_s, odometry.twist.angular_rad_s])
+__all__ = ["run_piers", "run_random_layouts", "scan_headings_rad", "pier_layout"]
 
 
 def _sweep_period_s(config: Config) -> float:
