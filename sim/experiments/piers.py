@@ -1,6 +1,7 @@
 """``tiltscan experiment piers``: the paper's Table 2 measurement in the simulator.
 
-The ROV holds station (the NMPC on a fixed setpoint) while the head sweeps; between sweeps it
+The ROV holds station (the Autonomy with a hold mission: the NMPC on a fixed setpoint) while the
+head sweeps; between sweeps it
 turns in place to each of the scenario's ``scan_headings_deg`` (or, when it gives none, towards
 each group of piers in range) so that every pier falls inside the fan. A scenario may list
 further ``scan_stations_m``: the ROV moves to each at 0.3 m/s and scans again there. The perception stage builds and filters the cloud; vertical cylinders are then fitted to it
@@ -17,12 +18,9 @@ import time
 import numpy as np
 
 from core.config import Config
-from core.control.estimator import state_from_odometry
-from core.control.nmpc import Nmpc
+from core.autonomy import Autonomy
 from core.geometry import wrap_angle
-from core.perception.pipeline import Perception
 from core.perception.structures import fit_vertical_cylinders
-from core.types import Odometry, SonarFrame, TiltAngle
 from sim.scenario import Scenario, ScenarioError
 from sim.simulator import Simulator
 
@@ -119,38 +117,36 @@ def run_piers(scenario: Scenario, *, seed: int | None = None, config: Config | N
     config = config or scenario.config()
     wall0 = time.perf_counter()
     sim = Simulator(scenario, config=config, seed=seed)
-    perception = Perception(config)
-    mpc = Nmpc(config.mpc, config.rov)
+    heading = math.radians(scenario.start_yaw_deg)
+    autonomy = Autonomy(config, hold_m=scenario.start_m, hold_yaw_rad=heading)
     stations = [np.array(scenario.start_m, dtype=float)] + [np.array(s, dtype=float) for s in scenario.scan_stations_m]
     control_dt = 1.0 / config.mpc.rate_hz
     sweep_s = _sweep_period_s(config)
-    state = None
 
-    def tick(reference) -> None:
-        nonlocal state
+    def tick(station, yaw: float) -> None:
+        autonomy.set_mission(hold_m=station, hold_yaw_rad=yaw)
         for message in sim.step(control_dt):
-            if isinstance(message, (SonarFrame, TiltAngle, Odometry)):
-                perception.step(message)
-            if isinstance(message, Odometry):
-                state = state_from_odometry(message)
-        if state is not None:
-            sim.command_thrust(mpc.step(t_s=sim.time_s, state=state, reference=reference))
+            out = autonomy.step(message)
+            if out.tilt is not None:
+                sim.command_tilt(out.tilt)
+            if out.thrust is not None:
+                sim.command_thrust(out.thrust)
 
     try:
-        heading = math.radians(scenario.start_yaw_deg)
         for i, station in enumerate(stations):
             if i > 0:  # transit to the next station at a walking pace of 0.3 m/s, then scan
+                state = autonomy.state
                 start = state[0:3].copy() if state is not None else stations[i - 1]
                 legs = max(1, int(np.linalg.norm(station - start) / (0.3 * control_dt)))
                 for k in range(1, legs + 1):
-                    tick(np.array([*(start + (station - start) * k / legs), heading]))
+                    tick(start + (station - start) * k / legs, heading)
             headings = scan_headings_rad(scenario, station, hfov_deg=config.sonar.hfov_deg, range_m=config.sonar.range_m)
             for heading in headings:
-                reference = np.array([*station, heading])
                 settled_at = None
                 t_heading = sim.time_s
                 while True:
-                    tick(reference)
+                    tick(station, heading)
+                    state = autonomy.state
                     if state is not None and settled_at is None:
                         yaw_error = abs(float(wrap_angle(state[5] - heading)))
                         if yaw_error < math.radians(settle_tolerance_deg) and abs(state[11]) < 0.05:
@@ -159,6 +155,7 @@ def run_piers(scenario: Scenario, *, seed: int | None = None, config: Config | N
                         break
                     if sim.time_s - t_heading > 60.0 + sweep_s:
                         break  # could not settle: go on with what the map has
+        perception = autonomy.perception
         cloud = perception.cloud()
         structures = fit_vertical_cylinders(cloud.points_m, seed=0 if seed is None else seed)
         sim_time = sim.time_s
