@@ -63,7 +63,6 @@ def run_mission(
     max_sim_s: float = 300.0,
     config: Config | None = None,
     log: RunLog | None = None,
-    recorder=None,
 ) -> dict:
     """Fly the scenario's mission; return the JSON summary of ``tiltscan run``."""
     if scenario.hold or not scenario.waypoints_m:
@@ -85,22 +84,16 @@ def run_mission(
     try:
         while sim.time_s < max_sim_s - 1e-9 and reached < len(waypoints):
             for message in sim.step(dt):
-                if recorder is not None:
-                    recorder.write(message)
                 out = autonomy.step(message)
                 if out.tilt is not None:
                     sim.command_tilt(out.tilt)
                 if out.thrust is not None:
                     sim.command_thrust(out.thrust)
-                    if recorder is not None:
-                        recorder.write(out.thrust)
                 for e in out.events:
                     if e.active is not None:
                         failsafe_events.append(f"{e.t_s:.2f}s {e.kind} {'on' if e.active else 'off'}: {e.detail}")
                     if log is not None:
                         log.events.append((e.t_s, e.kind, e.detail))
-                if recorder is not None:
-                    recorder.write_step(out)
             truth = sim.truth()
             pos = truth.state[0:3]
             path += float(np.linalg.norm(pos - last_pos))

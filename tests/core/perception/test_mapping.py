@@ -21,7 +21,7 @@ def _plane(rng, n_side=60, spacing=0.05, z=-5.0, noise=0.005):
     return pts
 
 
-def _frames(seed=0, n_frames=160, beams=200):
+def _frames(fan_ping, seed=0, n_frames=160, beams=200):
     """Sonar-like frames: a fan of rays from a fixed head sweeping -30 .. +5 deg, each ray at a
     random elevation in the 12 deg aperture, first hit on a floor (z = -8) or on two round piers,
     2 cm range noise, 3 % speckle at random ranges."""
@@ -34,23 +34,7 @@ def _frames(seed=0, n_frames=160, beams=200):
         tilt = math.radians(-30 + (step if (i // 36) % 2 == 0 else 35 - step))
         yaw = math.radians(90.0 + 25.0 * math.sin(i / 40.0))
         bearing = yaw + np.linspace(-math.radians(35), math.radians(35), beams)
-        elev = tilt + rng.uniform(-math.radians(6), math.radians(6), beams)
-        d = np.c_[np.cos(elev) * np.cos(bearing), np.cos(elev) * np.sin(bearing), np.sin(elev)]
-        t = np.full(beams, np.inf)
-        down = d[:, 2] < -1e-9
-        t[down] = (-8.0 - p0[2]) / d[down, 2]
-        a = (d[:, :2] ** 2).sum(axis=1)
-        for c in piers:
-            o = p0[:2] - c
-            b = d[:, :2] @ o
-            disc = b * b - a * (o @ o - 1.0)
-            th = np.where(disc > 0, (-b - np.sqrt(np.maximum(disc, 0))) / a, np.inf)
-            t = np.minimum(t, np.where(th > 0, th, np.inf))
-        r = t + rng.normal(0.0, 0.02, beams)
-        speckle = rng.random(beams) < 0.03
-        r[speckle] = rng.uniform(1.0, 10.0, int(speckle.sum()))
-        ok = np.isfinite(r) & (r < 10.0)
-        out.append((p0 + r[ok, None] * d[ok]).astype(np.float32))
+        out.append(fan_ping(rng, origin_m=p0, bearings_rad=bearing, tilt_rad=tilt, piers_xy=piers, radius_m=1.0))
     return out
 
 
@@ -103,11 +87,11 @@ def test_depth_filter_eq12_and_live_toggle():
     assert np.all(delta.points_m[:, 2] < -9.6)
 
 
-def test_incremental_filter_matches_the_full_filter():
+def test_incremental_filter_matches_the_full_filter(fan_ping):
     cfg = MappingConfig()
     m = Map(cfg)
     incremental_steps = 0
-    for frame in _frames():
+    for frame in _frames(fan_ping):
         m.add(frame, t_s=0.0)
         incremental_steps += not m.last_info["full_pass"]
     assert incremental_steps > 100
@@ -122,10 +106,10 @@ def test_incremental_filter_matches_the_full_filter():
     assert np.array_equal(kept, m.labels()["inlier"] & (stored[:, 2] >= cfg.depth_min_z_m))
 
 
-def test_step_cost_does_not_depend_on_the_map_size():
+def test_step_cost_does_not_depend_on_the_map_size(fan_ping):
     """The work of an incremental step (points searched, support gathered) is local: a map that
     also holds a far-away copy of the same data does the same work for the same frame."""
-    frames = _frames(seed=3, n_frames=120)
+    frames = _frames(fan_ping, seed=3, n_frames=120)
     warm = np.concatenate(frames[:80])
     small, big = Map(refresh_points=0), Map(refresh_points=0)
     small.add(warm, t_s=0.0)
@@ -189,10 +173,10 @@ def test_bad_input_names_the_argument_and_changes_nothing(kwargs, name):
     assert m.counts["raw"] == before[0]["raw"] + 3
 
 
-def test_delta_accounting_and_cloud_types():
+def test_delta_accounting_and_cloud_types(fan_ping):
     m = Map()
     seen = 0
-    for i, frame in enumerate(_frames(seed=6, n_frames=60)):
+    for i, frame in enumerate(_frames(fan_ping, seed=6, n_frames=60)):
         kept_before = m.counts["kept"]
         delta = m.add(frame, t_s=float(i), intensity=np.full(len(frame), 190, np.uint8))
         assert isinstance(delta, Cloud)
@@ -208,9 +192,9 @@ def test_delta_accounting_and_cloud_types():
     assert np.all(cloud.intensity == 190)
 
 
-def test_set_config_k_alpha_and_store_rebuild():
+def test_set_config_k_alpha_and_store_rebuild(fan_ping):
     m = Map()
-    for frame in _frames(seed=7, n_frames=80):
+    for frame in _frames(fan_ping, seed=7, n_frames=80):
         m.add(frame, t_s=0.0)
     stored = m.stored().points_m
     # outlier_k: a full pass at the next step, equal to the open3d reference

@@ -144,7 +144,7 @@ def test_bad_input_names_the_argument(points, options, name):
         fit_vertical_cylinders(points, **options)
 
 
-def _sonar_frames(seed=0):
+def _sonar_frames(fan_ping, seed=0):
     """The Table 2 layout (three piers, diameter 1.973 m, spacings 6.178 / 6.702 m) scanned from
     5.5 m in front of the middle pier at 3 m depth: the head sweeps -30 .. +5 deg at 1 deg per
     ping while the vehicle turns to each pier; rays at random elevations in the 12 deg aperture,
@@ -159,28 +159,12 @@ def _sonar_frames(seed=0):
             step = i % 36
             tilt = math.radians(-30 + (step if i < 36 else 35 - step))
             bearing = math.radians(heading) + np.linspace(-math.radians(35), math.radians(35), 300)
-            elev = tilt + rng.uniform(-math.radians(6), math.radians(6), 300)
-            d = np.c_[np.cos(elev) * np.cos(bearing), np.cos(elev) * np.sin(bearing), np.sin(elev)]
-            t = np.full(300, np.inf)
-            down = d[:, 2] < -1e-9
-            t[down] = (-8.0 - p0[2]) / d[down, 2]
-            a = (d[:, :2] ** 2).sum(axis=1)
-            for c in piers:
-                o = p0[:2] - c
-                b = d[:, :2] @ o
-                disc = b * b - a * (o @ o - radius**2)
-                th = np.where(disc > 0, (-b - np.sqrt(np.maximum(disc, 0))) / a, np.inf)
-                t = np.minimum(t, np.where(th > 0, th, np.inf))
-            r = t + rng.normal(0.0, 0.02, 300)
-            speckle = rng.random(300) < 0.03
-            r[speckle] = rng.uniform(1.0, 10.0, int(speckle.sum()))
-            ok = np.isfinite(r) & (r < 10.0)
-            frames.append((p0 + r[ok, None] * d[ok]).astype(np.float32))
+            frames.append(fan_ping(rng, origin_m=p0, bearings_rad=bearing, tilt_rad=tilt, piers_xy=piers, radius_m=radius))
     return frames, piers, radius
 
 
-def test_table2_layout_through_the_map():
-    frames, piers, radius = _sonar_frames()
+def test_table2_layout_through_the_map(fan_ping):
+    frames, piers, radius = _sonar_frames(fan_ping)
     m = Map(MappingConfig())
     for i, frame in enumerate(frames):
         m.add(frame, t_s=0.1 * i)
