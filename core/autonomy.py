@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -35,36 +34,11 @@ from core.control.rov_model import allocate
 from core.geometry import euler_to_matrix
 from core.perception.pipeline import Perception
 from core.planning.replan import Planner
-from core.types import Cloud, Odometry, PlannerOutput, SonarFrame, ThrustCommand, TiltAngle, TiltCommand, Trajectory, VehicleEvent
+from core.types import AutonomyEvent, Cloud, Odometry, PlannerOutput, SonarFrame, ThrustCommand, TiltAngle, StepOutput, TiltCommand, Trajectory, VehicleEvent
 
 __all__ = ["Autonomy", "AutonomyEvent", "StepOutput", "FAILSAFES"]
 
 FAILSAFES = ("sonar_timeout", "odometry_timeout", "planner_hold", "mpc_hold")
-
-
-@dataclass(frozen=True)
-class AutonomyEvent:
-    """Something the autonomy did or noticed at ``t_s``: ``kind`` (a failsafe name with
-    ``active`` True/False, "rejected", "dropped_frame", "vehicle", or a planner event kind)."""
-
-    t_s: float
-    kind: str
-    detail: str = ""
-    active: bool | None = None
-
-
-@dataclass
-class StepOutput:
-    """What one step produced; fields are None when that step did not produce them."""
-
-    t_s: float
-    cloud_delta: Cloud | None = None
-    trajectory: Trajectory | None = None  # set when the trajectory changed
-    prediction: np.ndarray | None = None  # (N+1, 12) MPC prediction, on control ticks
-    thrust: ThrustCommand | None = None
-    tilt: TiltCommand | None = None
-    events: list[AutonomyEvent] = field(default_factory=list)
-    timings_ms: dict[str, float] = field(default_factory=dict)
 
 
 class Autonomy:

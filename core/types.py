@@ -347,7 +347,7 @@ class Cloud:
         return Cloud(np.zeros((0, 3), np.float32), np.zeros(0), np.zeros(0, np.uint8))
 
 
-Message = Union[SonarFrame, Odometry, TiltAngle, ThrustCommand, TiltCommand, VehicleEvent]
+Message = Union[SonarFrame, Odometry, TiltAngle, ThrustCommand, TiltCommand, VehicleEvent]  # what a Vehicle emits or accepts
 
 
 # --------------------------------------------------------------------------------------------
@@ -565,3 +565,34 @@ class PlannerOutput:
             if not isinstance(e, PlannerEvent):
                 raise ValueError(f"PlannerOutput.events[{i}]: expected PlannerEvent, got {type(e).__name__}")
         _set(self, "events", events)
+
+
+# --------------------------------------------------------------------------------------------
+# Autonomy: what one Autonomy.step() hands to the console, the runner and recordings.
+
+__all__ += ["AutonomyEvent", "StepOutput"]
+
+
+@dataclass(frozen=True)
+class AutonomyEvent:
+    """Something the autonomy did or noticed at ``t_s``: ``kind`` (a failsafe name with
+    ``active`` True/False, "rejected", "dropped_frame", "vehicle", or a planner event kind)."""
+
+    t_s: float
+    kind: str
+    detail: str = ""
+    active: bool | None = None
+
+
+@dataclass
+class StepOutput:
+    """What one step produced; fields are None when that step did not produce them."""
+
+    t_s: float
+    cloud_delta: Cloud | None = None
+    trajectory: Trajectory | None = None  # set when the trajectory changed
+    prediction: np.ndarray | None = None  # (N+1, 12) MPC prediction, on control ticks
+    thrust: ThrustCommand | None = None
+    tilt: TiltCommand | None = None
+    events: list[AutonomyEvent] = field(default_factory=list)
+    timings_ms: dict[str, float] = field(default_factory=dict)
