@@ -118,6 +118,7 @@ class RaycastConfig:
     speckle: bool = _f(True, "multiplicative Rayleigh speckle")
     background_level: float = _f(14.0, "mean of the additive background noise", unit="grey levels", lo=0.0, hi=255.0)
     background_std: float = _f(7.0, "std of the additive background noise", unit="grey levels", lo=0.0, hi=255.0)
+    noise_bank: int = _f(4, "speckle and noise fields drawn once (each 2x the image per axis); a ping uses a random window of one (0: fresh fields every ping)", lo=0, hi=64)
     azimuth_blur: bool = _f(True, "blur across beams standing in for the beam pattern (width = beam_width_deg)")
     range_blur_bins: float = _f(0.7, "Gaussian sigma of the pulse along range", unit="bins", lo=0.0, hi=20.0)
     multipath_gain: float = _f(0.0, "relative strength of a surface-bounce ghost (0 = off, as in the paper)", lo=0.0, hi=1.0)

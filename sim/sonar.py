@@ -30,9 +30,13 @@ Gaussian background noise in grey levels (its own fields: level and std 0 turn i
 not depend on ``speckle``). The fan image is rendered with :class:`core.perception.fan.FanRenderer`.
 
 Random numbers: one ``numpy.random.Generator`` made from ``seed`` draws, every ping, the seeds of
-OpenCV's (thread-local) RNG, which then fills the 512 x 512 speckle and noise fields: ``cv2.randn``
-takes ~0.4 ms per field here where ``Generator.standard_normal(dtype=float32)`` takes ~2 ms. The
-same seed and world therefore still give bit-identical images.
+OpenCV's (thread-local) RNG, which fills the speckle and noise fields: ``cv2.randn`` takes ~0.4 ms
+per 512 x 512 field here where ``Generator.standard_normal(dtype=float32)`` takes ~2 ms. With
+``noise_bank`` = K > 0 (the default), K speckle and K background fields twice the image size in
+each axis are drawn once after a reset, and each ping multiplies and adds a window of one of them
+at a random offset: windows of a stationary field have the same marginal statistics and grain, and
+a ping saves ~1.7 ms (three 512 x 512 draws and two blurs). The same seed and world therefore still
+give bit-identical images.
 
 Rays: ``pybullet.rayTestBatch`` costs ~1.6 us per ray that hits a GEOM_BOX here and ~0.7 us per
 ray that hits a GEOM_MESH (Bullet's convex cast vs an analytic triangle test): static worlds built
@@ -210,11 +214,13 @@ class SonarRaycaster:
                                     * float(np.sum(self._k_range.astype(np.float64) ** 2)))
         self._noise_buf = np.empty(shape, dtype=np.float32)
         self._config = cfg
+        self._bank = None  # (speckle, background) field banks, drawn at the next ping
 
     def reset(self, seed: int) -> None:
         """Restart the noise from ``seed`` and zero the counters."""
         _check_int("seed", seed, 0)
         self._rng = np.random.default_rng(int(seed))
+        self._bank = None
         self.pings = 0
         self.last_ping_ms = 0.0
         self.last_hits = 0
@@ -283,9 +289,7 @@ class SonarRaycaster:
         echo = self._echo(pos, rot, dirs, body, frac, normal.reshape(-1, 3))
         grey = display_grey(echo, gain=cfg.gain, out=echo)
         if cfg.background_std > 0.0 or cfg.background_level > 0.0:
-            cv2.setRNGSeed(int(self._rng.integers(0, 2**31 - 1)))
-            cv2.randn(self._noise_buf, cfg.background_level, cfg.background_std)
-            grey += self._noise_buf
+            grey += self._background()
         np.clip(grey, 0.0, 255.0, out=grey)
         polar = np.rint(grey, out=grey).astype(np.uint8)
         t2 = time.perf_counter()
@@ -349,16 +353,53 @@ class SonarRaycaster:
         if cfg.multipath_gain > 0.0 and depth_m > 0.0 and sel.size:
             echo += self._ghost(echo, depth_m, cfg.multipath_gain)
         if cfg.speckle and sel.size:
-            echo *= self._speckle()
+            echo *= self._speckle_field()
         return echo
 
-    def _speckle(self) -> np.ndarray:
+    def _window(self, which: int) -> np.ndarray:
+        """A random (n_bins, n_beams) window of a random field of bank ``which`` (0 speckle,
+        1 background); the banks are drawn from the ping RNG at the first ping after a reset."""
+        if self._bank is None:
+            count = self._config.noise_bank
+            n_bins, n_beams = self._spec.n_bins, self._spec.n_beams
+            speckle, background = [], []
+            for _ in range(count):
+                speckle.append(self._speckle((2 * n_bins, 2 * n_beams)))
+                background.append(self._draw_background((2 * n_bins, 2 * n_beams)))
+            self._bank = (speckle, background)
+        fields = self._bank[which]
+        k, oy, ox = self._rng.integers(0, (len(fields), self._spec.n_bins, self._spec.n_beams))
+        return fields[k][oy:oy + self._spec.n_bins, ox:ox + self._spec.n_beams]
+
+    def _background(self) -> np.ndarray:
+        """Additive background noise (n_bins, n_beams) float32 [grey levels]."""
+        if self._config.noise_bank > 0:
+            return self._window(1)
+        return self._draw_background(None)
+
+    def _draw_background(self, shape) -> np.ndarray:
+        cfg = self._config
+        out = self._noise_buf if shape is None else np.empty(shape, dtype=np.float32)
+        cv2.setRNGSeed(int(self._rng.integers(0, 2**31 - 1)))
+        cv2.randn(out, cfg.background_level, cfg.background_std)
+        return out
+
+    def _speckle_field(self) -> np.ndarray:
+        """Speckle power (n_bins, n_beams): a window of the bank, or a fresh field."""
+        if self._config.noise_bank > 0:
+            return self._window(0)
+        return self._speckle(None)
+
+    def _speckle(self, shape) -> np.ndarray:
         """Speckle power (n_bins, n_beams) float32: |h * z|^2 / E|h * z|^2, z complex white
         Gaussian, h the same range x beam blur as the echo (standing in for the amplitude PSF).
         Marginally Exp(1), i.e. a Rayleigh amplitude of unit mean square, with grains about as wide
         as the beam and as long as the pulse, as on real FLS images."""
         cv2.setRNGSeed(int(self._rng.integers(0, 2**31 - 1)))
-        re, im = self._speckle_buf
+        if shape is None:
+            re, im = self._speckle_buf
+        else:
+            re, im = np.empty(shape, dtype=np.float32), np.empty(shape, dtype=np.float32)
         cv2.randn(re, 0.0, 1.0)
         cv2.randn(im, 0.0, 1.0)
         if self._blur:

@@ -236,3 +236,23 @@ def test_bad_arguments_name_themselves(client):
         make(client, seed=-1)
     with pytest.raises(ValueError, match="echo"):
         display_grey(np.zeros((4, 4)), gain=1.0)
+
+
+@pytest.mark.parametrize("bank", [0, 4])
+def test_speckle_and_background_statistics(client, bank):
+    """Fresh fields and windows of the bank alike: speckle power ~ Exp(1) (mean 1, P(> 1) = e^-1),
+    background ~ N(level, std), a new pattern every ping."""
+    config = dataclasses.replace(RaycastConfig(), noise_bank=bank, background_level=20.0, background_std=5.0)
+    sonar = make(client, config=config, seed=3)
+    powers, noises = [], []
+    for _ in range(3):
+        powers.append(sonar._speckle_field().astype(np.float64).copy())
+        noises.append(sonar._background().astype(np.float64).copy())
+    for s in powers:
+        assert s.shape == (SPEC.n_bins, SPEC.n_beams)
+        assert abs(s.mean() - 1.0) < 0.1
+        assert abs(np.mean(s > 1.0) - math.exp(-1.0)) < 0.03
+    for n in noises:
+        assert abs(n.mean() - 20.0) < 0.3 and abs(n.std() - 5.0) < 0.3
+    assert np.mean(np.abs(powers[0] - powers[1]) > 0.1) > 0.5, "a new speckle pattern each ping"
+    assert not np.array_equal(noises[0], noises[1])
