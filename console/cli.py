@@ -129,55 +129,11 @@ def _cmd_experiment(args) -> int:
 
 
 def _cmd_bench(args) -> int:
-    result: dict = {}
-    if args.which in ("perception", "all"):
-        from core.perception.frontier import bench_frontier
-        from core.perception.mapping import bench_map
+    from sim.bench import PARTS, bench, table_text
 
-        result["frontier"] = bench_frontier(repeats=20 if args.quick else 50)
-        sizes = (10000, 100000) if args.quick else (10000, 100000, 300000)
-        result["map"] = bench_map(sizes=sizes, frames=10 if args.quick else 50)
-    if args.which in ("planner", "all"):
-        from sim.bench_planner import bench_planner
-
-        result["planner"] = bench_planner(quick=args.quick)
-    if args.which in ("sim", "all"):
-        from sim.openloop import run_open_loop
-        from sim.scenario import load_scenario
-
-        s = run_open_loop(load_scenario("pool"), seconds=5.0 if args.quick else 20.0, out_dir=None)
-        result["sim"] = {"sonar_frame_ms": s["sonar_frame_ms"], "rays_per_frame": s["rays_per_frame"],
-                         "physics_realtime_factor": s["physics_realtime_factor"], "open_loop_realtime_factor": s["realtime_factor"]}
-    if args.which in ("control", "all"):
-        from sim.bench_control import bench_control
-
-        result.update(bench_control(quick=args.quick))
-    print(json.dumps(result, indent=2) if args.json else _bench_text(result))
+    result = bench(parts=PARTS if args.which == "all" else (args.which,), quick=args.quick)
+    print(json.dumps(result, indent=2) if args.json else table_text(result))
     return 0
-
-
-def _bench_text(result: dict) -> str:
-    lines = []
-    if "frontier" in result:
-        f = result["frontier"]
-        lines.append(f"frontier: median {f['median_ms']:.3f} ms, reference {f['reference_median_ms']:.2f} ms, speedup {f['speedup']:.0f}x")
-    for size, m in result.get("map", {}).items():
-        lines.append(f"map at {size} points: median {m['median_ms']:.2f} ms, max {m['max_ms']:.2f} ms per frame")
-    if "planner" in result:
-        pl = result["planner"]
-        for key in ("pool", "forest"):
-            if key in pl:
-                lines.append(f"replan on {key}: median {pl[key]['median_ms']:.2f} ms, max {pl[key]['max_ms']:.2f} ms")
-        lines.append(f"planner pairs: {pl.get('pairs')} pairs, {pl.get('collisions')} collisions, {pl.get('failures')} failures")
-    if "sim" in result:
-        sm = result["sim"]
-        lines.append(f"sonar frame: median {sm['sonar_frame_ms']['median']:.2f} ms; physics {sm['physics_realtime_factor']:.0f}x real time")
-    if "chosen" in result:
-        c = result["chosen"]
-        lines.append(f"nmpc N={c['N']} {c['solver']}: median {c['median_ms']:.2f} ms, max {c['max_ms']:.2f} ms")
-    if "tracking" in result:
-        lines.append(f"tracking: {json.dumps(result['tracking'])}")
-    return "\n".join(lines)
 
 
 def _cmd_scenario(args) -> int:
@@ -257,7 +213,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_experiment)
 
     p = sub.add_parser("bench", help="time the stages, each beside its reference, min/median/max")
-    p.add_argument("which", nargs="?", choices=("perception", "planner", "control", "sim", "all"), default="all")
+    p.add_argument("which", nargs="?", choices=("perception", "planner", "control", "sim", "loop", "all"), default="all",
+                   help="one part (loop = the closed-loop realtime factor of the pool mission), or all")
     p.add_argument("--quick", action="store_true", help="fewer repeats and sizes (a smoke run)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_bench)

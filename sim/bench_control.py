@@ -39,6 +39,7 @@ from core.config import Config
 from core.control.estimator import make_pose_source, state_from_odometry
 from core.control.nmpc import QP_SOLVERS, Nmpc, make_stage_function
 from core.control.rov_model import ALLOCATION_A, allocate
+from core.timing import timing_stats as _stats
 from core.types import Odometry, ThrustCommand
 from sim.dynamics import VehicleDynamics
 from sim.odometry import OdometrySensor
@@ -74,13 +75,6 @@ def _quiet():
         for fd in (*saved, devnull):
             os.close(fd)
 
-
-def _stats(values) -> dict:
-    arr = np.asarray(values, dtype=float)
-    if arr.size == 0:
-        return {"min_ms": None, "median_ms": None, "p99_ms": None, "max_ms": None}
-    return {"min_ms": round(float(arr.min()), 3), "median_ms": round(float(np.median(arr)), 3),
-            "p99_ms": round(float(np.percentile(arr, 99)), 3), "max_ms": round(float(arr.max()), 3)}
 
 
 def open_water_scenario(*, start_m=(0.0, 0.0, -DEPTH_M), start_yaw_deg: float = 0.0,

@@ -33,6 +33,7 @@ from core.config import Config, PlannerConfig
 from core.planning.ego import EgoPlanner
 from core.planning.occupancy import Occupancy
 from core.planning.replan import Planner
+from core.timing import timing_stats
 from core.types import Cloud, Trajectory
 
 __all__ = ["bench_planner", "pool_cloud", "forest_cloud", "random_pairs", "trajectory_report"]
@@ -41,13 +42,6 @@ FOREST_PILLARS = 50
 PAIRS_PER_MAP = 100
 QUICK_PAIRS_PER_MAP = 10
 
-
-def _stats(values) -> dict:
-    arr = np.asarray(values, dtype=float)
-    if arr.size == 0:
-        return {"min_ms": None, "median_ms": None, "max_ms": None}
-    return {"min_ms": round(float(arr.min()), 3), "median_ms": round(float(np.median(arr)), 3),
-            "max_ms": round(float(arr.max()), 3)}
 
 
 def pool_cloud(*, quick: bool = False, occupancy: Occupancy | None = None) -> tuple[Cloud, list[float], np.ndarray]:
@@ -182,8 +176,8 @@ def _run_pairs(occupancy: Occupancy, config: PlannerConfig, pairs, points: np.nd
         collisions += int(rep["collides"])
         violations += int(rep["limit_violation"])
         clearance = min(clearance, rep["min_clearance_m"])
-    avoid = _stats(avoid_ms)
-    return {**_stats(ms), "pairs": len(pairs), "failures": failures, "collisions": collisions,
+    avoid = timing_stats(avoid_ms)
+    return {**timing_stats(ms), "pairs": len(pairs), "failures": failures, "collisions": collisions,
             "limit_violations": violations, "fallbacks": fallbacks, "time_reallocated": realloc,
             "start_velocity_scaled": scaled, "avoiding": {"pairs": len(avoid_ms), "median_ms": avoid["median_ms"],
                                                           "max_ms": avoid["max_ms"]},
@@ -216,7 +210,7 @@ def _fly_mission(config: Config, cloud: Cloud, *, quick: bool) -> dict:
         out = planner.step(t, position_m=position, velocity_m_s=velocity)
         holds += sum(e.kind == "hold" for e in out.events)
     ms = planner.replan_ms
-    return {**_stats(ms), "replans": len(ms), "completed": out.status.mode == "done", "time_s": round(t, 1),
+    return {**timing_stats(ms), "replans": len(ms), "completed": out.status.mode == "done", "time_s": round(t, 1),
             "collisions": collisions, "holds": holds, "failures": planner.failures}
 
 
@@ -249,7 +243,7 @@ def bench_planner(*, quick: bool = False, seed: int = 0) -> dict:
 
     seen_cloud = Cloud(seen, np.zeros(len(seen)), np.zeros(len(seen), np.uint8))
     mission = _fly_mission(config, seen_cloud, quick=quick)
-    upd = _stats(update_ms)
+    upd = timing_stats(update_ms)
     return {
         "pool": pool,
         "forest": forest_result,

@@ -13,6 +13,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from core.timing import timing_stats
 from core.types import SonarFrame, VehicleEvent
 from sim.scenario import Scenario
 from sim.simulator import Simulator
@@ -21,11 +22,11 @@ __all__ = ["run_open_loop", "stats_ms"]
 
 
 def stats_ms(values: list[float]) -> dict[str, float]:
-    """min / median / max of a list of milliseconds (zeros when empty)."""
+    """min / median / max of a list of milliseconds (zeros when empty), keys without the unit."""
     if not values:
         return {"min": 0.0, "median": 0.0, "max": 0.0}
-    arr = np.asarray(values, dtype=float)
-    return {"min": round(float(arr.min()), 3), "median": round(float(np.median(arr)), 3), "max": round(float(arr.max()), 3)}
+    s = timing_stats(values)
+    return {"min": s["min_ms"], "median": s["median_ms"], "max": s["max_ms"]}
 
 
 def run_open_loop(

@@ -1,0 +1,34 @@
+"""Timing summaries shared by every benchmark: one definition of min / median / p99 / max."""
+
+from __future__ import annotations
+
+import time
+from typing import Callable
+
+import numpy as np
+
+__all__ = ["timing_stats", "time_calls"]
+
+
+def timing_stats(values_ms) -> dict:
+    """``{"min_ms", "median_ms", "p99_ms", "max_ms"}`` of durations in milliseconds, rounded to
+    1 us; all None when there are none."""
+    arr = np.asarray(list(values_ms), dtype=float)
+    if arr.size == 0:
+        return {"min_ms": None, "median_ms": None, "p99_ms": None, "max_ms": None}
+    return {"min_ms": round(float(arr.min()), 3), "median_ms": round(float(np.median(arr)), 3),
+            "p99_ms": round(float(np.percentile(arr, 99)), 3), "max_ms": round(float(arr.max()), 3)}
+
+
+def time_calls(fn: Callable[[], object], *, repeats: int, warmup: int = 1) -> list[float]:
+    """Wall time of ``repeats`` calls of ``fn()`` [ms], after ``warmup`` untimed calls."""
+    if not isinstance(repeats, int) or repeats < 1:
+        raise ValueError(f"repeats: must be an integer >= 1, got {repeats!r}")
+    for _ in range(warmup):
+        fn()
+    out = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        out.append(1e3 * (time.perf_counter() - t0))
+    return out

@@ -1,0 +1,208 @@
+"""``tiltscan bench``: every stage's time beside a reference measured in the same run.
+
+Each row of ``stages`` has the stage's ``min_ms`` / ``median_ms`` / ``max_ms``, what its
+``reference`` is, the reference's own ``reference_median_ms`` / ``reference_max_ms``, and
+``ratio`` = reference median / stage median (how many times faster than the reference, or for a
+budget, how many times the stage fits in it). The references:
+
+- frontier extraction: the literal per-ray loop of Algorithm 1 (same image, same points);
+- projection: eq. 6-9 written out per point, with a Python loop for the pose smoothing;
+- map update and filter at 10k / 100k / 300k points: one full open3d statistical filter of the whole
+  map (what a per-frame filter costs without the incremental one);
+- occupancy update: rebuilding the occupancy grid from the whole cloud;
+- replan: the planner's budget, one replan period (1 / ``planner.replan_rate_hz``);
+- NMPC step: CasADi's textbook RTI (``sqpmethod`` + OSQP, one SQP iteration) on the same problem;
+- sonar frame: the same pings cast against the world built from PyBullet primitives instead of
+  triangle meshes (the alternative the simulator chose against);
+- physics step: real time (one physics period); the ratio is the physics' realtime factor;
+- closed loop: real time; the ratio is the pool mission's headless realtime factor (target 5).
+
+The stage benchmarks of the perception, planner and control modules are its parts; their full
+reports stay beside the table (``details``).
+"""
+
+from __future__ import annotations
+
+import math
+import platform
+import time
+
+from core.config import Config
+from core.timing import timing_stats
+
+__all__ = ["bench", "PARTS", "stage_row"]
+
+PARTS = ("perception", "planner", "control", "sim", "loop")
+CLOSED_LOOP_TARGET = 5.0
+
+
+def stage_row(stats: dict, *, reference: str, reference_stats: dict | None = None, budget_ms: float | None = None) -> dict:
+    """One row of the table from a :func:`core.timing.timing_stats` dict and its reference, either
+    measured (``reference_stats``) or a budget (``budget_ms``)."""
+    row = {k: stats.get(k) for k in ("min_ms", "median_ms", "max_ms")}
+    row["reference"] = reference
+    if reference_stats is not None:
+        row["reference_median_ms"] = reference_stats.get("median_ms")
+        row["reference_max_ms"] = reference_stats.get("max_ms")
+    else:
+        row["reference_median_ms"] = row["reference_max_ms"] = None if budget_ms is None else round(float(budget_ms), 3)
+    med, ref = row["median_ms"], row["reference_median_ms"]
+    row["ratio"] = round(ref / med, 1) if med and ref else None
+    return row
+
+
+def _perception(quick: bool, stages: dict, details: dict) -> None:
+    from core.perception.frontier import bench_frontier
+    from core.perception.mapping import bench_map
+    from core.perception.projection import bench_projection
+
+    f = bench_frontier(repeats=20 if quick else 50)
+    details["frontier"] = f
+    stages["frontier"] = stage_row(
+        {"min_ms": f["min_ms"], "median_ms": f["median_ms"], "max_ms": f["max_ms"]},
+        reference="literal Algorithm 1, one Python loop per ray",
+        reference_stats={"median_ms": f["reference_median_ms"], "max_ms": f["reference_max_ms"]},
+    )
+    p = bench_projection(repeats=50 if quick else 200)
+    details["projection"] = p
+    stages["projection"] = stage_row(p, reference=p["reference"],
+                                     reference_stats={"median_ms": p["reference_median_ms"], "max_ms": p["reference_max_ms"]})
+    sizes = (10000, 100000) if quick else (10000, 100000, 300000)
+    m = bench_map(sizes=sizes, frames=10 if quick else 50)
+    details["map"] = m
+    for size, row in m.items():
+        stages[f"map_{size}"] = stage_row(row, reference="full open3d statistical filter of the whole map",
+                                          reference_stats={"median_ms": row["full_filter_ms"], "max_ms": row["full_filter_ms"]})
+
+
+def _planner(quick: bool, stages: dict, details: dict) -> None:
+    from sim.bench_planner import bench_planner
+
+    pl = bench_planner(quick=quick)
+    details["planner"] = pl
+    occ = pl["occupancy"]
+    stages["occupancy_update"] = stage_row(occ, reference="occupancy grid rebuilt from the whole cloud",
+                                           reference_stats={"median_ms": occ["rebuild_ms"], "max_ms": occ["rebuild_ms"]})
+    budget = 1e3 / Config().planner.replan_rate_hz
+    for key in ("pool", "forest"):
+        stages[f"replan_{key}"] = stage_row(pl[key], reference="budget: one replan period", budget_ms=budget)
+
+
+def _control(quick: bool, stages: dict, details: dict) -> None:
+    from sim.bench_control import bench_control
+
+    c = bench_control(quick=quick)
+    details["control"] = c
+    ref = c.get("reference") or {}
+    stages["nmpc_step"] = stage_row(c["chosen"], reference=ref.get("implementation", "sqpmethod + osqp RTI"), reference_stats=ref)
+
+
+def _sim(quick: bool, stages: dict, details: dict) -> None:
+    from sim.scenario import load_scenario
+    from sim.simulator import Simulator
+    from sim.sonar import SonarRaycaster
+
+    scenario = load_scenario("pool")
+    config = scenario.config()
+    seconds = 5.0 if quick else 20.0
+    sim = Simulator(scenario, config=config, seed=0)
+    poses = []
+    try:
+        steps = 0
+        while sim.time_s < seconds:
+            before = sim.frames
+            sim.step(0.1)
+            steps += 1
+            if sim.frames > before:
+                truth = sim.truth()
+                poses.append((truth.sonar_position_m.copy(), truth.sonar_quat_wxyz.copy()))
+        frame_ms = list(sim.sonar_ms)
+        physics_steps = int(round(sim.time_s * config.sim.physics_hz))
+        physics_ms = 1e3 * sim.physics_wall_s / max(physics_steps, 1)
+        # The reference: the same pings cast against the primitive-shape copy of the world.
+        world = sim.world
+        primitives = SonarRaycaster(world.collision_client, spec=config.sonar.spec(), config=config.raycast,
+                                    reflectivity={}, default_reflectivity=config.raycast.reflectivity,
+                                    fan_height_px=config.sonar.fan_height_px, seed=0, ignore_body_ids=(world.hull_id,))
+        ref_ms = []
+        for position, quat in poses[: 20 if quick else 60]:
+            t0 = time.perf_counter()
+            primitives.ping(position, quat)
+            ref_ms.append(1e3 * (time.perf_counter() - t0))
+    finally:
+        sim.close()
+    frames = timing_stats(frame_ms)
+    details["sim"] = {"sonar_frame": frames, "rays_per_frame": int(sim.sonar.rays_per_ping), "frames": len(frame_ms),
+                      "primitive_world_frame": timing_stats(ref_ms), "physics_step_ms": round(physics_ms, 4),
+                      "physics_hz": config.sim.physics_hz, "physics_realtime_factor": round(sim.time_s / max(sim.physics_wall_s, 1e-9), 1)}
+    stages["sonar_frame"] = stage_row(frames, reference="the same pings on a world of PyBullet primitives", reference_stats=timing_stats(ref_ms))
+    physics = {"min_ms": round(physics_ms, 4), "median_ms": round(physics_ms, 4), "max_ms": round(physics_ms, 4)}
+    stages["physics_step"] = stage_row(physics, reference="budget: real time, one physics period", budget_ms=1e3 / config.sim.physics_hz)
+    stages["physics_step"]["note"] = "mean over the run (steps are too short to time one by one)"
+
+
+def _loop(quick: bool, stages: dict, details: dict) -> None:
+    from sim.runner import run_mission
+    from sim.scenario import load_scenario
+
+    result = run_mission(load_scenario("pool"), seed=0, max_sim_s=40.0 if quick else 300.0)
+    rtf = result["realtime_factor"]
+    details["closed_loop"] = {k: result[k] for k in ("success", "sim_time_s", "wall_time_s", "realtime_factor", "timings_ms")}
+    stages["closed_loop"] = {
+        "sim_time_s": result["sim_time_s"], "wall_time_s": result["wall_time_s"], "realtime_factor": rtf,
+        "reference": "real time", "ratio": rtf, "target_ratio": CLOSED_LOOP_TARGET, "meets_target": bool(rtf >= CLOSED_LOOP_TARGET),
+        "complete_mission": not quick,
+    }
+
+
+_RUNNERS = {"perception": _perception, "planner": _planner, "control": _control, "sim": _sim, "loop": _loop}
+
+
+def bench(*, parts=PARTS, quick: bool = False) -> dict:
+    """Run the chosen ``parts`` (of :data:`PARTS`); returns ``{"stages", "details", "machine",
+    "wall_s"}`` plus, for the perception part, the ``frontier`` and ``map`` summaries at the top
+    level (the keys the perception benchmark has always printed)."""
+    parts = tuple(parts)
+    for p in parts:
+        if p not in _RUNNERS:
+            raise ValueError(f"parts: unknown part {p!r}; choose from {', '.join(PARTS)}")
+    wall0 = time.perf_counter()
+    stages: dict = {}
+    details: dict = {}
+    for p in parts:
+        _RUNNERS[p](quick, stages, details)
+    out = {"stages": stages, "details": details}
+    if "frontier" in details:
+        f = details["frontier"]
+        out["frontier"] = {"median_ms": f["median_ms"], "max_ms": f["max_ms"], "reference_median_ms": f["reference_median_ms"], "speedup": f["speedup"]}
+        out["map"] = {size: {"median_ms": m["median_ms"], "max_ms": m["max_ms"]} for size, m in details["map"].items()}
+    out["machine"] = {"cpus": _cpus(), "processor": platform.machine(), "python": platform.python_version(), "quick": quick}
+    out["wall_s"] = round(time.perf_counter() - wall0, 1)
+    return out
+
+
+def _cpus() -> int:
+    import os
+
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # pragma: no cover - not Linux
+        return os.cpu_count() or 1
+
+
+def table_text(result: dict) -> str:
+    """The stage table as aligned text, one line per stage."""
+    lines = [f"{'stage':<18}{'min ms':>9}{'median ms':>11}{'max ms':>9}   {'reference median / max ms':<27}{'ratio':>7}  reference"]
+    for name, row in result["stages"].items():
+        if name == "closed_loop":
+            lines.append(f"{name:<18}realtime factor {row['realtime_factor']:.2f} over {row['sim_time_s']:.0f} s sim "
+                         f"(target {row['target_ratio']:.0f}, {'met' if row['meets_target'] else 'NOT met'})")
+            continue
+
+        def f(v, w, d=3):
+            return f"{v:>{w}.{d}f}" if isinstance(v, (int, float)) and math.isfinite(v) else f"{'-':>{w}}"
+
+        ref = f"{f(row['reference_median_ms'], 10)} / {f(row['reference_max_ms'], 10)}   "
+        lines.append(f"{name:<18}{f(row['min_ms'], 9)}{f(row['median_ms'], 11)}{f(row['max_ms'], 9)}   {ref:<27}{f(row['ratio'], 7, 1)}  {row['reference']}")
+    return "\n".join(lines)
+
