@@ -20,7 +20,7 @@ from sim.openloop import stats_ms
 from sim.scenario import Scenario
 from sim.simulator import Simulator
 
-__all__ = ["run_mission", "RunLog", "mission_config"]
+__all__ = ["run_mission", "RunLog", "mission_config", "exchange"]
 
 
 @dataclass
@@ -37,6 +37,27 @@ class RunLog:
     tilt_rad: list = field(default_factory=list)
     events: list = field(default_factory=list)
     cloud: object = None  # the final filtered Cloud
+
+
+def exchange(vehicle, autonomy: Autonomy, dt_s: float, *, recorder=None) -> list:
+    """One control period of the closed loop: ``vehicle`` (any :class:`core.vehicle.Vehicle`)
+    advances ``dt_s``, the Autonomy steps on each message in order, and its commands go back to
+    the vehicle at once. Returns ``[(message, StepOutput), ...]``. A ``recorder`` (with
+    ``write(message)`` and ``write_step(step_output)``) sees both. The runner and the console
+    both drive the loop through this one function."""
+    pairs = []
+    for message in vehicle.step(dt_s):
+        if recorder is not None:
+            recorder.write(message)
+        out = autonomy.step(message)
+        if recorder is not None:
+            recorder.write_step(out)
+        if out.tilt is not None:
+            vehicle.command_tilt(out.tilt)
+        if out.thrust is not None:
+            vehicle.command_thrust(out.thrust)
+        pairs.append((message, out))
+    return pairs
 
 
 def mission_config(scenario: Scenario, *, sigma_m: float | None = None, noise: str | None = None,
@@ -83,12 +104,7 @@ def run_mission(
     ticks = 0
     try:
         while sim.time_s < max_sim_s - 1e-9 and reached < len(waypoints):
-            for message in sim.step(dt):
-                out = autonomy.step(message)
-                if out.tilt is not None:
-                    sim.command_tilt(out.tilt)
-                if out.thrust is not None:
-                    sim.command_thrust(out.thrust)
+            for _message, out in exchange(sim, autonomy, dt):
                 for e in out.events:
                     if e.active is not None:
                         failsafe_events.append(f"{e.t_s:.2f}s {e.kind} {'on' if e.active else 'off'}: {e.detail}")

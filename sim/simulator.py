@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from core.config import Config
+from core.config import Config, OdometryConfig
 from core.geometry import quat_from_euler, sonar_pose
 from core.types import Message, SonarFrame, ThrustCommand, TiltAngle, TiltCommand, VehicleEvent
 from core.vehicle import Vehicle
@@ -183,6 +183,14 @@ class Simulator(Vehicle):
         """The true state now (for evaluation and views; never fed to the autonomy)."""
         position, quat = self._sonar_pose()
         return Truth(self.time_s, self.dynamics.state.copy(), self.pantilt.angle_rad, position, quat)
+
+    def set_odometry(self, config) -> None:
+        """Change how the navigation is corrupted from the next sample on (the console's live
+        odometry noise sigma and model); the sensor's random stream goes on."""
+        config_error = None if isinstance(config, OdometryConfig) else type(config).__name__
+        if config_error:
+            raise ValueError(f"odometry: expected OdometryConfig, got {config_error}")
+        self.odometry.config = config
 
     def reset_vehicle(self, position_m, yaw_rad: float) -> None:
         """Put the vehicle at rest at a pose (the console's reset)."""

@@ -246,6 +246,7 @@ class EgoPlanner:
         self._weights_cache: dict[int, np.ndarray] = {}
         self._precond_cache: dict[tuple, np.ndarray] = {}
         self._deadline = math.inf
+        self.last_guides_m: list[np.ndarray] = []  # the A* guide paths of the last plan (for views)
 
     def set_config(self, config: PlannerConfig, occupancy: Occupancy | None = None) -> None:
         self.config = config
@@ -280,6 +281,7 @@ class EgoPlanner:
         v0 = _clip_norm(v0, cfg.max_vel_m_s)
         a0 = _clip_norm(a0, cfg.max_acc_m_s2)
         self._deadline = t_start + cfg.plan_time_budget_ms / 1e3
+        self.last_guides_m = []
         stats = {"rounds": 0, "astar_calls": 0, "astar_expanded": 0, "astar_ms": 0.0, "iterations": 0,
                  "optimise_ms": 0.0, "pairs": 0, "reallocations": 0, "time_ratio": 1.0,
                  "start_velocity_scaled": False, "fallback": False, "escalation": 1.0}
@@ -423,6 +425,8 @@ class EgoPlanner:
             stats["astar_ms"] += guide.elapsed_ms
             if guide.ok or "inside" in guide.reason or "no free path" in guide.reason:
                 break
+        if guide.ok:
+            self.last_guides_m.append(np.array(guide.path_m))
         return guide
 
     def _add_pairs(self, q, a_pt, b_pt, seg_a, seg_b, pairs, stats) -> tuple[int, str]:

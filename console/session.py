@@ -1,0 +1,811 @@
+"""The console's session: one loop, in one thread, drives a vehicle and the Autonomy.
+
+The session owns a :class:`core.vehicle.Vehicle` (the simulator, or later a recording or a live
+vehicle) and one :class:`core.autonomy.Autonomy`, and exchanges messages between them with
+:func:`sim.runner.exchange`, the same call the headless runner makes. It runs at real time times
+a speed factor (paused, single step, 1x, 2x, 5x, or as fast as possible).
+
+What crosses threads, and how (the loop never waits for a browser):
+
+- Commands (config changes, mission, e-stop, speed, reset) come from UI threads. Each is checked
+  at once (a bad value raises ``ConfigError``/``ValueError`` to the caller naming the field; a
+  caller without the pilot role gets ``AccessError``) and queued; the loop applies the queue at
+  the start of its next tick, so the Autonomy is only ever touched by the loop thread.
+- Views go out as a :class:`Snapshot`, built by the loop at most ``view_rate_hz`` times per
+  second of wall time and left in one slot (:meth:`Session.wait_snapshot`); a slow reader just
+  skips snapshots. Things that must not be skipped have their own logs with cursors: the cloud's
+  chunks (:class:`ChunkBook`) and the alerts.
+
+A recorder (any object with ``write(message)``, ``write_step(step_output)`` and
+``write_config(config, *, t_s)``) can be attached with :meth:`Session.attach_recorder`; it sees
+every message, every step output and every config the loop applies.
+
+Nothing here imports viser: the views live in ``console/ui``.
+"""
+
+from __future__ import annotations
+
+import collections
+import hmac
+import ipaddress
+import math
+import queue
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from core.autonomy import FAILSAFES, Autonomy
+from core.config import Config, ConfigError, save_config
+from core.geometry import quat_from_euler, sonar_pose
+from core.types import Cloud, SonarFrame, TiltAngle, VehicleEvent
+from core.vehicle import Vehicle
+
+__all__ = [
+    "AccessError",
+    "Access",
+    "ChunkBook",
+    "Snapshot",
+    "Session",
+    "SPEEDS",
+    "ROLES",
+    "PASSCODE_ENV",
+    "is_loopback",
+]
+
+ROLES = ("observer", "pilot")
+PASSCODE_ENV = "TILTSCAN_PASSCODE"
+# Speed choices shown in the console: 0 = paused, inf = as fast as the machine allows.
+SPEEDS = {"pause": 0.0, "1x": 1.0, "2x": 2.0, "5x": 5.0, "max": math.inf}
+SERIES_WINDOW_S = 30.0
+SERIES_RATE_HZ = 10.0
+
+
+class AccessError(PermissionError):
+    """A command that needs the pilot role came from an observer."""
+
+
+def is_loopback(host: str) -> bool:
+    """True for 127.0.0.0/8, ::1 and ``localhost``."""
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+class Access:
+    """Who may change things. With a passcode, clients start as observers and become pilots by
+    giving it; without one (allowed only on a loopback host) every client is a pilot."""
+
+    def __init__(self, *, host: str, passcode: str | None):
+        if passcode is not None and not isinstance(passcode, str):
+            raise ValueError(f"passcode: expected a string, got {type(passcode).__name__}")
+        passcode = passcode or None
+        if passcode is None and not is_loopback(host):
+            raise ValueError(
+                f"--passcode: required when --host {host!r} is not a loopback address "
+                f"(give --passcode or set {PASSCODE_ENV})"
+            )
+        self.host = host
+        self._passcode = passcode
+
+    @property
+    def needs_passcode(self) -> bool:
+        return self._passcode is not None
+
+    def initial_role(self) -> str:
+        return "observer" if self.needs_passcode else "pilot"
+
+    def unlock(self, attempt: str) -> str:
+        """The role ``attempt`` earns: "pilot" for the right passcode, else "observer"."""
+        if not self.needs_passcode:
+            return "pilot"
+        ok = hmac.compare_digest(str(attempt).encode(), self._passcode.encode())
+        return "pilot" if ok else "observer"
+
+
+def _require_pilot(role: str, what: str) -> None:
+    if role not in ROLES:
+        raise ValueError(f"role: must be one of {ROLES}, got {role!r}")
+    if role != "pilot":
+        raise AccessError(f"{what}: needs the pilot role (unlock it with the passcode)")
+
+
+# --------------------------------------------------------------------------------------------
+# The cloud as chunks: each chunk is drawn once as its own scene node, never re-sent whole.
+
+
+@dataclass(frozen=True)
+class ChunkOp:
+    """``add`` a chunk (``points_m`` (N, 3) float32 in W) or ``remove`` one, by ``chunk_id``."""
+
+    kind: str
+    chunk_id: int
+    points_m: np.ndarray | None = None
+
+
+class ChunkBook:
+    """The bookkeeping of the drawn cloud.
+
+    Deltas from the map (:meth:`add`) wait in ``pending`` until :meth:`flush` closes them into a
+    chunk of at least ``min_chunk_points`` (or any size after ``max_wait_s`` of sim time). When
+    ``merge_every`` small chunks exist, they are replaced by one merged chunk (those points are
+    sent again, once). When the map has removed more than ``rebuild_fraction`` of the drawn
+    points (outlier relabelling, the voxel cap), or on :meth:`rebuild`, a new *generation*
+    starts from the map's whole filtered cloud, cut into chunks of ``rebuild_chunk_points``.
+
+    A reader keeps ``(generation, cursor)`` and calls :meth:`ops_since`; a generation change
+    means: remove everything you drew, then apply the ops from the start.
+    """
+
+    def __init__(self, *, min_chunk_points: int = 1000, max_wait_s: float = 1.0, merge_every: int = 16,
+                 rebuild_fraction: float = 0.2, rebuild_chunk_points: int = 50_000):
+        for name, value in (("min_chunk_points", min_chunk_points), ("merge_every", merge_every),
+                            ("rebuild_chunk_points", rebuild_chunk_points)):
+            if int(value) != value or value < 1:
+                raise ValueError(f"{name}: must be an integer >= 1, got {value}")
+        if not max_wait_s > 0.0:
+            raise ValueError(f"max_wait_s: must be > 0, got {max_wait_s}")
+        if not 0.0 < rebuild_fraction <= 1.0:
+            raise ValueError(f"rebuild_fraction: must be in (0, 1], got {rebuild_fraction}")
+        self.min_chunk_points = int(min_chunk_points)
+        self.max_wait_s = float(max_wait_s)
+        self.merge_every = int(merge_every)
+        self.rebuild_fraction = float(rebuild_fraction)
+        self.rebuild_chunk_points = int(rebuild_chunk_points)
+        self._lock = threading.Lock()
+        self.generation = 0
+        self._ops: list[ChunkOp] = []
+        self._chunks: dict[int, np.ndarray] = {}  # live chunks of this generation
+        self._small: list[int] = []  # ids of unmerged small chunks, oldest first
+        self._next_id = 0
+        self._pending: list[np.ndarray] = []
+        self._pending_since_s: float | None = None
+        self.removed_since_rebuild = 0
+        self.points_sent = 0  # points put into add ops, over all generations (the cost of drawing)
+
+    @property
+    def drawn_points(self) -> int:
+        with self._lock:
+            return sum(len(p) for p in self._chunks.values())
+
+    @property
+    def pending_points(self) -> int:
+        return sum(len(p) for p in self._pending)
+
+    def add(self, delta: Cloud | None, *, t_s: float, removed: int = 0) -> None:
+        """A map step's delta (points that entered the kept set) and how many points left it."""
+        self.removed_since_rebuild += int(removed)
+        if delta is not None and len(delta):
+            self._pending.append(np.asarray(delta.points_m, dtype=np.float32))
+            if self._pending_since_s is None:
+                self._pending_since_s = float(t_s)
+
+    def needs_rebuild(self) -> bool:
+        drawn = self.drawn_points + self.pending_points
+        return drawn > 0 and self.removed_since_rebuild > self.rebuild_fraction * drawn
+
+    def flush(self, *, t_s: float, force: bool = False) -> int:
+        """Close the pending deltas into a chunk when there are enough or they waited long enough;
+        merge small chunks. Returns the number of points put into new ops."""
+        n = self.pending_points
+        if n == 0:
+            return 0
+        waited = self._pending_since_s is not None and t_s - self._pending_since_s >= self.max_wait_s
+        if not (force or n >= self.min_chunk_points or waited):
+            return 0
+        points = np.concatenate(self._pending)
+        self._pending, self._pending_since_s = [], None
+        with self._lock:
+            sent = self._add_locked(points)
+            self._small.append(self._next_id - 1)
+            if len(self._small) >= self.merge_every:
+                merged = np.concatenate([self._chunks[i] for i in self._small])
+                for i in self._small:
+                    del self._chunks[i]
+                    self._ops.append(ChunkOp("remove", i))
+                self._small = []
+                sent += self._add_locked(merged)
+        return sent
+
+    def _add_locked(self, points: np.ndarray) -> int:
+        cid = self._next_id
+        self._next_id += 1
+        points = np.ascontiguousarray(points, dtype=np.float32)
+        points.setflags(write=False)
+        self._chunks[cid] = points
+        self._ops.append(ChunkOp("add", cid, points))
+        self.points_sent += len(points)
+        return len(points)
+
+    def rebuild(self, cloud: Cloud) -> None:
+        """Start a new generation from the whole filtered cloud."""
+        points = np.asarray(cloud.points_m, dtype=np.float32)
+        with self._lock:
+            self.generation += 1
+            self._ops, self._chunks, self._small = [], {}, []
+            self._pending, self._pending_since_s = [], None
+            self.removed_since_rebuild = 0
+            for start in range(0, len(points), self.rebuild_chunk_points):
+                self._add_locked(points[start:start + self.rebuild_chunk_points])
+
+    def clear(self) -> None:
+        self.rebuild(Cloud.empty())
+
+    def ops_since(self, generation: int, cursor: int) -> tuple[int, list[ChunkOp], int, bool]:
+        """``(generation, ops, new_cursor, reset)``: the ops a reader at ``(generation, cursor)``
+        has not applied; ``reset`` tells it to drop everything it drew first."""
+        with self._lock:
+            if generation != self.generation:
+                return self.generation, list(self._ops), len(self._ops), True
+            return generation, self._ops[cursor:], len(self._ops), False
+
+
+# --------------------------------------------------------------------------------------------
+# What the views show.
+
+
+@dataclass(frozen=True)
+class Alert:
+    """``level`` info / warning / error; shown as a notification on every client."""
+
+    seq: int
+    t_s: float
+    level: str
+    title: str
+    body: str
+
+
+@dataclass(frozen=True)
+class Snapshot:
+    """Everything the views draw, at one loop tick. Arrays are copies (the loop goes on)."""
+
+    seq: int
+    t_s: float
+    wall_s: float
+    speed: float
+    paused: bool
+    realtime_factor: float
+    tick_ms: float
+    fan_image: np.ndarray | None
+    sonar_spec: Any
+    frontier_px: np.ndarray  # (N, 2) pixel x, y of the last frame's frontier
+    frontier_count: int
+    tilt_rad: float
+    vehicle_state: np.ndarray | None  # (12,) the pose drawn: truth when the vehicle knows it, else the estimate
+    estimate_state: np.ndarray | None
+    sonar_position_m: np.ndarray | None
+    sonar_quat_wxyz: np.ndarray | None
+    trajectory_id: int
+    trajectory_m: np.ndarray | None  # (K, 3) samples of the planned B-spline
+    trajectory_hold: str
+    guides_m: tuple  # A* guide paths of the last plan, each (K, 3)
+    prediction_m: np.ndarray | None  # (N + 1, 3) the MPC's predicted positions
+    path_m: np.ndarray  # (K, 3) the travelled path (truth if known), decimated
+    waypoints_m: np.ndarray  # (M, 3)
+    mission_version: int
+    waypoint_index: int
+    planner_mode: str
+    series: dict  # name -> np.ndarray, sampled at SERIES_RATE_HZ over SERIES_WINDOW_S
+    timings_ms: dict
+    points: int
+    clearance_m: float | None
+    failsafes: dict
+    emergency_stop: bool
+    collisions: int
+    config: Config
+    config_version: int
+    scenario_name: str
+    scenario_generation: int
+    finished: bool
+
+
+def _default_vehicle(scenario, config: Config, seed: int | None) -> Vehicle:
+    from sim.simulator import Simulator
+
+    return Simulator(scenario, config=config, seed=seed)
+
+
+class Session:
+    """One vehicle, one Autonomy, one loop thread. See the module docstring.
+
+    ``scenario``: a :class:`sim.scenario.Scenario` (the world, the start, the mission);
+    ``config``: the starting config (default: the scenario's, with its mission tolerance);
+    ``vehicle_factory(scenario, config, seed) -> Vehicle``: the source (default: the simulator);
+    ``speed``: a real-time factor (0 = paused, ``math.inf`` = as fast as possible);
+    ``view_rate_hz``: snapshots per second of wall time (at most).
+    """
+
+    def __init__(self, scenario, *, config: Config | None = None, seed: int | None = None,
+                 vehicle_factory: Callable[..., Vehicle] | None = None, speed: float = 1.0,
+                 view_rate_hz: float = 10.0, chunk_book: ChunkBook | None = None,
+                 scenario_loader: Callable[[str], Any] | None = None):
+        if not 0.0 < float(view_rate_hz) <= 60.0:
+            raise ValueError(f"view_rate_hz: must be in (0, 60], got {view_rate_hz}")
+        self._check_speed(speed)
+        self.scenario = scenario
+        self.seed = seed
+        self._vehicle_factory = vehicle_factory or _default_vehicle
+        self._scenario_loader = scenario_loader
+        self.view_rate_hz = float(view_rate_hz)
+        self.chunks = chunk_book or ChunkBook()
+        self.config = (config or self._mission_config(scenario)).validate()
+        self.config_version = 0
+        self.speed = float(speed)
+        self.recorder = None
+        self._commands: queue.SimpleQueue = queue.SimpleQueue()
+        self._wake = threading.Event()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._snapshot: Snapshot | None = None
+        self._snapshot_cond = threading.Condition()
+        self._seq = 0
+        self._alerts: list[Alert] = []
+        self._alerts_lock = threading.Lock()
+        self._step_requests = 0
+        self.tick_ms: collections.deque = collections.deque(maxlen=100_000)
+        self.tick_wall_s: collections.deque = collections.deque(maxlen=100_000)
+        self.errors: list[str] = []
+        self.scenario_generation = 0
+        self._build()
+
+    # -- construction ----------------------------------------------------------------------
+
+    @staticmethod
+    def _mission_config(scenario) -> Config:
+        return scenario.config().updated({"planner": {"goal_tolerance_m": scenario.tolerance_m}}, source="scenario mission")
+
+    @staticmethod
+    def _check_speed(speed) -> None:
+        if isinstance(speed, bool) or not isinstance(speed, (int, float)) or math.isnan(speed) or speed < 0.0:
+            raise ValueError(f"speed: must be a number >= 0 (0 = paused, inf = as fast as possible), got {speed!r}")
+
+    def _build(self) -> None:
+        """A fresh vehicle and Autonomy on the current scenario and config (start or reset)."""
+        old = getattr(self, "vehicle", None)
+        if old is not None:
+            old.close()
+        s = self.scenario
+        self.vehicle: Vehicle = self._vehicle_factory(s, self.config, self.seed)
+        if s.hold or not s.waypoints_m:
+            hold = np.array(s.start_m, dtype=float)
+            self.waypoints_m = np.zeros((0, 3))
+            self.autonomy = Autonomy(self.config, hold_m=hold, hold_yaw_rad=math.radians(s.start_yaw_deg))
+        else:
+            self.waypoints_m = np.array(s.waypoints_m, dtype=float)
+            self.autonomy = Autonomy(self.config, waypoints_m=self.waypoints_m)
+        self.mission_version = getattr(self, "mission_version", -1) + 1
+        self.scenario_generation += 1
+        self.chunks.clear()
+        self._path: list[np.ndarray] = [np.array(s.start_m, dtype=float)]
+        self._series: dict[str, collections.deque] = {}
+        self._next_series_t = 0.0
+        self._last_frame: SonarFrame | None = None
+        self._last_tilt_rad = 0.0
+        self._timings: dict[str, float] = {}
+        self._trajectory_id = 0
+        self._trajectory_samples: np.ndarray | None = None
+        self._guides: tuple = ()
+        self._last_traj = None
+        self._collisions = 0
+        self._clearance: float | None = None
+        self._rtf_window: collections.deque = collections.deque(maxlen=50)
+        self._anchor: tuple[float, float] | None = None  # (wall, sim) the pacing counts from
+        self._last_publish_wall = -math.inf
+        if self.recorder is not None:
+            self.recorder.write_config(self.config, t_s=self.vehicle.time_s)
+
+    # -- commands (any thread) -----------------------------------------------------------------
+
+    def _queue(self, fn: Callable[[], None]) -> None:
+        self._commands.put(fn)
+        self._wake.set()
+
+    def set_speed(self, speed: float, *, role: str) -> None:
+        """0 pauses, ``math.inf`` runs as fast as possible, else a real-time factor."""
+        _require_pilot(role, "speed")
+        self._check_speed(speed)
+        self._queue(lambda: self._apply_speed(float(speed)))
+
+    def _apply_speed(self, speed: float) -> None:
+        self.speed = speed
+        self._anchor = None
+
+    def step_once(self, *, role: str) -> None:
+        """While paused: advance one control tick."""
+        _require_pilot(role, "step")
+        self._queue(self._request_step)
+
+    def _request_step(self) -> None:
+        self._step_requests += 1
+
+    def set_param(self, path: str, value, *, role: str) -> Config:
+        """Change one config field (``"section.field"``, or ``"section.field[i]"`` for one element
+        of a list field). Checked now (ConfigError naming the field), applied on the next step."""
+        _require_pilot(role, path)
+        base = self.config
+        section, _, key = str(path).partition(".")
+        if key.endswith("]") and "[" in key:
+            key, _, index = key[:-1].partition("[")
+            Config.describe(f"{section}.{key}")  # unknown names fail here, by name
+            current = list(getattr(getattr(base, section), key))
+            try:
+                i = int(index)
+                current[i] = value
+            except (ValueError, IndexError):
+                raise ConfigError(f"{path}: index {index!r} is not in 0..{len(current) - 1}") from None
+            value = current
+        new = base.set(f"{section}.{key}", value)
+        self.set_config(new, role=role)
+        return new
+
+    def set_config(self, config: Config, *, role: str) -> None:
+        _require_pilot(role, "config")
+        config = config.copy()  # validated; the caller's object stays theirs
+        self.config = config
+        self.config_version += 1
+        self._queue(lambda: self._apply_config(config))
+
+    def _apply_config(self, config: Config) -> None:
+        old = self.autonomy.config
+        self.autonomy.set_config(config)
+        if config.odometry != old.odometry and hasattr(self.vehicle, "set_odometry"):
+            self.vehicle.set_odometry(config.odometry)
+        if self.recorder is not None:
+            self.recorder.write_config(config, t_s=self.vehicle.time_s)
+
+    def save_config(self, path, *, role: str) -> Path:
+        """Write the current config as TOML (every field; ``load_config`` reads it back)."""
+        _require_pilot(role, "save config")
+        path = Path(path)
+        if path.suffix != ".toml":
+            raise ValueError(f"save config: the file name must end in .toml, got {str(path)!r}")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        save_config(self.config, path)
+        return path
+
+    def set_waypoints(self, waypoints_m, *, role: str) -> None:
+        """Replace the mission (K, 3) [m] in W; an empty list holds where the vehicle is."""
+        _require_pilot(role, "mission")
+        wps = np.asarray(waypoints_m, dtype=float).reshape(-1, 3) if len(waypoints_m) else np.zeros((0, 3))
+        if not np.all(np.isfinite(wps)):
+            raise ValueError("mission: waypoints must be finite numbers")
+        self._check_in_water(wps)
+        self.waypoints_m = wps
+        self.mission_version += 1
+        self._queue(lambda: self._apply_mission(wps))
+
+    def add_waypoint(self, point_m, *, role: str) -> None:
+        self.set_waypoints(np.vstack([self.waypoints_m, np.asarray(point_m, dtype=float).reshape(1, 3)]), role=role)
+
+    def move_waypoint(self, index: int, point_m, *, role: str) -> None:
+        if not 0 <= int(index) < len(self.waypoints_m):
+            raise ValueError(f"mission: no waypoint {index} (the mission has {len(self.waypoints_m)})")
+        wps = self.waypoints_m.copy()
+        wps[int(index)] = np.asarray(point_m, dtype=float).reshape(3)
+        self.set_waypoints(wps, role=role)
+
+    def _check_in_water(self, wps: np.ndarray) -> None:
+        sx, sy, _ = self.scenario.world_size_m
+        for i, (x, y, z) in enumerate(wps):
+            if abs(x) > sx / 2 or abs(y) > sy / 2 or not -self.scenario.floor_depth_m <= z <= 0.0:
+                raise ValueError(f"mission: waypoint {i} ({x:.2f}, {y:.2f}, {z:.2f}) lies outside the water")
+
+    def _apply_mission(self, wps: np.ndarray) -> None:
+        if len(wps):
+            self.autonomy.set_mission(waypoints_m=wps)
+        else:
+            s = self.autonomy.state
+            here = np.array(self.scenario.start_m, dtype=float) if s is None else s[0:3].copy()
+            self.autonomy.set_mission(hold_m=here, hold_yaw_rad=0.0 if s is None else float(s[5]))
+
+    def emergency_stop(self, engaged: bool = True, *, role: str) -> None:
+        """Hold the vehicle where it is, at once (the loop applies it before its next step)."""
+        _require_pilot(role, "emergency stop")
+        self._queue(lambda: self._apply_stop(bool(engaged)))
+
+    def _apply_stop(self, engaged: bool) -> None:
+        self.autonomy.stop(engaged)
+        self._alert("error" if engaged else "info", "Emergency stop" if engaged else "Stop released",
+                    "holding position" if engaged else "the mission resumes")
+
+    def reset(self, *, role: str) -> None:
+        """Start the scenario again (same config): vehicle at its start, map and mission anew."""
+        _require_pilot(role, "reset")
+        self._queue(self._apply_reset)
+
+    def switch_scenario(self, name_or_path: str, *, role: str) -> None:
+        """Load another scenario (by name or file) and start it with its own config."""
+        _require_pilot(role, "scenario")
+        if self._scenario_loader is None:
+            from sim.scenario import load_scenario
+
+            self._scenario_loader = load_scenario
+        scenario = self._scenario_loader(name_or_path)  # a bad name fails here, in the caller
+        config = self._mission_config(scenario)
+
+        def apply() -> None:
+            self.scenario = scenario
+            self.config = config
+            self.config_version += 1
+            self._apply_reset()
+
+        self._queue(apply)
+
+    def _apply_reset(self) -> None:
+        self._build()
+        self._alert("info", "Reset", f"{self.scenario.name}: vehicle at its start, map cleared")
+
+    def attach_recorder(self, recorder) -> None:
+        """Send every message, step output and applied config to ``recorder`` from now on."""
+        for name in ("write", "write_step", "write_config"):
+            if not callable(getattr(recorder, name, None)):
+                raise ValueError(f"recorder: needs a callable {name}()")
+        self._queue(lambda: self._apply_recorder(recorder))
+
+    def _apply_recorder(self, recorder) -> None:
+        self.recorder = recorder
+        recorder.write_config(self.config, t_s=self.vehicle.time_s)
+
+    # -- alerts and snapshots (read from any thread) ------------------------------------------
+
+    def _alert(self, level: str, title: str, body: str) -> None:
+        with self._alerts_lock:
+            self._alerts.append(Alert(len(self._alerts), self.vehicle.time_s, level, title, body))
+
+    def alerts_since(self, cursor: int) -> tuple[list[Alert], int]:
+        with self._alerts_lock:
+            return self._alerts[cursor:], len(self._alerts)
+
+    @property
+    def snapshot(self) -> Snapshot | None:
+        return self._snapshot
+
+    def wait_snapshot(self, after_seq: int, timeout_s: float) -> Snapshot | None:
+        """The newest snapshot with ``seq > after_seq``, waiting up to ``timeout_s``; else None."""
+        with self._snapshot_cond:
+            self._snapshot_cond.wait_for(lambda: self._snapshot is not None and self._snapshot.seq > after_seq, timeout_s)
+            snap = self._snapshot
+        return snap if snap is not None and snap.seq > after_seq else None
+
+    # -- the loop --------------------------------------------------------------------------------
+
+    def start(self) -> None:
+        if self._thread is not None:
+            raise RuntimeError("session: already started")
+        self._thread = threading.Thread(target=self._run, name="tiltscan-session", daemon=True)
+        self._thread.start()
+
+    def close(self) -> None:
+        self._stop.set()
+        self._wake.set()
+        if self._thread is not None:
+            self._thread.join(timeout=10.0)
+            self._thread = None
+        self.vehicle.close()
+
+    @property
+    def dt_s(self) -> float:
+        return 1.0 / self.autonomy.config.mpc.rate_hz
+
+    def _drain_commands(self) -> None:
+        while True:
+            try:
+                fn = self._commands.get_nowait()
+            except queue.Empty:
+                return
+            try:
+                fn()
+            except Exception as exc:  # a command must not kill the loop; say what failed
+                self.errors.append(f"{type(exc).__name__}: {exc}")
+                self._alert("error", "Command failed", str(exc))
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            self._drain_commands()
+            paused = self.speed == 0.0
+            if self.vehicle.finished or (paused and self._step_requests == 0):
+                self._publish(force=False)
+                self._wake.wait(0.05)
+                self._wake.clear()
+                self._anchor = None
+                continue
+            if paused:
+                self._step_requests -= 1
+            self.tick()
+            if paused:
+                self._publish(force=True)
+                continue
+            self._publish(force=False)
+            if math.isfinite(self.speed):
+                self._pace()
+
+    def _pace(self) -> None:
+        now = time.perf_counter()
+        t = self.vehicle.time_s
+        if self._anchor is None:
+            self._anchor = (now, t)
+        wall0, sim0 = self._anchor
+        target = wall0 + (t - sim0) / self.speed
+        if target < now - 0.5:  # far behind (a slow tick, a stall): do not race to catch up
+            self._anchor = (now, t)
+            return
+        while not self._stop.is_set():
+            remaining = target - time.perf_counter()
+            if remaining <= 0.0:
+                return
+            if self._wake.wait(remaining):
+                self._wake.clear()
+                if not self._commands.empty():
+                    self._drain_commands()
+                    if self._anchor is None:  # the speed changed: pace from now
+                        return
+
+    def tick(self) -> None:
+        """One control period: the vehicle advances ``dt_s``, the Autonomy takes every message.
+        Called by the loop thread (or directly, by tests and benchmarks, without the thread)."""
+        from sim.runner import exchange
+
+        t_wall0 = time.perf_counter()
+        dt = self.dt_s
+        map_ = self.autonomy.perception.map
+        for message, out in exchange(self.vehicle, self.autonomy, dt, recorder=self.recorder):
+            if isinstance(message, SonarFrame):
+                self._last_frame = message
+                self.chunks.add(out.cloud_delta, t_s=message.t_s, removed=map_.last_removed)
+            elif isinstance(message, TiltAngle):
+                self._last_tilt_rad = message.angle_rad
+            elif isinstance(message, VehicleEvent) and message.kind == "collision":
+                self._collisions += 1
+            for k, v in out.timings_ms.items():
+                self._timings[k] = v
+            if out.trajectory is not None:
+                self._on_trajectory(out.trajectory)
+            for e in out.events:
+                self._on_event(e)
+        t = self.vehicle.time_s
+        if self.chunks.needs_rebuild():
+            self.chunks.rebuild(self.autonomy.perception.cloud())
+        else:
+            self.chunks.flush(t_s=t)
+        truth = self._truth()
+        pos = truth[0:3] if truth is not None else (None if self.autonomy.state is None else self.autonomy.state[0:3])
+        if pos is not None and np.linalg.norm(pos - self._path[-1]) >= 0.1:
+            self._path.append(np.array(pos, dtype=float))
+        if t + 1e-9 >= self._next_series_t:
+            self._next_series_t = t + 1.0 / SERIES_RATE_HZ
+            self._sample_series(t, truth)
+        wall = time.perf_counter()
+        self.tick_ms.append(1e3 * (wall - t_wall0))
+        self.tick_wall_s.append(wall)
+        self._rtf_window.append((wall, t))
+
+    def _truth(self) -> np.ndarray | None:
+        truth = getattr(self.vehicle, "truth", None)
+        return None if truth is None else truth().state
+
+    def _on_trajectory(self, traj) -> None:
+        self._trajectory_id += 1
+        n = max(2, min(200, int(traj.duration_s / 0.1) + 1))
+        pos, _, _ = traj.sample_many(np.linspace(traj.t0_s, traj.t_end_s, n))
+        self._trajectory_samples = pos.astype(np.float32)
+        guides = getattr(self.autonomy.planner.ego, "last_guides_m", ())
+        self._guides = tuple(np.asarray(g, dtype=np.float32) for g in guides)
+        self._last_traj = traj
+
+    def _on_event(self, e) -> None:
+        if e.kind in FAILSAFES:
+            self._alert("error" if e.active else "info", f"{e.kind.replace('_', ' ')} {'on' if e.active else 'cleared'}", e.detail)
+        elif e.kind == "vehicle" and "collision" in e.detail:
+            self._alert("error", "Collision", e.detail)
+        elif e.kind in ("failure", "mpc_failure"):
+            self._alert("warning", e.kind.replace("_", " "), e.detail)
+        elif e.kind in ("waypoint_reached", "mission_complete"):
+            self._alert("info", e.kind.replace("_", " "), e.detail)
+
+    def _sample_series(self, t: float, truth) -> None:
+        maxlen = int(SERIES_WINDOW_S * SERIES_RATE_HZ)
+        s = self._series
+        if not s:
+            for name in ("t", *(f"thrust{i}" for i in range(6)), *(f"u{i}" for i in range(4)),
+                         "x", "y", "z", "ref_x", "ref_y", "ref_z", "tilt_deg"):
+                s[name] = collections.deque(maxlen=maxlen)
+        thrust = self.autonomy.last_thrust
+        est = self.autonomy.state
+        traj = self.autonomy.trajectory
+        ref = traj.sample(t)[0] if traj is not None else (np.full(3, np.nan) if est is None else est[0:3])
+        if self.autonomy.hold_m is not None:
+            ref = self.autonomy.hold_m
+        shown = truth if truth is not None else est
+        s["t"].append(t)
+        for i in range(6):
+            s[f"thrust{i}"].append(np.nan if thrust is None else float(thrust.thrusts_n[i]))
+        for i in range(4):
+            s[f"u{i}"].append(np.nan if thrust is None else float(thrust.u[i]))
+        for i, k in enumerate("xyz"):
+            s[k].append(np.nan if shown is None else float(shown[i]))
+            s[f"ref_{k}"].append(float(ref[i]))
+        s["tilt_deg"].append(math.degrees(self._last_tilt_rad))
+
+    def _publish(self, *, force: bool) -> None:
+        now = time.perf_counter()
+        if not force and now - self._last_publish_wall < 1.0 / self.view_rate_hz:
+            return
+        self._last_publish_wall = now
+        snap = self._make_snapshot(now)
+        with self._snapshot_cond:
+            self._snapshot = snap
+            self._snapshot_cond.notify_all()
+
+    def realtime_factor(self) -> float:
+        w = self._rtf_window
+        if len(w) < 2 or w[-1][0] <= w[0][0]:
+            return 0.0
+        return (w[-1][1] - w[0][1]) / (w[-1][0] - w[0][0])
+
+    def _make_snapshot(self, wall: float) -> Snapshot:
+        self._seq += 1
+        a = self.autonomy
+        t = self.vehicle.time_s
+        truth_fn = getattr(self.vehicle, "truth", None)
+        truth = truth_fn() if truth_fn is not None else None
+        shown = truth.state if truth is not None else (None if a.state is None else a.state.copy())
+        if truth is not None:
+            sonar_p, sonar_q = truth.sonar_position_m, truth.sonar_quat_wxyz
+            tilt = truth.tilt_rad
+            world = getattr(self.vehicle, "world", None)
+            if world is not None:
+                self._clearance = world.clearance_m(truth.state[0:3], quat_from_euler(*truth.state[3:6]))
+        elif shown is not None:
+            c = a.config.pantilt
+            sonar_p, sonar_q = sonar_pose(shown[0:3], quat_from_euler(*shown[3:6]), self._last_tilt_rad,
+                                          mount_m=c.mount_m, offset_m=c.offset_m)
+            tilt = self._last_tilt_rad
+        else:
+            sonar_p = sonar_q = None
+            tilt = self._last_tilt_rad
+        frontier = a.perception.last_frontier
+        frontier_px = np.zeros((0, 2)) if frontier is None else np.array(frontier.pixels_xy)
+        status = a.planner_output.status if a.planner_output is not None else None
+        prediction = None if a.mpc.prediction is None else np.array(a.mpc.prediction[:, 0:3], dtype=np.float32)
+        series = {k: np.array(v, dtype=float) for k, v in self._series.items()}
+        tick = self.tick_ms[-1] if self.tick_ms else 0.0
+        return Snapshot(
+            seq=self._seq, t_s=t, wall_s=wall, speed=self.speed, paused=self.speed == 0.0,
+            realtime_factor=self.realtime_factor(), tick_ms=tick,
+            fan_image=None if self._last_frame is None else self._last_frame.image,
+            sonar_spec=self.vehicle.sonar_spec, frontier_px=frontier_px, frontier_count=len(frontier_px),
+            tilt_rad=float(tilt), vehicle_state=None if shown is None else np.array(shown),
+            estimate_state=None if a.state is None else a.state.copy(),
+            sonar_position_m=None if sonar_p is None else np.array(sonar_p),
+            sonar_quat_wxyz=None if sonar_q is None else np.array(sonar_q),
+            trajectory_id=self._trajectory_id, trajectory_m=self._trajectory_samples,
+            trajectory_hold="" if self._last_traj is None else self._last_traj.hold_reason,
+            guides_m=self._guides, prediction_m=prediction, path_m=np.array(self._path, dtype=np.float32),
+            waypoints_m=self.waypoints_m.copy(), mission_version=self.mission_version,
+            waypoint_index=0 if status is None else status.waypoint_index,
+            planner_mode="holding station" if a.hold_m is not None else ("idle" if status is None else status.mode),
+            series=series, timings_ms=dict(self._timings), points=self.chunks.drawn_points + self.chunks.pending_points,
+            clearance_m=self._clearance, failsafes=dict(a.active), emergency_stop=a.emergency_stop,
+            collisions=self._collisions, config=self.config, config_version=self.config_version,
+            scenario_name=self.scenario.name, scenario_generation=self.scenario_generation,
+            finished=bool(self.vehicle.finished),
+        )
+
+    # -- measurements ---------------------------------------------------------------------------
+
+    def tick_stats(self, *, since_wall_s: float = -math.inf, until_wall_s: float = math.inf) -> dict:
+        """min / median / max [ms] of the ticks that ended in the wall-time window, and how many
+        took longer than one real-time period (dt / speed)."""
+        ms = np.array([m for m, w in zip(self.tick_ms, self.tick_wall_s) if since_wall_s <= w <= until_wall_s])
+        if ms.size == 0:
+            return {"ticks": 0}
+        budget = 1e3 * self.dt_s / (self.speed if 0.0 < self.speed < math.inf else 1.0)
+        return {"ticks": int(ms.size), "min_ms": round(float(ms.min()), 3), "median_ms": round(float(np.median(ms)), 3),
+                "max_ms": round(float(ms.max()), 3), "p99_ms": round(float(np.percentile(ms, 99)), 3),
+                "budget_ms": round(budget, 3), "over_budget": int((ms > budget).sum())}
