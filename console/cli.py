@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 
 __all__ = ["main", "build_parser"]
 
@@ -78,6 +79,41 @@ def _cmd_run(args) -> int:
         print(f"{r['scenario']}: {'success' if r['success'] else 'FAILED'}, {r['waypoints_reached']}/{r['waypoints_total']} waypoints, "
               f"{r['collisions']} collisions, {r['sim_time_s']:.0f} s simulated at {r['realtime_factor']:.1f}x real time, "
               f"min clearance {r['min_clearance_m']} m")
+    return 0
+
+
+def _cmd_console(args) -> int:
+    import os
+
+    from console.app import ConsoleApp
+    from console.session import PASSCODE_ENV, SPEEDS, Session
+    from sim.scenario import list_scenarios, load_scenario
+
+    scenario = load_scenario(args.scenario, seed=args.seed)
+    passcode = args.passcode if args.passcode is not None else os.environ.get(PASSCODE_ENV)
+    session = Session(scenario, seed=args.seed, speed=SPEEDS[args.speed])
+    try:
+        choices = tuple(dict.fromkeys([args.scenario, *list_scenarios()]))
+        app = ConsoleApp(session, host=args.host, port=args.port, passcode=passcode, scenario_choices=choices)
+    except Exception:
+        session.close()
+        raise
+    app.start()
+    print(f"tiltscan console: {app.url}  (scenario {scenario.name}; "
+          f"{'pilot role needs the passcode' if app.access.needs_passcode else 'every client is a pilot'}; Ctrl-C stops)", flush=True)
+    t0 = time.monotonic()
+    try:
+        while args.seconds is None or time.monotonic() - t0 < args.seconds:
+            time.sleep(0.2)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        stats = {"url": app.url, "sim_time_s": round(session.vehicle.time_s, 3), "ticks": session.tick_stats(),
+                 "view_pushes": app.pushes, "cloud_points_sent": app.points_sent, "errors": app.errors + session.errors}
+        app.close()
+    if args.stats_json:
+        with open(args.stats_json, "w", encoding="utf-8") as fh:
+            json.dump(stats, fh, indent=2)
     return 0
 
 
@@ -239,6 +275,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plots", default=None, help="write the paper's figures (PNG) into this folder")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_run)
+
+    p = sub.add_parser("console", help="the operator console in the browser: live sonar, 3D cloud, plans, thrusters, live tuning")
+    p.add_argument("--scenario", default="pool", help="scenario name or TOML file (default pool)")
+    p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1; any other needs a passcode)")
+    p.add_argument("--port", type=int, default=8080, help="port (default 8080)")
+    p.add_argument("--passcode", default=None, help="unlocks the pilot role (default: the TILTSCAN_PASSCODE environment variable)")
+    p.add_argument("--speed", choices=("pause", "1x", "2x", "5x", "max"), default="1x", help="starting speed (default 1x)")
+    p.add_argument("--seconds", type=float, default=None, help="stop after this many seconds of wall time (default: until Ctrl-C)")
+    p.add_argument("--seed", type=int, default=None)
+    p.add_argument("--stats-json", default=None, help="write loop tick times and view counts as JSON here on exit")
+    p.set_defaults(func=_cmd_console)
 
     p = sub.add_parser("experiment", help="run one of the paper's experiments headless (avoidance: Table 6; piers: Table 2)")
     p.add_argument("name", choices=("avoidance", "piers"))

@@ -1,0 +1,331 @@
+"""``tiltscan console``: the session and its views in the browser (viser).
+
+Threads: the session's loop (steps the vehicle and the Autonomy); one publisher thread here,
+which takes the newest snapshot and pushes the views (viser only queues messages; its own event
+loop sends them, so neither thread waits for a browser); viser's threads run the controls'
+callbacks, which only check and queue commands on the session.
+
+Shared by every client (``server.gui`` / ``server.scene``): the status, the sonar fan, the plots
+and the scene. Per client (``client.gui``): the controls, disabled for observers; the pilot role
+is unlocked with the passcode, and every command is checked again in the session by role.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from console.session import SPEEDS, Access, AccessError, Session
+from console.ui.controls import TUNABLES, config_value, control_spec
+from console.ui.panels import Plots, status_markdown
+from console.ui.scene import SceneView
+from console.ui.sonar import PALETTES, render_fan
+from core.config import ConfigError
+
+__all__ = ["ConsoleApp"]
+
+_PLOT_PERIOD_S = 0.5  # plots re-send their whole window: 2 Hz is plenty for a 30 s window
+
+
+class ClientPanel:
+    """One client's controls and role."""
+
+    def __init__(self, app: "ConsoleApp", client):
+        self.app = app
+        self.client = client
+        self.role = app.access.initial_role()
+        self.controls: dict[str, object] = {}
+        self.pilot_only: list = []
+        gui = client.gui
+        s = app.session
+        self.role_md = gui.add_markdown(self._role_text(), order=10)
+        if app.access.needs_passcode:
+            with gui.add_folder("Pilot", order=11):
+                self.passcode = gui.add_text("passcode", "", hint="the console's passcode unlocks the pilot role")
+                self.unlock = gui.add_button("Unlock pilot", icon=None)
+                self.unlock.on_click(lambda e: self._unlock())
+        self.estop = gui.add_button("EMERGENCY STOP", color="red", hint="hold the vehicle where it is, at once", order=12)
+        self.estop.on_click(lambda e: self._do(lambda r: s.emergency_stop(True, role=r)))
+        self.release = gui.add_button("Release stop", color="gray", order=13)
+        self.release.on_click(lambda e: self._do(lambda r: s.emergency_stop(False, role=r)))
+        self.speed = gui.add_button_group("speed", tuple(SPEEDS) + ("step",), order=14,
+                                          hint="pause, 1x, 2x, 5x real time, as fast as possible; step: one control tick while paused")
+        self.speed.on_click(self._on_speed)
+        self.pilot_only += [self.estop, self.release, self.speed]
+        folders = {}
+        for t in TUNABLES:
+            spec = control_spec(s.config, t)
+            if spec["folder"] not in folders:
+                folders[spec["folder"]] = gui.add_folder(spec["folder"], order=20 + len(folders), expand_by_default=spec["folder"] == "Perception")
+            with folders[spec["folder"]]:
+                self.controls[t.path] = self._make_control(gui, spec)
+        with gui.add_folder("View", order=40):
+            self.palette = gui.add_dropdown("sonar palette", PALETTES, initial_value=app.view["palette"])
+            self.gain = gui.add_slider("display gain", 0.2, 5.0, 0.1, app.view["gain"])
+            self.contrast = gui.add_slider("display contrast (gamma)", 0.3, 3.0, 0.05, app.view["contrast"])
+            self.truth = gui.add_checkbox("true obstacles", app.scene.show_truth)
+            for name, h in (("palette", self.palette), ("gain", self.gain), ("contrast", self.contrast)):
+                h.on_update(lambda e, name=name, h=h: self._on_view(e, name, h.value))
+            self.truth.on_update(lambda e: self._on_view(e, "truth", self.truth.value))
+            self.pilot_only += [self.palette, self.gain, self.contrast, self.truth]
+        with gui.add_folder("Mission", order=41, expand_by_default=False):
+            self.click_mode = gui.add_dropdown("click in 3D", ("off", "add waypoint", "move nearest"), initial_value="off",
+                                               hint="a click in the scene adds a waypoint, or moves the nearest, at the depth below")
+            self.click_depth = gui.add_number("click depth z [m]", -4.0, min=-s.scenario.floor_depth_m, max=0.0, step=0.1)
+            self.clear = gui.add_button("Clear waypoints (hold here)")
+            self.clear.on_click(lambda e: self._do(lambda r: s.set_waypoints([], role=r)))
+            self.pilot_only += [self.click_mode, self.click_depth, self.clear]
+        with gui.add_folder("Scenario", order=42, expand_by_default=False):
+            self.scenario = gui.add_dropdown("scenario", app.scenario_choices, initial_value=app.scenario_choices[0])
+            self.switch = gui.add_button("Load scenario")
+            self.switch.on_click(lambda e: self._do(lambda r: s.switch_scenario(self.scenario.value, role=r)))
+            self.reset = gui.add_button("Reset")
+            self.reset.on_click(lambda e: self._do(lambda r: s.reset(role=r)))
+            self.save_path = gui.add_text("config file", "out/console_config.toml")
+            self.save = gui.add_button("Save config")
+            self.save.on_click(lambda e: self._do(lambda r: self._saved(s.save_config(self.save_path.value, role=r))))
+            self.pilot_only += [self.scenario, self.switch, self.reset, self.save_path, self.save]
+        self.pilot_only += list(self.controls.values())
+        self._apply_role()
+
+    def _make_control(self, gui, spec):
+        kind, label, hint, value = spec["kind"], spec["label"], spec["hint"], spec["value"]
+        if kind == "checkbox":
+            h = gui.add_checkbox(label, value, hint=hint)
+        elif kind == "dropdown":
+            h = gui.add_dropdown(label, spec["choices"], initial_value=value, hint=hint)
+        elif kind == "slider":
+            h = gui.add_slider(label, spec["lo"], spec["hi"], spec["step"], value, hint=hint)
+        else:
+            h = gui.add_number(label, value, min=spec["lo"], max=spec["hi"], step=spec["step"], hint=hint)
+        h.on_update(lambda e, path=spec["path"], h=h: self._on_param(e, path, h))
+        return h
+
+    # -- role ------------------------------------------------------------------------------------
+
+    def _role_text(self) -> str:
+        return f"**{self.role}** · {'controls unlocked' if self.role == 'pilot' else 'watching: controls are read-only'}"
+
+    def _apply_role(self) -> None:
+        for h in self.pilot_only:
+            h.disabled = self.role != "pilot"
+        self.role_md.content = self._role_text()
+
+    def _unlock(self) -> None:
+        self.role = self.app.access.unlock(self.passcode.value)
+        self.passcode.value = ""
+        self._apply_role()
+        if self.role == "pilot":
+            self.client.add_notification("Pilot", "controls unlocked", auto_close_seconds=3.0, color="green")
+        else:
+            self.client.add_notification("Wrong passcode", "still an observer", auto_close_seconds=4.0, color="red")
+
+    # -- callbacks (viser's threads) -------------------------------------------------------------
+
+    def _do(self, fn) -> bool:
+        try:
+            fn(self.role)
+            return True
+        except AccessError as exc:
+            self.client.add_notification("Not allowed", str(exc), auto_close_seconds=4.0, color="red")
+        except (ConfigError, ValueError, OSError) as exc:
+            self.client.add_notification("Refused", str(exc), auto_close_seconds=6.0, color="red")
+        return False
+
+    def _saved(self, path: Path) -> None:
+        self.client.add_notification("Config saved", str(path), auto_close_seconds=4.0, color="green")
+
+    def _on_param(self, event, path: str, handle) -> None:
+        if event.client is None:  # our own sync from the session's config: nothing to apply
+            return
+        if not self._do(lambda r: self.app.session.set_param(path, handle.value, role=r)):
+            handle.value = config_value(self.app.session.config, path)  # show what is in force
+
+    def _on_speed(self, event) -> None:
+        value = self.speed.value
+        s = self.app.session
+        if value == "step":
+            self._do(lambda r: (s.set_speed(0.0, role=r), s.step_once(role=r)))
+        else:
+            self._do(lambda r: s.set_speed(SPEEDS[value], role=r))
+
+    def _on_view(self, event, name: str, value) -> None:
+        if event.client is None:
+            return
+        if self.role != "pilot":
+            self.client.add_notification("Not allowed", "view settings: needs the pilot role", auto_close_seconds=4.0, color="red")
+            return
+        self.app.set_view(name, value)
+
+    def on_click(self, event) -> None:
+        mode = self.click_mode.value
+        if mode == "off" or event.ray_origin is None:
+            return
+        o, d = np.array(event.ray_origin), np.array(event.ray_direction)
+        z = float(self.click_depth.value)
+        if abs(d[2]) < 1e-6 or (z - o[2]) / d[2] <= 0.0:
+            self.client.add_notification("Click", "the ray does not meet the plane at that depth", auto_close_seconds=3.0)
+            return
+        p = o + d * (z - o[2]) / d[2]
+        s = self.app.session
+        if mode == "add waypoint":
+            self._do(lambda r: s.add_waypoint(p, role=r))
+        else:
+            wps = s.waypoints_m
+            if not len(wps):
+                self._do(lambda r: s.add_waypoint(p, role=r))
+            else:
+                i = int(np.argmin(np.linalg.norm(wps[:, :2] - p[:2], axis=1)))
+                self._do(lambda r: s.move_waypoint(i, p, role=r))
+
+    def sync(self, config, view) -> None:
+        """Show the config in force (every client's controls follow any pilot's change)."""
+        for path, h in self.controls.items():
+            value = config_value(config, path)
+            if h.value != value:
+                h.value = value
+        for name, h in (("palette", self.palette), ("gain", self.gain), ("contrast", self.contrast)):
+            if h.value != view[name]:
+                h.value = view[name]
+        if self.truth.value != self.app.scene.show_truth:
+            self.truth.value = self.app.scene.show_truth
+
+
+class ConsoleApp:
+    """The viser server, the shared views, one :class:`ClientPanel` per client and the publisher."""
+
+    def __init__(self, session: Session, *, host: str = "127.0.0.1", port: int = 8080, passcode: str | None = None,
+                 scenario_choices: tuple[str, ...] | None = None):
+        import viser
+
+        if isinstance(port, bool) or not isinstance(port, int) or not 0 <= port <= 65535:
+            raise ValueError(f"port: must be an integer in 0..65535, got {port!r}")
+        self.access = Access(host=host, passcode=passcode)  # refuses a public host without a passcode
+        self.session = session
+        if scenario_choices is None:
+            from sim.scenario import list_scenarios
+
+            names = list_scenarios()
+            scenario_choices = tuple(dict.fromkeys([session.scenario.name, *names] if session.scenario.name in names else names))
+        self.scenario_choices = tuple(scenario_choices)
+        self.view = {"palette": "copper", "gain": 1.0, "contrast": 1.0}
+        self._view_version = 0
+        self.server = viser.ViserServer(host=host, port=port, label="tiltscan", verbose=False)
+        self.host, self.port = host, self.server.get_port()
+        self.server.gui.configure_theme(control_width="large", show_share_button=False, dark_mode=True)
+        gui = self.server.gui
+        self.status = gui.add_markdown("connecting to the session...", order=0)
+        self.sonar = gui.add_image(np.zeros((64, 64, 3), np.uint8), label="sonar", format="jpeg", jpeg_quality=70, order=1)
+        with gui.add_folder("Plots", order=2, expand_by_default=True):
+            self.plots = Plots(gui)
+        sx, sy, _ = session.scenario.world_size_m
+        self.server.initial_camera.position = (-0.55 * sx, -0.9 * sy, 0.6 * max(sx, sy))
+        self.server.initial_camera.look_at = (0.0, 0.0, -session.scenario.floor_depth_m / 2)
+        self.scene = SceneView(self.server)
+        self.scene.build_world(session.scenario, session.config)
+        self._panels: dict[int, ClientPanel] = {}
+        self._lock = threading.Lock()
+        self.server.on_client_connect(self._on_connect)
+        self.server.on_client_disconnect(self._on_disconnect)
+        self.server.scene.on_click()(self._on_click)
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.pushes = 0
+        self.push_ms: list[float] = []
+        self.points_sent = 0
+        self.errors: list[str] = []
+
+    @property
+    def url(self) -> str:
+        return f"http://{self.host}:{self.port}"
+
+    # -- clients ---------------------------------------------------------------------------------
+
+    def _on_connect(self, client) -> None:
+        panel = ClientPanel(self, client)
+        with self._lock:
+            self._panels[client.client_id] = panel
+
+    def _on_disconnect(self, client) -> None:
+        with self._lock:
+            self._panels.pop(client.client_id, None)
+
+    def panels(self) -> list[ClientPanel]:
+        with self._lock:
+            return list(self._panels.values())
+
+    def _on_click(self, event) -> None:
+        with self._lock:
+            panel = self._panels.get(event.client_id)
+        if panel is not None:
+            panel.on_click(event)
+
+    def set_view(self, name: str, value) -> None:
+        if name == "truth":
+            self.scene.set_truth_visible(bool(value))
+        else:
+            self.view[name] = value
+        self._view_version += 1
+
+    # -- publishing -----------------------------------------------------------------------------
+
+    def start(self) -> None:
+        self.session.start()
+        self._thread = threading.Thread(target=self._publish_loop, name="tiltscan-views", daemon=True)
+        self._thread.start()
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=10.0)
+        self.session.close()
+        self.server.stop()
+
+    def _publish_loop(self) -> None:
+        seq = 0
+        last_plot = -math.inf
+        last_frame = None
+        alert_cursor = 0
+        config_version = -1
+        view_version = -1
+        scenario_generation = self.session.scenario_generation
+        while not self._stop.is_set():
+            snap = self.session.wait_snapshot(seq, 0.25)
+            if snap is None:
+                continue
+            seq = snap.seq
+            t0 = time.perf_counter()
+            try:
+                if snap.scenario_generation != scenario_generation:
+                    scenario_generation = snap.scenario_generation
+                    self.scene.build_world(self.session.scenario, snap.config)
+                    last_frame = None
+                self.status.content = status_markdown(snap)
+                if snap.fan_image is not None and (snap.fan_image is not last_frame or self._view_version != view_version):
+                    last_frame = snap.fan_image
+                    self.sonar.image = render_fan(snap.fan_image, snap.sonar_spec, frontier_px=snap.frontier_px,
+                                                  palette=self.view["palette"], gain=self.view["gain"], contrast=self.view["contrast"])
+                self.points_sent += self.scene.update(snap, self.session.chunks)
+                if t0 - last_plot >= _PLOT_PERIOD_S:
+                    last_plot = t0
+                    self.plots.update(snap)
+                alerts, alert_cursor = self.session.alerts_since(alert_cursor)
+                panels = self.panels()
+                for a in alerts[-5:]:
+                    color = {"error": "red", "warning": "yellow"}.get(a.level, "blue")
+                    for p in panels:
+                        p.client.add_notification(f"{a.title} ({a.t_s:.1f} s)", a.body, auto_close_seconds=6.0, color=color)
+                if snap.config_version != config_version or self._view_version != view_version:
+                    config_version, view_version = snap.config_version, self._view_version
+                    for p in panels:
+                        p.sync(self.session.config, self.view)
+            except Exception as exc:  # a view that fails must not stop the others; say so once per kind
+                msg = f"{type(exc).__name__}: {exc}"
+                if msg not in self.errors:
+                    self.errors.append(msg)
+            self.pushes += 1
+            self.push_ms.append(1e3 * (time.perf_counter() - t0))

@@ -1,0 +1,71 @@
+"""The status bar and the time-series plots (uplot), shared by every client."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from console.session import Snapshot
+
+__all__ = ["status_markdown", "Plots"]
+
+
+def _fmt(v, unit: str = "", digits: int = 2) -> str:
+    return "-" if v is None or (isinstance(v, float) and not math.isfinite(v)) else f"{v:.{digits}f}{unit}"
+
+
+def status_markdown(snap: Snapshot) -> str:
+    """One status block: time and speed, stage times, points, mission, clearance, failsafes."""
+    speed = "paused" if snap.paused else ("max" if math.isinf(snap.speed) else f"{snap.speed:g}x")
+    stages = " · ".join(f"{k} {v:.1f}" for k, v in snap.timings_ms.items() if k in ("perception", "planner", "nmpc"))
+    n = len(snap.waypoints_m)
+    mission = f"{snap.planner_mode}, waypoint {min(snap.waypoint_index, n)}/{n}" if n else snap.planner_mode
+    fails = ", ".join(snap.failsafes) if snap.failsafes else "none"
+    if snap.emergency_stop:
+        fails = "**E-STOP** " + ("" if fails == "none" else fails)
+    return (
+        f"**{snap.scenario_name}** · sim **{snap.t_s:.1f} s** · {speed} · realtime **{snap.realtime_factor:.2f}x** "
+        f"· tick {snap.tick_ms:.1f} ms  \n"
+        f"ms per stage: {stages or '-'}  \n"
+        f"points **{snap.points}** · frontier **{snap.frontier_count}** · tilt {math.degrees(snap.tilt_rad):+.1f} deg  \n"
+        f"mission: {mission} · nearest obstacle {_fmt(snap.clearance_m, ' m')} · collisions {snap.collisions}  \n"
+        f"failsafe: {fails}"
+    )
+
+
+_SCALES = {"x": {"time": False, "auto": True}}  # sim seconds, not dates
+_COLORS = ("#e6194b", "#3cb44b", "#4363d8", "#f58231", "#911eb4", "#42d4f4")
+
+
+class Plots:
+    """Four uplot charts over the last 30 s: thrusts, u[4], position vs reference, tilt."""
+
+    def __init__(self, gui):
+        t = np.zeros(1)
+        z = np.zeros(1)
+
+        def series(labels, dashed=()):
+            out = [{"label": "t [s]"}]
+            for i, lab in enumerate(labels):
+                s = {"label": lab, "stroke": _COLORS[i % len(_COLORS)], "width": 1.5}
+                if i in dashed:
+                    s["dash"] = [6, 4]
+                out.append(s)
+            return tuple(out)
+
+        self.thrust = gui.add_uplot((t,) + (z,) * 6, series([f"T{i + 1} [N]" for i in range(6)]), title="thruster commands [N]", aspect=2.2, scales=_SCALES)
+        self.u = gui.add_uplot((t,) + (z,) * 4, series(["X [N]", "Y [N]", "Z [N]", "N [N m]"]), title="u (surge, sway, heave, yaw)", aspect=2.2, scales=_SCALES)
+        self.pos = gui.add_uplot((t,) + (z,) * 6, series(["x", "y", "z", "x ref", "y ref", "z ref"], dashed=(3, 4, 5)),
+                                 title="position vs reference [m]", aspect=2.2, scales=_SCALES)
+        self.tilt = gui.add_uplot((t, z), series(["tilt [deg]"]), title="tilt angle [deg]", aspect=3.0, scales=_SCALES)
+
+    def update(self, snap: Snapshot) -> None:
+        s = snap.series
+        if not s or len(s["t"]) < 2:
+            return
+        t = s["t"]
+        self.thrust.data = (t, *(s[f"thrust{i}"] for i in range(6)))
+        self.u.data = (t, *(s[f"u{i}"] for i in range(4)))
+        self.pos.data = (t, s["x"], s["y"], s["z"], s["ref_x"], s["ref_y"], s["ref_z"])
+        self.tilt.data = (t, s["tilt_deg"])

@@ -1,0 +1,230 @@
+"""The 3D scene: the world (true obstacles can be hidden), the ROV with its sonar fan at the
+current tilt, the cloud coloured by depth (float32, drawn chunk by chunk), the planned B-spline,
+the A* guides, the MPC's predicted horizon, the travelled path and the mission's waypoints.
+
+World frame W is z up (DESIGN.md), so the scene's up direction is +z. Everything here is
+broadcast (``server.scene``): every client sees the same scene, and a client joining later gets
+the nodes that exist (viser replays them), so nothing is re-sent whole on a tick.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from console.session import ChunkBook, Snapshot
+from core.geometry import quat_from_euler
+
+__all__ = ["SceneView", "depth_colors"]
+
+_TURBO_STOPS = np.array([  # a blue -> cyan -> green -> yellow -> red ramp, for depth
+    [48, 18, 59], [70, 134, 251], [27, 229, 181], [164, 252, 59], [251, 185, 56], [122, 4, 3]], dtype=float)
+
+
+def depth_colors(z_m: np.ndarray, *, floor_depth_m: float) -> np.ndarray:
+    """(N, 3) uint8 colours of points by depth: the surface (z = 0) blue, the floor red."""
+    d = np.clip(-np.asarray(z_m, dtype=float) / max(floor_depth_m, 1e-6), 0.0, 1.0) * (len(_TURBO_STOPS) - 1)
+    i = np.minimum(d.astype(int), len(_TURBO_STOPS) - 2)
+    f = (d - i)[:, None]
+    return np.rint(_TURBO_STOPS[i] * (1.0 - f) + _TURBO_STOPS[i + 1] * f).astype(np.uint8)
+
+
+def _polyline_segments(points: np.ndarray) -> np.ndarray:
+    p = np.asarray(points, dtype=np.float32)
+    return np.stack([p[:-1], p[1:]], axis=1)
+
+
+def _cylinder_mesh(radius: float, height: float, facets: int = 24):
+    a = np.linspace(0.0, 2.0 * math.pi, facets, endpoint=False)
+    ring = np.stack([radius * np.cos(a), radius * np.sin(a)], axis=1)
+    v = np.vstack([np.column_stack([ring, np.full(facets, -height / 2)]), np.column_stack([ring, np.full(facets, height / 2)]),
+                   [[0.0, 0.0, -height / 2], [0.0, 0.0, height / 2]]])
+    faces = []
+    for k in range(facets):
+        n = (k + 1) % facets
+        faces += [[k, n, facets + n], [k, facets + n, facets + k], [2 * facets, n, k], [2 * facets + 1, facets + k, facets + n]]
+    return v.astype(np.float32), np.array(faces, dtype=np.int32)
+
+
+class SceneView:
+    """Owns the scene nodes; :meth:`update` applies one snapshot and the new cloud chunks."""
+
+    def __init__(self, server, *, point_size_m: float = 0.06):
+        self.server = server
+        self.scene = server.scene
+        self.point_size_m = float(point_size_m)
+        self.show_truth = True
+        self._scenario_generation = None
+        self._chunk_generation = -1
+        self._chunk_cursor = 0
+        self._chunk_nodes: dict[int, object] = {}
+        self._trajectory_id = None
+        self._mission_version = None
+        self._path_pieces: list = []
+        self._path_done = 0
+        self._floor_depth_m = 10.0
+        self.points_drawn = 0
+        # node name -> handle, by group, so that a group can be removed as a whole
+        self._groups: dict[str, dict[str, object]] = {g: {} for g in ("world", "obstacles", "rov", "plan", "guides", "path", "mission")}
+        self.scene.set_up_direction("+z")
+
+    def _put(self, group: str, handle):
+        old = self._groups[group].get(handle.name)
+        if old is not None and old is not handle:
+            old.remove()
+        self._groups[group][handle.name] = handle
+        return handle
+
+    def _clear(self, group: str) -> None:
+        for h in self._groups[group].values():
+            h.remove()
+        self._groups[group].clear()
+
+    # -- world ----------------------------------------------------------------------------------
+
+    def build_world(self, scenario, config) -> None:
+        """(Re)draw the scenario's static world and the ROV model."""
+        sc = self.scene
+        for handles in self._groups.values():
+            for h in handles.values():
+                h.remove()
+            handles.clear()
+        for h in self._chunk_nodes.values():
+            h.remove()
+        self._chunk_nodes = {}
+        self._chunk_generation, self._chunk_cursor = -1, 0
+        self._trajectory_id = self._mission_version = None
+        self._path_pieces, self._path_done = [], 0
+        sx, sy, _ = scenario.world_size_m
+        floor = -scenario.floor_depth_m
+        self._floor_depth_m = scenario.floor_depth_m
+        self._put("world", sc.add_grid("/world/floor", width=sx, height=sy, plane="xy", position=(0.0, 0.0, floor), cell_size=1.0,
+                    section_size=5.0, plane_color=(205, 200, 185), plane_opacity=0.35))
+        top = 0.0
+        corners = np.array([[-sx / 2, -sy / 2], [sx / 2, -sy / 2], [sx / 2, sy / 2], [-sx / 2, sy / 2], [-sx / 2, -sy / 2]])
+        rims = [np.column_stack([corners, np.full(5, z)]) for z in (floor, top)]
+        segs = [_polyline_segments(r) for r in rims]
+        if scenario.walls:
+            segs.append(np.stack([np.column_stack([corners[:4], np.full(4, floor)]), np.column_stack([corners[:4], np.full(4, top)])], axis=1).astype(np.float32))
+        self._put("world", sc.add_line_segments("/world/outline", np.concatenate(segs), colors=(70, 110, 150), thickness=2.0, thickness_units="screen"))
+        for i, o in enumerate(scenario.obstacles):
+            name = f"/world/obstacles/{i}"
+            q = quat_from_euler(0.0, 0.0, math.radians(o.yaw_deg))
+            if o.kind == "box":
+                self._put("obstacles", sc.add_box(name, color=(150, 150, 160), dimensions=tuple(o.size_m), position=tuple(o.center_m), wxyz=tuple(q), opacity=0.55))
+            elif o.kind == "cylinder":
+                v, f = _cylinder_mesh(o.radius_m, o.height_m)
+                self._put("obstacles", sc.add_mesh_simple(name, v, f, color=(150, 150, 160), position=tuple(o.center_m), wxyz=tuple(q), opacity=0.55))
+            else:  # a mesh obstacle: its footprint as a marker (the sonar sees the real one)
+                r = o.footprint_radius_m()
+                v, f = _cylinder_mesh(r, 0.2)
+                self._put("obstacles", sc.add_mesh_simple(name, v, f, color=(150, 150, 160), position=tuple(o.center_m), opacity=0.3))
+        self.set_truth_visible(self.show_truth)
+        r = config.rov
+        self._rov = self._put("rov", sc.add_frame("/rov", show_axes=True, axes_length=0.5, axes_radius=0.02))
+        self._put("rov", sc.add_box("/rov/hull", color=(250, 190, 40), dimensions=(r.length_m, r.width_m, r.height_m), opacity=0.9))
+        self._sonar = self._put("rov", sc.add_frame("/sonar", show_axes=False))
+        self._put("rov", sc.add_line_segments("/sonar/fan", self._fan_segments(config), colors=(255, 90, 60), thickness=1.5, thickness_units="screen"))
+
+    @staticmethod
+    def _fan_segments(config) -> np.ndarray:
+        """The sonar's beam volume in frame S (x boresight, y left, z up): the four edge rays and
+        the far arcs at the top and bottom of the vertical aperture."""
+        s = config.sonar
+        R, hh, vh = s.range_m, math.radians(s.hfov_deg) / 2, math.radians(s.vfov_deg) / 2
+
+        def ray(b, e):
+            return R * np.array([math.cos(e) * math.cos(b), math.cos(e) * math.sin(b), math.sin(e)])
+
+        segs = [[np.zeros(3), ray(b, e)] for b in (-hh, hh) for e in (-vh, vh)]
+        for e in (-vh, 0.0, vh):
+            arc = np.array([ray(b, e) for b in np.linspace(-hh, hh, 17)])
+            segs += list(_polyline_segments(arc))
+        for b in (-hh, hh):
+            segs.append([ray(b, -vh), ray(b, vh)])
+        return np.array(segs, dtype=np.float32)
+
+    def set_truth_visible(self, visible: bool) -> None:
+        self.show_truth = bool(visible)
+        for handle in self._groups["obstacles"].values():
+            handle.visible = self.show_truth
+
+    # -- per snapshot ---------------------------------------------------------------------------
+
+    def update(self, snap: Snapshot, chunks: ChunkBook) -> int:
+        """Apply a snapshot; returns the number of cloud points sent by this call."""
+        sc = self.scene
+        if snap.vehicle_state is not None:
+            s = snap.vehicle_state
+            self._rov.position = tuple(float(v) for v in s[0:3])
+            self._rov.wxyz = tuple(float(v) for v in quat_from_euler(s[3], s[4], s[5]))
+        if snap.sonar_position_m is not None:
+            self._sonar.position = tuple(float(v) for v in snap.sonar_position_m)
+            self._sonar.wxyz = tuple(float(v) for v in snap.sonar_quat_wxyz)
+        sent = self._update_cloud(chunks)
+        if snap.trajectory_id != self._trajectory_id:
+            self._trajectory_id = snap.trajectory_id
+            if snap.trajectory_m is not None and len(snap.trajectory_m) >= 2:
+                self._put("plan", sc.add_spline_catmull_rom("/plan/bspline", snap.trajectory_m, color=(40, 220, 90), thickness=3.0, thickness_units="screen"))
+            self._clear("guides")
+            for i, g in enumerate(snap.guides_m[:8]):
+                if len(g) >= 2:
+                    self._put("guides", sc.add_line_segments(f"/plan/guide{i}", _polyline_segments(g), colors=(200, 80, 220), thickness=2.0, thickness_units="screen"))
+        if snap.prediction_m is not None and len(snap.prediction_m) >= 2:
+            self._put("plan", sc.add_line_segments("/plan/mpc", _polyline_segments(snap.prediction_m[::4] if len(snap.prediction_m) > 30 else snap.prediction_m),
+                                 colors=(255, 60, 200), thickness=4.0, thickness_units="screen"))
+        self._update_path(snap.path_m)
+        if snap.mission_version != self._mission_version or getattr(self, "_wp_index", None) != snap.waypoint_index:
+            self._mission_version = snap.mission_version
+            self._wp_index = snap.waypoint_index
+            self._draw_mission(snap.waypoints_m, snap.waypoint_index)
+        return sent
+
+    def _update_cloud(self, chunks: ChunkBook) -> int:
+        gen, ops, cursor, reset = chunks.ops_since(self._chunk_generation, self._chunk_cursor)
+        sent = 0
+        if reset:
+            for h in self._chunk_nodes.values():
+                h.remove()
+            self._chunk_nodes = {}
+            self.points_drawn = 0
+        for op in ops:
+            name = f"/cloud/g{gen}_{op.chunk_id}"
+            if op.kind == "add":
+                self._chunk_nodes[op.chunk_id] = self.scene.add_point_cloud(
+                    name, op.points_m, colors=depth_colors(op.points_m[:, 2], floor_depth_m=self._floor_depth_m),
+                    point_size=self.point_size_m, precision="float32", point_shape="rounded", point_shading="flat")
+                sent += len(op.points_m)
+                self.points_drawn += len(op.points_m)
+            else:
+                handle = self._chunk_nodes.pop(op.chunk_id, None)
+                if handle is not None:
+                    self.points_drawn -= len(handle.points)
+                    handle.remove()
+        self._chunk_generation, self._chunk_cursor = gen, cursor
+        return sent
+
+    def _update_path(self, path: np.ndarray) -> None:
+        """The travelled path in pieces of 50 points: finished pieces stay, only the last one is
+        redrawn."""
+        n = len(path)
+        if n < 2:
+            return
+        piece = 50
+        while self._path_done + piece < n:
+            a = self._path_done
+            self._put("path", self.scene.add_line_segments(f"/path/p{a}", _polyline_segments(path[a:a + piece + 1]), colors=(250, 250, 250), thickness=2.0, thickness_units="screen"))
+            self._path_done += piece
+        tail = path[self._path_done:]
+        if len(tail) >= 2:
+            self._put("path", self.scene.add_line_segments("/path/tail", _polyline_segments(tail), colors=(250, 250, 250), thickness=2.0, thickness_units="screen"))
+
+    def _draw_mission(self, waypoints: np.ndarray, index: int) -> None:
+        self._clear("mission")
+        for i, w in enumerate(waypoints):
+            done = i < index
+            self._put("mission", self.scene.add_icosphere(f"/mission/wp{i}", radius=0.2, color=(120, 120, 120) if done else (30, 140, 255), position=tuple(float(v) for v in w)))
+            self._put("mission", self.scene.add_label(f"/mission/wp{i}/label", f"{i}", position=(0.0, 0.0, 0.35)))
+        if len(waypoints) >= 2:
+            self._put("mission", self.scene.add_line_segments("/mission/legs", _polyline_segments(waypoints), colors=(30, 140, 255), thickness=1.0, thickness_units="screen"))
