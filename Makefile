@@ -1,14 +1,16 @@
 # tiltscan: two commands set everything up on a fresh Debian machine.
-#   make run    the operator console on the simulator (until the console lands: a simulator run)
+#   make run    the operator console on the simulator (pool scenario), at http://127.0.0.1:8080
 #   make test   the whole test suite (fast tests, then the slow closed-loop and browser ones)
 SHELL := /bin/bash
 PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
-# Debian packages the wheels need at run time (open3d loads libusb-1.0).
-APT_PACKAGES := libusb-1.0-0
+# Debian packages the wheels need at run time (open3d loads libusb-1.0); chromium drives the
+# console's browser tests (Playwright cannot download its own browser here).
+APT_PACKAGES := libusb-1.0-0 chromium
 OUT ?= out/sim
+PORT ?= 8080
 
 .PHONY: run test test-fast sysdeps clean
 
@@ -35,8 +37,8 @@ $(STAMP): pyproject.toml
 	@touch $(STAMP)
 
 run: sysdeps $(STAMP)
-	$(VENV)/bin/tiltscan sim --scenario pool --seconds 20 --out $(OUT) --json
-	@echo "sonar images written to $(OUT)/"
+	@echo "operator console: open http://127.0.0.1:$(PORT) (Ctrl-C stops)"
+	$(VENV)/bin/tiltscan console --scenario pool --port $(PORT)
 
 test: sysdeps $(STAMP)
 	$(PY) -m pytest -q

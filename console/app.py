@@ -52,10 +52,13 @@ class ClientPanel:
         self.estop.on_click(lambda e: self._do(lambda r: s.emergency_stop(True, role=r)))
         self.release = gui.add_button("Release stop", color="gray", order=13)
         self.release.on_click(lambda e: self._do(lambda r: s.emergency_stop(False, role=r)))
-        self.speed = gui.add_button_group("speed", tuple(SPEEDS) + ("step",), order=14,
-                                          hint="pause, 1x, 2x, 5x real time, as fast as possible; step: one control tick while paused")
-        self.speed.on_click(self._on_speed)
-        self.pilot_only += [self.estop, self.release, self.speed]
+        current = next((k for k, v in SPEEDS.items() if v == s.speed), "1x")
+        self.speed = gui.add_dropdown("speed", tuple(SPEEDS), initial_value=current, order=14,
+                                      hint="pause, 1x, 2x, 5x real time, or as fast as the machine allows")
+        self.speed.on_update(self._on_speed)
+        self.step = gui.add_button("Step (one control tick)", order=15)
+        self.step.on_click(lambda e: self._do(lambda r: (s.set_speed(0.0, role=r), s.step_once(role=r))))
+        self.pilot_only += [self.estop, self.release, self.speed, self.step]
         folders = {}
         for t in TUNABLES:
             spec = control_spec(s.config, t)
@@ -146,12 +149,10 @@ class ClientPanel:
             handle.value = config_value(self.app.session.config, path)  # show what is in force
 
     def _on_speed(self, event) -> None:
-        value = self.speed.value
+        if event.client is None:
+            return
         s = self.app.session
-        if value == "step":
-            self._do(lambda r: (s.set_speed(0.0, role=r), s.step_once(role=r)))
-        else:
-            self._do(lambda r: s.set_speed(SPEEDS[value], role=r))
+        self._do(lambda r: s.set_speed(SPEEDS[self.speed.value], role=r))
 
     def _on_view(self, event, name: str, value) -> None:
         if event.client is None:
@@ -191,6 +192,9 @@ class ClientPanel:
         for name, h in (("palette", self.palette), ("gain", self.gain), ("contrast", self.contrast)):
             if h.value != view[name]:
                 h.value = view[name]
+        speed = next((k for k, v in SPEEDS.items() if v == self.app.session.speed), None)
+        if speed is not None and self.speed.value != speed:
+            self.speed.value = speed
         if self.truth.value != self.app.scene.show_truth:
             self.truth.value = self.app.scene.show_truth
 
@@ -292,6 +296,7 @@ class ConsoleApp:
         alert_cursor = 0
         config_version = -1
         view_version = -1
+        speed = None
         scenario_generation = self.session.scenario_generation
         while not self._stop.is_set():
             snap = self.session.wait_snapshot(seq, 0.25)
@@ -319,8 +324,8 @@ class ConsoleApp:
                     color = {"error": "red", "warning": "yellow"}.get(a.level, "blue")
                     for p in panels:
                         p.client.add_notification(f"{a.title} ({a.t_s:.1f} s)", a.body, auto_close_seconds=6.0, color=color)
-                if snap.config_version != config_version or self._view_version != view_version:
-                    config_version, view_version = snap.config_version, self._view_version
+                if (snap.config_version, self._view_version, snap.speed) != (config_version, view_version, speed):
+                    config_version, view_version, speed = snap.config_version, self._view_version, snap.speed
                     for p in panels:
                         p.sync(self.session.config, self.view)
             except Exception as exc:  # a view that fails must not stop the others; say so once per kind

@@ -70,9 +70,8 @@ class SceneView:
         self.scene.set_up_direction("+z")
 
     def _put(self, group: str, handle):
-        old = self._groups[group].get(handle.name)
-        if old is not None and old is not handle:
-            old.remove()
+        # adding a node under an existing name replaces it (in viser and in every browser), so
+        # the old handle is only forgotten, never removed (that would remove the new node)
         self._groups[group][handle.name] = handle
         return handle
 

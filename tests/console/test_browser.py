@@ -1,0 +1,144 @@
+"""The console in a real browser (Debian's chromium driven by Playwright), on the real session.
+
+One console and one browser serve every test of this module, in order: connect, the views
+update, observer vs pilot, the threshold slider, e-stop; the screenshot for the README is taken
+on the way."""
+
+import math
+import shutil
+import socket
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+playwright_api = pytest.importorskip("playwright.sync_api")
+
+from console.app import ConsoleApp  # noqa: E402
+from console.session import Session  # noqa: E402
+from sim.scenario import load_scenario  # noqa: E402
+
+pytestmark = pytest.mark.slow
+CHROMIUM = shutil.which("chromium")
+ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+        "--disable-component-update", "--disable-sync", "--no-first-run"]
+SCREENSHOT = Path(__file__).resolve().parents[2] / "docs" / "images" / "console.png"
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _wait(predicate, timeout_s: float, what: str):
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(0.2)
+    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+
+
+@pytest.fixture(scope="module")
+def console():
+    if CHROMIUM is None:
+        pytest.fail("chromium is not installed (make test installs it: apt-get install chromium)")
+    session = Session(load_scenario("pool"))
+    app = ConsoleApp(session, host="127.0.0.1", port=_free_port(), passcode="reef")
+    app.start()
+    with playwright_api.sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+        page = browser.new_page(viewport={"width": 1600, "height": 1000})
+        page.goto(app.url)
+        yield app, page
+        browser.close()
+    app.close()
+
+
+def _status(page) -> str:
+    return page.locator("text=failsafe:").first.locator("xpath=ancestor::div[1]").inner_text()
+
+
+def _number(status: str, word: str) -> int:
+    after = status.split(word, 1)[1].split()
+    return int(after[0])
+
+
+def _sonar_src(page) -> str:
+    srcs = page.eval_on_selector_all("img", "els => els.map(e => e.src).filter(s => s.startsWith('blob:') || s.startsWith('data:image/jpeg'))")
+    return srcs[0] if srcs else ""
+
+
+def test_the_page_connects_and_shows_the_observer_role(console):
+    app, page = console
+    page.wait_for_selector("text=EMERGENCY STOP", timeout=60_000)
+    page.wait_for_selector("text=watching: controls are read-only", timeout=10_000)
+    assert len(app.panels()) == 1
+
+
+def test_the_sonar_image_and_the_cloud_appear_and_update(console):
+    app, page = console
+    first = _wait(lambda: _sonar_src(page), 30, "the sonar image")
+    _wait(lambda: _sonar_src(page) not in ("", first), 10, "a new sonar image")
+    points0 = _wait(lambda: _number(_status(page), "points") or None, 30, "cloud points in the status")
+    drawn0 = app.scene.points_drawn
+    _wait(lambda: _number(_status(page), "points") > points0, 20, "the cloud to grow")
+    assert app.scene.points_drawn > drawn0 > 0
+    page.screenshot(path=str(SCREENSHOT))
+    assert SCREENSHOT.stat().st_size > 50_000
+
+
+def test_an_observer_cannot_change_a_parameter_and_a_pilot_can(console):
+    app, page = console
+    slider = page.locator("[role=slider]").first
+    assert slider.get_attribute("aria-valuemax") == "255"  # the threshold I_th, first of the tuning
+    assert slider.get_attribute("aria-disabled") == "true"
+    slider.focus()
+    page.keyboard.press("End")
+    time.sleep(1.0)
+    assert app.session.config.frontier.threshold == 180
+    page.locator("input.mantine-TextInput-input").filter(has=page.locator("xpath=self::*[not(@value)] | self::*[@value='']")).first.fill("wrong")
+    page.get_by_text("Unlock pilot").click()
+    page.wait_for_selector("text=Wrong passcode", timeout=10_000)
+    assert slider.get_attribute("aria-disabled") == "true"
+    page.locator("input.mantine-TextInput-input").filter(has=page.locator("xpath=self::*[not(@value)] | self::*[@value='']")).first.fill("reef")
+    page.get_by_text("Unlock pilot").click()
+    page.wait_for_selector("text=controls unlocked", timeout=10_000)
+    _wait(lambda: slider.get_attribute("aria-disabled") == "false", 10, "the slider to be enabled")
+
+
+def test_moving_the_threshold_slider_changes_the_frontier_count(console):
+    app, page = console
+    counts = []
+    for _ in range(10):
+        counts.append(_number(_status(page), "frontier"))
+        time.sleep(0.3)
+    assert max(counts) > 5, counts  # the pool's walls and pillars give frontier points at I_th 180
+    slider = page.locator("[role=slider]").first
+    slider.focus()
+    page.keyboard.press("End")
+    _wait(lambda: app.session.config.frontier.threshold == 255, 10, "threshold 255 in the session")
+    _wait(lambda: app.session.autonomy.config.frontier.threshold == 255, 10, "threshold 255 in the autonomy")
+    after = _wait(lambda: (lambda c: c if c < min(counts) or c == 0 else None)(_number(_status(page), "frontier")) is not None
+                  and _number(_status(page), "frontier") + 1, 15, "the frontier count to fall") - 1
+    assert after < max(counts)
+    page.keyboard.press("Home")  # back near the default, for the following tests
+    _wait(lambda: app.session.config.frontier.threshold == 0, 10, "threshold 0")
+
+
+def test_emergency_stop_holds_the_vehicle(console):
+    app, page = console
+    page.get_by_text("EMERGENCY STOP").click()
+    _wait(lambda: app.session.autonomy.emergency_stop, 5, "the stop to reach the autonomy")
+    _wait(lambda: "E-STOP" in _status(page), 10, "E-STOP in the status")
+    # the MPC brakes the vehicle to the point where the stop began, and keeps it there
+    _wait(lambda: float(np.linalg.norm(app.session.vehicle.truth().state[6:9])) < 0.05, 20, "the vehicle to stop")
+    p0 = app.session.vehicle.truth().state[0:3].copy()
+    t0 = app.session.vehicle.time_s
+    _wait(lambda: app.session.vehicle.time_s > t0 + 3.0, 15, "3 s of sim time")
+    moved = float(np.linalg.norm(app.session.vehicle.truth().state[0:3] - p0))
+    assert moved < 0.25, moved
+    assert math.isfinite(app.session.tick_stats()["max_ms"])
