@@ -184,6 +184,10 @@ def _cmd_bench(args) -> int:
         s = run_open_loop(load_scenario("pool"), seconds=5.0 if args.quick else 20.0, out_dir=None)
         result["sim"] = {"sonar_frame_ms": s["sonar_frame_ms"], "rays_per_frame": s["rays_per_frame"],
                          "physics_realtime_factor": s["physics_realtime_factor"], "open_loop_realtime_factor": s["realtime_factor"]}
+    if args.which == "console":  # not part of "all": it needs chromium and runs for about 40 s
+        from console.bench import bench_console
+
+        result["console"] = bench_console(alone_s=8.0 if args.quick else 15.0)
     if args.which in ("control", "all"):
         from sim.bench_control import bench_control
 
@@ -304,7 +308,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_experiment)
 
     p = sub.add_parser("bench", help="time the stages, each beside its reference, min/median/max")
-    p.add_argument("which", nargs="?", choices=("perception", "planner", "control", "sim", "all"), default="all")
+    p.add_argument("which", nargs="?", choices=("perception", "planner", "control", "sim", "console", "all"), default="all")
     p.add_argument("--quick", action="store_true", help="fewer repeats and sizes (a smoke run)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_bench)

@@ -224,6 +224,6 @@ class SceneView:
         for i, w in enumerate(waypoints):
             done = i < index
             self._put("mission", self.scene.add_icosphere(f"/mission/wp{i}", radius=0.2, color=(120, 120, 120) if done else (30, 140, 255), position=tuple(float(v) for v in w)))
-            self._put("mission", self.scene.add_label(f"/mission/wp{i}/label", f"{i}", position=(0.0, 0.0, 0.35)))
+            self._put("mission", self.scene.add_label(f"/mission/label{i}", f"{i}", position=(float(w[0]), float(w[1]), float(w[2]) + 0.35)))
         if len(waypoints) >= 2:
             self._put("mission", self.scene.add_line_segments("/mission/legs", _polyline_segments(waypoints), colors=(30, 140, 255), thickness=1.0, thickness_units="screen"))
