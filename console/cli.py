@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 
 __all__ = ["main", "build_parser"]
 
@@ -81,6 +82,41 @@ def _cmd_run(args) -> int:
     return 0
 
 
+def _cmd_console(args) -> int:
+    import os
+
+    from console.app import ConsoleApp
+    from console.session import PASSCODE_ENV, SPEEDS, Session
+    from sim.scenario import list_scenarios, load_scenario
+
+    scenario = load_scenario(args.scenario, seed=args.seed)
+    passcode = args.passcode if args.passcode is not None else os.environ.get(PASSCODE_ENV)
+    session = Session(scenario, seed=args.seed, speed=SPEEDS[args.speed])
+    try:
+        choices = tuple(dict.fromkeys([args.scenario, *list_scenarios()]))
+        app = ConsoleApp(session, host=args.host, port=args.port, passcode=passcode, scenario_choices=choices)
+    except Exception:
+        session.close()
+        raise
+    app.start()
+    print(f"tiltscan console: {app.url}  (scenario {scenario.name}; "
+          f"{'pilot role needs the passcode' if app.access.needs_passcode else 'every client is a pilot'}; Ctrl-C stops)", flush=True)
+    t0 = time.monotonic()
+    try:
+        while args.seconds is None or time.monotonic() - t0 < args.seconds:
+            time.sleep(0.2)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        stats = {"url": app.url, "sim_time_s": round(session.vehicle.time_s, 3), "ticks": session.tick_stats(),
+                 "view_pushes": app.pushes, "cloud_points_sent": app.points_sent, "errors": app.errors + session.errors}
+        app.close()
+    if args.stats_json:
+        with open(args.stats_json, "w", encoding="utf-8") as fh:
+            json.dump(stats, fh, indent=2)
+    return 0
+
+
 def _floats(text: str) -> list[float]:
     try:
         values = [float(v) for v in text.split(",") if v.strip()]
@@ -131,6 +167,11 @@ def _cmd_experiment(args) -> int:
 def _cmd_bench(args) -> int:
     from sim.bench import PARTS, bench, table_text
 
+    if args.which == "console":  # not part of "all": it needs chromium and runs for about 40 s
+        from console.bench import bench_console
+
+        print(json.dumps({"console": bench_console(alone_s=8.0 if args.quick else 15.0)}, indent=2))
+        return 0
     result = bench(parts=PARTS if args.which == "all" else (args.which,), quick=args.quick)
     print(json.dumps(result, indent=2) if args.json else table_text(result))
     return 0
@@ -196,6 +237,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_run)
 
+    p = sub.add_parser("console", help="the operator console in the browser: live sonar, 3D cloud, plans, thrusters, live tuning")
+    p.add_argument("--scenario", default="pool", help="scenario name or TOML file (default pool)")
+    p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1; any other needs a passcode)")
+    p.add_argument("--port", type=int, default=8080, help="port (default 8080)")
+    p.add_argument("--passcode", default=None, help="unlocks the pilot role (default: the TILTSCAN_PASSCODE environment variable)")
+    p.add_argument("--speed", choices=("pause", "1x", "2x", "5x", "max"), default="1x", help="starting speed (default 1x)")
+    p.add_argument("--seconds", type=float, default=None, help="stop after this many seconds of wall time (default: until Ctrl-C)")
+    p.add_argument("--seed", type=int, default=None)
+    p.add_argument("--stats-json", default=None, help="write loop tick times and view counts as JSON here on exit")
+    p.set_defaults(func=_cmd_console)
+
     p = sub.add_parser("experiment", help="run one of the paper's experiments headless (avoidance: Table 6; piers: Table 2)")
     p.add_argument("name", choices=("avoidance", "piers"))
     p.add_argument("--sigma", type=_floats, default=[0.0, 0.25, 0.5], help="avoidance: noise levels, e.g. 0,0.25,0.5")
@@ -213,8 +265,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_experiment)
 
     p = sub.add_parser("bench", help="time the stages, each beside its reference, min/median/max")
-    p.add_argument("which", nargs="?", choices=("perception", "planner", "control", "sim", "loop", "all"), default="all",
-                   help="one part (loop = the closed-loop realtime factor of the pool mission), or all")
+    p.add_argument("which", nargs="?", choices=("perception", "planner", "control", "sim", "loop", "console", "all"), default="all",
+                   help="one part (loop = the closed-loop realtime factor of the pool mission; console = the console "
+                        "loop with browsers joining, not part of all), or all")
     p.add_argument("--quick", action="store_true", help="fewer repeats and sizes (a smoke run)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_bench)
