@@ -21,6 +21,7 @@ from core.config import Config
 from core.autonomy import Autonomy
 from core.geometry import wrap_angle
 from core.perception.structures import fit_vertical_cylinders
+from sim.runner import exchange
 from sim.scenario import Scenario, ScenarioError
 from sim.simulator import Simulator
 
@@ -125,12 +126,7 @@ def run_piers(scenario: Scenario, *, seed: int | None = None, config: Config | N
 
     def tick(station, yaw: float) -> None:
         autonomy.set_mission(hold_m=station, hold_yaw_rad=yaw)
-        for message in sim.step(control_dt):
-            out = autonomy.step(message)
-            if out.tilt is not None:
-                sim.command_tilt(out.tilt)
-            if out.thrust is not None:
-                sim.command_thrust(out.thrust)
+        exchange(sim, autonomy, control_dt)
 
     try:
         for i, station in enumerate(stations):
