@@ -65,8 +65,24 @@ def _cmd_run(args) -> int:
 
         log = RunLog()
     estimator = None if args.estimator is None else args.estimator == "on"
-    result = run_mission(scenario, sigma_m=args.sigma, noise=args.noise, seed=args.seed or 0, estimator=estimator,
-                         max_sim_s=args.max_sim_s, log=log)
+    recorder = None
+    if args.record:
+        from core.recording import Recorder
+
+        recorder = Recorder(args.record, compression=args.record_compression)
+    try:
+        result = run_mission(scenario, sigma_m=args.sigma, noise=args.noise, seed=args.seed or 0, estimator=estimator,
+                             max_sim_s=args.max_sim_s, log=log, recorder=recorder)
+    finally:
+        if recorder is not None:
+            import time
+
+            t0 = time.perf_counter()
+            recorder.close()
+            close_s = time.perf_counter() - t0
+    if recorder is not None:
+        result["recording"] = {"path": str(args.record), "messages": recorder.messages,
+                               "chunks": recorder.chunks_flushed, "close_s": round(close_s, 3)}
     if args.plots:
         from sim.plots import write_plots
 
@@ -237,6 +253,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--estimator", choices=("on", "off"), default=None, help="the Kalman filter as the pose source")
     p.add_argument("--max-sim-s", type=float, default=300.0, help="time limit of the mission [s]")
     p.add_argument("--plots", default=None, help="write the paper's figures (PNG) into this folder")
+    p.add_argument("--record", default=None, metavar="FILE.mcap", help="record every message of the run to this MCAP file")
+    p.add_argument("--record-compression", choices=("zstd", "lz4", "none"), default="zstd", help="chunk compression (default zstd)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_run)
 

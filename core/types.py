@@ -596,3 +596,69 @@ class StepOutput:
     tilt: TiltCommand | None = None
     events: list[AutonomyEvent] = field(default_factory=list)
     timings_ms: dict[str, float] = field(default_factory=dict)
+
+
+# --------------------------------------------------------------------------------------------
+# Recording: what a recording holds beside the vehicle's messages and the autonomy's outputs.
+
+__all__ += ["Mission", "ConfigChange", "MpcPrediction", "StageTimings"]
+
+
+@dataclass(frozen=True)
+class Mission:
+    """The mission given to the autonomy from ``t_s`` on: ``waypoints_m`` (K, 3) in W taken in
+    order, or ``hold_m`` (3,) with ``hold_yaw_rad`` (station keeping), or neither (no mission)."""
+
+    t_s: float
+    waypoints_m: np.ndarray | None = None
+    hold_m: np.ndarray | None = None
+    hold_yaw_rad: float = 0.0
+
+    def __post_init__(self) -> None:
+        _set(self, "t_s", _finite("Mission.t_s", self.t_s))
+        if self.waypoints_m is not None and self.hold_m is not None:
+            raise ValueError("Mission: give waypoints_m or hold_m, not both")
+        if self.waypoints_m is not None:
+            _set(self, "waypoints_m", as_array("Mission.waypoints_m", self.waypoints_m, (-1, 3)))
+        if self.hold_m is not None:
+            _set(self, "hold_m", as_array("Mission.hold_m", self.hold_m, (3,)))
+        _set(self, "hold_yaw_rad", _finite("Mission.hold_yaw_rad", self.hold_yaw_rad))
+
+
+@dataclass(frozen=True)
+class ConfigChange:
+    """The configuration in force from ``t_s`` on: ``config`` is a ``core.config.Config``
+    (not imported here: this module depends on nothing of the project)."""
+
+    t_s: float
+    config: object
+
+    def __post_init__(self) -> None:
+        _set(self, "t_s", _finite("ConfigChange.t_s", self.t_s))
+        if not callable(getattr(self.config, "to_dict", None)):
+            raise ValueError(f"ConfigChange.config: expected a Config, got {type(self.config).__name__}")
+
+
+@dataclass(frozen=True)
+class MpcPrediction:
+    """The NMPC's predicted states at ``t_s``: ``states`` (N+1, 12), each row
+    (x, y, z [m], phi, theta, psi [rad], u, v, w [m/s], p, q, r [rad/s])."""
+
+    t_s: float
+    states: np.ndarray
+
+    def __post_init__(self) -> None:
+        _set(self, "t_s", _finite("MpcPrediction.t_s", self.t_s))
+        _set(self, "states", as_array("MpcPrediction.states", self.states, (-1, 12)))
+
+
+@dataclass(frozen=True)
+class StageTimings:
+    """Wall time each stage took in one autonomy step at ``t_s``: ``timings_ms`` name -> ms."""
+
+    t_s: float
+    timings_ms: dict
+
+    def __post_init__(self) -> None:
+        _set(self, "t_s", _finite("StageTimings.t_s", self.t_s))
+        _set(self, "timings_ms", {str(k): float(v) for k, v in dict(self.timings_ms).items()})

@@ -63,8 +63,13 @@ def run_mission(
     max_sim_s: float = 300.0,
     config: Config | None = None,
     log: RunLog | None = None,
+    recorder=None,
 ) -> dict:
-    """Fly the scenario's mission; return the JSON summary of ``tiltscan run``."""
+    """Fly the scenario's mission; return the JSON summary of ``tiltscan run``.
+
+    With ``recorder`` (a :class:`core.recording.Recorder`) the run is recorded: the config and
+    the mission first, then every vehicle message before the autonomy sees it and every step's
+    output after, and the final map as a snapshot. The caller closes the recorder."""
     if scenario.hold or not scenario.waypoints_m:
         raise ValueError(f"{scenario.source}: a closed-loop run needs waypoints (this mission holds station)")
     config = config or mission_config(scenario, sigma_m=sigma_m, noise=noise, estimator=estimator)
@@ -81,10 +86,19 @@ def run_mission(
     failsafe_events: list[str] = []
     wall0 = time.perf_counter()
     ticks = 0
+    if recorder is not None:
+        from core.types import Mission
+
+        recorder.write_config(config, t_s=0.0)
+        recorder.write(Mission(0.0, waypoints_m=waypoints))
     try:
         while sim.time_s < max_sim_s - 1e-9 and reached < len(waypoints):
             for message in sim.step(dt):
+                if recorder is not None:
+                    recorder.write(message)
                 out = autonomy.step(message)
+                if recorder is not None:
+                    recorder.write_step(out)
                 if out.tilt is not None:
                     sim.command_tilt(out.tilt)
                 if out.thrust is not None:
@@ -121,6 +135,8 @@ def run_mission(
         collisions = sim.collisions
         cloud = autonomy.perception.cloud()
         cloud_points = len(cloud)
+        if recorder is not None:
+            recorder.write_cloud(cloud, t_s=sim_time, snapshot=True)
         if log is not None:
             log.cloud = cloud
     finally:

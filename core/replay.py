@@ -1,0 +1,324 @@
+"""Replay: a recording as a :class:`core.vehicle.Vehicle`, and a headless replay through the
+same :class:`core.autonomy.Autonomy`.
+
+:class:`ReplayVehicle` reads either kind of MCAP file:
+
+- a tiltscan recording (:mod:`core.recording`): the vehicle's messages come back exactly as
+  they were recorded, in the order they were recorded, so the autonomy sees bit-identical
+  inputs; the recorded configuration and mission are available as ``config`` and ``mission``;
+- a ROS 2 bag with MCAP storage (the bag directory or its .mcap file), decoded by
+  :mod:`core.rosbag`; topics per :class:`core.rosbag.RosTopics` (defaults: sonar
+  ``/sonar/image``, odometry ``/odom``, joint states ``/joint_states`` with joint
+  ``tilt_joint``; a missing topic is found by its type when only one topic has it). Header
+  stamps can be out of order across topics; messages are released in stamp order through a
+  ``reorder_s`` window.
+
+``step(dt)`` returns the messages stamped in (time_s, time_s + dt], oldest first; ``finished``
+is True once all are given out. Thrust and tilt commands go nowhere. A damaged file plays up to
+its damage (and past a damaged chunk whose framing is intact); ``report`` says what and where.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import heapq
+import itertools
+import math
+import struct
+import time
+from pathlib import Path
+
+import numpy as np
+
+from core.recording import MCAP_MAGIC, RecordingError, ScanReport, read_recording, scan
+from core.rosbag import RosDecoder, RosTopics, find_bag_mcap
+from core.types import (
+    Cloud,
+    ConfigChange,
+    Mission,
+    Odometry,
+    SonarFrame,
+    SonarSpec,
+    ThrustCommand,
+    TiltAngle,
+    TiltCommand,
+    VehicleEvent,
+)
+from core.vehicle import Vehicle
+
+__all__ = ["ReplayVehicle", "run_replay", "recording_kind", "cloud_digest"]
+
+_VEHICLE_TOPICS = ("/sonar/frame", "/odometry", "/tilt", "/vehicle/events")
+
+
+def recording_kind(path) -> str:
+    """"tiltscan" for our recordings, "ros2" for a ROS 2 bag (directory or .mcap). Raises
+    :class:`RecordingError` for a file that is not MCAP."""
+    mcap_path = find_bag_mcap(path)
+    try:
+        with open(mcap_path, "rb") as f:
+            head = f.read(8 + 9 + 4096)
+    except OSError as exc:
+        raise RecordingError(f"{mcap_path}: cannot open ({exc})") from None
+    if head[:8] != MCAP_MAGIC:
+        raise RecordingError(f"{mcap_path}: not an MCAP file (no MCAP magic at offset 0)", offset=0)
+    profile = ""
+    if len(head) >= 21 and head[8] == 0x01:
+        (n,) = struct.unpack_from("<I", head, 17)
+        profile = head[21:21 + n].decode("utf-8", "replace")
+    if profile == "tiltscan":
+        return "tiltscan"
+    if profile == "ros2" or Path(path).is_dir():
+        return "ros2"
+    raise RecordingError(f"{mcap_path}: MCAP profile {profile!r} is neither a tiltscan recording nor a ROS 2 bag")
+
+
+def cloud_digest(cloud: Cloud) -> str:
+    """SHA-256 of a cloud's points, times and intensities: equal digests, equal clouds."""
+    h = hashlib.sha256()
+    for a in (cloud.points_m, cloud.t_s, cloud.intensity):
+        h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()
+
+
+class ReplayVehicle(Vehicle):
+    """A recording or ROS 2 bag played back as a vehicle.
+
+    ``ros_topics``, ``spec`` (geometry of plain sonar images in a bag) and ``fan_height_px``
+    apply to ROS 2 bags. With ``controls`` the configuration changes and missions recorded
+    after the start come out of :meth:`step` too (as ConfigChange / Mission, in recorded order),
+    for a driver to apply; the first of each is ``config`` / ``mission``.
+    """
+
+    def __init__(self, path, *, ros_topics: RosTopics | None = None, spec: SonarSpec | None = None,
+                 fan_height_px: int = 512, controls: bool = False, reorder_s: float = 0.5):
+        self.path = Path(path)
+        self.kind = recording_kind(self.path)
+        self.report = ScanReport(str(self.path), 0)
+        self.controls = bool(controls)
+        self.reorder_s = float(reorder_s)
+        self.config = None
+        self.mission: Mission | None = None
+        self.recorded_cloud: Cloud | None = None
+        self.decode_errors: list[str] = []
+        self.counts = {"sonar": 0, "odometry": 0, "tilt": 0, "events": 0}
+        self.commands_ignored = 0
+        self._seq = itertools.count()
+        self._heap: list = []
+        self._exhausted = False
+        self._spec = spec or SonarSpec()
+        if self.kind == "tiltscan":
+            self._read_initial()
+            self._source = self._ours()
+        else:
+            self.decoder = RosDecoder(topics=ros_topics, spec=spec, fan_height_px=fan_height_px)
+            self._source = self._ros()
+        self._vehicle_seen = False
+        self._newest = -math.inf
+        self._fill(None)
+        first = self._heap[0][0] if self._heap else 0.0
+        self._time_s = first - 1e-6
+
+    # -- sources -----------------------------------------------------------------------------
+
+    def _read_initial(self) -> None:
+        """The configuration and mission in force at the start (written first by a recorder)."""
+        for rec in read_recording(self.path, topics=("/config", "/mission", "/odometry"), report=ScanReport(str(self.path), 0)):
+            if rec.topic == "/config" and self.config is None:
+                self.config = rec.value.config
+            elif rec.topic == "/mission" and self.mission is None:
+                self.mission = rec.value
+            if rec.topic == "/odometry" or (self.config is not None and self.mission is not None):
+                break
+
+    def _ours(self):
+        first_cfg = first_mission = True
+        for rec in read_recording(self.path, report=self.report):
+            if rec.topic == "/map/cloud":
+                self.recorded_cloud = rec.value
+                continue
+            if rec.topic in ("/config", "/mission"):
+                is_first = first_cfg if rec.topic == "/config" else first_mission
+                if rec.topic == "/config":
+                    first_cfg = False
+                else:
+                    first_mission = False
+                if is_first and not self._vehicle_seen:
+                    continue  # given as self.config / self.mission
+                if self.controls:
+                    yield rec.value.t_s, rec.value
+                continue
+            if rec.topic in _VEHICLE_TOPICS:
+                self._vehicle_seen = True
+                yield rec.value.t_s, rec.value
+
+    def _ros(self):
+        path = find_bag_mcap(self.path)
+        topic_types = self._ros_topic_types(path)
+        self.decoder.choose_topics(topic_types)
+        registered = set()
+        for raw in scan(path, report=self.report):
+            if raw.topic not in self.decoder.chosen.values():
+                continue
+            if raw.message_encoding != "cdr":
+                self.decode_errors.append(f"{raw.topic}: message encoding {raw.message_encoding!r} is not CDR")
+                continue
+            if raw.schema_name not in registered:
+                self.decoder.register(raw.schema_name, raw.schema_data.decode("utf-8", "replace"))
+                registered.add(raw.schema_name)
+            try:
+                msg = self.decoder.decode(raw.topic, raw.schema_name, raw.data)
+            except ValueError as exc:
+                self.decode_errors.append(str(exc))
+                continue
+            if msg is not None:
+                yield msg.t_s, msg
+
+    def _ros_topic_types(self, path: Path) -> dict[str, str]:
+        from mcap.reader import make_reader
+
+        try:
+            with open(path, "rb") as f:
+                summary = make_reader(f).get_summary()
+        except Exception:  # noqa: BLE001 - no usable summary: a damaged or unclosed bag
+            summary = None
+        if summary is not None and summary.channels:
+            return {c.topic: summary.schemas[c.schema_id].name for c in summary.channels.values() if c.schema_id in summary.schemas}
+        types: dict[str, str] = {}
+        for raw in scan(path, report=ScanReport(str(path), 0)):
+            types.setdefault(raw.topic, raw.schema_name)
+        return types
+
+    def _fill(self, t_end: float | None) -> None:
+        """Read ahead until the buffer holds everything up to ``t_end`` (+ the reorder window)."""
+        horizon = -math.inf if t_end is None else t_end + (self.reorder_s if self.kind == "ros2" else 0.0)
+        while not self._exhausted and (not self._heap or self._newest <= horizon):
+            try:
+                t, msg = next(self._source)
+            except StopIteration:
+                self._exhausted = True
+                break
+            self._newest = t
+            # Our recordings keep their file order exactly (ties and all); bags go by stamp.
+            heapq.heappush(self._heap, (t if self.kind == "ros2" else 0.0, next(self._seq), t, msg))
+            if t_end is None:
+                break
+
+    # -- Vehicle interface -------------------------------------------------------------------
+
+    @property
+    def time_s(self) -> float:
+        return self._time_s
+
+    @property
+    def sonar_spec(self) -> SonarSpec:
+        return self._spec
+
+    @property
+    def finished(self) -> bool:
+        return self._exhausted and not self._heap
+
+    def step(self, dt_s: float) -> list:
+        if not (isinstance(dt_s, (int, float)) and math.isfinite(dt_s) and dt_s >= 0):
+            raise ValueError(f"dt_s: must be a finite number >= 0, got {dt_s!r}")
+        t_end = self._time_s + dt_s
+        self._fill(t_end)
+        out = []
+        while self._heap and self._heap[0][2] <= t_end:
+            _, _, _, msg = heapq.heappop(self._heap)
+            out.append(msg)
+            if isinstance(msg, SonarFrame):
+                self.counts["sonar"] += 1
+                self._spec = msg.spec
+            elif isinstance(msg, Odometry):
+                self.counts["odometry"] += 1
+            elif isinstance(msg, TiltAngle):
+                self.counts["tilt"] += 1
+            elif isinstance(msg, VehicleEvent):
+                self.counts["events"] += 1
+        self._time_s = t_end
+        return out
+
+    def command_thrust(self, command: ThrustCommand) -> None:
+        self.commands_ignored += 1
+
+    def command_tilt(self, command: TiltCommand) -> None:
+        self.commands_ignored += 1
+
+
+def run_replay(path, *, config=None, ros_topics: RosTopics | None = None, spec: SonarSpec | None = None,
+               max_s: float | None = None, structures: bool = True) -> dict:
+    """Play ``path`` through a fresh Autonomy, headless; return what it rebuilt as a JSON-ready
+    dict: frames, points, the cloud's digest, whether it equals the recorded final map (bit for
+    bit), the vertical structures fitted to it, and any damage found in the file.
+
+    ``config`` overrides the recorded one (a ROS 2 bag has none: the defaults are used).
+    """
+    from core.autonomy import Autonomy
+    from core.config import Config
+
+    wall0 = time.perf_counter()
+    vehicle = ReplayVehicle(path, ros_topics=ros_topics, spec=spec, controls=True)
+    cfg = config or vehicle.config or Config()
+    m = vehicle.mission
+    autonomy = Autonomy(cfg, waypoints_m=None if m is None else m.waypoints_m, hold_m=None if m is None else m.hold_m,
+                        hold_yaw_rad=0.0 if m is None else m.hold_yaw_rad)
+    dt = 1.0 / cfg.mpc.rate_hz
+    t_start = vehicle.time_s
+    events: dict[str, int] = {}
+    while not vehicle.finished:
+        if max_s is not None and vehicle.time_s - t_start >= max_s:
+            break
+        for msg in vehicle.step(dt):
+            if isinstance(msg, ConfigChange):
+                autonomy.set_config(msg.config)
+                continue
+            if isinstance(msg, Mission):
+                autonomy.set_mission(waypoints_m=msg.waypoints_m, hold_m=msg.hold_m, hold_yaw_rad=msg.hold_yaw_rad)
+                continue
+            out = autonomy.step(msg)
+            if out.thrust is not None:
+                vehicle.command_thrust(out.thrust)
+            if out.tilt is not None:
+                vehicle.command_tilt(out.tilt)
+            for e in out.events:
+                events[e.kind] = events.get(e.kind, 0) + 1
+    cloud = autonomy.perception.cloud()
+    result = {
+        "source": str(path),
+        "kind": vehicle.kind,
+        "frames": vehicle.counts["sonar"],
+        "odometry": vehicle.counts["odometry"],
+        "tilt": vehicle.counts["tilt"],
+        "vehicle_events": vehicle.counts["events"],
+        "replayed_s": round(max(0.0, vehicle.time_s - t_start), 3),
+        "cloud_points": len(cloud),
+        "cloud_sha256": cloud_digest(cloud),
+        "rejected_messages": autonomy.rejected,
+        "events": dict(sorted(events.items())),
+        "recorded_cloud_points": None,
+        "cloud_matches_recording": None,
+        "file_complete": vehicle.report.complete if vehicle.finished else None,
+        "file_error": vehicle.report.error,
+        "file_error_offset": vehicle.report.error_offset,
+        "decode_errors": (vehicle.decode_errors + [p for p in vehicle.report.problems if "log time" in p])[:20],
+    }
+    if vehicle.kind == "ros2":
+        result["topics"] = vehicle.decoder.chosen
+    if vehicle.recorded_cloud is not None:
+        rc = vehicle.recorded_cloud
+        result["recorded_cloud_points"] = len(rc)
+        result["cloud_matches_recording"] = bool(
+            np.array_equal(rc.points_m, cloud.points_m) and np.array_equal(rc.t_s, cloud.t_s)
+            and np.array_equal(rc.intensity, cloud.intensity))
+    if structures:
+        from core.perception.structures import measure_structures
+
+        fit = measure_structures(cloud.points_m) if len(cloud) else None
+        result["structures"] = [] if fit is None else [
+            {"center_m": [round(float(v), 3) for v in s.center_m], "diameter_m": round(float(s.diameter_m), 3),
+             "inliers": int(s.inliers), "slices": int(s.slices)} for s in fit.structures]
+        result["spacings_m"] = [] if fit is None else [round(float(v), 3) for v in fit.spacings_m]
+    result["wall_time_s"] = round(time.perf_counter() - wall0, 3)
+    vehicle.close()
+    return result
