@@ -43,7 +43,8 @@ def _cmd_frontier(args) -> int:
     from console.frontier_cmd import run_frontier_command
 
     result = run_frontier_command(
-        args.image, range_m=args.range_m, hfov_deg=args.hfov_deg, threshold=args.threshold, mode=args.mode, out=args.out
+        args.image, range_m=args.range_m, hfov_deg=args.hfov_deg, threshold=args.threshold, mode=args.mode, out=args.out,
+        ping=args.ping,
     )
     if args.json:
         print(json.dumps(result, indent=2))
@@ -236,9 +237,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_sim)
 
     p = sub.add_parser("frontier", help="extract the frontier (Algorithm 1) from a fan image file; print points, draw an overlay")
-    p.add_argument("image", help="a fan image (PNG or JPEG; apex at the bottom centre)")
-    p.add_argument("--range-m", type=float, required=True, help="the sonar range the image spans [m]")
-    p.add_argument("--hfov-deg", type=float, required=True, help="the horizontal aperture [deg]")
+    p.add_argument("image", help="a fan image (PNG or JPEG; apex at the bottom centre) or an Oculus ping file")
+    p.add_argument("--range-m", type=float, default=None, help="the sonar range the image spans [m] (an Oculus file: its own)")
+    p.add_argument("--hfov-deg", type=float, default=None, help="the horizontal aperture [deg] (an Oculus file: its own)")
+    p.add_argument("--ping", type=int, default=0, help="an Oculus file: which ping (default 0)")
     p.add_argument("--threshold", type=int, default=None, help="I_th (threshold mode, default 180) or the CFAR floor")
     p.add_argument("--mode", choices=("threshold", "cfar", "ca_cfar", "soca_cfar"), default="threshold")
     p.add_argument("--out", default=None, help="write an overlay PNG of the points on the image")

@@ -56,9 +56,28 @@ def _overlay(image: np.ndarray, points, *, hfov_deg: float) -> np.ndarray:
     return canvas
 
 
-def run_frontier_command(image_path, *, range_m: float, hfov_deg: float, threshold: int | None = None,
-                         mode: str = "threshold", out=None) -> dict:
+def _read_oculus(path: Path, ping: int):
+    """The fan image and geometry of ping number ``ping`` of an Oculus SimplePingResult file."""
+    from core.oculus import OculusError, ping_to_frame, read_pings
+
+    try:
+        pings = read_pings(path)
+    except OculusError as exc:
+        raise ValueError(str(exc)) from None
+    if not pings:
+        raise ValueError(f"{path}: holds no SimplePingResult message")
+    if not 0 <= ping < len(pings):
+        raise ValueError(f"ping: {path} holds {len(pings)} pings (0..{len(pings) - 1}), got {ping}")
+    return ping_to_frame(pings[ping], t_s=0.0), len(pings)
+
+
+def run_frontier_command(image_path, *, range_m: float | None = None, hfov_deg: float | None = None,
+                         threshold: int | None = None, mode: str = "threshold", out=None, ping: int = 0) -> dict:
     """Extract the frontier of the fan image at ``image_path`` and describe it as a JSON-ready dict.
+
+    ``image_path`` is a PNG/JPEG fan image, or a file of Oculus SimplePingResult messages: then
+    ping number ``ping`` is drawn as a fan through its own bearing table, and ``range_m`` /
+    ``hfov_deg`` default to the ping's (a PNG needs both).
 
     ``range_m`` is R_max [m] (the top row), ``hfov_deg`` the full horizontal aperture [deg].
     ``threshold`` is the grey level a detection must reach: I_th in "threshold" mode (default
@@ -76,6 +95,18 @@ def run_frontier_command(image_path, *, range_m: float, hfov_deg: float, thresho
     naming the argument or the file.
     """
     image_path = Path(image_path)
+    oculus = None
+    if image_path.is_file():
+        from core.oculus import is_oculus_file
+
+        if is_oculus_file(image_path):
+            frame, count = _read_oculus(image_path, ping)
+            oculus = {"ping": ping, "pings": count, "ping_id": frame.frame_id, "n_beams": frame.spec.n_beams,
+                      "n_ranges": frame.spec.n_bins}
+            range_m = frame.spec.range_max_m if range_m is None else range_m
+            hfov_deg = math.degrees(frame.spec.hfov_rad) if hfov_deg is None else hfov_deg
+    if range_m is None or hfov_deg is None:
+        raise ValueError(f"{image_path}: a fan image file needs --range-m and --hfov-deg")
     if isinstance(range_m, bool) or not isinstance(range_m, (int, float)) or not math.isfinite(range_m) or range_m <= 0:
         raise ValueError(f"range_m: must be a finite number > 0, got {range_m!r}")
     if (isinstance(hfov_deg, bool) or not isinstance(hfov_deg, (int, float)) or not math.isfinite(hfov_deg)
@@ -87,7 +118,7 @@ def run_frontier_command(image_path, *, range_m: float, hfov_deg: float, thresho
     if threshold is not None and (isinstance(threshold, bool) or not isinstance(threshold, int) or not 0 <= threshold <= 255):
         raise ValueError(f"threshold: expected an integer grey level 0..255, got {threshold!r}")
 
-    image = _read_grey(image_path)
+    image = frame.image if oculus is not None else _read_grey(image_path)
     config = FrontierConfig()
     cfar_floor = CFAR_FLOOR_DEFAULT
     if method == "threshold":
@@ -146,4 +177,5 @@ def run_frontier_command(image_path, *, range_m: float, hfov_deg: float, thresho
         "ms": warm_ms,
         "first_call_ms": first_call_ms,
         "overlay": overlay_path,
+        **({"oculus": oculus} if oculus is not None else {}),
     }
