@@ -98,6 +98,89 @@ def _cmd_run(args) -> int:
     return 0
 
 
+def _ros_topics(args):
+    from core.rosbag import RosTopics
+
+    return RosTopics(sonar=args.sonar_topic, odometry=args.odom_topic, joint_states=args.joint_topic,
+                     tilt_joint=args.tilt_joint, sonar_layout=args.sonar_layout)
+
+
+def _cmd_replay(args) -> int:
+    from core.recording import RecordingError
+    from core.replay import run_replay
+
+    config = None
+    if args.config:
+        from core.config import load_config
+
+        config = load_config(args.config)
+    try:
+        result = run_replay(args.file, config=config, ros_topics=_ros_topics(args), max_s=args.max_s)
+    except RecordingError as exc:
+        print(f"tiltscan replay: {exc}", file=sys.stderr)
+        return 2
+    if args.json:
+        print(json.dumps(result, indent=2))
+    else:
+        r = result
+        match = {None: "", True: ", equal to the recorded map bit for bit", False: ", DIFFERENT from the recorded map"}
+        print(f"{r['source']} ({r['kind']}): {r['replayed_s']:.1f} s, {r['frames']} frames, {r['odometry']} odometry, "
+              f"{r['tilt']} tilt; {r['cloud_points']} points{match[r['cloud_matches_recording']]}; "
+              f"{len(r.get('structures', []))} structures")
+        for s in r.get("structures", []):
+            print(f"  structure at {s['center_m']} m, diameter {s['diameter_m']} m")
+        if r["file_error"]:
+            print(f"file damaged: {r['file_error']}")
+    return 0
+
+
+def _cmd_recording(args) -> int:
+    from core.recording import RecordingError, check_recording
+
+    if args.action == "check":
+        try:
+            report = check_recording(args.file)
+        except RecordingError as exc:
+            print(f"tiltscan recording check: {exc}", file=sys.stderr)
+            return 2
+        if args.json:
+            print(json.dumps(report, indent=2))
+        else:
+            state = "complete" if report["complete"] else "INCOMPLETE"
+            print(f"{report['path']}: {state}, {report['size_bytes']} bytes, {report['chunks']} chunks "
+                  f"({report['bad_chunks']} bad), {report['messages']} messages over {report['duration_s']} s")
+            for topic, n in report["messages_by_topic"].items():
+                print(f"  {topic:22s} {n:7d}  {report['schemas_by_topic'].get(topic, '')}")
+            for p in report["problems"][:20]:
+                print(f"  problem: {p}")
+        return 0 if report["complete"] else 1
+    if args.action == "export":
+        from core.recording import read_recording
+        from core.rosbag import export_ros2_bag
+
+        if not args.ros2:
+            print("tiltscan recording export: give --ros2 DIR", file=sys.stderr)
+            return 2
+        messages = (r.value for r in read_recording(args.file, topics=("/sonar/frame", "/odometry", "/tilt")))
+        counts = export_ros2_bag(messages, args.ros2, topics=_ros_topics(args), sonar_as=args.sonar_as)
+        print(json.dumps({"bag": str(args.ros2), "messages": counts}, indent=2) if args.json else
+              f"{args.ros2}: " + ", ".join(f"{n} on {t}" for t, n in counts.items()))
+        return 0
+    raise ValueError(f"recording: unknown action {args.action!r}")
+
+
+def _add_ros_topic_options(p) -> None:
+    from core.rosbag import RosTopics
+
+    d = RosTopics()
+    p.add_argument("--sonar-topic", default=d.sonar, help=f"ROS 2 bags: the sonar topic (default {d.sonar})")
+    p.add_argument("--odom-topic", default=d.odometry, help=f"ROS 2 bags: nav_msgs/Odometry topic (default {d.odometry})")
+    p.add_argument("--joint-topic", default=d.joint_states, help=f"ROS 2 bags: sensor_msgs/JointState topic (default {d.joint_states})")
+    p.add_argument("--tilt-joint", default=d.tilt_joint, help=f"ROS 2 bags: the tilt joint's name (default {d.tilt_joint})")
+    p.add_argument("--sonar-layout", choices=("range_major", "beam_major"), default=d.sonar_layout,
+                   help="ROS 2 bags: ProjectedSonarImage data layout (default range_major)")
+
+
 def _floats(text: str) -> list[float]:
     try:
         values = [float(v) for v in text.split(",") if v.strip()]
@@ -259,6 +342,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--record-compression", choices=("zstd", "lz4", "none"), default="zstd", help="chunk compression (default zstd)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_run)
+
+    p = sub.add_parser("replay", help="play a recording or a ROS 2 bag (MCAP) through the autonomy headless; print what it rebuilt")
+    p.add_argument("file", help="a tiltscan recording (.mcap) or a ROS 2 bag (directory or .mcap)")
+    p.add_argument("--config", default=None, help="a TOML config to use instead of the recorded one")
+    p.add_argument("--max-s", type=float, default=None, help="replay at most this many seconds of the file")
+    _add_ros_topic_options(p)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_cmd_replay)
+
+    p = sub.add_parser("recording", help="check a recording (content, completeness, damage), or export it as a ROS 2 bag")
+    p.add_argument("action", choices=("check", "export"))
+    p.add_argument("file", help="an MCAP file")
+    p.add_argument("--ros2", default=None, metavar="DIR", help="export: the new ROS 2 bag directory")
+    p.add_argument("--sonar-as", choices=("projected", "image"), default="image",
+                   help="export: sonar as marine_acoustic_msgs/ProjectedSonarImage (needs polar images) or sensor_msgs/Image")
+    _add_ros_topic_options(p)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_cmd_recording)
 
     p = sub.add_parser("experiment", help="run one of the paper's experiments headless (avoidance: Table 6; piers: Table 2)")
     p.add_argument("name", choices=("avoidance", "piers"))
