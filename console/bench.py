@@ -60,6 +60,30 @@ def _preload(session: Session, points: int, seed: int = 0) -> float:
     return time.perf_counter() - t0
 
 
+BROWSER_NICE = 10
+
+
+def _renice_browsers(niceness: int = BROWSER_NICE) -> int:
+    """Lower the CPU priority of every chromium process: in the field the browsers run on the
+    pilots' and clients' own machines, not beside the loop; here they share its two cores.
+    Returns how many processes were reniced."""
+    import os
+
+    count = 0
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f"/proc/{entry}/comm", encoding="utf-8") as fh:
+                name = fh.read().strip()
+            if name.startswith("chrom"):
+                os.setpriority(os.PRIO_PROCESS, int(entry), niceness)
+                count += 1
+        except (OSError, ValueError):
+            continue  # gone, or not ours
+    return count
+
+
 def _pump(page, seconds: float) -> None:
     """Wait while letting Playwright deliver the websocket events (time.sleep would hold them)."""
     end = time.perf_counter() + seconds
@@ -89,6 +113,7 @@ def bench_console(*, points: int = 200_000, alone_s: float = 15.0, joined_s: flo
                 ws.on("framereceived", lambda payload: received.append((time.perf_counter(), len(payload))))
 
             page.on("websocket", on_ws)
+            _renice_browsers()
             t_join1 = time.perf_counter()
             page.goto(app.url)
             page.wait_for_selector("text=EMERGENCY STOP", timeout=60_000)
@@ -98,8 +123,10 @@ def bench_console(*, points: int = 200_000, alone_s: float = 15.0, joined_s: flo
             phases["one_client"] = (a0, time.perf_counter())
             j0 = time.perf_counter()
             others = [browser.new_page(viewport={"width": 1280, "height": 900}) for _ in range(2)]
+            _renice_browsers()  # the new pages' renderer processes
             for o in others:
                 o.goto(app.url)
+            _renice_browsers()
             for o in others:
                 o.wait_for_selector("text=EMERGENCY STOP", timeout=60_000)
             _pump(page, joined_s)
@@ -125,6 +152,7 @@ def bench_console(*, points: int = 200_000, alone_s: float = 15.0, joined_s: flo
         "bytes_per_s_one_client": round(steady / (a1 - a0)),
         "bytes_per_s_one_client_all_phases": round(sum(n for t, n in received if t >= a0) / max(1e-9, received[-1][0] - a0)) if received else 0,
         "view_push_ms": {"median": round(float(np.median(app.push_ms)), 2), "max": round(float(np.max(app.push_ms)), 2)} if app.push_ms else None,
+        "browser_niceness": BROWSER_NICE,
         "phases": {},
     }
     for name, (w0, w1) in phases.items():

@@ -50,39 +50,54 @@ def ring_spacing_m(range_max_m: float) -> float:
     return range_max_m / 5.0
 
 
+@lru_cache(maxsize=16)
+def _grid(h: int, w: int, range_max_m: float, half_rad: float) -> tuple[np.ndarray, np.ndarray]:
+    """The range rings, bearing lines and their labels for an h x w picture, drawn once:
+    ``(mask (h, w) bool, colour (3,) uint8)``; the pixels under ``mask`` take the line colour."""
+    canvas = np.zeros((h, w), dtype=np.uint8)
+    cx, cy = w / 2.0, h - 1.0
+    px_per_m = h / range_max_m
+    step = ring_spacing_m(range_max_m)
+    for k in range(1, int(range_max_m / step + 1e-9) + 1):
+        r = k * step * px_per_m
+        # cv2 angles: 0 along +x, clockwise in image coordinates; the fan spans 270 -/+ half.
+        cv2.ellipse(canvas, (int(round(cx)), int(round(cy))), (int(round(r)), int(round(r))), 0.0,
+                    270.0 - math.degrees(half_rad), 270.0 + math.degrees(half_rad), 255, 1, cv2.LINE_AA)
+        lx = cx + r * math.sin(half_rad) + 3
+        ly = cy - r * math.cos(half_rad)
+        cv2.putText(canvas, f"{k * step:g} m", (int(lx), int(ly)), cv2.FONT_HERSHEY_SIMPLEX, 0.38, 255, 1, cv2.LINE_AA)
+    r_max = range_max_m * px_per_m
+    for deg in range(-int(math.degrees(half_rad) // 15) * 15, int(math.degrees(half_rad)) + 1, 15):
+        b = math.radians(deg)
+        x1, y1 = cx - r_max * math.sin(b), cy - r_max * math.cos(b)
+        cv2.line(canvas, (int(round(cx)), int(round(cy))), (int(round(x1)), int(round(y1))), 255, 1, cv2.LINE_AA)
+        cv2.putText(canvas, f"{deg:+d}" if deg else "0", (int(x1) - 10, max(10, int(y1) - 4)),
+                    cv2.FONT_HERSHEY_SIMPLEX, 0.38, 255, 1, cv2.LINE_AA)
+    mask = canvas > 96
+    mask.setflags(write=False)
+    return mask, np.array(_LINE, dtype=np.uint8)
+
+
+_LINE = (90, 200, 255)
+
+
 def render_fan(image: np.ndarray, spec, *, frontier_px=None, palette: str = "copper", gain: float = 1.0,
                contrast: float = 1.0, rings: bool = True, frontier: bool = True, max_height_px: int = 420) -> np.ndarray:
     """The fan image (H x W uint8) as an RGB picture with overlays, scaled to at most
-    ``max_height_px`` high (the overlay lines are drawn at the shown size, so they stay crisp)."""
+    ``max_height_px`` high (the grid is drawn at the shown size, once per geometry, so it stays
+    crisp and costs nothing per frame)."""
     if not isinstance(image, np.ndarray) or image.ndim != 2 or image.dtype != np.uint8:
         raise ValueError(f"image: expected an H x W uint8 fan image, got {getattr(image, 'shape', None)} {getattr(image, 'dtype', None)}")
     h, w = image.shape
     scale = min(1.0, max_height_px / h)
+    if scale < 1.0:  # scale the grey image, then colour it: a third of the work of scaling RGB
+        image = cv2.resize(image, (int(round(w * scale)), int(round(h * scale))), interpolation=cv2.INTER_AREA)
     rgb = palette_lut(palette, float(gain), float(contrast))[image]
-    if scale < 1.0:
-        rgb = cv2.resize(rgb, (int(round(w * scale)), int(round(h * scale))), interpolation=cv2.INTER_AREA)
-    rgb = np.ascontiguousarray(rgb)
-    cx, cy = (w / 2.0) * scale, (h - 1.0) * scale
-    px_per_m = scale * h / spec.range_max_m
-    half = max(abs(float(spec.bearings_rad[0])), abs(float(spec.bearings_rad[-1])))
-    line = (90, 200, 255)
+    hs, ws = image.shape
     if rings:
-        step = ring_spacing_m(spec.range_max_m)
-        for k in range(1, int(spec.range_max_m / step + 1e-9) + 1):
-            r = k * step * px_per_m
-            # cv2 angles: 0 along +x, clockwise in image coordinates; the fan spans 270 -/+ half.
-            cv2.ellipse(rgb, (int(round(cx)), int(round(cy))), (int(round(r)), int(round(r))), 0.0,
-                        270.0 - math.degrees(half), 270.0 + math.degrees(half), line, 1, cv2.LINE_AA)
-            lx = cx + r * math.sin(half) + 3
-            ly = cy - r * math.cos(half)
-            cv2.putText(rgb, f"{k * step:g} m", (int(lx), int(ly)), cv2.FONT_HERSHEY_SIMPLEX, 0.38, line, 1, cv2.LINE_AA)
-        r_max = spec.range_max_m * px_per_m
-        for deg in range(-int(math.degrees(half) // 15) * 15, int(math.degrees(half)) + 1, 15):
-            b = math.radians(deg)
-            x1, y1 = cx - r_max * math.sin(b), cy - r_max * math.cos(b)
-            cv2.line(rgb, (int(round(cx)), int(round(cy))), (int(round(x1)), int(round(y1))), line, 1, cv2.LINE_AA)
-            cv2.putText(rgb, f"{deg:+d}" if deg else "0", (int(x1) - 10, max(10, int(y1) - 4)),
-                        cv2.FONT_HERSHEY_SIMPLEX, 0.38, line, 1, cv2.LINE_AA)
+        half = max(abs(float(spec.bearings_rad[0])), abs(float(spec.bearings_rad[-1])))
+        mask, colour = _grid(hs, ws, float(spec.range_max_m) * (hs / (scale * h)), half)
+        rgb[mask] = colour
     if frontier and frontier_px is not None and len(frontier_px):
         pts = np.rint(np.asarray(frontier_px, dtype=float) * scale).astype(int)
         for x, y in pts:
