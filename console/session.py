@@ -140,13 +140,15 @@ class ChunkBook:
     starts from the map's whole filtered cloud, cut into chunks of ``rebuild_chunk_points``.
 
     A reader keeps ``(generation, cursor)`` and calls :meth:`ops_since`; a generation change
-    means: remove everything you drew, then apply the ops from the start.
+    means: remove everything you drew, then apply the ops from the start. Only the last
+    ``max_ops`` ops are kept (memory stays bounded over a long dive); a reader further behind
+    gets a reset with the live chunks, as for a new generation.
     """
 
     def __init__(self, *, min_chunk_points: int = 1000, max_wait_s: float = 1.0, merge_every: int = 16,
-                 rebuild_fraction: float = 0.2, rebuild_chunk_points: int = 50_000):
+                 rebuild_fraction: float = 0.2, rebuild_chunk_points: int = 50_000, max_ops: int = 256):
         for name, value in (("min_chunk_points", min_chunk_points), ("merge_every", merge_every),
-                            ("rebuild_chunk_points", rebuild_chunk_points)):
+                            ("rebuild_chunk_points", rebuild_chunk_points), ("max_ops", max_ops)):
             if int(value) != value or value < 1:
                 raise ValueError(f"{name}: must be an integer >= 1, got {value}")
         if not max_wait_s > 0.0:
@@ -158,9 +160,11 @@ class ChunkBook:
         self.merge_every = int(merge_every)
         self.rebuild_fraction = float(rebuild_fraction)
         self.rebuild_chunk_points = int(rebuild_chunk_points)
+        self.max_ops = int(max_ops)
         self._lock = threading.Lock()
         self.generation = 0
         self._ops: list[ChunkOp] = []
+        self._ops_base = 0  # the cursor of self._ops[0]
         self._chunks: dict[int, np.ndarray] = {}  # live chunks of this generation
         self._small: list[int] = []  # ids of unmerged small chunks, oldest first
         self._next_id = 0
@@ -208,7 +212,7 @@ class ChunkBook:
                 merged = np.concatenate([self._chunks[i] for i in self._small])
                 for i in self._small:
                     del self._chunks[i]
-                    self._ops.append(ChunkOp("remove", i))
+                    self._append_locked(ChunkOp("remove", i))
                 self._small = []
                 sent += self._add_locked(merged)
         return sent
@@ -219,9 +223,16 @@ class ChunkBook:
         points = np.ascontiguousarray(points, dtype=np.float32)
         points.setflags(write=False)
         self._chunks[cid] = points
-        self._ops.append(ChunkOp("add", cid, points))
+        self._append_locked(ChunkOp("add", cid, points))
         self.points_sent += len(points)
         return len(points)
+
+    def _append_locked(self, op: ChunkOp) -> None:
+        self._ops.append(op)
+        if len(self._ops) > self.max_ops:
+            drop = len(self._ops) - self.max_ops // 2
+            del self._ops[:drop]
+            self._ops_base += drop
 
     def rebuild(self, cloud: Cloud) -> None:
         """Start a new generation from the whole filtered cloud."""
@@ -229,6 +240,7 @@ class ChunkBook:
         with self._lock:
             self.generation += 1
             self._ops, self._chunks, self._small = [], {}, []
+            self._ops_base = 0
             self._pending, self._pending_since_s = [], None
             self.removed_since_rebuild = 0
             for start in range(0, len(points), self.rebuild_chunk_points):
@@ -241,9 +253,11 @@ class ChunkBook:
         """``(generation, ops, new_cursor, reset)``: the ops a reader at ``(generation, cursor)``
         has not applied; ``reset`` tells it to drop everything it drew first."""
         with self._lock:
-            if generation != self.generation:
-                return self.generation, list(self._ops), len(self._ops), True
-            return generation, self._ops[cursor:], len(self._ops), False
+            end = self._ops_base + len(self._ops)
+            if generation != self.generation or cursor < self._ops_base:
+                live = [ChunkOp("add", cid, pts) for cid, pts in self._chunks.items()]
+                return self.generation, live, end, True
+            return generation, self._ops[cursor - self._ops_base:], end, False
 
 
 # --------------------------------------------------------------------------------------------

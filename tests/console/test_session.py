@@ -185,6 +185,22 @@ def test_small_chunks_are_merged_and_removals_trigger_a_rebuild():
     assert book.removed_since_rebuild == 0
 
 
+def test_the_op_log_stays_bounded_and_a_reader_left_behind_gets_the_live_chunks():
+    book = ChunkBook(min_chunk_points=1, merge_every=4, max_ops=16)
+    gen, _, cursor, _ = book.ops_since(-1, 0)
+    first = None
+    for i in range(200):
+        book.add(_cloud(5, seed=i), t_s=float(i))
+        book.flush(t_s=float(i))
+        if i == 0:
+            first = book.ops_since(gen, cursor)  # a reader that then falls far behind
+    assert len(book._ops) <= 16
+    g, ops, end, reset = book.ops_since(first[0], first[2])
+    assert reset and g == gen and all(o.kind == "add" for o in ops)
+    assert sum(len(o.points_m) for o in ops) == book.drawn_points == 200 * 5
+    assert book.ops_since(g, end) == (g, [], end, False)  # and it is then up to date
+
+
 def test_the_session_cloud_follows_the_map(session):
     session.reset(role="pilot")
     session._drain_commands()
