@@ -18,7 +18,21 @@ What crosses threads, and how (the loop never waits for a browser):
 
 A recorder (any object with ``write(message)``, ``write_step(step_output)`` and
 ``write_config(config, *, t_s)``) can be attached with :meth:`Session.attach_recorder`; it sees
-every message, every step output and every config the loop applies.
+every message, every step output and every config and mission the loop applies.
+:meth:`Session.start_recording` / :meth:`Session.stop_recording` are the console's record
+toggle: an MCAP file (:class:`core.recording.Recorder`) opened by the caller and closed by the
+loop thread, after the last message it got; a reset, a scenario switch or :meth:`close` closes
+it too (a recording covers one run of one scenario).
+
+With ``replay`` (a :class:`console.replay.ReplayInfo`, see :meth:`Session.from_recording`) the
+vehicle is the recording: the Autonomy starts from the recorded config and mission and applies
+the recorded changes where they happened, thrust goes nowhere, and :meth:`Session.seek` moves
+in time. The map is cumulative, so a seek rebuilds it: backwards, the session starts again from
+the recording's start; either way the loop then runs as fast as it can up to the target, in
+short slices between which it takes commands and publishes its progress. What makes no sense on
+a recording (waypoints, e-stop, scenario switch, the simulated vehicle's settings, recording)
+is refused with a message; perception, planner and control parameters can be changed, stay in
+force over recorded changes of the same fields, and a seek to the start re-runs with them.
 
 Nothing here imports viser: the views live in ``console/ui``.
 """
@@ -41,7 +55,7 @@ import numpy as np
 from core.autonomy import FAILSAFES, Autonomy
 from core.config import Config, ConfigError, save_config
 from core.geometry import quat_from_euler, sonar_pose
-from core.types import Cloud, SonarFrame, TiltAngle, VehicleEvent
+from core.types import Cloud, ConfigChange, Mission, SonarFrame, TiltAngle, VehicleEvent
 from core.vehicle import Vehicle
 
 __all__ = [
@@ -54,6 +68,7 @@ __all__ = [
     "ROLES",
     "PASSCODE_ENV",
     "is_loopback",
+    "REPLAY_FIXED",
 ]
 
 ROLES = ("observer", "pilot")
@@ -62,6 +77,12 @@ PASSCODE_ENV = "TILTSCAN_PASSCODE"
 SPEEDS = {"pause": 0.0, "1x": 1.0, "2x": 2.0, "5x": 5.0, "max": math.inf}
 SERIES_WINDOW_S = 30.0
 SERIES_RATE_HZ = 10.0
+# Config fields a replay cannot change: they act on the simulated vehicle or the head's motion,
+# which a recording fixed ("section" for a whole section, "section.field" for one field).
+REPLAY_FIXED = ("odometry", "sim", "raycast", "sonar", "pantilt.mode", "pantilt.sweep_min_deg", "pantilt.sweep_max_deg",
+                "pantilt.rate_deg_s", "pantilt.hold_deg", "pantilt.max_rate_deg_s", "pantilt.mech_min_deg",
+                "pantilt.mech_max_deg", "pantilt.report_rate_hz")
+_SEEK_SLICE_S = 0.05  # wall time a seek runs between taking commands and publishing
 
 
 class AccessError(PermissionError):
@@ -107,6 +128,12 @@ class Access:
             return "pilot"
         ok = hmac.compare_digest(str(attempt).encode(), self._passcode.encode())
         return "pilot" if ok else "observer"
+
+
+def _changed_fields(old: Config, new: Config) -> list[str]:
+    """The ``"section.field"`` paths whose values differ."""
+    a, b = old.to_dict(), new.to_dict()
+    return [f"{section}.{key}" for section in b for key in b[section] if a[section][key] != b[section][key]]
 
 
 def _require_pilot(role: str, what: str) -> None:
@@ -303,6 +330,61 @@ class Snapshot:
     scenario_name: str
     scenario_generation: int
     finished: bool
+    replay: dict | None = None  # {"path", "kind", "t0_s", "t1_s"} when playing a recording
+    seek: dict | None = None  # {"target_s", "progress"} while a seek runs
+    recording: dict | None = None  # {"path", "bytes", "messages", "seconds"} while recording
+    last_recording: dict | None = None  # the same, of the last recording closed, and "complete"
+
+
+class _Recording:
+    """The recorder attached to the loop, as the loop sees it: a write that fails (a full disk)
+    marks it failed instead of raising into the loop, which then closes it and says why."""
+
+    def __init__(self, recorder, *, path: Path | None, t_s: float):
+        self.recorder = recorder
+        self.path = path
+        self.t0_s = float(t_s)
+        self.t_s = float(t_s)
+        self.error: str | None = None
+
+    def _guard(self, fn, *args, **kw) -> None:
+        if self.error is not None:
+            return
+        try:
+            fn(*args, **kw)
+        except Exception as exc:  # noqa: BLE001 - reported by the loop, which closes the file
+            self.error = f"{type(exc).__name__}: {exc}"
+
+    def write(self, message) -> None:
+        self.t_s = max(self.t_s, float(getattr(message, "t_s", self.t_s)))
+        self._guard(self.recorder.write, message)
+
+    def write_step(self, out) -> None:
+        self._guard(self.recorder.write_step, out)
+
+    def write_config(self, config, *, t_s: float) -> None:
+        self._guard(self.recorder.write_config, config, t_s=t_s)
+
+    def status(self) -> dict:
+        size = None
+        if self.path is not None:
+            try:
+                size = self.path.stat().st_size
+            except OSError:
+                size = None
+        return {"path": None if self.path is None else str(self.path), "bytes": size,
+                "messages": getattr(self.recorder, "messages", None), "seconds": round(self.t_s - self.t0_s, 3)}
+
+    def close(self) -> str | None:
+        """Flush and close the file (recorders without ``close`` are left to their owner);
+        returns what went wrong, if anything."""
+        close = getattr(self.recorder, "close", None)
+        if callable(close):
+            try:
+                close()
+            except Exception as exc:  # noqa: BLE001
+                self.error = self.error or f"{type(exc).__name__}: {exc}"
+        return self.error
 
 
 def _default_vehicle(scenario, config: Config, seed: int | None) -> Vehicle:
@@ -318,16 +400,28 @@ class Session:
     ``config``: the starting config (default: the scenario's, with its mission tolerance);
     ``vehicle_factory(scenario, config, seed) -> Vehicle``: the source (default: the simulator);
     ``speed``: a real-time factor (0 = paused, ``math.inf`` = as fast as possible);
-    ``view_rate_hz``: snapshots per second of wall time (at most).
+    ``view_rate_hz``: snapshots per second of wall time (at most);
+    ``replay``: a :class:`console.replay.ReplayInfo` to play instead (see the module docstring;
+    :meth:`from_recording` opens one).
     """
 
     def __init__(self, scenario, *, config: Config | None = None, seed: int | None = None,
                  vehicle_factory: Callable[..., Vehicle] | None = None, speed: float = 1.0,
                  view_rate_hz: float = 10.0, chunk_book: ChunkBook | None = None,
-                 scenario_loader: Callable[[str], Any] | None = None):
+                 scenario_loader: Callable[[str], Any] | None = None, replay=None):
         if not 0.0 < float(view_rate_hz) <= 60.0:
             raise ValueError(f"view_rate_hz: must be in (0, 60], got {view_rate_hz}")
         self._check_speed(speed)
+        self.replay = replay
+        self._overrides: dict[str, Any] = {}  # replay: the fields the pilot changed, path -> value
+        self._seek_target: float | None = None
+        self._seek_from = 0.0
+        self._recording: _Recording | None = None
+        self.last_recording: dict | None = None
+        if replay is not None:
+            scenario = replay.scenario if scenario is None else scenario
+            config = replay.config if config is None else config
+            vehicle_factory = vehicle_factory or (lambda _scenario, _config, _seed: replay.vehicle())
         self.scenario = scenario
         self.seed = seed
         self._vehicle_factory = vehicle_factory or _default_vehicle
@@ -337,7 +431,6 @@ class Session:
         self.config = (config or self._mission_config(scenario)).validate()
         self.config_version = 0
         self.speed = float(speed)
-        self.recorder = None
         self._commands: queue.SimpleQueue = queue.SimpleQueue()
         self._wake = threading.Event()
         self._stop = threading.Event()
@@ -354,6 +447,19 @@ class Session:
         self.scenario_generation = 0
         self._build()
 
+    @classmethod
+    def from_recording(cls, path, *, ros_topics=None, **kw) -> "Session":
+        """A session playing ``path`` (a tiltscan recording or a ROS 2 bag); a file that cannot
+        be played raises :class:`core.recording.RecordingError` naming it."""
+        from console.replay import open_replay
+
+        return cls(None, replay=open_replay(path, ros_topics=ros_topics), **kw)
+
+    @property
+    def recorder(self):
+        """The recorder the loop writes to, or None."""
+        return None if self._recording is None else self._recording.recorder
+
     # -- construction ----------------------------------------------------------------------
 
     @staticmethod
@@ -369,10 +475,20 @@ class Session:
         """A fresh vehicle and Autonomy on the current scenario and config (start or reset)."""
         old = getattr(self, "vehicle", None)
         if old is not None:
+            if self._recording is not None:  # the run it records ends here
+                self._close_recording("the session was reset")
             old.close()
         s = self.scenario
+        if self.replay is not None:
+            self.config = self._with_overrides(self.replay.config)
+            self.config_version += 1
         self.vehicle: Vehicle = self._vehicle_factory(s, self.config, self.seed)
-        if s.hold or not s.waypoints_m:
+        if self.replay is not None:  # as core.replay.run_replay builds it
+            m = self.replay.mission
+            self.waypoints_m = np.zeros((0, 3)) if m is None or m.waypoints_m is None else np.array(m.waypoints_m, dtype=float)
+            self.autonomy = Autonomy(self.config, waypoints_m=None if m is None else m.waypoints_m,
+                                     hold_m=None if m is None else m.hold_m, hold_yaw_rad=0.0 if m is None else m.hold_yaw_rad)
+        elif s.hold or not s.waypoints_m:
             hold = np.array(s.start_m, dtype=float)
             self.waypoints_m = np.zeros((0, 3))
             self.autonomy = Autonomy(self.config, hold_m=hold, hold_yaw_rad=math.radians(s.start_yaw_deg))
@@ -397,13 +513,13 @@ class Session:
         self._rtf_window: collections.deque = collections.deque(maxlen=50)
         self._anchor: tuple[float, float] | None = None  # (wall, sim) the pacing counts from
         self._last_publish_wall = -math.inf
-        if self.recorder is not None:
-            self.recorder.write_config(self.config, t_s=self.vehicle.time_s)
 
     # -- commands (any thread) -----------------------------------------------------------------
 
-    def _queue(self, fn: Callable[[], None]) -> None:
-        self._commands.put(fn)
+    def _queue(self, fn: Callable[[], None], *, on_close: bool = False) -> None:
+        """``on_close``: still applied when the session closes with it in the queue (what
+        opens or closes a file must not be dropped)."""
+        self._commands.put((fn, on_close))
         self._wake.set()
 
     def set_speed(self, speed: float, *, role: str) -> None:
@@ -447,6 +563,17 @@ class Session:
     def set_config(self, config: Config, *, role: str) -> None:
         _require_pilot(role, "config")
         config = config.copy()  # validated; the caller's object stays theirs
+        if self.replay is not None:
+            changed = _changed_fields(self.config, config)
+            for path in changed:
+                if path in REPLAY_FIXED or path.partition(".")[0] in REPLAY_FIXED:
+                    raise ValueError(f"{path}: fixed by the recording in a replay (it sets the vehicle or the head's "
+                                     f"motion, which the recording holds)")
+            overrides = {path: getattr(getattr(config, path.partition(".")[0]), path.partition(".")[2]) for path in changed}
+            self.config = config
+            self.config_version += 1
+            self._queue(lambda: self._apply_overrides(overrides))
+            return
         self.config = config
         self.config_version += 1
         self._queue(lambda: self._apply_config(config))
@@ -456,8 +583,145 @@ class Session:
         self.autonomy.set_config(config)
         if config.odometry != old.odometry and hasattr(self.vehicle, "set_odometry"):
             self.vehicle.set_odometry(config.odometry)
-        if self.recorder is not None:
-            self.recorder.write_config(config, t_s=self.vehicle.time_s)
+        if self._recording is not None:
+            self._recording.write_config(config, t_s=self.vehicle.time_s)
+
+    # -- replay: the recorded changes, the pilot's overrides, seeking ----------------------------
+
+    def _with_overrides(self, config: Config) -> Config:
+        if not self._overrides:
+            return config.copy()
+        data: dict[str, dict] = {}
+        for path, value in self._overrides.items():
+            section, _, key = path.partition(".")
+            data.setdefault(section, {})[key] = value
+        return config.updated(data, source="the pilot's changes")
+
+    def _apply_overrides(self, overrides: dict) -> None:
+        self._overrides.update(overrides)
+        self._apply_config(self._with_overrides(self.autonomy.config))
+
+    def _on_recorded_control(self, message) -> None:
+        """A ConfigChange or Mission recorded during the run, at its place in the stream."""
+        if isinstance(message, ConfigChange):
+            config = self._with_overrides(message.config)
+            self.config = config
+            self.config_version += 1
+            self.autonomy.set_config(config)
+        elif isinstance(message, Mission):
+            self.autonomy.set_mission(waypoints_m=message.waypoints_m, hold_m=message.hold_m, hold_yaw_rad=message.hold_yaw_rad)
+            self.waypoints_m = np.zeros((0, 3)) if message.waypoints_m is None else np.array(message.waypoints_m, dtype=float)
+            self.mission_version += 1
+
+    def _refuse_in_replay(self, what: str) -> None:
+        if self.replay is not None:
+            raise ValueError(f"{what}: not available in a replay (the recording is played as it was; "
+                             f"perception, planner and control parameters can be changed)")
+
+    def seek(self, t_s: float, *, role: str) -> None:
+        """Replay: go to recording time ``t_s`` (within the recording's span). The loop rebuilds
+        the map up to there as fast as it can; :attr:`Snapshot.seek` shows its progress."""
+        _require_pilot(role, "seek")
+        if self.replay is None:
+            raise ValueError("seek: only a replay has a timeline (start the console with --replay FILE)")
+        if isinstance(t_s, bool) or not isinstance(t_s, (int, float)) or not math.isfinite(t_s):
+            raise ValueError(f"seek: the time must be a finite number [s], got {t_s!r}")
+        t0, t1 = self.replay.t0_s, self.replay.t1_s
+        if not t0 - 1e-6 <= t_s <= t1 + 1e-6:
+            raise ValueError(f"seek: {t_s:.3f} s is outside the recording ({t0:.3f} .. {t1:.3f} s)")
+        self._queue(lambda: self._apply_seek(float(t_s)))
+
+    def _apply_seek(self, t_s: float) -> None:
+        self._seek_target = t_s
+        self._seek_from = self.vehicle.time_s if t_s >= self.vehicle.time_s else self.replay.t0_s
+
+    def _seek_slice(self) -> None:
+        """Run toward the seek target for one slice of wall time (the loop takes commands and
+        publishes between slices)."""
+        target = self._seek_target
+        if target < self.vehicle.time_s - 1e-9:  # backwards: the map is cumulative, start again
+            self._build()
+        end = time.perf_counter() + _SEEK_SLICE_S
+        while self.vehicle.time_s < target - 1e-9 and not self.vehicle.finished and time.perf_counter() < end:
+            self.tick()
+        if self.vehicle.time_s >= target - 1e-9 or self.vehicle.finished:
+            self._seek_target = None
+            self._anchor = None  # pace from here
+            self._publish(force=True)
+        else:
+            self._publish(force=False)
+
+    # -- recording (the console's record toggle) -------------------------------------------------
+
+    def default_recording_path(self) -> Path:
+        stamp = time.strftime("%Y%m%d-%H%M%S")
+        name = "".join(c if c.isalnum() or c in "-_" else "_" for c in self.scenario.name)
+        return Path("out") / "recordings" / f"{name}-{stamp}.mcap"
+
+    def start_recording(self, path=None, *, role: str, compression: str = "zstd") -> Path:
+        """Record the live session to an MCAP file from now on (default
+        :meth:`default_recording_path`). The file is opened here (a bad path fails here, naming
+        it); the loop writes the config and the mission in force first, then every message."""
+        _require_pilot(role, "record")
+        self._refuse_in_replay("record")
+        if self._recording is not None:
+            raise ValueError(f"record: already recording to {self._recording.path}")
+        from core.recording import Recorder
+
+        path = Path(path) if path not in (None, "") else self.default_recording_path()
+        if path.suffix != ".mcap":
+            raise ValueError(f"record: the file name must end in .mcap, got {str(path)!r}")
+        if path.exists():
+            raise ValueError(f"record: {path} exists already (choose another file name)")
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise ValueError(f"record: cannot create the folder {path.parent} ({exc})") from None
+        recorder = Recorder(path, compression=compression)
+        self._queue(lambda: self._apply_recorder(recorder, path), on_close=True)
+        return path
+
+    def stop_recording(self, *, role: str) -> None:
+        """Stop recording: the loop closes the file after the last message it wrote."""
+        _require_pilot(role, "record")
+        self._queue(lambda: self._close_recording(None), on_close=True)
+
+    def attach_recorder(self, recorder) -> None:
+        """Send every message, step output, applied config and mission to ``recorder`` from now on."""
+        for name in ("write", "write_step", "write_config"):
+            if not callable(getattr(recorder, name, None)):
+                raise ValueError(f"recorder: needs a callable {name}()")
+        self._queue(lambda: self._apply_recorder(recorder, getattr(recorder, "path", None)), on_close=True)
+
+    def _apply_recorder(self, recorder, path) -> None:
+        if self._recording is not None:  # two toggles raced: the first one records, this one closes
+            _Recording(recorder, path=None, t_s=0.0).close()
+            self._alert("warning", "Recording", f"already recording to {self._recording.path}")
+            return
+        t = self.vehicle.time_s
+        rec = _Recording(recorder, path=None if path is None else Path(path), t_s=t)
+        rec.write_config(self.config, t_s=t)
+        a = self.autonomy
+        rec.write(Mission(t, waypoints_m=a.waypoints_m, hold_m=a.hold_m, hold_yaw_rad=a.hold_yaw_rad))
+        self._recording = rec
+        if rec.path is not None:
+            self._alert("info", "Recording", f"to {rec.path}")
+
+    def _close_recording(self, why: str | None) -> None:
+        rec, self._recording = self._recording, None
+        if rec is None:
+            return
+        error = rec.close()
+        status = rec.status()
+        status["complete"] = error is None
+        self.last_recording = status
+        where = "" if rec.path is None else f"{rec.path}: "
+        size = "" if status["bytes"] is None else f", {status['bytes'] / 1e6:.1f} MB"
+        if error is not None:
+            self._alert("error", "Recording failed", f"{where}{error}")
+        else:
+            self._alert("info", "Recording stopped" if why is None else f"Recording stopped ({why})",
+                        f"{where}{status['seconds']:.1f} s{size}")
 
     def save_config(self, path, *, role: str) -> Path:
         """Write the current config as TOML (every field; ``load_config`` reads it back)."""
@@ -472,6 +736,7 @@ class Session:
     def set_waypoints(self, waypoints_m, *, role: str) -> None:
         """Replace the mission (K, 3) [m] in W; an empty list holds where the vehicle is."""
         _require_pilot(role, "mission")
+        self._refuse_in_replay("mission")
         wps = np.asarray(waypoints_m, dtype=float).reshape(-1, 3) if len(waypoints_m) else np.zeros((0, 3))
         if not np.all(np.isfinite(wps)):
             raise ValueError("mission: waypoints must be finite numbers")
@@ -503,10 +768,14 @@ class Session:
             s = self.autonomy.state
             here = np.array(self.scenario.start_m, dtype=float) if s is None else s[0:3].copy()
             self.autonomy.set_mission(hold_m=here, hold_yaw_rad=0.0 if s is None else float(s[5]))
+        if self._recording is not None:
+            a = self.autonomy
+            self._recording.write(Mission(self.vehicle.time_s, waypoints_m=a.waypoints_m, hold_m=a.hold_m, hold_yaw_rad=a.hold_yaw_rad))
 
     def emergency_stop(self, engaged: bool = True, *, role: str) -> None:
         """Hold the vehicle where it is, at once (the loop applies it before its next step)."""
         _require_pilot(role, "emergency stop")
+        self._refuse_in_replay("emergency stop")
         self._queue(lambda: self._apply_stop(bool(engaged)))
 
     def _apply_stop(self, engaged: bool) -> None:
@@ -522,6 +791,7 @@ class Session:
     def switch_scenario(self, name_or_path: str, *, role: str) -> None:
         """Load another scenario (by name or file) and start it with its own config."""
         _require_pilot(role, "scenario")
+        self._refuse_in_replay("scenario")
         if self._scenario_loader is None:
             from sim.scenario import load_scenario
 
@@ -538,19 +808,10 @@ class Session:
         self._queue(apply)
 
     def _apply_reset(self) -> None:
+        self._seek_target = None
         self._build()
-        self._alert("info", "Reset", f"{self.scenario.name}: vehicle at its start, map cleared")
-
-    def attach_recorder(self, recorder) -> None:
-        """Send every message, step output and applied config to ``recorder`` from now on."""
-        for name in ("write", "write_step", "write_config"):
-            if not callable(getattr(recorder, name, None)):
-                raise ValueError(f"recorder: needs a callable {name}()")
-        self._queue(lambda: self._apply_recorder(recorder))
-
-    def _apply_recorder(self, recorder) -> None:
-        self.recorder = recorder
-        recorder.write_config(self.config, t_s=self.vehicle.time_s)
+        what = "replay from the start" if self.replay is not None else "vehicle at its start"
+        self._alert("info", "Reset", f"{self.scenario.name}: {what}, map cleared")
 
     # -- alerts and snapshots (read from any thread) ------------------------------------------
 
@@ -582,23 +843,31 @@ class Session:
         self._thread.start()
 
     def close(self) -> None:
+        """Stop the loop, close a recording in progress (after the last message it got), close
+        the vehicle."""
         self._stop.set()
         self._wake.set()
         if self._thread is not None:
             self._thread.join(timeout=10.0)
+            if self._thread.is_alive():  # a tick that does not end: the file still gets closed, last
+                self.errors.append("close: the session loop did not stop within 10 s")
             self._thread = None
+        self._drain_commands(closing=True)  # a recording started or stopped just before
+        self._close_recording("the console stopped")
         self.vehicle.close()
 
     @property
     def dt_s(self) -> float:
         return 1.0 / self.autonomy.config.mpc.rate_hz
 
-    def _drain_commands(self) -> None:
+    def _drain_commands(self, *, closing: bool = False) -> None:
         while True:
             try:
-                fn = self._commands.get_nowait()
+                fn, on_close = self._commands.get_nowait()
             except queue.Empty:
                 return
+            if closing and not on_close:
+                continue
             try:
                 fn()
             except Exception as exc:  # a command must not kill the loop; say what failed
@@ -608,6 +877,9 @@ class Session:
     def _run(self) -> None:
         while not self._stop.is_set():
             self._drain_commands()
+            if self._seek_target is not None:
+                self._seek_slice()
+                continue
             paused = self.speed == 0.0
             if self.vehicle.finished or (paused and self._step_requests == 0):
                 self._publish(force=False)
@@ -654,7 +926,9 @@ class Session:
         t_wall0 = time.perf_counter()
         dt = self.dt_s
         map_ = self.autonomy.perception.map
-        for message, out in exchange(self.vehicle, self.autonomy, dt, recorder=self.recorder):
+        recording = self._recording
+        controls = self._on_recorded_control if self.replay is not None else None
+        for message, out in exchange(self.vehicle, self.autonomy, dt, recorder=recording, on_control=controls):
             if isinstance(message, SonarFrame):
                 self._last_frame = message
                 self.chunks.add(out.cloud_delta, t_s=message.t_s, removed=map_.last_removed)
@@ -684,6 +958,8 @@ class Session:
         self.tick_ms.append(1e3 * (wall - t_wall0))
         self.tick_wall_s.append(wall)
         self._rtf_window.append((wall, t))
+        if recording is not None and recording.error is not None:
+            self._close_recording(None)
 
     def _truth(self) -> np.ndarray | None:
         truth = getattr(self.vehicle, "truth", None)
@@ -795,7 +1071,16 @@ class Session:
             collisions=self._collisions, config=self.config, config_version=self.config_version,
             scenario_name=self.scenario.name, scenario_generation=self.scenario_generation,
             finished=bool(self.vehicle.finished),
+            replay=None if self.replay is None else {"path": str(self.replay.path), "kind": self.replay.kind,
+                                                     "t0_s": self.replay.t0_s, "t1_s": self.replay.t1_s},
+            seek=None if self._seek_target is None else {"target_s": self._seek_target, "progress": self._seek_progress()},
+            recording=None if self._recording is None else self._recording.status(),
+            last_recording=self.last_recording,
         )
+
+    def _seek_progress(self) -> float:
+        span = self._seek_target - self._seek_from
+        return 1.0 if span <= 0.0 else float(min(1.0, max(0.0, (self.vehicle.time_s - self._seek_from) / span)))
 
     # -- measurements ---------------------------------------------------------------------------
 

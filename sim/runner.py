@@ -16,6 +16,7 @@ import numpy as np
 from core.autonomy import Autonomy
 from core.config import Config
 from core.geometry import quat_from_euler
+from core.types import ConfigChange, Mission
 from sim.openloop import stats_ms
 from sim.scenario import Scenario
 from sim.simulator import Simulator
@@ -39,14 +40,20 @@ class RunLog:
     cloud: object = None  # the final filtered Cloud
 
 
-def exchange(vehicle, autonomy: Autonomy, dt_s: float, *, recorder=None) -> list:
+def exchange(vehicle, autonomy: Autonomy, dt_s: float, *, recorder=None, on_control=None) -> list:
     """One control period of the closed loop: ``vehicle`` (any :class:`core.vehicle.Vehicle`)
     advances ``dt_s``, the Autonomy steps on each message in order, and its commands go back to
     the vehicle at once. Returns ``[(message, StepOutput), ...]``. A ``recorder`` (with
     ``write(message)`` and ``write_step(step_output)``) sees both. The runner and the console
-    both drive the loop through this one function."""
+    both drive the loop through this one function. A recording played with ``controls`` also
+    gives the ConfigChange and Mission messages recorded during the run: they go, in their
+    place in the stream, to ``on_control(message)`` (dropped without one), not to the Autonomy."""
     pairs = []
     for message in vehicle.step(dt_s):
+        if isinstance(message, (ConfigChange, Mission)):
+            if on_control is not None:
+                on_control(message)
+            continue
         if recorder is not None:
             recorder.write(message)
         out = autonomy.step(message)
@@ -108,8 +115,6 @@ def run_mission(
     wall0 = time.perf_counter()
     ticks = 0
     if recorder is not None:
-        from core.types import Mission
-
         recorder.write_config(config, t_s=0.0)
         recorder.write(Mission(0.0, waypoints_m=waypoints))
     try:
