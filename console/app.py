@@ -8,6 +8,9 @@ callbacks, which only check and queue commands on the session.
 Shared by every client (``server.gui`` / ``server.scene``): the status, the sonar fan, the plots
 and the scene. Per client (``client.gui``): the controls, disabled for observers; the pilot role
 is unlocked with the passcode, and every command is checked again in the session by role.
+On a replay session the controls add a timeline (the time, play/pause, a seek slider over the
+recording's span) and the ones that act on a live vehicle are disabled; on a live session a
+"Record" toggle records it to an MCAP file.
 """
 
 from __future__ import annotations
@@ -19,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from console.session import SPEEDS, Access, AccessError, Session
+from console.session import REPLAY_FIXED, SPEEDS, Access, AccessError, Session
 from console.ui.controls import TUNABLES, config_value, control_spec
 from console.ui.panels import Plots, status_markdown
 from console.ui.scene import SceneView
@@ -29,6 +32,13 @@ from core.config import ConfigError
 __all__ = ["ConsoleApp"]
 
 _PLOT_PERIOD_S = 0.5  # plots re-send their whole window: 2 Hz is plenty for a 30 s window
+_TIMELINE_PERIOD_S = 0.25  # the seek slider follows the replay's time at 4 Hz
+_SLIDER_HANDS_OFF_S = 1.5  # ... but not while (or just after) the client moves it
+
+
+def _fixed_in_replay(path: str) -> bool:
+    base = path.partition("[")[0]
+    return base in REPLAY_FIXED or base.partition(".")[0] in REPLAY_FIXED
 
 
 class ClientPanel:
@@ -40,6 +50,9 @@ class ClientPanel:
         self.role = app.access.initial_role()
         self.controls: dict[str, object] = {}
         self.pilot_only: list = []
+        self.live_only: list = []  # disabled on a replay, whatever the role
+        self._touched_slider = -math.inf
+        self._play_speed = 1.0
         gui = client.gui
         s = app.session
         self.role_md = gui.add_markdown(self._role_text(), order=10)
@@ -59,6 +72,24 @@ class ClientPanel:
         self.step = gui.add_button("Step (one control tick)", order=15)
         self.step.on_click(lambda e: self._do(lambda r: (s.set_speed(0.0, role=r), s.step_once(role=r))))
         self.pilot_only += [self.estop, self.release, self.speed, self.step]
+        self.live_only += [self.estop, self.release]
+        self.timeline = self.play = self.time_md = None
+        if s.replay is not None:
+            r = s.replay
+            with gui.add_folder("Replay", order=9, expand_by_default=True):
+                self.time_md = gui.add_markdown(self._time_text(s.vehicle.time_s, None))
+                self.play = gui.add_button("Play / pause", hint="pause, or play at the speed chosen below (1x if none)")
+                self.play.on_click(lambda e: self._do(self._toggle_play))
+                self.timeline = gui.add_slider("time [s]", 0.0, max(round(r.duration_s, 1), 0.1), 0.1, 0.0,
+                                               hint=f"seek in {r.path.name}: the map is rebuilt up to there as fast as possible")
+                self.timeline.on_update(self._on_seek)
+            self.pilot_only += [self.play, self.timeline]
+        else:
+            with gui.add_folder("Recording", order=16, expand_by_default=False):
+                self.record_path = gui.add_text("recording file", "", hint="an .mcap file; empty: out/recordings/<scenario>-<time>.mcap")
+                self.record = gui.add_checkbox("Record", s.recorder is not None, hint="record this session to the file (MCAP) until unticked")
+                self.record.on_update(self._on_record)
+            self.pilot_only += [self.record_path, self.record]
         folders = {}
         for t in TUNABLES:
             spec = control_spec(s.config, t)
@@ -66,6 +97,8 @@ class ClientPanel:
                 folders[spec["folder"]] = gui.add_folder(spec["folder"], order=20 + len(folders), expand_by_default=spec["folder"] == "Perception")
             with folders[spec["folder"]]:
                 self.controls[t.path] = self._make_control(gui, spec)
+            if _fixed_in_replay(t.path):
+                self.live_only.append(self.controls[t.path])
         with gui.add_folder("View", order=40):
             self.palette = gui.add_dropdown("sonar palette", PALETTES, initial_value=app.view["palette"])
             self.gain = gui.add_slider("display gain", 0.2, 5.0, 0.1, app.view["gain"])
@@ -82,6 +115,7 @@ class ClientPanel:
             self.clear = gui.add_button("Clear waypoints (hold here)")
             self.clear.on_click(lambda e: self._do(lambda r: s.set_waypoints([], role=r)))
             self.pilot_only += [self.click_mode, self.click_depth, self.clear]
+            self.live_only += [self.click_mode, self.click_depth, self.clear]
         with gui.add_folder("Scenario", order=42, expand_by_default=False):
             self.scenario = gui.add_dropdown("scenario", app.scenario_choices, initial_value=app.scenario_choices[0])
             self.switch = gui.add_button("Load scenario")
@@ -92,6 +126,7 @@ class ClientPanel:
             self.save = gui.add_button("Save config")
             self.save.on_click(lambda e: self._do(lambda r: self._saved(s.save_config(self.save_path.value, role=r))))
             self.pilot_only += [self.scenario, self.switch, self.reset, self.save_path, self.save]
+            self.live_only += [self.scenario, self.switch]
         self.pilot_only += list(self.controls.values())
         self._apply_role()
 
@@ -114,8 +149,9 @@ class ClientPanel:
         return f"**{self.role}** · {'controls unlocked' if self.role == 'pilot' else 'watching: controls are read-only'}"
 
     def _apply_role(self) -> None:
+        replay = self.app.session.replay is not None
         for h in self.pilot_only:
-            h.disabled = self.role != "pilot"
+            h.disabled = self.role != "pilot" or (replay and any(h is x for x in self.live_only))
         self.role_md.content = self._role_text()
 
     def _unlock(self) -> None:
@@ -147,6 +183,58 @@ class ClientPanel:
             return
         if not self._do(lambda r: self.app.session.set_param(path, handle.value, role=r)):
             handle.value = config_value(self.app.session.config, path)  # show what is in force
+
+    def _time_text(self, t_s: float, seek) -> str:
+        r = self.app.session.replay
+        now = max(0.0, t_s - r.t0_s)
+        text = f"**{now:.1f} s** of {r.duration_s:.1f} s"
+        if seek is not None:
+            text += f" · seeking to {seek['target_s'] - r.t0_s:.1f} s ({100.0 * seek['progress']:.0f} %)"
+        return text
+
+    def show_time(self, snap) -> None:
+        """The replay's time in the timeline (the publisher calls this a few times a second)."""
+        if self.timeline is None:
+            return
+        self.time_md.content = self._time_text(snap.t_s, snap.seek)
+        if snap.seek is None and time.monotonic() - self._touched_slider > _SLIDER_HANDS_OFF_S:
+            value = round(min(max(snap.t_s - snap.replay["t0_s"], 0.0), self.timeline.max), 1)
+            if abs(self.timeline.value - value) >= 0.05:
+                self.timeline.value = value
+
+    def _on_seek(self, event) -> None:
+        if event.client is None:  # our own follow of the replay's time
+            return
+        self._touched_slider = time.monotonic()
+        s = self.app.session
+        self._do(lambda r: s.seek(min(s.replay.t0_s + float(self.timeline.value), s.replay.t1_s), role=r))
+
+    def _toggle_play(self, role: str) -> None:
+        s = self.app.session
+        if s.speed == 0.0:
+            chosen = SPEEDS.get(self.speed.value, 0.0)
+            s.set_speed(chosen if chosen > 0.0 else self._play_speed, role=role)
+        else:
+            self._play_speed = s.speed
+            s.set_speed(0.0, role=role)
+
+    def _on_record(self, event) -> None:
+        if event.client is None:  # our own sync from the session's state
+            return
+        s = self.app.session
+        if self.record.value:
+            if self._do(lambda r: self._recording_to(s.start_recording(self.record_path.value.strip() or None, role=r))):
+                return
+            self.record.value = False  # refused: show that nothing records
+        else:
+            self._do(lambda r: s.stop_recording(role=r))
+
+    def _recording_to(self, path: Path) -> None:
+        self.client.add_notification("Recording", f"to {path}", auto_close_seconds=4.0, color="green")
+
+    def sync_recording(self, recording: bool) -> None:
+        if self.app.session.replay is None and self.record.value != recording:
+            self.record.value = recording
 
     def _on_speed(self, event) -> None:
         if event.client is None:
@@ -297,6 +385,9 @@ class ConsoleApp:
         config_version = -1
         view_version = -1
         speed = None
+        last_timeline = -math.inf
+        recording = None
+        seeking = False
         scenario_generation = self.session.scenario_generation
         while not self._stop.is_set():
             snap = self.session.wait_snapshot(seq, 0.25)
@@ -324,6 +415,15 @@ class ConsoleApp:
                     color = {"error": "red", "warning": "yellow"}.get(a.level, "blue")
                     for p in panels:
                         p.client.add_notification(f"{a.title} ({a.t_s:.1f} s)", a.body, auto_close_seconds=6.0, color=color)
+                if snap.replay is not None and (t0 - last_timeline >= _TIMELINE_PERIOD_S or snap.seek is None and seeking):
+                    last_timeline = t0
+                    for p in panels:
+                        p.show_time(snap)
+                seeking = snap.seek is not None
+                if (snap.recording is not None) != recording:
+                    recording = snap.recording is not None
+                    for p in panels:
+                        p.sync_recording(recording)
                 if (snap.config_version, self._view_version, snap.speed) != (config_version, view_version, speed):
                     config_version, view_version, speed = snap.config_version, self._view_version, snap.speed
                     for p in panels:

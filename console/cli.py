@@ -106,9 +106,13 @@ def _cmd_console(args) -> int:
     from console.session import PASSCODE_ENV, SPEEDS, Session
     from sim.scenario import list_scenarios, load_scenario
 
-    scenario = load_scenario(args.scenario, seed=args.seed)
     passcode = args.passcode if args.passcode is not None else os.environ.get(PASSCODE_ENV)
-    session = Session(scenario, seed=args.seed, speed=SPEEDS[args.speed])
+    if args.replay:  # a file that cannot be played raises RecordingError (a ValueError: exit 2)
+        session = Session.from_recording(args.replay, ros_topics=_ros_topics(args), speed=SPEEDS[args.speed])
+        scenario = session.scenario
+    else:
+        scenario = load_scenario(args.scenario, seed=args.seed)
+        session = Session(scenario, seed=args.seed, speed=SPEEDS[args.speed])
     try:
         choices = tuple(dict.fromkeys([args.scenario, *list_scenarios()]))
         app = ConsoleApp(session, host=args.host, port=args.port, passcode=passcode, scenario_choices=choices)
@@ -349,6 +353,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seconds", type=float, default=None, help="stop after this many seconds of wall time (default: until Ctrl-C)")
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--stats-json", default=None, help="write loop tick times and view counts as JSON here on exit")
+    p.add_argument("--replay", default=None, metavar="FILE.mcap",
+                   help="play a recording or a ROS 2 bag in the console, with a timeline, instead of the simulator")
+    _add_ros_topic_options(p)
     p.set_defaults(func=_cmd_console)
 
     p = sub.add_parser("replay", help="play a recording or a ROS 2 bag (MCAP) through the autonomy headless; print what it rebuilt")

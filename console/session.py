@@ -416,6 +416,7 @@ class Session:
         self._overrides: dict[str, Any] = {}  # replay: the fields the pilot changed, path -> value
         self._seek_target: float | None = None
         self._seek_from = 0.0
+        self.seeks_completed = 0
         self._recording: _Recording | None = None
         self.last_recording: dict | None = None
         if replay is not None:
@@ -646,6 +647,8 @@ class Session:
             self.tick()
         if self.vehicle.time_s >= target - 1e-9 or self.vehicle.finished:
             self._seek_target = None
+            self.seeks_completed += 1
+            self.chunks.rebuild(self.autonomy.perception.cloud())  # the map at the target, as one drawing
             self._anchor = None  # pace from here
             self._publish(force=True)
         else:
@@ -943,7 +946,9 @@ class Session:
             for e in out.events:
                 self._on_event(e)
         t = self.vehicle.time_s
-        if self.chunks.needs_rebuild():
+        if self.chunks.needs_rebuild() or (self.replay is not None and self.vehicle.finished):
+            # at the end of a replay the drawn cloud is made the map exactly (the deltas drawn
+            # include points the outlier filter removed later)
             self.chunks.rebuild(self.autonomy.perception.cloud())
         else:
             self.chunks.flush(t_s=t)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 
@@ -24,7 +25,20 @@ def status_markdown(snap: Snapshot) -> str:
     fails = ", ".join(snap.failsafes) if snap.failsafes else "none"
     if snap.emergency_stop:
         fails = "**E-STOP** " + ("" if fails == "none" else fails)
-    return (
+    lines = ""
+    if snap.replay is not None:
+        r = snap.replay
+        state = "end of the recording" if snap.finished else ("seeking" if snap.seek is not None else speed)
+        lines += (f"replay **{max(0.0, snap.t_s - r['t0_s']):.1f} s** of {r['t1_s'] - r['t0_s']:.1f} s · {state} · "
+                  f"{Path(r['path']).name} ({r['kind']})  \n")
+    if snap.recording is not None:
+        rec = snap.recording
+        size = "-" if rec["bytes"] is None else f"{rec['bytes'] / 1e6:.2f} MB"
+        lines += f"**REC** {rec['path']} · {rec['seconds']:.1f} s · {size}  \n"
+    elif snap.last_recording is not None:
+        rec = snap.last_recording
+        lines += f"last recording: {rec['path']} ({'closed' if rec['complete'] else 'FAILED'}, {rec['seconds']:.1f} s)  \n"
+    return lines + (
         f"**{snap.scenario_name}** · sim **{snap.t_s:.1f} s** · {speed} · realtime **{snap.realtime_factor:.2f}x** "
         f"· tick {snap.tick_ms:.1f} ms  \n"
         f"ms per stage: {stages or '-'}  \n"

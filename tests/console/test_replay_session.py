@@ -1,0 +1,253 @@
+"""The console's session on a recording (replay, seek, what is refused) and the record toggle,
+without a browser: a real recording made here by the real runner, the real ReplayVehicle."""
+
+import math
+import time
+
+import numpy as np
+import pytest
+
+from console.cli import main
+from console.replay import open_replay
+from console.session import Session
+from core.recording import Recorder, RecordingError, check_recording
+from core.replay import cloud_digest, run_replay
+from sim.runner import run_mission
+from sim.scenario import load_scenario
+
+pytestmark = pytest.mark.slow  # a recorded mission, then replays of it: tens of seconds
+
+
+def _wait(predicate, timeout_s: float, what: str):
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(0.05)
+    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory):
+    path = tmp_path_factory.mktemp("replay") / "pool.mcap"
+    rec = Recorder(path)
+    try:
+        run_mission(load_scenario("pool"), max_sim_s=15.0, recorder=rec)
+    finally:
+        rec.close()
+    return path
+
+
+@pytest.fixture(scope="module")
+def headless(recording):
+    return run_replay(recording, structures=False)
+
+
+def _replay_session(path, **kw):
+    s = Session.from_recording(path, speed=kw.pop("speed", 0.0), **kw)
+    s.start()
+    return s
+
+
+def _seek(s: Session, t_s: float) -> None:
+    done = s.seeks_completed
+    s.seek(t_s, role="pilot")
+    _wait(lambda: s.seeks_completed > done and s.snapshot.seek is None, 120, f"the seek to {t_s} s")
+    assert s.vehicle.time_s == pytest.approx(t_s, abs=0.051)  # within one control tick past it
+
+
+def _wait_end(s: Session, timeout_s: float):
+    """The snapshot published after the last tick (``vehicle.finished`` turns true within the
+    tick, before the Autonomy has taken the last messages)."""
+    return _wait(lambda: s.snapshot if s.snapshot is not None and s.snapshot.finished else None, timeout_s,
+                 "the end of the recording")
+
+
+def _digest(s: Session) -> str:
+    return cloud_digest(s.autonomy.perception.cloud())
+
+
+# -- opening a recording -------------------------------------------------------------------
+
+def test_open_replay_gives_the_span_the_recorded_config_and_a_world_without_obstacles(recording):
+    info = open_replay(recording)
+    assert info.kind == "tiltscan"
+    assert info.t0_s == pytest.approx(0.0, abs=0.06) and info.t1_s == pytest.approx(15.0, abs=0.06)
+    assert info.config.to_dict() == load_scenario("pool").config().updated(
+        {"planner": {"goal_tolerance_m": load_scenario("pool").tolerance_m}}).to_dict()
+    assert info.scenario.obstacles == ()
+    assert np.allclose(info.scenario.waypoints_m, load_scenario("pool").waypoints_m)
+    sx, sy, _ = info.scenario.world_size_m
+    assert all(abs(x) <= sx / 2 and abs(y) <= sy / 2 for x, y, _ in info.scenario.waypoints_m)
+
+
+def test_a_file_that_cannot_be_played_is_refused_naming_it(tmp_path, recording, capsys):
+    missing = tmp_path / "nope.mcap"
+    with pytest.raises(RecordingError, match="nope.mcap: no such file"):
+        open_replay(missing)
+    text = tmp_path / "text.mcap"
+    text.write_text("not a recording")
+    with pytest.raises(RecordingError, match="text.mcap: not an MCAP file"):
+        open_replay(text)
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(recording.read_bytes()[:3000])
+    with pytest.raises(RecordingError, match=r"cut.mcap: holds no sonar, odometry or tilt messages.*damaged at byte \d+"):
+        open_replay(cut)
+    for bad in (missing, text, cut):
+        assert main(["console", "--replay", str(bad), "--port", "0", "--seconds", "1"]) == 2
+        assert str(bad) in capsys.readouterr().err
+
+
+# -- playing and seeking ---------------------------------------------------------------------
+
+def test_the_console_replays_the_recording_to_the_same_map_bit_for_bit(recording, headless):
+    assert headless["cloud_matches_recording"] is True
+    s = _replay_session(recording, speed=math.inf)
+    try:
+        snap = _wait_end(s, 120)
+        assert _digest(s) == headless["cloud_sha256"] == cloud_digest(s.vehicle.recorded_cloud)
+        assert snap.replay["t1_s"] == s.replay.t1_s and snap.vehicle_state is not None  # drawn from the estimate
+        assert snap.points == len(s.autonomy.perception.cloud())
+        assert s.vehicle.commands_ignored > 0 and s.errors == []
+    finally:
+        s.close()
+
+
+def test_seeking_forward_and_back_rebuilds_the_same_map(recording, headless):
+    s = _replay_session(recording)
+    try:
+        t0 = s.replay.t0_s
+        _seek(s, t0 + 6.0)
+        at6 = _digest(s)
+        points6 = len(s.autonomy.perception.cloud())
+        assert 0 < points6 < headless["cloud_points"]
+        _seek(s, t0 + 12.0)
+        assert len(s.autonomy.perception.cloud()) > points6
+        _seek(s, t0 + 6.0)  # backwards: the session starts again from the recording's start
+        assert _digest(s) == at6
+        assert s.snapshot.t_s == pytest.approx(t0 + 6.0, abs=0.06)
+        s.seek(s.replay.t1_s, role="pilot")
+        _wait(lambda: s.vehicle.finished or s.vehicle.time_s >= s.replay.t1_s - 1e-6, 120, "the end")
+        s.set_speed(math.inf, role="pilot")
+        _wait_end(s, 60)
+        assert _digest(s) == headless["cloud_sha256"]
+        with pytest.raises(ValueError, match="outside the recording"):
+            s.seek(s.replay.t1_s + 5.0, role="pilot")
+        with pytest.raises(ValueError, match="finite"):
+            s.seek(math.nan, role="pilot")
+    finally:
+        s.close()
+
+
+def test_a_seek_shows_its_progress_and_a_newer_seek_replaces_it(recording):
+    s = _replay_session(recording)
+    try:
+        t0 = s.replay.t0_s
+        s.seek(t0 + 14.0, role="pilot")
+        snap = _wait(lambda: s.snapshot if s.snapshot is not None and s.snapshot.seek is not None else None, 30, "a seek in progress")
+        assert snap.seek["target_s"] == pytest.approx(t0 + 14.0) and 0.0 <= snap.seek["progress"] < 1.0
+        s.seek(t0 + 2.0, role="pilot")  # while the first runs
+        _wait(lambda: s.seeks_completed == 1, 60, "the second seek")
+        assert s.vehicle.time_s == pytest.approx(t0 + 2.0, abs=0.051)
+        assert s.speed == 0.0  # a seek keeps the pause
+    finally:
+        s.close()
+
+
+def test_live_actions_are_refused_and_perception_can_be_tuned_and_rerun(recording, headless):
+    s = _replay_session(recording)
+    try:
+        for call, what in ((lambda: s.emergency_stop(True, role="pilot"), "emergency stop"),
+                           (lambda: s.set_waypoints([[0.0, 0.0, -2.0]], role="pilot"), "mission"),
+                           (lambda: s.add_waypoint([0.0, 0.0, -2.0], role="pilot"), "mission"),
+                           (lambda: s.switch_scenario("piers", role="pilot"), "scenario"),
+                           (lambda: s.start_recording(role="pilot"), "record")):
+            with pytest.raises(ValueError, match=f"{what}: not available in a replay"):
+                call()
+        for path, value in (("odometry.sigma_m", 0.3), ("pantilt.sweep_min_deg", -20.0)):
+            with pytest.raises(ValueError, match=f"{path}: fixed by the recording"):
+                s.set_param(path, value, role="pilot")
+        with pytest.raises(PermissionError):
+            s.seek(1.0, role="observer")
+        s.set_param("frontier.threshold", 230, role="pilot")
+        _seek(s, s.replay.t0_s)  # re-run from the start with it
+        assert s.autonomy.config.frontier.threshold == 230 == s.config.frontier.threshold
+        s.set_speed(math.inf, role="pilot")
+        _wait_end(s, 120)
+        assert s.autonomy.config.frontier.threshold == 230
+        assert 0 < len(s.autonomy.perception.cloud()) < headless["cloud_points"]  # a higher I_th keeps fewer echoes
+        s.reset(role="pilot")  # allowed: the replay from the start, the tuning kept
+        _wait(lambda: s.vehicle.time_s < 1.0, 30, "the replay to start again")
+        assert s.autonomy.config.frontier.threshold == 230
+    finally:
+        s.close()
+
+
+def test_a_ros2_bag_plays_in_the_session(tmp_path, recording):
+    from core.recording import read_recording
+    from core.rosbag import export_ros2_bag
+
+    bag = tmp_path / "bag"
+    messages = (r.value for r in read_recording(recording, topics=("/sonar/frame", "/odometry", "/tilt")))
+    export_ros2_bag(messages, bag, sonar_as="image")
+    s = _replay_session(bag)
+    try:
+        assert s.replay.kind == "ros2" and s.replay.mission is None
+        assert s.replay.duration_s == pytest.approx(15.0, abs=0.1)
+        _seek(s, s.replay.t0_s + 5.0)
+        assert len(s.autonomy.perception.cloud()) > 0 and s.errors == []
+    finally:
+        s.close()
+
+
+# -- recording the live session -----------------------------------------------------------
+
+def test_the_record_toggle_writes_a_complete_replayable_file(tmp_path):
+    s = Session(load_scenario("pool"), speed=5.0)
+    s.start()
+    try:
+        path = s.start_recording(tmp_path / "rec" / "live.mcap", role="pilot")
+        _wait(lambda: s.snapshot is not None and s.snapshot.recording is not None, 30, "the recording to start")
+        with pytest.raises(ValueError, match="already recording"):
+            s.start_recording(tmp_path / "other.mcap", role="pilot")
+        t_start = s.vehicle.time_s
+        _wait(lambda: s.vehicle.time_s > t_start + 4.0, 60, "4 s of recorded time")
+        snap = s.snapshot
+        assert snap.recording["path"] == str(path) and snap.recording["bytes"] > 0
+        s.stop_recording(role="pilot")
+        _wait(lambda: s.last_recording is not None, 30, "the file to be closed")
+        assert s.last_recording["complete"] and s.recorder is None
+    finally:
+        s.close()
+    report = check_recording(path)
+    assert report["complete"] and report["bad_chunks"] == 0
+    topics = report["messages_by_topic"]
+    assert topics["/sonar/frame"] >= 10 and topics["/odometry"] >= 40 and topics["/command/thrust"] >= 40
+    assert topics["/config"] == 1 and topics["/mission"] == 1
+    replayed = run_replay(path, structures=False)
+    assert replayed["frames"] == topics["/sonar/frame"] and replayed["cloud_points"] > 0
+    assert replayed["file_complete"] is True
+
+
+def test_a_reset_or_closing_the_console_closes_the_recording(tmp_path):
+    s = Session(load_scenario("pool"), speed=5.0)
+    s.start()
+    first = s.start_recording(tmp_path / "a.mcap", role="pilot")
+    _wait(lambda: s.recorder is not None and s.vehicle.time_s > 1.0, 60, "recording")
+    s.reset(role="pilot")
+    _wait(lambda: s.last_recording is not None and s.recorder is None, 30, "the reset to close the file")
+    assert s.last_recording["path"] == str(first)
+    second = s.start_recording(tmp_path / "b.mcap", role="pilot")
+    _wait(lambda: s.recorder is not None, 30, "the second recording")
+    s.close()  # with the recording on
+    for path in (first, second):
+        report = check_recording(path)
+        assert report["complete"], report
+        assert report["messages_by_topic"].get("/odometry", 0) > 0
+    with pytest.raises(ValueError, match=r"must end in \.mcap"):
+        s.start_recording(tmp_path / "c.txt", role="pilot")
+    with pytest.raises(ValueError, match="exists already"):
+        s.start_recording(first, role="pilot")
+    with pytest.raises(PermissionError):
+        s.start_recording(tmp_path / "d.mcap", role="observer")
