@@ -76,7 +76,7 @@ class SceneView:
         return handle
 
     def _clear(self, group: str) -> None:
-        for h in self._groups[group].values():
+        for h in reversed(list(self._groups[group].values())):  # children (added after) first
             h.remove()
         self._groups[group].clear()
 
@@ -85,10 +85,8 @@ class SceneView:
     def build_world(self, scenario, config) -> None:
         """(Re)draw the scenario's static world and the ROV model."""
         sc = self.scene
-        for handles in self._groups.values():
-            for h in handles.values():
-                h.remove()
-            handles.clear()
+        for group in self._groups:
+            self._clear(group)
         for h in self._chunk_nodes.values():
             h.remove()
         self._chunk_nodes = {}
