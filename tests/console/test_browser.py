@@ -1,7 +1,7 @@
 """The console in a real browser (Debian's chromium driven by Playwright), on the real session.
 
 One console and one browser serve every test of this module, in order: connect, the views
-update, observer vs pilot, the threshold slider, e-stop; the screenshot for the README is taken
+update, observer vs pilot, the threshold slider, e-stop, the record toggle; the screenshot for the README is taken
 on the way."""
 
 import math
@@ -147,3 +147,22 @@ def test_emergency_stop_holds_the_vehicle(console):
     moved = float(np.linalg.norm(app.session.vehicle.truth().state[0:3] - p0))
     assert moved < 0.25, moved
     assert math.isfinite(app.session.tick_stats()["max_ms"])
+
+
+def test_the_record_toggle_records_the_session_to_a_file(console, tmp_path):
+    from core.recording import check_recording
+
+    app, page = console
+    path = tmp_path / "from_the_browser.mcap"
+    page.get_by_text("Recording", exact=True).first.click()  # open the folder
+    field = page.locator("label", has_text="recording file").locator("xpath=ancestor::div[2]//input")
+    field.fill(str(path))
+    _wait(lambda: page.get_by_label("Record", exact=True).is_visible(), 10, "the Record toggle")
+    page.get_by_label("Record", exact=True).check()
+    _wait(lambda: f"REC {path}" in _status(page), 20, "REC and the file in the status")
+    t0 = app.session.vehicle.time_s
+    _wait(lambda: app.session.vehicle.time_s > t0 + 2.0, 20, "2 s of recorded time")
+    page.get_by_label("Record", exact=True).uncheck()
+    _wait(lambda: "last recording" in _status(page), 20, "the recording to be closed")
+    report = check_recording(path)
+    assert report["complete"] and report["messages_by_topic"]["/sonar/frame"] > 0
