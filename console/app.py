@@ -16,6 +16,7 @@ recording's span) and the ones that act on a live vehicle are disabled; on a liv
 from __future__ import annotations
 
 import math
+import sys
 import threading
 import time
 from pathlib import Path
@@ -287,6 +288,9 @@ class ClientPanel:
             self.truth.value = self.app.scene.show_truth
 
 
+GIL_SWITCH_INTERVAL_S = 0.001
+
+
 class ConsoleApp:
     """The viser server, the shared views, one :class:`ClientPanel` per client and the publisher."""
 
@@ -366,6 +370,11 @@ class ConsoleApp:
     # -- publishing -----------------------------------------------------------------------------
 
     def start(self) -> None:
+        # The loop, this module's publisher and viser's server threads share one interpreter: a
+        # 1 ms GIL switch interval (Python's default is 5 ms) gives the loop thread the lock back
+        # sooner after a view thread took it, which cut the slowest loop ticks by about a third
+        # with a 200k-point map and a browser on the same two cores.
+        sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
         self.session.start()
         self._thread = threading.Thread(target=self._publish_loop, name="tiltscan-views", daemon=True)
         self._thread.start()
