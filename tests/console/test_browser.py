@@ -88,6 +88,9 @@ def test_the_sonar_image_and_the_cloud_appear_and_update(console):
     _wait(lambda: _number(_status(page), "points") > points0, 20, "the cloud to grow")
     assert drawn0 > 0
     _wait(lambda: app.scene.points_drawn > drawn0, 20, "new cloud chunks drawn in the scene")
+    for close in page.locator(".mantine-Notification-closeButton").all():  # chromium's software-WebGL notice
+        close.click()
+    page.wait_for_timeout(500)
     page.screenshot(path=str(SCREENSHOT))
     assert SCREENSHOT.stat().st_size > 50_000
 
