@@ -10,25 +10,18 @@ For each phase: loop tick time min / median / max, ticks over the real-time budg
 from __future__ import annotations
 
 import shutil
-import socket
 import time
 
 import numpy as np
 
+from console.browser import CHROMIUM_ARGS, free_port
 from console.app import ConsoleApp
 from console.session import Session
 from sim.scenario import load_scenario
 
 __all__ = ["bench_console"]
 
-ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-        "--disable-component-update", "--disable-sync", "--no-first-run"]
 
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _preload(session: Session, points: int, seed: int = 0) -> float:
@@ -99,14 +92,14 @@ def bench_console(*, points: int = 200_000, alone_s: float = 15.0, joined_s: flo
         raise ValueError("bench console: needs Debian's chromium (apt-get install chromium)")
     session = Session(load_scenario("pool"), speed=0.0)
     preload_s = _preload(session, points)
-    app = ConsoleApp(session, host="127.0.0.1", port=_free_port(), passcode="bench")
+    app = ConsoleApp(session, host="127.0.0.1", port=free_port(), passcode="bench")
     received: list[tuple[float, int]] = []
     phases: dict[str, tuple[float, float]] = {}
     try:
         app.start()
         session.set_speed(1.0, role="pilot")
         with sync_playwright() as p:
-            browser = p.chromium.launch(executable_path=chromium, args=ARGS)
+            browser = p.chromium.launch(executable_path=chromium, args=CHROMIUM_ARGS)
             page = browser.new_page(viewport={"width": 1280, "height": 900})
 
             def on_ws(ws):

@@ -637,7 +637,7 @@ class ScanReport:
     size_bytes: int
     complete: bool = False  # footer and closing magic present, nothing damaged
     profile: str = ""
-    library: str = ""
+    writer_library: str = ""
     chunks: int = 0
     bad_chunks: int = 0
     messages: int = 0
@@ -656,7 +656,7 @@ class ScanReport:
     def to_dict(self) -> dict:
         dur = None if self.start_ns is None else round((self.end_ns - self.start_ns) / 1e9, 6)
         return {"path": self.path, "size_bytes": self.size_bytes, "complete": self.complete, "profile": self.profile,
-                "library": self.library, "chunks": self.chunks, "bad_chunks": self.bad_chunks,
+                "writer_library": self.writer_library, "chunks": self.chunks, "bad_chunks": self.bad_chunks,
                 "compressions": self.compressions, "messages": self.messages,
                 "messages_by_topic": dict(sorted(self.messages_by_topic.items())),
                 "schemas_by_topic": dict(sorted(self.schemas_by_topic.items())),
@@ -773,7 +773,7 @@ def scan(path, *, report: ScanReport | None = None) -> Iterator[RawMessage]:
             try:
                 if opcode == 0x01:
                     h = Header.read(rs)
-                    rep.profile, rep.library = h.profile, h.library
+                    rep.profile, rep.writer_library = h.profile, getattr(h, "library")  # the writer that made the file
                 elif opcode == 0x06:
                     chunk = Chunk.read(rs)
                     rep.chunks += 1

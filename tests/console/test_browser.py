@@ -6,7 +6,6 @@ on the way."""
 
 import math
 import shutil
-import socket
 import time
 from pathlib import Path
 
@@ -16,30 +15,15 @@ import pytest
 playwright_api = pytest.importorskip("playwright.sync_api")
 
 from console.app import ConsoleApp  # noqa: E402
+from console.browser import CHROMIUM_ARGS, free_port, wait_until  # noqa: E402
 from console.session import Session  # noqa: E402
 from sim.scenario import load_scenario  # noqa: E402
 
 pytestmark = pytest.mark.slow
 CHROMIUM = shutil.which("chromium")
-ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-        "--disable-component-update", "--disable-sync", "--no-first-run"]
 SCREENSHOT = Path(__file__).resolve().parents[2] / "docs" / "images" / "console.png"
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _wait(predicate, timeout_s: float, what: str):
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(0.2)
-    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
 
 
 @pytest.fixture(scope="module")
@@ -47,10 +31,10 @@ def console():
     if CHROMIUM is None:
         pytest.fail("chromium is not installed (make test installs it: apt-get install chromium)")
     session = Session(load_scenario("pool"))
-    app = ConsoleApp(session, host="127.0.0.1", port=_free_port(), passcode="reef")
+    app = ConsoleApp(session, host="127.0.0.1", port=free_port(), passcode="reef")
     app.start()
     with playwright_api.sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
         page = browser.new_page(viewport={"width": 1600, "height": 1000})
         page.goto(app.url)
         yield app, page
@@ -81,13 +65,13 @@ def test_the_page_connects_and_shows_the_observer_role(console):
 
 def test_the_sonar_image_and_the_cloud_appear_and_update(console):
     app, page = console
-    first = _wait(lambda: _sonar_src(page), 30, "the sonar image")
-    _wait(lambda: _sonar_src(page) not in ("", first), 10, "a new sonar image")
-    points0 = _wait(lambda: _number(_status(page), "points") or None, 30, "cloud points in the status")
+    first = wait_until(lambda: _sonar_src(page), 30, "the sonar image")
+    wait_until(lambda: _sonar_src(page) not in ("", first), 10, "a new sonar image")
+    points0 = wait_until(lambda: _number(_status(page), "points") or None, 30, "cloud points in the status")
     drawn0 = app.scene.points_drawn
-    _wait(lambda: _number(_status(page), "points") > points0, 20, "the cloud to grow")
+    wait_until(lambda: _number(_status(page), "points") > points0, 20, "the cloud to grow")
     assert drawn0 > 0
-    _wait(lambda: app.scene.points_drawn > drawn0, 20, "new cloud chunks drawn in the scene")
+    wait_until(lambda: app.scene.points_drawn > drawn0, 20, "new cloud chunks drawn in the scene")
     for close in page.locator(".mantine-Notification-closeButton").all():  # chromium's software-WebGL notice
         close.click()
     page.wait_for_timeout(500)
@@ -111,7 +95,7 @@ def test_an_observer_cannot_change_a_parameter_and_a_pilot_can(console):
     page.locator("input.mantine-TextInput-input").filter(has=page.locator("xpath=self::*[not(@value)] | self::*[@value='']")).first.fill("reef")
     page.get_by_text("Unlock pilot").click()
     page.wait_for_selector("text=controls unlocked", timeout=10_000)
-    _wait(lambda: slider.get_attribute("aria-disabled") == "false", 10, "the slider to be enabled")
+    wait_until(lambda: slider.get_attribute("aria-disabled") == "false", 10, "the slider to be enabled")
 
 
 def test_moving_the_threshold_slider_changes_the_frontier_count(console):
@@ -124,29 +108,29 @@ def test_moving_the_threshold_slider_changes_the_frontier_count(console):
     slider = page.locator("[role=slider]").first
     slider.focus()
     page.keyboard.press("End")
-    _wait(lambda: app.session.config.frontier.threshold == 255, 10, "threshold 255 in the session")
-    _wait(lambda: app.session.autonomy.config.frontier.threshold == 255, 10, "threshold 255 in the autonomy")
+    wait_until(lambda: app.session.config.frontier.threshold == 255, 10, "threshold 255 in the session")
+    wait_until(lambda: app.session.autonomy.config.frontier.threshold == 255, 10, "threshold 255 in the autonomy")
 
     def fallen():
         count = _number(_status(page), "frontier")
         return (count,) if count < min(counts) else None  # a tuple, so that a count of 0 is truthy
 
-    (after,) = _wait(fallen, 15, "the frontier count to fall below what it was at I_th 180")
+    (after,) = wait_until(fallen, 15, "the frontier count to fall below what it was at I_th 180")
     assert after < min(counts) <= max(counts)
     page.keyboard.press("Home")  # back near the default, for the following tests
-    _wait(lambda: app.session.config.frontier.threshold == 0, 10, "threshold 0")
+    wait_until(lambda: app.session.config.frontier.threshold == 0, 10, "threshold 0")
 
 
 def test_emergency_stop_holds_the_vehicle(console):
     app, page = console
     page.get_by_text("EMERGENCY STOP").click()
-    _wait(lambda: app.session.autonomy.emergency_stop, 5, "the stop to reach the autonomy")
-    _wait(lambda: "E-STOP" in _status(page), 10, "E-STOP in the status")
+    wait_until(lambda: app.session.autonomy.emergency_stop, 5, "the stop to reach the autonomy")
+    wait_until(lambda: "E-STOP" in _status(page), 10, "E-STOP in the status")
     # the MPC brakes the vehicle to the point where the stop began, and keeps it there
-    _wait(lambda: float(np.linalg.norm(app.session.vehicle.truth().state[6:9])) < 0.05, 20, "the vehicle to stop")
+    wait_until(lambda: float(np.linalg.norm(app.session.vehicle.truth().state[6:9])) < 0.05, 20, "the vehicle to stop")
     p0 = app.session.vehicle.truth().state[0:3].copy()
     t0 = app.session.vehicle.time_s
-    _wait(lambda: app.session.vehicle.time_s > t0 + 3.0, 15, "3 s of sim time")
+    wait_until(lambda: app.session.vehicle.time_s > t0 + 3.0, 15, "3 s of sim time")
     moved = float(np.linalg.norm(app.session.vehicle.truth().state[0:3] - p0))
     assert moved < 0.25, moved
     assert math.isfinite(app.session.tick_stats()["max_ms"])
@@ -160,12 +144,12 @@ def test_the_record_toggle_records_the_session_to_a_file(console, tmp_path):
     page.get_by_text("Recording", exact=True).first.click()  # open the folder
     field = page.locator("label", has_text="recording file").locator("xpath=ancestor::div[2]//input")
     field.fill(str(path))
-    _wait(lambda: page.get_by_label("Record", exact=True).is_visible(), 10, "the Record toggle")
+    wait_until(lambda: page.get_by_label("Record", exact=True).is_visible(), 10, "the Record toggle")
     page.get_by_label("Record", exact=True).check()
-    _wait(lambda: f"REC {path}" in _status(page), 20, "REC and the file in the status")
+    wait_until(lambda: f"REC {path}" in _status(page), 20, "REC and the file in the status")
     t0 = app.session.vehicle.time_s
-    _wait(lambda: app.session.vehicle.time_s > t0 + 2.0, 20, "2 s of recorded time")
+    wait_until(lambda: app.session.vehicle.time_s > t0 + 2.0, 20, "2 s of recorded time")
     page.get_by_label("Record", exact=True).uncheck()
-    _wait(lambda: "last recording" in _status(page), 20, "the recording to be closed")
+    wait_until(lambda: "last recording" in _status(page), 20, "the recording to be closed")
     report = check_recording(path)
     assert report["complete"] and report["messages_by_topic"]["/sonar/frame"] > 0

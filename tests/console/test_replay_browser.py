@@ -5,14 +5,13 @@ One recording (made here by the real runner), one console and one browser for th
 
 import re
 import shutil
-import socket
-import time
 
 import pytest
 
 playwright_api = pytest.importorskip("playwright.sync_api")
 
 from console.app import ConsoleApp  # noqa: E402
+from console.browser import CHROMIUM_ARGS, free_port, wait_until  # noqa: E402
 from console.session import Session  # noqa: E402
 from core.recording import Recorder  # noqa: E402
 from sim.runner import run_mission  # noqa: E402
@@ -20,24 +19,8 @@ from sim.scenario import load_scenario  # noqa: E402
 
 pytestmark = pytest.mark.slow
 CHROMIUM = shutil.which("chromium")
-ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-        "--disable-component-update", "--disable-sync", "--no-first-run"]
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _wait(predicate, timeout_s: float, what: str):
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(0.2)
-    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
 
 
 @pytest.fixture(scope="module")
@@ -51,10 +34,10 @@ def console(tmp_path_factory):
     finally:
         rec.close()
     session = Session.from_recording(path, speed=0.0)  # what `tiltscan console --replay FILE --speed pause` builds
-    app = ConsoleApp(session, host="127.0.0.1", port=_free_port())
+    app = ConsoleApp(session, host="127.0.0.1", port=free_port())
     app.start()
     with playwright_api.sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
         page = browser.new_page(viewport={"width": 1600, "height": 1000})
         page.goto(app.url)
         yield app, page
@@ -79,7 +62,7 @@ def test_the_timeline_shows_and_live_controls_are_disabled(console):
     app, page = console
     page.wait_for_selector("text=time [s]", timeout=60_000)
     page.wait_for_selector("text=Play / pause", timeout=10_000)
-    _wait(lambda: _replay_time(page) is not None, 30, "the replay time in the status")
+    wait_until(lambda: _replay_time(page) is not None, 30, "the replay time in the status")
     assert "of 15.0 s" in _status(page)
     assert page.get_by_role("button", name="EMERGENCY STOP").is_disabled()
     assert page.get_by_text("Record", exact=True).count() == 0  # no record toggle on a replay
@@ -97,13 +80,13 @@ def test_seeking_with_the_slider_moves_the_replay_in_time(console):
     slider = _timeline(page)
     slider.focus()
     page.keyboard.press("End")  # to the end of the recording
-    _wait(lambda: s.seeks_completed >= 1, 120, "the seek to reach the end")
-    _wait(lambda: (_replay_time(page) or 0.0) >= 14.9, 30, "the time shown to jump to the end")
-    _wait(lambda: app.scene.points_drawn > 1000, 30, "the rebuilt map in the scene")
+    wait_until(lambda: s.seeks_completed >= 1, 120, "the seek to reach the end")
+    wait_until(lambda: (_replay_time(page) or 0.0) >= 14.9, 30, "the time shown to jump to the end")
+    wait_until(lambda: app.scene.points_drawn > 1000, 30, "the rebuilt map in the scene")
     drawn_at_end = app.scene.points_drawn
     assert drawn_at_end == len(s.autonomy.perception.cloud())
     page.keyboard.press("Home")  # back to the start: the map is rebuilt from nothing
-    _wait(lambda: s.seeks_completed >= 2, 60, "the seek back to the start")
-    _wait(lambda: _replay_time(page) is not None and _replay_time(page) < 0.1, 30, "the time shown to jump back")
-    _wait(lambda: app.scene.points_drawn < drawn_at_end, 30, "the scene to drop the map of the end")
+    wait_until(lambda: s.seeks_completed >= 2, 60, "the seek back to the start")
+    wait_until(lambda: _replay_time(page) is not None and _replay_time(page) < 0.1, 30, "the time shown to jump back")
+    wait_until(lambda: app.scene.points_drawn < drawn_at_end, 30, "the scene to drop the map of the end")
     assert app.errors == [] and s.errors == []

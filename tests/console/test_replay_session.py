@@ -2,11 +2,11 @@
 without a browser: a real recording made here by the real runner, the real ReplayVehicle."""
 
 import math
-import time
 
 import numpy as np
 import pytest
 
+from console.browser import wait_until
 from console.cli import main
 from console.replay import open_replay
 from console.session import Session
@@ -17,15 +17,6 @@ from sim.scenario import load_scenario
 
 pytestmark = pytest.mark.slow  # a recorded mission, then replays of it: tens of seconds
 
-
-def _wait(predicate, timeout_s: float, what: str):
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(0.05)
-    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
 
 
 @pytest.fixture(scope="module")
@@ -53,14 +44,14 @@ def _replay_session(path, **kw):
 def _seek(s: Session, t_s: float) -> None:
     done = s.seeks_completed
     s.seek(t_s, role="pilot")
-    _wait(lambda: s.seeks_completed > done and s.snapshot.seek is None, 120, f"the seek to {t_s} s")
+    wait_until(lambda: s.seeks_completed > done and s.snapshot.seek is None, 120, f"the seek to {t_s} s")
     assert s.vehicle.time_s == pytest.approx(t_s, abs=0.051)  # within one control tick past it
 
 
 def _wait_end(s: Session, timeout_s: float):
     """The snapshot published after the last tick (``vehicle.finished`` turns true within the
     tick, before the Autonomy has taken the last messages)."""
-    return _wait(lambda: s.snapshot if s.snapshot is not None and s.snapshot.finished else None, timeout_s,
+    return wait_until(lambda: s.snapshot if s.snapshot is not None and s.snapshot.finished else None, timeout_s,
                  "the end of the recording")
 
 
@@ -128,7 +119,7 @@ def test_seeking_forward_and_back_rebuilds_the_same_map(recording, headless):
         assert _digest(s) == at6
         assert s.snapshot.t_s == pytest.approx(t0 + 6.0, abs=0.06)
         s.seek(s.replay.t1_s, role="pilot")
-        _wait(lambda: s.vehicle.finished or s.vehicle.time_s >= s.replay.t1_s - 1e-6, 120, "the end")
+        wait_until(lambda: s.vehicle.finished or s.vehicle.time_s >= s.replay.t1_s - 1e-6, 120, "the end")
         s.set_speed(math.inf, role="pilot")
         _wait_end(s, 60)
         assert _digest(s) == headless["cloud_sha256"]
@@ -145,10 +136,10 @@ def test_a_seek_shows_its_progress_and_a_newer_seek_replaces_it(recording):
     try:
         t0 = s.replay.t0_s
         s.seek(t0 + 14.0, role="pilot")
-        snap = _wait(lambda: s.snapshot if s.snapshot is not None and s.snapshot.seek is not None else None, 30, "a seek in progress")
+        snap = wait_until(lambda: s.snapshot if s.snapshot is not None and s.snapshot.seek is not None else None, 30, "a seek in progress")
         assert snap.seek["target_s"] == pytest.approx(t0 + 14.0) and 0.0 <= snap.seek["progress"] < 1.0
         s.seek(t0 + 2.0, role="pilot")  # while the first runs
-        _wait(lambda: s.seeks_completed == 1, 60, "the second seek")
+        wait_until(lambda: s.seeks_completed == 1, 60, "the second seek")
         assert s.vehicle.time_s == pytest.approx(t0 + 2.0, abs=0.051)
         assert s.speed == 0.0  # a seek keeps the pause
     finally:
@@ -178,7 +169,7 @@ def test_live_actions_are_refused_and_perception_can_be_tuned_and_rerun(recordin
         assert s.autonomy.config.frontier.threshold == 230
         assert 0 < len(s.autonomy.perception.cloud()) < headless["cloud_points"]  # a higher I_th keeps fewer echoes
         s.reset(role="pilot")  # allowed: the replay from the start, the tuning kept
-        _wait(lambda: s.vehicle.time_s < 1.0, 30, "the replay to start again")
+        wait_until(lambda: s.vehicle.time_s < 1.0, 30, "the replay to start again")
         assert s.autonomy.config.frontier.threshold == 230
     finally:
         s.close()
@@ -208,15 +199,15 @@ def test_the_record_toggle_writes_a_complete_replayable_file(tmp_path):
     s.start()
     try:
         path = s.start_recording(tmp_path / "rec" / "live.mcap", role="pilot")
-        _wait(lambda: s.snapshot is not None and s.snapshot.recording is not None, 30, "the recording to start")
+        wait_until(lambda: s.snapshot is not None and s.snapshot.recording is not None, 30, "the recording to start")
         with pytest.raises(ValueError, match="already recording"):
             s.start_recording(tmp_path / "other.mcap", role="pilot")
         t_start = s.vehicle.time_s
-        _wait(lambda: s.vehicle.time_s > t_start + 4.0, 60, "4 s of recorded time")
+        wait_until(lambda: s.vehicle.time_s > t_start + 4.0, 60, "4 s of recorded time")
         snap = s.snapshot
         assert snap.recording["path"] == str(path) and snap.recording["bytes"] > 0
         s.stop_recording(role="pilot")
-        _wait(lambda: s.last_recording is not None, 30, "the file to be closed")
+        wait_until(lambda: s.last_recording is not None, 30, "the file to be closed")
         assert s.last_recording["complete"] and s.recorder is None
     finally:
         s.close()
@@ -234,12 +225,12 @@ def test_a_reset_or_closing_the_console_closes_the_recording(tmp_path):
     s = Session(load_scenario("pool"), speed=5.0)
     s.start()
     first = s.start_recording(tmp_path / "a.mcap", role="pilot")
-    _wait(lambda: s.recorder is not None and s.vehicle.time_s > 1.0, 60, "recording")
+    wait_until(lambda: s.recorder is not None and s.vehicle.time_s > 1.0, 60, "recording")
     s.reset(role="pilot")
-    _wait(lambda: s.last_recording is not None and s.recorder is None, 30, "the reset to close the file")
+    wait_until(lambda: s.last_recording is not None and s.recorder is None, 30, "the reset to close the file")
     assert s.last_recording["path"] == str(first)
     second = s.start_recording(tmp_path / "b.mcap", role="pilot")
-    _wait(lambda: s.recorder is not None, 30, "the second recording")
+    wait_until(lambda: s.recorder is not None, 30, "the second recording")
     s.close()  # with the recording on
     for path in (first, second):
         report = check_recording(path)

@@ -1,0 +1,32 @@
+"""What the console's benchmark and its browser tests share: how chromium is started headless
+here, a free local port, and polling for a condition with a deadline."""
+
+from __future__ import annotations
+
+import socket
+import time
+
+__all__ = ["CHROMIUM_ARGS", "free_port", "wait_until"]
+
+CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+                 "--disable-component-update", "--disable-sync", "--no-first-run"]
+"""Debian's chromium, headless, without a sandbox (root in CI) or a GPU, and quiet on the network."""
+
+
+def free_port(host: str = "127.0.0.1") -> int:
+    """A TCP port that is free on ``host`` now."""
+    with socket.socket() as s:
+        s.bind((host, 0))
+        return s.getsockname()[1]
+
+
+def wait_until(predicate, timeout_s: float, what: str, *, poll_s: float = 0.1):
+    """Poll ``predicate()`` until it returns something truthy and return that; raise
+    AssertionError naming ``what`` after ``timeout_s`` seconds."""
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(poll_s)
+    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
