@@ -7,8 +7,12 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 # Debian packages the wheels need at run time (open3d loads libusb-1.0); chromium drives the
-# console's browser tests (Playwright cannot download its own browser here).
-APT_PACKAGES := libusb-1.0-0 chromium
+# console's browser tests (Playwright cannot download its own browser here), so only `make test`
+# installs it.
+APT_PACKAGES := libusb-1.0-0
+TEST_APT_PACKAGES := chromium
+PACKAGES = $(APT_PACKAGES)
+test: PACKAGES = $(APT_PACKAGES) $(TEST_APT_PACKAGES)
 OUT ?= out/sim
 PORT ?= 8080
 
@@ -16,7 +20,7 @@ PORT ?= 8080
 
 sysdeps:
 	@missing=""; \
-	for pkg in $(APT_PACKAGES); do \
+	for pkg in $(PACKAGES); do \
 	  dpkg-query -W -f='$${Status}' $$pkg 2>/dev/null | grep -q "install ok installed" || missing="$$missing $$pkg"; \
 	done; \
 	if [ -n "$$missing" ]; then \
