@@ -39,16 +39,21 @@ CLOSED_LOOP_TARGET = 5.0
 def stage_row(stats: dict, *, reference: str, reference_stats: dict | None = None, budget_ms: float | None = None) -> dict:
     """One row of the table from a :func:`core.timing.timing_stats` dict and its reference, either
     measured (``reference_stats``) or a budget (``budget_ms``)."""
-    row = {k: stats.get(k) for k in ("min_ms", "median_ms", "max_ms")}
+    row = {k: _ms(stats.get(k)) for k in ("min_ms", "median_ms", "max_ms")}
     row["reference"] = reference
     if reference_stats is not None:
-        row["reference_median_ms"] = reference_stats.get("median_ms")
-        row["reference_max_ms"] = reference_stats.get("max_ms")
+        row["reference_median_ms"] = _ms(reference_stats.get("median_ms"))
+        row["reference_max_ms"] = _ms(reference_stats.get("max_ms"))
     else:
         row["reference_median_ms"] = row["reference_max_ms"] = None if budget_ms is None else round(float(budget_ms), 3)
     med, ref = row["median_ms"], row["reference_median_ms"]
     row["ratio"] = round(ref / med, 1) if med and ref else None
     return row
+
+
+def _ms(value):
+    """Milliseconds to 1 us, None kept."""
+    return None if value is None else round(float(value), 3)
 
 
 def _perception(quick: bool, stages: dict, details: dict) -> None:
