@@ -183,6 +183,17 @@ class Occupancy:
             out[inside] = self._cls_pad.reshape(-1)[flat] == BLOCKED
         return out
 
+    def classes(self, points_m) -> np.ndarray:
+        """(N,) uint8: each point's cell class, ``FREE``, ``NEAR`` or ``BLOCKED`` (outside the map
+        is blocked)."""
+        idx = self.cell_index(points_m)
+        inside = np.all((idx >= 0) & (idx < np.asarray(self.shape)), axis=1)
+        out = np.full(idx.shape[0], BLOCKED, dtype=np.uint8)
+        if np.any(inside):
+            flat = (idx[inside] + self.pad) @ np.asarray(self.strides)
+            out[inside] = self._cls_pad.reshape(-1)[flat]
+        return out
+
     def occupied(self, points_m) -> np.ndarray:
         """(N,) bool: the points lie in a cell holding a cloud point (or outside the map)."""
         idx = self.cell_index(points_m)
@@ -225,9 +236,10 @@ class Occupancy:
         hit, _ = self.first_hit(starts_m, ends_m)
         return ~hit
 
-    def nearest_free(self, point_m, *, max_radius_m: float) -> np.ndarray | None:
+    def nearest_free(self, point_m, *, max_radius_m: float, clear_of_near: bool = False) -> np.ndarray | None:
         """The centre of the free cell nearest to ``point_m`` (by cell-centre distance) within
-        ``max_radius_m``, or None."""
+        ``max_radius_m``, or None. With ``clear_of_near`` the cell must also lie outside the near
+        shell (at least ``astar_near_margin_m`` from the inflation)."""
         p = _points("point_m", point_m)
         if p.shape[0] != 1:
             raise ValueError(f"point_m: expected one point, got {p.shape[0]}")
@@ -240,7 +252,7 @@ class Occupancy:
         ok = dist <= max_radius_m
         order = np.argsort(dist[ok], kind="stable")
         cand = centres[ok][order]
-        free = ~self.inflated(cand)
+        free = self.classes(cand) == FREE if clear_of_near else ~self.inflated(cand)
         if not np.any(free):
             return None
         return cand[int(np.argmax(free))]

@@ -29,6 +29,11 @@ status and the events. The policy:
   odometry noise) but not in an occupied cell, a short straight move to the nearest free cell
   within ``inflation_m + 2 resolution_m`` is issued (event ``escape``), provided it crosses no
   occupied cell; normal planning resumes from there.
+- **Back-off.** If planning fails from a start in the near shell (free, but within
+  ``astar_near_margin_m`` of the inflation: the curve's first control points are fixed by the
+  start state, so it cannot turn away in time), a short straight move to the nearest cell clear
+  of the shell is issued instead (event ``escape``, saying why), provided it stays out of the
+  inflation. Without it a vehicle stopped beside an obstacle held there for ever.
 - **Failure.** A failed replan keeps the current trajectory if it is still collision-free and the
   replan was not caused by a collision; otherwise the output is a stop-and-hold trajectory (at the
   current reference point while odometry is near it, else at the odometry position) carrying the
@@ -50,7 +55,7 @@ import numpy as np
 from core.config import PlannerConfig
 from core.planning import bspline
 from core.planning.ego import EgoPlanner
-from core.planning.occupancy import Occupancy
+from core.planning.occupancy import NEAR, Occupancy
 from core.types import Cloud, Odometry, PlannerEvent, PlannerOutput, PlannerStatus, Trajectory, as_array
 
 __all__ = ["Planner", "state_from_odometry"]
@@ -261,6 +266,7 @@ class Planner:
         p0, v0, a0 = self._start_state(t, pos, vel)
         ok, traj, reason, kind, note = False, None, "", "replanned", ""
         keep_allowed = not collision
+        planned = False
         if self.occupancy.inflated(p0[None])[0]:
             traj, reason = self._escape(t, p0, v0, a0, yaw_now)
             ok, kind = traj is not None, "escape"
@@ -271,10 +277,16 @@ class Planner:
             else:
                 result = self.ego.plan(start_m=p0, goal_m=goal, start_velocity_m_s=v0, start_acceleration_m_s2=a0,
                                        t0_s=t, yaw0_rad=yaw_now)
+                planned = True
                 ok, traj, reason = result.ok, result.trajectory, result.reason
                 kind = "collision_replan" if collision else "replanned"
                 if result.stats.get("start_velocity_scaled"):
                     note = f", start speed scaled by {1.0 / result.stats['time_ratio']:.2f} to meet the limits"
+        if not ok and planned and self._backoff_allowed(p0):
+            back, back_reason = self._escape(t, p0, v0, a0, yaw_now, back_off=True)
+            if back is not None:
+                ok, traj, kind = True, back, "escape"
+                note = f" (backing off from the inflation: {reason})"
         ms = 1e3 * (time.perf_counter() - t0)
         self._last_replan_ms = ms
         self.timings_ms["replan"] = ms
@@ -291,18 +303,26 @@ class Planner:
         if not keep:
             self._set_hold(t, pos, yaw_now, reason, events)
 
-    def _escape(self, t: float, p0, v0, a0, yaw_now: float) -> tuple[Trajectory | None, str]:
+    def _backoff_allowed(self, p0) -> bool:
+        """A failed plan from a start in the near shell (just outside the inflation, where the
+        curve's fixed first control points leave it no room to turn) backs off first."""
+        return bool(self.occupancy.classes(p0[None])[0] == NEAR)
+
+    def _escape(self, t: float, p0, v0, a0, yaw_now: float, *, back_off: bool = False) -> tuple[Trajectory | None, str]:
+        """A short straight move: out of the inflation to the nearest free cell, or (``back_off``)
+        from the near shell to the nearest cell clear of it, never through an inflated cell."""
         occ = self.occupancy
         if occ.occupied(p0[None])[0]:
             return None, "the vehicle's position lies in an occupied cell"
-        target = occ.nearest_free(p0, max_radius_m=occ.inflation_m + 2.0 * occ.resolution_m)
+        reach = (occ.near_margin_m if back_off else occ.inflation_m) + 2.0 * occ.resolution_m
+        target = occ.nearest_free(p0, max_radius_m=reach, clear_of_near=back_off)
         if target is None:
             return None, "the vehicle lies deep inside the inflation: no free cell nearby to escape to"
         traj = self.ego.straight(start_m=p0, goal_m=target, start_velocity_m_s=v0, start_acceleration_m_s2=a0,
                                  t0_s=t, yaw0_rad=yaw_now)
         n = max(2, int(math.ceil(traj.duration_s * self.config.max_vel_m_s / (occ.resolution_m / 4.0))) + 1)
         pos, _, _ = traj.sample_many(np.linspace(traj.t0_s, traj.t_end_s, n))
-        if occ.occupied(pos).any():
+        if (occ.inflated(pos) if back_off else occ.occupied(pos)).any():
             return None, "the escape from the inflation would cross an occupied cell"
         return traj, ""
 

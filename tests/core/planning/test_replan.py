@@ -192,3 +192,30 @@ def test_config_changes_regrid_the_map_and_reset_map_rebuilds_it(build):
     assert planner.occupancy.occupied_count == 0 and not planner.occupancy.inflated(probe)[0]
     planner.reset_map(build.cloud(build.pillar(0.0, 0.0, 0.5)))
     assert planner.occupancy.inflated(probe)[0]
+
+
+def test_a_failed_plan_from_just_outside_the_inflation_backs_off_first(build, monkeypatch):
+    from core.planning.occupancy import FREE, NEAR
+
+    planner = Planner(build.config())
+    planner.step(0.0, position_m=[-5.0, 0.0, -5.0], velocity_m_s=[0, 0, 0], cloud=build.cloud(build.pillar(0.0, 0.0, 0.5)))
+    occ = planner.occupancy
+    near = np.array([-1.3, 0.0, -5.0])  # 0.8 m from the surface: outside the inflated cells, in the near shell
+    assert occ.classes(near[None])[0] == NEAR
+    target = occ.nearest_free(near, max_radius_m=1.0, clear_of_near=True)
+    assert occ.classes(target[None])[0] == FREE and np.linalg.norm(target - near) < 0.5
+    # the curve cannot be planned from there (as when its fixed first control points cut a corner)
+    monkeypatch.setattr(planner.ego, "plan", lambda **kw: PlanResult(False, None, "collisions left after 16 optimisation rounds"))
+    out = planner.step(0.1, position_m=near, velocity_m_s=[0, 0, 0], waypoints_m=[[5.0, 0.0, -5.0]])
+    escape = [e for e in out.events if e.kind == "escape"]
+    assert escape and "backing off from the inflation: collisions left" in escape[0].detail
+    traj = out.trajectory
+    assert not traj.is_hold and occ.classes(traj.end_m[None])[0] == FREE
+    assert not _collides(planner, traj)
+    # from a free start, a failure holds as before (nothing to back off from)
+    free = np.array([-5.0, 0.0, -5.0])
+    planner2 = Planner(build.config())
+    planner2.step(0.0, position_m=free, velocity_m_s=[0, 0, 0], cloud=build.cloud(build.pillar(0.0, 0.0, 0.5)))
+    monkeypatch.setattr(planner2.ego, "plan", lambda **kw: PlanResult(False, None, "simulated failure"))
+    out = planner2.step(0.1, position_m=free, velocity_m_s=[0, 0, 0], waypoints_m=[[5.0, 0.0, -5.0]])
+    assert "escape" not in _kinds(out.events) and out.trajectory.is_hold
