@@ -14,7 +14,7 @@ import time
 
 import numpy as np
 
-from console.browser import CHROMIUM_ARGS, free_port
+from console.browser import free_port, open_chromium
 from console.app import ConsoleApp
 from console.session import Session
 from sim.scenario import load_scenario
@@ -85,10 +85,7 @@ def _pump(page, seconds: float) -> None:
 
 
 def bench_console(*, points: int = 200_000, alone_s: float = 15.0, joined_s: float = 10.0, left_s: float = 8.0) -> dict:
-    from playwright.sync_api import sync_playwright
-
-    chromium = shutil.which("chromium")
-    if chromium is None:
+    if shutil.which("chromium") is None:  # say so before the preload, not after
         raise ValueError("bench console: needs Debian's chromium (apt-get install chromium)")
     session = Session(load_scenario("pool"), speed=0.0)
     preload_s = _preload(session, points)
@@ -98,8 +95,7 @@ def bench_console(*, points: int = 200_000, alone_s: float = 15.0, joined_s: flo
     try:
         app.start()
         session.set_speed(1.0, role="pilot")
-        with sync_playwright() as p:
-            browser = p.chromium.launch(executable_path=chromium, args=CHROMIUM_ARGS)
+        with open_chromium() as browser:
             page = browser.new_page(viewport={"width": 1280, "height": 900})
 
             def on_ws(ws):
@@ -129,7 +125,6 @@ def bench_console(*, points: int = 200_000, alone_s: float = 15.0, joined_s: flo
                 o.close()
             _pump(page, left_s)
             phases["after_two_left"] = (l0, time.perf_counter())
-            browser.close()
     finally:
         app.close()
     backlog = sum(n for t, n in received if t < phases["one_client"][0])

@@ -3,10 +3,12 @@ here, a free local port, and polling for a condition with a deadline."""
 
 from __future__ import annotations
 
+import contextlib
+import shutil
 import socket
 import time
 
-__all__ = ["CHROMIUM_ARGS", "free_port", "wait_until"]
+__all__ = ["CHROMIUM_ARGS", "free_port", "open_chromium", "wait_until"]
 
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
                  "--disable-component-update", "--disable-sync", "--no-first-run"]
@@ -30,3 +32,21 @@ def wait_until(predicate, timeout_s: float, what: str, *, poll_s: float = 0.1):
             return value
         time.sleep(poll_s)
     raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+
+
+@contextlib.contextmanager
+def open_chromium():
+    """Debian's chromium, driven by Playwright, for the duration of the block: yields the
+    Playwright ``Browser``. Raises RuntimeError naming the fix when chromium is not installed
+    (Playwright's own browser download is not used)."""
+    from playwright.sync_api import sync_playwright
+
+    executable = shutil.which("chromium")
+    if executable is None:
+        raise RuntimeError("chromium is not installed (make test installs it: apt-get install chromium)")
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=executable, args=CHROMIUM_ARGS)
+        try:
+            yield browser
+        finally:
+            browser.close()

@@ -12,10 +12,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-playwright_api = pytest.importorskip("playwright.sync_api")
+pytest.importorskip("playwright.sync_api")
 
 from console.app import ConsoleApp  # noqa: E402
-from console.browser import CHROMIUM_ARGS, free_port, wait_until  # noqa: E402
+from console.browser import free_port, open_chromium, wait_until  # noqa: E402
 from console.session import Session  # noqa: E402
 from sim.scenario import load_scenario  # noqa: E402
 
@@ -33,13 +33,13 @@ def console():
     session = Session(load_scenario("pool"))
     app = ConsoleApp(session, host="127.0.0.1", port=free_port(), passcode="reef")
     app.start()
-    with playwright_api.sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
-        page = browser.new_page(viewport={"width": 1600, "height": 1000})
-        page.goto(app.url)
-        yield app, page
-        browser.close()
-    app.close()
+    try:
+        with open_chromium() as browser:
+            page = browser.new_page(viewport={"width": 1600, "height": 1000})
+            page.goto(app.url)
+            yield app, page
+    finally:
+        app.close()
 
 
 def _status(page) -> str:

@@ -8,14 +8,11 @@ import shutil
 
 import pytest
 
-playwright_api = pytest.importorskip("playwright.sync_api")
+pytest.importorskip("playwright.sync_api")
 
 from console.app import ConsoleApp  # noqa: E402
-from console.browser import CHROMIUM_ARGS, free_port, wait_until  # noqa: E402
+from console.browser import free_port, open_chromium, wait_until  # noqa: E402
 from console.session import Session  # noqa: E402
-from core.recording import Recorder  # noqa: E402
-from sim.runner import run_mission  # noqa: E402
-from sim.scenario import load_scenario  # noqa: E402
 
 pytestmark = pytest.mark.slow
 CHROMIUM = shutil.which("chromium")
@@ -24,25 +21,19 @@ CHROMIUM = shutil.which("chromium")
 
 
 @pytest.fixture(scope="module")
-def console(tmp_path_factory):
+def console(pool_recording):
     if CHROMIUM is None:
         pytest.fail("chromium is not installed (make test installs it: apt-get install chromium)")
-    path = tmp_path_factory.mktemp("replay_browser") / "pool.mcap"
-    rec = Recorder(path)
-    try:
-        run_mission(load_scenario("pool"), max_sim_s=15.0, recorder=rec)
-    finally:
-        rec.close()
-    session = Session.from_recording(path, speed=0.0)  # what `tiltscan console --replay FILE --speed pause` builds
+    session = Session.from_recording(pool_recording, speed=0.0)  # what `tiltscan console --replay FILE --speed pause` builds
     app = ConsoleApp(session, host="127.0.0.1", port=free_port())
     app.start()
-    with playwright_api.sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
-        page = browser.new_page(viewport={"width": 1600, "height": 1000})
-        page.goto(app.url)
-        yield app, page
-        browser.close()
-    app.close()
+    try:
+        with open_chromium() as browser:
+            page = browser.new_page(viewport={"width": 1600, "height": 1000})
+            page.goto(app.url)
+            yield app, page
+    finally:
+        app.close()
 
 
 def _status(page) -> str:
@@ -83,8 +74,9 @@ def test_seeking_with_the_slider_moves_the_replay_in_time(console):
     wait_until(lambda: s.seeks_completed >= 1, 120, "the seek to reach the end")
     wait_until(lambda: (_replay_time(page) or 0.0) >= 14.9, 30, "the time shown to jump to the end")
     wait_until(lambda: app.scene.points_drawn > 1000, 30, "the rebuilt map in the scene")
+    # the views draw the rebuilt map chunk by chunk: wait until all of it is drawn
+    wait_until(lambda: app.scene.points_drawn == len(s.autonomy.perception.cloud()), 30, "the whole map drawn")
     drawn_at_end = app.scene.points_drawn
-    assert drawn_at_end == len(s.autonomy.perception.cloud())
     page.keyboard.press("Home")  # back to the start: the map is rebuilt from nothing
     wait_until(lambda: s.seeks_completed >= 2, 60, "the seek back to the start")
     wait_until(lambda: _replay_time(page) is not None and _replay_time(page) < 0.1, 30, "the time shown to jump back")

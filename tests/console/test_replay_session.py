@@ -10,24 +10,16 @@ from console.browser import wait_until
 from console.cli import main
 from console.replay import open_replay
 from console.session import Session
-from core.recording import Recorder, RecordingError, check_recording
+from core.recording import RecordingError, check_recording
 from core.replay import cloud_digest, run_replay
-from sim.runner import run_mission
 from sim.scenario import load_scenario
 
 pytestmark = pytest.mark.slow  # a recorded mission, then replays of it: tens of seconds
 
 
-
 @pytest.fixture(scope="module")
-def recording(tmp_path_factory):
-    path = tmp_path_factory.mktemp("replay") / "pool.mcap"
-    rec = Recorder(path)
-    try:
-        run_mission(load_scenario("pool"), max_sim_s=15.0, recorder=rec)
-    finally:
-        rec.close()
-    return path
+def recording(pool_recording):
+    return pool_recording
 
 
 @pytest.fixture(scope="module")
