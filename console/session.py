@@ -2,7 +2,7 @@
 
 The session owns a :class:`core.vehicle.Vehicle` (the simulator, or later a recording or a live
 vehicle) and one :class:`core.autonomy.Autonomy`, and exchanges messages between them with
-:func:`sim.runner.exchange`, the same call the headless runner makes. It runs at real time times
+:func:`core.autonomy.exchange`, the same call the headless runner makes. It runs at real time times
 a speed factor (paused, single step, 1x, 2x, 5x, or as fast as possible).
 
 What crosses threads, and how (the loop never waits for a browser):
@@ -938,7 +938,7 @@ class Session:
     def tick(self) -> None:
         """One control period: the vehicle advances ``dt_s``, the Autonomy takes every message.
         Called by the loop thread (or directly, by tests and benchmarks, without the thread)."""
-        from sim.runner import exchange
+        from core.autonomy import exchange
 
         t_wall0 = time.perf_counter()
         dt = self.dt_s

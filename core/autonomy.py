@@ -34,9 +34,9 @@ from core.control.rov_model import allocate
 from core.geometry import euler_to_matrix
 from core.perception.pipeline import Perception
 from core.planning.replan import Planner
-from core.types import AutonomyEvent, Cloud, Odometry, PlannerOutput, SonarFrame, ThrustCommand, TiltAngle, StepOutput, TiltCommand, Trajectory, VehicleEvent
+from core.types import AutonomyEvent, Cloud, ConfigChange, Mission, Odometry, PlannerOutput, SonarFrame, ThrustCommand, TiltAngle, StepOutput, TiltCommand, Trajectory, VehicleEvent
 
-__all__ = ["Autonomy", "AutonomyEvent", "StepOutput", "FAILSAFES"]
+__all__ = ["Autonomy", "AutonomyEvent", "StepOutput", "FAILSAFES", "exchange"]
 
 FAILSAFES = ("sonar_timeout", "odometry_timeout", "planner_hold", "mpc_hold")
 
@@ -301,3 +301,30 @@ class Autonomy:
             for k, v in self.timings_ms.items()
             if v
         }
+
+
+def exchange(vehicle, autonomy: Autonomy, dt_s: float, *, recorder=None, on_control=None) -> list:
+    """One control period of the closed loop: ``vehicle`` (any :class:`core.vehicle.Vehicle`)
+    advances ``dt_s``, the Autonomy steps on each message in order, and its commands go back to
+    the vehicle at once. Returns ``[(message, StepOutput), ...]``. A ``recorder`` (with
+    ``write(message)`` and ``write_step(step_output)``) sees both. The headless runner, the
+    experiments and the console all drive the loop through this one function. A recording played with ``controls`` also
+    gives the ConfigChange and Mission messages recorded during the run: they go, in their
+    place in the stream, to ``on_control(message)`` (dropped without one), not to the Autonomy."""
+    pairs = []
+    for message in vehicle.step(dt_s):
+        if isinstance(message, (ConfigChange, Mission)):
+            if on_control is not None:
+                on_control(message)
+            continue
+        if recorder is not None:
+            recorder.write(message)
+        out = autonomy.step(message)
+        if recorder is not None:
+            recorder.write_step(out)
+        if out.tilt is not None:
+            vehicle.command_tilt(out.tilt)
+        if out.thrust is not None:
+            vehicle.command_thrust(out.thrust)
+        pairs.append((message, out))
+    return pairs

@@ -13,15 +13,15 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from core.autonomy import Autonomy
+from core.autonomy import Autonomy, exchange
 from core.config import Config
 from core.geometry import quat_from_euler
-from core.types import ConfigChange, Mission
+from core.types import Mission
 from sim.openloop import stats_ms
 from sim.scenario import Scenario
 from sim.simulator import Simulator
 
-__all__ = ["run_mission", "RunLog", "mission_config", "exchange"]
+__all__ = ["run_mission", "RunLog", "mission_config"]
 
 
 @dataclass
@@ -38,33 +38,6 @@ class RunLog:
     tilt_rad: list = field(default_factory=list)
     events: list = field(default_factory=list)
     cloud: object = None  # the final filtered Cloud
-
-
-def exchange(vehicle, autonomy: Autonomy, dt_s: float, *, recorder=None, on_control=None) -> list:
-    """One control period of the closed loop: ``vehicle`` (any :class:`core.vehicle.Vehicle`)
-    advances ``dt_s``, the Autonomy steps on each message in order, and its commands go back to
-    the vehicle at once. Returns ``[(message, StepOutput), ...]``. A ``recorder`` (with
-    ``write(message)`` and ``write_step(step_output)``) sees both. The runner and the console
-    both drive the loop through this one function. A recording played with ``controls`` also
-    gives the ConfigChange and Mission messages recorded during the run: they go, in their
-    place in the stream, to ``on_control(message)`` (dropped without one), not to the Autonomy."""
-    pairs = []
-    for message in vehicle.step(dt_s):
-        if isinstance(message, (ConfigChange, Mission)):
-            if on_control is not None:
-                on_control(message)
-            continue
-        if recorder is not None:
-            recorder.write(message)
-        out = autonomy.step(message)
-        if recorder is not None:
-            recorder.write_step(out)
-        if out.tilt is not None:
-            vehicle.command_tilt(out.tilt)
-        if out.thrust is not None:
-            vehicle.command_thrust(out.thrust)
-        pairs.append((message, out))
-    return pairs
 
 
 def mission_config(scenario: Scenario, *, sigma_m: float | None = None, noise: str | None = None,

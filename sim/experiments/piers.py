@@ -21,7 +21,7 @@ from core.config import Config
 from core.autonomy import Autonomy
 from core.geometry import wrap_angle
 from core.perception.structures import fit_vertical_cylinders
-from sim.runner import exchange
+from core.autonomy import exchange
 from sim.scenario import Scenario, ScenarioError
 from sim.simulator import Simulator
 
