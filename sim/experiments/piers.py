@@ -34,44 +34,56 @@ def _sweep_period_s(config: Config) -> float:
     return 2.0 * (p.sweep_max_deg - p.sweep_min_deg) / rate
 
 
-def scan_headings_rad(scenario: Scenario, station_m, *, hfov_deg: float, range_m: float) -> list[float]:
-    """The headings to scan from at one station: the scenario's own, or else one per group of the
-    cylinders within range that fit together inside 80 % of the aperture, aimed at the group's middle."""
+def scan_headings_rad(scenario: Scenario, station_m, *, hfov_deg: float, range_m: float,
+                      margin_deg: float = 4.0) -> list[float]:
+    """The headings to scan from at one station: the scenario's own, or else as few as will show
+    every cylinder within range whole. Each cylinder covers the bearings of its silhouette,
+    centre bearing +- asin(radius / distance), widened by ``margin_deg`` on each side (the beam
+    width smears an echo a little past its edge, and a fit on an arc cut by the fan's edge is
+    biased). Cylinders are taken in order of bearing and grouped while their widened silhouettes
+    together fit inside the aperture ``hfov_deg``; each heading aims at the middle of its group's
+    span. A cylinder too close to fit whole is aimed at on its own."""
     if scenario.scan_headings_deg:
         return [math.radians(h) for h in scenario.scan_headings_deg]
     sx, sy = station_m[0], station_m[1]
-    bearings = sorted(
-        math.atan2(o.center_m[1] - sy, o.center_m[0] - sx)
-        for o in scenario.obstacles
-        if o.kind == "cylinder" and math.hypot(o.center_m[0] - sx, o.center_m[1] - sy) - o.radius_m < 0.9 * range_m
-    )
-    if not bearings:
+    margin = math.radians(margin_deg)
+    spans = []
+    for o in scenario.obstacles:
+        if o.kind != "cylinder":
+            continue
+        dist = math.hypot(o.center_m[0] - sx, o.center_m[1] - sy)
+        if dist - o.radius_m >= 0.9 * range_m or dist <= o.radius_m:
+            continue
+        bearing = math.atan2(o.center_m[1] - sy, o.center_m[0] - sx)
+        half = math.asin(o.radius_m / dist) + margin
+        spans.append((bearing - half, bearing + half))
+    if not spans:
         return [math.radians(scenario.start_yaw_deg)]
-    span = 0.8 * math.radians(hfov_deg)
-    groups = [[bearings[0]]]
-    for b in bearings[1:]:
-        if b - groups[-1][0] <= span:
-            groups[-1].append(b)
+    spans.sort()
+    aperture = math.radians(hfov_deg)
+    groups = [list(spans[0])]
+    for lo, hi in spans[1:]:
+        if max(hi, groups[-1][1]) - groups[-1][0] <= aperture:
+            groups[-1][1] = max(hi, groups[-1][1])
         else:
-            groups.append([b])
-    return [0.5 * (g[0] + g[-1]) for g in groups]
+            groups.append([lo, hi])
+    return [0.5 * (lo + hi) for lo, hi in groups]
 
 
 def pier_layout(*, n_piers: int, diameters_m, spacings_m, standoff_m: float = 5.5, depth_m: float = 8.0, name: str = "layout") -> dict:
     """A scenario (as a dict for :func:`sim.scenario.parse_scenario`) of ``n_piers`` round piers on
-    the line y = 0, and scan stations ``standoff_m`` off it: one at every second pier from the first
-    (and the last), so that every pier lies within about 10 m of a station, as an ROV pilot would
-    work along a bridge."""
+    the line y = 0, and a scan station ``standoff_m`` off the line abeam of every pier, as an ROV
+    pilot works along a bridge: each pier is then seen face-on from its own station and obliquely
+    from its neighbours', so the arcs of several views join into one much wider than any single
+    view gives (a fit to one view's arc is sensitive to the small outward smear of the echo at
+    the arc's ends, which the beam width causes)."""
     diameters_m = list(diameters_m)
     spacings_m = list(spacings_m)
     if len(diameters_m) != n_piers or len(spacings_m) != n_piers - 1:
         raise ValueError(f"diameters_m, spacings_m: need {n_piers} diameters and {n_piers - 1} spacings")
     xs = np.concatenate([[0.0], np.cumsum(spacings_m)])
     xs -= 0.5 * (xs[0] + xs[-1])
-    if n_piers <= 3:
-        station_xs = [float(xs[n_piers // 2])] if n_piers == 3 else [float(xs.mean())]
-    else:
-        station_xs = [float(0.5 * (xs[i] + xs[min(i + 1, n_piers - 1)])) for i in range(0, n_piers, 2)]
+    station_xs = [float(x) for x in xs]
     stations = [[x, -standoff_m, -3.0] for x in station_xs]
     half_x = float(abs(xs).max() + 10.0)
     return {
