@@ -250,9 +250,11 @@ def _cmd_experiment(args) -> int:
         from sim.experiments.piers import run_piers, run_random_layouts
 
         if args.layouts:
-            result = run_random_layouts(count=args.layouts, seed=args.seed or 0)
+            result = run_random_layouts(count=args.layouts, seed=args.seed or 0, workers=args.workers)
             print(json.dumps(result, indent=2) if args.json else
-                  f"{len(result['layouts'])} layouts: worst error {result['max_error_m']} m, median {result['median_max_error_m']} m")
+                  f"{len(result['layouts'])} layouts, worst error per layout: min {result['min_max_error_m']} m, "
+                  f"median {result['median_max_error_m']} m, max {result['max_error_m']} m "
+                  f"(target <= {result['target_max_error_m']} m, paper {result['paper_max_error_m']} m)")
             return 0
         scenario = load_scenario(args.scenario or "piers", seed=args.seed)
         result = run_piers(scenario, seed=args.seed)
@@ -382,7 +384,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--noise", choices=("white", "drift"), default="white")
     p.add_argument("--estimator", choices=("on", "off"), default="on")
     p.add_argument("--trials", type=int, default=10)
-    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--workers", type=int, default=2, help="processes for the avoidance trials and the piers layouts")
     p.add_argument("--max-sim-s", type=float, default=300.0)
     p.add_argument("--markdown", action="store_true", help="avoidance: print the table as Markdown")
     p.add_argument("--out", default=None, help="avoidance: write every trial's result as JSON lines")

@@ -229,33 +229,52 @@ def run_piers(scenario: Scenario, *, seed: int | None = None, config: Config | N
     }
 
 
-def run_random_layouts(*, count: int, seed: int = 0) -> dict:
-    """``count`` random layouts (2-5 piers, diameters 1-3 m, spacings 4-9 m), each measured by
-    :func:`run_piers`; returns every layout's result and the worst error over all of them."""
+def _layout(k: int, n: int, diameters, spacings, seed: int) -> dict:
     from sim.scenario import parse_scenario
 
+    scenario = parse_scenario(pier_layout(n_piers=n, diameters_m=diameters, spacings_m=spacings, name=f"layout {k}"), source=f"layout-{k}")
+    result = run_piers(scenario, seed=seed)
+    return {
+        "piers": n,
+        "diameters_m": [round(float(d), 3) for d in diameters],
+        "spacings_m": [round(float(v), 3) for v in spacings],
+        "stations": 1 + len(scenario.scan_stations_m),
+        "max_error_m": result["max_error_m"],
+        "all_found": result["all_found"],
+        "extra_structures": result["extra_structures"],
+        "cloud_points": result["cloud_points"],
+        "sim_time_s": result["sim_time_s"],
+    }
+
+
+def run_random_layouts(*, count: int, seed: int = 0, workers: int = 1) -> dict:
+    """``count`` random layouts (2-5 piers, diameters 1-3 m, spacings 4-9 m), each measured by
+    :func:`run_piers` (in ``workers`` processes); returns every layout's result and the
+    min / median / max over the layouts of each one's worst error, beside the target."""
+    if isinstance(count, bool) or not isinstance(count, int) or count < 1:
+        raise ValueError(f"count: must be an integer >= 1, got {count!r}")
     rng = np.random.default_rng(seed)
-    layouts = []
+    jobs = []
     for k in range(count):
         n = int(rng.integers(2, 6))
         diameters = rng.uniform(1.0, 3.0, n)
         spacings = rng.uniform(4.0, 9.0, n - 1)
-        scenario = parse_scenario(pier_layout(n_piers=n, diameters_m=diameters, spacings_m=spacings, name=f"layout {k}"), source=f"layout-{k}")
-        result = run_piers(scenario, seed=seed + k)
-        layouts.append(
-            {
-                "piers": n,
-                "diameters_m": [round(float(d), 3) for d in diameters],
-                "spacings_m": [round(float(v), 3) for v in spacings],
-                "max_error_m": result["max_error_m"],
-                "all_found": result["all_found"],
-                "extra_structures": result["extra_structures"],
-            }
-        )
+        jobs.append((k, n, diameters, spacings, seed + k))
+    if workers > 1 and count > 1:
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(max_workers=min(workers, count)) as pool:
+            layouts = list(pool.map(_layout, *zip(*jobs)))
+    else:
+        layouts = [_layout(*job) for job in jobs]
     errors = [l["max_error_m"] for l in layouts if l["max_error_m"] is not None]
+    complete = bool(errors) and len(errors) == len(layouts)
     return {
         "layouts": layouts,
         "all_found": all(l["all_found"] for l in layouts),
-        "max_error_m": max(errors) if errors and len(errors) == len(layouts) else None,
-        "median_max_error_m": float(np.median(errors)) if errors else None,
+        "min_max_error_m": min(errors) if complete else None,
+        "median_max_error_m": round(float(np.median(errors)), 4) if errors else None,
+        "max_error_m": max(errors) if complete else None,
+        "target_max_error_m": 0.15,
+        "paper_max_error_m": 0.203,
     }

@@ -49,3 +49,11 @@ def test_headings_show_every_pier_whole():
 def test_a_scenario_without_cylinders_is_refused():
     with pytest.raises(ValueError, match="cylinder"):
         run_piers(load_scenario("pool"))
+
+
+def test_random_layouts_refuse_a_bad_count():
+    from sim.experiments.piers import run_random_layouts
+
+    for bad in (0, -3, 2.5, True):
+        with pytest.raises(ValueError, match="count"):
+            run_random_layouts(count=bad)
