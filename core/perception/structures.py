@@ -28,6 +28,14 @@ Method (our choices; the paper only says "by fitting the point cloud data"):
    a joint fit measured up to 0.14 m diameter error where the median gives 0.05 m; on unbiased
    synthetic arcs both are within a few centimetres. ``diameter_spread_m`` reports the scatter of
    the per-slice diameters.
+   Known limit: the beam width smears a strong echo a few tenths of a degree past where the
+   surface is, so a single view's arc flares slightly at its ends. On a short arc that small
+   outward offset (1-5 cm) is read as a larger circle: in the simulator, a 2.4 m pier seen from
+   one station 4.3 m away measured 0.20 m too wide, while the same pier seen from stations
+   abeam of it and of its neighbours (arcs joined across views) measured within 0.02 m.
+   Modelling the smear as a fixed bearing dilation over-corrected the far piers and a free
+   dilation parameter was not identifiable, so the fit keeps the plain circle model and the
+   experiment scans from several stations.
 5. Structures are ordered along their principal line (the first principal axis of the centres in
    plan view), and the spacings are the distances between consecutive centres in that order.
 """
