@@ -8,8 +8,9 @@ along an axis is ``floor((p - origin) / resolution)``.
 Three layers (one uint8 array, :meth:`Occupancy.cell_classes`, for the last two):
 
 - *occupied*: a cell holding at least one cloud point. The cloud carries no free-space evidence
-  (no rays), so occupancy only grows; :meth:`Occupancy.rebuild` starts again from a whole cloud
-  (for points the perception map has since rejected).
+  (no rays), so occupancy only grows with deltas; :meth:`Occupancy.sync` makes it a whole
+  cloud's again (for points the perception map has since rejected), recomputing only the blocks
+  next to the cells that emptied, and :meth:`Occupancy.rebuild` starts from scratch.
 - *inflated* (``BLOCKED``): the cells the planner must keep out of. A cell is inflated when some
   point of it lies closer than ``inflation_m`` to some point of an occupied cell (the distance
   between the two cubes), so any point of a free cell is at least ``inflation_m`` from every cloud point: the
@@ -43,6 +44,26 @@ __all__ = ["Occupancy", "FREE", "NEAR", "BLOCKED"]
 
 _SCATTER_CHUNK = 2_000_000  # flat indices per scatter call (bounds the temporary memory)
 FREE, NEAR, BLOCKED = 0, 1, 2  # cell classes of the padded grid
+
+
+def _grow(blocks: np.ndarray) -> np.ndarray:
+    """A 3D bool array grown by one element along every axis and diagonal (3 x 3 x 3)."""
+    out = blocks.copy()
+    for axis in range(3):
+        grown = out.copy()
+        lo = [slice(None)] * 3
+        hi = [slice(None)] * 3
+        lo[axis], hi[axis] = slice(0, -1), slice(1, None)
+        grown[tuple(lo)] |= out[tuple(hi)]
+        grown[tuple(hi)] |= out[tuple(lo)]
+        out = grown
+    return out
+
+
+def _upsample(blocks: np.ndarray, b: int, shape) -> np.ndarray:
+    """Block mask -> cell mask of ``shape`` (each block is ``b`` cells a side)."""
+    full = np.repeat(np.repeat(np.repeat(blocks, b, axis=0), b, axis=1), b, axis=2)
+    return full[: shape[0], : shape[1], : shape[2]]
 
 
 def _points(name: str, points) -> np.ndarray:
@@ -122,25 +143,84 @@ class Occupancy:
     def add(self, points_m) -> int:
         """Add points (N, 3) [m] in W (a cloud delta); returns how many cells became occupied.
         Points outside the map are counted in ``dropped_points`` and otherwise ignored."""
-        p = _points("points_m", points_m)
-        if p.shape[0] == 0:
+        flat = self._cells(_points("points_m", points_m))
+        if flat.size == 0:
             return 0
-        idx = np.floor((p - self.origin_m) / self.resolution_m).astype(np.int64)
-        inside = np.all((idx >= 0) & (idx < np.asarray(self.shape)), axis=1)
-        self.dropped_points += int(p.shape[0] - np.count_nonzero(inside))
-        idx = idx[inside]
-        if idx.shape[0] == 0:
-            return 0
-        flat = np.unique(np.ravel_multi_index(idx.T, self.shape))
         occ_flat = self._occ.reshape(-1)
         new = flat[~occ_flat[flat]]
         if new.size == 0:
             return 0
         occ_flat[new] = True
-        cells = np.stack(np.unravel_index(new, self.shape), axis=1) + self.pad
+        self._dilate(new)
+        self.version += 1
+        return int(new.size)
+
+    def sync(self, points_m) -> tuple[int, int]:
+        """Make the grid exactly what :meth:`rebuild` of these points (N, 3) [m] would make, but
+        touch only what changed: returns ``(added, removed)`` occupied-cell counts.
+
+        Cells that are no longer occupied are cleared, and the classes are recomputed only in the
+        blocks of ``block`` cells (``block >= pad``) next to them, from the occupied cells of the
+        blocks next to those; newly occupied cells are dilated as :meth:`add` does. When more
+        than half of the blocks would be recomputed it rebuilds the whole grid instead."""
+        flat = self._cells(_points("points_m", points_m))
+        occ_flat = self._occ.reshape(-1)
+        wanted = np.zeros(occ_flat.size, dtype=bool)
+        wanted[flat] = True
+        removed = np.flatnonzero(occ_flat & ~wanted)
+        added = flat[~occ_flat[flat]]
+        if removed.size == 0:
+            if added.size:
+                occ_flat[added] = True
+                self._dilate(added)
+                self.version += 1
+            return int(added.size), 0
+        b = self._block
+        nb = tuple(-(-n // b) for n in self.shape)
+        hit = np.zeros(nb, dtype=bool)
+        cells = np.stack(np.unravel_index(removed, self.shape), axis=1) // b
+        hit[cells[:, 0], cells[:, 1], cells[:, 2]] = True
+        reset_b = _grow(hit)  # every cell within pad of a removed one lies in these blocks
+        occ_flat[removed] = False
+        occ_flat[added] = True
+        if np.count_nonzero(reset_b) * 2 > reset_b.size:
+            self._reclassify(np.ones(self.shape, dtype=bool), self._occ.reshape(-1))
+        else:
+            source_b = _grow(reset_b)  # every occupied cell within pad of a reset one
+            reset = _upsample(reset_b, b, self.shape)
+            source = _upsample(source_b, b, self.shape)
+            self._reclassify(reset, (self._occ & source).reshape(-1))
+            if added.size:
+                self._dilate(added)
+        self.version += 1
+        return int(added.size), int(removed.size)
+
+    # -- internals of building -----------------------------------------------------------------
+
+    @property
+    def _block(self) -> int:
+        return max(8, self.pad)
+
+    def _cells(self, p: np.ndarray) -> np.ndarray:
+        """Unique flat (unpadded) indices of the cells of points ``p`` inside the map; the others
+        are counted in ``dropped_points``."""
+        if p.shape[0] == 0:
+            return np.zeros(0, dtype=np.int64)
+        idx = np.floor((p - self.origin_m) / self.resolution_m).astype(np.int64)
+        inside = np.all((idx >= 0) & (idx < np.asarray(self.shape)), axis=1)
+        self.dropped_points += int(p.shape[0] - np.count_nonzero(inside))
+        idx = idx[inside]
+        if idx.shape[0] == 0:
+            return np.zeros(0, dtype=np.int64)
+        return np.unique(np.ravel_multi_index(idx.T, self.shape))
+
+    def _dilate(self, flat: np.ndarray) -> None:
+        """Raise the classes around occupied cells ``flat`` (unpadded flat indices): the near
+        shell first (never lowering a cell), then the inflated core."""
+        cells = np.stack(np.unravel_index(flat, self.shape), axis=1) + self.pad
         base = cells @ np.asarray(self.strides)
         cls = self._cls_pad.reshape(-1)
-        if self._near_flat.size:  # the shell first (never lowering a cell), then the core
+        if self._near_flat.size:
             chunk = max(1, _SCATTER_CHUNK // self._near_flat.size)
             for i in range(0, base.size, chunk):
                 idx_near = (base[i:i + chunk, None] + self._near_flat[None, :]).reshape(-1)
@@ -148,8 +228,17 @@ class Occupancy:
         chunk = max(1, _SCATTER_CHUNK // self._ball_flat.size)
         for i in range(0, base.size, chunk):
             cls[(base[i:i + chunk, None] + self._ball_flat[None, :]).reshape(-1)] = BLOCKED
-        self.version += 1
-        return int(new.size)
+
+    def _reclassify(self, reset: np.ndarray, sources_flat_mask: np.ndarray) -> None:
+        """Set the cells of ``reset`` (bool, map shape) back to the floor and ceiling bands, then
+        dilate the occupied cells marked in ``sources_flat_mask`` (flat bool)."""
+        r = self.pad
+        inner = self._cls_pad[r:-r, r:-r, r:-r]
+        band = np.where(self._band, BLOCKED, np.where(self._near_band, NEAR, FREE)).astype(np.uint8)
+        inner[reset] = np.broadcast_to(band, self.shape)[reset]
+        sources = np.flatnonzero(sources_flat_mask)
+        if sources.size:
+            self._dilate(sources)
 
     # -- queries -------------------------------------------------------------------------------
 

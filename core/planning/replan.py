@@ -119,13 +119,16 @@ class Planner:
         self._force = True
 
     def reset_map(self, cloud: Cloud | None = None) -> None:
-        """Forget the map, and rebuild it from a whole cloud if given (the perception map rejects
-        points over time; deltas only add). Replans at the next step."""
+        """Make the map exactly a whole cloud's (the perception map rejects points over time;
+        deltas only add), or forget it when ``cloud`` is None. Only the cells that changed, and
+        the blocks next to removed ones, are recomputed (:meth:`Occupancy.sync`). Replans at the
+        next step."""
         if cloud is not None and not isinstance(cloud, Cloud):
             raise ValueError(f"cloud: expected Cloud, got {type(cloud).__name__}")
-        self.occupancy.clear()
-        if cloud is not None and len(cloud):
-            self.occupancy.add(cloud.points_m)
+        if cloud is None:
+            self.occupancy.clear()
+        else:
+            self.occupancy.sync(cloud.points_m)
         self._force = True
 
     # -- the step ------------------------------------------------------------------------------

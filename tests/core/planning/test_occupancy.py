@@ -29,6 +29,39 @@ def test_incremental_updates_equal_a_rebuild(build, points, cuts):
     assert inc.add(shifted) == 0  # nothing new the second time
 
 
+@settings(max_examples=40, deadline=None)
+@given(points_in_box, points_in_box, st.floats(-8.0, 8.0, allow_nan=False), st.booleans())
+def test_sync_equals_a_rebuild_of_the_new_cloud(build, before, after, shift_x, keep_some):
+    """sync() touches only the blocks next to removed cells, yet gives exactly what a rebuild
+    from scratch gives, whether cells were removed, added or both (and, past half of the
+    blocks, through its own full rebuild)."""
+    cfg = build.config()
+    old = before + np.array([0.0, 0.0, -5.0])
+    new = after + np.array([shift_x, 0.0, -5.0])
+    if keep_some:
+        new = np.concatenate([new, old[::2]])
+    grid = Occupancy(cfg)
+    grid.rebuild(old)
+    grid.sync(new)
+    ref = Occupancy(cfg)
+    ref.rebuild(new)
+    assert grid.occupied_count == ref.occupied_count
+    assert np.array_equal(grid.cell_classes(), ref.cell_classes())
+
+
+def test_sync_counts_and_clears_a_removed_pillar(build):
+    cfg = build.config()
+    a, b = build.pillar(-3.0, 0.0, 0.5), build.pillar(3.0, 0.0, 0.5)
+    grid = Occupancy(cfg)
+    grid.rebuild(np.concatenate([a, b]))
+    version = grid.version
+    added, removed = grid.sync(b)
+    assert added == 0 and removed > 0 and grid.version > version
+    assert not grid.inflated(np.array([[-3.0, 0.0, -5.0]]))[0]
+    assert grid.inflated(np.array([[3.0, 0.0, -5.0]]))[0]
+    assert grid.sync(b) == (0, 0)
+
+
 @settings(max_examples=25, deadline=None)
 @given(arrays(np.float64, (6, 3), elements=st.floats(-2.0, 2.0, width=64)),
        arrays(np.float64, (300, 3), elements=st.floats(-4.0, 4.0, width=64)))
