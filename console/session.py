@@ -40,6 +40,7 @@ Nothing here imports viser: the views live in ``console/ui``.
 from __future__ import annotations
 
 import collections
+import gc
 import hmac
 import ipaddress
 import math
@@ -872,6 +873,7 @@ class Session:
         self._drain_commands(closing=True)  # a recording started or stopped just before
         self._close_recording("the console stopped")
         self.vehicle.close()
+        gc.unfreeze()  # the loop froze the setup's objects; a closed session's may be collected
 
     @property
     def dt_s(self) -> float:
@@ -892,6 +894,9 @@ class Session:
                 self._alert("error", "Command failed", str(exc))
 
     def _run(self) -> None:
+        from core.timing import freeze_long_lived
+
+        freeze_long_lived()  # the scenario, the world, the preloaded map: not rescanned every few seconds
         while not self._stop.is_set():
             self._drain_commands()
             if self._seek_target is not None:

@@ -1,13 +1,15 @@
-"""Timing summaries shared by every benchmark: one definition of min / median / p99 / max."""
+"""Timing summaries shared by every benchmark (one definition of min / median / p99 / max), and
+the one thing every long loop does before it starts: :func:`freeze_long_lived`."""
 
 from __future__ import annotations
 
+import gc
 import time
 from typing import Callable
 
 import numpy as np
 
-__all__ = ["timing_stats", "time_calls"]
+__all__ = ["timing_stats", "time_calls", "freeze_long_lived"]
 
 
 def timing_stats(values_ms) -> dict:
@@ -32,3 +34,15 @@ def time_calls(fn: Callable[[], object], *, repeats: int, warmup: int = 1) -> li
         fn()
         out.append(1e3 * (time.perf_counter() - t0))
     return out
+
+
+def freeze_long_lived() -> int:
+    """Collect garbage once, then move every object alive now out of the cyclic collector's
+    generations (``gc.freeze``): the full collections that a loop's allocations trigger (pybullet
+    returns each ping's 8,192 ray hits as tuples) then scan only what was made since, not the
+    whole setup. In the console's pool session with a 200k-point map they took 31 ms every ~5 s
+    of loop, inside a 50 ms tick. Returns the number of objects frozen. Objects frozen here are
+    still freed by reference counting; only cycles among them are never collected."""
+    gc.collect()
+    gc.freeze()
+    return gc.get_freeze_count()

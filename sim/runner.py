@@ -7,6 +7,7 @@ true position, within the scenario's tolerance), collisions, clearance to the tr
 
 from __future__ import annotations
 
+import gc
 import math
 import time
 from dataclasses import dataclass, field
@@ -16,6 +17,7 @@ import numpy as np
 from core.autonomy import Autonomy, exchange
 from core.config import Config
 from core.geometry import quat_from_euler
+from core.timing import freeze_long_lived
 from core.types import Mission
 from sim.openloop import stats_ms
 from sim.scenario import Scenario
@@ -85,6 +87,7 @@ def run_mission(
     dt = 1.0 / config.mpc.rate_hz
     clearance_every = max(1, int(round(0.2 / dt)))
     failsafe_events: list[str] = []
+    freeze_long_lived()
     wall0 = time.perf_counter()
     ticks = 0
     if recorder is not None:
@@ -131,6 +134,7 @@ def run_mission(
             log.cloud = cloud
     finally:
         sim.close()
+        gc.unfreeze()  # what this run made (and froze) may be collected again
     timings = {k: {"median": v["median"], "max": v["max"]} for k, v in autonomy.timing_summary().items()}
     timings["sonar_frame"] = {"median": stats_ms(sim.sonar_ms)["median"], "max": stats_ms(sim.sonar_ms)["max"]}
     return {

@@ -6,7 +6,7 @@ import math
 import pytest
 
 from core.perception.projection import bench_projection
-from core.timing import time_calls, timing_stats
+from core.timing import freeze_long_lived, time_calls, timing_stats
 from sim.bench import PARTS, bench, stage_row, table_text
 
 
@@ -17,6 +17,19 @@ def test_timing_stats_and_time_calls():
     assert len(time_calls(lambda: None, repeats=4)) == 4
     with pytest.raises(ValueError, match="repeats"):
         time_calls(lambda: None, repeats=0)
+
+
+def test_freeze_long_lived_takes_the_living_objects_out_of_the_collector():
+    import gc
+
+    try:
+        keep = [[i] for i in range(1000)]  # tracked containers alive now
+        frozen = freeze_long_lived()
+        assert frozen == gc.get_freeze_count() >= len(keep)
+        assert not any(keep[0] is o for o in gc.get_objects())  # no longer in any generation
+    finally:
+        gc.unfreeze()
+    assert gc.get_freeze_count() == 0
 
 
 def test_stage_row_ratio_against_measured_and_budget_references():
