@@ -23,7 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
-from console.session import REPLAY_FIXED, SPEEDS, Access, AccessError, Session
+from console.access import Access, AccessError
+from console.session import REPLAY_FIXED, SPEEDS, Session
 from console.ui.controls import TUNABLES, config_value, control_spec
 from console.ui.panels import Plots, status_markdown
 from console.ui.scene import SceneView

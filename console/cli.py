@@ -103,7 +103,8 @@ def _cmd_console(args) -> int:
     import os
 
     from console.app import ConsoleApp
-    from console.session import PASSCODE_ENV, SPEEDS, Session
+    from console.access import PASSCODE_ENV
+    from console.session import SPEEDS, Session
     from sim.scenario import list_scenarios, load_scenario
 
     passcode = args.passcode if args.passcode is not None else os.environ.get(PASSCODE_ENV)

@@ -41,13 +41,11 @@ from __future__ import annotations
 
 import collections
 import gc
-import hmac
-import ipaddress
 import math
 import queue
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
@@ -56,24 +54,18 @@ import numpy as np
 from core.autonomy import FAILSAFES, Autonomy
 from core.config import Config, ConfigError, save_config
 from core.geometry import quat_from_euler, sonar_pose
-from core.types import Cloud, ConfigChange, Mission, SonarFrame, TiltAngle, VehicleEvent
+from core.types import ConfigChange, Mission, SonarFrame, TiltAngle, VehicleEvent
 from core.vehicle import Vehicle
+from console.access import require_pilot
+from console.chunks import ChunkBook
 
 __all__ = [
-    "AccessError",
-    "Access",
-    "ChunkBook",
     "Snapshot",
     "Session",
     "SPEEDS",
-    "ROLES",
-    "PASSCODE_ENV",
-    "is_loopback",
     "REPLAY_FIXED",
 ]
 
-ROLES = ("observer", "pilot")
-PASSCODE_ENV = "TILTSCAN_PASSCODE"
 # Speed choices shown in the console: 0 = paused, inf = as fast as the machine allows.
 SPEEDS = {"pause": 0.0, "1x": 1.0, "2x": 2.0, "5x": 5.0, "max": math.inf}
 SERIES_WINDOW_S = 30.0
@@ -86,206 +78,10 @@ REPLAY_FIXED = ("odometry", "sim", "raycast", "sonar", "pantilt.mode", "pantilt.
 _SEEK_SLICE_S = 0.05  # wall time a seek runs between taking commands and publishing
 
 
-class AccessError(PermissionError):
-    """A command that needs the pilot role came from an observer."""
-
-
-def is_loopback(host: str) -> bool:
-    """True for 127.0.0.0/8, ::1 and ``localhost``."""
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
-
-
-class Access:
-    """Who may change things. With a passcode, clients start as observers and become pilots by
-    giving it; without one (allowed only on a loopback host) every client is a pilot."""
-
-    def __init__(self, *, host: str, passcode: str | None):
-        if passcode is not None and not isinstance(passcode, str):
-            raise ValueError(f"passcode: expected a string, got {type(passcode).__name__}")
-        passcode = passcode or None
-        if passcode is None and not is_loopback(host):
-            raise ValueError(
-                f"--passcode: required when --host {host!r} is not a loopback address "
-                f"(give --passcode or set {PASSCODE_ENV})"
-            )
-        self.host = host
-        self._passcode = passcode
-
-    @property
-    def needs_passcode(self) -> bool:
-        return self._passcode is not None
-
-    def initial_role(self) -> str:
-        return "observer" if self.needs_passcode else "pilot"
-
-    def unlock(self, attempt: str) -> str:
-        """The role ``attempt`` earns: "pilot" for the right passcode, else "observer"."""
-        if not self.needs_passcode:
-            return "pilot"
-        ok = hmac.compare_digest(str(attempt).encode(), self._passcode.encode())
-        return "pilot" if ok else "observer"
-
-
 def _changed_fields(old: Config, new: Config) -> list[str]:
     """The ``"section.field"`` paths whose values differ."""
     a, b = old.to_dict(), new.to_dict()
     return [f"{section}.{key}" for section in b for key in b[section] if a[section][key] != b[section][key]]
-
-
-def _require_pilot(role: str, what: str) -> None:
-    if role not in ROLES:
-        raise ValueError(f"role: must be one of {ROLES}, got {role!r}")
-    if role != "pilot":
-        raise AccessError(f"{what}: needs the pilot role (unlock it with the passcode)")
-
-
-# --------------------------------------------------------------------------------------------
-# The cloud as chunks: each chunk is drawn once as its own scene node, never re-sent whole.
-
-
-@dataclass(frozen=True)
-class ChunkOp:
-    """``add`` a chunk (``points_m`` (N, 3) float32 in W) or ``remove`` one, by ``chunk_id``."""
-
-    kind: str
-    chunk_id: int
-    points_m: np.ndarray | None = None
-
-
-class ChunkBook:
-    """The bookkeeping of the drawn cloud.
-
-    Deltas from the map (:meth:`add`) wait in ``pending`` until :meth:`flush` closes them into a
-    chunk of at least ``min_chunk_points`` (or any size after ``max_wait_s`` of sim time). When
-    ``merge_every`` small chunks exist, they are replaced by one merged chunk (those points are
-    sent again, once). When the map has removed more than ``rebuild_fraction`` of the drawn
-    points (outlier relabelling, the voxel cap), or on :meth:`rebuild`, a new *generation*
-    starts from the map's whole filtered cloud, cut into chunks of ``rebuild_chunk_points``.
-
-    A reader keeps ``(generation, cursor)`` and calls :meth:`ops_since`; a generation change
-    means: remove everything you drew, then apply the ops from the start. Only the last
-    ``max_ops`` ops are kept (memory stays bounded over a long dive); a reader further behind
-    gets a reset with the live chunks, as for a new generation.
-    """
-
-    def __init__(self, *, min_chunk_points: int = 1000, max_wait_s: float = 1.0, merge_every: int = 16,
-                 rebuild_fraction: float = 0.2, rebuild_chunk_points: int = 50_000, max_ops: int = 256):
-        for name, value in (("min_chunk_points", min_chunk_points), ("merge_every", merge_every),
-                            ("rebuild_chunk_points", rebuild_chunk_points), ("max_ops", max_ops)):
-            if int(value) != value or value < 1:
-                raise ValueError(f"{name}: must be an integer >= 1, got {value}")
-        if not max_wait_s > 0.0:
-            raise ValueError(f"max_wait_s: must be > 0, got {max_wait_s}")
-        if not 0.0 < rebuild_fraction <= 1.0:
-            raise ValueError(f"rebuild_fraction: must be in (0, 1], got {rebuild_fraction}")
-        self.min_chunk_points = int(min_chunk_points)
-        self.max_wait_s = float(max_wait_s)
-        self.merge_every = int(merge_every)
-        self.rebuild_fraction = float(rebuild_fraction)
-        self.rebuild_chunk_points = int(rebuild_chunk_points)
-        self.max_ops = int(max_ops)
-        self._lock = threading.Lock()
-        self.generation = 0
-        self._ops: list[ChunkOp] = []
-        self._ops_base = 0  # the cursor of self._ops[0]
-        self._chunks: dict[int, np.ndarray] = {}  # live chunks of this generation
-        self._small: list[int] = []  # ids of unmerged small chunks, oldest first
-        self._next_id = 0
-        self._pending: list[np.ndarray] = []
-        self._pending_since_s: float | None = None
-        self.removed_since_rebuild = 0
-        self.points_sent = 0  # points put into add ops, over all generations (the cost of drawing)
-
-    @property
-    def drawn_points(self) -> int:
-        with self._lock:
-            return sum(len(p) for p in self._chunks.values())
-
-    @property
-    def pending_points(self) -> int:
-        return sum(len(p) for p in self._pending)
-
-    def add(self, delta: Cloud | None, *, t_s: float, removed: int = 0) -> None:
-        """A map step's delta (points that entered the kept set) and how many points left it."""
-        self.removed_since_rebuild += int(removed)
-        if delta is not None and len(delta):
-            self._pending.append(np.asarray(delta.points_m, dtype=np.float32))
-            if self._pending_since_s is None:
-                self._pending_since_s = float(t_s)
-
-    def needs_rebuild(self) -> bool:
-        drawn = self.drawn_points + self.pending_points
-        return drawn > 0 and self.removed_since_rebuild > self.rebuild_fraction * drawn
-
-    def flush(self, *, t_s: float, force: bool = False) -> int:
-        """Close the pending deltas into a chunk when there are enough or they waited long enough;
-        merge small chunks. Returns the number of points put into new ops."""
-        n = self.pending_points
-        if n == 0:
-            return 0
-        waited = self._pending_since_s is not None and t_s - self._pending_since_s >= self.max_wait_s
-        if not (force or n >= self.min_chunk_points or waited):
-            return 0
-        points = np.concatenate(self._pending)
-        self._pending, self._pending_since_s = [], None
-        with self._lock:
-            sent = self._add_locked(points)
-            self._small.append(self._next_id - 1)
-            if len(self._small) >= self.merge_every:
-                merged = np.concatenate([self._chunks[i] for i in self._small])
-                for i in self._small:
-                    del self._chunks[i]
-                    self._append_locked(ChunkOp("remove", i))
-                self._small = []
-                sent += self._add_locked(merged)
-        return sent
-
-    def _add_locked(self, points: np.ndarray) -> int:
-        cid = self._next_id
-        self._next_id += 1
-        points = np.ascontiguousarray(points, dtype=np.float32)
-        points.setflags(write=False)
-        self._chunks[cid] = points
-        self._append_locked(ChunkOp("add", cid, points))
-        self.points_sent += len(points)
-        return len(points)
-
-    def _append_locked(self, op: ChunkOp) -> None:
-        self._ops.append(op)
-        if len(self._ops) > self.max_ops:
-            drop = len(self._ops) - self.max_ops // 2
-            del self._ops[:drop]
-            self._ops_base += drop
-
-    def rebuild(self, cloud: Cloud) -> None:
-        """Start a new generation from the whole filtered cloud."""
-        points = np.asarray(cloud.points_m, dtype=np.float32)
-        with self._lock:
-            self.generation += 1
-            self._ops, self._chunks, self._small = [], {}, []
-            self._ops_base = 0
-            self._pending, self._pending_since_s = [], None
-            self.removed_since_rebuild = 0
-            for start in range(0, len(points), self.rebuild_chunk_points):
-                self._add_locked(points[start:start + self.rebuild_chunk_points])
-
-    def clear(self) -> None:
-        self.rebuild(Cloud.empty())
-
-    def ops_since(self, generation: int, cursor: int) -> tuple[int, list[ChunkOp], int, bool]:
-        """``(generation, ops, new_cursor, reset)``: the ops a reader at ``(generation, cursor)``
-        has not applied; ``reset`` tells it to drop everything it drew first."""
-        with self._lock:
-            end = self._ops_base + len(self._ops)
-            if generation != self.generation or cursor < self._ops_base:
-                live = [ChunkOp("add", cid, pts) for cid, pts in self._chunks.items()]
-                return self.generation, live, end, True
-            return generation, self._ops[cursor - self._ops_base:], end, False
 
 
 # --------------------------------------------------------------------------------------------
@@ -540,7 +336,7 @@ class Session:
 
     def set_speed(self, speed: float, *, role: str) -> None:
         """0 pauses, ``math.inf`` runs as fast as possible, else a real-time factor."""
-        _require_pilot(role, "speed")
+        require_pilot(role, "speed")
         self._check_speed(speed)
         self._queue(lambda: self._apply_speed(float(speed)))
 
@@ -550,7 +346,7 @@ class Session:
 
     def step_once(self, *, role: str) -> None:
         """While paused: advance one control tick."""
-        _require_pilot(role, "step")
+        require_pilot(role, "step")
         self._queue(self._request_step)
 
     def _request_step(self) -> None:
@@ -559,7 +355,7 @@ class Session:
     def set_param(self, path: str, value, *, role: str) -> Config:
         """Change one config field (``"section.field"``, or ``"section.field[i]"`` for one element
         of a list field). Checked now (ConfigError naming the field), applied on the next step."""
-        _require_pilot(role, path)
+        require_pilot(role, path)
         base = self.config
         section, _, key = str(path).partition(".")
         if key.endswith("]") and "[" in key:
@@ -577,7 +373,7 @@ class Session:
         return new
 
     def set_config(self, config: Config, *, role: str) -> None:
-        _require_pilot(role, "config")
+        require_pilot(role, "config")
         config = config.copy()  # validated; the caller's object stays theirs
         if self.replay is not None:
             changed = _changed_fields(self.config, config)
@@ -637,7 +433,7 @@ class Session:
     def seek(self, t_s: float, *, role: str) -> None:
         """Replay: go to recording time ``t_s`` (within the recording's span). The loop rebuilds
         the map up to there as fast as it can; :attr:`Snapshot.seek` shows its progress."""
-        _require_pilot(role, "seek")
+        require_pilot(role, "seek")
         if self.replay is None:
             raise ValueError("seek: only a replay has a timeline (start the console with --replay FILE)")
         if isinstance(t_s, bool) or not isinstance(t_s, (int, float)) or not math.isfinite(t_s):
@@ -680,7 +476,7 @@ class Session:
         """Record the live session to an MCAP file from now on (default
         :meth:`default_recording_path`). The file is opened here (a bad path fails here, naming
         it); the loop writes the config and the mission in force first, then every message."""
-        _require_pilot(role, "record")
+        require_pilot(role, "record")
         self._refuse_in_replay("record")
         if self._recording is not None:
             raise ValueError(f"record: already recording to {self._recording.path}")
@@ -701,7 +497,7 @@ class Session:
 
     def stop_recording(self, *, role: str) -> None:
         """Stop recording: the loop closes the file after the last message it wrote."""
-        _require_pilot(role, "record")
+        require_pilot(role, "record")
         self._queue(lambda: self._close_recording(None), on_close=True)
 
     def attach_recorder(self, recorder) -> None:
@@ -743,7 +539,7 @@ class Session:
 
     def save_config(self, path, *, role: str) -> Path:
         """Write the current config as TOML (every field; ``load_config`` reads it back)."""
-        _require_pilot(role, "save config")
+        require_pilot(role, "save config")
         path = Path(path)
         if path.suffix != ".toml":
             raise ValueError(f"save config: the file name must end in .toml, got {str(path)!r}")
@@ -753,7 +549,7 @@ class Session:
 
     def set_waypoints(self, waypoints_m, *, role: str) -> None:
         """Replace the mission (K, 3) [m] in W; an empty list holds where the vehicle is."""
-        _require_pilot(role, "mission")
+        require_pilot(role, "mission")
         self._refuse_in_replay("mission")
         wps = np.asarray(waypoints_m, dtype=float).reshape(-1, 3) if len(waypoints_m) else np.zeros((0, 3))
         if not np.all(np.isfinite(wps)):
@@ -792,7 +588,7 @@ class Session:
 
     def emergency_stop(self, engaged: bool = True, *, role: str) -> None:
         """Hold the vehicle where it is, at once (the loop applies it before its next step)."""
-        _require_pilot(role, "emergency stop")
+        require_pilot(role, "emergency stop")
         self._refuse_in_replay("emergency stop")
         self._queue(lambda: self._apply_stop(bool(engaged)))
 
@@ -803,12 +599,12 @@ class Session:
 
     def reset(self, *, role: str) -> None:
         """Start the scenario again (same config): vehicle at its start, map and mission anew."""
-        _require_pilot(role, "reset")
+        require_pilot(role, "reset")
         self._queue(self._apply_reset)
 
     def switch_scenario(self, name_or_path: str, *, role: str) -> None:
         """Load another scenario (by name or file) and start it with its own config."""
-        _require_pilot(role, "scenario")
+        require_pilot(role, "scenario")
         self._refuse_in_replay("scenario")
         if self._scenario_loader is None:
             from sim.scenario import load_scenario

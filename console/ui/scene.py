@@ -13,7 +13,8 @@ import math
 
 import numpy as np
 
-from console.session import ChunkBook, Snapshot
+from console.chunks import ChunkBook
+from console.session import Snapshot
 from core.geometry import quat_from_euler
 
 __all__ = ["SceneView", "depth_colors"]

@@ -5,7 +5,9 @@ import math
 import numpy as np
 import pytest
 
-from console.session import Access, AccessError, ChunkBook, Session, is_loopback
+from console.access import Access, AccessError, is_loopback
+from console.chunks import ChunkBook
+from console.session import Session
 from console.ui.controls import TUNABLES, config_value, control_spec
 from core.config import Config, ConfigError, load_config
 from core.types import Cloud
