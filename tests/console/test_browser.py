@@ -1,10 +1,11 @@
 """The console in a real browser (Debian's chromium driven by Playwright), on the real session.
 
 One console and one browser serve every test of this module, in order: connect, the views
-update, observer vs pilot, the threshold slider, e-stop, the record toggle; the screenshot for the README is taken
-on the way."""
+update, observer vs pilot, the threshold slider, e-stop, the record toggle; a screenshot is taken on the way
+(``TILTSCAN_UPDATE_SCREENSHOT=1`` writes it to the README's ``docs/images/console.png``)."""
 
 import math
+import os
 import shutil
 import time
 from pathlib import Path
@@ -21,7 +22,9 @@ from sim.scenario import load_scenario  # noqa: E402
 
 pytestmark = pytest.mark.slow
 CHROMIUM = shutil.which("chromium")
-SCREENSHOT = Path(__file__).resolve().parents[2] / "docs" / "images" / "console.png"
+# The README's screenshot is refreshed only on request, so a test run leaves the tree as it was.
+UPDATE_SCREENSHOT = os.environ.get("TILTSCAN_UPDATE_SCREENSHOT") == "1"
+README_SCREENSHOT = Path(__file__).resolve().parents[2] / "docs" / "images" / "console.png"
 
 
 
@@ -63,7 +66,7 @@ def test_the_page_connects_and_shows_the_observer_role(console):
     assert len(app.panels()) == 1
 
 
-def test_the_sonar_image_and_the_cloud_appear_and_update(console):
+def test_the_sonar_image_and_the_cloud_appear_and_update(console, tmp_path):
     app, page = console
     first = wait_until(lambda: _sonar_src(page), 30, "the sonar image")
     wait_until(lambda: _sonar_src(page) not in ("", first), 10, "a new sonar image")
@@ -75,8 +78,9 @@ def test_the_sonar_image_and_the_cloud_appear_and_update(console):
     for close in page.locator(".mantine-Notification-closeButton").all():  # chromium's software-WebGL notice
         close.click()
     page.wait_for_timeout(500)
-    page.screenshot(path=str(SCREENSHOT))
-    assert SCREENSHOT.stat().st_size > 50_000
+    shot = README_SCREENSHOT if UPDATE_SCREENSHOT else tmp_path / "console.png"
+    page.screenshot(path=str(shot))
+    assert shot.stat().st_size > 50_000
 
 
 def test_an_observer_cannot_change_a_parameter_and_a_pilot_can(console):
