@@ -17,7 +17,10 @@ Failsafes, each an event with its reason when it trips and again when it clears:
 neutral), ``planner_hold`` (the planner could not plan safely: it holds, and says why),
 ``mpc_hold`` (the NMPC failed ``mpc.max_failures`` times in a row and holds position).
 A message that a stage refuses (a NaN, a wrong shape, a time going backwards) is counted in
-``rejected`` with an event naming the reason, and the next message is processed as usual.
+``rejected`` with an event naming the reason, and the next message is processed as usual. An
+odometry message the filter's gate refuses in part (an outlier, a jump) is not malformed: it is
+counted in ``gated``, with a "gated" event naming the measurement groups, and control rides on
+the filter's prediction through it.
 """
 
 from __future__ import annotations
@@ -65,7 +68,8 @@ class Autonomy:
         self.state: np.ndarray | None = None
         self.last_thrust: ThrustCommand | None = None
         self.active: dict[str, str] = {}
-        self.rejected = 0
+        self.rejected = 0  # messages refused as malformed (NaN, wrong shape, time going backwards)
+        self.gated = 0  # good odometry messages some of whose measurements the filter's gate refused
         self.counts = {"sonar": 0, "odometry": 0, "tilt": 0, "control_ticks": 0}
         self.timings_ms: dict[str, list[float]] = {}
         self.emergency_stop = False
@@ -182,10 +186,14 @@ class Autonomy:
         arrived = (self._last_arrival_t is None or odom.t_s > self._last_arrival_t) and finite_message(odom)
         filtered = self.pose_source.step(odom)
         if filtered is None:
-            out.events.append(AutonomyEvent(odom.t_s, "rejected", "odometry refused by the pose source (gated, non-finite or out of order)"))
-            self.rejected += 1
-            if not arrived:
+            reason = getattr(self.pose_source, "last_refusal", "") or "refused"
+            if not arrived:  # non-finite or out of order: a bad message
+                out.events.append(AutonomyEvent(odom.t_s, "rejected", f"odometry refused by the pose source: {reason}"))
+                self.rejected += 1
                 return
+            # A good message that disagrees with the filter (a jump, an outlier): not an error.
+            out.events.append(AutonomyEvent(odom.t_s, "gated", f"odometry measurements not fused: {reason}"))
+            self.gated += 1
             # A finite, in-order message some of whose measurements the filter gated: the
             # odometry is alive, and control rides on the filter's prediction through the gate.
             estimate = getattr(self.pose_source, "estimate", None)

@@ -295,6 +295,7 @@ def run_replay(path, *, config=None, ros_topics: RosTopics | None = None, spec: 
         "cloud_points": len(cloud),
         "cloud_sha256": cloud_digest(cloud),
         "rejected_messages": autonomy.rejected,
+        "gated_odometry": autonomy.gated,
         "events": dict(sorted(events.items())),
         "recorded_cloud_points": None,
         "cloud_matches_recording": None,

@@ -576,7 +576,8 @@ __all__ += ["AutonomyEvent", "StepOutput"]
 @dataclass(frozen=True)
 class AutonomyEvent:
     """Something the autonomy did or noticed at ``t_s``: ``kind`` (a failsafe name with
-    ``active`` True/False, "rejected", "dropped_frame", "vehicle", or a planner event kind)."""
+    ``active`` True/False, "rejected" (a malformed message), "gated" (odometry the filter did not
+    fuse), "dropped_frame", "vehicle", or a planner event kind)."""
 
     t_s: float
     kind: str

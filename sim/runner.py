@@ -158,6 +158,7 @@ def run_mission(
         "planner_failures": autonomy.planner.failures,
         "mpc_failures": autonomy.mpc.failures,
         "rejected_messages": autonomy.rejected,
+        "gated_odometry": autonomy.gated,
         "failsafe_events": failsafe_events,
         "timings_ms": timings,
     }

@@ -106,6 +106,7 @@ class Estimator:
         self.gated = 0
         self.resets = 0
         self.gate_counts = {"nonfinite": 0, "out_of_order": 0, "position": 0, "depth": 0, "yaw": 0, "velocity": 0}
+        self.last_refusal = ""  # why the last refused message was refused
         self.latest: Odometry | None = None
         self.last_mahalanobis: dict[str, float] = {}
 
@@ -159,6 +160,7 @@ class Estimator:
             for name in gated:
                 self.gate_counts[name] += 1
             self.gated += 1
+            self.last_refusal = "gated: " + ", ".join(gated)
             return None
         self.accepted += 1
         x = self._ekf.x
@@ -188,6 +190,7 @@ class Estimator:
     def _refuse(self, reason: str) -> None:
         self.gate_counts[reason] += 1
         self.gated += 1
+        self.last_refusal = reason.replace("_", " ")
         return None
 
     def _initialise(self, pos: np.ndarray, psi: float, vel: np.ndarray) -> None:
@@ -269,6 +272,7 @@ class OdometrySmoother:
         self.accepted = 0
         self.gated = 0
         self.gate_counts = {"nonfinite": 0, "out_of_order": 0}
+        self.last_refusal = ""  # why the last refused message was refused
         self.latest: Odometry | None = None
 
     def reset(self) -> None:
@@ -280,11 +284,13 @@ class OdometrySmoother:
         if not finite_message(message):
             self.gate_counts["nonfinite"] += 1
             self.gated += 1
+            self.last_refusal = "nonfinite"
             return None
         t = float(message.t_s)
         if self._last_t is not None and t <= self._last_t:
             self.gate_counts["out_of_order"] += 1
             self.gated += 1
+            self.last_refusal = "out of order"
             return None
         self._last_t = t
         pos = np.asarray(message.pose.position_m, dtype=np.float64)

@@ -51,7 +51,8 @@ def test_bad_messages_are_counted_and_the_loop_goes_on():
             [m for m in sim.step(0.05) if isinstance(m, Odometry)][-1]))
         object.__setattr__(odom.pose, "position_m", np.array([np.nan, 0.0, -2.0]))
         out = autonomy.step(odom)
-        assert autonomy.rejected == 1 and out.thrust is None
+        assert autonomy.rejected == 1 and autonomy.gated == 0 and out.thrust is None
+        assert any("nonfinite" in e.detail for e in _events([out], "rejected"))
         # a timestamp going backwards, and something that is no message at all
         back = autonomy.step(TiltAngle(0.001, 0.0))
         other = autonomy.step("not a message")
@@ -127,7 +128,9 @@ def test_gated_odometry_keeps_control_alive_on_the_filters_prediction():
                 outs.append(out)
                 if out.thrust is not None:
                     sim.command_thrust(out.thrust)
-        assert autonomy.rejected >= 15
+        assert autonomy.gated >= 15 and autonomy.rejected == 0  # gated, not malformed
+        assert all("position" in e.detail for e in _events(outs, "gated"))
+        assert not _events(outs, "rejected")
         assert not _events(outs, "odometry_timeout")
         commands = [o.thrust for o in outs if o.thrust is not None]
         assert len(commands) >= 15 and all(np.all(np.isfinite(c.thrusts_n)) for c in commands)
