@@ -282,7 +282,7 @@ class AutonomyConfig:
 
     sonar_timeout_s: float = _f(3.0, "no sonar frame for this long: stop forward motion and hold position", unit="s", lo=0.1, hi=600.0)
     odometry_timeout_s: float = _f(1.0, "no odometry for this long: thrusters neutral", unit="s", lo=0.05, hi=600.0)
-    map_rebuild_s: float = _f(10.0, "rebuild the planner's occupancy from the filtered cloud this often (the filter also removes points)", unit="s", lo=0.5, hi=3600.0)
+    map_rebuild_s: float = _f(10.0, "bring the planner's occupancy back in line with the filtered cloud this often (the filter also removes points; only what changed is recomputed)", unit="s", lo=0.5, hi=3600.0)
 
 
 @dataclass
