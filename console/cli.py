@@ -74,7 +74,7 @@ def _cmd_run(args) -> int:
         recorder = Recorder(args.record, compression=args.record_compression)
     try:
         result = run_mission(scenario, sigma_m=args.sigma, noise=args.noise, seed=args.seed or 0, estimator=estimator,
-                             max_sim_s=args.max_sim_s, log=log, recorder=recorder)
+                             budgets=args.budgets, max_sim_s=args.max_sim_s, log=log, recorder=recorder)
     finally:
         if recorder is not None:
             import time
@@ -240,7 +240,7 @@ def _cmd_experiment(args) -> int:
 
         load_scenario(args.scenario or "pool")  # a bad scenario fails here, before any worker starts
         result = run_avoidance(scenario=args.scenario or "pool", sigmas_m=args.sigma, noise=args.noise,
-                               estimator=args.estimator != "off", trials=args.trials, workers=args.workers,
+                               estimator=args.estimator != "off", budgets=args.budgets or "wall", trials=args.trials, workers=args.workers,
                                seed=args.seed or 0, out=args.out, max_sim_s=args.max_sim_s)
         if args.json:
             print(json.dumps(result, indent=2))
@@ -340,6 +340,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--noise", choices=("white", "drift"), default=None)
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--estimator", choices=("on", "off"), default=None, help="the Kalman filter as the pose source")
+    p.add_argument("--budgets", choices=("wall", "work"), default=None,
+                   help="planner budgets: wall time as live (default), or work only (the result depends on the seed alone)")
     p.add_argument("--max-sim-s", type=float, default=300.0, help="time limit of the mission [s]")
     p.add_argument("--plots", default=None, help="write the paper's figures (PNG) into this folder")
     p.add_argument("--record", default=None, metavar="FILE.mcap", help="record every message of the run to this MCAP file")
@@ -384,6 +386,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sigma", type=_floats, default=[0.0, 0.25, 0.5], help="avoidance: noise levels, e.g. 0,0.25,0.5")
     p.add_argument("--noise", choices=("white", "drift"), default="white")
     p.add_argument("--estimator", choices=("on", "off"), default="on")
+    p.add_argument("--budgets", choices=("wall", "work"), default=None,
+                   help="avoidance: planner budgets, wall time as live (default) or work only (the table depends on the seeds alone)")
     p.add_argument("--trials", type=int, default=10)
     p.add_argument("--workers", type=int, default=2, help="processes for the avoidance trials and the piers layouts")
     p.add_argument("--max-sim-s", type=float, default=300.0)

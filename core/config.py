@@ -198,6 +198,7 @@ class PlannerConfig:
     astar_near_margin_m: float = _f(0.2, "width of the shell outside the inflation where A* moves cost extra (ours)", unit="m", lo=0.0, hi=5.0)
     astar_near_cost: float = _f(3.0, "extra A* cost (times the move length) in that shell: guide paths avoid slots too narrow for a smooth curve (ours)", lo=0.0, hi=100.0)
     plan_time_budget_ms: float = _f(200.0, "wall-time budget of one replan; past it the rebound stops and the plan fails (ours)", unit="ms", lo=1.0, hi=60000.0)
+    wall_budgets: bool = _f(True, "stop A* and a replan at their wall-time budgets; off, only the work budgets (expansions, rounds, iterations) bound them, so a run depends on its seeds alone, not on the machine's load (ours)")
     goal_tolerance_m: float = _f(0.5, "a waypoint counts as reached within this distance (the scenario's mission tolerance_m; ours)", unit="m", lo=0.01, hi=100.0)
     replan_start_tolerance_m: float = _f(1.0, "replan from the current trajectory's state while odometry is this close to it, else from odometry (ours)", unit="m", lo=0.0, hi=100.0)
     yaw_min_speed_m_s: float = _f(0.05, "below this horizontal speed the trajectory keeps its previous yaw (ours)", unit="m/s", lo=0.0, hi=5.0)

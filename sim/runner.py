@@ -43,10 +43,16 @@ class RunLog:
 
 
 def mission_config(scenario: Scenario, *, sigma_m: float | None = None, noise: str | None = None,
-                   estimator: bool | None = None, base: Config | None = None) -> Config:
-    """The scenario's config with the run's odometry noise and estimator switch applied, and the
-    planner's waypoint tolerance set to the mission's."""
+                   estimator: bool | None = None, budgets: str | None = None, base: Config | None = None) -> Config:
+    """The scenario's config with the run's odometry noise, estimator switch and planner budgets
+    (``budgets`` "wall": the wall-time budgets act, as live; "work": only the work budgets, so
+    the run depends on its seed alone) applied, and the planner's waypoint tolerance set to the
+    mission's."""
     overrides: dict = {"planner": {"goal_tolerance_m": scenario.tolerance_m}}
+    if budgets is not None:
+        if budgets not in ("wall", "work"):
+            raise ValueError(f"budgets: must be 'wall' or 'work', got {budgets!r}")
+        overrides["planner"]["wall_budgets"] = budgets == "wall"
     if sigma_m is not None:
         overrides.setdefault("odometry", {})["sigma_m"] = float(sigma_m)
     if noise is not None:
@@ -63,6 +69,7 @@ def run_mission(
     noise: str | None = None,
     seed: int = 0,
     estimator: bool | None = None,
+    budgets: str | None = None,
     max_sim_s: float = 300.0,
     config: Config | None = None,
     log: RunLog | None = None,
@@ -75,7 +82,7 @@ def run_mission(
     output after, and the final map as a snapshot. The caller closes the recorder."""
     if scenario.hold or not scenario.waypoints_m:
         raise ValueError(f"{scenario.source}: a closed-loop run needs waypoints (this mission holds station)")
-    config = config or mission_config(scenario, sigma_m=sigma_m, noise=noise, estimator=estimator)
+    config = config or mission_config(scenario, sigma_m=sigma_m, noise=noise, estimator=estimator, budgets=budgets)
     sim = Simulator(scenario, config=config, seed=seed)
     autonomy = Autonomy(config, waypoints_m=np.array(scenario.waypoints_m))
     waypoints = np.array(scenario.waypoints_m)

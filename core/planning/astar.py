@@ -12,7 +12,7 @@ bounds check.
 
 It never hangs and never grows without bound: it stops with ``ok=False`` and a reason when the
 open set empties (no path), after ``max_nodes`` expansions, or when ``time_budget_ms`` has passed
-(checked every 128 expansions). Memory is bounded by the node budget (at most 26 entries per
+(checked every 128 expansions; None: no time budget). Memory is bounded by the node budget (at most 26 entries per
 expansion).
 """
 
@@ -51,18 +51,19 @@ def _point(name: str, value) -> np.ndarray:
     return np.array(as_array(name, value, (3,)))
 
 
-def astar(occupancy: Occupancy, start_m, goal_m, *, max_nodes: int = 30000, time_budget_ms: float = 30.0,
+def astar(occupancy: Occupancy, start_m, goal_m, *, max_nodes: int = 30000, time_budget_ms: float | None = 30.0,
           heuristic_weight: float = 1.0, near_cost: float = 0.0) -> AStarResult:
     """Search a free path from ``start_m`` to ``goal_m`` (each (3,) in W, inside the map).
-    ``near_cost`` > 0 makes a move into a cell of the occupancy's near layer cost
+    ``time_budget_ms`` None: no wall-time budget, only ``max_nodes`` (a result that depends on
+    the inputs alone, not on the machine's load). ``near_cost`` > 0 makes a move into a cell of the occupancy's near layer cost
     ``1 + near_cost`` times its length, so that paths avoid slots barely wider than a cell."""
     t_start = time.perf_counter()
     start = _point("start_m", start_m)
     goal = _point("goal_m", goal_m)
     if isinstance(max_nodes, bool) or int(max_nodes) != max_nodes or max_nodes < 1:
         raise ValueError(f"max_nodes: must be an integer >= 1, got {max_nodes!r}")
-    if not (time_budget_ms > 0.0 and math.isfinite(time_budget_ms)):
-        raise ValueError(f"time_budget_ms: must be a finite number > 0, got {time_budget_ms!r}")
+    if time_budget_ms is not None and not (time_budget_ms > 0.0 and math.isfinite(time_budget_ms)):
+        raise ValueError(f"time_budget_ms: must be a finite number > 0 or None, got {time_budget_ms!r}")
     if not (near_cost >= 0.0 and math.isfinite(near_cost)):
         raise ValueError(f"near_cost: must be a finite number >= 0, got {near_cost!r}")
     if not (heuristic_weight >= 1.0 and math.isfinite(heuristic_weight)):
@@ -104,7 +105,7 @@ def astar(occupancy: Occupancy, start_m, goal_m, *, max_nodes: int = 30000, time
     c2, c3 = math.sqrt(2.0) - 1.0, math.sqrt(3.0) - math.sqrt(2.0)
     e0 = sorted((abs(si - gi), abs(sj - gj), abs(sk - gk)))
     heap = [(w * (e0[2] + c2 * e0[1] + c3 * e0[0]), s_flat)]
-    deadline = t_start + time_budget_ms / 1e3
+    deadline = math.inf if time_budget_ms is None else t_start + time_budget_ms / 1e3
     expanded = 0
     found = False
     while heap:

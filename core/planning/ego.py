@@ -59,7 +59,8 @@ at a local goal:
 A* guides (ours where EGO is silent): heuristic weight ``astar_heuristic_weight``, no corner
 cutting, and an extra cost in the shell ``astar_near_margin_m`` outside the inflation so that guides
 avoid slots a smooth curve cannot follow; if that search runs out of budget, once more with three
-times the weight. ``plan_time_budget_ms`` bounds the whole plan. A failure never returns a
+times the weight. ``plan_time_budget_ms`` bounds the whole plan (with ``wall_budgets`` off, only
+the work budgets bound it: rounds, iterations, A* expansions). A failure never returns a
 trajectory, always a reason.
 """
 
@@ -280,7 +281,7 @@ class EgoPlanner:
         cfg = self.config
         v0 = _clip_norm(v0, cfg.max_vel_m_s)
         a0 = _clip_norm(a0, cfg.max_acc_m_s2)
-        self._deadline = t_start + cfg.plan_time_budget_ms / 1e3
+        self._deadline = t_start + cfg.plan_time_budget_ms / 1e3 if cfg.wall_budgets else math.inf
         self.last_guides_m = []
         stats = {"rounds": 0, "astar_calls": 0, "astar_expanded": 0, "astar_ms": 0.0, "iterations": 0,
                  "optimise_ms": 0.0, "pairs": 0, "reallocations": 0, "time_ratio": 1.0,
@@ -418,7 +419,8 @@ class EgoPlanner:
         cfg = self.config
         w = cfg.astar_heuristic_weight
         for near_cost, weight in ((cfg.astar_near_cost, w), (cfg.astar_near_cost, 3.0 * w)):
-            guide = astar(self.occupancy, a_pt, b_pt, max_nodes=cfg.astar_max_nodes, time_budget_ms=cfg.astar_time_budget_ms,
+            guide = astar(self.occupancy, a_pt, b_pt, max_nodes=cfg.astar_max_nodes,
+                          time_budget_ms=cfg.astar_time_budget_ms if cfg.wall_budgets else None,
                           heuristic_weight=weight, near_cost=near_cost)
             stats["astar_calls"] += 1
             stats["astar_expanded"] += guide.expanded

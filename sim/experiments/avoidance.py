@@ -18,12 +18,13 @@ __all__ = ["run_avoidance", "table_markdown"]
 
 
 def _trial(args: tuple) -> dict:
-    scenario_ref, sigma, noise, estimator, seed, max_sim_s = args
+    scenario_ref, sigma, noise, estimator, budgets, seed, max_sim_s = args
     from sim.runner import run_mission
     from sim.scenario import load_scenario
 
     scenario = load_scenario(scenario_ref)
-    result = run_mission(scenario, sigma_m=sigma, noise=noise, seed=seed, estimator=estimator, max_sim_s=max_sim_s)
+    result = run_mission(scenario, sigma_m=sigma, noise=noise, seed=seed, estimator=estimator, budgets=budgets,
+                         max_sim_s=max_sim_s)
     result.pop("timings_ms", None)
     return result
 
@@ -45,6 +46,7 @@ def run_avoidance(
     sigmas_m=(0.0, 0.25, 0.5),
     noise: str = "white",
     estimator: bool = True,
+    budgets: str = "wall",
     trials: int = 10,
     workers: int = 2,
     max_sim_s: float = 300.0,
@@ -52,8 +54,12 @@ def run_avoidance(
     out: str | Path | None = None,
     progress: bool = True,
 ) -> dict:
-    """Run ``trials`` missions per sigma; return the table rows and every trial's result."""
-    jobs = [(scenario, float(s), noise, estimator, seed + k, max_sim_s) for s in sigmas_m for k in range(trials)]
+    """Run ``trials`` missions per sigma; return the table rows and every trial's result.
+    ``budgets`` "work" turns the planner's wall-time budgets off (see :func:`sim.runner.mission_config`):
+    the table then depends on the seeds alone, on any machine and under any load."""
+    if budgets not in ("wall", "work"):
+        raise ValueError(f"budgets: must be 'wall' or 'work', got {budgets!r}")
+    jobs = [(scenario, float(s), noise, estimator, budgets, seed + k, max_sim_s) for s in sigmas_m for k in range(trials)]
     results: list[dict] = []
     started = time.perf_counter()
     sink = open(out, "w", encoding="utf-8") if out else None
@@ -90,6 +96,7 @@ def run_avoidance(
         "scenario": scenario,
         "noise": noise,
         "estimator": estimator,
+        "budgets": budgets,
         "table": rows,
         "paper_success_rate": {"0.0": 1.0, "0.25": 0.6, "0.5": 0.3},
         "wall_time_s": round(time.perf_counter() - started, 1),
@@ -100,7 +107,8 @@ def run_avoidance(
 def table_markdown(result: dict) -> str:
     """The paper's Table 6 as a Markdown table."""
     lines = [
-        f"Avoidance on `{result['scenario']}`, {result['noise']} noise, estimator {'on' if result['estimator'] else 'off'}",
+        f"Avoidance on `{result['scenario']}`, {result['noise']} noise, estimator {'on' if result['estimator'] else 'off'}, "
+        f"planner budgets: {result.get('budgets', 'wall')}",
         "",
         "| sigma (m) | trials | successes | success rate | paper | mean mission time (s) | collisions |",
         "|---|---|---|---|---|---|---|",

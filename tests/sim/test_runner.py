@@ -44,8 +44,9 @@ def test_a_short_mission_succeeds_end_to_end():
 
 @pytest.mark.slow
 def test_the_same_seed_gives_the_same_json():
-    a = run_mission(_short(), seed=3, sigma_m=0.25, estimator=True, max_sim_s=25.0)
-    b = run_mission(_short(), seed=3, sigma_m=0.25, estimator=True, max_sim_s=25.0)
+    # work budgets: the planner's wall-time budgets cannot make a loaded machine's run differ
+    a = run_mission(_short(), seed=3, sigma_m=0.25, estimator=True, budgets="work", max_sim_s=25.0)
+    b = run_mission(_short(), seed=3, sigma_m=0.25, estimator=True, budgets="work", max_sim_s=25.0)
     strip = lambda r: {k: v for k, v in r.items() if k not in WALL_KEYS}  # noqa: E731
     assert strip(a) == strip(b)
 
@@ -62,3 +63,15 @@ def test_run_refuses_a_hold_mission_and_a_bad_file(tmp_path):
                             env=dict(os.environ))
     assert result.returncode == 2
     assert "bad.toml" in result.stderr and "waypoints_m[0]" in result.stderr
+
+
+def test_mission_config_sets_the_planner_budgets():
+    from sim.runner import mission_config
+    from sim.scenario import load_scenario
+
+    scenario = load_scenario("pool")
+    assert mission_config(scenario).planner.wall_budgets is True
+    assert mission_config(scenario, budgets="work").planner.wall_budgets is False
+    assert mission_config(scenario, budgets="wall").planner.wall_budgets is True
+    with pytest.raises(ValueError, match="budgets"):
+        mission_config(scenario, budgets="cpu")

@@ -56,6 +56,15 @@ def test_time_budget_stops_the_search(build):
     assert 20.0 <= r.elapsed_ms < 200.0 and elapsed_ms < 250.0
 
 
+def test_no_time_budget_leaves_only_the_node_budget(build):
+    occ = Occupancy(build.config())
+    occ.add(build.box_shell([2.0, -1.5, -6.5], [5.0, 1.5, -3.5]))
+    r = astar(occ, [-6.0, 0.0, -5.0], [3.5, 0.0, -5.0], max_nodes=3000, time_budget_ms=None)
+    assert not r.ok and "node budget" in r.reason and r.expanded == 3000
+    with pytest.raises(ValueError, match="time_budget_ms"):
+        astar(occ, [-6.0, 0.0, -5.0], [0.0, 0.0, -5.0], time_budget_ms=0.0)
+
+
 def test_small_enclosure_is_exhausted_and_reported_as_no_path(build):
     occ = Occupancy(build.config())
     occ.add(build.box_shell([-1.5, -1.5, -6.5], [1.5, 1.5, -3.5]))

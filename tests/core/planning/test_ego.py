@@ -61,6 +61,21 @@ def test_goes_around_a_pillar_with_clearance_of_at_least_the_inflation(build):
     assert _within_limits(r.trajectory, cfg)
 
 
+def test_without_wall_budgets_only_the_work_budgets_bound_a_plan(build):
+    """A 1 ms plan budget ends the plan round a pillar when wall budgets are on; off, the same
+    plan is made, and made the same twice (it depends on its inputs alone)."""
+    results = {}
+    for wall in (True, False):
+        cfg = build.config(plan_time_budget_ms=1.0, astar_time_budget_ms=0.01, wall_budgets=wall)
+        occ = Occupancy(cfg)
+        occ.add(build.pillar(0.0, 0.0, 0.5))
+        results[wall] = [EgoPlanner(cfg, occ).plan(start_m=[-5.0, 0.0, -5.0], goal_m=[5.0, 0.2, -5.0]) for _ in range(2)]
+    assert not results[True][0].ok and "time budget" in results[True][0].reason
+    a, b = results[False]
+    assert a.ok and b.ok, (a.reason, b.reason)
+    np.testing.assert_array_equal(a.trajectory.control_points_m, b.trajectory.control_points_m)
+
+
 def test_respects_max_vel_and_max_acc_from_a_moving_start_and_joins_it(build):
     cfg = build.config()
     occ = Occupancy(cfg)
