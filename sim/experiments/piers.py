@@ -1,13 +1,15 @@
 """``tiltscan experiment piers``: the paper's Table 2 measurement in the simulator.
 
 The ROV holds station (the Autonomy with a hold mission: the NMPC on a fixed setpoint) while the
-head sweeps; between sweeps it
-turns in place to each of the scenario's ``scan_headings_deg`` (or, when it gives none, towards
-each group of piers in range) so that every pier falls inside the fan. A scenario may list
-further ``scan_stations_m``: the ROV moves to each at 0.3 m/s and scans again there. The perception stage builds and filters the cloud; vertical cylinders are then fitted to it
-and compared with the scenario's true cylinders, matched by nearest centre.
+head sweeps. Between sweeps it turns in place to each of the scenario's ``scan_headings_deg``, or,
+when it gives none, to as few headings as show every pier in range whole inside the fan
+(:func:`scan_headings_rad`). A scenario may list further ``scan_stations_m``: the ROV moves to
+each at 0.3 m/s and scans again there. The perception stage builds and filters the cloud;
+vertical cylinders are then fitted to it and compared with the scenario's true cylinders,
+matched by nearest centre.
 
-Works for any scenario with vertical cylinders: any count, diameters and spacings.
+Works for any scenario with vertical cylinders: any count, diameters and spacings. Random layouts
+(:func:`run_random_layouts`) are scanned from a station abeam of every pier (:func:`pier_layout`).
 """
 
 from __future__ import annotations
