@@ -1,5 +1,9 @@
 """Shared by the console's tests: one real recording of the pool mission, made once per run by
-the real runner (15 s simulated), for the replay tests with and without a browser."""
+the real runner (15 s simulated), for the replay tests with and without a browser; and the way
+the browser tests serve a session's console and open it in Debian's chromium."""
+
+import contextlib
+import shutil
 
 import pytest
 
@@ -17,3 +21,28 @@ def pool_recording(tmp_path_factory):
     finally:
         rec.close()
     return path
+
+
+@pytest.fixture(scope="session")
+def chromium_console():
+    """``with chromium_console(session, passcode=...) as (app, page)``: the session's console
+    served on a free loopback port and opened in one chromium page (1600 x 1000); closed after."""
+
+    @contextlib.contextmanager
+    def serve(session, *, passcode: str | None = None):
+        from console.app import ConsoleApp
+        from console.browser import free_port, open_chromium
+
+        if shutil.which("chromium") is None:
+            pytest.fail("chromium is not installed (make test installs it: apt-get install chromium)")
+        app = ConsoleApp(session, host="127.0.0.1", port=free_port(), passcode=passcode)
+        app.start()
+        try:
+            with open_chromium() as browser:
+                page = browser.new_page(viewport={"width": 1600, "height": 1000})
+                page.goto(app.url)
+                yield app, page
+        finally:
+            app.close()
+
+    return serve

@@ -6,7 +6,6 @@ update, observer vs pilot, the threshold slider, e-stop, the record toggle; a sc
 
 import math
 import os
-import shutil
 import time
 from pathlib import Path
 
@@ -15,13 +14,11 @@ import pytest
 
 pytest.importorskip("playwright.sync_api")
 
-from console.app import ConsoleApp  # noqa: E402
-from console.browser import free_port, open_chromium, wait_until  # noqa: E402
+from console.browser import wait_until  # noqa: E402
 from console.session import Session  # noqa: E402
 from sim.scenario import load_scenario  # noqa: E402
 
 pytestmark = pytest.mark.slow
-CHROMIUM = shutil.which("chromium")
 # The README's screenshot is refreshed only on request, so a test run leaves the tree as it was.
 UPDATE_SCREENSHOT = os.environ.get("TILTSCAN_UPDATE_SCREENSHOT") == "1"
 README_SCREENSHOT = Path(__file__).resolve().parents[2] / "docs" / "images" / "console.png"
@@ -30,19 +27,9 @@ README_SCREENSHOT = Path(__file__).resolve().parents[2] / "docs" / "images" / "c
 
 
 @pytest.fixture(scope="module")
-def console():
-    if CHROMIUM is None:
-        pytest.fail("chromium is not installed (make test installs it: apt-get install chromium)")
-    session = Session(load_scenario("pool"))
-    app = ConsoleApp(session, host="127.0.0.1", port=free_port(), passcode="reef")
-    app.start()
-    try:
-        with open_chromium() as browser:
-            page = browser.new_page(viewport={"width": 1600, "height": 1000})
-            page.goto(app.url)
-            yield app, page
-    finally:
-        app.close()
+def console(chromium_console):
+    with chromium_console(Session(load_scenario("pool")), passcode="reef") as served:
+        yield served
 
 
 def _status(page) -> str:

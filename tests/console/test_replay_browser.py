@@ -4,36 +4,24 @@ timeline shows, the live-only controls are disabled, the seek slider moves the r
 One recording (made here by the real runner), one console and one browser for the module."""
 
 import re
-import shutil
 
 import pytest
 
 pytest.importorskip("playwright.sync_api")
 
-from console.app import ConsoleApp  # noqa: E402
-from console.browser import free_port, open_chromium, wait_until  # noqa: E402
+from console.browser import wait_until  # noqa: E402
 from console.session import Session  # noqa: E402
 
 pytestmark = pytest.mark.slow
-CHROMIUM = shutil.which("chromium")
 
 
 
 
 @pytest.fixture(scope="module")
-def console(pool_recording):
-    if CHROMIUM is None:
-        pytest.fail("chromium is not installed (make test installs it: apt-get install chromium)")
+def console(pool_recording, chromium_console):
     session = Session.from_recording(pool_recording, speed=0.0)  # what `tiltscan console --replay FILE --speed pause` builds
-    app = ConsoleApp(session, host="127.0.0.1", port=free_port())
-    app.start()
-    try:
-        with open_chromium() as browser:
-            page = browser.new_page(viewport={"width": 1600, "height": 1000})
-            page.goto(app.url)
-            yield app, page
-    finally:
-        app.close()
+    with chromium_console(session) as served:
+        yield served
 
 
 def _status(page) -> str:
