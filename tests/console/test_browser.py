@@ -24,8 +24,6 @@ UPDATE_SCREENSHOT = os.environ.get("TILTSCAN_UPDATE_SCREENSHOT") == "1"
 README_SCREENSHOT = Path(__file__).resolve().parents[2] / "docs" / "images" / "console.png"
 
 
-
-
 @pytest.fixture(scope="module")
 def console(chromium_console):
     with chromium_console(Session(load_scenario("pool")), passcode="reef") as served:
