@@ -27,7 +27,7 @@ from core.autonomy import exchange
 from sim.scenario import Scenario, ScenarioError
 from sim.simulator import Simulator
 
-__all__ = ["run_piers", "run_random_layouts", "scan_headings_rad", "pier_layout"]
+__all__ = ["run_piers", "run_random_layouts", "scan_headings_rad", "pier_layout", "truth_cylinders", "compare_with_truth"]
 
 
 def _sweep_period_s(config: Config) -> float:
@@ -120,13 +120,73 @@ def _match(truth: list[dict], estimates: list) -> list[tuple[dict, object | None
     return pairs
 
 
-def run_piers(scenario: Scenario, *, seed: int | None = None, config: Config | None = None, settle_tolerance_deg: float = 3.0) -> dict:
-    """Run the station-keeping scan and the cylinder fit; return the summary dict."""
-    truth = [
+def truth_cylinders(scenario: Scenario) -> list[dict]:
+    """The scenario's vertical cylinders as ``{"name", "center_m", "radius_m"}``."""
+    return [
         {"name": o.name or f"cylinder {i}", "center_m": o.center_m, "radius_m": o.radius_m}
         for i, o in enumerate(scenario.obstacles)
         if o.kind == "cylinder"
     ]
+
+
+def compare_with_truth(truth: list[dict], structures) -> dict:
+    """Fitted ``structures`` (:class:`core.perception.structures.Structure`) against the true
+    cylinders (:func:`truth_cylinders`), matched by nearest centre: ``piers`` (true and
+    estimated centre and diameter, and the diameter error, per true cylinder), ``spacings``
+    (between neighbours along the line of the true centres), ``max_error_m`` over both (None
+    unless every cylinder was found), ``all_found`` and ``extra_structures``."""
+    structures = list(structures)
+    pairs = _match(truth, structures)
+    piers = []
+    errors = []
+    for t, e in pairs:
+        row = {
+            "name": t["name"],
+            "true_center_m": [round(float(v), 4) for v in t["center_m"][:2]],
+            "true_diameter_m": round(2.0 * t["radius_m"], 4),
+            "est_center_m": None if e is None else [round(float(v), 4) for v in e.center_m[:2]],
+            "est_diameter_m": None if e is None else round(float(e.diameter_m), 4),
+            "error_m": None if e is None else round(abs(float(e.diameter_m) - 2.0 * t["radius_m"]), 4),
+        }
+        if e is not None:
+            errors.append(row["error_m"])
+        piers.append(row)
+    # Spacings between neighbours along the line the true centres lie on.
+    centres = np.array([t["center_m"][:2] for t, _ in pairs], dtype=float)
+    axis = np.array([1.0, 0.0])
+    if len(centres) > 1:
+        _, _, vt = np.linalg.svd(centres - centres.mean(axis=0))
+        axis = vt[0]
+    order = np.argsort(centres @ axis)
+    spacings = []
+    for a, b in zip(order[:-1], order[1:]):
+        (ta, ea), (tb, eb) = pairs[a], pairs[b]
+        true_m = float(np.hypot(*(np.array(ta["center_m"][:2]) - np.array(tb["center_m"][:2]))))
+        est_m = None
+        if ea is not None and eb is not None:
+            est_m = float(np.hypot(*(np.array(ea.center_m[:2]) - np.array(eb.center_m[:2]))))
+            errors.append(abs(est_m - true_m))
+        spacings.append(
+            {
+                "between": [ta["name"], tb["name"]],
+                "true_m": round(true_m, 4),
+                "est_m": None if est_m is None else round(est_m, 4),
+                "error_m": None if est_m is None else round(abs(est_m - true_m), 4),
+            }
+        )
+    matched = sum(e is not None for _, e in pairs)
+    return {
+        "piers": piers,
+        "spacings": spacings,
+        "max_error_m": round(max(errors), 4) if errors and matched == len(pairs) else None,
+        "all_found": matched == len(pairs),
+        "extra_structures": len(structures) - matched,
+    }
+
+
+def run_piers(scenario: Scenario, *, seed: int | None = None, config: Config | None = None, settle_tolerance_deg: float = 3.0) -> dict:
+    """Run the station-keeping scan and the cylinder fit; return the summary dict."""
+    truth = truth_cylinders(scenario)
     if not truth:
         raise ScenarioError(f"{scenario.source}: the piers experiment needs at least one vertical cylinder obstacle")
     config = config or scenario.config()
@@ -174,52 +234,9 @@ def run_piers(scenario: Scenario, *, seed: int | None = None, config: Config | N
     finally:
         sim.close()
 
-    pairs = _match(truth, structures)
-    piers = []
-    errors = []
-    for t, e in pairs:
-        row = {
-            "name": t["name"],
-            "true_center_m": [round(float(v), 4) for v in t["center_m"][:2]],
-            "true_diameter_m": round(2.0 * t["radius_m"], 4),
-            "est_center_m": None if e is None else [round(float(v), 4) for v in e.center_m[:2]],
-            "est_diameter_m": None if e is None else round(float(e.diameter_m), 4),
-            "error_m": None if e is None else round(abs(float(e.diameter_m) - 2.0 * t["radius_m"]), 4),
-        }
-        if e is not None:
-            errors.append(row["error_m"])
-        piers.append(row)
-    # Spacings between neighbours along the line the true centres lie on.
-    centres = np.array([t["center_m"][:2] for t, _ in pairs], dtype=float)
-    axis = np.array([1.0, 0.0])
-    if len(centres) > 1:
-        _, _, vt = np.linalg.svd(centres - centres.mean(axis=0))
-        axis = vt[0]
-    order = np.argsort(centres @ axis)
-    spacings = []
-    for a, b in zip(order[:-1], order[1:]):
-        (ta, ea), (tb, eb) = pairs[a], pairs[b]
-        true_m = float(np.hypot(*(np.array(ta["center_m"][:2]) - np.array(tb["center_m"][:2]))))
-        est_m = None
-        if ea is not None and eb is not None:
-            est_m = float(np.hypot(*(np.array(ea.center_m[:2]) - np.array(eb.center_m[:2]))))
-            errors.append(abs(est_m - true_m))
-        spacings.append(
-            {
-                "between": [ta["name"], tb["name"]],
-                "true_m": round(true_m, 4),
-                "est_m": None if est_m is None else round(est_m, 4),
-                "error_m": None if est_m is None else round(abs(est_m - true_m), 4),
-            }
-        )
-    matched = sum(e is not None for _, e in pairs)
     return {
         "scenario": scenario.name,
-        "piers": piers,
-        "spacings": spacings,
-        "max_error_m": round(max(errors), 4) if errors and matched == len(pairs) else None,
-        "all_found": matched == len(pairs),
-        "extra_structures": len(structures) - matched,
+        **compare_with_truth(truth, structures),
         "cloud_points": len(cloud),
         "map_counts": perception.map.counts,
         "frames": perception.frames,
