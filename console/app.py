@@ -26,7 +26,7 @@ import numpy as np
 from console.access import Access, AccessError
 from console.session import REPLAY_FIXED, SPEEDS, Session
 from console.ui.controls import TUNABLES, config_value, control_spec
-from console.ui.panels import Plots, status_markdown
+from console.ui.panels import Plots, status_markdown, structures_markdown
 from console.ui.scene import SceneView
 from console.ui.sonar import PALETTES, render_fan
 from core.config import ConfigError
@@ -129,6 +129,11 @@ class ClientPanel:
             self.save.on_click(lambda e: self._do(lambda r: self._saved(s.save_config(self.save_path.value, role=r))))
             self.pilot_only += [self.scenario, self.switch, self.reset, self.save_path, self.save]
             self.live_only += [self.scenario, self.switch]
+        with gui.add_folder("Structures", order=43, expand_by_default=True):
+            self.measure = gui.add_button("Measure piers", hint="fit vertical cylinders to the map as it is now (the paper's Table 2); "
+                                          "the fits are drawn in the scene")
+            self.measure.on_click(lambda e: self._do(lambda r: s.measure_structures(role=r)))
+            self.structures_md = gui.add_markdown(structures_markdown(s.structures))
         self.pilot_only += list(self.controls.values())
         self._apply_role()
 
@@ -273,6 +278,9 @@ class ClientPanel:
                 i = int(np.argmin(np.linalg.norm(wps[:, :2] - p[:2], axis=1)))
                 self._do(lambda r: s.move_waypoint(i, p, role=r))
 
+    def show_structures(self, structures: dict | None) -> None:
+        self.structures_md.content = structures_markdown(structures)
+
     def sync(self, config, view) -> None:
         """Show the config in force (every client's controls follow any pilot's change)."""
         for path, h in self.controls.items():
@@ -398,6 +406,7 @@ class ConsoleApp:
         last_timeline = -math.inf
         recording = None
         seeking = False
+        structures_version = 0
         scenario_generation = self.session.scenario_generation
         while not self._stop.is_set():
             snap = self.session.wait_snapshot(seq, 0.25)
@@ -430,6 +439,11 @@ class ConsoleApp:
                     for p in panels:
                         p.show_time(snap)
                 seeking = snap.seek is not None
+                if snap.structures_version != structures_version:
+                    structures_version = snap.structures_version
+                    self.scene.draw_structures(snap.structures)
+                    for p in panels:
+                        p.show_structures(snap.structures)
                 if (snap.recording is not None) != recording:
                     recording = snap.recording is not None
                     for p in panels:

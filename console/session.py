@@ -56,7 +56,7 @@ from core.config import Config, ConfigError, save_config
 from core.geometry import quat_from_euler, sonar_pose
 from core.types import ConfigChange, Mission, SonarFrame, TiltAngle, VehicleEvent
 from core.vehicle import Vehicle
-from console.access import require_pilot
+from console.access import ROLES, require_pilot
 from console.chunks import ChunkBook
 
 __all__ = [
@@ -145,6 +145,8 @@ class Snapshot:
     seek: dict | None = None  # {"target_s", "progress"} while a seek runs
     recording: dict | None = None  # {"path", "bytes", "messages", "seconds"} while recording
     last_recording: dict | None = None  # the same, of the last recording closed, and "complete"
+    structures: dict | None = None  # the last structure measurement (see Session.measure_structures)
+    structures_version: int = 0
 
 
 class _Recording:
@@ -257,6 +259,9 @@ class Session:
         self.tick_wall_s: collections.deque = collections.deque(maxlen=100_000)
         self.errors: list[str] = []
         self.scenario_generation = 0
+        self.structures: dict | None = None
+        self.structures_version = 0
+        self._measuring: threading.Thread | None = None
         self._build()
 
     @classmethod
@@ -309,6 +314,9 @@ class Session:
             self.autonomy = Autonomy(self.config, waypoints_m=self.waypoints_m)
         self.mission_version = getattr(self, "mission_version", -1) + 1
         self.scenario_generation += 1
+        if self.structures is not None:  # measured on the map just cleared
+            self.structures = None
+            self.structures_version += 1
         self.chunks.clear()
         self._path: list[np.ndarray] = [np.array(s.start_m, dtype=float)]
         self._series: dict[str, collections.deque] = {}
@@ -627,6 +635,62 @@ class Session:
         what = "replay from the start" if self.replay is not None else "vehicle at its start"
         self._alert("info", "Reset", f"{self.scenario.name}: {what}, map cleared")
 
+    # -- structure measurement ------------------------------------------------------------------
+
+    def measure_structures(self, *, role: str) -> None:
+        """Fit vertical cylinders (bridge piers) to the map as it is now: the paper's Table 2
+        measurement (:func:`core.perception.structures.measure_structures`). The loop copies the
+        cloud at its next tick and a worker thread fits it, so the loop goes on; the result
+        comes as ``Snapshot.structures`` (with the errors against the scenario's true cylinders
+        on a simulated session) and an alert. Any role may ask, since it changes nothing; one
+        measurement at a time."""
+        if role not in ROLES:
+            raise ValueError(f"role: must be one of {ROLES}, got {role!r}")
+        self._queue(self._apply_measure)
+
+    def _apply_measure(self) -> None:
+        if self._measuring is not None and self._measuring.is_alive():
+            self._alert("warning", "Structures", "a measurement is still running")
+            return
+        from sim.experiments.piers import truth_cylinders
+
+        points = self.autonomy.perception.cloud().points_m  # a copy: the map goes on
+        truth = truth_cylinders(self.scenario) if self.replay is None else []
+        self._measuring = threading.Thread(target=self._measure, args=(points, self.vehicle.time_s, truth, self.scenario_generation),
+                                           name="tiltscan-structures", daemon=True)
+        self._measuring.start()
+
+    def _measure(self, points: np.ndarray, t_s: float, truth: list, generation: int) -> None:
+        from core.perception.structures import measure_structures
+        from sim.experiments.piers import compare_with_truth
+
+        t0 = time.perf_counter()
+        try:
+            fit = measure_structures(points, seed=0)
+        except (ValueError, RuntimeError) as exc:  # say what failed; the session goes on
+            self._alert("error", "Structures", f"the fit failed: {exc}")
+            return
+        versus = compare_with_truth(truth, fit.structures) if truth else None
+        rows = []
+        for st in fit.structures:
+            row = {"center_m": [round(float(v), 3) for v in st.center_m[:2]], "diameter_m": round(float(st.diameter_m), 3),
+                   "z_min_m": round(st.z_min_m, 2), "z_max_m": round(st.z_max_m, 2), "slices": st.slices,
+                   "true_diameter_m": None, "error_m": None}
+            for pier in [] if versus is None else versus["piers"]:  # the true cylinder this one was matched to
+                if pier["est_center_m"] is not None and np.allclose(pier["est_center_m"], st.center_m[:2], atol=1e-3):
+                    row.update(true_diameter_m=pier["true_diameter_m"], error_m=pier["error_m"])
+            rows.append(row)
+        result = {
+            "t_s": t_s, "points": int(len(points)), "elapsed_s": round(time.perf_counter() - t0, 2),
+            "structures": rows, "spacings_m": [round(float(v), 3) for v in fit.spacings_m], "truth": versus,
+        }
+        if generation != self.scenario_generation:  # a reset or a new scenario came in between
+            return
+        self.structures = result
+        self.structures_version += 1
+        worst = "" if versus is None or versus["max_error_m"] is None else f"; max error against the truth {versus['max_error_m']:.3f} m"
+        self._alert("info", "Structures", f"{len(fit.structures)} found in {len(points)} points{worst}")
+
     # -- alerts and snapshots (read from any thread) ------------------------------------------
 
     def _alert(self, level: str, title: str, body: str) -> None:
@@ -896,6 +960,7 @@ class Session:
             seek=None if self._seek_target is None else {"target_s": self._seek_target, "progress": self._seek_progress()},
             recording=None if self._recording is None else self._recording.status(),
             last_recording=self.last_recording,
+            structures=self.structures, structures_version=self.structures_version,
         )
 
     def _seek_progress(self) -> float:

@@ -9,7 +9,7 @@ import numpy as np
 
 from console.session import Snapshot
 
-__all__ = ["status_markdown", "Plots"]
+__all__ = ["status_markdown", "structures_markdown", "Plots"]
 
 
 def _fmt(v, unit: str = "", digits: int = 2) -> str:
@@ -46,6 +46,25 @@ def status_markdown(snap: Snapshot) -> str:
         f"mission: {mission} · nearest obstacle {_fmt(snap.clearance_m, ' m')} · collisions {snap.collisions}  \n"
         f"failsafe: {fails}"
     )
+
+
+def structures_markdown(structures: dict | None) -> str:
+    """The last structure measurement as a table: centre and diameter of each fitted cylinder
+    (and, on a simulated session, the true diameter and the error), then the spacings."""
+    if structures is None:
+        return "no measurement yet"
+    found = structures["structures"]
+    head = f"{len(found)} found in {structures['points']} points at {structures['t_s']:.1f} s ({structures['elapsed_s']:.2f} s)"
+    if not found:
+        return head
+    lines = [head, "", "| centre x, y [m] | diameter [m] | true [m] | error [m] |", "|---|---|---|---|"]
+    for st in found:
+        true = "-" if st.get("true_diameter_m") is None else f"{st['true_diameter_m']:.3f}"
+        err = "-" if st.get("error_m") is None else f"{st['error_m']:.3f}"
+        lines.append(f"| {st['center_m'][0]:.2f}, {st['center_m'][1]:.2f} | {st['diameter_m']:.3f} | {true} | {err} |")
+    if structures["spacings_m"]:
+        lines += ["", "spacings [m]: " + ", ".join(f"{v:.3f}" for v in structures["spacings_m"])]
+    return "\n".join(lines)
 
 
 _SCALES = {"x": {"time": False, "auto": True}}  # sim seconds, not dates

@@ -1,6 +1,7 @@
 """The 3D scene: the world (true obstacles can be hidden), the ROV with its sonar fan at the
 current tilt, the cloud coloured by depth (float32, drawn chunk by chunk), the planned B-spline,
-the A* guides, the MPC's predicted horizon, the travelled path and the mission's waypoints.
+the A* guides, the MPC's predicted horizon, the travelled path, the mission's waypoints and the
+last structure measurement (fitted cylinders).
 
 World frame W is z up (DESIGN.md), so the scene's up direction is +z. Everything here is
 broadcast (``server.scene``): every client sees the same scene, and a client joining later gets
@@ -67,7 +68,7 @@ class SceneView:
         self._floor_depth_m = 10.0
         self.points_drawn = 0
         # node name -> handle, by group, so that a group can be removed as a whole
-        self._groups: dict[str, dict[str, object]] = {g: {} for g in ("world", "obstacles", "rov", "plan", "guides", "path", "mission")}
+        self._groups: dict[str, dict[str, object]] = {g: {} for g in ("world", "obstacles", "rov", "plan", "guides", "path", "mission", "structures")}
         self.scene.set_up_direction("+z")
 
     def _put(self, group: str, handle):
@@ -142,6 +143,20 @@ class SceneView:
         for b in (-hh, hh):
             segs.append([ray(b, -vh), ray(b, vh)])
         return np.array(segs, dtype=np.float32)
+
+    def draw_structures(self, structures: dict | None) -> None:
+        """The last structure measurement: each fitted cylinder over the height of its inliers,
+        translucent orange, labelled with its diameter."""
+        self._clear("structures")
+        for i, st in enumerate([] if structures is None else structures["structures"]):
+            x, y = st["center_m"]
+            z0, z1 = st["z_min_m"], st["z_max_m"]
+            height = max(z1 - z0, 0.1)
+            v, f = _cylinder_mesh(st["diameter_m"] / 2.0, height)
+            self._put("structures", self.scene.add_mesh_simple(f"/structures/{i}", v, f, color=(255, 140, 0), opacity=0.45,
+                                                                position=(x, y, 0.5 * (z0 + z1))))
+            self._put("structures", self.scene.add_label(f"/structures/{i}/label", f"{st['diameter_m']:.2f} m",
+                                                         position=(0.0, 0.0, 0.5 * height + 0.3)))
 
     def set_truth_visible(self, visible: bool) -> None:
         self.show_truth = bool(visible)

@@ -142,3 +142,19 @@ def test_the_record_toggle_records_the_session_to_a_file(console, tmp_path):
     wait_until(lambda: "last recording" in _status(page), 20, "the recording to be closed")
     report = check_recording(path)
     assert report["complete"] and report["messages_by_topic"]["/sonar/frame"] > 0
+
+
+def test_measure_piers_fits_and_draws_the_cylinders(console):
+    app, page = console
+    s = app.session
+    s.switch_scenario("piers", role="pilot")  # the set-up, through the session; the feature, through the page
+    wait_until(lambda: s.scenario.name == "piers", 10, "the piers scenario")
+    s.set_speed(math.inf, role="pilot")
+    wait_until(lambda: s.vehicle.time_s > 12.0, 60, "12 s of sim time (more than one sweep)")
+    s.set_speed(1.0, role="pilot")
+    page.get_by_text("Measure piers").click()
+    wait_until(lambda: s.structures is not None, 30, "the measurement")
+    found = s.structures["structures"]
+    assert found and any(st["error_m"] is not None and st["error_m"] < 0.1 for st in found), found
+    wait_until(lambda: page.get_by_text("true [m]").count() > 0, 15, "the table of fits in the panel")
+    wait_until(lambda: len(app.scene._groups["structures"]) == 2 * len(found), 15, "a cylinder and a label per fit in the scene")

@@ -225,3 +225,27 @@ def test_speed_is_checked():
         Session._check_speed(-1.0)
     with pytest.raises(ValueError, match="speed"):
         Session._check_speed(math.nan)
+
+
+@pytest.mark.slow
+def test_measure_structures_runs_beside_the_loop_and_a_reset_clears_it():
+    s = Session(load_scenario("piers"), speed=0.0)
+    try:
+        with pytest.raises(ValueError, match="role"):
+            s.measure_structures(role="guest")
+        for _ in range(int(15.0 / s.dt_s)):  # 15 s: more than one sweep of the head
+            s.tick()
+        s.measure_structures(role="observer")  # any role: it changes nothing
+        s._drain_commands()
+        while s._measuring.is_alive():
+            s.tick()  # the loop goes on while the fit runs
+        (pier,) = s.structures["structures"]  # the ROV faces pier II only
+        assert pier["true_diameter_m"] == pytest.approx(1.973) and pier["error_m"] < 0.1
+        assert s.structures["points"] > 1000 and s.structures_version == 1
+        alerts, _ = s.alerts_since(0)
+        assert alerts[-1].title == "Structures" and "1 found" in alerts[-1].body
+        s.reset(role="pilot")
+        s._drain_commands()
+        assert s.structures is None and s.structures_version == 2
+    finally:
+        s.close()
