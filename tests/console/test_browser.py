@@ -1,8 +1,8 @@
 """The console in a real browser (Debian's chromium driven by Playwright), on the real session.
 
 One console and one browser serve every test of this module, in order: connect, the views
-update, observer vs pilot, the threshold slider, e-stop, the record toggle; a screenshot is taken on the way
-(``TILTSCAN_UPDATE_SCREENSHOT=1`` writes it to the README's ``docs/images/console.png``)."""
+update, observer vs pilot, the threshold slider, e-stop, the record toggle, measuring piers; screenshots are taken on the way
+(``TILTSCAN_UPDATE_SCREENSHOT=1`` writes them to the README's ``docs/images/console*.png``)."""
 
 import math
 import os
@@ -144,7 +144,7 @@ def test_the_record_toggle_records_the_session_to_a_file(console, tmp_path):
     assert report["complete"] and report["messages_by_topic"]["/sonar/frame"] > 0
 
 
-def test_measure_piers_fits_and_draws_the_cylinders(console):
+def test_measure_piers_fits_and_draws_the_cylinders(console, tmp_path):
     app, page = console
     s = app.session
     s.switch_scenario("piers", role="pilot")  # the set-up, through the session; the feature, through the page
@@ -158,3 +158,14 @@ def test_measure_piers_fits_and_draws_the_cylinders(console):
     assert found and any(st["error_m"] is not None and st["error_m"] < 0.1 for st in found), found
     wait_until(lambda: page.get_by_text("true [m]").count() > 0, 15, "the table of fits in the panel")
     wait_until(lambda: len(app.scene._groups["structures"]) == 2 * len(found), 15, "a cylinder and a label per fit in the scene")
+    for panel in app.panels():  # a view of the measured pier, for the README
+        panel.client.camera.position = (-7.0, -10.0, 2.0)
+        panel.client.camera.look_at = (0.0, 0.0, -4.0)
+    page.get_by_text("Recording", exact=True).first.click()  # fold what an earlier test opened
+    page.get_by_text("Perception", exact=True).first.click()
+    page.wait_for_timeout(6500)  # the notifications close themselves
+    page.get_by_text("true [m]").first.scroll_into_view_if_needed()
+    page.wait_for_timeout(1000)
+    shot = README_SCREENSHOT.with_name("console_piers.png") if UPDATE_SCREENSHOT else tmp_path / "console_piers.png"
+    page.screenshot(path=str(shot))
+    assert shot.stat().st_size > 50_000
