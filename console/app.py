@@ -116,8 +116,12 @@ class ClientPanel:
             self.click_depth = gui.add_number("click depth z [m]", -4.0, min=-s.scenario.floor_depth_m, max=0.0, step=0.1)
             self.clear = gui.add_button("Clear waypoints (hold here)")
             self.clear.on_click(lambda e: self._do(lambda r: s.set_waypoints([], role=r)))
-            self.pilot_only += [self.click_mode, self.click_depth, self.clear]
-            self.live_only += [self.click_mode, self.click_depth, self.clear]
+            start_heading = s.scenario.start_yaw_deg
+            self.heading = gui.add_number("hold heading [deg]", start_heading, min=-180.0, max=360.0, step=1.0,
+                                          hint="while holding station: turn in place to this yaw (counter-clockwise from +x)")
+            self.heading.on_update(self._on_heading)
+            self.pilot_only += [self.click_mode, self.click_depth, self.clear, self.heading]
+            self.live_only += [self.click_mode, self.click_depth, self.clear, self.heading]
         with gui.add_folder("Scenario", order=42, expand_by_default=False):
             self.scenario = gui.add_dropdown("scenario", app.scenario_choices, initial_value=app.scenario_choices[0])
             self.switch = gui.add_button("Load scenario")
@@ -242,6 +246,11 @@ class ClientPanel:
     def sync_recording(self, recording: bool) -> None:
         if self.app.session.replay is None and self.record.value != recording:
             self.record.value = recording
+
+    def _on_heading(self, event) -> None:
+        if event.client is None:
+            return
+        self._do(lambda r: self.app.session.set_hold_heading(float(self.heading.value), role=r))
 
     def _on_speed(self, event) -> None:
         if event.client is None:
@@ -419,6 +428,8 @@ class ConsoleApp:
                     scenario_generation = snap.scenario_generation
                     self.scene.build_world(self.session.scenario, snap.config)
                     last_frame = None
+                    for p in self.panels():
+                        p.heading.value = self.session.scenario.start_yaw_deg
                 self.status.content = status_markdown(snap)
                 if snap.fan_image is not None and (snap.fan_image is not last_frame or self._view_version != view_version):
                     last_frame = snap.fan_image

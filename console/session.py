@@ -577,6 +577,24 @@ class Session:
         wps[int(index)] = np.asarray(point_m, dtype=float).reshape(3)
         self.set_waypoints(wps, role=role)
 
+    def set_hold_heading(self, heading_deg: float, *, role: str) -> None:
+        """Turn in place to ``heading_deg`` (yaw in W, degrees, counter-clockwise from +x) while
+        holding station, e.g. to sweep each pier of a bridge in turn."""
+        require_pilot(role, "heading")
+        self._refuse_in_replay("heading")
+        if isinstance(heading_deg, bool) or not isinstance(heading_deg, (int, float)) or not math.isfinite(heading_deg):
+            raise ValueError(f"heading: must be a finite number of degrees, got {heading_deg!r}")
+        self._queue(lambda: self._apply_heading(math.radians(float(heading_deg))))
+
+    def _apply_heading(self, yaw_rad: float) -> None:
+        a = self.autonomy
+        if a.hold_m is None:
+            self._alert("warning", "Heading", "only while holding station: clear the waypoints first")
+            return
+        a.set_mission(hold_m=a.hold_m, hold_yaw_rad=yaw_rad)
+        if self._recording is not None:
+            self._recording.write(Mission(self.vehicle.time_s, waypoints_m=a.waypoints_m, hold_m=a.hold_m, hold_yaw_rad=a.hold_yaw_rad))
+
     def _check_in_water(self, wps: np.ndarray) -> None:
         sx, sy, _ = self.scenario.world_size_m
         for i, (x, y, z) in enumerate(wps):

@@ -158,13 +158,33 @@ def test_measure_piers_fits_and_draws_the_cylinders(console, tmp_path):
     assert found and any(st["error_m"] is not None and st["error_m"] < 0.1 for st in found), found
     wait_until(lambda: page.get_by_text("true [m]").count() > 0, 15, "the table of fits in the panel")
     wait_until(lambda: len(app.scene._groups["structures"]) == 2 * len(found), 15, "a cylinder and a label per fit in the scene")
-    for panel in app.panels():  # a view of the measured pier, for the README
-        panel.client.camera.position = (-7.0, -10.0, 2.0)
-        panel.client.camera.look_at = (0.0, 0.0, -4.0)
-    page.get_by_text("Recording", exact=True).first.click()  # fold what an earlier test opened
+
+    # turn in place to pier III (39.4 deg from the station), sweep it, measure again: two piers
+    page.get_by_text("Mission", exact=True).first.click()  # open the folder
+    field = page.locator("label", has_text="hold heading").locator("xpath=ancestor::div[2]//input")
+    field.fill("39")
+    field.press("Tab")
+    wait_until(lambda: abs(math.degrees(s.autonomy.hold_yaw_rad) - 39.0) < 1e-6, 10, "the heading in the autonomy")
+    t0 = s.vehicle.time_s
+    s.set_speed(math.inf, role="pilot")
+    wait_until(lambda: s.vehicle.time_s > t0 + 15.0, 60, "15 s more of sim time")
+    s.set_speed(1.0, role="pilot")
+    version = s.structures_version
+    page.get_by_text("Measure piers").click()
+    wait_until(lambda: s.structures_version > version, 30, "the second measurement")
+    found = s.structures["structures"]
+    assert len(found) == 2 and all(st["error_m"] < 0.1 for st in found), found
+    wait_until(lambda: page.get_by_text("spacings [m]").count() > 0, 15, "the spacing in the panel")
+    wait_until(lambda: len(app.scene._groups["structures"]) == 4, 15, "both fits in the scene")
+
+    for panel in app.panels():  # a view of the measured piers, for the README
+        panel.client.camera.position = (-3.0, -13.0, 2.5)
+        panel.client.camera.look_at = (3.5, 0.0, -4.0)
+    page.get_by_text("Mission", exact=True).first.click()  # fold what this and earlier tests opened
+    page.get_by_text("Recording", exact=True).first.click()
     page.get_by_text("Perception", exact=True).first.click()
     page.wait_for_timeout(6500)  # the notifications close themselves
-    page.get_by_text("true [m]").first.scroll_into_view_if_needed()
+    page.get_by_text("spacings [m]").first.scroll_into_view_if_needed()
     page.wait_for_timeout(1000)
     shot = README_SCREENSHOT.with_name("console_piers.png") if UPDATE_SCREENSHOT else tmp_path / "console_piers.png"
     page.screenshot(path=str(shot))

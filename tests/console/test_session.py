@@ -244,8 +244,26 @@ def test_measure_structures_runs_beside_the_loop_and_a_reset_clears_it():
         assert s.structures["points"] > 1000 and s.structures_version == 1
         alerts, _ = s.alerts_since(0)
         assert alerts[-1].title == "Structures" and "1 found" in alerts[-1].body
+        # turn to pier III (bearing 39.4 deg from the station), sweep, measure again: two piers
+        # and the spacing between them, as the paper's Table 2 is made
+        with pytest.raises(AccessError):
+            s.set_hold_heading(39.4, role="observer")
+        with pytest.raises(ValueError, match="heading"):
+            s.set_hold_heading(float("nan"), role="pilot")
+        s.set_hold_heading(39.4, role="pilot")
+        s._drain_commands()
+        for _ in range(int(20.0 / s.dt_s)):
+            s.tick()
+        s.measure_structures(role="observer")
+        s._drain_commands()
+        while s._measuring.is_alive():
+            s.tick()
+        found = s.structures["structures"]
+        assert len(found) == 2 and all(p["error_m"] < 0.1 for p in found), found
+        (spacing,) = s.structures["spacings_m"]
+        assert spacing == pytest.approx(6.702, abs=0.1)
         s.reset(role="pilot")
         s._drain_commands()
-        assert s.structures is None and s.structures_version == 2
+        assert s.structures is None and s.structures_version == 3
     finally:
         s.close()
