@@ -261,6 +261,7 @@ class Session:
         self.scenario_generation = 0
         self.structures: dict | None = None
         self.structures_version = 0
+        self._structures_lock = threading.Lock()  # the loop clears, the fitting thread sets
         self._measuring: threading.Thread | None = None
         self._build()
 
@@ -314,9 +315,10 @@ class Session:
             self.autonomy = Autonomy(self.config, waypoints_m=self.waypoints_m)
         self.mission_version = getattr(self, "mission_version", -1) + 1
         self.scenario_generation += 1
-        if self.structures is not None:  # measured on the map just cleared
-            self.structures = None
-            self.structures_version += 1
+        with self._structures_lock:
+            if self.structures is not None:  # measured on the map just cleared
+                self.structures = None
+                self.structures_version += 1
         self.chunks.clear()
         self._path: list[np.ndarray] = [np.array(s.start_m, dtype=float)]
         self._series: dict[str, collections.deque] = {}
@@ -702,10 +704,11 @@ class Session:
             "t_s": t_s, "points": int(len(points)), "elapsed_s": round(time.perf_counter() - t0, 2),
             "structures": rows, "spacings_m": [round(float(v), 3) for v in fit.spacings_m], "truth": versus,
         }
-        if generation != self.scenario_generation:  # a reset or a new scenario came in between
-            return
-        self.structures = result
-        self.structures_version += 1
+        with self._structures_lock:
+            if generation != self.scenario_generation:  # a reset or a new scenario came in between
+                return
+            self.structures = result
+            self.structures_version += 1
         worst = "" if versus is None or versus["max_error_m"] is None else f"; max error against the truth {versus['max_error_m']:.3f} m"
         self._alert("info", "Structures", f"{len(fit.structures)} found in {len(points)} points{worst}")
 
