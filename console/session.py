@@ -42,9 +42,12 @@ from __future__ import annotations
 import collections
 import gc
 import math
+import multiprocessing
 import queue
 import threading
 import time
+from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
@@ -200,6 +203,27 @@ class _Recording:
         return self.error
 
 
+def _fit_structures(points: np.ndarray, truth: list) -> tuple[list, list, dict | None]:
+    """Run in the session's fitting process: vertical cylinders in ``points`` (N, 3) [m], as rows
+    for the views (each with the true diameter and error of the cylinder it matches, when
+    ``truth`` lists the scenario's), the spacings [m] and the whole comparison (or None)."""
+    from core.perception.structures import measure_structures
+    from sim.experiments.piers import compare_with_truth
+
+    fit = measure_structures(points, seed=0)
+    versus = compare_with_truth(truth, fit.structures) if truth else None
+    rows = []
+    for st in fit.structures:
+        row = {"center_m": [round(float(v), 3) for v in st.center_m[:2]], "diameter_m": round(float(st.diameter_m), 3),
+               "z_min_m": round(st.z_min_m, 2), "z_max_m": round(st.z_max_m, 2), "slices": st.slices,
+               "true_diameter_m": None, "error_m": None}
+        for pier in [] if versus is None else versus["piers"]:  # the true cylinder this one was matched to
+            if pier["est_center_m"] is not None and np.allclose(pier["est_center_m"], st.center_m[:2], atol=1e-3):
+                row.update(true_diameter_m=pier["true_diameter_m"], error_m=pier["error_m"])
+        rows.append(row)
+    return rows, [round(float(v), 3) for v in fit.spacings_m], versus
+
+
 def _default_vehicle(scenario, config: Config, seed: int | None) -> Vehicle:
     from sim.simulator import Simulator
 
@@ -262,7 +286,8 @@ class Session:
         self.structures: dict | None = None
         self.structures_version = 0
         self._structures_lock = threading.Lock()  # the loop clears, the fitting thread sets
-        self._measuring: threading.Thread | None = None
+        self._measuring: threading.Thread | None = None  # waits for the fitting process
+        self._fit_pool: ProcessPoolExecutor | None = None
         self._build()
 
     @classmethod
@@ -660,7 +685,7 @@ class Session:
     def measure_structures(self, *, role: str) -> None:
         """Fit vertical cylinders (bridge piers) to the map as it is now: the paper's Table 2
         measurement (:func:`core.perception.structures.measure_structures`). The loop copies the
-        cloud at its next tick and a worker thread fits it, so the loop goes on; the result
+        cloud at its next tick and a child process fits it, so the loop goes on; the result
         comes as ``Snapshot.structures`` (with the errors against the scenario's true cylinders
         on a simulated session) and an alert. Any role may ask, since it changes nothing; one
         measurement at a time."""
@@ -681,36 +706,28 @@ class Session:
         self._measuring.start()
 
     def _measure(self, points: np.ndarray, t_s: float, truth: list, generation: int) -> None:
-        from core.perception.structures import measure_structures
-        from sim.experiments.piers import compare_with_truth
-
         t0 = time.perf_counter()
-        try:
-            fit = measure_structures(points, seed=0)
-        except (ValueError, RuntimeError) as exc:  # say what failed; the session goes on
-            self._alert("error", "Structures", f"the fit failed: {exc}")
+        try:  # in a child process: the fit is CPU-bound and would hold the loop's interpreter lock
+            rows, spacings, versus = self._fit_process().submit(_fit_structures, points, truth).result()
+        except Exception as exc:  # noqa: BLE001 - a bad cloud, or a child that died: say so, go on
+            self._fit_pool = None if isinstance(exc, BrokenProcessPool) else self._fit_pool
+            self._alert("error", "Structures", f"the fit failed: {type(exc).__name__}: {exc}")
             return
-        versus = compare_with_truth(truth, fit.structures) if truth else None
-        rows = []
-        for st in fit.structures:
-            row = {"center_m": [round(float(v), 3) for v in st.center_m[:2]], "diameter_m": round(float(st.diameter_m), 3),
-                   "z_min_m": round(st.z_min_m, 2), "z_max_m": round(st.z_max_m, 2), "slices": st.slices,
-                   "true_diameter_m": None, "error_m": None}
-            for pier in [] if versus is None else versus["piers"]:  # the true cylinder this one was matched to
-                if pier["est_center_m"] is not None and np.allclose(pier["est_center_m"], st.center_m[:2], atol=1e-3):
-                    row.update(true_diameter_m=pier["true_diameter_m"], error_m=pier["error_m"])
-            rows.append(row)
-        result = {
-            "t_s": t_s, "points": int(len(points)), "elapsed_s": round(time.perf_counter() - t0, 2),
-            "structures": rows, "spacings_m": [round(float(v), 3) for v in fit.spacings_m], "truth": versus,
-        }
+        result = {"t_s": t_s, "points": int(len(points)), "elapsed_s": round(time.perf_counter() - t0, 2),
+                  "structures": rows, "spacings_m": spacings, "truth": versus}
         with self._structures_lock:
             if generation != self.scenario_generation:  # a reset or a new scenario came in between
                 return
             self.structures = result
             self.structures_version += 1
         worst = "" if versus is None or versus["max_error_m"] is None else f"; max error against the truth {versus['max_error_m']:.3f} m"
-        self._alert("info", "Structures", f"{len(fit.structures)} found in {len(points)} points{worst}")
+        self._alert("info", "Structures", f"{len(rows)} found in {len(points)} points{worst}")
+
+    def _fit_process(self) -> ProcessPoolExecutor:
+        """One child process for the fits, started at the first (its imports take a second or two)."""
+        if self._fit_pool is None:
+            self._fit_pool = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"))
+        return self._fit_pool
 
     # -- alerts and snapshots (read from any thread) ------------------------------------------
 
@@ -754,6 +771,9 @@ class Session:
         self._drain_commands(closing=True)  # a recording started or stopped just before
         self._close_recording("the console stopped")
         self.vehicle.close()
+        if self._fit_pool is not None:
+            self._fit_pool.shutdown(wait=False, cancel_futures=True)
+            self._fit_pool = None
         gc.unfreeze()  # the loop froze the setup's objects; a closed session's may be collected
 
     @property
