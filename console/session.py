@@ -212,15 +212,12 @@ def _fit_structures(points: np.ndarray, truth: list) -> tuple[list, list, dict |
 
     fit = measure_structures(points, seed=0)
     versus = compare_with_truth(truth, fit.structures) if truth else None
-    rows = []
-    for st in fit.structures:
-        row = {"center_m": [round(float(v), 3) for v in st.center_m[:2]], "diameter_m": round(float(st.diameter_m), 3),
-               "z_min_m": round(st.z_min_m, 2), "z_max_m": round(st.z_max_m, 2), "slices": st.slices,
-               "true_diameter_m": None, "error_m": None}
-        for pier in [] if versus is None else versus["piers"]:  # the true cylinder this one was matched to
-            if pier["est_center_m"] is not None and np.allclose(pier["est_center_m"], st.center_m[:2], atol=1e-3):
-                row.update(true_diameter_m=pier["true_diameter_m"], error_m=pier["error_m"])
-        rows.append(row)
+    rows = [{"center_m": [round(float(v), 3) for v in st.center_m[:2]], "diameter_m": round(float(st.diameter_m), 3),
+             "z_min_m": round(st.z_min_m, 2), "z_max_m": round(st.z_max_m, 2), "slices": st.slices,
+             "true_diameter_m": None, "error_m": None} for st in fit.structures]
+    for pier in [] if versus is None else versus["piers"]:  # each true cylinder, onto the fit matched to it
+        if pier["structure_index"] is not None:
+            rows[pier["structure_index"]].update(true_diameter_m=pier["true_diameter_m"], error_m=pier["error_m"])
     return rows, [round(float(v), 3) for v in fit.spacings_m], versus
 
 
@@ -710,7 +707,9 @@ class Session:
         try:  # in a child process: the fit is CPU-bound and would hold the loop's interpreter lock
             rows, spacings, versus = self._fit_process().submit(_fit_structures, points, truth).result()
         except Exception as exc:  # noqa: BLE001 - a bad cloud, or a child that died: say so, go on
-            self._fit_pool = None if isinstance(exc, BrokenProcessPool) else self._fit_pool
+            if isinstance(exc, BrokenProcessPool):  # the next fit starts a new child
+                self._fit_pool.shutdown(wait=False, cancel_futures=True)
+                self._fit_pool = None
             self._alert("error", "Structures", f"the fit failed: {type(exc).__name__}: {exc}")
             return
         result = {"t_s": t_s, "points": int(len(points)), "elapsed_s": round(time.perf_counter() - t0, 2),

@@ -132,16 +132,19 @@ def truth_cylinders(scenario: Scenario) -> list[dict]:
 def compare_with_truth(truth: list[dict], structures) -> dict:
     """Fitted ``structures`` (:class:`core.perception.structures.Structure`) against the true
     cylinders (:func:`truth_cylinders`), matched by nearest centre: ``piers`` (true and
-    estimated centre and diameter, and the diameter error, per true cylinder), ``spacings``
+    estimated centre and diameter, the diameter error, and ``structure_index``, the position in
+    ``structures`` of the fit matched to it, per true cylinder), ``spacings``
     (between neighbours along the line of the true centres), ``max_error_m`` over both (None
     unless every cylinder was found), ``all_found`` and ``extra_structures``."""
     structures = list(structures)
     pairs = _match(truth, structures)
     piers = []
     errors = []
+    index = {id(e): i for i, e in enumerate(structures)}
     for t, e in pairs:
         row = {
             "name": t["name"],
+            "structure_index": None if e is None else index[id(e)],
             "true_center_m": [round(float(v), 4) for v in t["center_m"][:2]],
             "true_diameter_m": round(2.0 * t["radius_m"], 4),
             "est_center_m": None if e is None else [round(float(v), 4) for v in e.center_m[:2]],
