@@ -117,6 +117,8 @@ class Occupancy:
         top = float(config.ceiling_z_m) - self.origin_m[2]
         self._band = (z_lo < infl - 1e-9) | (z_lo + res > top - infl + 1e-9)
         self._near_band = (z_lo < outer - 1e-9) | (z_lo + res > top - outer + 1e-9)
+        # the class of an empty cell at each z index: what clear() and sync() reset cells to
+        self._band_classes = np.where(self._band, BLOCKED, np.where(self._near_band, NEAR, FREE)).astype(np.uint8)
         self._occ = np.zeros(self.shape, dtype=bool)
         self._cls_pad = np.full(self.padded_shape, BLOCKED, dtype=np.uint8)
         self.version = 0
@@ -130,8 +132,7 @@ class Occupancy:
         self._occ[:] = False
         r = self.pad
         self._cls_pad[:] = BLOCKED
-        band = np.where(self._band, BLOCKED, np.where(self._near_band, NEAR, FREE)).astype(np.uint8)
-        self._cls_pad[r:-r, r:-r, r:-r] = band[None, None, :]
+        self._cls_pad[r:-r, r:-r, r:-r] = self._band_classes[None, None, :]
         self.version += 1
 
     def rebuild(self, points_m) -> int:
@@ -234,8 +235,7 @@ class Occupancy:
         dilate the occupied cells marked in ``sources_flat_mask`` (flat bool)."""
         r = self.pad
         inner = self._cls_pad[r:-r, r:-r, r:-r]
-        band = np.where(self._band, BLOCKED, np.where(self._near_band, NEAR, FREE)).astype(np.uint8)
-        inner[reset] = np.broadcast_to(band, self.shape)[reset]
+        inner[reset] = np.broadcast_to(self._band_classes, self.shape)[reset]
         sources = np.flatnonzero(sources_flat_mask)
         if sources.size:
             self._dilate(sources)
