@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import time
 
 import numpy as np
 import pytest
@@ -148,7 +147,7 @@ def test_outside_the_fan_is_zero():
     assert np.all(fan[inner] == 255)
 
 
-def test_maps_are_built_once_and_render_is_fast(renderer):
+def test_maps_are_built_once(renderer):
     maps = renderer.maps
     ids = tuple(id(m) for m in maps)
     polar = np.random.default_rng(1).integers(0, 256, (SPEC.n_bins, SPEC.n_beams), dtype=np.uint8)
@@ -158,13 +157,9 @@ def test_maps_are_built_once_and_render_is_fast(renderer):
     assert tuple(id(m) for m in renderer.maps) == ids
     assert renderer.maps[0] is maps[0] and renderer.maps[1] is maps[1]
     big = FanRenderer(SonarSpec(), height_px=512)
-    frame = np.zeros((512, 512), np.uint8)
-    times = []
-    for _ in range(10):
-        t0 = time.perf_counter()
-        big.render(frame)
-        times.append(time.perf_counter() - t0)
-    assert float(np.median(times)) < 0.02  # ~0.6 ms measured; generous for a busy machine
+    big_maps = tuple(id(m) for m in big.maps)
+    big.render(np.zeros((512, 512), np.uint8))
+    assert tuple(id(m) for m in big.maps) == big_maps  # a render reuses the tables it built
 
 
 def test_float_input_is_clipped(renderer):

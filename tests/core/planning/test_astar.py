@@ -1,6 +1,5 @@
 """Budgeted 3D A*: paths through free cells, clear failures, the node and time budgets."""
 
-import time
 
 import numpy as np
 import pytest
@@ -49,11 +48,11 @@ def test_enclosed_goal_fails_with_a_reason_within_the_node_budget(build):
 def test_time_budget_stops_the_search(build):
     occ = Occupancy(build.config())
     occ.add(build.box_shell([2.0, -1.5, -6.5], [5.0, 1.5, -3.5]))
-    t0 = time.perf_counter()
     r = astar(occ, [-6.0, 0.0, -5.0], [3.5, 0.0, -5.0], max_nodes=10_000_000, time_budget_ms=20.0)
-    elapsed_ms = 1e3 * (time.perf_counter() - t0)
+    # The budget, not the node limit, ended it: how soon after 20 ms is a benchmark figure
+    # (`tiltscan bench planner`), not something a unit test can assert on a loaded machine.
     assert not r.ok and "time budget" in r.reason
-    assert 20.0 <= r.elapsed_ms < 200.0 and elapsed_ms < 250.0
+    assert r.elapsed_ms >= 20.0 and 0 < r.expanded < 10_000_000
 
 
 def test_no_time_budget_leaves_only_the_node_budget(build):

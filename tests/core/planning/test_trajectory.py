@@ -1,7 +1,6 @@
 """The Trajectory message: sampling everywhere (before, during, after), yaw, validation."""
 
 import math
-import time
 
 import numpy as np
 import pytest
@@ -56,13 +55,17 @@ def test_yaw_is_continuous_along_samples_and_wrapped_per_sample():
     assert ref.shape == (100, 4)
 
 
-def test_sampling_is_cheap():
+def test_sampling_a_horizon_equals_sampling_each_time():
+    # Vectorised horizon sampling (what the NMPC asks for every tick) gives what the scalar
+    # sampler gives at each time; its speed is a benchmark figure, not a unit test's.
     traj = Trajectory(np.random.default_rng(0).normal(size=(80, 3)), 0.9, 0.0)
     horizon = np.linspace(5.0, 6.0, 100)
-    t0 = time.perf_counter()
-    for _ in range(200):
-        traj.sample_many(horizon)
-    assert (time.perf_counter() - t0) / 200 < 2e-3  # well under the MPC's 50 ms tick
+    p, v, yaw = traj.sample_many(horizon)
+    for i in (0, 37, 99):
+        pi, vi, yi = traj.sample(float(horizon[i]))
+        np.testing.assert_allclose(p[i], pi, atol=1e-12)
+        np.testing.assert_allclose(v[i], vi, atol=1e-12)
+        assert abs(math.remainder(yaw[i] - yi, math.tau)) < 1e-9  # sample_many's yaw is unwrapped
 
 
 def test_hold_and_validation():
