@@ -8,10 +8,15 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import sys
 import time
+from pathlib import Path
 
-__all__ = ["main", "build_parser"]
+__all__ = ["build_parser", "configure_logging", "main"]
+
+LOG_FORMAT = "%(asctime)s %(levelname)-7s %(name)s: %(message)s"
+logger = logging.getLogger(__name__)
 
 
 class _Parser(argparse.ArgumentParser):
@@ -412,7 +417,48 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("file", nargs="?", help="scenario name or TOML file (check)")
     p.add_argument("--seed", type=int, default=None)
     p.set_defaults(func=_cmd_scenario)
+    _add_logging_options(parser, top=True)
+    for command in sub.choices.values():
+        _add_logging_options(command, top=False)
     return parser
+
+
+def _add_logging_options(p: argparse.ArgumentParser, *, top: bool) -> None:
+    """``-v`` and ``--log-file``, before or after the command's name (``tiltscan -v run`` or
+    ``tiltscan run -v``): only the top level gives defaults, so a command's own copy does not
+    overwrite what was given before it."""
+    p.add_argument("-v", "--verbose", action="count", default=0 if top else argparse.SUPPRESS,
+                   help="more log output on stderr: -v for info, -vv for debug (default: warnings and errors)")
+    p.add_argument("--log-file", metavar="PATH", default=None if top else argparse.SUPPRESS,
+                   help="also append the log, at debug level, to PATH")
+
+
+def configure_logging(*, verbosity: int = 0, log_file: str | Path | None = None) -> None:
+    """Set up the ``logging`` handlers for one command: stderr at warning (``verbosity`` 0), info
+    (1) or debug (2+), and ``log_file`` at debug. The library modules only create loggers."""
+    root = logging.getLogger()
+    for handler in list(root.handlers):
+        root.removeHandler(handler)
+        handler.close()
+    level = logging.WARNING if verbosity <= 0 else logging.INFO if verbosity == 1 else logging.DEBUG
+    stderr = logging.StreamHandler(sys.stderr)
+    stderr.setLevel(level)
+    stderr.setFormatter(logging.Formatter(LOG_FORMAT))
+    root.addHandler(stderr)
+    lowest = level
+    if log_file is not None:
+        path = Path(log_file)
+        try:
+            handler = logging.FileHandler(path, encoding="utf-8")
+        except OSError as exc:
+            raise ValueError(f"--log-file: cannot open {path}: {exc.strerror or exc}") from exc
+        handler.setLevel(logging.DEBUG)
+        handler.setFormatter(logging.Formatter(LOG_FORMAT))
+        root.addHandler(handler)
+        lowest = logging.DEBUG
+    root.setLevel(lowest)
+    for noisy in ("websockets", "asyncio", "matplotlib", "PIL"):
+        logging.getLogger(noisy).setLevel(max(lowest, logging.INFO))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -429,8 +475,14 @@ def main(argv: list[str] | None = None) -> int:
     if getattr(args, "seconds", 1.0) is not None and getattr(args, "seconds", 1.0) <= 0:
         parser.error(f"--seconds: must be > 0, got {args.seconds}")
     try:
+        configure_logging(verbosity=args.verbose, log_file=args.log_file)
+    except ValueError as exc:
+        parser.error(str(exc))
+    logger.debug("tiltscan %s: %s", args.command, {k: v for k, v in vars(args).items() if k != "func"})
+    try:
         return args.func(args)
     except (ScenarioError, ConfigError, ValueError) as exc:
+        logger.debug("tiltscan %s failed", args.command, exc_info=True)
         print(f"tiltscan {args.command}: {exc}", file=sys.stderr)
         return 2
 

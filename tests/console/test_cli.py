@@ -76,3 +76,19 @@ def test_frontier_command_on_a_simulated_image(tmp_path):
     assert overlay.stat().st_size > 1000
     bad = _tiltscan("frontier", str(tmp_path / "missing.png"), "--range-m", "10", "--hfov-deg", "70")
     assert bad.returncode == 2 and "missing.png" in bad.stderr
+
+
+def test_verbose_and_log_file_before_or_after_the_command(tmp_path):
+    log = tmp_path / "tiltscan.log"
+    result = _tiltscan("scenario", "check", "pool", "--log-file", str(log))
+    assert result.returncode == 0, result.stderr
+    assert "DEBUG" in log.read_text() and "console.cli" in log.read_text()
+    assert "DEBUG" not in result.stderr  # stderr stays at warnings without -v
+    result = _tiltscan("-vv", "scenario", "check", "pool")
+    assert result.returncode == 0 and "DEBUG" in result.stderr
+
+
+def test_an_unwritable_log_file_is_a_usage_error_naming_it(tmp_path):
+    result = _tiltscan("scenario", "list", "--log-file", str(tmp_path / "missing" / "x.log"))
+    assert result.returncode == 2
+    assert "--log-file" in result.stderr and "missing" in result.stderr
