@@ -15,6 +15,7 @@ recording's span) and the ones that act on a live vehicle are disabled; on a liv
 
 from __future__ import annotations
 
+import logging
 import math
 import sys
 import threading
@@ -32,6 +33,8 @@ from console.ui.sonar import PALETTES, render_fan
 from core.config import ConfigError
 
 __all__ = ["ConsoleApp"]
+
+logger = logging.getLogger(__name__)
 
 _PLOT_PERIOD_S = 0.5  # plots re-send their whole window: 2 Hz is plenty for a 30 s window
 _TIMELINE_PERIOD_S = 0.25  # the seek slider follows the replay's time at 4 Hz
@@ -467,5 +470,6 @@ class ConsoleApp:
                 msg = f"{type(exc).__name__}: {exc}"
                 if msg not in self.errors:
                     self.errors.append(msg)
+                    logger.exception("a view failed (later failures of this kind are counted, not logged)")
             self.pushes += 1
             self.push_ms.append(1e3 * (time.perf_counter() - t0))
