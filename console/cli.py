@@ -69,7 +69,7 @@ def _cmd_run(args) -> int:
     estimator = None if args.estimator is None else args.estimator == "on"
     recorder = None
     if args.record:
-        from core.recording import Recorder
+        from core.io.recording import Recorder
 
         recorder = Recorder(args.record, compression=args.record_compression)
     try:
@@ -140,15 +140,15 @@ def _cmd_console(args) -> int:
 
 
 def _ros_topics(args):
-    from core.rosbag import RosTopics
+    from core.io.rosbag import RosTopics
 
     return RosTopics(sonar=args.sonar_topic, odometry=args.odom_topic, joint_states=args.joint_topic,
                      tilt_joint=args.tilt_joint, sonar_layout=args.sonar_layout)
 
 
 def _cmd_replay(args) -> int:
-    from core.recording import RecordingError
-    from core.replay import run_replay
+    from core.io.recording import RecordingError
+    from core.io.replay import run_replay
 
     config = None
     if args.config:
@@ -176,7 +176,7 @@ def _cmd_replay(args) -> int:
 
 
 def _cmd_recording(args) -> int:
-    from core.recording import RecordingError, check_recording
+    from core.io.recording import RecordingError, check_recording
 
     if args.action == "check":
         try:
@@ -196,8 +196,8 @@ def _cmd_recording(args) -> int:
                 print(f"  problem: {p}")
         return 0 if report["complete"] else 1
     if args.action == "export":
-        from core.recording import read_recording
-        from core.rosbag import export_ros2_bag
+        from core.io.recording import read_recording
+        from core.io.rosbag import export_ros2_bag
 
         if not args.ros2:
             print("tiltscan recording export: give --ros2 DIR", file=sys.stderr)
@@ -211,7 +211,7 @@ def _cmd_recording(args) -> int:
 
 
 def _add_ros_topic_options(p) -> None:
-    from core.rosbag import RosTopics
+    from core.io.rosbag import RosTopics
 
     d = RosTopics()
     p.add_argument("--sonar-topic", default=d.sonar, help=f"ROS 2 bags: the sonar topic (default {d.sonar})")

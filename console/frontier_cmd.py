@@ -58,7 +58,7 @@ def _overlay(image: np.ndarray, points, *, hfov_deg: float) -> np.ndarray:
 
 def _read_oculus(path: Path, ping: int):
     """The fan image and geometry of ping number ``ping`` of an Oculus SimplePingResult file."""
-    from core.oculus import OculusError, ping_to_frame, read_pings
+    from core.io.oculus import OculusError, ping_to_frame, read_pings
 
     try:
         pings = read_pings(path)
@@ -97,7 +97,7 @@ def run_frontier_command(image_path, *, range_m: float | None = None, hfov_deg: 
     image_path = Path(image_path)
     oculus = None
     if image_path.is_file():
-        from core.oculus import is_oculus_file
+        from core.io.oculus import is_oculus_file
 
         if is_oculus_file(image_path):
             frame, count = _read_oculus(image_path, ping)

@@ -4,7 +4,7 @@ and mission it starts with, and a stand-in scenario for the views.
 A recording holds no scenario (``tiltscan run --record`` writes the config, the mission and the
 vehicle's messages): the views get a world box around what the recording does hold (the
 recorded poses and the mission's points, with a margin) and no true obstacles. The vehicle
-itself is a fresh :class:`core.replay.ReplayVehicle` on every (re)start, with ``controls`` on,
+itself is a fresh :class:`core.io.replay.ReplayVehicle` on every (re)start, with ``controls`` on,
 so the configuration changes and missions recorded during the run are applied where they
 happened.
 """
@@ -18,9 +18,9 @@ from pathlib import Path
 import numpy as np
 
 from core.config import Config
-from core.recording import RecordingError, ScanReport, read_recording
-from core.replay import ReplayVehicle, recording_kind
-from core.rosbag import RosTopics
+from core.io.recording import RecordingError, ScanReport, read_recording
+from core.io.replay import ReplayVehicle, recording_kind
+from core.io.rosbag import RosTopics
 from core.types import Mission, Odometry
 
 __all__ = ["ReplayInfo", "open_replay"]
@@ -95,7 +95,7 @@ def _scenario(name: str, source: str, config: Config, mission: Mission | None, p
 
 
 def open_replay(path, *, ros_topics: RosTopics | None = None) -> ReplayInfo:
-    """Check and index ``path``; raises :class:`core.recording.RecordingError` naming the file
+    """Check and index ``path``; raises :class:`core.io.recording.RecordingError` naming the file
     (and the byte offset of any damage) when it cannot be played."""
     path = Path(path)
     if not path.exists():

@@ -3,11 +3,11 @@ same :class:`core.autonomy.Autonomy`.
 
 :class:`ReplayVehicle` reads either kind of MCAP file:
 
-- a tiltscan recording (:mod:`core.recording`): the vehicle's messages come back exactly as
+- a tiltscan recording (:mod:`core.io.recording`): the vehicle's messages come back exactly as
   they were recorded, in the order they were recorded, so the autonomy sees bit-identical
   inputs; the recorded configuration and mission are available as ``config`` and ``mission``;
 - a ROS 2 bag with MCAP storage (the bag directory or its .mcap file), decoded by
-  :mod:`core.rosbag`; topics per :class:`core.rosbag.RosTopics` (defaults: sonar
+  :mod:`core.io.rosbag`; topics per :class:`core.io.rosbag.RosTopics` (defaults: sonar
   ``/sonar/image``, odometry ``/odom``, joint states ``/joint_states`` with joint
   ``tilt_joint``; a missing topic is found by its type when only one topic has it). Header
   stamps can be out of order across topics; messages are released in stamp order through a
@@ -30,8 +30,8 @@ from pathlib import Path
 
 import numpy as np
 
-from core.recording import MCAP_MAGIC, RecordingError, ScanReport, read_recording, scan
-from core.rosbag import RosDecoder, RosTopics, find_bag_mcap
+from core.io.recording import MCAP_MAGIC, RecordingError, ScanReport, read_recording, scan
+from core.io.rosbag import RosDecoder, RosTopics, find_bag_mcap
 from core.types import (
     Cloud,
     ConfigChange,

@@ -11,11 +11,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from core.replay import ReplayVehicle, run_replay
-from core.rosbag import RosTopics, export_ros2_bag
+from core.io.replay import ReplayVehicle, run_replay
+from core.io.rosbag import RosTopics, export_ros2_bag
 from core.types import Odometry, Pose, SonarFrame, TiltAngle, Twist
 
-REPO = Path(__file__).resolve().parents[2]
+REPO = Path(__file__).resolve().parents[3]
 STAMP0 = 1_700_000_000  # bags carry wall-clock stamps; the replay's clock starts near 0
 
 
@@ -48,7 +48,7 @@ def _header(store, t: float, frame: str):
 def _write_real_ping_bag(path: Path, root: Path, *, sonar_topic="/oculus/sonar_image"):
     from rosbags.rosbag2 import StoragePlugin, Writer
 
-    from core.oculus import read_pings
+    from core.io.oculus import read_pings
 
     store = _typestore_from_msg_files(root / "msgs" / "marine_acoustic_msgs")
     T = store.types
@@ -173,7 +173,7 @@ def test_bag_without_a_usable_sonar_topic_choice_is_refused_clearly(tmp_path):
     # Two image topics and neither named: the replay must not guess.
     from rosbags.rosbag2 import StoragePlugin, Writer
 
-    from core.rosbag import ros2_typestore
+    from core.io.rosbag import ros2_typestore
 
     store = ros2_typestore()
     with Writer(tmp_path / "two", version=9, storage_plugin=StoragePlugin.MCAP) as w:

@@ -18,7 +18,7 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 from core.config import Config
-from core.recording import (
+from core.io.recording import (
     TOPICS,
     Recorder,
     RecordingError,
@@ -28,7 +28,7 @@ from core.recording import (
     read_recording,
     scan,
 )
-from core.replay import ReplayVehicle
+from core.io.replay import ReplayVehicle
 from core.types import (
     AutonomyEvent,
     Cloud,
@@ -49,7 +49,7 @@ from core.types import (
     VehicleEvent,
 )
 
-REPO = Path(__file__).resolve().parents[2]
+REPO = Path(__file__).resolve().parents[3]
 
 
 def _frame(t: float, rng, *, spec: SonarSpec, frame_id: int) -> SonarFrame:
@@ -251,7 +251,7 @@ def test_recorder_refuses_bad_options_and_foreign_messages(tmp_path):
 
 _KILL_SCRIPT = textwrap.dedent("""
     import sys, numpy as np
-    from core.recording import Recorder
+    from core.io.recording import Recorder
     from core.types import Odometry, Pose, Twist, TiltAngle
     rec = Recorder(sys.argv[1], flush_interval_s=0.25)
     i = 0

@@ -13,9 +13,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from core.oculus import OculusError, TcpPingReader, is_oculus_file, parse_ping, ping_to_frame, read_pings
+from core.io.oculus import OculusError, TcpPingReader, is_oculus_file, parse_ping, ping_to_frame, read_pings
 
-REPO = Path(__file__).resolve().parents[2]
+REPO = Path(__file__).resolve().parents[3]
 KNOWN_CRCS = (0xEC5844C2, 0xB220BC46, 0xB82BE4EE)
 KNOWN_IDS = (415323, 415324, 415325)
 
