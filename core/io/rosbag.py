@@ -49,7 +49,8 @@ _SEPARATOR = "=" * 80
 
 # The three marine_acoustic_msgs 2.0 types a projected sonar image needs: field types and names.
 MARINE_ACOUSTIC_MSGS = {
-    "marine_acoustic_msgs/msg/PingInfo": "float32 frequency\nfloat32 sound_speed\nfloat32[] tx_beamwidths\nfloat32[] rx_beamwidths\n",
+    "marine_acoustic_msgs/msg/PingInfo": (
+        "float32 frequency\nfloat32 sound_speed\nfloat32[] tx_beamwidths\nfloat32[] rx_beamwidths\n"),
     "marine_acoustic_msgs/msg/SonarImageData": (
         "uint32 DTYPE_UINT8=0\nuint32 DTYPE_INT8=1\nuint32 DTYPE_UINT16=2\nuint32 DTYPE_INT16=3\n"
         "uint32 DTYPE_UINT32=4\nuint32 DTYPE_INT32=5\nuint32 DTYPE_UINT64=6\nuint32 DTYPE_INT64=7\n"
@@ -237,7 +238,8 @@ class RosDecoder:
         steps = np.diff(ranges)
         res = float(np.mean(steps))
         if res <= 0 or np.max(np.abs(steps - res)) > 0.01 * res:
-            raise ValueError(f"{topic}: ranges: bins must be evenly spaced and increasing (steps {steps.min():.6g} .. {steps.max():.6g} m)")
+            raise ValueError(f"{topic}: ranges: bins must be evenly spaced and increasing "
+                             f"(steps {steps.min():.6g} .. {steps.max():.6g} m)")
         if img.dtype == 0:
             values = np.frombuffer(bytes(img.data), np.uint8)
         elif img.dtype == 2:
