@@ -69,7 +69,7 @@ def _cmd_run(args) -> int:
     estimator = None if args.estimator is None else args.estimator == "on"
     recorder = None
     if args.record:
-        from core.io.recording import Recorder
+        from core.io.writer import Recorder
 
         recorder = Recorder(args.record, compression=args.record_compression)
     try:
@@ -147,8 +147,8 @@ def _ros_topics(args):
 
 
 def _cmd_replay(args) -> int:
-    from core.io.recording import RecordingError
     from core.io.replay import run_replay
+    from core.io.schemas import RecordingError
 
     config = None
     if args.config:
@@ -176,7 +176,8 @@ def _cmd_replay(args) -> int:
 
 
 def _cmd_recording(args) -> int:
-    from core.io.recording import RecordingError, check_recording
+    from core.io.reader import check_recording
+    from core.io.schemas import RecordingError
 
     if args.action == "check":
         try:
@@ -196,7 +197,7 @@ def _cmd_recording(args) -> int:
                 print(f"  problem: {p}")
         return 0 if report["complete"] else 1
     if args.action == "export":
-        from core.io.recording import read_recording
+        from core.io.reader import read_recording
         from core.io.rosbag import export_ros2_bag
 
         if not args.ros2:

@@ -18,9 +18,11 @@ from pathlib import Path
 import numpy as np
 
 from core.config import Config
-from core.io.recording import RecordingError, ScanReport, read_recording
+from core.io.reader import read_recording
 from core.io.replay import ReplayVehicle, recording_kind
 from core.io.rosbag import RosTopics
+from core.io.scan import ScanReport
+from core.io.schemas import RecordingError
 from core.types import Mission, Odometry
 
 __all__ = ["ReplayInfo", "open_replay"]
@@ -95,7 +97,7 @@ def _scenario(name: str, source: str, config: Config, mission: Mission | None, p
 
 
 def open_replay(path, *, ros_topics: RosTopics | None = None) -> ReplayInfo:
-    """Check and index ``path``; raises :class:`core.io.recording.RecordingError` naming the file
+    """Check and index ``path``; raises :class:`core.io.schemas.RecordingError` naming the file
     (and the byte offset of any damage) when it cannot be played."""
     path = Path(path)
     if not path.exists():

@@ -20,7 +20,7 @@ A recorder (any object with ``write(message)``, ``write_step(step_output)`` and
 ``write_config(config, *, t_s)``) can be attached with :meth:`Session.attach_recorder`; it sees
 every message, every step output and every config and mission the loop applies.
 :meth:`Session.start_recording` / :meth:`Session.stop_recording` are the console's record
-toggle: an MCAP file (:class:`core.io.recording.Recorder`) opened by the caller and closed by the
+toggle: an MCAP file (:class:`core.io.writer.Recorder`) opened by the caller and closed by the
 loop thread, after the last message it got; a reset, a scenario switch or :meth:`close` closes
 it too (a recording covers one run of one scenario).
 
@@ -290,7 +290,7 @@ class Session:
     @classmethod
     def from_recording(cls, path, *, ros_topics=None, **kw) -> "Session":
         """A session playing ``path`` (a tiltscan recording or a ROS 2 bag); a file that cannot
-        be played raises :class:`core.io.recording.RecordingError` naming it."""
+        be played raises :class:`core.io.schemas.RecordingError` naming it."""
         from console.replay import open_replay
 
         return cls(None, replay=open_replay(path, ros_topics=ros_topics), **kw)
@@ -512,7 +512,7 @@ class Session:
         self._refuse_in_replay("record")
         if self._recording is not None:
             raise ValueError(f"record: already recording to {self._recording.path}")
-        from core.io.recording import Recorder
+        from core.io.writer import Recorder
 
         path = Path(path) if path not in (None, "") else self.default_recording_path()
         if path.suffix != ".mcap":

@@ -77,7 +77,7 @@ def run_mission(
 ) -> dict:
     """Fly the scenario's mission; return the JSON summary of ``tiltscan run``.
 
-    With ``recorder`` (a :class:`core.io.recording.Recorder`) the run is recorded: the config and
+    With ``recorder`` (a :class:`core.io.writer.Recorder`) the run is recorded: the config and
     the mission first, then every vehicle message before the autonomy sees it and every step's
     output after, and the final map as a snapshot. The caller closes the recorder."""
     if scenario.hold or not scenario.waypoints_m:

@@ -3,7 +3,7 @@ same :class:`core.autonomy.Autonomy`.
 
 :class:`ReplayVehicle` reads either kind of MCAP file:
 
-- a tiltscan recording (:mod:`core.io.recording`): the vehicle's messages come back exactly as
+- a tiltscan recording (:mod:`core.io.reader`): the vehicle's messages come back exactly as
   they were recorded, in the order they were recorded, so the autonomy sees bit-identical
   inputs; the recorded configuration and mission are available as ``config`` and ``mission``;
 - a ROS 2 bag with MCAP storage (the bag directory or its .mcap file), decoded by
@@ -30,8 +30,10 @@ from pathlib import Path
 
 import numpy as np
 
-from core.io.recording import MCAP_MAGIC, RecordingError, ScanReport, read_recording, scan
+from core.io.reader import read_recording
 from core.io.rosbag import RosDecoder, RosTopics, find_bag_mcap
+from core.io.scan import MCAP_MAGIC, Opcode, ScanReport, scan
+from core.io.schemas import PROFILE, RecordingError
 from core.types import (
     Cloud,
     ConfigChange,
@@ -63,10 +65,10 @@ def recording_kind(path) -> str:
     if head[:8] != MCAP_MAGIC:
         raise RecordingError(f"{mcap_path}: not an MCAP file (no MCAP magic at offset 0)", offset=0)
     profile = ""
-    if len(head) >= 21 and head[8] == 0x01:
+    if len(head) >= 21 and head[8] == Opcode.HEADER:  # the header record's content starts with the profile
         (n,) = struct.unpack_from("<I", head, 17)
         profile = head[21:21 + n].decode("utf-8", "replace")
-    if profile == "tiltscan":
+    if profile == PROFILE:
         return "tiltscan"
     if profile == "ros2" or Path(path).is_dir():
         return "ros2"
@@ -123,7 +125,8 @@ class ReplayVehicle(Vehicle):
 
     def _read_initial(self) -> None:
         """The configuration and mission in force at the start (written first by a recorder)."""
-        for rec in read_recording(self.path, topics=("/config", "/mission", "/odometry"), report=ScanReport(str(self.path), 0)):
+        for rec in read_recording(self.path, topics=("/config", "/mission", "/odometry"),
+                                  report=ScanReport(str(self.path), 0)):
             if rec.topic == "/config" and self.config is None:
                 self.config = rec.value.config
             elif rec.topic == "/mission" and self.mission is None:
@@ -183,7 +186,8 @@ class ReplayVehicle(Vehicle):
         except Exception:  # noqa: BLE001 - no usable summary: a damaged or unclosed bag
             summary = None
         if summary is not None and summary.channels:
-            return {c.topic: summary.schemas[c.schema_id].name for c in summary.channels.values() if c.schema_id in summary.schemas}
+            return {c.topic: summary.schemas[c.schema_id].name for c in summary.channels.values()
+                    if c.schema_id in summary.schemas}
         types: dict[str, str] = {}
         for raw in scan(path, report=ScanReport(str(path), 0)):
             types.setdefault(raw.topic, raw.schema_name)

@@ -7,7 +7,7 @@ import shutil
 
 import pytest
 
-from core.io.recording import Recorder
+from core.io.writer import Recorder
 from sim.runner import run_mission
 from sim.scenario import load_scenario
 

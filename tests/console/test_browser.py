@@ -126,7 +126,7 @@ def test_emergency_stop_holds_the_vehicle(console):
 
 
 def test_the_record_toggle_records_the_session_to_a_file(console, tmp_path):
-    from core.io.recording import check_recording
+    from core.io.reader import check_recording
 
     app, page = console
     path = tmp_path / "from_the_browser.mcap"

@@ -10,8 +10,9 @@ from console.browser import wait_until
 from console.cli import main
 from console.replay import open_replay
 from console.session import Session
-from core.io.recording import RecordingError, check_recording
+from core.io.reader import check_recording
 from core.io.replay import cloud_digest, run_replay
+from core.io.schemas import RecordingError
 from sim.scenario import load_scenario
 
 pytestmark = pytest.mark.slow  # a recorded mission, then replays of it: tens of seconds
@@ -168,7 +169,7 @@ def test_live_actions_are_refused_and_perception_can_be_tuned_and_rerun(recordin
 
 
 def test_a_ros2_bag_plays_in_the_session(tmp_path, recording):
-    from core.io.recording import read_recording
+    from core.io.reader import read_recording
     from core.io.rosbag import export_ros2_bag
 
     bag = tmp_path / "bag"

@@ -1,0 +1,442 @@
+"""Our message types to and from the bytes on each channel of a recording.
+
+:class:`MessageEncoder` turns one message into the (topic, log time, JSON bytes) items it is
+recorded as (a sonar frame is three: its spec when it changed, the fan image, the frame);
+:class:`MessageDecoder` turns the bytes of one channel's message back into the message (a sonar
+frame is put together from the spec and image read before it). The point-cloud layout is
+:func:`encode_cloud` / :func:`decode_cloud`. The topics and schemas are in
+:mod:`core.io.schemas`.
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+from collections.abc import Iterator
+from typing import Any
+
+import cv2
+import numpy as np
+
+from core.io.schemas import BASE_FRAME, SONAR_FRAME, WORLD_FRAME, RecordingError
+from core.types import (
+    AutonomyEvent,
+    Cloud,
+    ConfigChange,
+    Mission,
+    MpcPrediction,
+    Odometry,
+    Pose,
+    SonarFrame,
+    SonarSpec,
+    StageTimings,
+    ThrustCommand,
+    TiltAngle,
+    TiltCommand,
+    Trajectory,
+    Twist,
+    VehicleEvent,
+)
+
+__all__ = ["MessageEncoder", "MessageDecoder", "encode_cloud", "decode_cloud", "EncodedMessage"]
+
+EncodedMessage = tuple[str, int, bytes]
+"""(topic, MCAP log time [ns], the message's bytes on that topic's channel)."""
+
+
+def _ns(t_s: float) -> int:
+    """Seconds -> MCAP log time [ns] (clamped at 0: MCAP times are unsigned)."""
+    return max(0, int(round(float(t_s) * 1e9)))
+
+
+def _stamp(t_s: float) -> dict[str, int]:
+    ns = _ns(t_s)
+    return {"sec": ns // 1_000_000_000, "nsec": ns % 1_000_000_000}
+
+
+# Run-length deflate without PNG row filters: on speckled sonar images about 3x faster than
+# OpenCV's default filtering and no larger (measured on simulated fans: 1.2 ms, 94 kB a frame).
+_PNG_FAST = [
+    cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE,
+]
+
+
+def _png(image: np.ndarray, level: int) -> bytes:
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(image), [cv2.IMWRITE_PNG_COMPRESSION, int(level), *_PNG_FAST])
+    if not ok:
+        raise RecordingError(f"PNG encoding failed for an image of shape {image.shape}")
+    return buf.tobytes()
+
+
+def _unpng(data: bytes, what: str) -> np.ndarray:
+    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    if image is None or image.ndim != 2 or image.dtype != np.uint8:
+        raise RecordingError(f"{what}: not a single-channel 8-bit PNG")
+    return image
+
+
+def _b64(data: bytes) -> str:
+    return base64.b64encode(data).decode("ascii")
+
+
+def _unb64(text: Any, what: str) -> bytes:
+    try:
+        return base64.b64decode(text, validate=True)
+    except (TypeError, ValueError) as exc:
+        raise RecordingError(f"{what}: not base64 ({exc})") from None
+
+
+def _list(a: Any) -> list:
+    return np.asarray(a, dtype=np.float64).tolist()
+
+
+# ------------------------------------------------------------------------------ point clouds
+
+_CLOUD_DTYPE = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("t_s", "<f8"), ("intensity", "u1")])
+_CLOUD_FIELDS = [
+    {"name": "x", "offset": 0, "type": 7},
+    {"name": "y", "offset": 4, "type": 7},
+    {"name": "z", "offset": 8, "type": 7},
+    {"name": "t_s", "offset": 12, "type": 8},
+    {"name": "intensity", "offset": 20, "type": 1},
+]
+_IDENTITY_POSE = {"position": {"x": 0.0, "y": 0.0, "z": 0.0}, "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}}
+
+
+def encode_cloud(cloud: Cloud, *, t_s: float) -> dict[str, Any]:
+    """A ``Cloud`` as a foxglove.PointCloud JSON object (lossless, 21 bytes a point)."""
+    packed = np.empty(len(cloud), _CLOUD_DTYPE)
+    packed["x"], packed["y"], packed["z"] = cloud.points_m[:, 0], cloud.points_m[:, 1], cloud.points_m[:, 2]
+    packed["t_s"] = cloud.t_s
+    packed["intensity"] = cloud.intensity
+    return {
+        "timestamp": _stamp(t_s),
+        "frame_id": WORLD_FRAME,
+        "pose": _IDENTITY_POSE,
+        "point_stride": _CLOUD_DTYPE.itemsize,
+        "fields": _CLOUD_FIELDS,
+        "data": _b64(packed.tobytes()),
+    }
+
+
+def decode_cloud(obj: dict[str, Any], *, what: str = "cloud") -> Cloud:
+    """The inverse of :func:`encode_cloud`; any other layout is refused, naming the field."""
+    if obj.get("point_stride") != _CLOUD_DTYPE.itemsize or obj.get("fields") != _CLOUD_FIELDS:
+        raise RecordingError(
+            f"{what}: point_stride/fields: not the x,y,z float32 + t_s float64 + intensity uint8 layout"
+        )
+    data = _unb64(obj.get("data", ""), f"{what}.data")
+    if len(data) % _CLOUD_DTYPE.itemsize:
+        raise RecordingError(
+            f"{what}.data: {len(data)} bytes is not a whole number of {_CLOUD_DTYPE.itemsize}-byte points"
+        )
+    packed = np.frombuffer(data, _CLOUD_DTYPE)
+    points = np.column_stack([packed["x"], packed["y"], packed["z"]]).astype(np.float32)
+    return Cloud(points, packed["t_s"].astype(np.float64), packed["intensity"].copy())
+
+
+# ------------------------------------------------------------------------------ encoding
+
+
+def _spec_json(spec: SonarSpec, spec_id: int) -> dict[str, Any]:
+    return {
+        "spec_id": spec_id,
+        "range_max_m": spec.range_max_m,
+        "range_min_m": spec.range_min_m,
+        "hfov_rad": spec.hfov_rad,
+        "vfov_rad": spec.vfov_rad,
+        "n_beams": spec.n_beams,
+        "n_bins": spec.n_bins,
+        "beam_width_rad": spec.beam_width_rad,
+        "sound_speed_m_s": spec.sound_speed_m_s,
+        "bearings_rad": spec.bearings_rad.tolist(),
+    }
+
+
+def _line_entity(entity_id: str, t_s: float, points: np.ndarray, rgba: tuple[float, float, float, float]) -> dict:
+    r, g, b, a = rgba
+    line = {
+        "type": 0,
+        "pose": _IDENTITY_POSE,
+        "thickness": 0.05,
+        "scale_invariant": False,
+        "points": [{"x": float(p[0]), "y": float(p[1]), "z": float(p[2])} for p in points],
+        "color": {"r": r, "g": g, "b": b, "a": a},
+        "colors": [],
+        "indices": [],
+    }
+    entity = {
+        "timestamp": _stamp(t_s),
+        "frame_id": WORLD_FRAME,
+        "id": entity_id,
+        "lifetime": {"sec": 0, "nsec": 0},
+        "frame_locked": False,
+        "metadata": [],
+        "lines": [line],
+    }
+    return {"deletions": [], "entities": [entity]}
+
+
+def _json_bytes(obj: dict[str, Any]) -> bytes:
+    return json.dumps(obj, separators=(",", ":"), allow_nan=False).encode()
+
+
+class MessageEncoder:
+    """Turns messages into the (topic, log_time_ns, JSON bytes) items they are recorded as.
+
+    Holds the state a recording needs across messages: the sonar specs written so far (a spec
+    is written again only when it changes) and when each display-only topic was last written
+    (they are thinned to one message per ``viz_interval_s``). ``polar`` keeps the raw polar image
+    of each sonar frame too; ``png_level`` is the PNG (zlib) effort, 0..9.
+    """
+
+    def __init__(self, *, polar: bool, png_level: int, viz_interval_s: float):
+        self.polar = polar
+        self.png_level = png_level
+        self.viz_interval_ns = int(viz_interval_s * 1e9)
+        self._last_viz_ns: dict[str, int] = {}
+        self._specs: list[SonarSpec] = []
+
+    def encode(self, m: object) -> Iterator[EncodedMessage]:
+        """The items of one message, in the order they are to be written. A message this cannot
+        record raises :class:`RecordingError`. The JSON objects are built (and the encoder's
+        state updated) at once; each is serialised as it is taken."""
+        return ((topic, log_ns, _json_bytes(obj)) for topic, log_ns, obj in self._objects(m))
+
+    def _viz_due(self, topic: str, ns: int) -> bool:
+        """Display-only topics are thinned to one message per ``viz_interval_s``."""
+        last = self._last_viz_ns.get(topic)
+        if last is not None and 0 <= ns - last < self.viz_interval_ns:
+            return False
+        self._last_viz_ns[topic] = ns
+        return True
+
+    def _spec_id(self, spec: SonarSpec, out: list, t_s: float) -> int:
+        for i, known in enumerate(self._specs):
+            if known is spec or known == spec:
+                if i == len(self._specs) - 1:
+                    return i
+                break
+        self._specs.append(spec)
+        i = len(self._specs) - 1
+        out.append(("/sonar/spec", _ns(t_s), _spec_json(spec, i)))
+        return i
+
+    def _objects(self, m: object) -> list[tuple[str, int, dict[str, Any]]]:
+        out: list[tuple[str, int, dict[str, Any]]] = []
+        if isinstance(m, SonarFrame):
+            spec_id = self._spec_id(m.spec, out, m.t_s)
+            image = _b64(_png(m.image, self.png_level))
+            out.append(
+                ("/sonar/image", _ns(m.t_s), {"timestamp": _stamp(m.t_s), "frame_id": SONAR_FRAME, "data": image,
+                                              "format": "png"})
+            )
+            polar = _b64(_png(m.polar, self.png_level)) if (self.polar and m.polar is not None) else None
+            out.append(
+                ("/sonar/frame", _ns(m.t_s), {"t_s": m.t_s, "frame_id": m.frame_id, "spec_id": spec_id,
+                                              "polar_png": polar})
+            )
+        elif isinstance(m, Odometry):
+            p, q = m.pose.position_m, m.pose.quaternion_wxyz
+            odometry = {
+                "t_s": m.t_s,
+                "position_m": _list(p),
+                "quaternion_wxyz": _list(q),
+                "linear_m_s": _list(m.twist.linear_m_s),
+                "angular_rad_s": _list(m.twist.angular_rad_s),
+            }
+            transform = {
+                "timestamp": _stamp(m.t_s),
+                "parent_frame_id": WORLD_FRAME,
+                "child_frame_id": BASE_FRAME,
+                "translation": {"x": float(p[0]), "y": float(p[1]), "z": float(p[2])},
+                "rotation": {"x": float(q[1]), "y": float(q[2]), "z": float(q[3]), "w": float(q[0])},
+            }
+            out.append(("/odometry", _ns(m.t_s), odometry))
+            out.append(("/tf", _ns(m.t_s), transform))
+        elif isinstance(m, TiltAngle):
+            out.append(("/tilt", _ns(m.t_s), {"t_s": m.t_s, "angle_rad": m.angle_rad}))
+        elif isinstance(m, VehicleEvent):
+            out.append(("/vehicle/events", _ns(m.t_s), {"t_s": m.t_s, "kind": m.kind, "detail": m.detail}))
+        elif isinstance(m, ThrustCommand):
+            out.append(
+                ("/command/thrust", _ns(m.t_s), {"t_s": m.t_s, "u": _list(m.u), "thrusts_n": _list(m.thrusts_n)})
+            )
+        elif isinstance(m, TiltCommand):
+            tilt = {
+                "t_s": m.t_s,
+                "mode": m.mode,
+                "min_rad": m.min_rad,
+                "max_rad": m.max_rad,
+                "rate_rad_s": m.rate_rad_s,
+                "target_rad": m.target_rad,
+            }
+            out.append(("/command/tilt", _ns(m.t_s), tilt))
+        elif isinstance(m, Mission):
+            mission = {
+                "t_s": m.t_s,
+                "waypoints_m": None if m.waypoints_m is None else _list(m.waypoints_m),
+                "hold_m": None if m.hold_m is None else _list(m.hold_m),
+                "hold_yaw_rad": m.hold_yaw_rad,
+            }
+            out.append(("/mission", _ns(m.t_s), mission))
+        elif isinstance(m, ConfigChange):
+            out.append(("/config", _ns(m.t_s), {"t_s": m.t_s, "config": m.config.to_dict()}))
+        elif isinstance(m, MpcPrediction):
+            states = np.ascontiguousarray(m.states, dtype="<f8")
+            prediction = {"t_s": m.t_s, "rows": int(states.shape[0]), "states_f64": _b64(states.tobytes())}
+            out.append(("/mpc/prediction", _ns(m.t_s), prediction))
+            if self._viz_due("/viz/prediction", _ns(m.t_s)):
+                line = _line_entity("mpc_prediction", m.t_s, states[:, 0:3], (1.0, 0.6, 0.0, 1.0))
+                out.append(("/viz/prediction", _ns(m.t_s), line))
+        elif isinstance(m, StageTimings):
+            out.append(("/autonomy/timings", _ns(m.t_s), {"t_s": m.t_s, "timings_ms": m.timings_ms}))
+        elif isinstance(m, AutonomyEvent):
+            event = {"t_s": m.t_s, "kind": m.kind, "detail": m.detail, "active": m.active}
+            out.append(("/autonomy/events", _ns(m.t_s), event))
+        elif isinstance(m, tuple) and len(m) == 3 and m[0] in ("trajectory", "cloud_delta", "cloud"):
+            kind, t_s, value = m
+            if kind == "trajectory":
+                out.extend(self._trajectory(t_s, value))
+            else:
+                topic = "/map/cloud" if kind == "cloud" else "/map/cloud_delta"
+                out.append((topic, _ns(t_s), encode_cloud(value, t_s=t_s)))
+        else:
+            raise RecordingError(f"message: cannot record a {type(m).__name__}")
+        return out
+
+    @staticmethod
+    def _trajectory(t_s: float, tr: Trajectory) -> list[tuple[str, int, dict[str, Any]]]:
+        exact = {
+            "t_s": t_s,
+            "control_points_m": tr.control_points_m.tolist(),
+            "dt_s": tr.dt_s,
+            "t0_s": tr.t0_s,
+            "yaw0_rad": tr.yaw0_rad,
+            "yaw_min_speed_m_s": tr.yaw_min_speed_m_s,
+            "hold_reason": tr.hold_reason,
+        }
+        times = tr.t0_s + np.linspace(0.0, tr.duration_s, 8 * (tr.control_points_m.shape[0] - 3) + 1)
+        samples = tr.sample_many(times)[0]
+        return [
+            ("/planner/trajectory", _ns(t_s), exact),
+            ("/viz/trajectory", _ns(t_s), _line_entity("trajectory", t_s, samples, (0.1, 0.8, 0.2, 1.0))),
+        ]
+
+
+# ------------------------------------------------------------------------------ decoding
+
+
+class MessageDecoder:
+    """Turns the JSON bytes of one recorded message back into the message.
+
+    Holds what a sonar frame is put together from: the specs recorded so far (by spec id) and
+    the fan image recorded just before the frame, at the same log time.
+    """
+
+    def __init__(self) -> None:
+        self._specs: dict[int, SonarSpec] = {}
+        self._image: tuple[int, bytes, Any] | None = None
+
+    def decode(self, topic: str, log_time_ns: int, data: bytes) -> object | None:
+        """The message on ``topic`` (a ``core.types`` message, or a ``Cloud`` / ``Trajectory``
+        for the map and plan topics; the ``SonarSpec`` for /sonar/spec), or None for the fan
+        image (kept for the frame that follows it), display-only topics and topics of other
+        programs. A message that does not parse raises :class:`RecordingError` (or
+        ``ValueError``), naming the topic and the field."""
+        try:
+            obj = json.loads(data)
+        except ValueError as exc:
+            raise RecordingError(f"{topic}: message at log time {log_time_ns} ns is not JSON ({exc})") from None
+        try:
+            return self._value(topic, log_time_ns, obj)
+        except KeyError as exc:
+            raise RecordingError(f"{topic}: message at log time {log_time_ns} ns lacks the field {exc}") from None
+
+    def _value(self, topic: str, log_time_ns: int, obj: dict[str, Any]) -> object | None:
+        if topic == "/sonar/spec":
+            spec = SonarSpec(
+                range_max_m=obj["range_max_m"],
+                hfov_rad=obj["hfov_rad"],
+                vfov_rad=obj["vfov_rad"],
+                n_beams=obj["n_beams"],
+                beam_width_rad=obj["beam_width_rad"],
+                n_bins=obj["n_bins"],
+                range_min_m=obj["range_min_m"],
+                bearings_rad=np.array(obj["bearings_rad"]),
+                sound_speed_m_s=obj["sound_speed_m_s"],
+            )
+            self._specs[obj["spec_id"]] = spec
+            return spec
+        if topic == "/sonar/image":
+            self._image = (log_time_ns, _unb64(obj["data"], "/sonar/image.data"), obj.get("format"))
+            return None
+        if topic == "/sonar/frame":
+            return self._frame(log_time_ns, obj)
+        if topic == "/odometry":
+            return Odometry(
+                obj["t_s"],
+                Pose(np.array(obj["position_m"]), np.array(obj["quaternion_wxyz"])),
+                Twist(np.array(obj["linear_m_s"]), np.array(obj["angular_rad_s"])),
+            )
+        if topic == "/tilt":
+            return TiltAngle(obj["t_s"], obj["angle_rad"])
+        if topic == "/vehicle/events":
+            return VehicleEvent(obj["t_s"], obj["kind"], obj.get("detail", ""))
+        if topic == "/command/thrust":
+            return ThrustCommand(obj["t_s"], np.array(obj["u"]), np.array(obj["thrusts_n"]))
+        if topic == "/command/tilt":
+            return TiltCommand(
+                obj["t_s"], obj["mode"], obj["min_rad"], obj["max_rad"], obj["rate_rad_s"], obj["target_rad"]
+            )
+        if topic == "/mission":
+            return Mission(
+                obj["t_s"],
+                None if obj["waypoints_m"] is None else np.array(obj["waypoints_m"]).reshape(-1, 3),
+                None if obj["hold_m"] is None else np.array(obj["hold_m"]),
+                obj["hold_yaw_rad"],
+            )
+        if topic == "/config":
+            from core.config import Config
+
+            return ConfigChange(obj["t_s"], Config.from_dict(obj["config"]))
+        if topic == "/mpc/prediction":
+            raw = _unb64(obj["states_f64"], "/mpc/prediction.states_f64")
+            states = np.frombuffer(raw, "<f8").reshape(obj["rows"], 12)
+            return MpcPrediction(obj["t_s"], states.astype(np.float64))
+        if topic == "/autonomy/timings":
+            return StageTimings(obj["t_s"], obj["timings_ms"])
+        if topic == "/autonomy/events":
+            return AutonomyEvent(obj["t_s"], obj["kind"], obj.get("detail", ""), obj.get("active"))
+        if topic == "/planner/trajectory":
+            return Trajectory(
+                np.array(obj["control_points_m"]),
+                obj["dt_s"],
+                obj["t0_s"],
+                obj["yaw0_rad"],
+                obj["yaw_min_speed_m_s"],
+                obj["hold_reason"],
+            )
+        if topic in ("/map/cloud", "/map/cloud_delta"):
+            return decode_cloud(obj, what=topic)
+        return None  # display-only topics (/tf, /viz/...) and topics of other programs
+
+    def _frame(self, log_time_ns: int, obj: dict[str, Any]) -> SonarFrame:
+        pending, self._image = self._image, None
+        if pending is None or pending[0] != log_time_ns:
+            raise RecordingError("/sonar/frame: no /sonar/image at the same log time precedes it")
+        if pending[2] != "png":
+            raise RecordingError(f"/sonar/image.format: expected 'png', got {pending[2]!r}")
+        spec = self._specs.get(obj["spec_id"])
+        if spec is None:
+            raise RecordingError(f"/sonar/frame.spec_id: spec {obj['spec_id']} was not recorded before the frame")
+        polar_png = obj.get("polar_png")
+        polar = None if polar_png is None else _unpng(_unb64(polar_png, "polar_png"), "polar_png")
+        return SonarFrame(
+            t_s=obj["t_s"],
+            image=_unpng(pending[1], "/sonar/image.data"),
+            spec=spec,
+            polar=polar,
+            frame_id=obj["frame_id"],
+        )
+

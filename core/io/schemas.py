@@ -1,0 +1,256 @@
+"""The format of a tiltscan recording: its topics, their JSON schemas and the names they use.
+
+A recording is one MCAP file (profile ``tiltscan``): chunked, each chunk compressed (zstd by
+default, or lz4) with a CRC-32 of its uncompressed content, plus a CRC of the whole data
+section, message indexes and a summary at the end. Every message is JSON (MCAP message encoding
+``json``, schema encoding ``jsonschema``). Where one of Foxglove's well-known schemas fits, the
+channel uses it under its well-known name, so Foxglove Studio shows the file as it is: the sonar
+fan as an image, the map as a point cloud, the vehicle's pose as a transform, the plan and the
+MPC's prediction as lines. Everything the autonomy needs to run again from the file is also
+stored losslessly (images as PNG, floats as JSON numbers, which round-trip float64 exactly), so
+a replay sees bit-identical inputs.
+
+Topics (:data:`TOPICS` lists them with their schema names):
+
+=========================  ==========================  =============================================
+topic                      schema                      content
+=========================  ==========================  =============================================
+/sonar/image               foxglove.CompressedImage    the fan image, PNG (lossless)
+/sonar/frame               tiltscan.SonarFrame         exact time, frame id, spec id, polar PNG
+/sonar/spec                tiltscan.SonarSpec          the geometry, written when it changes
+/odometry                  tiltscan.Odometry           pose and body twist, exact
+/tf                        foxglove.FrameTransform     world -> base_link, for display
+/tilt                      tiltscan.TiltAngle          the head's measured angle
+/vehicle/events            tiltscan.VehicleEvent       collisions, link losses, ...
+/command/thrust            tiltscan.ThrustCommand      u (4,) and the six thruster forces
+/command/tilt              tiltscan.TiltCommand        what the head was told to do
+/map/cloud_delta           foxglove.PointCloud         points the map gained in one step
+/map/cloud                 foxglove.PointCloud         a whole-map snapshot
+/planner/trajectory        tiltscan.Trajectory         the B-spline, exact
+/viz/trajectory            foxglove.SceneUpdate        the same, sampled as a LinePrimitive
+/mpc/prediction            tiltscan.MpcPrediction      the NMPC's (N+1, 12) predicted states
+/viz/prediction            foxglove.SceneUpdate        its positions as a LinePrimitive
+/autonomy/events           tiltscan.AutonomyEvent      failsafes, planner events, rejections
+/autonomy/timings          tiltscan.StageTimings       per-stage wall times of one step
+/config                    tiltscan.Config             the whole configuration, on every change
+/mission                   tiltscan.Mission            waypoints or a hold point
+=========================  ==========================  =============================================
+
+Point clouds are packed little-endian, 21 bytes a point: x, y, z float32 at offsets 0, 4, 8,
+the time seen float64 (field ``t_s``) at 12 and the intensity uint8 at 20.
+
+:class:`RecordingError` is what every part of reading and writing raises for a file that does
+not follow this format (or cannot be opened).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from typing import Any
+
+__all__ = [
+    "RecordingError",
+    "SCHEMAS",
+    "TOPICS",
+    "PROFILE",
+    "FORMAT_VERSION",
+    "WORLD_FRAME",
+    "BASE_FRAME",
+    "SONAR_FRAME",
+]
+
+PROFILE = "tiltscan"
+"""The MCAP profile of a tiltscan recording (in its header record)."""
+FORMAT_VERSION = 1
+
+WORLD_FRAME = "world"
+BASE_FRAME = "base_link"
+SONAR_FRAME = "sonar"
+
+
+class RecordingError(ValueError):
+    """A recording could not be written or read; ``offset`` is the byte offset of the damage
+    (None when the problem is not at a place in the file)."""
+
+    def __init__(self, message: str, *, offset: int | None = None):
+        super().__init__(message)
+        self.offset = offset
+
+
+# Written for this project from the field lists Foxglove documents for its well-known schemas
+# (JSON encoding: bytes as base64 strings, times as {sec, nsec}).
+
+
+def _obj(props: dict[str, Any], required: Iterable[str] | None = None, title: str | None = None) -> dict[str, Any]:
+    out: dict[str, Any] = {"type": "object", "properties": props}
+    if title:
+        out["title"] = title
+    if required:
+        out["required"] = list(required)
+    return out
+
+
+def _arr(items: dict[str, Any]) -> dict[str, Any]:
+    return {"type": "array", "items": items}
+
+
+_NUM = {"type": "number"}
+_INT = {"type": "integer"}
+_STR = {"type": "string"}
+_BOOL = {"type": "boolean"}
+_B64 = {"type": "string", "contentEncoding": "base64"}
+_TIME = _obj(
+    {"sec": {"type": "integer", "minimum": 0}, "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999}},
+    ["sec", "nsec"],
+    "time",
+)
+_VEC3 = _obj({"x": _NUM, "y": _NUM, "z": _NUM}, ["x", "y", "z"], "foxglove.Vector3")
+_QUAT = _obj({"x": _NUM, "y": _NUM, "z": _NUM, "w": _NUM}, ["x", "y", "z", "w"], "foxglove.Quaternion")
+_POSE = _obj({"position": _VEC3, "orientation": _QUAT}, ["position", "orientation"], "foxglove.Pose")
+_COLOR = _obj({"r": _NUM, "g": _NUM, "b": _NUM, "a": _NUM}, ["r", "g", "b", "a"], "foxglove.Color")
+_NUMS = {"type": "array", "items": _NUM}
+_NULLABLE_NUMS = {"type": ["array", "null"], "items": _NUMS}
+
+_LINE = _obj(
+    {
+        "type": {"type": "integer", "description": "0 LINE_STRIP, 1 LINE_LOOP, 2 LINE_LIST"},
+        "pose": _POSE,
+        "thickness": _NUM,
+        "scale_invariant": _BOOL,
+        "points": _arr(_obj({"x": _NUM, "y": _NUM, "z": _NUM}, ["x", "y", "z"], "foxglove.Point3")),
+        "color": _COLOR,
+        "colors": _arr(_COLOR),
+        "indices": _arr(_INT),
+    },
+    title="foxglove.LinePrimitive",
+)
+
+SCHEMAS: dict[str, dict[str, Any]] = {
+    "foxglove.CompressedImage": _obj(
+        {"timestamp": _TIME, "frame_id": _STR, "data": _B64, "format": _STR},
+        ["timestamp", "frame_id", "data", "format"],
+    ),
+    "foxglove.FrameTransform": _obj(
+        {"timestamp": _TIME, "parent_frame_id": _STR, "child_frame_id": _STR, "translation": _VEC3, "rotation": _QUAT}
+    ),
+    "foxglove.PointCloud": _obj(
+        {
+            "timestamp": _TIME,
+            "frame_id": _STR,
+            "pose": _POSE,
+            "point_stride": _INT,
+            "fields": _arr(
+                _obj(
+                    {
+                        "name": _STR,
+                        "offset": _INT,
+                        "type": {"type": "integer", "description": "1 UINT8 ... 7 FLOAT32, 8 FLOAT64"},
+                    },
+                    ["name", "offset", "type"],
+                    "foxglove.PackedElementField",
+                )
+            ),
+            "data": _B64,
+        }
+    ),
+    "foxglove.SceneUpdate": _obj(
+        {
+            "deletions": _arr(_obj({"timestamp": _TIME, "type": _INT, "id": _STR})),
+            "entities": _arr(
+                _obj(
+                    {
+                        "timestamp": _TIME,
+                        "frame_id": _STR,
+                        "id": _STR,
+                        "lifetime": _TIME,
+                        "frame_locked": _BOOL,
+                        "metadata": _arr(_obj({"key": _STR, "value": _STR})),
+                        "lines": _arr(_LINE),
+                    },
+                    title="foxglove.SceneEntity",
+                )
+            ),
+        }
+    ),
+    "tiltscan.SonarSpec": _obj(
+        {
+            "spec_id": _INT,
+            "range_max_m": _NUM,
+            "range_min_m": _NUM,
+            "hfov_rad": _NUM,
+            "vfov_rad": _NUM,
+            "n_beams": _INT,
+            "n_bins": _INT,
+            "beam_width_rad": _NUM,
+            "sound_speed_m_s": _NUM,
+            "bearings_rad": _NUMS,
+        }
+    ),
+    "tiltscan.SonarFrame": _obj(
+        {
+            "t_s": _NUM,
+            "frame_id": _INT,
+            "spec_id": _INT,
+            "polar_png": {"type": ["string", "null"], "contentEncoding": "base64"},
+        },
+        ["t_s", "frame_id", "spec_id"],
+    ),
+    "tiltscan.Odometry": _obj(
+        {"t_s": _NUM, "position_m": _NUMS, "quaternion_wxyz": _NUMS, "linear_m_s": _NUMS, "angular_rad_s": _NUMS}
+    ),
+    "tiltscan.TiltAngle": _obj({"t_s": _NUM, "angle_rad": _NUM}),
+    "tiltscan.VehicleEvent": _obj({"t_s": _NUM, "kind": _STR, "detail": _STR}),
+    "tiltscan.ThrustCommand": _obj({"t_s": _NUM, "u": _NUMS, "thrusts_n": _NUMS}),
+    "tiltscan.TiltCommand": _obj(
+        {"t_s": _NUM, "mode": _STR, "min_rad": _NUM, "max_rad": _NUM, "rate_rad_s": _NUM, "target_rad": _NUM}
+    ),
+    "tiltscan.Trajectory": _obj(
+        {
+            "t_s": _NUM,
+            "control_points_m": _arr(_NUMS),
+            "dt_s": _NUM,
+            "t0_s": _NUM,
+            "yaw0_rad": _NUM,
+            "yaw_min_speed_m_s": _NUM,
+            "hold_reason": _STR,
+        }
+    ),
+    "tiltscan.MpcPrediction": _obj({"t_s": _NUM, "rows": _INT, "states_f64": _B64}),
+    "tiltscan.AutonomyEvent": _obj(
+        {"t_s": _NUM, "kind": _STR, "detail": _STR, "active": {"type": ["boolean", "null"]}}
+    ),
+    "tiltscan.StageTimings": _obj({"t_s": _NUM, "timings_ms": {"type": "object", "additionalProperties": _NUM}}),
+    "tiltscan.Config": _obj({"t_s": _NUM, "config": {"type": "object", "description": "section -> field -> value"}}),
+    "tiltscan.Mission": _obj(
+        {
+            "t_s": _NUM,
+            "waypoints_m": _NULLABLE_NUMS,
+            "hold_m": {"type": ["array", "null"], "items": _NUM},
+            "hold_yaw_rad": _NUM,
+        }
+    ),
+}
+"""Schema name -> JSON schema, for every schema a recording's channels use."""
+
+TOPICS: dict[str, str] = {
+    "/sonar/image": "foxglove.CompressedImage",
+    "/sonar/frame": "tiltscan.SonarFrame",
+    "/sonar/spec": "tiltscan.SonarSpec",
+    "/odometry": "tiltscan.Odometry",
+    "/tf": "foxglove.FrameTransform",
+    "/tilt": "tiltscan.TiltAngle",
+    "/vehicle/events": "tiltscan.VehicleEvent",
+    "/command/thrust": "tiltscan.ThrustCommand",
+    "/command/tilt": "tiltscan.TiltCommand",
+    "/map/cloud_delta": "foxglove.PointCloud",
+    "/map/cloud": "foxglove.PointCloud",
+    "/planner/trajectory": "tiltscan.Trajectory",
+    "/viz/trajectory": "foxglove.SceneUpdate",
+    "/mpc/prediction": "tiltscan.MpcPrediction",
+    "/viz/prediction": "foxglove.SceneUpdate",
+    "/autonomy/events": "tiltscan.AutonomyEvent",
+    "/autonomy/timings": "tiltscan.StageTimings",
+    "/config": "tiltscan.Config",
+    "/mission": "tiltscan.Mission",
+}
+"""Every topic a recording may hold, and its schema name."""
