@@ -37,13 +37,15 @@ drawn through it (:class:`core.perception.fan.FanRenderer`).
 
 from __future__ import annotations
 
+import logging
 import math
 import socket
 import struct
 import zlib
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import BinaryIO, Iterator
+from typing import BinaryIO
 
 import numpy as np
 
@@ -51,6 +53,8 @@ from core.types import SonarFrame, SonarSpec
 
 __all__ = ["OculusPing", "OculusError", "parse_ping", "read_pings", "iter_stream", "TcpPingReader",
            "ping_to_frame", "is_oculus_file", "OCULUS_ID", "SIMPLE_PING_RESULT"]
+
+logger = logging.getLogger(__name__)
 
 OCULUS_ID = 0x4F53
 SIMPLE_PING_RESULT = 0x23
@@ -233,11 +237,12 @@ class TcpPingReader:
             raise OculusError(f"{host}:{port}: cannot connect ({exc})") from None
         self._file: BinaryIO = self._sock.makefile("rb")
         self.address = f"{host}:{port}"
+        logger.info("%s: connected to the Oculus data port", self.address)
 
     def _read(self, n: int) -> bytes:
         try:
             return self._file.read(n)
-        except socket.timeout:
+        except TimeoutError:
             raise OculusError(f"{self.address}: no data within the timeout") from None
         except OSError as exc:
             raise OculusError(f"{self.address}: read failed ({exc})") from None
@@ -251,7 +256,7 @@ class TcpPingReader:
         finally:
             self._sock.close()
 
-    def __enter__(self) -> "TcpPingReader":
+    def __enter__(self) -> TcpPingReader:
         return self
 
     def __exit__(self, *exc) -> None:

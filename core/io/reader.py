@@ -8,6 +8,7 @@ is ``tiltscan recording check``).
 
 from __future__ import annotations
 
+import logging
 import os
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
@@ -18,6 +19,8 @@ from core.io.scan import ScanReport, scan
 from core.io.schemas import TOPICS, RecordingError
 
 __all__ = ["RecordedMessage", "read_recording", "check_recording"]
+
+logger = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -54,6 +57,7 @@ def read_recording(path: str | os.PathLike[str], *, topics: Iterable[str] | None
         except (RecordingError, ValueError) as exc:
             if strict:
                 raise RecordingError(f"{path}: {exc}") from None
+            logger.info("%s: %s at log time %d ns does not decode: %s", path, raw.topic, raw.log_time_ns, exc)
             rep.bad_messages += 1
             rep.problems.append(f"{raw.topic} at log time {raw.log_time_ns} ns: {exc}")
             continue

@@ -23,6 +23,7 @@ from __future__ import annotations
 import hashlib
 import heapq
 import itertools
+import logging
 import math
 import struct
 import time
@@ -49,6 +50,8 @@ from core.types import (
 from core.vehicle import Vehicle
 
 __all__ = ["ReplayVehicle", "run_replay", "recording_kind", "cloud_digest"]
+
+logger = logging.getLogger(__name__)
 
 _VEHICLE_TOPICS = ("/sonar/frame", "/odometry", "/tilt", "/vehicle/events")
 
@@ -164,7 +167,7 @@ class ReplayVehicle(Vehicle):
             if raw.topic not in self.decoder.chosen.values():
                 continue
             if raw.message_encoding != "cdr":
-                self.decode_errors.append(f"{raw.topic}: message encoding {raw.message_encoding!r} is not CDR")
+                self._decode_error(f"{raw.topic}: message encoding {raw.message_encoding!r} is not CDR")
                 continue
             if raw.schema_name not in registered:
                 self.decoder.register(raw.schema_name, raw.schema_data.decode("utf-8", "replace"))
@@ -172,10 +175,15 @@ class ReplayVehicle(Vehicle):
             try:
                 msg = self.decoder.decode(raw.topic, raw.schema_name, raw.data)
             except ValueError as exc:
-                self.decode_errors.append(str(exc))
+                self._decode_error(str(exc))
                 continue
             if msg is not None:
                 yield msg.t_s, msg
+
+    def _decode_error(self, error: str) -> None:
+        """A bag message that was skipped: kept in ``decode_errors`` (run_replay reports them)."""
+        logger.info("%s: skipped a message: %s", self.path, error)
+        self.decode_errors.append(error)
 
     def _ros_topic_types(self, path: Path) -> dict[str, str]:
         from mcap.reader import make_reader
@@ -183,7 +191,8 @@ class ReplayVehicle(Vehicle):
         try:
             with open(path, "rb") as f:
                 summary = make_reader(f).get_summary()
-        except Exception:  # noqa: BLE001 - no usable summary: a damaged or unclosed bag
+        except Exception as exc:  # noqa: BLE001 - no usable summary: a damaged or unclosed bag
+            logger.info("%s: no usable summary (%s); finding the topics by reading the whole file", path, exc)
             summary = None
         if summary is not None and summary.channels:
             return {c.topic: summary.schemas[c.schema_id].name for c in summary.channels.values()

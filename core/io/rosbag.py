@@ -30,6 +30,7 @@ clock starts near 0 as the simulator's does.
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -41,6 +42,8 @@ from core.types import Odometry, Pose, SonarFrame, SonarSpec, TiltAngle, Twist
 
 __all__ = ["RosTopics", "RosDecoder", "export_ros2_bag", "ros2_typestore", "find_bag_mcap", "SONAR_TYPES",
            "MARINE_ACOUSTIC_MSGS"]
+
+logger = logging.getLogger(__name__)
 
 SONAR_TYPES = ("marine_acoustic_msgs/msg/ProjectedSonarImage", "sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
 ODOMETRY_TYPE = "nav_msgs/msg/Odometry"
@@ -161,8 +164,12 @@ class RosDecoder:
                 continue
             fits = sorted(t for t, ty in topic_types.items() if ty in types)
             if len(fits) == 1:
+                logger.info("ROS 2 bag: no topic %r for %s; using %r, the one topic of a fitting type",
+                            topic, role, fits[0])
                 chosen[role] = fits[0]
-            elif len(fits) > 1:
+            elif not fits:
+                logger.info("ROS 2 bag: no topic for %s (none named %r, none of type %s)", role, topic, " or ".join(types))
+            else:
                 raise ValueError(f"ROS 2 bag: no topic {topic!r} for {role}, and several fit ({', '.join(fits)}): name one")
         self.chosen = chosen
         return chosen
@@ -296,6 +303,7 @@ def export_ros2_bag(messages, out_dir, *, topics: RosTopics | None = None, stamp
     store = ros2_typestore()
     T = store.types
     counts: dict[str, int] = {}
+    skipped = 0
     with Writer(Path(out_dir), version=9, storage_plugin=StoragePlugin.MCAP) as writer:
         sonar_type = "marine_acoustic_msgs/msg/ProjectedSonarImage" if sonar_as == "projected" else "sensor_msgs/msg/Image"
         conns = {
@@ -353,9 +361,12 @@ def export_ros2_bag(messages, out_dir, *, topics: RosTopics | None = None, stamp
                                     effort=np.zeros(0))
                 role = "tilt"
             else:
+                skipped += 1
                 continue
             conn = conns[role]
             ns = max(0, int(round(t * 1e9)))
             writer.write(conn, ns, store.serialize_cdr(msg, conn.msgtype))
             counts[conn.topic] = counts.get(conn.topic, 0) + 1
+    logger.info("%s: ROS 2 bag written (%s); %d messages of other types skipped", out_dir,
+                ", ".join(f"{n} on {t}" for t, n in counts.items()) or "empty", skipped)
     return counts

@@ -14,6 +14,7 @@ names them).
 
 from __future__ import annotations
 
+import logging
 import os
 import struct
 import zlib
@@ -31,6 +32,8 @@ from mcap.records import Channel, Chunk, DataEnd, Footer, Header, Message, Schem
 from core.io.schemas import RecordingError
 
 __all__ = ["MCAP_MAGIC", "Opcode", "RawMessage", "ScanReport", "scan"]
+
+logger = logging.getLogger(__name__)
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 """The 8 bytes an MCAP file starts and ends with."""
@@ -127,7 +130,7 @@ def scan(path: str | os.PathLike[str], *, report: ScanReport | None = None) -> I
     rep = report if report is not None else ScanReport(str(path), size)
     rep.size_bytes = size
     with f:
-        yield from _Scanner(rep).file(f, path, size)
+        yield from _Scanner(rep, path).file(f, size)
 
 
 def _decompress(chunk: Chunk) -> bytes:
@@ -147,18 +150,25 @@ def _decompress(chunk: Chunk) -> bytes:
 class _Scanner:
     """One pass over one file: the schemas and channels seen so far, and the report it fills."""
 
-    def __init__(self, report: ScanReport):
+    def __init__(self, report: ScanReport, path: Path):
         self.report = report
+        self.path = path
         self.schemas: dict[int, tuple[str, str, bytes]] = {}  # id -> name, encoding, data
         self.channels: dict[int, tuple[str, int, str]] = {}  # id -> topic, schema id, message encoding
 
-    def file(self, f: BinaryIO, path: Path, size: int) -> Iterator[RawMessage]:
+    def damage(self, message: str, offset: int) -> None:
+        """Damage at byte ``offset``: into the report, and to the log as it is found."""
+        logger.info("%s: damage at offset %d: %s", self.path, offset, message)
+        self.report.damage(message, offset)
+
+    def file(self, f: BinaryIO, size: int) -> Iterator[RawMessage]:
         """The top-level records of the file, from the magic to the footer or the damage."""
         rep = self.report
         magic = f.read(8)
         if magic != MCAP_MAGIC:
-            raise RecordingError(f"{path}: not an MCAP file (the first 8 bytes are {magic!r}, expected the MCAP magic)",
-                                 offset=0)
+            raise RecordingError(
+                f"{self.path}: not an MCAP file (the first 8 bytes are {magic!r}, expected the MCAP magic)", offset=0
+            )
         offset = 8
         rep.readable_bytes = 8
         footer_seen = False
@@ -166,16 +176,16 @@ class _Scanner:
             head = f.read(_RECORD_HEAD.size)
             if not head:
                 if not footer_seen:
-                    rep.damage(f"file ends at offset {offset} without a footer (the recording was not closed; "
-                               "every chunk before it is readable)", offset)
+                    self.damage(f"file ends at offset {offset} without a footer (the recording was not closed; "
+                                "every chunk before it is readable)", offset)
                 break
             if len(head) < _RECORD_HEAD.size:
-                rep.damage(f"truncated record header at offset {offset} ({len(head)} of 9 bytes)", offset)
+                self.damage(f"truncated record header at offset {offset} ({len(head)} of 9 bytes)", offset)
                 break
             opcode, length = _RECORD_HEAD.unpack(head)
             if offset + 9 + length > size:
-                rep.damage(f"truncated record at offset {offset}: opcode 0x{opcode:02x} claims {length} bytes, "
-                           f"the file ends {size - offset - 9} bytes later", offset)
+                self.damage(f"truncated record at offset {offset}: opcode 0x{opcode:02x} claims {length} bytes, "
+                            f"the file ends {size - offset - 9} bytes later", offset)
                 break
             body = f.read(length)
             try:
@@ -184,14 +194,14 @@ class _Scanner:
                     footer_seen = True
                     tail = f.read(8)
                     if tail != MCAP_MAGIC:
-                        rep.damage(f"footer at offset {offset} is not followed by the closing magic",
-                                   offset + 9 + length)
+                        self.damage(f"footer at offset {offset} is not followed by the closing magic",
+                                    offset + 9 + length)
                     offset += 9 + length + len(tail)
                     rep.readable_bytes = offset
                     break
                 yield from self._top_record(opcode, head, body, offset)
             except (McapError, RecordingError, struct.error, UnicodeDecodeError, ValueError, EOFError) as exc:
-                rep.damage(f"corrupt record at offset {offset} (opcode 0x{opcode:02x}: {exc})", offset)
+                self.damage(f"corrupt record at offset {offset} (opcode 0x{opcode:02x}: {exc})", offset)
                 if opcode == Opcode.CHUNK:
                     rep.bad_chunks += 1
                     offset += 9 + length  # the framing held: read on after this chunk
@@ -235,7 +245,7 @@ class _Scanner:
                                      f"computed 0x{zlib.crc32(data):08x}")
         except Exception as exc:  # noqa: BLE001 - any damage inside one chunk
             rep.bad_chunks += 1
-            rep.damage(f"corrupt chunk at offset {offset} ({exc}); skipped", offset)
+            self.damage(f"corrupt chunk at offset {offset} ({exc}); skipped", offset)
         else:
             yield from self._records(data, offset)
 
@@ -264,7 +274,7 @@ class _Scanner:
         ch = self.channels.get(rec.channel_id)
         rep = self.report
         if ch is None:
-            rep.damage(f"message on unknown channel id {rec.channel_id}", where)
+            self.damage(f"message on unknown channel id {rec.channel_id}", where)
             return None
         topic, sid, enc = ch
         sname, sencoding, sdata = self.schemas.get(sid, ("", "", b""))

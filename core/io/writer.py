@@ -20,6 +20,7 @@ the bytes of each message :mod:`core.io.codec`.
 from __future__ import annotations
 
 import json
+import logging
 import math
 import os
 import queue
@@ -48,6 +49,8 @@ from core.types import (
 )
 
 __all__ = ["Recorder", "COMPRESSIONS"]
+
+logger = logging.getLogger(__name__)
 
 COMPRESSIONS = ("zstd", "lz4", "none")
 """The chunk compressions a recorder can write."""
@@ -118,6 +121,7 @@ class Recorder:
             self._queue = queue.Queue(maxsize=256)
             self._thread = threading.Thread(target=self._run, name="tiltscan-recorder", daemon=True)
             self._thread.start()
+        logger.info("%s: recording (%s chunks, %s)", self.path, compression, "threaded" if threaded else "inline")
 
     # -- public API --------------------------------------------------------------------------
 
@@ -184,6 +188,8 @@ class Recorder:
                 self._writer.finish()
         finally:
             self._file.close()
+        if self._error is None:
+            logger.info("%s: closed after %d messages", self.path, self.messages)
         self._raise_pending()
 
     def __enter__(self) -> Recorder:
@@ -219,6 +225,8 @@ class Recorder:
                 if self._error is None:
                     self._handle(item)
             except BaseException as exc:  # noqa: BLE001 - handed to the caller's next call
+                # Raised by the caller's next call; logged now in case no call comes (nothing more is written).
+                logger.warning("%s: recording failed on the writer thread: %s", self.path, exc)
                 self._error = exc
             finally:
                 self._queue.task_done()

@@ -75,7 +75,7 @@ def _write_real_ping_bag(path: Path, root: Path, *, sonar_topic="/oculus/sonar_i
                                                   position=np.array([0.0, math.radians(-10.0)]), velocity=np.zeros(0),
                                                   effort=np.zeros(0))
             items.append((t, joints, store.serialize_cdr(js, joints.msgtype)))
-        for t, p in zip(ping_t, pings):
+        for t, p in zip(ping_t, pings, strict=True):
             # The sonar's bearings are positive to starboard: direction (x up, y starboard, z forward).
             dirs = [T["geometry_msgs/msg/Vector3"](x=0.0, y=math.sin(math.radians(b)), z=math.cos(math.radians(b)))
                     for b in p.bearings_deg]

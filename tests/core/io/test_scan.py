@@ -97,3 +97,13 @@ def test_not_an_mcap_file_is_refused_clearly(tmp_path):
         list(scan(path))
     with pytest.raises(RecordingError, match="not an MCAP file"):
         ReplayVehicle(path)
+
+
+def test_damage_is_logged_as_it_is_found(tmp_path, random_odometry, caplog):
+    path = tmp_path / "l.mcap"
+    _record_odometry(path, 400, random_odometry)
+    path.write_bytes(path.read_bytes()[:-100])
+    with caplog.at_level("INFO", logger="core.io.scan"):
+        report = check_recording(path)
+    logged = [r.getMessage() for r in caplog.records if r.name == "core.io.scan"]
+    assert logged == [f"{path}: damage at offset {report['error_offset']}: {report['error']}"]
