@@ -226,10 +226,10 @@ class RosDecoder:
             image = data[: msg.step * msg.height].reshape(msg.height, msg.step)[:, : msg.width]
             return SonarFrame(t, image.copy(), self.spec, frame_id=self.frames)
         if typename == "sensor_msgs/msg/CompressedImage":
-            image = cv2.imdecode(np.frombuffer(bytes(msg.data), np.uint8), cv2.IMREAD_GRAYSCALE)
-            if image is None:
+            grey = cv2.imdecode(np.frombuffer(bytes(msg.data), np.uint8), cv2.IMREAD_GRAYSCALE)
+            if grey is None:
                 raise ValueError(f"{topic}: data ({msg.format!r}) does not decode as an image")
-            return SonarFrame(t, image, self.spec, frame_id=self.frames)
+            return SonarFrame(t, grey, self.spec, frame_id=self.frames)
         return self._projected(topic, t, msg)
 
     def _projected(self, topic: str, t: float, msg) -> SonarFrame:
