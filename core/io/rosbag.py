@@ -30,6 +30,7 @@ clock starts near 0 as the simulator's does.
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -42,6 +43,8 @@ from core.types import Odometry, Pose, SonarFrame, SonarSpec, TiltAngle, Twist
 __all__ = ["RosTopics", "RosDecoder", "export_ros2_bag", "ros2_typestore", "find_bag_mcap", "SONAR_TYPES",
            "MARINE_ACOUSTIC_MSGS"]
 
+logger = logging.getLogger(__name__)
+
 SONAR_TYPES = ("marine_acoustic_msgs/msg/ProjectedSonarImage", "sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
 ODOMETRY_TYPE = "nav_msgs/msg/Odometry"
 JOINT_TYPE = "sensor_msgs/msg/JointState"
@@ -49,7 +52,8 @@ _SEPARATOR = "=" * 80
 
 # The three marine_acoustic_msgs 2.0 types a projected sonar image needs: field types and names.
 MARINE_ACOUSTIC_MSGS = {
-    "marine_acoustic_msgs/msg/PingInfo": "float32 frequency\nfloat32 sound_speed\nfloat32[] tx_beamwidths\nfloat32[] rx_beamwidths\n",
+    "marine_acoustic_msgs/msg/PingInfo": (
+        "float32 frequency\nfloat32 sound_speed\nfloat32[] tx_beamwidths\nfloat32[] rx_beamwidths\n"),
     "marine_acoustic_msgs/msg/SonarImageData": (
         "uint32 DTYPE_UINT8=0\nuint32 DTYPE_INT8=1\nuint32 DTYPE_UINT16=2\nuint32 DTYPE_INT16=3\n"
         "uint32 DTYPE_UINT32=4\nuint32 DTYPE_INT32=5\nuint32 DTYPE_UINT64=6\nuint32 DTYPE_INT64=7\n"
@@ -160,8 +164,12 @@ class RosDecoder:
                 continue
             fits = sorted(t for t, ty in topic_types.items() if ty in types)
             if len(fits) == 1:
+                logger.info("ROS 2 bag: no topic %r for %s; using %r, the one topic of a fitting type",
+                            topic, role, fits[0])
                 chosen[role] = fits[0]
-            elif len(fits) > 1:
+            elif not fits:
+                logger.info("ROS 2 bag: no topic for %s (none named %r, none of type %s)", role, topic, " or ".join(types))
+            else:
                 raise ValueError(f"ROS 2 bag: no topic {topic!r} for {role}, and several fit ({', '.join(fits)}): name one")
         self.chosen = chosen
         return chosen
@@ -218,10 +226,10 @@ class RosDecoder:
             image = data[: msg.step * msg.height].reshape(msg.height, msg.step)[:, : msg.width]
             return SonarFrame(t, image.copy(), self.spec, frame_id=self.frames)
         if typename == "sensor_msgs/msg/CompressedImage":
-            image = cv2.imdecode(np.frombuffer(bytes(msg.data), np.uint8), cv2.IMREAD_GRAYSCALE)
-            if image is None:
+            grey = cv2.imdecode(np.frombuffer(bytes(msg.data), np.uint8), cv2.IMREAD_GRAYSCALE)
+            if grey is None:
                 raise ValueError(f"{topic}: data ({msg.format!r}) does not decode as an image")
-            return SonarFrame(t, image, self.spec, frame_id=self.frames)
+            return SonarFrame(t, grey, self.spec, frame_id=self.frames)
         return self._projected(topic, t, msg)
 
     def _projected(self, topic: str, t: float, msg) -> SonarFrame:
@@ -237,7 +245,8 @@ class RosDecoder:
         steps = np.diff(ranges)
         res = float(np.mean(steps))
         if res <= 0 or np.max(np.abs(steps - res)) > 0.01 * res:
-            raise ValueError(f"{topic}: ranges: bins must be evenly spaced and increasing (steps {steps.min():.6g} .. {steps.max():.6g} m)")
+            raise ValueError(f"{topic}: ranges: bins must be evenly spaced and increasing "
+                             f"(steps {steps.min():.6g} .. {steps.max():.6g} m)")
         if img.dtype == 0:
             values = np.frombuffer(bytes(img.data), np.uint8)
         elif img.dtype == 2:
@@ -294,6 +303,7 @@ def export_ros2_bag(messages, out_dir, *, topics: RosTopics | None = None, stamp
     store = ros2_typestore()
     T = store.types
     counts: dict[str, int] = {}
+    skipped = 0
     with Writer(Path(out_dir), version=9, storage_plugin=StoragePlugin.MCAP) as writer:
         sonar_type = "marine_acoustic_msgs/msg/ProjectedSonarImage" if sonar_as == "projected" else "sensor_msgs/msg/Image"
         conns = {
@@ -351,9 +361,12 @@ def export_ros2_bag(messages, out_dir, *, topics: RosTopics | None = None, stamp
                                     effort=np.zeros(0))
                 role = "tilt"
             else:
+                skipped += 1
                 continue
             conn = conns[role]
             ns = max(0, int(round(t * 1e9)))
             writer.write(conn, ns, store.serialize_cdr(msg, conn.msgtype))
             counts[conn.topic] = counts.get(conn.topic, 0) + 1
+    logger.info("%s: ROS 2 bag written (%s); %d messages of other types skipped", out_dir,
+                ", ".join(f"{n} on {t}" for t, n in counts.items()) or "empty", skipped)
     return counts

@@ -3,11 +3,11 @@ same :class:`core.autonomy.Autonomy`.
 
 :class:`ReplayVehicle` reads either kind of MCAP file:
 
-- a tiltscan recording (:mod:`core.recording`): the vehicle's messages come back exactly as
+- a tiltscan recording (:mod:`core.io.reader`): the vehicle's messages come back exactly as
   they were recorded, in the order they were recorded, so the autonomy sees bit-identical
   inputs; the recorded configuration and mission are available as ``config`` and ``mission``;
 - a ROS 2 bag with MCAP storage (the bag directory or its .mcap file), decoded by
-  :mod:`core.rosbag`; topics per :class:`core.rosbag.RosTopics` (defaults: sonar
+  :mod:`core.io.rosbag`; topics per :class:`core.io.rosbag.RosTopics` (defaults: sonar
   ``/sonar/image``, odometry ``/odom``, joint states ``/joint_states`` with joint
   ``tilt_joint``; a missing topic is found by its type when only one topic has it). Header
   stamps can be out of order across topics; messages are released in stamp order through a
@@ -23,6 +23,7 @@ from __future__ import annotations
 import hashlib
 import heapq
 import itertools
+import logging
 import math
 import struct
 import time
@@ -30,8 +31,10 @@ from pathlib import Path
 
 import numpy as np
 
-from core.recording import MCAP_MAGIC, RecordingError, ScanReport, read_recording, scan
-from core.rosbag import RosDecoder, RosTopics, find_bag_mcap
+from core.io.reader import read_recording
+from core.io.rosbag import RosDecoder, RosTopics, find_bag_mcap
+from core.io.scan import MCAP_MAGIC, Opcode, ScanReport, scan
+from core.io.schemas import PROFILE, RecordingError
 from core.types import (
     Cloud,
     ConfigChange,
@@ -48,6 +51,8 @@ from core.vehicle import Vehicle
 
 __all__ = ["ReplayVehicle", "run_replay", "recording_kind", "cloud_digest"]
 
+logger = logging.getLogger(__name__)
+
 _VEHICLE_TOPICS = ("/sonar/frame", "/odometry", "/tilt", "/vehicle/events")
 
 
@@ -63,10 +68,10 @@ def recording_kind(path) -> str:
     if head[:8] != MCAP_MAGIC:
         raise RecordingError(f"{mcap_path}: not an MCAP file (no MCAP magic at offset 0)", offset=0)
     profile = ""
-    if len(head) >= 21 and head[8] == 0x01:
+    if len(head) >= 21 and head[8] == Opcode.HEADER:  # the header record's content starts with the profile
         (n,) = struct.unpack_from("<I", head, 17)
         profile = head[21:21 + n].decode("utf-8", "replace")
-    if profile == "tiltscan":
+    if profile == PROFILE:
         return "tiltscan"
     if profile == "ros2" or Path(path).is_dir():
         return "ros2"
@@ -123,7 +128,8 @@ class ReplayVehicle(Vehicle):
 
     def _read_initial(self) -> None:
         """The configuration and mission in force at the start (written first by a recorder)."""
-        for rec in read_recording(self.path, topics=("/config", "/mission", "/odometry"), report=ScanReport(str(self.path), 0)):
+        for rec in read_recording(self.path, topics=("/config", "/mission", "/odometry"),
+                                  report=ScanReport(str(self.path), 0)):
             if rec.topic == "/config" and self.config is None:
                 self.config = rec.value.config
             elif rec.topic == "/mission" and self.mission is None:
@@ -161,7 +167,7 @@ class ReplayVehicle(Vehicle):
             if raw.topic not in self.decoder.chosen.values():
                 continue
             if raw.message_encoding != "cdr":
-                self.decode_errors.append(f"{raw.topic}: message encoding {raw.message_encoding!r} is not CDR")
+                self._decode_error(f"{raw.topic}: message encoding {raw.message_encoding!r} is not CDR")
                 continue
             if raw.schema_name not in registered:
                 self.decoder.register(raw.schema_name, raw.schema_data.decode("utf-8", "replace"))
@@ -169,10 +175,15 @@ class ReplayVehicle(Vehicle):
             try:
                 msg = self.decoder.decode(raw.topic, raw.schema_name, raw.data)
             except ValueError as exc:
-                self.decode_errors.append(str(exc))
+                self._decode_error(str(exc))
                 continue
             if msg is not None:
                 yield msg.t_s, msg
+
+    def _decode_error(self, error: str) -> None:
+        """A bag message that was skipped: kept in ``decode_errors`` (run_replay reports them)."""
+        logger.info("%s: skipped a message: %s", self.path, error)
+        self.decode_errors.append(error)
 
     def _ros_topic_types(self, path: Path) -> dict[str, str]:
         from mcap.reader import make_reader
@@ -180,10 +191,12 @@ class ReplayVehicle(Vehicle):
         try:
             with open(path, "rb") as f:
                 summary = make_reader(f).get_summary()
-        except Exception:  # noqa: BLE001 - no usable summary: a damaged or unclosed bag
+        except Exception as exc:  # noqa: BLE001 - no usable summary: a damaged or unclosed bag
+            logger.info("%s: no usable summary (%s); finding the topics by reading the whole file", path, exc)
             summary = None
         if summary is not None and summary.channels:
-            return {c.topic: summary.schemas[c.schema_id].name for c in summary.channels.values() if c.schema_id in summary.schemas}
+            return {c.topic: summary.schemas[c.schema_id].name for c in summary.channels.values()
+                    if c.schema_id in summary.schemas}
         types: dict[str, str] = {}
         for raw in scan(path, report=ScanReport(str(path), 0)):
             types.setdefault(raw.topic, raw.schema_name)
