@@ -272,7 +272,7 @@ def _cmd_experiment(args) -> int:
 
 
 def _cmd_bench(args) -> int:
-    from sim.bench import PARTS, bench, table_text
+    from sim.bench.table import PARTS, bench, table_text
 
     if args.which == "console":  # not part of "all": it needs chromium and runs for about 40 s
         from console.bench import bench_console

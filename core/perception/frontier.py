@@ -46,7 +46,7 @@ The vectorised extractor builds one index table per (image shape, angle set, fir
 each ray and step the flat index of its pixel -- caches it, and then extracts a frame with one
 gather and a first-hit search (``argmax``); CFAR uses cumulative sums along the ray axis.
 :func:`frontier_reference` is the literal, loop-by-loop Algorithm 1 that the tests and the
-benchmark compare it against.
+benchmark (:mod:`sim.bench.perception`) compare it against.
 """
 
 from __future__ import annotations
@@ -54,7 +54,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
-import statistics
 import time
 from typing import NamedTuple
 
@@ -73,7 +72,6 @@ __all__ = [
     "scan_angles_deg",
     "beam_angles_deg",
     "first_step_px",
-    "bench_frontier",
 ]
 
 METHODS = ("threshold", "ca_cfar", "soca_cfar")
@@ -217,7 +215,7 @@ def frontier_reference(image: np.ndarray, *, threshold: int, angles_deg, range_m
     """Algorithm 1 as written: for each angle, for r = first step .. H, test one pixel, stop at the first hit.
 
     Plain Python loops, one pixel at a time; the reference for :class:`FrontierExtractor` in the
-    tests and in :func:`bench_frontier`. No pre-smoothing (smooth the image first if wanted).
+    tests and in :func:`sim.bench.perception.bench_frontier`. No pre-smoothing (smooth the image first if wanted).
     ``method`` "ca_cfar" / "soca_cfar" runs the CFAR test of the module docstring, also cell by cell.
     """
     _check_image(image)
@@ -489,90 +487,3 @@ def extract_frontier(image: np.ndarray, *, range_max_m: float, config: FrontierC
     """One-shot :meth:`FrontierExtractor.extract` (the ray tables are cached across calls)."""
     extractor = FrontierExtractor(config, angles_deg=angles_deg, cfar_floor=cfar_floor)
     return extractor.extract(image, range_max_m=range_max_m, hfov_rad=hfov_rad, t_s=t_s, frame_id=frame_id)
-
-
-# --------------------------------------------------------------------------------------------
-# Benchmark
-# --------------------------------------------------------------------------------------------
-
-
-def _bench_image(seed: int = 7) -> tuple[np.ndarray, SonarSpec]:
-    """A realistic 512-beam fan (H = 512): Rayleigh speckle, a seabed band, two pier-like arcs."""
-    from core.perception.fan import FanRenderer
-
-    spec = SonarSpec()  # the paper's sonar: 10 m, 70 deg, 512 beams, 512 bins
-    rng = np.random.default_rng(seed)
-    n_bins, n_beams = spec.n_bins, spec.n_beams
-    res = spec.range_resolution_m
-    range_m = spec.range_min_m + (np.arange(n_bins) + 0.5) * res
-    polar = rng.rayleigh(scale=22.0, size=(n_bins, n_beams)) * (1.0 + 1.5 * np.exp(-range_m / 1.0))[:, None]
-    bearings = spec.bearings_rad
-    # A sloping seabed band across most beams, brighter towards the middle.
-    seabed_m = 7.5 + 1.5 * np.sin(3.0 * bearings)
-    for j in range(n_beams):
-        if abs(bearings[j]) < np.radians(30.0):
-            near = range_m - seabed_m[j]
-            polar[:, j] += 210.0 * np.exp(-0.5 * (near / 0.12) ** 2) + 60.0 * (near > 0)
-    # Two pier faces: round arcs at about 3 m and 5 m.
-    for centre_rad, dist_m, radius_m in ((np.radians(-15.0), 3.2, 0.6), (np.radians(12.0), 5.0, 0.9)):
-        across = dist_m * np.sin(bearings - centre_rad)
-        on = np.abs(across) < radius_m
-        face_m = dist_m * np.cos(bearings - centre_rad) - np.sqrt(np.clip(radius_m**2 - across**2, 0.0, None))
-        for j in np.flatnonzero(on):
-            polar[:, j] += 230.0 * np.exp(-0.5 * ((range_m - face_m[j]) / 0.08) ** 2)
-    polar = np.clip(polar, 0.0, 255.0).astype(np.float32)
-    return FanRenderer(spec, height_px=512).render(polar), spec
-
-
-def bench_frontier(*, repeats: int = 50) -> dict:
-    """Time the vectorised extractor against :func:`frontier_reference` on a 512-beam fan image.
-
-    Paper defaults (I_th 180, 25 .. 155 deg by 1 deg, no smoothing, no clipping to the aperture).
-    Returns min / median / max [ms] of the vectorised threshold extraction (table already cached,
-    as in a running pipeline), the reference's median, their ratio, and a SOCA-CFAR median.
-    Both implementations are checked to agree before timing.
-    """
-    if isinstance(repeats, bool) or not isinstance(repeats, int) or repeats < 1:
-        raise ValueError(f"repeats: expected an integer >= 1, got {repeats!r}")
-    image, spec = _bench_image()
-    config = FrontierConfig()
-    extractor = FrontierExtractor(config, clip_to_aperture=False)
-    ref_kwargs = dict(threshold=config.threshold, angles_deg=extractor.angles_deg, range_max_m=spec.range_max_m)
-
-    start = time.perf_counter()
-    points = extractor.extract(image, range_max_m=spec.range_max_m)
-    first_call_ms = (time.perf_counter() - start) * 1e3
-    reference = frontier_reference(image, **ref_kwargs)
-    if not (np.array_equal(points.pixels_xy, reference.pixels_xy) and np.array_equal(points.range_m, reference.range_m)):
-        raise RuntimeError("bench_frontier: vectorised and reference frontiers differ")
-
-    def timed(fn, n):
-        out = []
-        for _ in range(n):
-            t0 = time.perf_counter()
-            fn()
-            out.append((time.perf_counter() - t0) * 1e3)
-        return out
-
-    fast = timed(lambda: extractor.extract(image, range_max_m=spec.range_max_m), repeats)
-    slow = timed(lambda: frontier_reference(image, **ref_kwargs), max(3, min(repeats, 15)))
-    cfar = FrontierExtractor(dataclasses.replace(config, method="soca_cfar"), clip_to_aperture=False)
-    cfar.extract(image, range_max_m=spec.range_max_m)
-    cfar_ms = timed(lambda: cfar.extract(image, range_max_m=spec.range_max_m), repeats)
-    median = statistics.median(fast)
-    reference_median = statistics.median(slow)
-    return {
-        "median_ms": median,
-        "min_ms": min(fast),
-        "max_ms": max(fast),
-        "reference_median_ms": reference_median,
-        "reference_min_ms": min(slow),
-        "reference_max_ms": max(slow),
-        "speedup": reference_median / median,
-        "first_call_ms": first_call_ms,
-        "cfar_median_ms": statistics.median(cfar_ms),
-        "image_shape": list(image.shape),
-        "n_angles": int(len(extractor.angles_deg)),
-        "n_points": len(points),
-        "repeats": repeats,
-    }

@@ -34,7 +34,7 @@ from core.config import PanTiltConfig, SyncConfig
 from core.geometry import quat_normalize, quat_to_matrix, sonar_pose, transform_points
 from core.types import FrontierPoints, Odometry, TiltAngle
 
-__all__ = ["PoseHistory", "TiltHistory", "frontier_to_sonar", "nearest_horizontal_elevation", "Projector", "bench_projection"]
+__all__ = ["PoseHistory", "TiltHistory", "frontier_to_sonar", "nearest_horizontal_elevation", "Projector", "projection_reference"]
 
 
 def _slerp(q0: np.ndarray, q1: np.ndarray, a: float) -> np.ndarray:
@@ -249,11 +249,11 @@ class Projector:
         return sum(self.dropped.values())
 
 
-def _reference_project(points: FrontierPoints, history: PoseHistory, tilt_rad: float, mount_m, offset_m) -> np.ndarray:
+def projection_reference(points: FrontierPoints, history: PoseHistory, tilt_rad: float, mount_m, offset_m) -> np.ndarray:
     """The projection written out per point, as the paper states it: the base pose smoothed by a
     Python loop over the odometry window (Gaussian weights, local-linear fit), then for each point
-    eq. 6 (polar to S) and eq. 7-9 (S to W through the tilt and the base rotation). The benchmark's
-    reference; it must agree with :meth:`Projector.step` to rounding."""
+    eq. 6 (polar to S) and eq. 7-9 (S to W through the tilt and the base rotation). The reference of the
+    benchmark (:mod:`sim.bench.perception`); it must agree with :meth:`Projector.step` to rounding."""
     t_s = points.t_s
     times, ps, qs = list(history.t), list(history.p), list(history.q)
     sw = swt = swtt = 0.0
@@ -284,39 +284,3 @@ def _reference_project(points: FrontierPoints, history: PoseHistory, tilt_rad: f
         for j in range(3):
             out[n, j] = sum(r_b[j][k] * p_b[k] for k in range(3)) + base_p[j]
     return out
-
-
-def bench_projection(*, repeats: int = 200, n_points: int = 512) -> dict:
-    """Time :meth:`Projector.step` on one frame's frontier (``n_points`` points, a 2 s odometry
-    window at 20 Hz, a swept tilt) beside :func:`_reference_project`, the per-point reference.
-    Returns ``{"min_ms", "median_ms", "p99_ms", "max_ms", "reference_*", "ratio",
-    "max_difference_m", "points"}``."""
-    from core.config import Config
-    from core.geometry import quat_from_euler
-    from core.timing import time_calls, timing_stats
-    from core.types import Pose, Twist
-
-    config = Config()
-    config.sync.elevation_model = "beam_centre"
-    projector = Projector(config.sync, config.pantilt, vfov_rad=math.radians(config.sonar.vfov_deg))
-    rng = np.random.default_rng(0)
-    for k in range(41):  # 2 s of odometry at 20 Hz around t = 1 s, moving and turning
-        t = 0.05 * k
-        pose = Pose(np.array([0.3 * t, 0.1 * t, -3.0]) + 0.02 * rng.standard_normal(3), quat_from_euler(0.01, -0.02, 0.2 * t))
-        projector.step(Odometry(t_s=t, pose=pose, twist=Twist(np.zeros(3), np.zeros(3))))
-        projector.step(TiltAngle(t_s=t, angle_rad=math.radians(-15.0 + 5.0 * t)))
-    bearings = np.linspace(-0.6, 0.6, n_points)
-    ranges = rng.uniform(1.0, 9.0, n_points)
-    frame = FrontierPoints(t_s=1.013, pixels_xy=np.zeros((n_points, 2)), range_m=ranges, bearing_rad=bearings,
-                           intensity=np.full(n_points, 200, np.uint8))
-    fast = projector.step(frame)
-    tilt = projector.tilts.angle_at(frame.t_s)
-    ref = _reference_project(frame, projector.poses, tilt, projector.mount_m, projector.offset_m)
-    times = time_calls(lambda: projector.step(frame), repeats=repeats)
-    ref_times = time_calls(lambda: _reference_project(frame, projector.poses, tilt, projector.mount_m, projector.offset_m),
-                           repeats=max(3, repeats // 20))
-    s, r = timing_stats(times), timing_stats(ref_times)
-    return {**s, **{f"reference_{k}": v for k, v in r.items()},
-            "reference": "per-point eq. 6-9 and a Python loop for the pose smoothing",
-            "ratio": round(r["median_ms"] / s["median_ms"], 1) if s["median_ms"] else None,
-            "max_difference_m": float(np.abs(fast - ref).max()), "points": n_points}

@@ -191,7 +191,7 @@ def test_the_config_switch_picks_the_source():
 
 @pytest.mark.slow
 def test_closed_loop_never_feeds_nan_or_jumps_to_the_mpc():
-    from sim.bench_control import open_water_scenario, run_closed_loop
+    from sim.bench.control import open_water_scenario, run_closed_loop
 
     scenario = open_water_scenario(overrides={"odometry": {"sigma_m": 0.25}, "estimator": {"enabled": True}})
     config = scenario.config()

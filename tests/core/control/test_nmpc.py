@@ -196,7 +196,7 @@ def test_input_bounds_and_thruster_limits_hold_in_a_large_step():
 
 @pytest.mark.slow
 def test_closed_loop_reaches_a_setpoint_2m_away_within_15s_and_holds_it():
-    from sim.bench_control import open_water_scenario, run_closed_loop
+    from sim.bench.control import open_water_scenario, run_closed_loop
 
     scenario = open_water_scenario(start_yaw_deg=0.0)
     config = scenario.config()

@@ -16,7 +16,6 @@ from core.perception.fan import FanRenderer
 from core.perception.frontier import (
     FrontierExtractor,
     beam_angles_deg,
-    bench_frontier,
     extract_frontier,
     first_step_px,
     frontier_reference,
@@ -324,7 +323,7 @@ def test_bad_arguments_and_config_raise_value_error_naming_them():
         frontier_reference(image, threshold=256, angles_deg=[90.0], range_max_m=1.0)
 
 
-# ------------------------------------------------------------------------------ CLI and benchmark
+# ------------------------------------------------------------------------------------------ CLI
 
 
 def test_cli_function_writes_overlay_and_json(tmp_path):
@@ -383,17 +382,6 @@ def test_cli_function_errors_name_the_file_or_argument(tmp_path):
     with pytest.raises(ValueError, match="threshold"):
         run_frontier_command(good, range_m=10.0, hfov_deg=70.0, threshold=999)
     assert run_frontier_command(good, range_m=10.0, hfov_deg=70.0)["count"] == 0
-
-
-def test_bench_reports_timings_and_a_speedup():
-    result = bench_frontier(repeats=3)
-    for key in ("median_ms", "min_ms", "max_ms", "reference_median_ms", "speedup"):
-        assert result[key] > 0.0
-    assert result["min_ms"] <= result["median_ms"] <= result["max_ms"]
-    assert result["image_shape"][0] == 512 and result["n_points"] > 0
-    assert result["speedup"] > 5.0  # about 100x measured; loose here, the machine may be loaded
-    with pytest.raises(ValueError, match="repeats"):
-        bench_frontier(repeats=0)
 
 
 def test_frontier_points_are_the_shared_type():

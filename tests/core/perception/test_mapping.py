@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from core.config import ConfigError, MappingConfig
-from core.perception.mapping import Map, bench_map, filter_full
+from core.perception.mapping import Map, filter_full
 from core.types import Cloud
 
 
@@ -236,15 +236,6 @@ def test_filter_full_validates():
     with pytest.raises(ValueError, match="k"):
         filter_full(np.zeros((3, 3)), k=0, alpha=1.0)
     assert filter_full(np.zeros((0, 3)), k=5, alpha=1.0).shape == (0,)
-
-
-def test_bench_map_reports_the_documented_keys():
-    r = bench_map(sizes=(3000,), frames=3)
-    row = r["3000"]
-    for key in ("median_ms", "max_ms", "min_ms", "full_filter_ms", "agreement"):
-        assert key in row and math.isfinite(row[key])
-    assert row["min_ms"] <= row["median_ms"] <= row["max_ms"]
-    assert row["stored"] >= 3000
 
 
 def test_config_is_a_copy():

@@ -1,35 +1,11 @@
-"""tiltscan bench: the stage table, its references and ratios."""
+"""tiltscan bench (sim/bench/table.py): the stage table, its references and ratios."""
 
 import json
 import math
 
 import pytest
 
-from core.perception.projection import bench_projection
-from core.timing import freeze_long_lived, time_calls, timing_stats
-from sim.bench import PARTS, bench, stage_row, table_text
-
-
-def test_timing_stats_and_time_calls():
-    s = timing_stats([3.0, 1.0, 2.0, 10.0])
-    assert s["min_ms"] == 1.0 and s["median_ms"] == 2.5 and s["max_ms"] == 10.0 and 3.0 < s["p99_ms"] <= 10.0
-    assert timing_stats([])["median_ms"] is None
-    assert len(time_calls(lambda: None, repeats=4)) == 4
-    with pytest.raises(ValueError, match="repeats"):
-        time_calls(lambda: None, repeats=0)
-
-
-def test_freeze_long_lived_takes_the_living_objects_out_of_the_collector():
-    import gc
-
-    try:
-        keep = [[i] for i in range(1000)]  # tracked containers alive now
-        frozen = freeze_long_lived()
-        assert frozen == gc.get_freeze_count() >= len(keep)
-        assert not any(keep[0] is o for o in gc.get_objects())  # no longer in any generation
-    finally:
-        gc.unfreeze()
-    assert gc.get_freeze_count() == 0
+from sim.bench.table import PARTS, bench, stage_row, table_text
 
 
 def test_stage_row_ratio_against_measured_and_budget_references():
@@ -39,12 +15,6 @@ def test_stage_row_ratio_against_measured_and_budget_references():
     row = stage_row({"min_ms": 1.0, "median_ms": 4.0, "max_ms": 4.0}, reference="budget", budget_ms=100.0)
     assert row["ratio"] == 25.0 and row["reference_median_ms"] == 100.0
     assert stage_row({"median_ms": None}, reference="x", budget_ms=1.0)["ratio"] is None
-
-
-def test_projection_matches_its_per_point_reference():
-    r = bench_projection(repeats=3, n_points=64)
-    assert r["max_difference_m"] < 1e-9
-    assert r["median_ms"] > 0 and r["reference_median_ms"] > 0 and r["ratio"] > 1.0
 
 
 def test_unknown_part_is_named():

@@ -8,7 +8,7 @@ import numpy as np
 from core.config import PlannerConfig
 from core.planning.occupancy import Occupancy
 from core.types import Trajectory
-from sim.bench_planner import bench_planner, forest_cloud, random_pairs, trajectory_report
+from sim.bench.planner import bench_planner, forest_cloud, random_pairs, trajectory_report
 
 
 def test_forest_pillars_are_apart_and_pairs_are_free():

@@ -1,4 +1,4 @@
-"""``tiltscan bench``: every stage's time beside a reference measured in the same run.
+"""The ``tiltscan bench`` table: every stage's time beside a reference measured in the same run.
 
 Each row of ``stages`` has the stage's ``min_ms`` / ``median_ms`` / ``max_ms``, what its
 ``reference`` is, the reference's own ``reference_median_ms`` / ``reference_max_ms``, and
@@ -17,8 +17,9 @@ budget, how many times the stage fits in it). The references:
 - physics step: real time (one physics period); the ratio is the physics' realtime factor;
 - closed loop: real time; the ratio is the pool mission's headless realtime factor (target 5).
 
-The stage benchmarks of the perception, planner and control modules are its parts; their full
-reports stay beside the table (``details``).
+The benchmarks of :mod:`sim.bench.perception`, :mod:`sim.bench.planner`, :mod:`sim.bench.control`
+and :mod:`sim.bench.simulation` are its parts; their full reports stay beside the table
+(``details``).
 """
 
 from __future__ import annotations
@@ -28,9 +29,8 @@ import platform
 import time
 
 from core.config import Config
-from core.timing import timing_stats
 
-__all__ = ["bench", "PARTS", "stage_row"]
+__all__ = ["PARTS", "bench", "stage_row", "table_text"]
 
 PARTS = ("perception", "planner", "control", "sim", "loop")
 CLOSED_LOOP_TARGET = 5.0
@@ -57,9 +57,7 @@ def _ms(value):
 
 
 def _perception(quick: bool, stages: dict, details: dict) -> None:
-    from core.perception.frontier import bench_frontier
-    from core.perception.mapping import bench_map
-    from core.perception.projection import bench_projection
+    from sim.bench.perception import bench_frontier, bench_map, bench_projection
 
     f = bench_frontier(repeats=20 if quick else 50)
     details["frontier"] = f
@@ -81,7 +79,7 @@ def _perception(quick: bool, stages: dict, details: dict) -> None:
 
 
 def _planner(quick: bool, stages: dict, details: dict) -> None:
-    from sim.bench_planner import bench_planner
+    from sim.bench.planner import bench_planner
 
     pl = bench_planner(quick=quick)
     details["planner"] = pl
@@ -94,7 +92,7 @@ def _planner(quick: bool, stages: dict, details: dict) -> None:
 
 
 def _control(quick: bool, stages: dict, details: dict) -> None:
-    from sim.bench_control import bench_control
+    from sim.bench.control import bench_control
 
     c = bench_control(quick=quick)
     details["control"] = c
@@ -103,56 +101,25 @@ def _control(quick: bool, stages: dict, details: dict) -> None:
 
 
 def _sim(quick: bool, stages: dict, details: dict) -> None:
-    from sim.scenario import load_scenario
-    from sim.simulator import Simulator
-    from sim.sonar import SonarRaycaster
+    from sim.bench.simulation import bench_sim
 
-    scenario = load_scenario("pool")
-    config = scenario.config()
-    seconds = 5.0 if quick else 20.0
-    sim = Simulator(scenario, config=config, seed=0)
-    poses = []
-    try:
-        steps = 0
-        while sim.time_s < seconds:
-            before = sim.frames
-            sim.step(0.1)
-            steps += 1
-            if sim.frames > before:
-                truth = sim.truth()
-                poses.append((truth.sonar_position_m.copy(), truth.sonar_quat_wxyz.copy()))
-        frame_ms = list(sim.sonar_ms)
-        physics_steps = int(round(sim.time_s * config.sim.physics_hz))
-        physics_ms = 1e3 * sim.physics_wall_s / max(physics_steps, 1)
-        # The reference: the same pings cast against the primitive-shape copy of the world.
-        world = sim.world
-        primitives = SonarRaycaster(world.collision_client, spec=config.sonar.spec(), config=config.raycast,
-                                    reflectivity={}, default_reflectivity=config.raycast.reflectivity,
-                                    fan_height_px=config.sonar.fan_height_px, seed=0, ignore_body_ids=(world.hull_id,))
-        ref_ms = []
-        for position, quat in poses[: 20 if quick else 60]:
-            t0 = time.perf_counter()
-            primitives.ping(position, quat)
-            ref_ms.append(1e3 * (time.perf_counter() - t0))
-    finally:
-        sim.close()
-    frames = timing_stats(frame_ms)
-    details["sim"] = {"sonar_frame": frames, "rays_per_frame": int(sim.sonar.rays_per_ping), "frames": len(frame_ms),
-                      "primitive_world_frame": timing_stats(ref_ms), "physics_step_ms": round(physics_ms, 4),
-                      "physics_hz": config.sim.physics_hz, "physics_realtime_factor": round(sim.time_s / max(sim.physics_wall_s, 1e-9), 1)}
-    stages["sonar_frame"] = stage_row(frames, reference="the same pings on a world of PyBullet primitives", reference_stats=timing_stats(ref_ms))
-    physics = {"min_ms": round(physics_ms, 4), "median_ms": round(physics_ms, 4), "max_ms": round(physics_ms, 4)}
-    stages["physics_step"] = stage_row(physics, reference="budget: real time, one physics period", budget_ms=1e3 / config.sim.physics_hz)
+    s = bench_sim(quick=quick)
+    details["sim"] = s
+    stages["sonar_frame"] = stage_row(s["sonar_frame"], reference="the same pings on a world of PyBullet primitives",
+                                      reference_stats=s["primitive_world_frame"])
+    physics_ms = s["physics_step_ms"]
+    physics = {"min_ms": physics_ms, "median_ms": physics_ms, "max_ms": physics_ms}
+    stages["physics_step"] = stage_row(physics, reference="budget: real time, one physics period",
+                                       budget_ms=1e3 / s["physics_hz"])
     stages["physics_step"]["note"] = "mean over the run (steps are too short to time one by one)"
 
 
 def _loop(quick: bool, stages: dict, details: dict) -> None:
-    from sim.runner import run_mission
-    from sim.scenario import load_scenario
+    from sim.bench.simulation import bench_closed_loop
 
-    result = run_mission(load_scenario("pool"), seed=0, max_sim_s=40.0 if quick else 300.0)
+    result = bench_closed_loop(quick=quick)
     rtf = result["realtime_factor"]
-    details["closed_loop"] = {k: result[k] for k in ("success", "sim_time_s", "wall_time_s", "realtime_factor", "timings_ms")}
+    details["closed_loop"] = result
     stages["closed_loop"] = {
         "sim_time_s": result["sim_time_s"], "wall_time_s": result["wall_time_s"], "realtime_factor": rtf,
         "reference": "real time", "ratio": rtf, "target_ratio": CLOSED_LOOP_TARGET, "meets_target": bool(rtf >= CLOSED_LOOP_TARGET),

@@ -5,7 +5,7 @@ import math
 
 import pytest
 
-from sim.bench_control import bench_control, settle_time_s
+from sim.bench.control import bench_control, settle_time_s
 
 
 def test_settle_time_is_the_last_exit_from_the_band():

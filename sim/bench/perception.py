@@ -1,0 +1,295 @@
+"""The perception benchmarks: frontier extraction, projection, and the map update and filter.
+
+Each times the stage beside its reference in the same run (and checks that both agree):
+
+- :func:`bench_frontier`: the vectorised extractor against :func:`core.perception.frontier.frontier_reference`,
+  the literal per-ray loop of Algorithm 1, on a synthetic 512-beam fan image;
+- :func:`bench_projection`: :meth:`core.perception.projection.Projector.step` against
+  :func:`core.perception.projection.projection_reference`, eq. 6-9 written out per point;
+- :func:`bench_map`: :meth:`core.perception.mapping.Map.add` per frame at a few map sizes against one
+  full open3d statistical filter of the whole map (:func:`core.perception.mapping.filter_full`).
+
+``python -m sim.bench.perception`` prints the map rows.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import statistics
+import time
+
+import numpy as np
+
+from core.config import Config, FrontierConfig, MappingConfig
+from core.geometry import quat_from_euler
+from core.perception.fan import FanRenderer
+from core.perception.frontier import FrontierExtractor, frontier_reference
+from core.perception.mapping import Map, filter_full
+from core.perception.projection import Projector, projection_reference
+from core.timing import time_calls, timing_stats
+from core.types import FrontierPoints, Odometry, Pose, SonarSpec, TiltAngle, Twist
+
+__all__ = ["bench_frontier", "bench_map", "bench_projection"]
+
+
+# --------------------------------------------------------------------------------------------
+# Frontier extraction
+# --------------------------------------------------------------------------------------------
+
+
+def _bench_image(seed: int = 7) -> tuple[np.ndarray, SonarSpec]:
+    """A realistic 512-beam fan (H = 512): Rayleigh speckle, a seabed band, two pier-like arcs."""
+    spec = SonarSpec()  # the paper's sonar: 10 m, 70 deg, 512 beams, 512 bins
+    rng = np.random.default_rng(seed)
+    n_bins, n_beams = spec.n_bins, spec.n_beams
+    res = spec.range_resolution_m
+    range_m = spec.range_min_m + (np.arange(n_bins) + 0.5) * res
+    polar = rng.rayleigh(scale=22.0, size=(n_bins, n_beams)) * (1.0 + 1.5 * np.exp(-range_m / 1.0))[:, None]
+    bearings = spec.bearings_rad
+    # A sloping seabed band across most beams, brighter towards the middle.
+    seabed_m = 7.5 + 1.5 * np.sin(3.0 * bearings)
+    for j in range(n_beams):
+        if abs(bearings[j]) < np.radians(30.0):
+            near = range_m - seabed_m[j]
+            polar[:, j] += 210.0 * np.exp(-0.5 * (near / 0.12) ** 2) + 60.0 * (near > 0)
+    # Two pier faces: round arcs at about 3 m and 5 m.
+    for centre_rad, dist_m, radius_m in ((np.radians(-15.0), 3.2, 0.6), (np.radians(12.0), 5.0, 0.9)):
+        across = dist_m * np.sin(bearings - centre_rad)
+        on = np.abs(across) < radius_m
+        face_m = dist_m * np.cos(bearings - centre_rad) - np.sqrt(np.clip(radius_m**2 - across**2, 0.0, None))
+        for j in np.flatnonzero(on):
+            polar[:, j] += 230.0 * np.exp(-0.5 * ((range_m - face_m[j]) / 0.08) ** 2)
+    polar = np.clip(polar, 0.0, 255.0).astype(np.float32)
+    return FanRenderer(spec, height_px=512).render(polar), spec
+
+
+def bench_frontier(*, repeats: int = 50) -> dict:
+    """Time the vectorised extractor against :func:`frontier_reference` on a 512-beam fan image.
+
+    Paper defaults (I_th 180, 25 .. 155 deg by 1 deg, no smoothing, no clipping to the aperture).
+    Returns min / median / max [ms] of the vectorised threshold extraction (table already cached,
+    as in a running pipeline), the reference's median, their ratio, and a SOCA-CFAR median.
+    Both implementations are checked to agree before timing.
+    """
+    if isinstance(repeats, bool) or not isinstance(repeats, int) or repeats < 1:
+        raise ValueError(f"repeats: expected an integer >= 1, got {repeats!r}")
+    image, spec = _bench_image()
+    config = FrontierConfig()
+    extractor = FrontierExtractor(config, clip_to_aperture=False)
+    ref_kwargs = {"threshold": config.threshold, "angles_deg": extractor.angles_deg, "range_max_m": spec.range_max_m}
+
+    start = time.perf_counter()
+    points = extractor.extract(image, range_max_m=spec.range_max_m)
+    first_call_ms = (time.perf_counter() - start) * 1e3
+    reference = frontier_reference(image, **ref_kwargs)
+    if not (
+        np.array_equal(points.pixels_xy, reference.pixels_xy) and np.array_equal(points.range_m, reference.range_m)
+    ):
+        raise RuntimeError("bench_frontier: vectorised and reference frontiers differ")
+
+    def timed(fn, n):
+        out = []
+        for _ in range(n):
+            t0 = time.perf_counter()
+            fn()
+            out.append((time.perf_counter() - t0) * 1e3)
+        return out
+
+    fast = timed(lambda: extractor.extract(image, range_max_m=spec.range_max_m), repeats)
+    slow = timed(lambda: frontier_reference(image, **ref_kwargs), max(3, min(repeats, 15)))
+    cfar = FrontierExtractor(dataclasses.replace(config, method="soca_cfar"), clip_to_aperture=False)
+    cfar.extract(image, range_max_m=spec.range_max_m)
+    cfar_ms = timed(lambda: cfar.extract(image, range_max_m=spec.range_max_m), repeats)
+    median = statistics.median(fast)
+    reference_median = statistics.median(slow)
+    return {
+        "median_ms": median,
+        "min_ms": min(fast),
+        "max_ms": max(fast),
+        "reference_median_ms": reference_median,
+        "reference_min_ms": min(slow),
+        "reference_max_ms": max(slow),
+        "speedup": reference_median / median,
+        "first_call_ms": first_call_ms,
+        "cfar_median_ms": statistics.median(cfar_ms),
+        "image_shape": list(image.shape),
+        "n_angles": len(extractor.angles_deg),
+        "n_points": len(points),
+        "repeats": repeats,
+    }
+
+
+# --------------------------------------------------------------------------------------------
+# Projection
+# --------------------------------------------------------------------------------------------
+
+
+def bench_projection(*, repeats: int = 200, n_points: int = 512) -> dict:
+    """Time :meth:`Projector.step` on one frame's frontier (``n_points`` points, a 2 s odometry
+    window at 20 Hz, a swept tilt) beside :func:`projection_reference`, the per-point reference.
+    Returns ``{"min_ms", "median_ms", "p99_ms", "max_ms", "reference_*", "ratio",
+    "max_difference_m", "points"}``."""
+    config = Config()
+    config.sync.elevation_model = "beam_centre"
+    projector = Projector(config.sync, config.pantilt, vfov_rad=math.radians(config.sonar.vfov_deg))
+    rng = np.random.default_rng(0)
+    for k in range(41):  # 2 s of odometry at 20 Hz around t = 1 s, moving and turning
+        t = 0.05 * k
+        pose = Pose(
+            np.array([0.3 * t, 0.1 * t, -3.0]) + 0.02 * rng.standard_normal(3), quat_from_euler(0.01, -0.02, 0.2 * t)
+        )
+        projector.step(Odometry(t_s=t, pose=pose, twist=Twist(np.zeros(3), np.zeros(3))))
+        projector.step(TiltAngle(t_s=t, angle_rad=math.radians(-15.0 + 5.0 * t)))
+    bearings = np.linspace(-0.6, 0.6, n_points)
+    ranges = rng.uniform(1.0, 9.0, n_points)
+    frame = FrontierPoints(
+        t_s=1.013,
+        pixels_xy=np.zeros((n_points, 2)),
+        range_m=ranges,
+        bearing_rad=bearings,
+        intensity=np.full(n_points, 200, np.uint8),
+    )
+    fast = projector.step(frame)
+    tilt = projector.tilts.angle_at(frame.t_s)
+    ref = projection_reference(frame, projector.poses, tilt, projector.mount_m, projector.offset_m)
+    times = time_calls(lambda: projector.step(frame), repeats=repeats)
+    ref_times = time_calls(
+        lambda: projection_reference(frame, projector.poses, tilt, projector.mount_m, projector.offset_m),
+        repeats=max(3, repeats // 20),
+    )
+    s, r = timing_stats(times), timing_stats(ref_times)
+    return {
+        **s,
+        **{f"reference_{k}": v for k, v in r.items()},
+        "reference": "per-point eq. 6-9 and a Python loop for the pose smoothing",
+        "ratio": round(r["median_ms"] / s["median_ms"], 1) if s["median_ms"] else None,
+        "max_difference_m": float(np.abs(fast - ref).max()),
+        "points": n_points,
+    }
+
+
+# --------------------------------------------------------------------------------------------
+# The map: store update and filter
+# --------------------------------------------------------------------------------------------
+
+
+class _Survey:
+    """Synthetic sonar frames for the benchmark: a flat river bed (z = -8 m) with a grid of round
+    piers (diameter 2 m, spacing 6.5 m); the vehicle holds station at z = -6 m, the head sweeps
+    -30 .. +5 deg at 1 deg per ping, 300 beams over the 70 deg fan, each ray at a random elevation
+    in the 12 deg vertical aperture; first hit within 10 m, 2 cm range noise, 3 % speckle outliers
+    at a random range. Every 4 sweeps the station moves on a lawn-mower pattern (new ground)."""
+
+    def __init__(self, *, seed: int = 0, beams: int = 300) -> None:
+        self.rng = np.random.default_rng(seed)
+        self.beams = beams
+        self.i = 0
+        g = np.arange(-30, 31) * 6.5
+        cx, cy = np.meshgrid(g, g + 3.25, indexing="ij")
+        self.piers = np.c_[cx.ravel(), cy.ravel()]
+        self.radius = 1.0
+        self.floor_z = -8.0
+        self.station = 0
+
+    def _pose(self):
+        sweep = self.i // 36
+        station = sweep // 4
+        row, col = divmod(station, 12)
+        x = (col if row % 2 == 0 else 11 - col) * 4.0
+        y = row * 8.0
+        yaw = (sweep % 4) * (math.pi / 2) + 0.3
+        step = self.i % 36
+        tilt = math.radians(-30 + (step if (sweep % 2 == 0) else 35 - step))
+        return np.array([x, y, -6.0]), yaw, tilt
+
+    def frame(self) -> np.ndarray:
+        p0, yaw, tilt = self._pose()
+        self.i += 1
+        rng = self.rng
+        n = self.beams
+        bearing = yaw + np.linspace(-math.radians(35), math.radians(35), n)
+        elev = tilt + rng.uniform(-math.radians(6), math.radians(6), n)
+        d = np.c_[np.cos(elev) * np.cos(bearing), np.cos(elev) * np.sin(bearing), np.sin(elev)]
+        t = np.full(n, np.inf)
+        down = d[:, 2] < -1e-9
+        t[down] = (self.floor_z - p0[2]) / d[down, 2]
+        near = self.piers[np.linalg.norm(self.piers - p0[:2], axis=1) < 12.0]
+        dxy = d[:, :2]
+        a = np.einsum("ij,ij->i", dxy, dxy)
+        for c in near:
+            o = p0[:2] - c
+            b = dxy @ o
+            disc = b * b - a * (o @ o - self.radius**2)
+            hit = disc > 0
+            th = np.where(hit, (-b - np.sqrt(np.maximum(disc, 0))) / np.maximum(a, 1e-12), np.inf)
+            th[th <= 0] = np.inf
+            t = np.minimum(t, th)
+        r = t + rng.normal(0.0, 0.02, n)
+        outlier = rng.random(n) < 0.03
+        r[outlier] = rng.uniform(1.0, 10.0, int(outlier.sum()))
+        valid = np.isfinite(r) & (r < 10.0)
+        return (p0 + r[valid, None] * d[valid]).astype(np.float32)
+
+
+def bench_map(
+    *, sizes=(10000, 100000, 300000), frames: int = 50, config: MappingConfig | None = None, seed: int = 0
+) -> dict:
+    """Time :meth:`Map.add` (store update plus filtering) per frame once the map holds each size.
+
+    One synthetic survey (:class:`_Survey`, ~200-300 points a frame) fills a map in batches up to
+    each size in ``sizes`` (stored points), then ``frames`` frames are added one by one and timed.
+    Returns ``{str(size): {"median_ms", "max_ms", "min_ms", "points_per_frame", "stored",
+    "full_filter_ms", "ratio", "agreement"}}`` where ``stored`` is the map's size when the timing
+    starts, ``full_filter_ms`` is one open3d
+    ``remove_statistical_outlier`` run over the whole stored map in the same run, ``ratio`` is
+    ``full_filter_ms / median_ms`` and ``agreement`` the fraction of stored points whose eq. 11
+    label equals that of the full reference at the end.
+    """
+    cfg = MappingConfig() if config is None else config
+    if isinstance(frames, bool) or int(frames) != frames or frames < 1:
+        raise ValueError(f"frames: must be an integer >= 1, got {frames!r}")
+    survey = _Survey(seed=seed)
+    m = Map(cfg)
+    out = {}
+    for size in sorted(int(s) for s in sizes):
+        while m.counts["stored"] < size:
+            batch = max(2000, min(size - m.counts["stored"], m.counts["stored"] // 3))
+            chunk = []
+            while sum(len(c) for c in chunk) < batch:
+                chunk.append(survey.frame())
+            m.add(np.concatenate(chunk), t_s=float(survey.i) * 0.1)
+        stored_start = m.counts["stored"]
+        ms, npts = [], []
+        for _ in range(int(frames)):
+            f = survey.frame()
+            t0 = time.perf_counter()
+            m.add(f, t_s=float(survey.i) * 0.1)
+            ms.append((time.perf_counter() - t0) * 1e3)
+            npts.append(len(f))
+        stored = m.stored()
+        t0 = time.perf_counter()
+        ref = filter_full(stored.points_m, k=cfg.outlier_k, alpha=cfg.outlier_alpha)
+        full_ms = (time.perf_counter() - t0) * 1e3
+        agree = float(np.mean(ref == m.labels()["inlier"])) if len(ref) else 1.0
+        med = float(np.median(ms))
+        out[str(size)] = {
+            "median_ms": med,
+            "max_ms": float(np.max(ms)),
+            "min_ms": float(np.min(ms)),
+            "points_per_frame": float(np.mean(npts)),
+            "stored": int(stored_start),
+            "full_filter_ms": full_ms,
+            "ratio": full_ms / med if med > 0 else math.inf,
+            "agreement": agree,
+        }
+    return out
+
+
+if __name__ == "__main__":  # python -m sim.bench.perception
+    for size, r in bench_map().items():
+        print(
+            f"{size:>7} pts: add+filter min {r['min_ms']:.2f} / median {r['median_ms']:.2f} / max {r['max_ms']:.2f} ms"
+            f" ({r['points_per_frame']:.0f} pts/frame); open3d full filter {r['full_filter_ms']:.0f} ms"
+            f" (x{r['ratio']:.0f}); label agreement {100 * r['agreement']:.2f} %"
+        )
