@@ -208,7 +208,7 @@ def _fit_structures(points: np.ndarray, truth: list) -> tuple[list, list, dict |
     for the views (each with the true diameter and error of the cylinder it matches, when
     ``truth`` lists the scenario's), the spacings [m] and the whole comparison (or None)."""
     from core.perception.structures import measure_structures
-    from sim.experiments.piers import compare_with_truth
+    from core.perception.survey import compare_with_truth
 
     fit = measure_structures(points, seed=0)
     versus = compare_with_truth(truth, fit.structures) if truth else None
@@ -694,7 +694,7 @@ class Session:
         if self._measuring is not None and self._measuring.is_alive():
             self._alert("warning", "Structures", "a measurement is still running")
             return
-        from sim.experiments.piers import truth_cylinders
+        from sim.scenario import truth_cylinders
 
         points = self.autonomy.perception.cloud().points_m  # a copy: the map goes on
         truth = truth_cylinders(self.scenario) if self.replay is None else []

@@ -29,11 +29,14 @@ import math
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from core.config import SECTIONS, Config, ConfigError
+
+if TYPE_CHECKING:
+    from core.perception.survey import TrueCylinder
 
 __all__ = [
     "Obstacle",
@@ -43,6 +46,7 @@ __all__ = [
     "list_scenarios",
     "load_scenario",
     "parse_scenario",
+    "truth_cylinders",
 ]
 
 SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"
@@ -392,3 +396,13 @@ def load_scenario(name_or_path: str | Path, *, seed: int | None = None) -> Scena
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(f"{path.name}: not valid TOML ({exc})") from None
     return parse_scenario(data, source=path.name, base_dir=path.parent, seed=seed)
+
+
+def truth_cylinders(scenario: Scenario) -> list[TrueCylinder]:
+    """The scenario's vertical cylinders as ``{"name", "center_m", "radius_m"}``: the truth that
+    :func:`core.perception.survey.compare_with_truth` compares fitted structures with."""
+    return [
+        {"name": o.name or f"cylinder {i}", "center_m": o.center_m, "radius_m": o.radius_m}
+        for i, o in enumerate(scenario.obstacles)
+        if o.kind == "cylinder"
+    ]

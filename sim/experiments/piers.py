@@ -5,8 +5,9 @@ head sweeps. Between sweeps it turns in place to each of the scenario's ``scan_h
 when it gives none, to as few headings as show every pier in range whole inside the fan
 (:func:`scan_headings_rad`). A scenario may list further ``scan_stations_m``: the ROV moves to
 each at 0.3 m/s and scans again there. The perception stage builds and filters the cloud;
-vertical cylinders are then fitted to it and compared with the scenario's true cylinders,
-matched by nearest centre.
+vertical cylinders are then fitted to it and compared with the scenario's true cylinders
+(:func:`sim.scenario.truth_cylinders`), matched by nearest centre
+(:func:`core.perception.survey.compare_with_truth`).
 
 Works for any scenario with vertical cylinders: any count, diameters and spacings. Random layouts
 (:func:`run_random_layouts`) are scanned from a station abeam of every pier (:func:`pier_layout`).
@@ -23,11 +24,12 @@ from core.config import Config
 from core.autonomy import Autonomy
 from core.geometry import wrap_angle
 from core.perception.structures import fit_vertical_cylinders
+from core.perception.survey import compare_with_truth
 from core.autonomy import exchange
-from sim.scenario import Scenario, ScenarioError
+from sim.scenario import Scenario, ScenarioError, truth_cylinders
 from sim.simulator import Simulator
 
-__all__ = ["run_piers", "run_random_layouts", "scan_headings_rad", "pier_layout", "truth_cylinders", "compare_with_truth"]
+__all__ = ["run_piers", "run_random_layouts", "scan_headings_rad", "pier_layout"]
 
 
 def _sweep_period_s(config: Config) -> float:
@@ -99,91 +101,6 @@ def pier_layout(*, n_piers: int, diameters_m, spacings_m, standoff_m: float = 5.
         "vehicle": {"start_m": stations[0], "start_yaw_deg": 90.0},
         "mission": {"hold": True, "scan_stations_m": stations[1:]},
         "sync": {"elevation_model": "nearest_horizontal"},
-    }
-
-
-def _match(truth: list[dict], estimates: list) -> list[tuple[dict, object | None]]:
-    """Greedy nearest-centre matching of true cylinders to fitted ones (each used once)."""
-    pairs = []
-    used: set[int] = set()
-    order = sorted(
-        ((np.hypot(*(np.array(t["center_m"][:2]) - np.array(e.center_m[:2]))), i, j) for i, t in enumerate(truth) for j, e in enumerate(estimates)),
-    )
-    assigned: dict[int, int] = {}
-    for dist, i, j in order:
-        if i in assigned or j in used or dist > truth[i]["radius_m"] + 1.0:
-            continue
-        assigned[i] = j
-        used.add(j)
-    for i, t in enumerate(truth):
-        pairs.append((t, estimates[assigned[i]] if i in assigned else None))
-    return pairs
-
-
-def truth_cylinders(scenario: Scenario) -> list[dict]:
-    """The scenario's vertical cylinders as ``{"name", "center_m", "radius_m"}``."""
-    return [
-        {"name": o.name or f"cylinder {i}", "center_m": o.center_m, "radius_m": o.radius_m}
-        for i, o in enumerate(scenario.obstacles)
-        if o.kind == "cylinder"
-    ]
-
-
-def compare_with_truth(truth: list[dict], structures) -> dict:
-    """Fitted ``structures`` (:class:`core.perception.structures.Structure`) against the true
-    cylinders (:func:`truth_cylinders`), matched by nearest centre: ``piers`` (true and
-    estimated centre and diameter, the diameter error, and ``structure_index``, the position in
-    ``structures`` of the fit matched to it, per true cylinder), ``spacings``
-    (between neighbours along the line of the true centres), ``max_error_m`` over both (None
-    unless every cylinder was found), ``all_found`` and ``extra_structures``."""
-    structures = list(structures)
-    pairs = _match(truth, structures)
-    piers = []
-    errors = []
-    index = {id(e): i for i, e in enumerate(structures)}
-    for t, e in pairs:
-        row = {
-            "name": t["name"],
-            "structure_index": None if e is None else index[id(e)],
-            "true_center_m": [round(float(v), 4) for v in t["center_m"][:2]],
-            "true_diameter_m": round(2.0 * t["radius_m"], 4),
-            "est_center_m": None if e is None else [round(float(v), 4) for v in e.center_m[:2]],
-            "est_diameter_m": None if e is None else round(float(e.diameter_m), 4),
-            "error_m": None if e is None else round(abs(float(e.diameter_m) - 2.0 * t["radius_m"]), 4),
-        }
-        if e is not None:
-            errors.append(row["error_m"])
-        piers.append(row)
-    # Spacings between neighbours along the line the true centres lie on.
-    centres = np.array([t["center_m"][:2] for t, _ in pairs], dtype=float)
-    axis = np.array([1.0, 0.0])
-    if len(centres) > 1:
-        _, _, vt = np.linalg.svd(centres - centres.mean(axis=0))
-        axis = vt[0]
-    order = np.argsort(centres @ axis)
-    spacings = []
-    for a, b in zip(order[:-1], order[1:]):
-        (ta, ea), (tb, eb) = pairs[a], pairs[b]
-        true_m = float(np.hypot(*(np.array(ta["center_m"][:2]) - np.array(tb["center_m"][:2]))))
-        est_m = None
-        if ea is not None and eb is not None:
-            est_m = float(np.hypot(*(np.array(ea.center_m[:2]) - np.array(eb.center_m[:2]))))
-            errors.append(abs(est_m - true_m))
-        spacings.append(
-            {
-                "between": [ta["name"], tb["name"]],
-                "true_m": round(true_m, 4),
-                "est_m": None if est_m is None else round(est_m, 4),
-                "error_m": None if est_m is None else round(abs(est_m - true_m), 4),
-            }
-        )
-    matched = sum(e is not None for _, e in pairs)
-    return {
-        "piers": piers,
-        "spacings": spacings,
-        "max_error_m": round(max(errors), 4) if errors and matched == len(pairs) else None,
-        "all_found": matched == len(pairs),
-        "extra_structures": len(structures) - matched,
     }
 
 

@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from sim.scenario import ScenarioError, list_scenarios, load_scenario
+from sim.scenario import ScenarioError, list_scenarios, load_scenario, truth_cylinders
 
 MINIMAL = """
 name = "t"
@@ -133,3 +133,12 @@ def test_config_overrides_apply():
     assert c.pantilt.sweep_min_deg == -30.0
     pool = load_scenario("pool")
     assert pool.config().odometry.noise == "white"
+
+
+def test_truth_cylinders_are_the_scenario_piers():
+    piers = load_scenario("piers")
+    truth = truth_cylinders(piers)
+    assert len(truth) == 3 == sum(o.kind == "cylinder" for o in piers.obstacles)
+    for t, o in zip(truth, piers.obstacles, strict=True):
+        assert t == {"name": o.name, "center_m": o.center_m, "radius_m": o.radius_m}
+    assert truth_cylinders(load_scenario("pool")) == []
