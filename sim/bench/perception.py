@@ -7,7 +7,7 @@ Each times the stage beside its reference in the same run (and checks that both 
 - :func:`bench_projection`: :meth:`core.perception.projection.Projector.step` against
   :func:`core.perception.projection.projection_reference`, eq. 6-9 written out per point;
 - :func:`bench_map`: :meth:`core.perception.mapping.Map.add` per frame at a few map sizes against one
-  full open3d statistical filter of the whole map (:func:`core.perception.mapping.filter_full`).
+  full open3d statistical filter of the whole map (:func:`core.perception.outliers.filter_full`).
 
 ``python -m sim.bench.perception`` prints the map rows.
 """
@@ -25,7 +25,8 @@ from core.config import Config, FrontierConfig, MappingConfig
 from core.geometry import quat_from_euler
 from core.perception.fan import FanRenderer
 from core.perception.frontier import FrontierExtractor, frontier_reference
-from core.perception.mapping import Map, filter_full
+from core.perception.mapping import Map
+from core.perception.outliers import filter_full
 from core.perception.projection import Projector, projection_reference
 from core.timing import time_calls, timing_stats
 from core.types import FrontierPoints, Odometry, Pose, SonarSpec, TiltAngle, Twist

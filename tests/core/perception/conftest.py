@@ -1,5 +1,7 @@
 """Shared synthetic sonar for the perception tests."""
 
+import math
+
 import numpy as np
 import pytest
 
@@ -32,3 +34,40 @@ def _fan_ping(rng, *, origin_m, bearings_rad, tilt_rad, piers_xy, radius_m, floo
 @pytest.fixture
 def fan_ping():
     return _fan_ping
+
+
+def _plane_points(rng, n_side=60, spacing=0.05, z=-5.0, noise=0.005):
+    """A square grid of ``n_side`` x ``n_side`` points ``spacing`` apart at height ``z``, with
+    Gaussian noise in z."""
+    g = (np.arange(n_side) - n_side / 2) * spacing
+    x, y = np.meshgrid(g, g)
+    pts = np.c_[x.ravel(), y.ravel(), np.full(x.size, z)]
+    pts[:, 2] += rng.normal(0.0, noise, len(pts))
+    return pts
+
+
+def _sweep_frames(seed=0, n_frames=160, beams=200):
+    """Sonar-like frames: a fan of rays from a fixed head sweeping -30 .. +5 deg, each ray at a
+    random elevation in the 12 deg aperture, first hit on a floor (z = -8) or on two round piers,
+    2 cm range noise, 3 % speckle at random ranges."""
+    rng = np.random.default_rng(seed)
+    p0 = np.array([0.0, 0.0, -5.0])
+    piers = np.array([[3.0, 6.0], [-3.0, 6.5]])
+    out = []
+    for i in range(n_frames):
+        step = i % 36
+        tilt = math.radians(-30 + (step if (i // 36) % 2 == 0 else 35 - step))
+        yaw = math.radians(90.0 + 25.0 * math.sin(i / 40.0))
+        bearing = yaw + np.linspace(-math.radians(35), math.radians(35), beams)
+        out.append(_fan_ping(rng, origin_m=p0, bearings_rad=bearing, tilt_rad=tilt, piers_xy=piers, radius_m=1.0))
+    return out
+
+
+@pytest.fixture
+def plane_points():
+    return _plane_points
+
+
+@pytest.fixture
+def sweep_frames():
+    return _sweep_frames
