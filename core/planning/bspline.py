@@ -16,6 +16,10 @@ points) then bounds the speed by ``max |V_i|``: the planner's feasibility terms 
 At a knot (u = 0 on segment s): ``p = (Q_s + 4 Q_{s+1} + Q_{s+2}) / 6``,
 ``v = (Q_{s+2} - Q_s) / (2 dt)``, ``a = (Q_s - 2 Q_{s+1} + Q_{s+2}) / dt^2``;
 :func:`boundary_control_points` inverts these, :func:`fit` solves them in least squares.
+
+The evaluation itself (``BASIS``, :func:`segment_weights`) is :mod:`core.spline`'s, the one that
+:class:`core.types.Trajectory` samples with; this module adds the checks, the derivative control
+points, the boundary conditions and the fit.
 """
 
 from __future__ import annotations
@@ -25,6 +29,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from core import spline
+from core.spline import BASIS, segment_weights
 from core.types import as_array
 
 __all__ = [
@@ -36,9 +42,6 @@ __all__ = [
     "fit",
     "control_point_derivatives",
 ]
-
-BASIS = np.array([[1.0, 4.0, 1.0, 0.0], [-3.0, 0.0, 3.0, 0.0], [3.0, -6.0, 3.0, 0.0], [-1.0, 3.0, -3.0, 1.0]]) / 6.0
-"""Rows: coefficients of u^0 .. u^3; columns: the 4 control points of a segment."""
 
 
 def _check_points(name: str, q) -> np.ndarray:
@@ -62,24 +65,6 @@ def _check_vec(name: str, value) -> np.ndarray:
     return np.array(as_array(name, value, (3,)))
 
 
-def segment_weights(u, derivative: int = 0) -> np.ndarray:
-    """Weights (N, 4) on a segment's 4 control points at parameters ``u`` (N,) for the
-    ``derivative``-th derivative with respect to u (divide by dt**derivative for time)."""
-    u = np.atleast_1d(np.asarray(u, dtype=np.float64))
-    one, zero = np.ones_like(u), np.zeros_like(u)
-    if derivative == 0:
-        powers = [one, u, u * u, u * u * u]
-    elif derivative == 1:
-        powers = [zero, one, 2.0 * u, 3.0 * u * u]
-    elif derivative == 2:
-        powers = [zero, zero, 2.0 * one, 6.0 * u]
-    elif derivative == 3:
-        powers = [zero, zero, zero, 6.0 * one]
-    else:
-        raise ValueError(f"derivative: must be 0, 1, 2 or 3, got {derivative}")
-    return np.stack(powers, axis=1) @ BASIS
-
-
 def evaluate(control_points, dt_s: float, tau_s, *, derivative: int = 0) -> np.ndarray:
     """The ``derivative``-th time derivative (0 position [m], 1 velocity [m/s], 2 acceleration
     [m/s^2], 3 jerk [m/s^3]) at local times ``tau_s`` (N,) [s], clamped to [0, duration].
@@ -89,11 +74,7 @@ def evaluate(control_points, dt_s: float, tau_s, *, derivative: int = 0) -> np.n
     tau = np.atleast_1d(np.asarray(tau_s, dtype=np.float64))
     if tau.ndim != 1 or not np.all(np.isfinite(tau)):
         raise ValueError(f"tau_s: expected finite values of shape (N,), got shape {tau.shape}")
-    n_seg = q.shape[0] - 3
-    x = np.clip(tau / dt, 0.0, float(n_seg))
-    seg = np.minimum(x.astype(np.int64), n_seg - 1)
-    w = segment_weights(x - seg, derivative) / dt**derivative
-    return np.einsum("nk,nkd->nd", w, q[seg[:, None] + np.arange(4)])
+    return spline.evaluate(q, dt, tau, derivative)
 
 
 def control_point_derivatives(control_points, dt_s: float, order: int) -> np.ndarray:
