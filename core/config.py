@@ -17,9 +17,11 @@ import math
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal, get_args
 
 import tomli_w
+
+from core.types import TILT_MODES, TiltMode
 
 __all__ = [
     "SonarConfig",
@@ -39,7 +41,31 @@ __all__ = [
     "ConfigError",
     "load_config",
     "save_config",
+    "FrontierMethod",
+    "FRONTIER_METHODS",
+    "Smoothing",
+    "SMOOTHINGS",
+    "ElevationModel",
+    "ELEVATION_MODELS",
+    "QpSolver",
+    "QP_SOLVERS",
+    "OdometryNoise",
+    "ODOMETRY_NOISES",
 ]
+
+# The closed choices of the string fields: each a Literal, with the tuple of its values derived
+# from it (the field's ``choices``, the stages' checks and the CLI's choices use the tuples).
+# The pan-tilt head's modes are core.types.TiltMode (a TiltCommand carries one).
+FrontierMethod = Literal["threshold", "ca_cfar", "soca_cfar"]
+FRONTIER_METHODS: tuple[FrontierMethod, ...] = get_args(FrontierMethod)
+Smoothing = Literal["none", "median", "gaussian"]
+SMOOTHINGS: tuple[Smoothing, ...] = get_args(Smoothing)
+ElevationModel = Literal["beam_centre", "nearest_horizontal"]
+ELEVATION_MODELS: tuple[ElevationModel, ...] = get_args(ElevationModel)
+QpSolver = Literal["hpipm", "osqp", "qrqp", "qpoases", "daqp", "highs", "proxqp", "fatrop"]
+QP_SOLVERS: tuple[QpSolver, ...] = get_args(QpSolver)
+OdometryNoise = Literal["white", "drift"]
+ODOMETRY_NOISES: tuple[OdometryNoise, ...] = get_args(OdometryNoise)
 
 
 class ConfigError(ValueError):
@@ -89,7 +115,7 @@ class SonarConfig:
 class PanTiltConfig:
     """The one-motor pitch head that swings the sonar (paper section 2.1)."""
 
-    mode: str = _f("triangle", "sweep between min and max, or hold one angle", choices=("triangle", "hold"))
+    mode: TiltMode = _f("triangle", "sweep between min and max, or hold one angle", choices=TILT_MODES)
     sweep_min_deg: float = _f(-30.0, "lower end of the sweep (paper: -30 deg)", unit="deg", lo=-90.0, hi=90.0)
     sweep_max_deg: float = _f(5.0, "upper end of the sweep (paper: +5 deg)", unit="deg", lo=-90.0, hi=90.0)
     rate_deg_s: float = _f(10.0, "sweep rate (ours; not in the paper)", unit="deg/s", lo=0.1, hi=180.0)
@@ -128,13 +154,14 @@ class RaycastConfig:
 class FrontierConfig:
     """Polar frontier extraction (Algorithm 1, eq. 4-5)."""
 
-    method: str = _f("threshold", "direct threshold (the paper) or a CFAR detector along each ray", choices=("threshold", "ca_cfar", "soca_cfar"))
+    method: FrontierMethod = _f("threshold", "direct threshold (the paper) or a CFAR detector along each ray",
+                                choices=FRONTIER_METHODS)
     threshold: int = _f(180, "I_th (paper: 180)", unit="grey level", lo=0, hi=255)
     angle_min_deg: float = _f(25.0, "first scan angle, image polar angle (paper: 25 deg)", unit="deg", lo=0.0, hi=180.0)
     angle_max_deg: float = _f(155.0, "last scan angle (paper: 155 deg)", unit="deg", lo=0.0, hi=180.0)
     angle_step_deg: float = _f(1.0, "scan angle step (paper: 1 deg)", unit="deg", lo=0.01, hi=10.0)
     min_range_m: float = _f(0.0, "skip returns nearer than this (near-field ring)", unit="m", lo=0.0, hi=100.0)
-    smoothing: str = _f("none", "pre-smoothing of the image", choices=("none", "median", "gaussian"))
+    smoothing: Smoothing = _f("none", "pre-smoothing of the image", choices=SMOOTHINGS)
     smoothing_kernel_px: int = _f(3, "pre-smoothing kernel size (odd)", unit="px", lo=1, hi=31)
     cfar_guard_px: int = _f(2, "CFAR guard cells on each side", unit="px", lo=0, hi=64)
     cfar_train_px: int = _f(10, "CFAR training cells on each side", unit="px", lo=1, hi=256)
@@ -149,11 +176,11 @@ class SyncConfig:
     odom_window_s: float = _f(2.0, "odometry history kept for smoothing and interpolation", unit="s", lo=0.1, hi=60.0)
     max_odom_gap_s: float = _f(0.1, "drop an image whose nearest odometry is further away in time", unit="s", lo=0.001, hi=10.0)
     max_tilt_gap_s: float = _f(0.1, "drop an image whose nearest tilt sample is further away in time", unit="s", lo=0.001, hi=10.0)
-    elevation_model: str = _f(
+    elevation_model: ElevationModel = _f(
         "beam_centre",
         "elevation given to a frontier point: beam_centre (the paper's z = z0) or nearest_horizontal "
         "(the first echo of a vertical surface comes from the part of the beam nearest the horizontal)",
-        choices=("beam_centre", "nearest_horizontal"),
+        choices=ELEVATION_MODELS,
     )
 
 
@@ -215,7 +242,8 @@ class MpcConfig:
     r_diag: list = _f([0.008, 0.008, 0.001, 0.008], "input weights (Table 5)", lo=0.0, hi=1e6, length=4)
     u_min: list = _f([-100.0, -100.0, -200.0, -150.0], "input lower bounds, N and N m (Table 5)", lo=-1e4, hi=0.0, length=4)
     u_max: list = _f([150.0, 150.0, 200.0, 150.0], "input upper bounds, N and N m (Table 5)", lo=0.0, hi=1e4, length=4)
-    qp_solver: str = _f("hpipm", "QP solver of the SQP-RTI step (hpipm measured fastest: core/control/nmpc.py)", choices=("hpipm", "osqp", "qrqp", "qpoases", "daqp", "highs", "proxqp", "fatrop"))
+    qp_solver: QpSolver = _f("hpipm", "QP solver of the SQP-RTI step (hpipm measured fastest: core/control/nmpc.py)",
+                             choices=QP_SOLVERS)
     codegen: bool = _f(True, "compile the RTI step to C with gcc at first use, cached per user; off or on failure: CasADi's interpreted functions")
     max_failures: int = _f(5, "consecutive solver failures before holding position", lo=1, hi=1000)
     rate_hz: float = _f(20.0, "control rate (ours)", unit="Hz", lo=1.0, hi=500.0)
@@ -241,7 +269,8 @@ class OdometryConfig:
     """The navigation the vehicle reports (in the simulator: how it is corrupted)."""
 
     rate_hz: float = _f(20.0, "odometry rate (ours)", unit="Hz", lo=0.5, hi=500.0)
-    noise: str = _f("white", "white: independent Gaussian on x, y per sample (the paper); drift: Gauss-Markov", choices=("white", "drift"))
+    noise: OdometryNoise = _f("white", "white: independent Gaussian on x, y per sample (the paper); drift: Gauss-Markov",
+                              choices=ODOMETRY_NOISES)
     sigma_m: float = _f(0.0, "std of the x and y error (paper: 0, 0.25, 0.5 m)", unit="m", lo=0.0, hi=20.0)
     correlation_s: float = _f(30.0, "correlation time of the drift model", unit="s", lo=0.01, hi=1e5)
     dvl_sigma_m_s: float = _f(0.01, "std of the body velocity noise (DVL-like)", unit="m/s", lo=0.0, hi=5.0)

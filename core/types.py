@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Union
+from typing import Literal, Union, get_args
 
 import numpy as np
 
@@ -28,6 +28,8 @@ __all__ = [
     "TiltAngle",
     "ThrustCommand",
     "TiltCommand",
+    "TiltMode",
+    "TILT_MODES",
     "VehicleEvent",
     "FrontierPoints",
     "Cloud",
@@ -249,7 +251,8 @@ class ThrustCommand:
         _set(self, "thrusts_n", as_array("ThrustCommand.thrusts_n", self.thrusts_n, (6,)))
 
 
-TILT_MODES = ("triangle", "hold")
+TiltMode = Literal["triangle", "hold"]
+TILT_MODES: tuple[TiltMode, ...] = get_args(TiltMode)
 
 
 @dataclass(frozen=True)
@@ -261,7 +264,7 @@ class TiltCommand:
     """
 
     t_s: float
-    mode: str = "triangle"
+    mode: TiltMode = "triangle"
     min_rad: float = math.radians(-30.0)
     max_rad: float = math.radians(5.0)
     rate_rad_s: float = math.radians(10.0)

@@ -35,9 +35,9 @@ from collections.abc import Callable
 import casadi as ca
 import numpy as np
 
-from core.config import Config
+from core.config import QP_SOLVERS, Config
 from core.control.estimator import make_pose_source, state_from_odometry
-from core.control.nmpc import QP_SOLVERS, Nmpc, make_stage_function
+from core.control.nmpc import Nmpc, make_stage_function
 from core.control.rov_model import ALLOCATION_A, allocate
 from core.timing import timing_stats as _stats
 from core.types import Odometry, ThrustCommand

@@ -11,6 +11,7 @@ import gc
 import math
 import time
 from dataclasses import dataclass, field
+from typing import Literal, get_args
 
 import numpy as np
 
@@ -23,7 +24,12 @@ from sim.openloop import stats_ms
 from sim.scenario import Scenario
 from sim.simulator import Simulator
 
-__all__ = ["run_mission", "RunLog", "mission_config"]
+__all__ = ["run_mission", "RunLog", "mission_config", "Budgets", "BUDGETS"]
+
+Budgets = Literal["wall", "work"]
+"""Which planner budgets act in a run: "wall" the wall-time ones too (as live), "work" only the
+work budgets (expansions, rounds, iterations), so that the run depends on its seed alone."""
+BUDGETS: tuple[Budgets, ...] = get_args(Budgets)
 
 
 @dataclass
@@ -43,23 +49,23 @@ class RunLog:
 
 
 def mission_config(scenario: Scenario, *, sigma_m: float | None = None, noise: str | None = None,
-                   estimator: bool | None = None, budgets: str | None = None, base: Config | None = None) -> Config:
-    """The scenario's config with the run's odometry noise, estimator switch and planner budgets
-    (``budgets`` "wall": the wall-time budgets act, as live; "work": only the work budgets, so
-    the run depends on its seed alone) applied, and the planner's waypoint tolerance set to the
-    mission's."""
-    overrides: dict = {"planner": {"goal_tolerance_m": scenario.tolerance_m}}
+                   estimator: bool | None = None, budgets: Budgets | None = None, base: Config | None = None) -> Config:
+    """The scenario's mission config (:meth:`Scenario.mission_config`: the planner's waypoint
+    tolerance set to the mission's) with the run's odometry noise, estimator switch and planner
+    budgets (``budgets`` "wall": the wall-time budgets act, as live; "work": only the work
+    budgets, so the run depends on its seed alone) applied."""
+    overrides: dict = {}
     if budgets is not None:
-        if budgets not in ("wall", "work"):
+        if budgets not in BUDGETS:
             raise ValueError(f"budgets: must be 'wall' or 'work', got {budgets!r}")
-        overrides["planner"]["wall_budgets"] = budgets == "wall"
+        overrides["planner"] = {"wall_budgets": budgets == "wall"}
     if sigma_m is not None:
         overrides.setdefault("odometry", {})["sigma_m"] = float(sigma_m)
     if noise is not None:
         overrides.setdefault("odometry", {})["noise"] = noise
     if estimator is not None:
         overrides["estimator"] = {"enabled": bool(estimator)}
-    return scenario.config(base).updated(overrides, source="run options")
+    return scenario.mission_config(base).updated(overrides, source="run options")
 
 
 def run_mission(
@@ -69,7 +75,7 @@ def run_mission(
     noise: str | None = None,
     seed: int = 0,
     estimator: bool | None = None,
-    budgets: str | None = None,
+    budgets: Budgets | None = None,
     max_sim_s: float = 300.0,
     config: Config | None = None,
     log: RunLog | None = None,

@@ -47,7 +47,6 @@ __all__ = [
 
 SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"
 OBSTACLE_KINDS = ("box", "cylinder", "mesh")
-NOISE_KINDS = ("white", "drift")
 
 
 class ScenarioError(ValueError):
@@ -104,6 +103,12 @@ class Scenario:
             return (base or Config()).updated(self.config_overrides, source=self.source)
         except ConfigError as exc:
             raise ScenarioError(str(exc)) from None
+
+    def mission_config(self, base: Config | None = None) -> Config:
+        """:meth:`config` with the mission's waypoint tolerance (``[mission] tolerance_m``) as the
+        planner's ``goal_tolerance_m``: the configuration a run of this mission flies with. The one
+        place where a scenario's mission overrides the config."""
+        return self.config(base).updated({"planner": {"goal_tolerance_m": self.tolerance_m}}, source="scenario mission")
 
     @property
     def wall_top_z_m(self) -> float:

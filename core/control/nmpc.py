@@ -81,17 +81,16 @@ import time
 import casadi as ca
 import numpy as np
 
-from core.config import MpcConfig, RovConfig
+from core.config import QP_SOLVERS, MpcConfig, QpSolver, RovConfig
 from core.control import rov_model
 from core.control.codegen import HPIPM_MODES, HPIPM_STATUS, CodegenError, NativeRti, compile_function
 from core.types import ThrustCommand
 
-__all__ = ["Nmpc", "make_stage_function", "QP_SOLVERS", "ETA_INDEX"]
+__all__ = ["Nmpc", "make_stage_function", "ETA_INDEX"]
 
 ETA_INDEX = (0, 1, 2, 5)
 """Indices of eta = (x, y, z, psi) in the 12-state."""
 
-QP_SOLVERS = ("hpipm", "osqp", "qrqp", "qpoases", "daqp", "highs", "proxqp", "fatrop")
 NX, NU = rov_model.N_STATES, 4
 _TWO_PI = 2.0 * math.pi
 _MIN_R = 1e-9  # a zero input weight would make the QP singular; it is raised to this
@@ -138,7 +137,7 @@ class Nmpc:
         config: MpcConfig,
         rov: RovConfig,
         *,
-        qp_solver: str | None = None,
+        qp_solver: QpSolver | None = None,
         codegen: bool | None = None,
         thruster_limits: bool = True,
         terminal_weight: float = 1.0,

@@ -61,7 +61,7 @@ from typing import NamedTuple
 import cv2
 import numpy as np
 
-from core.config import Config, FrontierConfig
+from core.config import FRONTIER_METHODS, Config, FrontierConfig
 from core.types import FrontierPoints, SonarFrame, SonarSpec
 
 __all__ = [
@@ -76,8 +76,7 @@ __all__ = [
     "bench_frontier",
 ]
 
-METHODS = ("threshold", "ca_cfar", "soca_cfar")
-SMOOTHINGS = ("none", "median", "gaussian")
+METHODS = FRONTIER_METHODS  # the config's choices, one list
 
 CFAR_FLOOR_DEFAULT = 32
 """Default grey-level floor of a CFAR detection (ours; the paper uses no CFAR)."""

@@ -11,8 +11,12 @@ import sys
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from sim.runner import Budgets
 
 __all__ = ["run_avoidance", "table_markdown"]
 
@@ -46,7 +50,7 @@ def run_avoidance(
     sigmas_m=(0.0, 0.25, 0.5),
     noise: str = "white",
     estimator: bool = True,
-    budgets: str = "wall",
+    budgets: Budgets = "wall",
     trials: int = 10,
     workers: int = 2,
     max_sim_s: float = 300.0,
@@ -57,7 +61,9 @@ def run_avoidance(
     """Run ``trials`` missions per sigma; return the table rows and every trial's result.
     ``budgets`` "work" turns the planner's wall-time budgets off (see :func:`sim.runner.mission_config`):
     the table then depends on the seeds alone, on any machine and under any load."""
-    if budgets not in ("wall", "work"):
+    from sim.runner import BUDGETS
+
+    if budgets not in BUDGETS:
         raise ValueError(f"budgets: must be 'wall' or 'work', got {budgets!r}")
     jobs = [(scenario, float(s), noise, estimator, budgets, seed + k, max_sim_s) for s in sigmas_m for k in range(trials)]
     results: list[dict] = []

@@ -75,3 +75,21 @@ def test_metadata_describes_fields():
     assert meta["lo"] == 0 and meta["hi"] == 255 and "I_th" in meta["doc"]
     with pytest.raises(ConfigError, match="nope"):
         Config.describe("frontier.nope")
+
+
+def test_each_choice_list_has_one_source():
+    from typing import get_args
+
+    from core.config import ELEVATION_MODELS, FRONTIER_METHODS, ODOMETRY_NOISES, QP_SOLVERS, SMOOTHINGS, QpSolver
+    from core.perception.frontier import METHODS
+    from core.types import TILT_MODES, TiltMode
+
+    assert QP_SOLVERS == get_args(QpSolver) and QP_SOLVERS[0] == "hpipm"
+    assert TILT_MODES == get_args(TiltMode) == ("triangle", "hold")
+    for path, choices in (("mpc.qp_solver", QP_SOLVERS), ("pantilt.mode", TILT_MODES),
+                          ("frontier.method", FRONTIER_METHODS), ("frontier.smoothing", SMOOTHINGS),
+                          ("sync.elevation_model", ELEVATION_MODELS), ("odometry.noise", ODOMETRY_NOISES)):
+        assert Config.describe(path)["choices"] is choices, path
+    assert METHODS is FRONTIER_METHODS
+    with pytest.raises(ConfigError, match="mpc.qp_solver"):
+        Config().set("mpc.qp_solver", "cplex")

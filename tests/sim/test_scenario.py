@@ -133,3 +133,10 @@ def test_config_overrides_apply():
     assert c.pantilt.sweep_min_deg == -30.0
     pool = load_scenario("pool")
     assert pool.config().odometry.noise == "white"
+
+
+def test_the_mission_config_takes_the_missions_tolerance():
+    scenario = load_scenario("pool")
+    config = scenario.mission_config()
+    assert config.planner.goal_tolerance_m == scenario.tolerance_m
+    assert config.to_dict() == scenario.config().set("planner.goal_tolerance_m", scenario.tolerance_m).to_dict()
