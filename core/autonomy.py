@@ -1,4 +1,4 @@
-"""Autonomy: the stages composed as DESIGN.md draws them, one ``step()`` per incoming message.
+"""Autonomy: the stages composed as docs/architecture.md draws them, one ``step()`` per incoming message.
 
     Odometry  -> pose source (EKF or the paper's smoothing) -> control state, planner start, and
                  (estimator on) the poses perception projects with
@@ -7,9 +7,16 @@
     control tick (every accepted odometry at mpc.rate_hz): planner.step -> Trajectory ->
                  NMPC.step -> ThrustCommand
 
+Each stage has one entry per message and returns a frozen result (:mod:`core.types`):
+``PoseSource.on_odometry`` a PoseResult, ``Perception.on_sonar`` a PerceptionResult,
+``Planner.step`` a PlannerOutput, ``Nmpc.step`` an NmpcResult. The Autonomy composes them into
+the step's :class:`StepOutput` and reads nothing else of its stages.
+
 The object has no thread and no clock: callers feed messages in time order and read each step's
 :class:`StepOutput`. The console, the headless runner, the experiments and the benchmarks all
-drive this one object. Config changes given to :meth:`set_config` apply at the next step.
+drive this one object. It flies one :class:`core.types.Mission` (:attr:`Autonomy.mission`,
+changed with :meth:`Autonomy.set_mission`). Config changes given to :meth:`set_config` apply at
+the next step.
 
 Failsafes, each an event with its reason when it trips and again when it clears:
 ``sonar_timeout`` (no frame for ``autonomy.sonar_timeout_s``: hold the current position),
@@ -27,42 +34,58 @@ from __future__ import annotations
 
 import math
 import time
+from typing import Literal, get_args
 
 import numpy as np
 
 from core.config import Config
-from core.control.estimator import finite_message, make_pose_source, state_from_odometry
+from core.control.estimator import PoseSource, finite_message, make_pose_source, state_from_odometry, world_velocity
 from core.control.nmpc import Nmpc
 from core.control.rov_model import allocate
-from core.geometry import euler_to_matrix
 from core.perception.pipeline import Perception
 from core.planning.replan import Planner
-from core.types import AutonomyEvent, Cloud, ConfigChange, Mission, Odometry, PlannerOutput, SonarFrame, ThrustCommand, TiltAngle, StepOutput, TiltCommand, Trajectory, VehicleEvent
+from core.types import (
+    AutonomyEvent,
+    Cloud,
+    ConfigChange,
+    Mission,
+    Odometry,
+    PlannerMode,
+    PlannerOutput,
+    SonarFrame,
+    StepOutput,
+    ThrustCommand,
+    TiltAngle,
+    TiltCommand,
+    Trajectory,
+    VehicleEvent,
+)
 
-__all__ = ["Autonomy", "AutonomyEvent", "StepOutput", "FAILSAFES", "exchange"]
+__all__ = ["Autonomy", "AutonomyEvent", "StepOutput", "Failsafe", "FAILSAFES", "exchange"]
 
-FAILSAFES = ("sonar_timeout", "odometry_timeout", "planner_hold", "mpc_hold")
+Failsafe = Literal["sonar_timeout", "odometry_timeout", "planner_hold", "mpc_hold"]
+FAILSAFES: tuple[Failsafe, ...] = get_args(Failsafe)
 
 
 class Autonomy:
     """Perception, planning and control for one vehicle and one mission.
 
-    ``waypoints_m`` (K, 3): a mission of waypoints taken in order; or ``hold_m`` (3,) with
-    ``hold_yaw_rad``: station keeping there. ``set_mission`` changes it later.
+    ``mission`` (a :class:`core.types.Mission`): waypoints taken in order, or station keeping at
+    ``hold_m`` with ``hold_yaw_rad``, or neither (None: no mission). ``set_mission`` changes it
+    later; :attr:`mission` is the one in force.
     """
 
-    def __init__(self, config: Config, *, waypoints_m=None, hold_m=None, hold_yaw_rad: float = 0.0):
+    def __init__(self, config: Config, *, mission: Mission | None = None):
         config.validate()
         self.config = config
         self._pending: Config | None = None
-        self.pose_source = make_pose_source(config)
+        self.pose_source: PoseSource = make_pose_source(config)
         self.perception = Perception(config)
         self.planner = Planner(config.planner)
         self.mpc = Nmpc(config.mpc, config.rov)
-        self.waypoints_m: np.ndarray | None = None
-        self.hold_m: np.ndarray | None = None
-        self.hold_yaw_rad = float(hold_yaw_rad)
-        self.set_mission(waypoints_m=waypoints_m, hold_m=hold_m, hold_yaw_rad=hold_yaw_rad)
+        self._mission = Mission(0.0)
+        self._waypoints_sent = False
+        self.set_mission(Mission(0.0) if mission is None else mission)
         self.trajectory: Trajectory | None = None
         self.planner_output: PlannerOutput | None = None
         self.state: np.ndarray | None = None
@@ -80,7 +103,6 @@ class Autonomy:
         self._next_rebuild_t = config.autonomy.map_rebuild_s
         self._t0: float | None = None
         self._tilt_sent = False
-        self._waypoints_sent = False
         self._hold_here: np.ndarray | None = None
         self._last_arrival_t: float | None = None
 
@@ -93,6 +115,7 @@ class Autonomy:
 
     def _apply_pending(self) -> None:
         new, self._pending = self._pending, None
+        assert new is not None
         old = self.config
         self.config = new
         self.perception.set_config(new)
@@ -105,21 +128,18 @@ class Autonomy:
         if new.pantilt != old.pantilt:
             self._tilt_sent = False
 
-    def set_mission(self, *, waypoints_m=None, hold_m=None, hold_yaw_rad: float | None = None) -> None:
-        if waypoints_m is not None and len(waypoints_m):
-            wps = np.asarray(waypoints_m, dtype=np.float64)
-            if wps.ndim != 2 or wps.shape[1] != 3 or not np.all(np.isfinite(wps)):
-                raise ValueError(f"waypoints_m: expected finite (K, 3), got shape {wps.shape}")
-            self.waypoints_m, self.hold_m = wps, None
-        elif hold_m is not None:
-            h = np.asarray(hold_m, dtype=np.float64)
-            if h.shape != (3,) or not np.all(np.isfinite(h)):
-                raise ValueError(f"hold_m: expected a finite (3,), got {hold_m!r}")
-            self.waypoints_m, self.hold_m = None, h
-        else:
-            self.waypoints_m, self.hold_m = None, None
-        if hold_yaw_rad is not None:
-            self.hold_yaw_rad = float(hold_yaw_rad)
+    @property
+    def mission(self) -> Mission:
+        """The mission in force (one with neither waypoints nor a hold point is no mission)."""
+        return self._mission
+
+    def set_mission(self, mission: Mission) -> None:
+        """Fly ``mission`` from the next control tick on; an empty list of waypoints is no mission."""
+        if not isinstance(mission, Mission):
+            raise ValueError(f"mission: expected a Mission, got {type(mission).__name__}")
+        if mission.waypoints_m is not None and len(mission.waypoints_m) == 0:
+            mission = Mission(mission.t_s, hold_yaw_rad=mission.hold_yaw_rad)
+        self._mission = mission
         self._waypoints_sent = False
 
     def stop(self, engaged: bool = True) -> None:
@@ -128,7 +148,8 @@ class Autonomy:
 
     # -- the step ----------------------------------------------------------------------------
 
-    def step(self, message) -> StepOutput:
+    def step(self, message: SonarFrame | Odometry | TiltAngle | VehicleEvent) -> StepOutput:
+        """Take one message (anything else is refused and counted in ``rejected``)."""
         t = float(getattr(message, "t_s", math.nan))
         out = StepOutput(t_s=t)
         if self._pending is not None:
@@ -136,17 +157,17 @@ class Autonomy:
         if self._t0 is None and math.isfinite(t):
             self._t0 = t
         try:
-            if isinstance(message, SonarFrame):
-                self._on_sonar(message, out)
-            elif isinstance(message, Odometry):
-                self._on_odometry(message, out)
-            elif isinstance(message, TiltAngle):
-                self.counts["tilt"] += 1
-                self.perception.step(message)
-            elif isinstance(message, VehicleEvent):
-                out.events.append(AutonomyEvent(t, "vehicle", f"{message.kind}: {message.detail}"))
-            else:
-                raise ValueError(f"message: Autonomy does not take {type(message).__name__}")
+            match message:
+                case SonarFrame():
+                    self._on_sonar(message, out)
+                case Odometry():
+                    self._on_odometry(message, out)
+                case TiltAngle():
+                    self._on_tilt(message, out)
+                case VehicleEvent():
+                    self._on_vehicle_event(message, out)
+                case _:
+                    raise ValueError(f"message: Autonomy does not take {type(message).__name__}")
         except ValueError as exc:
             self.rejected += 1
             out.events.append(AutonomyEvent(t if math.isfinite(t) else -1.0, "rejected", str(exc)))
@@ -166,17 +187,25 @@ class Autonomy:
             rate_rad_s=math.radians(p.rate_deg_s), target_rad=math.radians(p.hold_deg),
         )
 
+    def _on_tilt(self, tilt: TiltAngle, out: StepOutput) -> None:
+        self.counts["tilt"] += 1
+        self.perception.on_tilt(tilt)
+
+    def _on_vehicle_event(self, event: VehicleEvent, out: StepOutput) -> None:
+        out.events.append(AutonomyEvent(event.t_s, "vehicle", f"{event.kind}: {event.detail}"))
+
     def _on_sonar(self, frame: SonarFrame, out: StepOutput) -> None:
         self.counts["sonar"] += 1
         self._last_sonar_t = frame.t_s
-        dropped_before = self.perception.projector.dropped_total
         t0 = time.perf_counter()
-        delta = self.perception.step(frame)
+        result = self.perception.on_sonar(frame)
         out.timings_ms["perception"] = 1e3 * (time.perf_counter() - t0)
-        for k, v in self.perception.timings_ms.items():
-            out.timings_ms[k] = v
-        if self.perception.projector.dropped_total > dropped_before:
-            out.events.append(AutonomyEvent(frame.t_s, "dropped_frame", self.perception.projector.last_drop_reason))
+        out.timings_ms.update(result.timings_ms)
+        out.frontier = result.frontier
+        out.map_removed = result.removed
+        if result.dropped:
+            out.events.append(AutonomyEvent(frame.t_s, "dropped_frame", result.drop_reason))
+        delta = result.cloud_delta
         if delta is not None and len(delta):
             out.cloud_delta = delta
             self._cloud_parts.append(delta)
@@ -184,9 +213,10 @@ class Autonomy:
     def _on_odometry(self, odom: Odometry, out: StepOutput) -> None:
         self.counts["odometry"] += 1
         arrived = (self._last_arrival_t is None or odom.t_s > self._last_arrival_t) and finite_message(odom)
-        filtered = self.pose_source.step(odom)
+        result = self.pose_source.on_odometry(odom)
+        filtered = result.odometry
         if filtered is None:
-            reason = getattr(self.pose_source, "last_refusal", "") or "refused"
+            reason = result.refusal or "refused"
             if not arrived:  # non-finite or out of order: a bad message
                 out.events.append(AutonomyEvent(odom.t_s, "rejected", f"odometry refused by the pose source: {reason}"))
                 self.rejected += 1
@@ -196,8 +226,7 @@ class Autonomy:
             self.gated += 1
             # A finite, in-order message some of whose measurements the filter gated: the
             # odometry is alive, and control rides on the filter's prediction through the gate.
-            estimate = getattr(self.pose_source, "estimate", None)
-            filtered = estimate() if estimate is not None else None
+            filtered = result.estimate
             self._last_arrival_t = odom.t_s
             if filtered is None:
                 return
@@ -205,16 +234,14 @@ class Autonomy:
             self._last_arrival_t = odom.t_s
         # Perception projects with the filter's poses when it is on, else with the raw odometry,
         # which it smooths itself (the paper's protocol).
-        self.perception.step(filtered if self.config.estimator.enabled else odom)
+        self.perception.on_odometry(filtered if self.config.estimator.enabled else odom)
         self._last_odom_t = odom.t_s
         self.state = state_from_odometry(filtered)
         if odom.t_s + 1e-9 >= self._next_control_t:
             self._next_control_t = max(self._next_control_t + 1.0 / self.config.mpc.rate_hz, odom.t_s)
             self._control_tick(odom.t_s, out)
 
-    def _planner_step(self, t: float, out: StepOutput) -> None:
-        s = self.state
-        velocity_w = euler_to_matrix(s[3], s[4], s[5]) @ s[6:9]
+    def _planner_step(self, t: float, s: np.ndarray, out: StepOutput) -> None:
         cloud = None
         if self._cloud_parts:
             parts, self._cloud_parts = self._cloud_parts, []
@@ -228,11 +255,11 @@ class Autonomy:
             cloud = None
         waypoints = None
         if not self._waypoints_sent:
-            waypoints = self.waypoints_m
+            waypoints = self._mission.waypoints_m
             self._waypoints_sent = True
         t0 = time.perf_counter()
-        result = self.planner.step(t, position_m=s[0:3], velocity_m_s=velocity_w, yaw_rad=float(s[5]), cloud=cloud,
-                                   waypoints_m=waypoints)
+        result = self.planner.step(t, position_m=s[0:3], velocity_m_s=world_velocity(s), yaw_rad=float(s[5]),
+                                   cloud=cloud, waypoints_m=waypoints)
         out.timings_ms["planner"] = 1e3 * (time.perf_counter() - t0)
         self.planner_output = result
         for e in result.events:
@@ -240,14 +267,18 @@ class Autonomy:
         if result.trajectory is not self.trajectory:
             self.trajectory = result.trajectory
             out.trajectory = result.trajectory
-        self._set_failsafe("planner_hold", result.status.mode == "holding" and self.waypoints_m is not None,
+            out.guides_m = result.guides_m
+        holding = result.status.mode == PlannerMode.HOLDING.value
+        self._set_failsafe("planner_hold", holding and self._mission.waypoints_m is not None,
                            result.status.reason, t, out)
 
     def _control_tick(self, t: float, out: StepOutput) -> None:
         self.counts["control_ticks"] += 1
         s = self.state
-        if self.hold_m is None and self.waypoints_m is not None:
-            self._planner_step(t, out)
+        assert s is not None
+        mission = self._mission
+        if mission.hold_m is None and mission.waypoints_m is not None:
+            self._planner_step(t, s, out)
         holding = self.emergency_stop or "sonar_timeout" in self.active
         if holding:
             if self._hold_here is None:  # hold where the vehicle is when the hold begins
@@ -255,21 +286,20 @@ class Autonomy:
             reference = self._hold_here
         else:
             self._hold_here = None
-            if self.hold_m is not None:
-                reference = np.array([*self.hold_m, self.hold_yaw_rad])
+            if mission.hold_m is not None:
+                reference = np.array([*mission.hold_m, mission.hold_yaw_rad])
             elif self.trajectory is not None:
-                times = t + self.mpc.dt_s * np.arange(self.mpc.N + 1)
-                reference = self.trajectory.reference(times)
+                reference = self.trajectory.reference(self.mpc.horizon_times(t))
             else:
                 reference = np.array([*s[0:3], s[5]])
         t0 = time.perf_counter()
-        failures_before = self.mpc.failures
-        command = self.mpc.step(t_s=t, state=s, reference=reference)
+        result = self.mpc.step(t_s=t, state=s, reference=reference)
         out.timings_ms["nmpc"] = 1e3 * (time.perf_counter() - t0)
-        if self.mpc.failures > failures_before:
-            out.events.append(AutonomyEvent(t, "mpc_failure", self.mpc.last_error or "solver failure"))
-        self._set_failsafe("mpc_hold", bool(self.mpc.holding), self.mpc.last_error or "consecutive solver failures", t, out)
-        out.prediction = self.mpc.prediction
+        if result.failed:
+            out.events.append(AutonomyEvent(t, "mpc_failure", result.error or "solver failure"))
+        self._set_failsafe("mpc_hold", result.holding, result.error or "consecutive solver failures", t, out)
+        out.prediction = result.prediction
+        command = result.command
         if "odometry_timeout" in self.active:
             command = self._neutral(t)
         out.thrust = command
@@ -292,7 +322,7 @@ class Autonomy:
             out.thrust = self._neutral(t)  # a stale pose must not keep driving the thrusters
             self.last_thrust = out.thrust
 
-    def _set_failsafe(self, name: str, on: bool, reason: str, t: float, out: StepOutput) -> None:
+    def _set_failsafe(self, name: Failsafe, on: bool, reason: str, t: float, out: StepOutput) -> None:
         if on and name not in self.active:
             self.active[name] = reason
             out.events.append(AutonomyEvent(t, name, reason, active=True))

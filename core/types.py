@@ -5,21 +5,33 @@ these types and no others. They are frozen dataclasses; array fields are read-on
 whose shape and dtype are checked on construction, so a malformed message fails where it is made,
 with a ``ValueError`` naming the field, instead of turning into a NaN three stages later.
 
-Units are SI and are part of every field name or docstring. Frames (see DESIGN.md):
+Units are SI and are part of every field name or docstring. Frames (see docs/architecture.md):
 world W is z-up with the surface at z = 0; body B is x forward, y left, z up; sonar S is x along
 the boresight, y left, z up. Quaternions are (w, x, y, z), unit norm. Times are float seconds in
 one monotonic clock per run.
+
+Beside the messages, this module holds what each stage's entry returns (a frozen result per
+call: :class:`ProjectionResult`, :class:`PerceptionResult`, :class:`PoseResult`,
+:class:`NmpcResult`, :class:`PlannerOutput`) and what one ``Autonomy.step`` hands on
+(:class:`StepOutput`): one schema for everything that crosses from one stage to another. The
+results are made by the stages themselves and are not checked again; their arrays belong to the
+stage's caller. The closed choices are ``Literal`` aliases, each with the tuple of its values
+derived from it.
 """
 
 from __future__ import annotations
 
+import enum
 import math
 from dataclasses import dataclass, field
 from typing import Literal, Union, get_args
 
 import numpy as np
 
+from core import spline
+
 __all__ = [
+    # vehicle messages
     "Pose",
     "Twist",
     "SonarSpec",
@@ -31,9 +43,32 @@ __all__ = [
     "TiltMode",
     "TILT_MODES",
     "VehicleEvent",
+    "Message",
+    # perception
     "FrontierPoints",
     "Cloud",
-    "Message",
+    "ProjectionResult",
+    "PerceptionResult",
+    # pose sources and control
+    "PoseResult",
+    "NmpcResult",
+    # planning
+    "Trajectory",
+    "PlannerEventKind",
+    "PLANNER_EVENT_KINDS",
+    "PlannerMode",
+    "PLANNER_MODES",
+    "PlannerEvent",
+    "PlannerStatus",
+    "PlannerOutput",
+    # the autonomy
+    "AutonomyEvent",
+    "StepOutput",
+    # recordings
+    "Mission",
+    "ConfigChange",
+    "MpcPrediction",
+    "StageTimings",
     "as_array",
 ]
 
@@ -354,31 +389,99 @@ Message = Union[SonarFrame, Odometry, TiltAngle, ThrustCommand, TiltCommand, Veh
 
 
 # --------------------------------------------------------------------------------------------
+# Perception: what the projector and the perception stage return for one frame.
+
+
+@dataclass(frozen=True)
+class ProjectionResult:
+    """What the projector made of one frame's frontier at ``t_s``.
+
+    ``world_points_m`` (N, 3) the frontier in W and ``sonar_pose`` (position_m (3,),
+    quaternion_wxyz (4,)) the sonar's pose it was projected with; both None when the frame was
+    dropped, ``drop_reason`` then saying why (no odometry or no tilt sample near its time)."""
+
+    t_s: float
+    world_points_m: np.ndarray | None = None
+    sonar_pose: tuple[np.ndarray, np.ndarray] | None = None
+    drop_reason: str = ""
+
+    @property
+    def dropped(self) -> bool:
+        return self.world_points_m is None
+
+
+@dataclass(frozen=True)
+class PerceptionResult:
+    """What the perception stage made of one sonar frame at ``t_s``.
+
+    ``frontier`` the frame's frontier (Algorithm 1); ``world_points_m`` (N, 3) its projection into
+    W, or None when the frame was dropped (``drop_reason`` says why); ``cloud_delta`` the points
+    the map kept from it (None when dropped); ``removed`` how many points left the map's kept set
+    during this frame; ``timings_ms`` the wall time of each step that ran ("frontier",
+    "projection", and "map" unless the frame was dropped)."""
+
+    t_s: float
+    frontier: FrontierPoints
+    world_points_m: np.ndarray | None = None
+    cloud_delta: Cloud | None = None
+    removed: int = 0
+    drop_reason: str = ""
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def dropped(self) -> bool:
+        return self.world_points_m is None
+
+
+# --------------------------------------------------------------------------------------------
+# Pose sources and control: what the estimator (or the smoother) and the NMPC return.
+
+
+@dataclass(frozen=True)
+class PoseResult:
+    """What a pose source made of one odometry message at ``t_s``.
+
+    ``odometry`` the pose and twist it gives control and perception, or None when (part of) the
+    message was refused, ``refusal`` then saying why ("nonfinite", "out of order", "gated:
+    position, ..."); ``estimate`` after a refusal, the source's present estimate when it has one
+    (the Kalman filter's prediction plus what it fused, which control may ride on through a gate),
+    else None."""
+
+    t_s: float
+    odometry: Odometry | None
+    refusal: str = ""
+    estimate: Odometry | None = None
+
+    @property
+    def accepted(self) -> bool:
+        return self.odometry is not None
+
+
+@dataclass(frozen=True)
+class NmpcResult:
+    """What one NMPC tick produced.
+
+    ``command`` the thrust to apply from its time on (always finite); ``prediction`` (N+1, 12) the
+    predicted states of the last accepted plan (this tick's when it solved; None before any);
+    ``failed`` whether this tick's QP failed (the command then comes from the previous plan or is
+    neutral) and ``error`` why; ``holding`` whether the controller is holding position after
+    repeated failures; ``status``, ``qp_iterations`` and ``solve_ms`` the solver's report and the
+    wall time of the whole tick."""
+
+    command: ThrustCommand
+    prediction: np.ndarray | None = None
+    failed: bool = False
+    error: str | None = None
+    holding: bool = False
+    status: str = ""
+    qp_iterations: int = 0
+    solve_ms: float = 0.0
+
+
+# --------------------------------------------------------------------------------------------
 # Planning: the trajectory the local planner hands to the MPC, and what the planner reports.
 
-__all__ += ["Trajectory", "PlannerEvent", "PlannerStatus", "PlannerOutput", "PLANNER_EVENT_KINDS", "PLANNER_MODES"]
-
-# Power-basis matrix of the uniform cubic B-spline: p(u) = [1, u, u^2, u^3] @ _BSPLINE_BASIS @ Q[s:s+4]
-# for u in [0, 1] on segment s. Kept here (and mirrored by core.planning.bspline, which tests that
-# both agree) so that a Trajectory can be sampled by anyone holding the message.
-_BSPLINE_BASIS = np.array(
-    [[1.0, 4.0, 1.0, 0.0], [-3.0, 0.0, 3.0, 0.0], [3.0, -6.0, 3.0, 0.0], [-1.0, 3.0, -3.0, 1.0]]
-) / 6.0
 _YAW_TABLE_PER_SEGMENT = 8
-
-
-def _bspline_pos_vel(control_points: np.ndarray, dt_s: float, tau_s: np.ndarray):
-    """Position and velocity (N, 3) of a uniform cubic B-spline at local times ``tau_s`` (N,),
-    clamped to [0, duration]."""
-    n_seg = control_points.shape[0] - 3
-    x = np.clip(tau_s / dt_s, 0.0, float(n_seg))
-    seg = np.minimum(x.astype(np.int64), n_seg - 1)
-    u = x - seg
-    ones, zeros = np.ones_like(u), np.zeros_like(u)
-    w_pos = np.stack([ones, u, u * u, u * u * u], axis=1) @ _BSPLINE_BASIS
-    w_vel = np.stack([zeros, ones, 2.0 * u, 3.0 * u * u], axis=1) @ _BSPLINE_BASIS / dt_s
-    window = control_points[seg[:, None] + np.arange(4)]  # (N, 4, 3)
-    return np.einsum("nk,nkd->nd", w_pos, window), np.einsum("nk,nkd->nd", w_vel, window)
 
 
 @dataclass(frozen=True)
@@ -425,7 +528,7 @@ class Trajectory:
         # The yaw table: forward-filled direction of horizontal motion, unwrapped (continuous).
         n_seg = self.control_points_m.shape[0] - 3
         tau = np.linspace(0.0, n_seg * dt, _YAW_TABLE_PER_SEGMENT * n_seg + 1)
-        _, vel = _bspline_pos_vel(self.control_points_m, dt, tau)
+        _, vel = spline.position_velocity(self.control_points_m, dt, tau)
         moving = np.hypot(vel[:, 0], vel[:, 1]) > self.yaw_min_speed_m_s
         raw = np.arctan2(vel[:, 1], vel[:, 0])
         last = np.maximum.accumulate(np.where(moving, np.arange(tau.size), -1))
@@ -452,7 +555,7 @@ class Trajectory:
     @property
     def end_m(self) -> np.ndarray:
         """The final point (where the trajectory comes to rest)."""
-        return _bspline_pos_vel(self.control_points_m, self.dt_s, np.array([self.duration_s]))[0][0]
+        return spline.position_velocity(self.control_points_m, self.dt_s, np.array([self.duration_s]))[0][0]
 
     def sample_many(self, t_s) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Positions (N, 3) [m], velocities (N, 3) [m/s] and yaws (N,) [rad] at times ``t_s`` (N,).
@@ -465,7 +568,7 @@ class Trajectory:
         if not np.all(np.isfinite(t)):
             raise ValueError("t_s: contains non-finite values")
         tau = t - self.t0_s
-        pos, vel = _bspline_pos_vel(self.control_points_m, self.dt_s, tau)
+        pos, vel = spline.position_velocity(self.control_points_m, self.dt_s, tau)
         vel[tau > self.duration_s] = 0.0
         yaw = np.interp(tau, self._yaw_tau_s, self._yaw_table_rad)
         if yaw.size:
@@ -492,7 +595,7 @@ class Trajectory:
         return Trajectory(np.repeat(p[None, :], 4, axis=0), 1.0, t0_s, yaw0_rad=yaw_rad, hold_reason=reason)
 
 
-PLANNER_EVENT_KINDS = (
+PlannerEventKind = Literal[
     "mission",           # a new list of waypoints was taken
     "waypoint_reached",  # the current waypoint was reached; detail names it
     "mission_complete",  # the last waypoint was reached
@@ -501,9 +604,20 @@ PLANNER_EVENT_KINDS = (
     "escape",            # the start lay inside the inflation: a short move out of it was issued
     "failure",           # a replan failed; detail says why (the previous trajectory kept if safe)
     "hold",              # a stop-and-hold trajectory was issued; detail says why
-)
+]
+PLANNER_EVENT_KINDS: tuple[PlannerEventKind, ...] = get_args(PlannerEventKind)
 
-PLANNER_MODES = ("idle", "tracking", "holding", "done")
+
+class PlannerMode(enum.Enum):
+    """The planner's state (see :mod:`core.planning.replan` for the transitions between them)."""
+
+    IDLE = "idle"  # no mission yet
+    TRACKING = "tracking"  # following a planned trajectory
+    HOLDING = "holding"  # following a stop-and-hold trajectory; the status's reason says why
+    DONE = "done"  # the mission's last waypoint reached
+
+
+PLANNER_MODES: tuple[str, ...] = tuple(m.value for m in PlannerMode)
 
 
 @dataclass(frozen=True)
@@ -512,7 +626,7 @@ class PlannerEvent:
     ``PLANNER_EVENT_KINDS``, ``detail`` human-readable."""
 
     t_s: float
-    kind: str
+    kind: PlannerEventKind
     detail: str = ""
 
     def __post_init__(self) -> None:
@@ -525,8 +639,9 @@ class PlannerEvent:
 class PlannerStatus:
     """The planner's state after a step at ``t_s``.
 
-    ``mode``: idle (no mission), tracking (following a planned trajectory), holding (stop-and-hold,
-    ``reason`` says why) or done (the mission's last waypoint reached). ``waypoint_index`` is the
+    ``mode``: a :class:`PlannerMode` value: idle (no mission), tracking (following a planned
+    trajectory), holding (stop-and-hold, ``reason`` says why) or done (the mission's last waypoint
+    reached). ``waypoint_index`` is the
     current waypoint (== ``waypoint_count`` when done); ``local_goal_m`` (3,) the end of the current
     plan or None; ``replan_ms`` the wall time of the last replan attempt; ``replans`` and
     ``failures`` count successful and failed attempts since the planner was made."""
@@ -552,11 +667,14 @@ class PlannerStatus:
 @dataclass(frozen=True)
 class PlannerOutput:
     """What one planner step returns: the trajectory to follow now (a planned one or a
-    stop-and-hold one, never one known to collide), the status and the step's events in order."""
+    stop-and-hold one, never one known to collide), the status and the step's events in order.
+    ``guides_m`` are the A* guide paths (each (K, 3) in W) of the latest plan the EGO planner
+    ran (empty when it needed none), for views."""
 
     trajectory: Trajectory
     status: PlannerStatus
     events: tuple = ()
+    guides_m: tuple = ()
 
     def __post_init__(self) -> None:
         if not isinstance(self.trajectory, Trajectory):
@@ -568,12 +686,11 @@ class PlannerOutput:
             if not isinstance(e, PlannerEvent):
                 raise ValueError(f"PlannerOutput.events[{i}]: expected PlannerEvent, got {type(e).__name__}")
         _set(self, "events", events)
+        _set(self, "guides_m", tuple(self.guides_m))
 
 
 # --------------------------------------------------------------------------------------------
 # Autonomy: what one Autonomy.step() hands to the console, the runner and recordings.
-
-__all__ += ["AutonomyEvent", "StepOutput"]
 
 
 @dataclass(frozen=True)
@@ -590,11 +707,19 @@ class AutonomyEvent:
 
 @dataclass
 class StepOutput:
-    """What one step produced; fields are None when that step did not produce them."""
+    """What one step produced; fields are None when that step did not produce them.
+
+    On a sonar frame: ``frontier`` (the frame's frontier, also when the frame was dropped),
+    ``cloud_delta`` (the points the map kept, when any) and ``map_removed`` (points that left the
+    map's kept set). When the trajectory changed: ``trajectory`` and ``guides_m`` (the A* guide
+    paths of the planner's latest plan). On control ticks: ``prediction`` and ``thrust``."""
 
     t_s: float
     cloud_delta: Cloud | None = None
+    frontier: FrontierPoints | None = None  # on sonar frames
+    map_removed: int = 0  # on sonar frames
     trajectory: Trajectory | None = None  # set when the trajectory changed
+    guides_m: tuple | None = None  # set with trajectory
     prediction: np.ndarray | None = None  # (N+1, 12) MPC prediction, on control ticks
     thrust: ThrustCommand | None = None
     tilt: TiltCommand | None = None
@@ -604,8 +729,6 @@ class StepOutput:
 
 # --------------------------------------------------------------------------------------------
 # Recording: what a recording holds beside the vehicle's messages and the autonomy's outputs.
-
-__all__ += ["Mission", "ConfigChange", "MpcPrediction", "StageTimings"]
 
 
 @dataclass(frozen=True)
@@ -632,7 +755,8 @@ class Mission:
 @dataclass(frozen=True)
 class ConfigChange:
     """The configuration in force from ``t_s`` on: ``config`` is a ``core.config.Config``
-    (not imported here: this module depends on nothing of the project)."""
+    (not imported here: this module depends on nothing of the project but the neutral
+    :mod:`core.spline`)."""
 
     t_s: float
     config: object

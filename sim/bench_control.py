@@ -141,13 +141,13 @@ def run_closed_loop(
                 for m in messages:
                     if isinstance(m, Odometry):
                         m = odometry_hook(m) if odometry_hook else m
-                        got = source.step(m)
+                        got = source.on_odometry(m).odometry
                         if got is not None:
                             fed = state_from_odometry(got)
                 if fed is None:
                     continue
             t = sim.time_s
-            command: ThrustCommand = mpc.step(t_s=t, state=fed, reference=reference)
+            command: ThrustCommand = mpc.step(t_s=t, state=fed, reference=reference).command
             sim.command_thrust(command)
             out["t_s"].append(t)
             out["truth"].append(truth)
@@ -201,7 +201,7 @@ def _time_solver(config: Config, *, n: int, solver: str, codegen: bool, native: 
     wall0 = time.perf_counter()
     truncated = False
     for k in range(ticks):
-        cmd = mpc.step(t_s=k * dt, state=dyn.state, reference=ref)
+        cmd = mpc.step(t_s=k * dt, state=dyn.state, reference=ref).command
         times.append(mpc.last_solve_ms)
         if k == 0:
             entry["first_u"] = [round(float(v), 4) for v in cmd.u]
@@ -344,7 +344,7 @@ def _straight_run_estimator(config: Config, *, seconds: float, seed: int = 1) ->
         state[0:3] = [speed * t * math.cos(yaw), speed * t * math.sin(yaw), -DEPTH_M]
         state[5], state[6] = yaw, speed
         msg = sensor.measure(t, state)
-        a, b = est.step(msg), smooth.step(msg)
+        a, b = est.on_odometry(msg).odometry, smooth.on_odometry(msg).odometry
         if t >= 5.0 and a is not None and b is not None:
             raw_e.append(msg.pose.position_m - state[0:3])
             est_e.append(a.pose.position_m - state[0:3])

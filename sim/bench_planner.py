@@ -34,7 +34,7 @@ from core.planning.ego import EgoPlanner
 from core.planning.occupancy import Occupancy
 from core.planning.replan import Planner
 from core.timing import timing_stats
-from core.types import Cloud, Trajectory
+from core.types import Cloud, Odometry, SonarFrame, TiltAngle, Trajectory
 
 __all__ = ["bench_planner", "pool_cloud", "forest_cloud", "random_pairs", "trajectory_report"]
 
@@ -65,7 +65,13 @@ def pool_cloud(*, quick: bool = False, occupancy: Occupancy | None = None) -> tu
         for position, yaw in poses:
             sim.reset_vehicle(np.asarray(position, dtype=float), yaw)
             for message in sim.step(seconds):
-                delta = perception.step(message)
+                delta = None
+                if isinstance(message, SonarFrame):
+                    delta = perception.on_sonar(message).cloud_delta
+                elif isinstance(message, Odometry):
+                    perception.on_odometry(message)
+                elif isinstance(message, TiltAngle):
+                    perception.on_tilt(message)
                 if delta is not None and len(delta):
                     seen.append(delta.points_m)
                 if delta is not None and len(delta) and occupancy is not None:

@@ -90,8 +90,9 @@ def run_mission(
         raise ValueError(f"{scenario.source}: a closed-loop run needs waypoints (this mission holds station)")
     config = config or mission_config(scenario, sigma_m=sigma_m, noise=noise, estimator=estimator, budgets=budgets)
     sim = Simulator(scenario, config=config, seed=seed)
-    autonomy = Autonomy(config, waypoints_m=np.array(scenario.waypoints_m))
     waypoints = np.array(scenario.waypoints_m)
+    mission = Mission(0.0, waypoints_m=waypoints)
+    autonomy = Autonomy(config, mission=mission)
     tol = scenario.tolerance_m
     reached = 0
     path = 0.0
@@ -105,7 +106,7 @@ def run_mission(
     ticks = 0
     if recorder is not None:
         recorder.write_config(config, t_s=0.0)
-        recorder.write(Mission(0.0, waypoints_m=waypoints))
+        recorder.write(autonomy.mission)
     try:
         while sim.time_s < max_sim_s - 1e-9 and reached < len(waypoints):
             for _message, out in exchange(sim, autonomy, dt, recorder=recorder):

@@ -1,6 +1,7 @@
 """The pose source of control and perception: a Kalman filter, or the paper's smoothed odometry.
 
-Both have the same interface, ``step(message: Odometry) -> Odometry | None``, and
+Both have the same interface, :class:`PoseSource`: ``on_odometry(message: Odometry) ->
+PoseResult`` (:class:`core.types.PoseResult`: the pose given on, or the refusal and why), and
 :func:`make_pose_source` picks one by ``estimator.enabled``:
 
 * :class:`Estimator` (enabled): an extended Kalman filter (filterpy) over
@@ -21,17 +22,22 @@ Both have the same interface, ``step(message: Odometry) -> Odometry | None``, an
   moving vehicle by about 0.8 sigma times the speed; ``propagate=True`` moves every past sample
   forward with its own reported velocity first, which removes that lag for constant velocity.
 
-``step`` returns None for a message that was refused: a non-finite value anywhere (a source that
-bypassed :class:`core.types.Odometry`'s checks), a time not after the previous message's, or (the
-filter only) any group of the message gated. Nothing refused is ever passed on, so a controller
-fed by a pose source sees no NaN and no jump. Counters: ``accepted``, ``gated`` (all refusals)
-and ``gate_counts`` by reason.
+``on_odometry`` gives no pose for a message that was refused: a non-finite value anywhere (a
+source that bypassed :class:`core.types.Odometry`'s checks), a time not after the previous
+message's, or (the filter only) any group of the message gated; the result then says why and, for
+the filter, carries its present estimate. Nothing refused is ever passed on as the pose, so a
+controller fed by a pose source sees no NaN and no jump. Counters: ``accepted``, ``gated`` (all
+refusals) and ``gate_counts`` by reason.
+
+:func:`state_from_odometry` turns a pose source's output into the MPC's 12-state, and
+:func:`world_velocity` gives that state's velocity in W (what the planner takes).
 """
 
 from __future__ import annotations
 
 import math
 from collections import deque
+from typing import Protocol
 
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
@@ -39,9 +45,10 @@ from scipy.stats import chi2
 
 from core.config import Config, EstimatorConfig, SyncConfig
 from core.geometry import euler_to_matrix, quat_from_euler, quat_to_euler, wrap_angle
-from core.types import Odometry, Pose, Twist
+from core.types import Odometry, Pose, PoseResult, Twist
 
-__all__ = ["Estimator", "OdometrySmoother", "make_pose_source", "state_from_odometry", "finite_message", "PoseSource"]
+__all__ = ["Estimator", "OdometrySmoother", "make_pose_source", "state_from_odometry", "world_velocity",
+           "finite_message", "PoseSource"]
 
 # state indices
 _P = slice(0, 3)
@@ -59,10 +66,27 @@ _H_V[:, _V] = np.eye(3)
 
 
 def state_from_odometry(message: Odometry) -> np.ndarray:
-    """The MPC's 12-state from a pose-source output: (x, y, z, phi, theta, psi) in W and
-    (u, v, w, p, q, r) in B."""
+    """The MPC's 12-state (12,) from an Odometry message (a pose source's output): (x, y, z [m],
+    phi, theta, psi [rad]) in W and (u, v, w [m/s], p, q, r [rad/s]) in B."""
     euler = quat_to_euler(message.pose.quaternion_wxyz)
     return np.concatenate([message.pose.position_m, euler, message.twist.linear_m_s, message.twist.angular_rad_s])
+
+
+def world_velocity(state: np.ndarray) -> np.ndarray:
+    """The velocity (3,) [m/s] in W of a 12-state, whose (u, v, w) are in B."""
+    return euler_to_matrix(state[3], state[4], state[5]) @ state[6:9]
+
+
+class PoseSource(Protocol):
+    """What the Autonomy asks of its pose source (:class:`Estimator` or :class:`OdometrySmoother`)."""
+
+    def on_odometry(self, message: Odometry) -> PoseResult:
+        """Take one odometry message: the pose to use at its time, or the refusal and why."""
+        ...
+
+    def reset(self) -> None:
+        """Forget everything; the next valid message starts afresh."""
+        ...
 
 
 def finite_message(message) -> bool:
@@ -106,7 +130,6 @@ class Estimator:
         self.gated = 0
         self.resets = 0
         self.gate_counts = {"nonfinite": 0, "out_of_order": 0, "position": 0, "depth": 0, "yaw": 0, "velocity": 0}
-        self.last_refusal = ""  # why the last refused message was refused
         self.latest: Odometry | None = None
         self.last_mahalanobis: dict[str, float] = {}
 
@@ -126,14 +149,21 @@ class Estimator:
         self._gated_since = {}
         self.latest = None
 
-    def step(self, message: Odometry) -> Odometry | None:
-        """Fuse one odometry message; the filtered pose and twist at its time, or None if (part
-        of) it was refused."""
+    def on_odometry(self, message: Odometry) -> PoseResult:
+        """Fuse one odometry message: the filtered pose and twist at its time, or (when (part of)
+        it was refused) the reason and the filter's present estimate."""
+        pose, refusal = self._fuse_message(message)
+        t = getattr(message, "t_s", math.nan)
+        if pose is not None:
+            return PoseResult(t, pose)
+        return PoseResult(t, None, refusal=refusal, estimate=self.estimate())
+
+    def _fuse_message(self, message: Odometry) -> tuple[Odometry | None, str]:
         if not finite_message(message):
-            return self._refuse("nonfinite")
+            return None, self._refuse("nonfinite")
         t = float(message.t_s)
         if self._last_t is not None and t <= self._last_t:
-            return self._refuse("out_of_order")
+            return None, self._refuse("out_of_order")
         phi, theta, psi_meas = (float(a) for a in quat_to_euler(message.pose.quaternion_wxyz))
         rates = np.asarray(message.twist.angular_rad_s, dtype=np.float64)
         pos = np.asarray(message.pose.position_m, dtype=np.float64)
@@ -160,8 +190,7 @@ class Estimator:
             for name in gated:
                 self.gate_counts[name] += 1
             self.gated += 1
-            self.last_refusal = "gated: " + ", ".join(gated)
-            return None
+            return None, "gated: " + ", ".join(gated)
         self.accepted += 1
         x = self._ekf.x
         self.latest = Odometry(
@@ -169,7 +198,7 @@ class Estimator:
             pose=Pose(x[_P].copy(), quat_from_euler(phi, theta, float(wrap_angle(x[_PSI])))),
             twist=Twist(x[_V].copy(), rates.copy()),
         )
-        return self.latest
+        return self.latest, ""
 
     def estimate(self) -> Odometry | None:
         """The filter's present estimate, at the time of the last message it took in: after a
@@ -187,11 +216,11 @@ class Estimator:
 
     # -- internals ---------------------------------------------------------------------------
 
-    def _refuse(self, reason: str) -> None:
+    def _refuse(self, reason: str) -> str:
+        """Count a refusal; its reason as the result gives it."""
         self.gate_counts[reason] += 1
         self.gated += 1
-        self.last_refusal = reason.replace("_", " ")
-        return None
+        return reason.replace("_", " ")
 
     def _initialise(self, pos: np.ndarray, psi: float, vel: np.ndarray) -> None:
         c = self.config
@@ -272,7 +301,6 @@ class OdometrySmoother:
         self.accepted = 0
         self.gated = 0
         self.gate_counts = {"nonfinite": 0, "out_of_order": 0}
-        self.last_refusal = ""  # why the last refused message was refused
         self.latest: Odometry | None = None
 
     def reset(self) -> None:
@@ -280,18 +308,18 @@ class OdometrySmoother:
         self._last_t = None
         self.latest = None
 
-    def step(self, message: Odometry) -> Odometry | None:
+    def on_odometry(self, message: Odometry) -> PoseResult:
+        """The smoothed pose at the message's time, or the refusal ("nonfinite", "out of order")."""
+        t_s = getattr(message, "t_s", math.nan)
         if not finite_message(message):
             self.gate_counts["nonfinite"] += 1
             self.gated += 1
-            self.last_refusal = "nonfinite"
-            return None
+            return PoseResult(t_s, None, refusal="nonfinite")
         t = float(message.t_s)
         if self._last_t is not None and t <= self._last_t:
             self.gate_counts["out_of_order"] += 1
             self.gated += 1
-            self.last_refusal = "out of order"
-            return None
+            return PoseResult(t_s, None, refusal="out of order")
         self._last_t = t
         pos = np.asarray(message.pose.position_m, dtype=np.float64)
         rot = euler_to_matrix(*quat_to_euler(message.pose.quaternion_wxyz))
@@ -312,13 +340,10 @@ class OdometrySmoother:
             smoothed = weights @ points / weights.sum()
         self.accepted += 1
         self.latest = Odometry(t_s=t, pose=Pose(smoothed, message.pose.quaternion_wxyz), twist=message.twist)
-        return self.latest
+        return PoseResult(t_s, self.latest)
 
 
-PoseSource = Estimator | OdometrySmoother
-
-
-def make_pose_source(config: Config) -> PoseSource:
+def make_pose_source(config: Config) -> Estimator | OdometrySmoother:
     """The filter when ``config.estimator.enabled``, else the paper's smoothed odometry."""
     if config.estimator.enabled:
         return Estimator(config.estimator)

@@ -66,8 +66,9 @@ Failures: a QP that does not report success, raises, or returns a non-finite val
 The command then comes from the previous good plan at the current time ("shifted previous
 solution"), or is zero once that plan has run out; after ``max_failures`` failures in a row the
 controller holds position (reference = the pose at that moment, zero velocity) until it has solved
-the hold problem ``max_failures`` times in a row, then tries the real reference again. Counted in
-``failures`` and ``consecutive_failures``; ``holding`` says which reference is in use.
+the hold problem ``max_failures`` times in a row, then tries the real reference again. Each tick's
+result says whether it failed, why, and whether the controller holds; ``failures`` and
+``consecutive_failures`` count them.
 
 Timing: the wall time of the whole ``step`` (sampling the reference, warm start, linearisation, QP,
 checks, allocation) is ``last_solve_ms``.
@@ -84,7 +85,7 @@ import numpy as np
 from core.config import QP_SOLVERS, MpcConfig, QpSolver, RovConfig
 from core.control import rov_model
 from core.control.codegen import HPIPM_MODES, HPIPM_STATUS, CodegenError, NativeRti, compile_function
-from core.types import ThrustCommand
+from core.types import NmpcResult, ThrustCommand
 
 __all__ = ["Nmpc", "make_stage_function", "ETA_INDEX"]
 
@@ -125,11 +126,12 @@ class Nmpc:
     an hpipm QP through CasADi's conic interface even when the compiled path is available (for
     benchmarks).
 
-    State for the console: ``prediction`` (N+1, 12) and ``predicted_inputs`` (N, 4) of the last
-    accepted plan, ``last_solve_ms``, ``last_qp_iterations``, ``last_status``, ``last_error``,
-    ``solves``, ``failures``, ``consecutive_failures``, ``holding`` (and ``hold_reference``),
-    ``backend`` (which path runs) and ``codegen_error`` (why the compiled one does not, if so);
-    ``stats()`` gathers them.
+    ``step`` returns a :class:`core.types.NmpcResult`: the command, the prediction, whether the
+    tick failed and why, whether it holds. The controller also keeps, for benchmarks and
+    ``stats()``: ``prediction`` (N+1, 12) and ``predicted_inputs`` (N, 4) of the last accepted
+    plan, ``last_solve_ms``, ``last_qp_iterations``, ``last_status``, ``last_error``, ``solves``,
+    ``failures``, ``consecutive_failures``, ``holding`` (and ``hold_reference``), ``backend``
+    (which path runs) and ``codegen_error`` (why the compiled one does not, if so).
     """
 
     def __init__(
@@ -232,6 +234,10 @@ class Nmpc:
         """The times [s] of the ``prediction`` rows."""
         return None if self._plan_t is None else self._plan_t + self.dt_s * np.arange(self.N + 1)
 
+    def horizon_times(self, t_s: float) -> np.ndarray:
+        """The times [s] of the N+1 stages of a tick at ``t_s``: where a reference is sampled."""
+        return t_s + self.dt_s * np.arange(self.N + 1)
+
     def reset(self) -> None:
         """Forget the warm start and the hold (counters of failures are kept)."""
         self._plan_t = self._plan_x = self._plan_u = None
@@ -256,8 +262,9 @@ class Nmpc:
             "codegen_error": self.codegen_error,
         }
 
-    def step(self, *, t_s: float, state, reference) -> ThrustCommand:
-        """One control tick: the command to apply from ``t_s`` on.
+    def step(self, *, t_s: float, state, reference) -> NmpcResult:
+        """One control tick: the command to apply from ``t_s`` on, with this tick's prediction,
+        failure (and its error) and whether the controller holds (:class:`core.types.NmpcResult`).
 
         ``state`` (12,): x, y, z [m] in W, roll, pitch, yaw [rad], u, v, w [m/s], p, q, r [rad/s] in B.
         ``reference``: eta_d = (x, y, z [m], psi [rad]) at t_s + k dt for k = 0..N, as an (N+1, 4)
@@ -309,14 +316,18 @@ class Nmpc:
         u = np.clip(np.nan_to_num(u, nan=0.0, posinf=0.0, neginf=0.0), self.u_min, self.u_max)
         thrusts = rov_model.allocate(u, thruster_max_n=self.thruster_max_n)
         self.last_solve_ms = 1e3 * (time.perf_counter() - wall0)
-        return ThrustCommand(t_s=t_s, u=u, thrusts_n=thrusts)
+        return NmpcResult(
+            command=ThrustCommand(t_s=t_s, u=u, thrusts_n=thrusts), prediction=self.prediction, failed=not ok,
+            error=self.last_error, holding=self.holding, status=self.last_status,
+            qp_iterations=self.last_qp_iterations, solve_ms=self.last_solve_ms,
+        )
 
     # -- internals ---------------------------------------------------------------------------
 
     def _sample_reference(self, reference, t_s: float) -> np.ndarray:
         n = self.N
         if callable(reference):
-            times = t_s + self.dt_s * np.arange(n + 1)
+            times = self.horizon_times(t_s)
             try:
                 rows = [np.asarray(reference(float(t)), dtype=np.float64) for t in times]
             except (TypeError, ValueError) as exc:

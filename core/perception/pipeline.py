@@ -1,8 +1,8 @@
 """The perception stage: sonar frames, poses and head angles in; the growing 3D cloud out.
 
-Plain composition of the three steps of the paper's section 3.1, each with its own ``step()``:
-frontier extraction (:mod:`core.perception.frontier`), synchronisation and projection into the
-world (:mod:`core.perception.projection`), and the filtered map (:mod:`core.perception.mapping`).
+Plain composition of the three steps of the paper's section 3.1: frontier extraction
+(:mod:`core.perception.frontier`), synchronisation and projection into the world
+(:mod:`core.perception.projection`), and the filtered map (:mod:`core.perception.mapping`).
 """
 
 from __future__ import annotations
@@ -10,24 +10,23 @@ from __future__ import annotations
 import math
 import time
 
-import numpy as np
-
 from core.config import Config
 from core.perception.frontier import FrontierExtractor
 from core.perception.mapping import Map
 from core.perception.projection import Projector
-from core.types import Cloud, FrontierPoints, Odometry, SonarFrame, TiltAngle
+from core.types import Cloud, FrontierPoints, Odometry, PerceptionResult, SonarFrame, TiltAngle
 
 __all__ = ["Perception"]
 
 
 class Perception:
-    """``step(message)`` takes SonarFrame, Odometry and TiltAngle messages in time order.
+    """The perception stage; one entry per message, each in time order.
 
-    For a SonarFrame it returns the cloud delta (the points the map kept from this frame) or None
-    when the frame was dropped (no pose or tilt near its time; see ``projector.dropped``); other
-    messages return None. ``last_frontier`` and ``last_world_points`` hold the latest frame's
-    frontier and its projection, ``timings_ms`` the latest per-step times.
+    :meth:`on_sonar` returns a :class:`core.types.PerceptionResult`: the frame's frontier, its
+    world points, the cloud delta (the points the map kept from it), or the reason the frame was
+    dropped (no pose or tilt near its time), and the time each step took. :meth:`on_odometry`
+    and :meth:`on_tilt` feed the projector's histories. A bad message raises ValueError naming its
+    field, and the stage goes on with the next one. ``frames`` counts the frames taken.
     """
 
     def __init__(self, config: Config):
@@ -35,10 +34,7 @@ class Perception:
         self.extractor = FrontierExtractor(config.frontier)
         self.projector = Projector(config.sync, config.pantilt, vfov_rad=math.radians(config.sonar.vfov_deg))
         self.map = Map(config.mapping)
-        self.last_frontier: FrontierPoints | None = None
-        self.last_world_points: np.ndarray | None = None
         self.frames = 0
-        self.timings_ms = {"frontier": 0.0, "projection": 0.0, "map": 0.0}
 
     def set_config(self, config: Config) -> None:
         """Apply new settings from the next message on; the map and histories are kept."""
@@ -48,28 +44,32 @@ class Perception:
         self.projector.set_config(config.sync, config.pantilt)
         self.map.set_config(config.mapping)
 
-    def step(self, message) -> Cloud | None:
-        if isinstance(message, (Odometry, TiltAngle)):
-            self.projector.step(message)
-            return None
-        if not isinstance(message, SonarFrame):
-            return None
+    def on_odometry(self, odometry: Odometry) -> None:
+        """A base pose to project frames with (raw odometry, or the pose source's output)."""
+        self.projector.on_odometry(odometry)
+
+    def on_tilt(self, tilt: TiltAngle) -> None:
+        """A measured head angle."""
+        self.projector.on_tilt(tilt)
+
+    def on_sonar(self, frame: SonarFrame) -> PerceptionResult:
+        """Frontier, projection and map for one frame."""
+        if not isinstance(frame, SonarFrame):
+            raise ValueError(f"frame: expected SonarFrame, got {type(frame).__name__}")
         self.frames += 1
         t0 = time.perf_counter()
-        frontier = self.extractor.step(message)
+        frontier: FrontierPoints = self.extractor.step(frame)
         t1 = time.perf_counter()
-        self.last_frontier = frontier
-        world = self.projector.step(frontier)
+        projection = self.projector.on_frontier(frontier)
         t2 = time.perf_counter()
-        self.timings_ms["frontier"] = 1e3 * (t1 - t0)
-        self.timings_ms["projection"] = 1e3 * (t2 - t1)
+        timings = {"frontier": 1e3 * (t1 - t0), "projection": 1e3 * (t2 - t1)}
+        world = projection.world_points_m
         if world is None:
-            self.last_world_points = None
-            return None
-        self.last_world_points = world
-        delta = self.map.add(world, t_s=message.t_s, intensity=frontier.intensity)
-        self.timings_ms["map"] = 1e3 * (time.perf_counter() - t2)
-        return delta
+            return PerceptionResult(frame.t_s, frontier, drop_reason=projection.drop_reason, timings_ms=timings)
+        delta = self.map.add(world, t_s=frame.t_s, intensity=frontier.intensity)
+        timings["map"] = 1e3 * (time.perf_counter() - t2)
+        return PerceptionResult(frame.t_s, frontier, world_points_m=world, cloud_delta=delta,
+                                removed=self.map.last_removed, timings_ms=timings)
 
     def cloud(self) -> Cloud:
         """The whole filtered cloud."""

@@ -32,7 +32,7 @@ import numpy as np
 
 from core.config import PanTiltConfig, SyncConfig
 from core.geometry import quat_normalize, quat_to_matrix, sonar_pose, transform_points
-from core.types import FrontierPoints, Odometry, TiltAngle
+from core.types import FrontierPoints, Odometry, ProjectionResult, TiltAngle
 
 __all__ = ["PoseHistory", "TiltHistory", "frontier_to_sonar", "nearest_horizontal_elevation", "Projector", "bench_projection"]
 
@@ -183,10 +183,11 @@ def nearest_horizontal_elevation(sonar_quat_wxyz, *, vfov_rad: float) -> float:
 class Projector:
     """Synchronises frontier points with the pose and tilt streams and maps them into W.
 
-    ``step(message)`` takes Odometry, TiltAngle or FrontierPoints in time order; for
-    FrontierPoints it returns the (N, 3) world points, or None when the frame was dropped (see
-    ``dropped`` and ``last_drop_reason``). A bad message raises ValueError naming its field and
-    leaves the histories as they were.
+    One entry per message, each in time order: :meth:`on_odometry` and :meth:`on_tilt` feed the
+    histories; :meth:`on_frontier` returns a :class:`core.types.ProjectionResult` (the (N, 3)
+    world points, or the reason the frame was dropped). A bad message raises ValueError naming its
+    field and leaves the histories as they were. ``dropped`` counts the drops by cause,
+    ``projected`` the frames projected.
     """
 
     def __init__(self, sync: SyncConfig, pantilt: PanTiltConfig, *, vfov_rad: float = math.radians(12.0)):
@@ -198,8 +199,6 @@ class Projector:
         self.offset_m = np.asarray(pantilt.offset_m, dtype=float)
         self.dropped = {"no_pose": 0, "no_tilt": 0}
         self.projected = 0
-        self.last_drop_reason = ""
-        self.last_sonar_pose: tuple[np.ndarray, np.ndarray] | None = None
 
     def set_config(self, sync: SyncConfig, pantilt: PanTiltConfig) -> None:
         self.elevation_model = sync.elevation_model
@@ -210,39 +209,46 @@ class Projector:
         self.mount_m = np.asarray(pantilt.mount_m, dtype=float)
         self.offset_m = np.asarray(pantilt.offset_m, dtype=float)
 
-    def sonar_pose_at(self, t_s: float) -> tuple[np.ndarray, np.ndarray] | None:
+    def _sonar_pose_at(self, t_s: float) -> tuple[tuple[np.ndarray, np.ndarray] | None, str]:
+        """The sonar's pose (position_m, quat_wxyz) at ``t_s``, or None and the reason (counted in
+        ``dropped``) when no odometry or no tilt sample lies near enough in time."""
         base = self.poses.pose_at(t_s)
         if base is None:
             self.dropped["no_pose"] += 1
             gap = self.poses.nearest_gap_s(t_s)
-            self.last_drop_reason = f"frame at {t_s:.3f} s: nearest odometry {gap:.3f} s away (max {self.poses.max_gap_s} s)"
-            return None
+            return None, f"frame at {t_s:.3f} s: nearest odometry {gap:.3f} s away (max {self.poses.max_gap_s} s)"
         tilt = self.tilts.angle_at(t_s)
         if tilt is None:
             self.dropped["no_tilt"] += 1
             gap = self.tilts.nearest_gap_s(t_s)
-            self.last_drop_reason = f"frame at {t_s:.3f} s: nearest tilt sample {gap:.3f} s away (max {self.tilts.max_gap_s} s)"
-            return None
-        return sonar_pose(base[0], base[1], tilt, mount_m=self.mount_m, offset_m=self.offset_m)
+            return None, f"frame at {t_s:.3f} s: nearest tilt sample {gap:.3f} s away (max {self.tilts.max_gap_s} s)"
+        return sonar_pose(base[0], base[1], tilt, mount_m=self.mount_m, offset_m=self.offset_m), ""
 
-    def step(self, message):
-        if isinstance(message, Odometry):
-            self.poses.add(message)
-            return None
-        if isinstance(message, TiltAngle):
-            self.tilts.add(message)
-            return None
-        if isinstance(message, FrontierPoints):
-            pose = self.sonar_pose_at(message.t_s)
-            if pose is None:
-                return None
-            self.last_sonar_pose = pose
-            self.projected += 1
-            elevation = 0.0
-            if self.elevation_model == "nearest_horizontal":
-                elevation = nearest_horizontal_elevation(pose[1], vfov_rad=self.vfov_rad)
-            return transform_points(frontier_to_sonar(message, elevation_rad=elevation), pose[0], pose[1])
-        raise ValueError(f"message: Projector takes Odometry, TiltAngle or FrontierPoints, got {type(message).__name__}")
+    def on_odometry(self, message: Odometry) -> None:
+        """Add a base pose (raw odometry, or the pose source's output) to the history."""
+        if not isinstance(message, Odometry):
+            raise ValueError(f"message: expected Odometry, got {type(message).__name__}")
+        self.poses.add(message)
+
+    def on_tilt(self, message: TiltAngle) -> None:
+        """Add a head angle to the history."""
+        if not isinstance(message, TiltAngle):
+            raise ValueError(f"message: expected TiltAngle, got {type(message).__name__}")
+        self.tilts.add(message)
+
+    def on_frontier(self, frontier: FrontierPoints) -> ProjectionResult:
+        """The frontier's points in W at the sonar's pose at the frame's time, or the drop."""
+        if not isinstance(frontier, FrontierPoints):
+            raise ValueError(f"frontier: expected FrontierPoints, got {type(frontier).__name__}")
+        pose, reason = self._sonar_pose_at(frontier.t_s)
+        if pose is None:
+            return ProjectionResult(frontier.t_s, drop_reason=reason)
+        self.projected += 1
+        elevation = 0.0
+        if self.elevation_model == "nearest_horizontal":
+            elevation = nearest_horizontal_elevation(pose[1], vfov_rad=self.vfov_rad)
+        world = transform_points(frontier_to_sonar(frontier, elevation_rad=elevation), pose[0], pose[1])
+        return ProjectionResult(frontier.t_s, world_points_m=world, sonar_pose=pose)
 
     @property
     def dropped_total(self) -> int:

@@ -11,7 +11,6 @@ from core.planning.astar import AStarResult, astar
 from core.planning.bspline import UniformBSpline
 from core.planning.ego import EgoPlanner, PlanResult
 from core.planning.occupancy import Occupancy
-from core.planning.replan import Planner, state_from_odometry
+from core.planning.replan import Planner
 
-__all__ = ["AStarResult", "astar", "UniformBSpline", "EgoPlanner", "PlanResult", "Occupancy", "Planner",
-           "state_from_odometry"]
+__all__ = ["AStarResult", "astar", "UniformBSpline", "EgoPlanner", "PlanResult", "Occupancy", "Planner"]

@@ -97,13 +97,15 @@ class PlanResult:
     """The outcome of one plan: ``ok`` with a ``trajectory``, or not with a ``reason``.
     ``stats``: rounds, astar_calls, astar_expanded, iterations, pairs, reallocations,
     time_ratio, start_velocity_scaled, fallback (the A* initial path was used), escalation (the
-    last collision weight factor), and the timings in ms (``astar_ms``, ``optimise_ms``)."""
+    last collision weight factor), and the timings in ms (``astar_ms``, ``optimise_ms``).
+    ``guides_m``: the A* guide paths (each (K, 3) in W) the plan searched, in order (for views)."""
 
     ok: bool
     trajectory: Trajectory | None
     reason: str = ""
     elapsed_ms: float = 0.0
     stats: dict = field(default_factory=dict)
+    guides_m: tuple = ()
 
 
 def _vec(name: str, value) -> np.ndarray:
@@ -247,7 +249,7 @@ class EgoPlanner:
         self._weights_cache: dict[int, np.ndarray] = {}
         self._precond_cache: dict[tuple, np.ndarray] = {}
         self._deadline = math.inf
-        self.last_guides_m: list[np.ndarray] = []  # the A* guide paths of the last plan (for views)
+        self._guides: list[np.ndarray] = []  # the A* guide paths of the plan in progress
 
     def set_config(self, config: PlannerConfig, occupancy: Occupancy | None = None) -> None:
         self.config = config
@@ -282,13 +284,13 @@ class EgoPlanner:
         v0 = _clip_norm(v0, cfg.max_vel_m_s)
         a0 = _clip_norm(a0, cfg.max_acc_m_s2)
         self._deadline = t_start + cfg.plan_time_budget_ms / 1e3 if cfg.wall_budgets else math.inf
-        self.last_guides_m = []
+        self._guides = []
         stats = {"rounds": 0, "astar_calls": 0, "astar_expanded": 0, "astar_ms": 0.0, "iterations": 0,
                  "optimise_ms": 0.0, "pairs": 0, "reallocations": 0, "time_ratio": 1.0,
                  "start_velocity_scaled": False, "fallback": False, "escalation": 1.0}
 
         def done(ok: bool, traj, reason: str = "") -> PlanResult:
-            return PlanResult(ok, traj, reason, 1e3 * (time.perf_counter() - t_start), stats)
+            return PlanResult(ok, traj, reason, 1e3 * (time.perf_counter() - t_start), stats, tuple(self._guides))
 
         blocked = occ.inflated(np.stack([start, goal]))
         if blocked[0]:
@@ -428,7 +430,7 @@ class EgoPlanner:
             if guide.ok or "inside" in guide.reason or "no free path" in guide.reason:
                 break
         if guide.ok:
-            self.last_guides_m.append(np.array(guide.path_m))
+            self._guides.append(np.array(guide.path_m))
         return guide
 
     def _add_pairs(self, q, a_pt, b_pt, seg_a, seg_b, pairs, stats) -> tuple[int, str]:

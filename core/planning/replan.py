@@ -42,6 +42,17 @@ status and the events. The policy:
 
 Yaw: the trajectory's own (direction of horizontal motion, the previous yaw while nearly
 stationary); ``yaw_rad`` (from odometry) seeds it when there is no trajectory yet.
+
+**States** (:class:`core.types.PlannerMode`, the status's ``mode``) and their transitions:
+
+    IDLE     --mission-->            TRACKING, or HOLDING while the trajectory is a hold
+    TRACKING --replan failed, hold-->  HOLDING      --replanned-->        TRACKING
+    TRACKING, HOLDING --last waypoint reached-->    DONE
+    DONE     --new mission-->        TRACKING or HOLDING, as from IDLE
+
+A new mission also goes through the mission transition from TRACKING or HOLDING. Before any
+mission the planner holds where the vehicle is ("no mission") without leaving IDLE, and once done
+it may issue a hold (the end of the trajectory met a new obstacle) without leaving DONE.
 """
 
 from __future__ import annotations
@@ -56,22 +67,31 @@ from core.config import PlannerConfig
 from core.planning import bspline
 from core.planning.ego import EgoPlanner
 from core.planning.occupancy import NEAR, Occupancy
-from core.types import Cloud, Odometry, PlannerEvent, PlannerOutput, PlannerStatus, Trajectory, as_array
+from core.types import (
+    Cloud,
+    PlannerEvent,
+    PlannerEventKind,
+    PlannerMode,
+    PlannerOutput,
+    PlannerStatus,
+    Trajectory,
+    as_array,
+)
 
-__all__ = ["Planner", "state_from_odometry"]
+__all__ = ["Planner", "TRANSITIONS"]
 
 _MAP_FIELDS = ("map_size_m", "resolution_m", "inflation_m", "ground_height_m", "ceiling_z_m", "map_center_xy_m",
                "astar_near_margin_m")
 
+_IDLE, _TRACKING, _HOLDING, _DONE = PlannerMode.IDLE, PlannerMode.TRACKING, PlannerMode.HOLDING, PlannerMode.DONE
 
-def state_from_odometry(message: Odometry) -> tuple[np.ndarray, np.ndarray, float]:
-    """``(position_m (3,), velocity_m_s (3,) in W, yaw_rad)`` from an Odometry message (its twist
-    is in the body frame)."""
-    from core.geometry import quat_to_euler, quat_to_matrix
-
-    q = message.pose.quaternion_wxyz
-    velocity = quat_to_matrix(q) @ message.twist.linear_m_s
-    return np.array(message.pose.position_m, dtype=float), velocity, float(quat_to_euler(q)[2])
+TRANSITIONS: dict[PlannerMode, frozenset[PlannerMode]] = {
+    _IDLE: frozenset({_TRACKING, _HOLDING}),  # a mission
+    _TRACKING: frozenset({_TRACKING, _HOLDING, _DONE}),  # a new mission, a hold, the last waypoint
+    _HOLDING: frozenset({_TRACKING, _HOLDING, _DONE}),  # a new mission, a replan, the last waypoint
+    _DONE: frozenset({_TRACKING, _HOLDING}),  # a new mission
+}
+"""The planner's allowed state changes (see the module docstring)."""
 
 
 def _vec(name: str, value) -> np.ndarray:
@@ -91,9 +111,10 @@ class Planner:
         self._waypoints: np.ndarray | None = None
         self._index = 0
         self._leg_start: np.ndarray | None = None
-        self._done = False
+        self._mode = _IDLE
         self._last_attempt_s = -math.inf
-        self._force = False
+        self._replan_requested = False
+        self._guides: tuple = ()
         self._last_replan_ms = 0.0
         self.replans = 0
         self.failures = 0
@@ -106,6 +127,10 @@ class Planner:
     def trajectory(self) -> Trajectory | None:
         return self._trajectory
 
+    @property
+    def mode(self) -> PlannerMode:
+        return self._mode
+
     def set_config(self, config: PlannerConfig) -> None:
         """Apply new settings; a change of the map's geometry re-grids the occupied cells (at
         their centres). Replans at the next step."""
@@ -116,7 +141,7 @@ class Planner:
             self.occupancy = Occupancy(config)
             self.occupancy.add(centres)
         self.ego.set_config(config, self.occupancy)
-        self._force = True
+        self._replan_requested = True
 
     def reset_map(self, cloud: Cloud | None = None) -> None:
         """Make the map exactly a whole cloud's (the perception map rejects points over time;
@@ -129,16 +154,17 @@ class Planner:
             self.occupancy.clear()
         else:
             self.occupancy.sync(cloud.points_m)
-        self._force = True
+        self._replan_requested = True
 
     # -- the step ------------------------------------------------------------------------------
 
     def step(self, t_s: float, *, position_m, velocity_m_s, yaw_rad: float | None = None, cloud: Cloud | None = None,
              waypoints_m=None) -> PlannerOutput:
         """One planning step at ``t_s`` [s]: ``position_m`` (3,) and ``velocity_m_s`` (3,) in W
-        (odometry; see :func:`state_from_odometry`), optional ``yaw_rad``, the cloud *delta* since
+        (from odometry), optional ``yaw_rad``, the cloud *delta* since
         the last step (or None) and the mission's waypoints (K, 3) [m] when set or changed (None
-        keeps the current ones). Waypoints must be finite and inside the planner's map."""
+        keeps the current ones). Waypoints must be finite and inside the planner's map. The
+        output's ``guides_m`` are the A* guides of the latest EGO plan."""
         t = float(t_s)
         if not math.isfinite(t):
             raise ValueError(f"t_s: must be finite, got {t_s}")
@@ -161,8 +187,9 @@ class Planner:
                 self._waypoints = wps
                 self._index = 0
                 self._leg_start = pos.copy()
-                self._done = False
-                self._force = True
+                cur = self._trajectory
+                self._enter(_HOLDING if cur is None or cur.is_hold else _TRACKING)
+                self._replan_requested = True
                 events.append(PlannerEvent(t, "mission", f"{wps.shape[0]} waypoints"))
 
         yaw_now = self._current_yaw(t, yaw_rad)
@@ -170,13 +197,13 @@ class Planner:
             self._set_hold(t, pos, yaw_now, "no mission", events, announce=False)
             return self._output(t, events)
 
-        while not self._done and np.linalg.norm(pos - self._waypoints[self._index]) <= cfg.goal_tolerance_m:
+        while self._mode is not _DONE and np.linalg.norm(pos - self._waypoints[self._index]) <= cfg.goal_tolerance_m:
             events.append(PlannerEvent(t, "waypoint_reached", f"waypoint {self._index} {self._waypoints[self._index].round(2).tolist()}"))
             self._leg_start = self._waypoints[self._index].copy()
             self._index += 1
-            self._force = True
+            self._replan_requested = True
             if self._index == self._waypoints.shape[0]:
-                self._done = True
+                self._enter(_DONE)
                 events.append(PlannerEvent(t, "mission_complete", f"{self._index} waypoints"))
 
         t1 = time.perf_counter()
@@ -185,18 +212,32 @@ class Planner:
             collides = self._blocked_from(self._trajectory, t)
         self.timings_ms["check"] = 1e3 * (time.perf_counter() - t1)
 
-        if self._done:
+        if self._mode is _DONE:
             if collides or self._trajectory is None:
                 self._set_hold(t, pos, yaw_now, "mission complete; the end of the trajectory met a new obstacle"
                                if collides else "mission complete", events)
             return self._output(t, events)
 
-        due = self._force or self._trajectory is None or t - self._last_attempt_s >= 1.0 / cfg.replan_rate_hz - 1e-9
+        period_over = t - self._last_attempt_s >= 1.0 / cfg.replan_rate_hz - 1e-9
+        due = self._replan_requested or self._trajectory is None or period_over
         if collides or due:
             self._replan(t, pos, vel, yaw_now, collision=collides, events=events)
         return self._output(t, events)
 
     # -- internals -----------------------------------------------------------------------------
+
+    def _enter(self, mode: PlannerMode) -> None:
+        """Change state along one of :data:`TRANSITIONS` (anything else is a bug in this module)."""
+        if mode not in TRANSITIONS[self._mode]:
+            raise RuntimeError(f"planner: no transition from {self._mode.value} to {mode.value}")
+        self._mode = mode
+
+    def _follow(self, trajectory: Trajectory, *, hold: bool) -> None:
+        """Follow ``trajectory`` from now on: a hold outside IDLE and DONE makes the planner HOLDING,
+        a planned one TRACKING."""
+        self._trajectory = trajectory
+        if self._mode not in (_IDLE, _DONE):
+            self._enter(_HOLDING if hold else _TRACKING)
 
     def _check_waypoints(self, waypoints_m) -> np.ndarray:
         try:
@@ -264,10 +305,11 @@ class Planner:
 
     def _replan(self, t: float, pos, vel, yaw_now: float, *, collision: bool, events: list) -> None:
         self._last_attempt_s = t
-        self._force = False
+        self._replan_requested = False
         t0 = time.perf_counter()
         p0, v0, a0 = self._start_state(t, pos, vel)
-        ok, traj, reason, kind, note = False, None, "", "replanned", ""
+        ok, traj, reason, note = False, None, "", ""
+        kind: PlannerEventKind = "replanned"
         keep_allowed = not collision
         planned = False
         if self.occupancy.inflated(p0[None])[0]:
@@ -281,6 +323,7 @@ class Planner:
                 result = self.ego.plan(start_m=p0, goal_m=goal, start_velocity_m_s=v0, start_acceleration_m_s2=a0,
                                        t0_s=t, yaw0_rad=yaw_now)
                 planned = True
+                self._guides = result.guides_m
                 ok, traj, reason = result.ok, result.trajectory, result.reason
                 kind = "collision_replan" if collision else "replanned"
                 if result.stats.get("start_velocity_scaled"):
@@ -295,8 +338,9 @@ class Planner:
         self.timings_ms["replan"] = ms
         self.replan_ms.append(ms)
         if ok:
+            assert traj is not None
             self.replans += 1
-            self._trajectory = traj
+            self._follow(traj, hold=False)
             events.append(PlannerEvent(t, kind, f"{ms:.1f} ms, {traj.duration_s:.1f} s to {traj.end_m.round(2).tolist()}{note}"))
             return
         self.failures += 1
@@ -339,25 +383,18 @@ class Planner:
             point = cur.sample(t)[0]
         else:
             point = pos
-        self._trajectory = Trajectory.hold(point, t0_s=t, yaw_rad=yaw, reason=reason)
+        self._follow(Trajectory.hold(point, t0_s=t, yaw_rad=yaw, reason=reason), hold=True)
         if announce:
             events.append(PlannerEvent(t, "hold", reason))
 
     def _output(self, t: float, events: list) -> PlannerOutput:
         traj = self._trajectory
+        assert traj is not None  # every step sets one before its output
         n = 0 if self._waypoints is None else int(self._waypoints.shape[0])
-        if self._waypoints is None:
-            mode = "idle"
-        elif self._done:
-            mode = "done"
-        elif traj.is_hold:
-            mode = "holding"
-        else:
-            mode = "tracking"
         status = PlannerStatus(
-            t_s=t, mode=mode, waypoint_index=self._index, waypoint_count=n,
+            t_s=t, mode=self._mode.value, waypoint_index=self._index, waypoint_count=n,
             local_goal_m=None if traj.is_hold else traj.end_m, replan_ms=self._last_replan_ms,
             replans=self.replans, failures=self.failures, reason=traj.hold_reason,
         )
-        return PlannerOutput(traj, status, tuple(events))
+        return PlannerOutput(traj, status, tuple(events), self._guides)
 

@@ -23,6 +23,7 @@ from core.config import Config
 from core.autonomy import Autonomy
 from core.geometry import wrap_angle
 from core.perception.structures import fit_vertical_cylinders
+from core.types import Mission
 from core.autonomy import exchange
 from sim.scenario import Scenario, ScenarioError
 from sim.simulator import Simulator
@@ -196,13 +197,13 @@ def run_piers(scenario: Scenario, *, seed: int | None = None, config: Config | N
     wall0 = time.perf_counter()
     sim = Simulator(scenario, config=config, seed=seed)
     heading = math.radians(scenario.start_yaw_deg)
-    autonomy = Autonomy(config, hold_m=scenario.start_m, hold_yaw_rad=heading)
+    autonomy = Autonomy(config, mission=Mission(0.0, hold_m=scenario.start_m, hold_yaw_rad=heading))
     stations = [np.array(scenario.start_m, dtype=float)] + [np.array(s, dtype=float) for s in scenario.scan_stations_m]
     control_dt = 1.0 / config.mpc.rate_hz
     sweep_s = _sweep_period_s(config)
 
     def tick(station, yaw: float) -> None:
-        autonomy.set_mission(hold_m=station, hold_yaw_rad=yaw)
+        autonomy.set_mission(Mission(sim.time_s, hold_m=station, hold_yaw_rad=yaw))
         exchange(sim, autonomy, control_dt)
 
     try:

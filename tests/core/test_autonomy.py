@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from core.autonomy import Autonomy
-from core.types import Odometry, SonarFrame, TiltAngle
+from core.types import Mission, Odometry, SonarFrame, TiltAngle
 from sim.scenario import load_scenario
 from sim.simulator import Simulator
 
@@ -15,7 +15,7 @@ SMALL = {"sonar": {"n_beams": 128, "n_bins": 256, "fan_height_px": 256}, "raycas
 
 def _setup(**overrides):
     scenario = load_scenario("pool")
-    config = scenario.config().updated({**SMALL, **overrides, "planner": {"goal_tolerance_m": scenario.tolerance_m}})
+    config = scenario.mission_config().updated({**SMALL, **overrides})
     return scenario, config
 
 
@@ -42,10 +42,16 @@ def _events(outs, kind):
 def test_bad_messages_are_counted_and_the_loop_goes_on():
     scenario, config = _setup()
     with Simulator(scenario, config=config) as sim:
-        autonomy = Autonomy(config, waypoints_m=scenario.waypoints_m)
+        autonomy = Autonomy(config, mission=Mission(0.0, waypoints_m=scenario.waypoints_m))
         outs = _drive(sim, autonomy, 1.0)
         good = [o for o in outs if o.thrust is not None]
         assert good and autonomy.rejected == 0
+        # what views need comes with the step: the frontier of each frame, the guides of each plan
+        assert len([o for o in outs if o.frontier is not None]) == autonomy.counts["sonar"] > 0
+        planned = [o for o in outs if o.trajectory is not None]
+        assert planned and all(isinstance(o.guides_m, tuple) for o in planned)
+        assert all(o.guides_m is None for o in outs if o.trajectory is None)
+        assert all(o.prediction is not None and o.prediction.shape[1] == 12 for o in good)
         # a source that bypassed the type checks: a NaN inside an odometry message
         odom = Odometry(sim.time_s + 0.01, *(lambda o: (o.pose, o.twist))(
             [m for m in sim.step(0.05) if isinstance(m, Odometry)][-1]))
@@ -67,7 +73,7 @@ def test_bad_messages_are_counted_and_the_loop_goes_on():
 def test_sonar_timeout_holds_and_clears():
     scenario, config = _setup(autonomy={"sonar_timeout_s": 1.0})
     with Simulator(scenario, config=config) as sim:
-        autonomy = Autonomy(config, waypoints_m=scenario.waypoints_m)
+        autonomy = Autonomy(config, mission=Mission(0.0, waypoints_m=scenario.waypoints_m))
         _drive(sim, autonomy, 3.0)
         outs = _drive(sim, autonomy, 3.0, keep=lambda m: not isinstance(m, SonarFrame))
         trips = [e for e in _events(outs, "sonar_timeout") if e.active]
@@ -83,7 +89,7 @@ def test_sonar_timeout_holds_and_clears():
 def test_odometry_timeout_goes_neutral_and_clears():
     scenario, config = _setup(autonomy={"odometry_timeout_s": 0.5})
     with Simulator(scenario, config=config) as sim:
-        autonomy = Autonomy(config, waypoints_m=scenario.waypoints_m)
+        autonomy = Autonomy(config, mission=Mission(0.0, waypoints_m=scenario.waypoints_m))
         _drive(sim, autonomy, 2.0)
         outs = _drive(sim, autonomy, 1.5, keep=lambda m: not isinstance(m, Odometry))
         assert [e for e in _events(outs, "odometry_timeout") if e.active]
@@ -97,7 +103,7 @@ def test_odometry_timeout_goes_neutral_and_clears():
 def test_the_head_is_told_to_sweep_and_config_changes_apply_next_step():
     scenario, config = _setup()
     with Simulator(scenario, config=config) as sim:
-        autonomy = Autonomy(config, waypoints_m=scenario.waypoints_m)
+        autonomy = Autonomy(config, mission=Mission(0.0, waypoints_m=scenario.waypoints_m))
         outs = _drive(sim, autonomy, 0.2)
         tilts = [o.tilt for o in outs if o.tilt is not None]
         assert len(tilts) == 1 and math.isclose(tilts[0].min_rad, math.radians(-30.0))
@@ -116,7 +122,7 @@ def test_gated_odometry_keeps_control_alive_on_the_filters_prediction():
 
     scenario, config = _setup(estimator={"enabled": True}, autonomy={"odometry_timeout_s": 0.5})
     with Simulator(scenario, config=config) as sim:
-        autonomy = Autonomy(config, waypoints_m=scenario.waypoints_m)
+        autonomy = Autonomy(config, mission=Mission(0.0, waypoints_m=scenario.waypoints_m))
         _drive(sim, autonomy, 2.0)
         outs = []
         end = sim.time_s + 1.0
@@ -135,3 +141,33 @@ def test_gated_odometry_keeps_control_alive_on_the_filters_prediction():
         commands = [o.thrust for o in outs if o.thrust is not None]
         assert len(commands) >= 15 and all(np.all(np.isfinite(c.thrusts_n)) for c in commands)
         assert abs(autonomy.state[1] - sim.truth().state[1]) < 0.3  # the jump never reached the state
+
+
+def test_a_frame_without_a_pose_is_dropped_with_its_reason_and_still_shows_its_frontier():
+    scenario, config = _setup()
+    with Simulator(scenario, config=config) as sim:
+        autonomy = Autonomy(config, mission=Mission(0.0, waypoints_m=scenario.waypoints_m))
+        frames = [m for m in sim.step(0.5) if isinstance(m, SonarFrame)]
+        out = autonomy.step(frames[-1])  # no odometry and no tilt yet
+        dropped = _events([out], "dropped_frame")
+        assert len(dropped) == 1 and "odometry" in dropped[0].detail
+        assert out.frontier is not None and out.cloud_delta is None and out.map_removed == 0
+        assert {"perception", "frontier", "projection"} <= set(out.timings_ms) and "map" not in out.timings_ms
+        assert autonomy.rejected == 0
+
+
+def test_the_mission_is_one_value_given_and_exposed():
+    scenario, config = _setup()
+    autonomy = Autonomy(config)
+    assert autonomy.mission.waypoints_m is None and autonomy.mission.hold_m is None  # no mission
+    mission = Mission(0.0, waypoints_m=scenario.waypoints_m)
+    autonomy.set_mission(mission)
+    assert autonomy.mission is mission
+    autonomy.set_mission(Mission(1.0, waypoints_m=np.zeros((0, 3))))  # an empty list: no mission
+    assert autonomy.mission.waypoints_m is None and autonomy.mission.hold_m is None and autonomy.mission.t_s == 1.0
+    hold = Mission(2.0, hold_m=[1.0, 2.0, -3.0], hold_yaw_rad=0.5)
+    autonomy.set_mission(hold)
+    assert autonomy.mission is hold
+    with pytest.raises(ValueError, match="mission"):
+        autonomy.set_mission({"hold_m": [1.0, 2.0, -3.0]})
+    assert autonomy.mission is hold

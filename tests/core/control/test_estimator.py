@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from core.config import Config
-from core.control.estimator import Estimator, OdometrySmoother, make_pose_source, state_from_odometry
+from core.control.estimator import Estimator, OdometrySmoother, make_pose_source, state_from_odometry, world_velocity
 from core.geometry import quat_from_euler
 from core.types import Odometry, Pose, Twist
 from sim.odometry import OdometrySensor
@@ -60,7 +60,7 @@ def test_filter_cuts_white_odometry_error_on_a_straight_run_at_least_3x(seed):
         t = k / RATE_HZ
         truth = _truth(t)
         msg = sensor.measure(t, truth)
-        a, b = est.step(msg), smoother.step(msg)
+        a, b = est.on_odometry(msg).odometry, smoother.on_odometry(msg).odometry
         assert b is not None
         if t >= 5.0 and a is not None:
             raw.append(msg.pose.position_m - truth[0:3])
@@ -92,9 +92,13 @@ def test_nan_and_jumps_are_gated_counted_and_do_not_move_the_estimate():
         elif k > 100 and k % 41 == 0:
             msg = _forged(msg, msg.pose.position_m + [0.0, 0.0, 2.0])
             injected["depth"] += 1
-        got = est.step(msg)
+        result = est.on_odometry(msg)
+        got = result.odometry
         if got is None:
+            assert result.refusal in ("nonfinite", "gated: position", "gated: depth"), result.refusal
+            assert result.estimate is not None and np.all(np.isfinite(result.estimate.pose.position_m))
             continue
+        assert result.accepted and result.refusal == "" and result.estimate is None
         assert np.all(np.isfinite(got.pose.position_m))
         out.append((t, got.pose.position_m - truth[0:3]))
     for reason, n in injected.items():
@@ -112,13 +116,13 @@ def test_a_sustained_jump_is_taken_after_reset_after_s():
     t = 0.0
     for k in range(100):
         t = k / RATE_HZ
-        assert est.step(sensor.measure(t, _truth(t, speed=0.0))) is not None
+        assert est.on_odometry(sensor.measure(t, _truth(t, speed=0.0))).odometry is not None
     moved = _truth(0.0, speed=0.0)
     moved[0] += 8.0  # the vehicle was put elsewhere (a console reset)
     results = []
     for k in range(100, 200):
         t = k / RATE_HZ
-        results.append(est.step(sensor.measure(t, moved)))
+        results.append(est.on_odometry(sensor.measure(t, moved)).odometry)
     n_gated = next(i for i, r in enumerate(results) if r is not None)
     assert n_gated * (1.0 / RATE_HZ) == pytest.approx(config.estimator.reset_after_s, abs=0.06)
     assert est.resets == 1
@@ -128,9 +132,11 @@ def test_a_sustained_jump_is_taken_after_reset_after_s():
 def test_out_of_order_messages_are_refused():
     est = Estimator(Config().estimator)
     sensor = OdometrySensor(Config().odometry, seed=0)
-    assert est.step(sensor.measure(1.0, _truth(1.0))) is not None
-    assert est.step(sensor.measure(1.0, _truth(1.0))) is None
-    assert est.step(sensor.measure(0.5, _truth(0.5))) is None
+    assert est.on_odometry(sensor.measure(1.0, _truth(1.0))).odometry is not None
+    same = est.on_odometry(sensor.measure(1.0, _truth(1.0)))
+    assert same.odometry is None and same.refusal == "out of order" and same.t_s == 1.0
+    assert same.estimate is not None and same.estimate.t_s == 1.0  # the filter's estimate stays at its last time
+    assert est.on_odometry(sensor.measure(0.5, _truth(0.5))).odometry is None
     assert est.gate_counts["out_of_order"] == 2
 
 
@@ -142,7 +148,7 @@ def test_yaw_through_plus_minus_pi_stays_continuous_and_is_not_gated():
     for k in range(int(40.0 * RATE_HZ)):  # 0.2 rad/s from 2.5 rad: crosses pi after ~3 s, twice round
         t = k / RATE_HZ
         truth = _truth(t, speed=0.3, yaw=2.5, yaw_rate=0.2)
-        got = est.step(sensor.measure(t, truth))
+        got = est.on_odometry(sensor.measure(t, truth)).odometry
         assert got is not None
         psi = state_from_odometry(got)[5]
         worst = max(worst, abs(math.remainder(psi - truth[5], 2.0 * math.pi)))
@@ -158,7 +164,7 @@ def test_smoother_averages_positions_and_passes_the_rest():
     for k in range(200):
         msg = Odometry(k / RATE_HZ, Pose(np.array([1.0, 2.0, -3.0]) + rng.normal(0, 0.2, 3), quat),
                        Twist([0.1, 0.0, 0.0], [0.0, 0.0, 0.05]))
-        got = smoother.step(msg)
+        got = smoother.on_odometry(msg).odometry
         outs.append(got.pose.position_m)
         np.testing.assert_array_equal(got.pose.quaternion_wxyz, quat)
         np.testing.assert_array_equal(got.twist.linear_m_s, msg.twist.linear_m_s)
@@ -166,8 +172,10 @@ def test_smoother_averages_positions_and_passes_the_rest():
     assert np.all(spread < 0.2 / 1.5)  # sigma 0.15 s at 20 Hz averages ~5 samples
     off = OdometrySmoother(config.sync.__class__(odom_smoothing_sigma_s=0.0))
     msg = Odometry(0.0, Pose([1.0, 2.0, 3.0], quat), Twist([0, 0, 0], [0, 0, 0]))
-    np.testing.assert_array_equal(off.step(msg).pose.position_m, [1.0, 2.0, 3.0])
-    assert off.step(_forged(msg, [np.nan, 0.0, 0.0])) is None and off.gated == 1
+    np.testing.assert_array_equal(off.on_odometry(msg).odometry.pose.position_m, [1.0, 2.0, 3.0])
+    refused = off.on_odometry(_forged(msg, [np.nan, 0.0, 0.0]))
+    assert refused.odometry is None and refused.refusal == "nonfinite" and refused.estimate is None and off.gated == 1
+    assert off.on_odometry(msg).refusal == "out of order"
 
 
 def test_smoother_lag_and_its_velocity_propagation():
@@ -177,7 +185,7 @@ def test_smoother_lag_and_its_velocity_propagation():
     for k in range(100):
         t = k / RATE_HZ
         msg = sensor.measure(t, _truth(t, speed=0.4, yaw=0.0))
-        a, b = plain.step(msg), propagated.step(msg)
+        a, b = plain.on_odometry(msg).odometry, propagated.on_odometry(msg).odometry
     true_x = 0.4 * t
     sigma = config.sync.odom_smoothing_sigma_s
     assert true_x - a.pose.position_m[0] == pytest.approx(0.4 * sigma * math.sqrt(2.0 / math.pi), rel=0.25)
@@ -219,3 +227,14 @@ def test_closed_loop_never_feeds_nan_or_jumps_to_the_mpc():
     assert np.max(np.linalg.norm(fed[:, 0:3] - truth[:, 0:3], axis=1)) < 0.5
     assert run["mpc"].failures == 0
     assert np.linalg.norm(truth[-1, 0:3] - target[0:3]) < 0.15
+
+
+def test_state_from_odometry_turns_the_body_velocity_into_the_world():
+    q = quat_from_euler(0.0, 0.0, math.pi / 2)
+    odo = Odometry(1.0, Pose([1.0, 2.0, -3.0], q), Twist([0.3, 0.0, 0.1], [0.0, 0.0, 0.2]))
+    state = state_from_odometry(odo)
+    assert state.shape == (12,)
+    np.testing.assert_allclose(state[0:3], [1.0, 2.0, -3.0])
+    assert state[5] == pytest.approx(math.pi / 2)
+    np.testing.assert_allclose(state[6:12], [0.3, 0.0, 0.1, 0.0, 0.0, 0.2])  # the twist stays in B
+    np.testing.assert_allclose(world_velocity(state), [0.0, 0.3, 0.1], atol=1e-12)

@@ -54,7 +54,7 @@ def test_reference_as_callable_array_or_setpoint_gives_the_same_command():
     cmds = []
     for ref in (target, np.tile(target, (SMALL_N + 1, 1)), lambda t: target):
         mpc = Nmpc(c.mpc, c.rov)
-        cmds.append(mpc.step(t_s=0.0, state=_at(), reference=ref).u)
+        cmds.append(mpc.step(t_s=0.0, state=_at(), reference=ref).command.u)
     np.testing.assert_allclose(cmds[0], cmds[1], atol=1e-9)
     np.testing.assert_allclose(cmds[0], cmds[2], atol=1e-9)
     assert np.linalg.norm(cmds[0]) > 1.0
@@ -73,9 +73,9 @@ def test_compiled_and_casadi_paths_agree():
     state[6:9] = [0.1, 0.05, -0.02]
     ref = np.array([1.5, 0.5, -5.0, -0.2])
     for t in (0.0, 0.05, 0.10):
-        a = native.step(t_s=t, state=state, reference=ref).u
-        b = conic.step(t_s=t, state=state, reference=ref).u
-        d = interpreted.step(t_s=t, state=state, reference=ref).u
+        a = native.step(t_s=t, state=state, reference=ref).command.u
+        b = conic.step(t_s=t, state=state, reference=ref).command.u
+        d = interpreted.step(t_s=t, state=state, reference=ref).command.u
         np.testing.assert_allclose(a, b, atol=0.01)
         np.testing.assert_allclose(a, d, atol=0.01)
     np.testing.assert_allclose(native.prediction, conic.prediction, atol=1e-3)
@@ -88,7 +88,7 @@ def test_falls_back_to_the_interpreted_path_without_a_compiler(monkeypatch, tmp_
     mpc = Nmpc(c.mpc, c.rov)
     assert mpc.backend == "hpipm (CasADi conic, interpreted linearisation)"
     assert "compiler" in mpc.codegen_error
-    cmd = mpc.step(t_s=0.0, state=_at(), reference=np.array([2.0, 0.0, -5.0, 0.0]))
+    cmd = mpc.step(t_s=0.0, state=_at(), reference=np.array([2.0, 0.0, -5.0, 0.0])).command
     assert mpc.failures == 0 and cmd.u[0] > 10.0
     assert not (tmp_path / "cache").exists() or not list((tmp_path / "cache").rglob("*.so"))
 
@@ -116,7 +116,7 @@ def test_yaw_error_is_wrapped_the_short_way():
                                 (0.0, math.radians(2.0), 1.0),
                                 (0.0, math.radians(-2.0), -1.0)):
         mpc = Nmpc(c.mpc, c.rov)
-        cmd = mpc.step(t_s=0.0, state=_at(psi=psi0), reference=np.array([0.0, 0.0, -5.0, psi_ref]))
+        cmd = mpc.step(t_s=0.0, state=_at(psi=psi0), reference=np.array([0.0, 0.0, -5.0, psi_ref])).command
         assert np.sign(cmd.u[3]) == sign, (psi0, psi_ref, cmd.u)
         moments[(psi0, psi_ref)] = abs(cmd.u[3])
     # across +-pi, a 2 degree error asks the same moment as a 2 degree error anywhere else
@@ -139,7 +139,11 @@ def test_a_failed_solve_never_reaches_the_thrusters_and_repeated_failures_hold_p
             x = np.asarray(step_model(x, tau, np.zeros(3))).ravel()
         return x
 
-    cmd = mpc.step(t_s=0.0, state=state, reference=ref)
+    first = mpc.step(t_s=0.0, state=state, reference=ref)
+    assert not first.failed and first.error is None and not first.holding and first.status == "success"
+    np.testing.assert_array_equal(first.prediction, mpc.prediction)
+    assert first.prediction.shape == (SMALL_N + 1, 12) and first.solve_ms == mpc.last_solve_ms
+    cmd = first.command
     plan_u = mpc.predicted_inputs
     state = advance(state, cmd)
     real_solve = mpc._backend.solve
@@ -152,31 +156,37 @@ def test_a_failed_solve_never_reaches_the_thrusters_and_repeated_failures_hold_p
         raise RuntimeError("solver crashed")
 
     mpc._backend.solve = broken
-    cmd1 = mpc.step(t_s=dt, state=state, reference=ref)
+    r1 = mpc.step(t_s=dt, state=state, reference=ref)
+    assert r1.failed and r1.error and not r1.holding
+    np.testing.assert_array_equal(r1.prediction, first.prediction)  # the last accepted plan's
+    cmd1 = r1.command
     k = int(round(dt / mpc.dt_s))
     np.testing.assert_allclose(cmd1.u, np.clip(plan_u[k], c.mpc.u_min, c.mpc.u_max))  # the shifted plan
     assert np.all(np.isfinite(cmd1.thrusts_n))
     assert mpc.failures == 1 and mpc.consecutive_failures == 1 and not mpc.holding
     mpc._backend.solve = raising
-    cmd2 = mpc.step(t_s=2 * dt, state=state, reference=ref)
+    r2 = mpc.step(t_s=2 * dt, state=state, reference=ref)
+    cmd2 = r2.command
     np.testing.assert_allclose(cmd2.u, np.clip(plan_u[2 * k], c.mpc.u_min, c.mpc.u_max))
-    assert mpc.last_error.startswith("RuntimeError")
-    mpc.step(t_s=3 * dt, state=state, reference=ref)
-    assert mpc.failures == 3 and mpc.holding
+    assert mpc.last_error.startswith("RuntimeError") and r2.error == mpc.last_error and r2.status == "exception"
+    r3 = mpc.step(t_s=3 * dt, state=state, reference=ref)
+    assert mpc.failures == 3 and mpc.holding and r3.failed and r3.holding
     np.testing.assert_allclose(mpc.hold_reference, state[[0, 1, 2, 5]])
     # the plan is 1 s long: once it has run out, the thrusters go neutral
-    cmd_late = mpc.step(t_s=2.0, state=state, reference=ref)
+    cmd_late = mpc.step(t_s=2.0, state=state, reference=ref).command
     np.testing.assert_array_equal(cmd_late.u, np.zeros(4))
     # the solver comes back: it holds (brakes towards the hold pose, not the 2 m target) ...
     mpc._backend.solve = real_solve
     moving = state.copy()
     moving[6] = 0.4  # drifting forward at 0.4 m/s
-    held = mpc.step(t_s=2.05, state=moving, reference=ref)
+    held_result = mpc.step(t_s=2.05, state=moving, reference=ref)
+    held = held_result.command
+    assert not held_result.failed and held_result.holding and held_result.error is None
     assert mpc.holding and mpc.consecutive_failures == 0 and held.u[0] < 0.0
     for i in range(c.mpc.max_failures - 1):
         mpc.step(t_s=2.1 + 0.05 * i, state=state, reference=ref)
     assert not mpc.holding  # ... then goes back to the real reference
-    resumed = mpc.step(t_s=3.0, state=state, reference=ref)
+    resumed = mpc.step(t_s=3.0, state=state, reference=ref).command
     assert resumed.u[0] > 10.0 and mpc.failures == 4  # 3 broken + the late one
 
 
@@ -186,7 +196,7 @@ def test_input_bounds_and_thruster_limits_hold_in_a_large_step():
     lo, hi = np.array(c.mpc.u_min), np.array(c.mpc.u_max)
     for target in ([10.0, -10.0, -5.0, 3.0], [-10.0, 10.0, 0.0, -3.0], [0.0, 0.0, -15.0, 0.0]):
         mpc.reset()
-        cmd = mpc.step(t_s=0.0, state=_at(), reference=np.array(target))
+        cmd = mpc.step(t_s=0.0, state=_at(), reference=np.array(target)).command
         assert np.all(cmd.u >= lo - 1e-9) and np.all(cmd.u <= hi + 1e-9)
         raw = m.ALLOCATION_A @ cmd.u
         assert np.max(np.abs(raw)) <= c.rov.thruster_max_n + 1e-3  # no thruster would saturate

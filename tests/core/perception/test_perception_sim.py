@@ -8,7 +8,7 @@ import pytest
 from core.perception.pipeline import Perception
 from core.perception.projection import nearest_horizontal_elevation
 from core.geometry import quat_from_euler, sonar_pose
-from core.types import SonarFrame
+from core.types import Odometry, SonarFrame, TiltAngle
 from sim.scenario import parse_scenario
 from sim.simulator import Simulator
 
@@ -35,12 +35,18 @@ def _frame_points(tilt_deg: float, model: str):
     scenario = _scenario(tilt_deg, model)
     config = scenario.config()
     perception = Perception(config)
+    world = None
     with Simulator(scenario, config=config) as sim:
         for message in sim.step(0.6):
-            perception.step(message)
+            if isinstance(message, SonarFrame):
+                world = perception.on_sonar(message).world_points_m  # the latest frame's (None if dropped)
+            elif isinstance(message, Odometry):
+                perception.on_odometry(message)
+            elif isinstance(message, TiltAngle):
+                perception.on_tilt(message)
         truth = sim.truth()
-    assert perception.last_world_points is not None and len(perception.last_world_points) > 20
-    return perception.last_world_points, truth, config
+    assert world is not None and len(world) > 20
+    return world, truth, config
 
 
 @pytest.mark.parametrize("tilt_deg", [0.0, -20.0])

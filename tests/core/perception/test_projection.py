@@ -50,16 +50,20 @@ def test_smoothing_reduces_white_noise():
 def test_stale_pose_and_tilt_drop_the_frame():
     config = Config()
     projector = Projector(config.sync, config.pantilt)
-    projector.step(_odom(0.0, [0, 0, -2]))
-    projector.step(TiltAngle(0.0, 0.0))
+    projector.on_odometry(_odom(0.0, [0, 0, -2]))
+    projector.on_tilt(TiltAngle(0.0, 0.0))
     points = FrontierPoints(0.5, np.zeros((1, 2)), [3.0], [0.0], [200])
-    assert projector.step(points) is None
-    assert projector.dropped["no_pose"] == 1 and "odometry" in projector.last_drop_reason
-    projector.step(_odom(0.49, [0, 0, -2]))
-    assert projector.step(points) is None
+    result = projector.on_frontier(points)
+    assert result.dropped and result.world_points_m is None and result.sonar_pose is None
+    assert projector.dropped["no_pose"] == 1 and "odometry" in result.drop_reason
+    projector.on_odometry(_odom(0.49, [0, 0, -2]))
+    result = projector.on_frontier(points)
+    assert result.dropped and "tilt" in result.drop_reason
     assert projector.dropped["no_tilt"] == 1
-    projector.step(TiltAngle(0.5, 0.0))
-    assert projector.step(points) is not None and projector.projected == 1
+    projector.on_tilt(TiltAngle(0.5, 0.0))
+    result = projector.on_frontier(points)
+    assert not result.dropped and result.drop_reason == "" and projector.projected == 1
+    assert result.world_points_m.shape == (1, 3) and result.t_s == 0.5
 
 
 def test_non_monotonic_timestamps_raise_and_keep_the_history():
@@ -73,8 +77,10 @@ def test_non_monotonic_timestamps_raise_and_keep_the_history():
     tilts.add(TiltAngle(1.0, 0.1))
     with pytest.raises(ValueError, match=r"TiltAngle.t_s"):
         tilts.add(TiltAngle(1.0, 0.2))
+    with pytest.raises(ValueError, match="frontier"):
+        Projector(config.sync, config.pantilt).on_frontier("ping")
     with pytest.raises(ValueError, match="message"):
-        Projector(config.sync, config.pantilt).step("ping")
+        Projector(config.sync, config.pantilt).on_odometry(TiltAngle(2.0, 0.0))
 
 
 def test_projection_is_eq6_then_the_sonar_pose():
@@ -83,11 +89,13 @@ def test_projection_is_eq6_then_the_sonar_pose():
     yaw, tilt = math.radians(30.0), math.radians(-20.0)
     base = np.array([2.0, 1.0, -4.0])
     for t in (0.0, 0.05, 0.1):
-        projector.step(_odom(t, base, yaw))
-        projector.step(TiltAngle(t, tilt))
+        projector.on_odometry(_odom(t, base, yaw))
+        projector.on_tilt(TiltAngle(t, tilt))
     points = FrontierPoints(0.05, np.zeros((2, 2)), [5.0, 4.0], [0.0, math.radians(10.0)], [200, 255])
-    world = projector.step(points)
+    result = projector.on_frontier(points)
+    world = result.world_points_m
     sp, sq = sonar_pose(base, quat_from_euler(0, 0, yaw), tilt, mount_m=config.pantilt.mount_m, offset_m=config.pantilt.offset_m)
+    np.testing.assert_allclose(result.sonar_pose[0], sp, atol=1e-9)
     expected = frontier_to_sonar(points) @ quat_to_matrix(sq).T + sp
     np.testing.assert_allclose(world, expected, atol=1e-9)
     # the boresight point lies 5 m from the sonar, 20 deg below its horizontal plane

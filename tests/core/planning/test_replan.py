@@ -5,10 +5,9 @@ import math
 import numpy as np
 import pytest
 
-from core.geometry import quat_from_euler
 from core.planning.ego import PlanResult
-from core.planning.replan import Planner, state_from_odometry
-from core.types import Odometry, Pose, Twist
+from core.planning.replan import TRANSITIONS, Planner
+from core.types import PLANNER_MODES, PlannerMode
 
 
 def _fly(planner, out, t, seconds, dt=0.1):
@@ -67,8 +66,10 @@ def test_a_newly_mapped_obstacle_on_the_path_triggers_an_immediate_replan_around
     out = planner.step(t, position_m=pos, velocity_m_s=vel, cloud=unrelated)
     assert out.events == ()  # mapped, but nowhere near the path: no replan before the period
     old = out.trajectory
+    assert out.guides_m == ()  # the straight plans in free water needed no A* guide
     out = planner.step(t + 0.1, position_m=pos, velocity_m_s=vel, cloud=build.cloud(build.pillar(0.0, 0.0, 0.5)))
     assert _kinds(out.events) == ["collision_replan"]
+    assert out.guides_m and all(g.ndim == 2 and g.shape[1] == 3 for g in out.guides_m)  # the way round, for views
     assert _collides(planner, old, t + 0.1)
     assert not out.trajectory.is_hold and not _collides(planner, out.trajectory)
     p_new, v_new, _ = out.trajectory.sample(t + 0.1)
@@ -144,6 +145,25 @@ def test_escape_from_inside_the_inflation(build):
     assert out.status.mode == "done"
 
 
+def test_the_modes_are_one_enum_and_move_only_along_the_transitions(build):
+    assert PLANNER_MODES == ("idle", "tracking", "holding", "done")
+    assert tuple(m.value for m in PlannerMode) == PLANNER_MODES and set(TRANSITIONS) == set(PlannerMode)
+    assert PlannerMode.DONE not in TRANSITIONS[PlannerMode.IDLE]  # a mission is taken before it completes
+    planner = Planner(build.config())
+    seen = [planner.mode]
+    out = planner.step(0.0, position_m=[-4.0, 0.0, -5.0], velocity_m_s=[0, 0, 0])
+    seen.append(planner.mode)
+    out = planner.step(0.1, position_m=[-4.0, 0.0, -5.0], velocity_m_s=[0, 0, 0], waypoints_m=[[-2.0, 0.0, -5.0]])
+    seen.append(planner.mode)
+    out, t, _ = _fly(planner, out, 0.1, 60.0)
+    seen.append(planner.mode)
+    assert out.status.mode == planner.mode.value
+    out = planner.step(t + 0.1, position_m=[-2.0, 0.0, -5.0], velocity_m_s=[0, 0, 0], waypoints_m=[[-4.0, 0.0, -5.0]])
+    seen.append(planner.mode)
+    assert seen == [PlannerMode.IDLE, PlannerMode.IDLE, PlannerMode.TRACKING, PlannerMode.DONE, PlannerMode.TRACKING]
+    assert all(b in TRANSITIONS[a] or a is b for a, b in zip(seen, seen[1:]))
+
+
 def test_no_mission_is_an_idle_hold_with_the_given_yaw(build):
     planner = Planner(build.config())
     out = planner.step(0.0, position_m=[1.0, 2.0, -3.0], velocity_m_s=[0, 0, 0], yaw_rad=0.7)
@@ -167,15 +187,6 @@ def test_bad_input_gets_a_clear_error(build):
         planner.step(math.inf, position_m=[0, 0, -5], velocity_m_s=[0, 0, 0])
     with pytest.raises(ValueError, match="cloud"):
         planner.step(0.0, position_m=[0, 0, -5], velocity_m_s=[0, 0, 0], cloud=np.zeros((3, 3)))
-
-
-def test_state_from_odometry_turns_the_body_velocity_into_the_world():
-    q = quat_from_euler(0.0, 0.0, math.pi / 2)
-    odo = Odometry(1.0, Pose([1.0, 2.0, -3.0], q), Twist([0.3, 0.0, 0.1], [0.0, 0.0, 0.0]))
-    pos, vel, yaw = state_from_odometry(odo)
-    np.testing.assert_allclose(pos, [1.0, 2.0, -3.0])
-    np.testing.assert_allclose(vel, [0.0, 0.3, 0.1], atol=1e-12)
-    assert yaw == pytest.approx(math.pi / 2)
 
 
 def test_config_changes_regrid_the_map_and_reset_map_rebuilds_it(build):
