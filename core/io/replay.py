@@ -274,8 +274,7 @@ def run_replay(path, *, config=None, ros_topics: RosTopics | None = None, spec: 
     vehicle = ReplayVehicle(path, ros_topics=ros_topics, spec=spec, controls=True)
     cfg = config or vehicle.config or Config()
     m = vehicle.mission
-    autonomy = Autonomy(cfg, waypoints_m=None if m is None else m.waypoints_m, hold_m=None if m is None else m.hold_m,
-                        hold_yaw_rad=0.0 if m is None else m.hold_yaw_rad)
+    autonomy = Autonomy(cfg, mission=m)
     dt = 1.0 / cfg.mpc.rate_hz
     t_start = vehicle.time_s
     events: dict[str, int] = {}
@@ -287,7 +286,7 @@ def run_replay(path, *, config=None, ros_topics: RosTopics | None = None, spec: 
                 autonomy.set_config(msg.config)
                 continue
             if isinstance(msg, Mission):
-                autonomy.set_mission(waypoints_m=msg.waypoints_m, hold_m=msg.hold_m, hold_yaw_rad=msg.hold_yaw_rad)
+                autonomy.set_mission(msg)
                 continue
             out = autonomy.step(msg)
             if out.thrust is not None:

@@ -4,7 +4,7 @@ Each times the stage beside its reference in the same run (and checks that both 
 
 - :func:`bench_frontier`: the vectorised extractor against :func:`core.perception.frontier.frontier_reference`,
   the literal per-ray loop of Algorithm 1, on a synthetic 512-beam fan image;
-- :func:`bench_projection`: :meth:`core.perception.projection.Projector.step` against
+- :func:`bench_projection`: :meth:`core.perception.projection.Projector.on_frontier` against
   :func:`core.perception.projection.projection_reference`, eq. 6-9 written out per point;
 - :func:`bench_map`: :meth:`core.perception.mapping.Map.add` per frame at a few map sizes against one
   full open3d statistical filter of the whole map (:func:`core.perception.outliers.filter_full`).
@@ -127,7 +127,7 @@ def bench_frontier(*, repeats: int = 50) -> dict:
 
 
 def bench_projection(*, repeats: int = 200, n_points: int = 512) -> dict:
-    """Time :meth:`Projector.step` on one frame's frontier (``n_points`` points, a 2 s odometry
+    """Time :meth:`Projector.on_frontier` on one frame's frontier (``n_points`` points, a 2 s odometry
     window at 20 Hz, a swept tilt) beside :func:`projection_reference`, the per-point reference.
     Returns ``{"min_ms", "median_ms", "p99_ms", "max_ms", "reference_*", "ratio",
     "max_difference_m", "points"}``."""
@@ -140,8 +140,8 @@ def bench_projection(*, repeats: int = 200, n_points: int = 512) -> dict:
         pose = Pose(
             np.array([0.3 * t, 0.1 * t, -3.0]) + 0.02 * rng.standard_normal(3), quat_from_euler(0.01, -0.02, 0.2 * t)
         )
-        projector.step(Odometry(t_s=t, pose=pose, twist=Twist(np.zeros(3), np.zeros(3))))
-        projector.step(TiltAngle(t_s=t, angle_rad=math.radians(-15.0 + 5.0 * t)))
+        projector.on_odometry(Odometry(t_s=t, pose=pose, twist=Twist(np.zeros(3), np.zeros(3))))
+        projector.on_tilt(TiltAngle(t_s=t, angle_rad=math.radians(-15.0 + 5.0 * t)))
     bearings = np.linspace(-0.6, 0.6, n_points)
     ranges = rng.uniform(1.0, 9.0, n_points)
     frame = FrontierPoints(
@@ -151,10 +151,10 @@ def bench_projection(*, repeats: int = 200, n_points: int = 512) -> dict:
         bearing_rad=bearings,
         intensity=np.full(n_points, 200, np.uint8),
     )
-    fast = projector.step(frame)
+    fast = projector.on_frontier(frame).world_points_m
     tilt = projector.tilts.angle_at(frame.t_s)
     ref = projection_reference(frame, projector.poses, tilt, projector.mount_m, projector.offset_m)
-    times = time_calls(lambda: projector.step(frame), repeats=repeats)
+    times = time_calls(lambda: projector.on_frontier(frame), repeats=repeats)
     ref_times = time_calls(
         lambda: projection_reference(frame, projector.poses, tilt, projector.mount_m, projector.offset_m),
         repeats=max(3, repeats // 20),

@@ -142,3 +142,10 @@ def test_truth_cylinders_are_the_scenario_piers():
     for t, o in zip(truth, piers.obstacles, strict=True):
         assert t == {"name": o.name, "center_m": o.center_m, "radius_m": o.radius_m}
     assert truth_cylinders(load_scenario("pool")) == []
+
+
+def test_the_mission_config_takes_the_missions_tolerance():
+    scenario = load_scenario("pool")
+    config = scenario.mission_config()
+    assert config.planner.goal_tolerance_m == scenario.tolerance_m
+    assert config.to_dict() == scenario.config().set("planner.goal_tolerance_m", scenario.tolerance_m).to_dict()
