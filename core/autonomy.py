@@ -34,7 +34,8 @@ from __future__ import annotations
 
 import math
 import time
-from typing import Literal, get_args
+from collections.abc import Callable
+from typing import Literal, Protocol, get_args
 
 import numpy as np
 
@@ -48,6 +49,7 @@ from core.types import (
     AutonomyEvent,
     Cloud,
     ConfigChange,
+    Message,
     Mission,
     Odometry,
     PlannerMode,
@@ -60,8 +62,9 @@ from core.types import (
     Trajectory,
     VehicleEvent,
 )
+from core.vehicle import Vehicle
 
-__all__ = ["Autonomy", "AutonomyEvent", "StepOutput", "Failsafe", "FAILSAFES", "exchange"]
+__all__ = ["Autonomy", "AutonomyEvent", "StepOutput", "Failsafe", "FAILSAFES", "StepRecorder", "step_closed_loop"]
 
 Failsafe = Literal["sonar_timeout", "odometry_timeout", "planner_hold", "mpc_hold"]
 FAILSAFES: tuple[Failsafe, ...] = get_args(Failsafe)
@@ -341,15 +344,33 @@ class Autonomy:
         }
 
 
-def exchange(vehicle, autonomy: Autonomy, dt_s: float, *, recorder=None, on_control=None) -> list:
-    """One control period of the closed loop: ``vehicle`` (any :class:`core.vehicle.Vehicle`)
-    advances ``dt_s``, the Autonomy steps on each message in order, and its commands go back to
-    the vehicle at once. Returns ``[(message, StepOutput), ...]``. A ``recorder`` (with
-    ``write(message)`` and ``write_step(step_output)``) sees both. The headless runner, the
-    experiments and the console all drive the loop through this one function. A recording played with ``controls`` also
-    gives the ConfigChange and Mission messages recorded during the run: they go, in their
-    place in the stream, to ``on_control(message)`` (dropped without one), not to the Autonomy."""
-    pairs = []
+class StepRecorder(Protocol):
+    """What :func:`step_closed_loop` hands every message and every step's output to (the MCAP
+    recorder of :mod:`core.io.writer`, or the console's guarded copy of it)."""
+
+    def write(self, message: Message) -> None: ...
+
+    def write_step(self, out: StepOutput) -> None: ...
+
+
+def step_closed_loop(
+    vehicle: Vehicle,
+    autonomy: Autonomy,
+    dt_s: float,
+    *,
+    recorder: StepRecorder | None = None,
+    on_control: Callable[[ConfigChange | Mission], None] | None = None,
+) -> list[tuple[Message, StepOutput]]:
+    """One control period of the closed loop: ``vehicle`` advances ``dt_s`` [s], the Autonomy
+    steps on each of its messages in order, and each step's tilt and thrust commands go back to
+    the vehicle at once, before the next message. Returns ``[(message, StepOutput), ...]``.
+
+    A ``recorder`` sees each message, then its step's output. The headless runner, the
+    experiments and the console all drive the loop through this one function. A recording played
+    with ``controls`` also gives the ConfigChange and Mission messages recorded during the run:
+    they go, in their place in the stream, to ``on_control(message)`` (dropped without one), not
+    to the Autonomy and not to the recorder."""
+    pairs: list[tuple[Message, StepOutput]] = []
     for message in vehicle.step(dt_s):
         if isinstance(message, (ConfigChange, Mission)):
             if on_control is not None:

@@ -15,7 +15,7 @@ from typing import Literal, get_args
 
 import numpy as np
 
-from core.autonomy import Autonomy, exchange
+from core.autonomy import Autonomy, step_closed_loop
 from core.config import Config
 from core.geometry import quat_from_euler
 from core.timing import freeze_long_lived
@@ -109,7 +109,7 @@ def run_mission(
         recorder.write(autonomy.mission)
     try:
         while sim.time_s < max_sim_s - 1e-9 and reached < len(waypoints):
-            for _message, out in exchange(sim, autonomy, dt, recorder=recorder):
+            for _message, out in step_closed_loop(sim, autonomy, dt, recorder=recorder):
                 for e in out.events:
                     if e.active is not None:
                         failsafe_events.append(f"{e.t_s:.2f}s {e.kind} {'on' if e.active else 'off'}: {e.detail}")

@@ -26,7 +26,7 @@ from core.geometry import wrap_angle
 from core.perception.structures import fit_vertical_cylinders
 from core.perception.survey import compare_with_truth
 from core.types import Mission
-from core.autonomy import exchange
+from core.autonomy import step_closed_loop
 from sim.scenario import Scenario, ScenarioError, truth_cylinders
 from sim.simulator import Simulator
 
@@ -121,7 +121,7 @@ def run_piers(scenario: Scenario, *, seed: int | None = None, config: Config | N
 
     def tick(station, yaw: float) -> None:
         autonomy.set_mission(Mission(sim.time_s, hold_m=station, hold_yaw_rad=yaw))
-        exchange(sim, autonomy, control_dt)
+        step_closed_loop(sim, autonomy, control_dt)
 
     try:
         for i, station in enumerate(stations):

@@ -5,8 +5,9 @@ import math
 import numpy as np
 import pytest
 
-from core.autonomy import Autonomy
-from core.types import Mission, Odometry, SonarFrame, TiltAngle
+from core.autonomy import Autonomy, step_closed_loop
+from core.types import ConfigChange, Mission, Odometry, SonarFrame, TiltAngle
+from core.vehicle import Vehicle
 from sim.scenario import load_scenario
 from sim.simulator import Simulator
 
@@ -171,3 +172,94 @@ def test_the_mission_is_one_value_given_and_exposed():
     with pytest.raises(ValueError, match="mission"):
         autonomy.set_mission({"hold_m": [1.0, 2.0, -3.0]})
     assert autonomy.mission is hold
+
+
+class _Tap(Vehicle):
+    """The simulator, with every command it is given written to a shared log, and a ConfigChange
+    and a Mission slipped into its stream after its first odometry (as a recording played with
+    its controls gives them)."""
+
+    def __init__(self, sim, log, controls):
+        self.sim, self.log, self.controls = sim, log, list(controls)
+
+    @property
+    def time_s(self):
+        return self.sim.time_s
+
+    @property
+    def sonar_spec(self):
+        return self.sim.sonar_spec
+
+    def step(self, dt_s):
+        out = []
+        for m in self.sim.step(dt_s):
+            out.append(m)
+            if isinstance(m, Odometry) and self.controls:
+                out.extend(self.controls)
+                self.controls = []
+        return out
+
+    def command_thrust(self, command):
+        self.log.append(("thrust", command))
+        self.sim.command_thrust(command)
+
+    def command_tilt(self, command):
+        self.log.append(("tilt", command))
+        self.sim.command_tilt(command)
+
+
+class _Recorder:
+    def __init__(self, log):
+        self.log = log
+
+    def write(self, message):
+        self.log.append(("message", message))
+
+    def write_step(self, out):
+        self.log.append(("out", out))
+
+
+@pytest.mark.parametrize("with_on_control", [True, False])
+def test_step_closed_loop_steps_in_order_and_commands_at_once(with_on_control):
+    scenario, config = _setup()
+    log = []
+    change = ConfigChange(0.0, config.set("planner.inflation_m", 0.8))
+    mission = Mission(0.0, hold_m=[0.0, 0.0, -3.0])
+    with Simulator(scenario, config=config) as sim:
+        vehicle = _Tap(sim, log, [change, mission])
+        autonomy = Autonomy(config, mission=Mission(0.0, waypoints_m=scenario.waypoints_m))
+        on_control = (lambda m: log.append(("control", m))) if with_on_control else None
+        pairs = []
+        for _ in range(10):  # 0.5 s
+            pairs += step_closed_loop(vehicle, autonomy, 0.05, recorder=_Recorder(log), on_control=on_control)
+    kinds = [k for k, _ in log]
+    # Every message the Autonomy stepped on came back, in order, each with its own output.
+    assert [m for m, _ in pairs] == [m for k, m in log if k == "message"]
+    assert [o for _, o in pairs] == [o for k, o in log if k == "out"]
+    assert {type(m) for m, _ in pairs} >= {SonarFrame, Odometry, TiltAngle}
+    assert autonomy.rejected == 0 and autonomy.counts["odometry"] == sum(isinstance(m, Odometry) for m, _ in pairs)
+    # The recorder saw each message just before its output.
+    for i, k in enumerate(kinds):
+        if k == "out":
+            assert kinds[i - 1] in ("message",)
+    # Each command went to the vehicle at once: right after the output that carried it.
+    commands = [(i, k, c) for i, (k, c) in enumerate(log) if k in ("thrust", "tilt")]
+    assert any(k == "thrust" for _, k, _ in commands) and any(k == "tilt" for _, k, _ in commands)
+    for i, kind, command in commands:
+        j = i - 1
+        while log[j][0] in ("thrust", "tilt"):
+            j -= 1
+        assert log[j][0] == "out" and getattr(log[j][1], kind) is command
+    # The controls never reached the Autonomy or the recorder: given to on_control in their
+    # place (after the first odometry), or dropped without one.
+    recorded = [m for k, m in log if k == "message"]
+    assert change not in recorded and mission not in recorded
+    controls = [m for k, m in log if k == "control"]
+    if with_on_control:
+        first_odometry = next(i for i, (k, m) in enumerate(log) if k == "message" and isinstance(m, Odometry))
+        assert controls == [change, mission]
+        after = [k for k in kinds[first_odometry + 2 :] if k not in ("thrust", "tilt")]
+        assert after[:2] == ["control", "control"]  # the odometry, its output and commands, then them
+    else:
+        assert controls == []
+    assert autonomy.mission.waypoints_m is not None  # the slipped-in Mission did not change the Autonomy
