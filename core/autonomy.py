@@ -64,7 +64,7 @@ from core.types import (
 )
 from core.vehicle import Vehicle
 
-__all__ = ["Autonomy", "AutonomyEvent", "StepOutput", "Failsafe", "FAILSAFES", "StepRecorder", "step_closed_loop"]
+__all__ = ["FAILSAFES", "Autonomy", "AutonomyEvent", "Failsafe", "StepOutput", "StepRecorder", "step_closed_loop"]
 
 Failsafe = Literal["sonar_timeout", "odometry_timeout", "planner_hold", "mpc_hold"]
 FAILSAFES: tuple[Failsafe, ...] = get_args(Failsafe)
@@ -186,8 +186,12 @@ class Autonomy:
     def _tilt_command(self, t: float) -> TiltCommand:
         p = self.config.pantilt
         return TiltCommand(
-            t_s=t, mode=p.mode, min_rad=math.radians(p.sweep_min_deg), max_rad=math.radians(p.sweep_max_deg),
-            rate_rad_s=math.radians(p.rate_deg_s), target_rad=math.radians(p.hold_deg),
+            t_s=t,
+            mode=p.mode,
+            min_rad=math.radians(p.sweep_min_deg),
+            max_rad=math.radians(p.sweep_max_deg),
+            rate_rad_s=math.radians(p.rate_deg_s),
+            target_rad=math.radians(p.hold_deg),
         )
 
     def _on_tilt(self, tilt: TiltAngle, out: StepOutput) -> None:
@@ -249,7 +253,8 @@ class Autonomy:
         if self._cloud_parts:
             parts, self._cloud_parts = self._cloud_parts, []
             cloud = Cloud(
-                np.concatenate([c.points_m for c in parts]), np.concatenate([c.t_s for c in parts]),
+                np.concatenate([c.points_m for c in parts]),
+                np.concatenate([c.t_s for c in parts]),
                 np.concatenate([c.intensity for c in parts]),
             )
         if t >= self._next_rebuild_t:
@@ -261,8 +266,14 @@ class Autonomy:
             waypoints = self._mission.waypoints_m
             self._waypoints_sent = True
         t0 = time.perf_counter()
-        result = self.planner.step(t, position_m=s[0:3], velocity_m_s=world_velocity(s), yaw_rad=float(s[5]),
-                                   cloud=cloud, waypoints_m=waypoints)
+        result = self.planner.step(
+            t,
+            position_m=s[0:3],
+            velocity_m_s=world_velocity(s),
+            yaw_rad=float(s[5]),
+            cloud=cloud,
+            waypoints_m=waypoints,
+        )
         out.timings_ms["planner"] = 1e3 * (time.perf_counter() - t0)
         self.planner_output = result
         for e in result.events:
@@ -272,8 +283,9 @@ class Autonomy:
             out.trajectory = result.trajectory
             out.guides_m = result.guides_m
         holding = result.status.mode == PlannerMode.HOLDING.value
-        self._set_failsafe("planner_hold", holding and self._mission.waypoints_m is not None,
-                           result.status.reason, t, out)
+        self._set_failsafe(
+            "planner_hold", holding and self._mission.waypoints_m is not None, result.status.reason, t, out
+        )
 
     def _control_tick(self, t: float, out: StepOutput) -> None:
         self.counts["control_ticks"] += 1
@@ -316,11 +328,18 @@ class Autonomy:
         a = self.config.autonomy
         start = self._t0 if self._t0 is not None else t
         since_sonar = t - (self._last_sonar_t if self._last_sonar_t is not None else start)
-        self._set_failsafe("sonar_timeout", since_sonar > a.sonar_timeout_s,
-                           f"no sonar frame for {since_sonar:.1f} s (limit {a.sonar_timeout_s} s)", t, out)
+        self._set_failsafe(
+            "sonar_timeout",
+            since_sonar > a.sonar_timeout_s,
+            f"no sonar frame for {since_sonar:.1f} s (limit {a.sonar_timeout_s} s)",
+            t,
+            out,
+        )
         since_odom = t - (self._last_odom_t if self._last_odom_t is not None else start)
         tripped = since_odom > a.odometry_timeout_s
-        self._set_failsafe("odometry_timeout", tripped, f"no odometry for {since_odom:.1f} s (limit {a.odometry_timeout_s} s)", t, out)
+        self._set_failsafe(
+            "odometry_timeout", tripped, f"no odometry for {since_odom:.1f} s (limit {a.odometry_timeout_s} s)", t, out
+        )
         if tripped and out.thrust is None:
             out.thrust = self._neutral(t)  # a stale pose must not keep driving the thrusters
             self.last_thrust = out.thrust

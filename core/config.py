@@ -24,33 +24,33 @@ import tomli_w
 from core.types import TILT_MODES, TiltMode
 
 __all__ = [
-    "SonarConfig",
-    "PanTiltConfig",
-    "RaycastConfig",
-    "FrontierConfig",
-    "SyncConfig",
-    "MappingConfig",
-    "PlannerConfig",
-    "MpcConfig",
-    "EstimatorConfig",
-    "OdometryConfig",
-    "RovConfig",
+    "ELEVATION_MODELS",
+    "FRONTIER_METHODS",
+    "ODOMETRY_NOISES",
+    "QP_SOLVERS",
+    "SMOOTHINGS",
     "AutonomyConfig",
-    "SimConfig",
     "Config",
     "ConfigError",
+    "ElevationModel",
+    "EstimatorConfig",
+    "FrontierConfig",
+    "FrontierMethod",
+    "MappingConfig",
+    "MpcConfig",
+    "OdometryConfig",
+    "OdometryNoise",
+    "PanTiltConfig",
+    "PlannerConfig",
+    "QpSolver",
+    "RaycastConfig",
+    "RovConfig",
+    "SimConfig",
+    "Smoothing",
+    "SonarConfig",
+    "SyncConfig",
     "load_config",
     "save_config",
-    "FrontierMethod",
-    "FRONTIER_METHODS",
-    "Smoothing",
-    "SMOOTHINGS",
-    "ElevationModel",
-    "ELEVATION_MODELS",
-    "QpSolver",
-    "QP_SOLVERS",
-    "OdometryNoise",
-    "ODOMETRY_NOISES",
 ]
 
 # The closed choices of the string fields: each a Literal, with the tuple of its values derived
@@ -91,7 +91,9 @@ class SonarConfig:
     n_beams: int = _f(512, "number of beams (paper: 512)", lo=2, hi=4096)
     beam_width_deg: float = _f(0.6, "horizontal beam width (paper: 0.6 deg)", unit="deg", lo=0.01, hi=10.0)
     n_bins: int = _f(512, "range bins of the polar image (ours)", lo=16, hi=4096)
-    fan_height_px: int = _f(512, "height H of the fan image; W follows from the aperture (ours)", unit="px", lo=16, hi=4096)
+    fan_height_px: int = _f(
+        512, "height H of the fan image; W follows from the aperture (ours)", unit="px", lo=16, hi=4096
+    )
     frame_rate_hz: float = _f(10.0, "ping rate (ours; the paper does not give it)", unit="Hz", lo=0.1, hi=100.0)
     sound_speed_m_s: float = _f(1500.0, "speed of sound", unit="m/s", lo=1300.0, hi=1700.0)
 
@@ -123,8 +125,17 @@ class PanTiltConfig:
     mech_min_deg: float = _f(-60.0, "mechanical lower limit (75 deg of travel in all)", unit="deg", lo=-90.0, hi=90.0)
     mech_max_deg: float = _f(15.0, "mechanical upper limit", unit="deg", lo=-90.0, hi=90.0)
     max_rate_deg_s: float = _f(30.0, "motor rate limit", unit="deg/s", lo=0.1, hi=360.0)
-    mount_m: list = _f([0.25, 0.0, 0.15], "tilt axis position in the body frame (ours)", unit="m", lo=-2.0, hi=2.0, length=3)
-    offset_m: list = _f([0.05, 0.0, 0.0], "sonar position from the tilt axis, in the head frame (ours)", unit="m", lo=-1.0, hi=1.0, length=3)
+    mount_m: list = _f(
+        [0.25, 0.0, 0.15], "tilt axis position in the body frame (ours)", unit="m", lo=-2.0, hi=2.0, length=3
+    )
+    offset_m: list = _f(
+        [0.05, 0.0, 0.0],
+        "sonar position from the tilt axis, in the head frame (ours)",
+        unit="m",
+        lo=-1.0,
+        hi=1.0,
+        length=3,
+    )
     report_rate_hz: float = _f(20.0, "rate of the head's angle reports", unit="Hz", lo=0.5, hi=500.0)
 
 
@@ -136,26 +147,42 @@ class RaycastConfig:
     incidence_exponent: float = _f(2.0, "backscatter ~ cos(incidence)^n (Lambert: 2)", lo=0.0, hi=20.0)
     spreading_exponent: float = _f(1.0, "residual spreading loss ~ r^-n after the sonar's TVG", lo=0.0, hi=4.0)
     absorption_db_per_m: float = _f(0.1, "two-way absorption", unit="dB/m", lo=0.0, hi=5.0)
-    vertical_beam_sigma: float = _f(0.5, "vertical beam pattern: Gaussian sigma as a fraction of the half aperture", lo=0.05, hi=10.0)
+    vertical_beam_sigma: float = _f(
+        0.5, "vertical beam pattern: Gaussian sigma as a fraction of the half aperture", lo=0.05, hi=10.0
+    )
     reflectivity: float = _f(1.0, "reflectivity of obstacles unless the scenario says otherwise", lo=0.0, hi=10.0)
     wall_reflectivity: float = _f(0.7, "reflectivity of pool walls", lo=0.0, hi=10.0)
     floor_reflectivity: float = _f(0.35, "reflectivity of the floor", lo=0.0, hi=10.0)
-    gain: float = _f(1.0, "display gain: echo of a unit target at 1 m, facing the sonar, maps to gain*255 before compression", lo=0.0, hi=100.0)
+    gain: float = _f(
+        1.0,
+        "display gain: echo of a unit target at 1 m, facing the sonar, maps to gain*255 before compression",
+        lo=0.0,
+        hi=100.0,
+    )
     speckle: bool = _f(True, "multiplicative Rayleigh speckle")
     background_level: float = _f(14.0, "mean of the additive background noise", unit="grey levels", lo=0.0, hi=255.0)
     background_std: float = _f(7.0, "std of the additive background noise", unit="grey levels", lo=0.0, hi=255.0)
-    noise_bank: int = _f(4, "speckle and noise fields drawn once (each 2x the image per axis); a ping uses a random window of one (0: fresh fields every ping)", lo=0, hi=64)
+    noise_bank: int = _f(
+        4,
+        "speckle and noise fields drawn once (each 2x the image per axis); a ping uses a random window of one (0: "
+        "fresh fields every ping)",
+        lo=0,
+        hi=64,
+    )
     azimuth_blur: bool = _f(True, "blur across beams standing in for the beam pattern (width = beam_width_deg)")
     range_blur_bins: float = _f(0.7, "Gaussian sigma of the pulse along range", unit="bins", lo=0.0, hi=20.0)
-    multipath_gain: float = _f(0.0, "relative strength of a surface-bounce ghost (0 = off, as in the paper)", lo=0.0, hi=1.0)
+    multipath_gain: float = _f(
+        0.0, "relative strength of a surface-bounce ghost (0 = off, as in the paper)", lo=0.0, hi=1.0
+    )
 
 
 @dataclass
 class FrontierConfig:
     """Polar frontier extraction (Algorithm 1, eq. 4-5)."""
 
-    method: FrontierMethod = _f("threshold", "direct threshold (the paper) or a CFAR detector along each ray",
-                                choices=FRONTIER_METHODS)
+    method: FrontierMethod = _f(
+        "threshold", "direct threshold (the paper) or a CFAR detector along each ray", choices=FRONTIER_METHODS
+    )
     threshold: int = _f(180, "I_th (paper: 180)", unit="grey level", lo=0, hi=255)
     angle_min_deg: float = _f(25.0, "first scan angle, image polar angle (paper: 25 deg)", unit="deg", lo=0.0, hi=180.0)
     angle_max_deg: float = _f(155.0, "last scan angle (paper: 155 deg)", unit="deg", lo=0.0, hi=180.0)
@@ -172,10 +199,16 @@ class FrontierConfig:
 class SyncConfig:
     """Odometry smoothing and time synchronisation of images with poses (paper section 2.2)."""
 
-    odom_smoothing_sigma_s: float = _f(0.15, "Gaussian smoothing of recent odometry (ours; the paper gives no width)", unit="s", lo=0.0, hi=10.0)
+    odom_smoothing_sigma_s: float = _f(
+        0.15, "Gaussian smoothing of recent odometry (ours; the paper gives no width)", unit="s", lo=0.0, hi=10.0
+    )
     odom_window_s: float = _f(2.0, "odometry history kept for smoothing and interpolation", unit="s", lo=0.1, hi=60.0)
-    max_odom_gap_s: float = _f(0.1, "drop an image whose nearest odometry is further away in time", unit="s", lo=0.001, hi=10.0)
-    max_tilt_gap_s: float = _f(0.1, "drop an image whose nearest tilt sample is further away in time", unit="s", lo=0.001, hi=10.0)
+    max_odom_gap_s: float = _f(
+        0.1, "drop an image whose nearest odometry is further away in time", unit="s", lo=0.001, hi=10.0
+    )
+    max_tilt_gap_s: float = _f(
+        0.1, "drop an image whose nearest tilt sample is further away in time", unit="s", lo=0.001, hi=10.0
+    )
     elevation_model: ElevationModel = _f(
         "beam_centre",
         "elevation given to a frontier point: beam_centre (the paper's z = z0) or nearest_horizontal "
@@ -212,23 +245,85 @@ class PlannerConfig:
     lambda_collision: float = _f(0.7, "collision weight (Table 4)", lo=0.0, hi=100.0)
     lambda_feasibility: float = _f(0.1, "feasibility weight (Table 4)", lo=0.0, hi=100.0)
     replan_rate_hz: float = _f(2.0, "periodic replanning rate (ours)", unit="Hz", lo=0.05, hi=50.0)
-    map_center_xy_m: list = _f([0.0, 0.0], "x, y of the map's centre in W; z spans ground_height_m .. ground_height_m + map_size_m[2] (ours; EGO centres its map on the origin)", unit="m", lo=-1e5, hi=1e5, length=2)
-    ceiling_z_m: float = _f(0.0, "virtual ceiling (the surface): nothing is planned within inflation_m below it (ours)", unit="m", lo=-1000.0, hi=1000.0)
-    control_point_spacing_m: float = _f(0.4, "B-spline control point spacing at max_vel: knot interval = spacing / max_vel (EGO's default)", unit="m", lo=0.05, hi=5.0)
-    clearance_m: float = _f(0.35, "distance beyond the inflated surface the collision term asks of control points (EGO's dist0; ours)", unit="m", lo=0.01, hi=5.0)
+    map_center_xy_m: list = _f(
+        [0.0, 0.0],
+        "x, y of the map's centre in W; z spans ground_height_m .. ground_height_m + map_size_m[2] (ours; EGO "
+        "centres its map on the origin)",
+        unit="m",
+        lo=-1e5,
+        hi=1e5,
+        length=2,
+    )
+    ceiling_z_m: float = _f(
+        0.0,
+        "virtual ceiling (the surface): nothing is planned within inflation_m below it (ours)",
+        unit="m",
+        lo=-1000.0,
+        hi=1000.0,
+    )
+    control_point_spacing_m: float = _f(
+        0.4,
+        "B-spline control point spacing at max_vel: knot interval = spacing / max_vel (EGO's default)",
+        unit="m",
+        lo=0.05,
+        hi=5.0,
+    )
+    clearance_m: float = _f(
+        0.35,
+        "distance beyond the inflated surface the collision term asks of control points (EGO's dist0; ours)",
+        unit="m",
+        lo=0.01,
+        hi=5.0,
+    )
     max_rebounds: int = _f(15, "optimisation rounds that may add {p, v} pairs for new collisions (ours)", lo=1, hi=50)
     optimizer_iterations: int = _f(20, "L-BFGS iterations per round (ours)", lo=5, hi=10000)
-    max_time_reallocations: int = _f(3, "rounds of knot-interval stretching (with re-optimisation) when limits are exceeded (ours)", lo=0, hi=20)
+    max_time_reallocations: int = _f(
+        3, "rounds of knot-interval stretching (with re-optimisation) when limits are exceeded (ours)", lo=0, hi=20
+    )
     astar_max_nodes: int = _f(30000, "A* node expansion budget (ours)", lo=10, hi=10_000_000)
     astar_time_budget_ms: float = _f(30.0, "A* wall-time budget per search (ours)", unit="ms", lo=0.01, hi=60000.0)
-    astar_heuristic_weight: float = _f(1.5, "A* heuristic weight; > 1 trades optimality of the guide path for speed (ours)", lo=1.0, hi=10.0)
-    astar_near_margin_m: float = _f(0.2, "width of the shell outside the inflation where A* moves cost extra (ours)", unit="m", lo=0.0, hi=5.0)
-    astar_near_cost: float = _f(3.0, "extra A* cost (times the move length) in that shell: guide paths avoid slots too narrow for a smooth curve (ours)", lo=0.0, hi=100.0)
-    plan_time_budget_ms: float = _f(200.0, "wall-time budget of one replan; past it the rebound stops and the plan fails (ours)", unit="ms", lo=1.0, hi=60000.0)
-    wall_budgets: bool = _f(True, "stop A* and a replan at their wall-time budgets; off, only the work budgets (expansions, rounds, iterations) bound them, so a run depends on its seeds alone, not on the machine's load (ours)")
-    goal_tolerance_m: float = _f(0.5, "a waypoint counts as reached within this distance (the scenario's mission tolerance_m; ours)", unit="m", lo=0.01, hi=100.0)
-    replan_start_tolerance_m: float = _f(1.0, "replan from the current trajectory's state while odometry is this close to it, else from odometry (ours)", unit="m", lo=0.0, hi=100.0)
-    yaw_min_speed_m_s: float = _f(0.05, "below this horizontal speed the trajectory keeps its previous yaw (ours)", unit="m/s", lo=0.0, hi=5.0)
+    astar_heuristic_weight: float = _f(
+        1.5, "A* heuristic weight; > 1 trades optimality of the guide path for speed (ours)", lo=1.0, hi=10.0
+    )
+    astar_near_margin_m: float = _f(
+        0.2, "width of the shell outside the inflation where A* moves cost extra (ours)", unit="m", lo=0.0, hi=5.0
+    )
+    astar_near_cost: float = _f(
+        3.0,
+        "extra A* cost (times the move length) in that shell: guide paths avoid slots too narrow for a smooth curve "
+        "(ours)",
+        lo=0.0,
+        hi=100.0,
+    )
+    plan_time_budget_ms: float = _f(
+        200.0,
+        "wall-time budget of one replan; past it the rebound stops and the plan fails (ours)",
+        unit="ms",
+        lo=1.0,
+        hi=60000.0,
+    )
+    wall_budgets: bool = _f(
+        True,
+        "stop A* and a replan at their wall-time budgets; off, only the work budgets (expansions, rounds, "
+        "iterations) bound them, so a run depends on its seeds alone, not on the machine's load (ours)",
+    )
+    goal_tolerance_m: float = _f(
+        0.5,
+        "a waypoint counts as reached within this distance (the scenario's mission tolerance_m; ours)",
+        unit="m",
+        lo=0.01,
+        hi=100.0,
+    )
+    replan_start_tolerance_m: float = _f(
+        1.0,
+        "replan from the current trajectory's state while odometry is this close to it, else from odometry (ours)",
+        unit="m",
+        lo=0.0,
+        hi=100.0,
+    )
+    yaw_min_speed_m_s: float = _f(
+        0.05, "below this horizontal speed the trajectory keeps its previous yaw (ours)", unit="m/s", lo=0.0, hi=5.0
+    )
 
 
 @dataclass
@@ -237,14 +332,26 @@ class MpcConfig:
 
     horizon_s: float = _f(1.0, "prediction horizon (Table 5)", unit="s", lo=0.05, hi=20.0)
     steps: int = _f(100, "shooting intervals over the horizon (Table 5)", lo=2, hi=400)
-    q_diag: list = _f([200.0, 200.0, 300.0, 0.0, 0.0, 150.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
-                      "state weights (x, y, z, phi, theta, psi, u, v, w, p, q, r) (Table 5)", lo=0.0, hi=1e6, length=12)
+    q_diag: list = _f(
+        [200.0, 200.0, 300.0, 0.0, 0.0, 150.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+        "state weights (x, y, z, phi, theta, psi, u, v, w, p, q, r) (Table 5)",
+        lo=0.0,
+        hi=1e6,
+        length=12,
+    )
     r_diag: list = _f([0.008, 0.008, 0.001, 0.008], "input weights (Table 5)", lo=0.0, hi=1e6, length=4)
-    u_min: list = _f([-100.0, -100.0, -200.0, -150.0], "input lower bounds, N and N m (Table 5)", lo=-1e4, hi=0.0, length=4)
+    u_min: list = _f(
+        [-100.0, -100.0, -200.0, -150.0], "input lower bounds, N and N m (Table 5)", lo=-1e4, hi=0.0, length=4
+    )
     u_max: list = _f([150.0, 150.0, 200.0, 150.0], "input upper bounds, N and N m (Table 5)", lo=0.0, hi=1e4, length=4)
-    qp_solver: QpSolver = _f("hpipm", "QP solver of the SQP-RTI step (hpipm measured fastest: core/control/nmpc.py)",
-                             choices=QP_SOLVERS)
-    codegen: bool = _f(True, "compile the RTI step to C with gcc at first use, cached per user; off or on failure: CasADi's interpreted functions")
+    qp_solver: QpSolver = _f(
+        "hpipm", "QP solver of the SQP-RTI step (hpipm measured fastest: core/control/nmpc.py)", choices=QP_SOLVERS
+    )
+    codegen: bool = _f(
+        True,
+        "compile the RTI step to C with gcc at first use, cached per user; off or on failure: CasADi's interpreted "
+        "functions",
+    )
     max_failures: int = _f(5, "consecutive solver failures before holding position", lo=1, hi=1000)
     rate_hz: float = _f(20.0, "control rate (ours)", unit="Hz", lo=1.0, hi=500.0)
 
@@ -254,14 +361,28 @@ class EstimatorConfig:
     """The Kalman filter fusing odometry with DVL velocity and yaw (ours)."""
 
     enabled: bool = _f(False, "use the filter as the pose source (off = the paper's smoothed raw odometry)")
-    process_accel_std_m_s2: float = _f(0.5, "process noise: random acceleration (the MPC accelerates the vehicle at up to ~4 m/s^2; 0.05 gated the DVL during steps)", unit="m/s^2", lo=1e-6, hi=100.0)
+    process_accel_std_m_s2: float = _f(
+        0.5,
+        "process noise: random acceleration (the MPC accelerates the vehicle at up to ~4 m/s^2; 0.05 gated the DVL "
+        "during steps)",
+        unit="m/s^2",
+        lo=1e-6,
+        hi=100.0,
+    )
     position_std_m: float = _f(0.25, "assumed odometry position noise", unit="m", lo=1e-4, hi=100.0)
     velocity_std_m_s: float = _f(0.02, "assumed DVL velocity noise", unit="m/s", lo=1e-5, hi=10.0)
     gate_chi2: float = _f(16.0, "Mahalanobis gate (chi-square, 2 dof)", lo=0.1, hi=1e4)
     depth_std_m: float = _f(0.05, "assumed depth sensor noise", unit="m", lo=1e-4, hi=100.0)
     yaw_std_deg: float = _f(1.0, "assumed compass noise", unit="deg", lo=1e-3, hi=90.0)
     gyro_std_deg_s: float = _f(0.5, "yaw-rate noise integrated into the yaw prediction", unit="deg/s", lo=1e-4, hi=90.0)
-    reset_after_s: float = _f(2.0, "re-initialise a measured quantity (position, depth, yaw, velocity) once all its fixes for this long were gated (a real jump)", unit="s", lo=0.1, hi=1e4)
+    reset_after_s: float = _f(
+        2.0,
+        "re-initialise a measured quantity (position, depth, yaw, velocity) once all its fixes for this long were "
+        "gated (a real jump)",
+        unit="s",
+        lo=0.1,
+        hi=1e4,
+    )
 
 
 @dataclass
@@ -269,8 +390,11 @@ class OdometryConfig:
     """The navigation the vehicle reports (in the simulator: how it is corrupted)."""
 
     rate_hz: float = _f(20.0, "odometry rate (ours)", unit="Hz", lo=0.5, hi=500.0)
-    noise: OdometryNoise = _f("white", "white: independent Gaussian on x, y per sample (the paper); drift: Gauss-Markov",
-                              choices=ODOMETRY_NOISES)
+    noise: OdometryNoise = _f(
+        "white",
+        "white: independent Gaussian on x, y per sample (the paper); drift: Gauss-Markov",
+        choices=ODOMETRY_NOISES,
+    )
     sigma_m: float = _f(0.0, "std of the x and y error (paper: 0, 0.25, 0.5 m)", unit="m", lo=0.0, hi=20.0)
     correlation_s: float = _f(30.0, "correlation time of the drift model", unit="s", lo=0.01, hi=1e5)
     dvl_sigma_m_s: float = _f(0.01, "std of the body velocity noise (DVL-like)", unit="m/s", lo=0.0, hi=5.0)
@@ -293,14 +417,36 @@ class RovConfig:
     net_buoyancy_kg: float = _f(0.20, "buoyancy minus weight, as a mass (Table 3)", unit="kg", lo=-100.0, hi=100.0)
     gravity_m_s2: float = _f(9.81, "g (Table 3)", unit="m/s^2", lo=9.7, hi=9.9)
     water_density_kg_m3: float = _f(1025.0, "sea water density", unit="kg/m^3", lo=990.0, hi=1050.0)
-    cg_m: list = _f([0.0, 0.0, -0.06], "centre of gravity in B (below the centre of buoyancy, for passive roll/pitch stability)", unit="m", lo=-1.0, hi=1.0, length=3)
+    cg_m: list = _f(
+        [0.0, 0.0, -0.06],
+        "centre of gravity in B (below the centre of buoyancy, for passive roll/pitch stability)",
+        unit="m",
+        lo=-1.0,
+        hi=1.0,
+        length=3,
+    )
     cb_m: list = _f([0.0, 0.0, 0.0], "centre of buoyancy in B", unit="m", lo=-1.0, hi=1.0, length=3)
-    added_mass: list = _f([22.0, 38.0, 55.0, 2.0, 2.0, 2.0],
-                          "added mass -X_udot, -Y_vdot, -Z_wdot [kg], -K_pdot, -M_qdot, -N_rdot [kg m^2]", lo=0.0, hi=1e4, length=6)
-    linear_damping: list = _f([25.0, 30.0, 40.0, 8.0, 8.0, 6.0],
-                              "linear damping -X_u, -Y_v, -Z_w [N s/m], -K_p, -M_q, -N_r [N m s/rad]", lo=0.0, hi=1e5, length=6)
-    quadratic_damping: list = _f([205.0, 172.0, 228.0, 10.0, 10.0, 8.0],
-                                 "quadratic damping -X_uu, -Y_vv, -Z_ww [N s^2/m^2], -K_pp, -M_qq, -N_rr [N m s^2/rad^2]", lo=0.0, hi=1e6, length=6)
+    added_mass: list = _f(
+        [22.0, 38.0, 55.0, 2.0, 2.0, 2.0],
+        "added mass -X_udot, -Y_vdot, -Z_wdot [kg], -K_pdot, -M_qdot, -N_rdot [kg m^2]",
+        lo=0.0,
+        hi=1e4,
+        length=6,
+    )
+    linear_damping: list = _f(
+        [25.0, 30.0, 40.0, 8.0, 8.0, 6.0],
+        "linear damping -X_u, -Y_v, -Z_w [N s/m], -K_p, -M_q, -N_r [N m s/rad]",
+        lo=0.0,
+        hi=1e5,
+        length=6,
+    )
+    quadratic_damping: list = _f(
+        [205.0, 172.0, 228.0, 10.0, 10.0, 8.0],
+        "quadratic damping -X_uu, -Y_vv, -Z_ww [N s^2/m^2], -K_pp, -M_qq, -N_rr [N m s^2/rad^2]",
+        lo=0.0,
+        hi=1e6,
+        length=6,
+    )
     thruster_max_n: float = _f(120.0, "per-thruster saturation, both directions (ours)", unit="N", lo=1.0, hi=10000.0)
 
 
@@ -310,9 +456,18 @@ class AutonomyConfig:
     are the model: each trips on its own cause, raises an event with its reason and clears when
     the cause clears)."""
 
-    sonar_timeout_s: float = _f(3.0, "no sonar frame for this long: stop forward motion and hold position", unit="s", lo=0.1, hi=600.0)
+    sonar_timeout_s: float = _f(
+        3.0, "no sonar frame for this long: stop forward motion and hold position", unit="s", lo=0.1, hi=600.0
+    )
     odometry_timeout_s: float = _f(1.0, "no odometry for this long: thrusters neutral", unit="s", lo=0.05, hi=600.0)
-    map_rebuild_s: float = _f(10.0, "bring the planner's occupancy back in line with the filtered cloud this often (the filter also removes points; only what changed is recomputed)", unit="s", lo=0.5, hi=3600.0)
+    map_rebuild_s: float = _f(
+        10.0,
+        "bring the planner's occupancy back in line with the filtered cloud this often (the filter also removes "
+        "points; only what changed is recomputed)",
+        unit="s",
+        lo=0.5,
+        hi=3600.0,
+    )
 
 
 @dataclass
@@ -403,7 +558,7 @@ class Config:
     autonomy: AutonomyConfig = field(default_factory=AutonomyConfig)
     sim: SimConfig = field(default_factory=SimConfig)
 
-    def validate(self) -> "Config":
+    def validate(self) -> Config:
         """Check every field's type and bounds and the cross-field rules; raise ConfigError naming
         the first bad ``section.field``. Returns self, so ``Config().validate()`` chains."""
         for section in SECTIONS:
@@ -412,17 +567,23 @@ class Config:
                 setattr(obj, f.name, _check_value(f"{section}.{f.name}", f, getattr(obj, f.name)))
         p = self.pantilt
         if p.sweep_min_deg > p.sweep_max_deg:
-            raise ConfigError(f"pantilt.sweep_min_deg: must be <= sweep_max_deg ({p.sweep_min_deg} > {p.sweep_max_deg})")
+            raise ConfigError(
+                f"pantilt.sweep_min_deg: must be <= sweep_max_deg ({p.sweep_min_deg} > {p.sweep_max_deg})"
+            )
         if p.mech_min_deg >= p.mech_max_deg:
             raise ConfigError(f"pantilt.mech_min_deg: must be < mech_max_deg ({p.mech_min_deg} >= {p.mech_max_deg})")
         if self.sonar.range_min_m >= self.sonar.range_m:
-            raise ConfigError(f"sonar.range_min_m: must be < sonar.range_m ({self.sonar.range_min_m} >= {self.sonar.range_m})")
+            raise ConfigError(
+                f"sonar.range_min_m: must be < sonar.range_m ({self.sonar.range_min_m} >= {self.sonar.range_m})"
+            )
         fr = self.frontier
         if fr.angle_min_deg > fr.angle_max_deg:
-            raise ConfigError(f"frontier.angle_min_deg: must be <= angle_max_deg ({fr.angle_min_deg} > {fr.angle_max_deg})")
+            raise ConfigError(
+                f"frontier.angle_min_deg: must be <= angle_max_deg ({fr.angle_min_deg} > {fr.angle_max_deg})"
+            )
         if fr.smoothing_kernel_px % 2 == 0:
             raise ConfigError(f"frontier.smoothing_kernel_px: must be odd, got {fr.smoothing_kernel_px}")
-        for i, (lo, hi) in enumerate(zip(self.mpc.u_min, self.mpc.u_max)):
+        for i, (lo, hi) in enumerate(zip(self.mpc.u_min, self.mpc.u_max, strict=True)):
             if lo >= hi:
                 raise ConfigError(f"mpc.u_min[{i}]: must be < mpc.u_max[{i}] ({lo} >= {hi})")
         return self
@@ -430,10 +591,10 @@ class Config:
     def to_dict(self) -> dict[str, dict[str, Any]]:
         return {section: dataclasses.asdict(getattr(self, section)) for section in SECTIONS}
 
-    def copy(self) -> "Config":
+    def copy(self) -> Config:
         return Config.from_dict(self.to_dict())
 
-    def updated(self, overrides: dict[str, dict[str, Any]], *, source: str = "overrides") -> "Config":
+    def updated(self, overrides: dict[str, dict[str, Any]], *, source: str = "overrides") -> Config:
         """A validated copy with ``{section: {field: value}}`` applied; unknown names are errors
         that name ``source``, the section and the key."""
         data = self.to_dict()
@@ -452,13 +613,13 @@ class Config:
         except ConfigError as exc:
             raise ConfigError(f"{source}: {exc}") from None
 
-    def set(self, path: str, value: Any) -> "Config":
+    def set(self, path: str, value: Any) -> Config:
         """A validated copy with one ``"section.field"`` changed (what a console control does)."""
         section, _, key = path.partition(".")
         return self.updated({section: {key: value}}, source=path)
 
     @classmethod
-    def from_dict(cls, data: dict[str, dict[str, Any]]) -> "Config":
+    def from_dict(cls, data: dict[str, dict[str, Any]]) -> Config:
         unknown = set(data) - set(SECTIONS)
         if unknown:
             raise ConfigError(f"unknown section [{sorted(unknown)[0]}] (known: {', '.join(SECTIONS)})")

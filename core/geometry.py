@@ -12,23 +12,23 @@ from __future__ import annotations
 import numpy as np
 
 __all__ = [
-    "quat_normalize",
-    "quat_multiply",
-    "quat_conjugate",
-    "quat_to_matrix",
+    "compose",
+    "euler_to_matrix",
+    "matrix_to_euler",
     "matrix_to_quat",
+    "quat_conjugate",
+    "quat_from_axis_angle",
     "quat_from_euler",
+    "quat_multiply",
+    "quat_normalize",
     "quat_to_euler",
+    "quat_to_matrix",
     "rot_x",
     "rot_y",
     "rot_z",
-    "euler_to_matrix",
-    "matrix_to_euler",
-    "quat_from_axis_angle",
-    "transform_points",
-    "compose",
-    "tilt_quaternion",
     "sonar_pose",
+    "tilt_quaternion",
+    "transform_points",
     "wrap_angle",
 ]
 
@@ -76,7 +76,7 @@ def quat_to_matrix(q) -> np.ndarray:
     """Rotation matrix of a unit quaternion: the paper's eq. 3, element for element."""
     q = _quat(q)
     w, x, y, z = np.moveaxis(q, -1, 0)
-    m = np.empty(q.shape[:-1] + (3, 3))
+    m = np.empty((*q.shape[:-1], 3, 3))
     m[..., 0, 0] = w * w + x * x - y * y - z * z
     m[..., 0, 1] = 2.0 * (x * y - w * z)
     m[..., 0, 2] = 2.0 * (x * z + w * y)
@@ -113,7 +113,7 @@ def matrix_to_quat(m) -> np.ndarray:
             s = 2.0 * np.sqrt(1.0 + r[2, 2] - r[0, 0] - r[1, 1])
             q = ((r[1, 0] - r[0, 1]) / s, (r[0, 2] + r[2, 0]) / s, (r[1, 2] + r[2, 1]) / s, 0.25 * s)
         out[i] = q
-    return quat_normalize(out).reshape(m.shape[:-2] + (4,))
+    return quat_normalize(out).reshape((*m.shape[:-2], 4))
 
 
 def rot_x(phi):

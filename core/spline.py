@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["BASIS", "segment_weights", "evaluate", "position_velocity"]
+__all__ = ["BASIS", "evaluate", "position_velocity", "segment_weights"]
 
 BASIS = np.array([[1.0, 4.0, 1.0, 0.0], [-3.0, 0.0, 3.0, 0.0], [3.0, -6.0, 3.0, 0.0], [-1.0, 3.0, -3.0, 1.0]]) / 6.0
 """Power-basis matrix of the uniform cubic B-spline. Rows: coefficients of u^0 .. u^3; columns:

@@ -5,11 +5,11 @@ from __future__ import annotations
 
 import gc
 import time
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 
-__all__ = ["timing_stats", "time_calls", "freeze_long_lived"]
+__all__ = ["freeze_long_lived", "time_calls", "timing_stats"]
 
 
 def timing_stats(values_ms) -> dict:
@@ -18,8 +18,12 @@ def timing_stats(values_ms) -> dict:
     arr = np.asarray(list(values_ms), dtype=float)
     if arr.size == 0:
         return {"min_ms": None, "median_ms": None, "p99_ms": None, "max_ms": None}
-    return {"min_ms": round(float(arr.min()), 3), "median_ms": round(float(np.median(arr)), 3),
-            "p99_ms": round(float(np.percentile(arr, 99)), 3), "max_ms": round(float(arr.max()), 3)}
+    return {
+        "min_ms": round(float(arr.min()), 3),
+        "median_ms": round(float(np.median(arr)), 3),
+        "p99_ms": round(float(np.percentile(arr, 99)), 3),
+        "max_ms": round(float(arr.max()), 3),
+    }
 
 
 def time_calls(fn: Callable[[], object], *, repeats: int, warmup: int = 1) -> list[float]:

@@ -24,51 +24,51 @@ from __future__ import annotations
 import enum
 import math
 from dataclasses import dataclass, field
-from typing import Literal, Union, get_args
+from typing import Literal, TypeAlias, get_args
 
 import numpy as np
 
 from core import spline
 
 __all__ = [
-    # vehicle messages
-    "Pose",
-    "Twist",
-    "SonarSpec",
-    "SonarFrame",
-    "Odometry",
-    "TiltAngle",
-    "ThrustCommand",
-    "TiltCommand",
-    "TiltMode",
-    "TILT_MODES",
-    "VehicleEvent",
-    "Message",
-    # perception
-    "FrontierPoints",
-    "Cloud",
-    "ProjectionResult",
-    "PerceptionResult",
-    # pose sources and control
-    "PoseResult",
-    "NmpcResult",
-    # planning
-    "Trajectory",
-    "PlannerEventKind",
     "PLANNER_EVENT_KINDS",
-    "PlannerMode",
     "PLANNER_MODES",
-    "PlannerEvent",
-    "PlannerStatus",
-    "PlannerOutput",
+    "TILT_MODES",
     # the autonomy
     "AutonomyEvent",
-    "StepOutput",
+    "Cloud",
+    "ConfigChange",
+    # perception
+    "FrontierPoints",
+    "Message",
     # recordings
     "Mission",
-    "ConfigChange",
     "MpcPrediction",
+    "NmpcResult",
+    "Odometry",
+    "PerceptionResult",
+    "PlannerEvent",
+    "PlannerEventKind",
+    "PlannerMode",
+    "PlannerOutput",
+    "PlannerStatus",
+    # vehicle messages
+    "Pose",
+    # pose sources and control
+    "PoseResult",
+    "ProjectionResult",
+    "SonarFrame",
+    "SonarSpec",
     "StageTimings",
+    "StepOutput",
+    "ThrustCommand",
+    "TiltAngle",
+    "TiltCommand",
+    "TiltMode",
+    # planning
+    "Trajectory",
+    "Twist",
+    "VehicleEvent",
     "as_array",
 ]
 
@@ -85,7 +85,7 @@ def as_array(name: str, value, shape: tuple, dtype=np.float64, *, finite: bool =
         arr = np.array(value, dtype=dtype, copy=True)
     except (TypeError, ValueError) as exc:
         raise ValueError(f"{name}: cannot convert to {np.dtype(dtype).name} array ({exc})") from None
-    if arr.ndim != len(shape) or any(s != -1 and s != a for s, a in zip(shape, arr.shape)):
+    if arr.ndim != len(shape) or any(s != -1 and s != a for s, a in zip(shape, arr.shape, strict=True)):
         raise ValueError(f"{name}: expected shape {shape}, got {arr.shape}")
     if finite and arr.dtype.kind == "f" and not np.all(np.isfinite(arr)):
         raise ValueError(f"{name}: contains non-finite values")
@@ -186,14 +186,22 @@ class SonarSpec:
     def fan_size_px(self, height_px: int) -> tuple[int, int]:
         """(H, W) of the fan image for a given height: W just holds the widest bearing."""
         half = max(abs(float(self.bearings_rad[0])), abs(float(self.bearings_rad[-1])))
-        width = 2 * int(math.ceil(height_px * math.sin(half))) + 2
+        width = 2 * math.ceil(height_px * math.sin(half)) + 2
         return int(height_px), width
 
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, SonarSpec):
             return NotImplemented
-        scalars = ("range_max_m", "hfov_rad", "vfov_rad", "n_beams", "beam_width_rad", "n_bins",
-                   "range_min_m", "sound_speed_m_s")
+        scalars = (
+            "range_max_m",
+            "hfov_rad",
+            "vfov_rad",
+            "n_beams",
+            "beam_width_rad",
+            "n_bins",
+            "range_min_m",
+            "sound_speed_m_s",
+        )
         return all(getattr(self, k) == getattr(other, k) for k in scalars) and np.array_equal(
             self.bearings_rad, other.bearings_rad
         )
@@ -371,7 +379,9 @@ class Cloud:
     intensity: np.ndarray
 
     def __post_init__(self) -> None:
-        pts = np.asarray(self.points_m, dtype=np.float32).reshape(-1, 3) if np.size(self.points_m) == 0 else self.points_m
+        pts = (
+            np.asarray(self.points_m, dtype=np.float32).reshape(-1, 3) if np.size(self.points_m) == 0 else self.points_m
+        )
         _set(self, "points_m", as_array("Cloud.points_m", pts, (-1, 3), np.float32))
         n = self.points_m.shape[0]
         _set(self, "t_s", as_array("Cloud.t_s", self.t_s, (n,)))
@@ -381,11 +391,12 @@ class Cloud:
         return self.points_m.shape[0]
 
     @staticmethod
-    def empty() -> "Cloud":
+    def empty() -> Cloud:
         return Cloud(np.zeros((0, 3), np.float32), np.zeros(0), np.zeros(0, np.uint8))
 
 
-Message = Union[SonarFrame, Odometry, TiltAngle, ThrustCommand, TiltCommand, VehicleEvent]  # what a Vehicle emits or accepts
+Message: TypeAlias = SonarFrame | Odometry | TiltAngle | ThrustCommand | TiltCommand | VehicleEvent
+"""What a Vehicle emits or accepts."""
 
 
 # --------------------------------------------------------------------------------------------
@@ -587,7 +598,7 @@ class Trajectory:
         return np.column_stack([pos, yaw])
 
     @staticmethod
-    def hold(position_m, *, t0_s: float, yaw_rad: float, reason: str) -> "Trajectory":
+    def hold(position_m, *, t0_s: float, yaw_rad: float, reason: str) -> Trajectory:
         """A stop-and-hold trajectory: stay at ``position_m`` with ``yaw_rad``, for ``reason``."""
         if not reason:
             raise ValueError("Trajectory.hold: reason must not be empty")
@@ -596,14 +607,14 @@ class Trajectory:
 
 
 PlannerEventKind = Literal[
-    "mission",           # a new list of waypoints was taken
+    "mission",  # a new list of waypoints was taken
     "waypoint_reached",  # the current waypoint was reached; detail names it
     "mission_complete",  # the last waypoint was reached
-    "replanned",         # a periodic (or waypoint / mission / config) replan succeeded
+    "replanned",  # a periodic (or waypoint / mission / config) replan succeeded
     "collision_replan",  # the current trajectory met newly mapped obstacles and was replaced
-    "escape",            # the start lay inside the inflation: a short move out of it was issued
-    "failure",           # a replan failed; detail says why (the previous trajectory kept if safe)
-    "hold",              # a stop-and-hold trajectory was issued; detail says why
+    "escape",  # the start lay inside the inflation: a short move out of it was issued
+    "failure",  # a replan failed; detail says why (the previous trajectory kept if safe)
+    "hold",  # a stop-and-hold trajectory was issued; detail says why
 ]
 PLANNER_EVENT_KINDS: tuple[PlannerEventKind, ...] = get_args(PlannerEventKind)
 

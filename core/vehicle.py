@@ -47,10 +47,10 @@ class Vehicle(abc.ABC):
         """True once a finite source (a recording) has nothing more to give."""
         return False
 
-    def close(self) -> None:
+    def close(self) -> None:  # noqa: B027 - optional: a source that holds nothing keeps this no-op
         """Release what the source holds (a physics client, a file, a socket)."""
 
-    def __enter__(self) -> "Vehicle":
+    def __enter__(self) -> Vehicle:
         return self
 
     def __exit__(self, *exc) -> None:

@@ -11,7 +11,6 @@ import time
 from pathlib import Path
 
 import cv2
-import numpy as np
 
 from core.timing import timing_stats
 from core.types import SonarFrame, VehicleEvent
@@ -85,7 +84,9 @@ def run_open_loop(
         "physics_realtime_factor": round(sim.time_s / physics_s, 1),
         "physics_hz": config.sim.physics_hz,
         "odometry_messages": odometry,
-        "tilt_deg": {"min": round(math.degrees(min(tilts)), 2), "max": round(math.degrees(max(tilts)), 2)} if tilts else None,
+        "tilt_deg": {"min": round(math.degrees(min(tilts)), 2), "max": round(math.degrees(max(tilts)), 2)}
+        if tilts
+        else None,
         "collisions": sim.collisions,
         "collision_events": events,
         "final_position_m": [round(float(v), 4) for v in truth.state[0:3]],

@@ -8,11 +8,11 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from matplotlib.patches import Circle, Rectangle  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
+from matplotlib.patches import Circle, Rectangle
 
-from sim.scenario import Scenario  # noqa: E402
+from sim.scenario import Scenario
 
 __all__ = ["write_plots"]
 
@@ -32,8 +32,11 @@ def _obstacles(ax, scenario: Scenario, plane: str) -> None:
         else:
             continue
         if plane == "xy":
-            patch = Circle((x, y), sx / 2, color="0.4", alpha=0.6) if o.kind == "cylinder" else Rectangle(
-                (x - sx / 2, y - sy / 2), sx, sy, angle=0.0, color="0.4", alpha=0.6)
+            patch = (
+                Circle((x, y), sx / 2, color="0.4", alpha=0.6)
+                if o.kind == "cylinder"
+                else Rectangle((x - sx / 2, y - sy / 2), sx, sy, angle=0.0, color="0.4", alpha=0.6)
+            )
         else:
             patch = Rectangle((x - sx / 2, z - sz / 2), sx, sz, color="0.4", alpha=0.6)
         ax.add_patch(patch)
@@ -53,7 +56,7 @@ def write_plots(out_dir, *, scenario: Scenario, log) -> list[str]:
     paths = []
 
     fig, axes = plt.subplots(1, 2, figsize=(13, 5))
-    for ax, (i, j, plane, label) in zip(axes, ((0, 1, "xy", "y [m]"), (0, 2, "xz", "z [m]"))):
+    for ax, (i, j, plane, label) in zip(axes, ((0, 1, "xy", "y [m]"), (0, 2, "xz", "z [m]")), strict=True):
         _obstacles(ax, scenario, plane)
         ax.plot(truth[:, i], truth[:, j], "b-", lw=2.0, label="ROV (true)")
         ax.plot(ref[:, i], ref[:, j], "r--", lw=1, label="planner command")
@@ -93,7 +96,11 @@ def write_plots(out_dir, *, scenario: Scenario, log) -> list[str]:
     names = ("x", "y", "z", "psi")
     for k, name in enumerate(names):
         idx = k if k < 3 else 5
-        axes[0].plot(t, truth[:, idx] if k < 3 else np.degrees(truth[:, idx]) / 10, label=f"{name}" + (" [deg/10]" if k == 3 else " [m]"))
+        axes[0].plot(
+            t,
+            truth[:, idx] if k < 3 else np.degrees(truth[:, idx]) / 10,
+            label=f"{name}" + (" [deg/10]" if k == 3 else " [m]"),
+        )
     for k in range(3):
         axes[0].plot(t, ref[:, k], "--", lw=0.8, color="k")
     axes[0].set_ylabel("position, reference (dashed)")

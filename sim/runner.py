@@ -24,7 +24,7 @@ from sim.openloop import stats_ms
 from sim.scenario import Scenario
 from sim.simulator import Simulator
 
-__all__ = ["run_mission", "RunLog", "mission_config", "Budgets", "BUDGETS"]
+__all__ = ["BUDGETS", "Budgets", "RunLog", "mission_config", "run_mission"]
 
 Budgets = Literal["wall", "work"]
 """Which planner budgets act in a run: "wall" the wall-time ones too (as live), "work" only the
@@ -48,8 +48,15 @@ class RunLog:
     cloud: object = None  # the final filtered Cloud
 
 
-def mission_config(scenario: Scenario, *, sigma_m: float | None = None, noise: str | None = None,
-                   estimator: bool | None = None, budgets: Budgets | None = None, base: Config | None = None) -> Config:
+def mission_config(
+    scenario: Scenario,
+    *,
+    sigma_m: float | None = None,
+    noise: str | None = None,
+    estimator: bool | None = None,
+    budgets: Budgets | None = None,
+    base: Config | None = None,
+) -> Config:
     """The scenario's mission config (:meth:`Scenario.mission_config`: the planner's waypoint
     tolerance set to the mission's) with the run's odometry noise, estimator switch and planner
     budgets (``budgets`` "wall": the wall-time budgets act, as live; "work": only the work
@@ -99,7 +106,7 @@ def run_mission(
     min_clearance = math.inf
     last_pos = np.array(scenario.start_m, dtype=float)
     dt = 1.0 / config.mpc.rate_hz
-    clearance_every = max(1, int(round(0.2 / dt)))
+    clearance_every = max(1, round(0.2 / dt))
     failsafe_events: list[str] = []
     freeze_long_lived()
     wall0 = time.perf_counter()
@@ -125,7 +132,7 @@ def run_mission(
             if ticks % clearance_every == 0:
                 q = quat_from_euler(*truth.state[3:6])
                 min_clearance = min(min_clearance, sim.world.clearance_m(pos, q))
-            if log is not None and ticks % max(1, int(round(0.1 / dt))) == 0:
+            if log is not None and ticks % max(1, round(0.1 / dt)) == 0:
                 log.t_s.append(sim.time_s)
                 log.truth.append(truth.state.copy())
                 log.estimate.append(None if autonomy.state is None else autonomy.state.copy())

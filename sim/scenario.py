@@ -39,10 +39,10 @@ if TYPE_CHECKING:
     from core.perception.survey import TrueCylinder
 
 __all__ = [
+    "SCENARIO_DIR",
     "Obstacle",
     "Scenario",
     "ScenarioError",
-    "SCENARIO_DIR",
     "list_scenarios",
     "load_scenario",
     "parse_scenario",
@@ -209,7 +209,18 @@ class _Reader:
 
 _TOP_KEYS = ("name", "description", "world", "obstacle", "vehicle", "mission", "random")
 _WORLD_KEYS = ("size_m", "floor_depth_m", "walls")
-_OBSTACLE_KEYS = ("kind", "center_m", "yaw_deg", "size_m", "radius_m", "height_m", "file", "scale", "reflectivity", "name")
+_OBSTACLE_KEYS = (
+    "kind",
+    "center_m",
+    "yaw_deg",
+    "size_m",
+    "radius_m",
+    "height_m",
+    "file",
+    "scale",
+    "reflectivity",
+    "name",
+)
 _VEHICLE_KEYS = ("start_m", "start_yaw_deg")
 _MISSION_KEYS = ("waypoints_m", "tolerance_m", "hold", "scan_headings_deg", "scan_stations_m")
 _RANDOM_KEYS = ("count", "seed", "kinds", "size_range_m", "height_m", "clearance_m")
@@ -229,7 +240,9 @@ def _parse_obstacle(r: _Reader, data: Any, where: str, base_dir: Path) -> Obstac
         if other_kind != kind:
             for k in keys:
                 if k in data and k not in allowed[kind]:
-                    r.fail(f"{where}.{k}", f"not a key of a {kind} obstacle (a {kind} takes {', '.join(allowed[kind])})")
+                    r.fail(
+                        f"{where}.{k}", f"not a key of a {kind} obstacle (a {kind} takes {', '.join(allowed[kind])})"
+                    )
     if kind == "box":
         size = r.vector(data, "size_m", where, positive=True)
         return Obstacle(kind, center, yaw, size_m=size, reflectivity=refl, name=name)
@@ -269,23 +282,34 @@ def _random_obstacles(r: _Reader, data: dict, size, floor_depth, keep_clear, see
     while len(out) < count:
         attempts += 1
         if attempts > 200 * max(count, 1):
-            r.fail(f"{where}.count", f"could place only {len(out)} of {count} obstacles clear of the mission; lower count or clearance_m")
+            r.fail(
+                f"{where}.count",
+                f"could place only {len(out)} of {count} obstacles clear of the mission; lower count or clearance_m",
+            )
         kind = str(kinds[int(rng.integers(len(kinds)))])
         s = float(rng.uniform(smin, smax))
-        xy = rng.uniform([-size[0] / 2 + 1.0 + s, -size[1] / 2 + 1.0 + s], [size[0] / 2 - 1.0 - s, size[1] / 2 - 1.0 - s])
+        xy = rng.uniform(
+            [-size[0] / 2 + 1.0 + s, -size[1] / 2 + 1.0 + s], [size[0] / 2 - 1.0 - s, size[1] / 2 - 1.0 - s]
+        )
         if keep.size and np.min(np.linalg.norm(keep[:, :2] - xy, axis=1)) < clearance + s:
             continue
-        if any(math.hypot(xy[0] - o.center_m[0], xy[1] - o.center_m[1]) < s + o.footprint_radius_m() + 0.5 for o in out):
+        if any(
+            math.hypot(xy[0] - o.center_m[0], xy[1] - o.center_m[1]) < s + o.footprint_radius_m() + 0.5 for o in out
+        ):
             continue
         center = (float(xy[0]), float(xy[1]), -floor_depth + height / 2.0)
         if kind == "box":
-            out.append(Obstacle("box", center, float(rng.uniform(0, 90)), size_m=(s, s, height), name=f"random {len(out)}"))
+            out.append(
+                Obstacle("box", center, float(rng.uniform(0, 90)), size_m=(s, s, height), name=f"random {len(out)}")
+            )
         else:
             out.append(Obstacle("cylinder", center, 0.0, radius_m=s / 2.0, height_m=height, name=f"random {len(out)}"))
     return out
 
 
-def parse_scenario(data: dict, *, source: str = "<scenario>", base_dir: Path | None = None, seed: int | None = None) -> Scenario:
+def parse_scenario(
+    data: dict, *, source: str = "<scenario>", base_dir: Path | None = None, seed: int | None = None
+) -> Scenario:
     """Validate a scenario given as a dict (as read from TOML). ``seed`` overrides [random].seed."""
     r = _Reader(source)
     base_dir = base_dir or Path.cwd()
@@ -319,6 +343,7 @@ def parse_scenario(data: dict, *, source: str = "<scenario>", base_dir: Path | N
     r.known(mission, _MISSION_KEYS, "[mission]")
     hold = r.boolean(mission, "hold", "[mission]", default=False)
     tolerance = r.number(mission, "tolerance_m", "[mission]", default=0.5, positive=True)
+
     def points_in_water(key: str) -> tuple:
         raw = mission.get(key, [])
         if not isinstance(raw, list):
@@ -348,7 +373,7 @@ def parse_scenario(data: dict, *, source: str = "<scenario>", base_dir: Path | N
         r.fail("[[obstacle]]", "must be an array of tables ([[obstacle]])")
     obstacles = [_parse_obstacle(r, o, f"[[obstacle]][{i}]", base_dir) for i, o in enumerate(raw_obstacles)]
     for i, o in enumerate(obstacles):
-        x, y, z = o.center_m
+        x, y, _z = o.center_m
         if abs(x) > size[0] / 2 or abs(y) > size[1] / 2:
             r.fail(f"[[obstacle]][{i}].center_m", f"({x}, {y}) lies outside the world's footprint")
     if "random" in data:

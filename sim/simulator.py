@@ -115,7 +115,7 @@ class Simulator(Vehicle):
     def step(self, dt_s: float) -> list[Message]:
         if not dt_s >= 0.0 or not math.isfinite(dt_s):
             raise ValueError(f"dt_s: must be a finite number >= 0, got {dt_s}")
-        end_tick = int(round((self.time_s + dt_s) / self.dt_s))
+        end_tick = round((self.time_s + dt_s) / self.dt_s)
         out: list[Message] = []
         while self._tick < end_tick:
             t0 = time.perf_counter()

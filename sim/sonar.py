@@ -61,7 +61,7 @@ from core.geometry import quat_to_matrix
 from core.perception.fan import FanRenderer
 from core.types import QUATERNION_NORM_TOLERANCE, SonarSpec, as_array
 
-__all__ = ["SonarRaycaster", "display_grey", "MAX_RAYS_PER_BATCH", "DISPLAY_TOP_DB", "DISPLAY_FLOOR_DB"]
+__all__ = ["DISPLAY_FLOOR_DB", "DISPLAY_TOP_DB", "MAX_RAYS_PER_BATCH", "SonarRaycaster", "display_grey"]
 
 MAX_RAYS_PER_BATCH = 16383
 """rayTestBatch's limit per call: exactly 16384 rays given as numpy silently return nothing."""
@@ -159,7 +159,9 @@ class SonarRaycaster:
 
     def _set_reflectivity(self, reflectivity, default: float, ignore) -> None:
         if not isinstance(reflectivity, Mapping):
-            raise ValueError(f"reflectivity: expected a mapping body id -> reflectivity, got {type(reflectivity).__name__}")
+            raise ValueError(
+                f"reflectivity: expected a mapping body id -> reflectivity, got {type(reflectivity).__name__}"
+            )
         ids = [int(k) for k in reflectivity] + [int(k) for k in ignore]
         if any(i < 0 for i in ids):
             raise ValueError("reflectivity: body ids must be >= 0 (ignore_body_ids too)")
@@ -203,15 +205,20 @@ class SonarRaycaster:
         # Pulse (range) and beam-pattern (azimuth) blur kernels; [1] = no blur on that axis.
         self._k_range = _gaussian_kernel(cfg.range_blur_bins)
         spacing = float(np.median(np.diff(spec.bearings_rad)))
-        sigma_beams = (spec.beam_width_rad / spacing) / (2.0 * math.sqrt(2.0 * math.log(2.0))) if cfg.azimuth_blur else 0.0
+        sigma_beams = (
+            (spec.beam_width_rad / spacing) / (2.0 * math.sqrt(2.0 * math.log(2.0))) if cfg.azimuth_blur else 0.0
+        )
         self._k_beam = _gaussian_kernel(sigma_beams)
         self._blur = self._k_range.size > 1 or self._k_beam.size > 1
         self._bin_centres_m = spec.range_min_m + (np.arange(spec.n_bins) + 0.5) * spec.range_resolution_m
         self._beam_cols = np.broadcast_to(np.arange(spec.n_beams, dtype=np.float32), (spec.n_bins, spec.n_beams)).copy()
         shape = (spec.n_bins, spec.n_beams)
-        self._speckle_buf = np.empty((2,) + shape, dtype=np.float32)
-        self._speckle_norm = 1.0 / (2.0 * float(np.sum(self._k_beam.astype(np.float64) ** 2))
-                                    * float(np.sum(self._k_range.astype(np.float64) ** 2)))
+        self._speckle_buf = np.empty((2, *shape), dtype=np.float32)
+        self._speckle_norm = 1.0 / (
+            2.0
+            * float(np.sum(self._k_beam.astype(np.float64) ** 2))
+            * float(np.sum(self._k_range.astype(np.float64) ** 2))
+        )
         self._noise_buf = np.empty(shape, dtype=np.float32)
         self._config = cfg
         self._bank = None  # (speckle, background) field banks, drawn at the next ping
@@ -276,14 +283,16 @@ class SonarRaycaster:
         frac = np.empty(n_rays, dtype=np.float64)
         normal = np.empty(n_rays * 3, dtype=np.float64)
         for lo, hi in self._chunks:
-            hits = pybullet.rayTestBatch(self._from[lo:hi], self._to[lo:hi], numThreads=self._ray_threads,
-                                         physicsClientId=self._client)
+            hits = pybullet.rayTestBatch(
+                self._from[lo:hi], self._to[lo:hi], numThreads=self._ray_threads, physicsClientId=self._client
+            )
             if len(hits) != hi - lo:
                 raise RuntimeError(f"rayTestBatch returned {len(hits)} results for {hi - lo} rays")
             body[lo:hi] = np.fromiter(map(_BODY, hits), dtype=np.int64, count=hi - lo)
             frac[lo:hi] = np.fromiter(map(_FRACTION, hits), dtype=np.float64, count=hi - lo)
-            normal[3 * lo:3 * hi] = np.fromiter(itertools.chain.from_iterable(map(_NORMAL, hits)),
-                                                dtype=np.float64, count=3 * (hi - lo))
+            normal[3 * lo : 3 * hi] = np.fromiter(
+                itertools.chain.from_iterable(map(_NORMAL, hits)), dtype=np.float64, count=3 * (hi - lo)
+            )
         t1 = time.perf_counter()
 
         echo = self._echo(pos, rot, dirs, body, frac, normal.reshape(-1, 3))
@@ -323,7 +332,7 @@ class SonarRaycaster:
             cos_t = np.abs(np.einsum("ij,ij->i", n, self._tangent_s[sel] @ rot.T))
             intensity = self._refl_lut[idx[sel]] * self._weights[sel]
             if cfg.incidence_exponent != 0.0:
-                intensity *= cos_d ** cfg.incidence_exponent
+                intensity *= cos_d**cfg.incidence_exponent
             if cfg.spreading_exponent != 0.0:
                 intensity *= np.maximum(r, res) ** -cfg.spreading_exponent
             if cfg.absorption_db_per_m != 0.0:
@@ -369,7 +378,7 @@ class SonarRaycaster:
             self._bank = (speckle, background)
         fields = self._bank[which]
         k, oy, ox = self._rng.integers(0, (len(fields), self._spec.n_bins, self._spec.n_beams))
-        return fields[k][oy:oy + self._spec.n_bins, ox:ox + self._spec.n_beams]
+        return fields[k][oy : oy + self._spec.n_bins, ox : ox + self._spec.n_beams]
 
     def _background(self) -> np.ndarray:
         """Additive background noise (n_bins, n_beams) float32 [grey levels]."""
@@ -437,7 +446,7 @@ def _gaussian_kernel(sigma: float) -> np.ndarray:
     """Normalised 1-D Gaussian (float32 column) of ``sigma`` samples, +-3 sigma; [1] if sigma < 0.2."""
     if sigma < 0.2:
         return np.ones((1, 1), dtype=np.float32)
-    half = int(math.ceil(3.0 * sigma))
+    half = math.ceil(3.0 * sigma)
     x = np.arange(-half, half + 1, dtype=np.float64)
     k = np.exp(-0.5 * (x / sigma) ** 2)
     return (k / k.sum()).astype(np.float32).reshape(-1, 1)

@@ -14,6 +14,7 @@ at 1 m radius).
 
 from __future__ import annotations
 
+import contextlib
 import math
 from dataclasses import dataclass
 
@@ -23,7 +24,7 @@ import pybullet as pb
 from core.config import Config
 from sim.scenario import Obstacle, Scenario
 
-__all__ = ["World", "Contact"]
+__all__ = ["Contact", "World"]
 
 _WALL_THICKNESS_M = 0.4
 _FLOOR_THICKNESS_M = 0.5
@@ -125,10 +126,16 @@ class World:
 
     def _body(self, client: int, shape: int, center, yaw_deg: float) -> int:
         return pb.createMultiBody(
-            0.0, shape, basePosition=[float(v) for v in center], baseOrientation=_yaw_quat_xyzw(yaw_deg), physicsClientId=client
+            0.0,
+            shape,
+            basePosition=[float(v) for v in center],
+            baseOrientation=_yaw_quat_xyzw(yaw_deg),
+            physicsClientId=client,
         )
 
-    def _add(self, name: str, ray_shape: int, collision_shape: int, center, yaw_deg: float, reflectivity: float) -> None:
+    def _add(
+        self, name: str, ray_shape: int, collision_shape: int, center, yaw_deg: float, reflectivity: float
+    ) -> None:
         if ray_shape < 0 or collision_shape < 0:
             raise ValueError(f"{self.scenario.source}: obstacle {name!r}: PyBullet could not build its shape")
         body = self._body(self.client, ray_shape, center, yaw_deg)
@@ -158,7 +165,11 @@ class World:
         else:
             shapes = [
                 pb.createCollisionShape(
-                    pb.GEOM_MESH, fileName=o.file, meshScale=[o.scale] * 3, flags=pb.GEOM_FORCE_CONCAVE_TRIMESH, physicsClientId=client
+                    pb.GEOM_MESH,
+                    fileName=o.file,
+                    meshScale=[o.scale] * 3,
+                    flags=pb.GEOM_FORCE_CONCAVE_TRIMESH,
+                    physicsClientId=client,
                 )
                 for client in (self.client, self.collision_client)
             ]
@@ -183,7 +194,9 @@ class World:
                 out.append(Contact(self._collision_names[body], float(-min(p[8] for p in points))))
         return out
 
-    def clearance_m(self, position_m, quaternion_wxyz, *, max_distance_m: float = 20.0, include_floor: bool = False) -> float:
+    def clearance_m(
+        self, position_m, quaternion_wxyz, *, max_distance_m: float = 20.0, include_floor: bool = False
+    ) -> float:
         """Distance from the hull to the nearest obstacle or wall (negative when penetrating);
         ``max_distance_m`` when nothing is nearer."""
         self.place_hull(position_m, quaternion_wxyz)
@@ -211,7 +224,5 @@ class World:
         self.client = self.collision_client = None
 
     def __del__(self):  # pragma: no cover - best effort
-        try:
+        with contextlib.suppress(Exception):
             self.close()
-        except Exception:
-            pass

@@ -39,15 +39,15 @@ import casadi as ca
 import numpy as np
 
 __all__ = [
-    "CodegenError",
-    "cache_dir",
-    "find_compiler",
-    "build_shared_library",
-    "compile_function",
-    "hpipm_location",
-    "NativeRti",
     "HPIPM_MODES",
     "HPIPM_STATUS",
+    "CodegenError",
+    "NativeRti",
+    "build_shared_library",
+    "cache_dir",
+    "compile_function",
+    "find_compiler",
+    "hpipm_location",
 ]
 
 CFLAGS = ("-O2", "-fPIC", "-shared", "-std=c99")
@@ -55,8 +55,16 @@ CFLAGS = ("-O2", "-fPIC", "-shared", "-std=c99")
 binary stays valid if the cache directory is shared between machines."""
 
 HPIPM_MODES = {"speed_abs": 0, "speed": 1, "balance": 2, "robust": 3}
-HPIPM_STATUS = {0: "success", 1: "max_iter", 2: "min_step", 3: "nan", 4: "inconsistent_eq",
-                -1: "model_not_finite", -2: "solution_not_finite", -3: "bad_handle"}
+HPIPM_STATUS = {
+    0: "success",
+    1: "max_iter",
+    2: "min_step",
+    3: "nan",
+    4: "inconsistent_eq",
+    -1: "model_not_finite",
+    -2: "solution_not_finite",
+    -3: "bad_handle",
+}
 
 _lock = threading.Lock()
 
@@ -111,8 +119,17 @@ def build_shared_library(
         raise CodegenError("no C compiler found (set CC, or install gcc)")
     link = [f"-I{d}" for d in include_dirs] + [f"-L{d}" for d in library_dirs]
     link += [f"-Wl,-rpath,{d}" for d in library_dirs] + [f"-l{lib}" for lib in libraries]
-    key_text = "\n".join([source, " ".join(CFLAGS), " ".join(link), _compiler_id(compiler), ca.__version__,
-                          platform.machine(), platform.system()])
+    key_text = "\n".join(
+        [
+            source,
+            " ".join(CFLAGS),
+            " ".join(link),
+            _compiler_id(compiler),
+            ca.__version__,
+            platform.machine(),
+            platform.system(),
+        ]
+    )
     digest = hashlib.sha256(key_text.encode()).hexdigest()[:20]
     directory = cache_dir()
     target = directory / f"{name}-{digest}.so"
@@ -146,12 +163,14 @@ def compile_function(fn: ca.Function, *, check_inputs: list | None = None, rtol:
     gen = ca.CodeGenerator(f"{fn.name()}_cg.c", {"with_header": False})
     gen.add(fn)
     source = gen.dump()
-    compiled = _load(lambda rebuild: build_shared_library(source, name=fn.name(), rebuild=rebuild),
-                     lambda path: ca.external(fn.name(), str(path)))
+    compiled = _load(
+        lambda rebuild: build_shared_library(source, name=fn.name(), rebuild=rebuild),
+        lambda path: ca.external(fn.name(), str(path)),
+    )
     args = check_inputs if check_inputs is not None else [np.zeros(fn.size_in(i)) for i in range(fn.n_in())]
     want = fn.call([ca.DM(a) for a in args])
     got = compiled.call([ca.DM(a) for a in args])
-    for i, (a, b) in enumerate(zip(want, got)):
+    for i, (a, b) in enumerate(zip(want, got, strict=True)):
         a, b = np.asarray(a), np.asarray(b)
         if a.shape != b.shape or not np.allclose(a, b, rtol=rtol, atol=rtol, equal_nan=False):
             raise CodegenError(f"compiled {fn.name()} disagrees with the interpreted one on output {i}")
@@ -206,16 +225,28 @@ class NativeRti:
     residuals, ``warm_start`` the primal guess. Raises :class:`CodegenError` when it cannot be built.
     """
 
-    def __init__(self, stage_fn: ca.Function, *, N: int, ng: int, mode: str = "speed", iter_max: int = 50,
-                 tol: float = 1e-6, warm_start: bool = False):
+    def __init__(
+        self,
+        stage_fn: ca.Function,
+        *,
+        N: int,
+        ng: int,
+        mode: str = "speed",
+        iter_max: int = 50,
+        tol: float = 1e-6,
+        warm_start: bool = False,
+    ):
         if mode not in HPIPM_MODES:
             raise ValueError(f"mode: must be one of {sorted(HPIPM_MODES)}, got {mode!r}")
         if stage_fn.n_in() != 2 or stage_fn.n_out() != 3:
             raise ValueError("stage_fn: expected (x, u) -> (x_next, A, B)")
         nx, nu = stage_fn.size1_in(0), stage_fn.size1_in(1)
         self.N, self.nx, self.nu, self.ng = int(N), nx, nu, int(ng)
-        sx_in = [ca.SX.sym("x", nx), ca.SX.sym("u", nu)] if stage_fn.is_a("SXFunction") else \
-            [ca.MX.sym("x", nx), ca.MX.sym("u", nu)]
+        sx_in = (
+            [ca.SX.sym("x", nx), ca.SX.sym("u", nu)]
+            if stage_fn.is_a("SXFunction")
+            else [ca.MX.sym("x", nx), ca.MX.sym("u", nu)]
+        )
         outs = [ca.densify(o) for o in stage_fn.call(sx_in)]
         stage = ca.Function("ts_stage", sx_in, outs, ["x", "u"], ["x_next", "A", "B"])
         gen = ca.CodeGenerator("ts_stage_cg.c", {"with_header": False})
@@ -224,8 +255,14 @@ class NativeRti:
         root = hpipm_location()
 
         def build(rebuild: bool) -> Path:
-            return build_shared_library(source, name="tiltscan_rti", include_dirs=(str(root / "include"),),
-                                        library_dirs=(str(root),), libraries=("hpipm", "blasfeo"), rebuild=rebuild)
+            return build_shared_library(
+                source,
+                name="tiltscan_rti",
+                include_dirs=(str(root / "include"),),
+                library_dirs=(str(root),),
+                libraries=("hpipm", "blasfeo"),
+                rebuild=rebuild,
+            )
 
         lib = _load(build, lambda path: ctypes.CDLL(str(path)))
         try:
@@ -233,8 +270,9 @@ class NativeRti:
         except AttributeError as exc:
             raise CodegenError(f"{lib._name}: missing symbol ({exc})") from None
         self._lib = lib
-        self._handle = lib.ts_rti_create(self.N, nx, nu, self.ng, HPIPM_MODES[mode], int(iter_max), float(tol),
-                                         1 if warm_start else 0)
+        self._handle = lib.ts_rti_create(
+            self.N, nx, nu, self.ng, HPIPM_MODES[mode], int(iter_max), float(tol), 1 if warm_start else 0
+        )
         if not self._handle:
             raise CodegenError("ts_rti_create failed (dimensions or memory)")
         self.path = Path(lib._name)
@@ -260,13 +298,19 @@ class NativeRti:
         through a QP whose solution is known (no cost: x_k must follow the linear model)."""
         x = np.linspace(-0.3, 0.4, self.nx)
         u = np.linspace(1.0, -2.0, self.nu)
-        xn, a, b = (np.asarray(v) for v in stage(x, u))
+        xn, _a, _b = (np.asarray(v) for v in stage(x, u))
         # one stage of the compiled pipeline: with Q = 0, R = I, r = -u and loose bounds the QP's
         # answer is u_0 = u and x_1 = f(x, u) exactly.
         n, nu, ng = self.N, self.nu, self.ng
-        self.set_constant(Q=np.zeros((n + 1, self.nx, self.nx)), R=np.tile(np.eye(nu), (n, 1, 1)),
-                          lbu=np.full((n, nu), -1e6), ubu=np.full((n, nu), 1e6),
-                          D=np.zeros((n, ng, nu)), lg=np.full((n, ng), -1e6), ug=np.full((n, ng), 1e6))
+        self.set_constant(
+            Q=np.zeros((n + 1, self.nx, self.nx)),
+            R=np.tile(np.eye(nu), (n, 1, 1)),
+            lbu=np.full((n, nu), -1e6),
+            ubu=np.full((n, nu), 1e6),
+            D=np.zeros((n, ng, nu)),
+            lg=np.full((n, ng), -1e6),
+            ug=np.full((n, ng), 1e6),
+        )
         xbar = np.tile(x, (n + 1, 1))
         ubar = np.tile(u, (n, 1))
         xs, us, status, _, _ = self.step(xbar=xbar, ubar=ubar, x0=x, q=np.zeros((n + 1, self.nx)), r=-ubar)
@@ -300,8 +344,19 @@ class NativeRti:
         r = _contig("r", r, (n, nu))
         guess_x = _ptr(xbar) if self.warm_start else None
         guess_u = _ptr(ubar) if self.warm_start else None
-        status = self._lib.ts_rti_step(self._handle, _ptr(xbar), _ptr(ubar), _ptr(x0), _ptr(q), _ptr(r),
-                                       guess_x, guess_u, _ptr(self._xs), _ptr(self._us), _ptr(self._info))
+        status = self._lib.ts_rti_step(
+            self._handle,
+            _ptr(xbar),
+            _ptr(ubar),
+            _ptr(x0),
+            _ptr(q),
+            _ptr(r),
+            guess_x,
+            guess_u,
+            _ptr(self._xs),
+            _ptr(self._us),
+            _ptr(self._info),
+        )
         return self._xs.copy(), self._us.copy(), int(status), int(self._info[1]), self._info[2:6].copy()
 
     def __del__(self):

@@ -47,8 +47,15 @@ from core.config import Config, EstimatorConfig, SyncConfig
 from core.geometry import euler_to_matrix, quat_from_euler, quat_to_euler, wrap_angle
 from core.types import Odometry, Pose, PoseResult, Twist
 
-__all__ = ["Estimator", "OdometrySmoother", "make_pose_source", "state_from_odometry", "world_velocity",
-           "finite_message", "PoseSource"]
+__all__ = [
+    "Estimator",
+    "OdometrySmoother",
+    "PoseSource",
+    "finite_message",
+    "make_pose_source",
+    "state_from_odometry",
+    "world_velocity",
+]
 
 # state indices
 _P = slice(0, 3)
@@ -92,8 +99,13 @@ class PoseSource(Protocol):
 def finite_message(message) -> bool:
     """True when every number of an Odometry-like message is finite."""
     try:
-        parts = (message.t_s, message.pose.position_m, message.pose.quaternion_wxyz,
-                 message.twist.linear_m_s, message.twist.angular_rad_s)
+        parts = (
+            message.t_s,
+            message.pose.position_m,
+            message.pose.quaternion_wxyz,
+            message.twist.linear_m_s,
+            message.twist.angular_rad_s,
+        )
         return all(np.all(np.isfinite(np.asarray(p, dtype=np.float64))) for p in parts)
     except (AttributeError, TypeError, ValueError):
         return False
@@ -119,8 +131,12 @@ class Estimator:
         self._r_psi = np.array([[math.radians(c.yaw_std_deg) ** 2]])
         self._r_v = np.eye(3) * c.velocity_std_m_s**2
         tail = chi2.sf(c.gate_chi2, 2)
-        self.gates = {"position": float(c.gate_chi2), "depth": float(chi2.isf(tail, 1)),
-                      "yaw": float(chi2.isf(tail, 1)), "velocity": float(chi2.isf(tail, 3))}
+        self.gates = {
+            "position": float(c.gate_chi2),
+            "depth": float(chi2.isf(tail, 1)),
+            "yaw": float(chi2.isf(tail, 1)),
+            "velocity": float(chi2.isf(tail, 3)),
+        }
         self._ekf = _RovEkf(dim_x=_NS, dim_z=2)
         self._initialised = False
         self._last_t: float | None = None
@@ -176,8 +192,12 @@ class Estimator:
         self._last_inputs = (phi, theta, rates)
 
         gated = []
-        for name, h, z, r in (("velocity", _H_V, vel, self._r_v), ("yaw", _H_PSI, np.array([psi_meas]), self._r_psi),
-                              ("depth", _H_Z, pos[2:3], self._r_z), ("position", _H_XY, pos[0:2], self._r_xy)):
+        for name, h, z, r in (
+            ("velocity", _H_V, vel, self._r_v),
+            ("yaw", _H_PSI, np.array([psi_meas]), self._r_psi),
+            ("depth", _H_Z, pos[2:3], self._r_z),
+            ("position", _H_XY, pos[0:2], self._r_xy),
+        ):
             if self._fuse(name, h, z, r):
                 self._gated_since.pop(name, None)
                 continue
@@ -225,8 +245,15 @@ class Estimator:
     def _initialise(self, pos: np.ndarray, psi: float, vel: np.ndarray) -> None:
         c = self.config
         self._ekf.x = np.concatenate([pos, [psi], vel])
-        self._ekf.P = np.diag([c.position_std_m**2, c.position_std_m**2, c.depth_std_m**2,
-                               math.radians(c.yaw_std_deg) ** 2, *([c.velocity_std_m_s**2] * 3)])
+        self._ekf.P = np.diag(
+            [
+                c.position_std_m**2,
+                c.position_std_m**2,
+                c.depth_std_m**2,
+                math.radians(c.yaw_std_deg) ** 2,
+                *([c.velocity_std_m_s**2] * 3),
+            ]
+        )
         self._initialised = True
         self._gated_since = {}
 

@@ -87,7 +87,7 @@ from core.control import rov_model
 from core.control.codegen import HPIPM_MODES, HPIPM_STATUS, CodegenError, NativeRti, compile_function
 from core.types import NmpcResult, ThrustCommand
 
-__all__ = ["Nmpc", "make_stage_function", "ETA_INDEX"]
+__all__ = ["ETA_INDEX", "Nmpc", "make_stage_function"]
 
 ETA_INDEX = (0, 1, 2, 5)
 """Indices of eta = (x, y, z, psi) in the 12-state."""
@@ -199,8 +199,7 @@ class Nmpc:
             except CodegenError as exc:
                 self.codegen_error = str(exc)
         if self._backend is None:
-            self._backend = _ConicBackend(self, stage, ng=ng, codegen=use_codegen, mode=hpipm_mode,
-                                          options=qp_options)
+            self._backend = _ConicBackend(self, stage, ng=ng, codegen=use_codegen, mode=hpipm_mode, options=qp_options)
         self.backend = self._backend.name
 
         self.failures = 0
@@ -317,9 +316,14 @@ class Nmpc:
         thrusts = rov_model.allocate(u, thruster_max_n=self.thruster_max_n)
         self.last_solve_ms = 1e3 * (time.perf_counter() - wall0)
         return NmpcResult(
-            command=ThrustCommand(t_s=t_s, u=u, thrusts_n=thrusts), prediction=self.prediction, failed=not ok,
-            error=self.last_error, holding=self.holding, status=self.last_status,
-            qp_iterations=self.last_qp_iterations, solve_ms=self.last_solve_ms,
+            command=ThrustCommand(t_s=t_s, u=u, thrusts_n=thrusts),
+            prediction=self.prediction,
+            failed=not ok,
+            error=self.last_error,
+            holding=self.holding,
+            status=self.last_status,
+            qp_iterations=self.last_qp_iterations,
+            solve_ms=self.last_solve_ms,
         )
 
     # -- internals ---------------------------------------------------------------------------
@@ -353,7 +357,7 @@ class Nmpc:
         n = self.N
         shift = None
         if self._plan_t is not None:
-            shift = int(round((t_s - self._plan_t) / self.dt_s))
+            shift = round((t_s - self._plan_t) / self.dt_s)
             if shift < 0 or shift >= n:
                 shift = None
         if shift is None:
@@ -383,7 +387,7 @@ class Nmpc:
     def _fallback_input(self, t_s: float) -> np.ndarray:
         """The previous good plan's input at ``t_s``; zero (neutral thrusters) once it has run out."""
         if self._plan_t is not None:
-            k = int(round((t_s - self._plan_t) / self.dt_s))
+            k = round((t_s - self._plan_t) / self.dt_s)
             if 0 <= k < self.N:
                 return self._plan_u[k].copy()
         return np.zeros(NU)
@@ -448,14 +452,14 @@ class _ConicBackend:
         # Hessian (constant) and the sparsity of the constraint matrix
         h = np.zeros(self.nw)
         for k in range(1, n + 1):
-            h[k * self.block:k * self.block + nx] = mpc._q_stage[k]
+            h[k * self.block : k * self.block + nx] = mpc._q_stage[k]
         for k in range(n):
-            h[k * self.block + nx:k * self.block + nx + nu] = mpc._r_diag
+            h[k * self.block + nx : k * self.block + nx + nu] = mpc._r_diag
         h = h + (_DENSE_REG if mpc.qp_solver == "daqp" else _CONIC_REG)
         self.H = ca.DM(ca.Sparsity.diag(self.nw), h)
         rows, cols, src = [], [], []  # src: index into [A_0 | B_0 | A_1 | ... (column-major)] or const
         n_dyn = n * (nx * nx + nx * nu)
-        consts = [-1.0] + list(mpc._D.ravel())
+        consts = [-1.0, *list(mpc._D.ravel())]
         for k in range(n):
             r0, cx, cu, cn = k * (nx + ng), k * self.block, k * self.block + nx, (k + 1) * self.block
             base = k * (nx * nx + nx * nu)
@@ -483,15 +487,15 @@ class _ConicBackend:
         self.lbx = np.full(self.nw, -np.inf)
         self.ubx = np.full(self.nw, np.inf)
         for k in range(n):
-            self.lbx[k * self.block + nx:(k + 1) * self.block] = mpc._lbu
-            self.ubx[k * self.block + nx:(k + 1) * self.block] = mpc._ubu
+            self.lbx[k * self.block + nx : (k + 1) * self.block] = mpc._lbu
+            self.ubx[k * self.block + nx : (k + 1) * self.block] = mpc._ubu
         self.lba = np.zeros(self.na)
         self.uba = np.zeros(self.na)
         if ng:
             for k in range(n):
                 r0 = k * (nx + ng) + nx
-                self.lba[r0:r0 + ng] = -mpc.thruster_max_n
-                self.uba[r0:r0 + ng] = mpc.thruster_max_n
+                self.lba[r0 : r0 + ng] = -mpc.thruster_max_n
+                self.uba[r0 : r0 + ng] = mpc.thruster_max_n
         self.lam_x = np.zeros(self.nw)
         self.lam_a = np.zeros(self.na)
         self.name = f"{mpc.qp_solver} (CasADi conic, {compiled} linearisation)"
@@ -504,8 +508,14 @@ class _ConicBackend:
         a = a.reshape(nx, nx, n, order="F")  # a[:, :, k] = A_k
         b = b.reshape(nx, nu, n, order="F")
         x_next = x_next.T
-        src = np.concatenate([np.concatenate([a.transpose(2, 1, 0).reshape(n, -1),
-                                              b.transpose(2, 1, 0).reshape(n, -1)], axis=1).ravel(), self.consts])
+        src = np.concatenate(
+            [
+                np.concatenate(
+                    [a.transpose(2, 1, 0).reshape(n, -1), b.transpose(2, 1, 0).reshape(n, -1)], axis=1
+                ).ravel(),
+                self.consts,
+            ]
+        )
         a_num = ca.DM(self.A_sp, src[self.a_src])
         offset = x_next - np.einsum("ijk,kj->ki", a, xk) - np.einsum("ijk,kj->ki", b, ubar)
         lba, uba = self.lba.copy(), self.uba.copy()
@@ -515,17 +525,18 @@ class _ConicBackend:
         g = np.zeros(self.nw)
         g[: n * self.block].reshape(n, self.block)[:, :nx] = q[:n]
         g[: n * self.block].reshape(n, self.block)[:, nx:] = r
-        g[n * self.block:] = q[n]
+        g[n * self.block :] = q[n]
         lbx, ubx = self.lbx.copy(), self.ubx.copy()
         lbx[:nx] = x0
         ubx[:nx] = x0
         w0 = np.concatenate([np.concatenate([xbar[:n], ubar], axis=1).ravel(), xbar[n]])
-        sol = self.solver(h=self.H, g=g, a=a_num, lba=lba, uba=uba, lbx=lbx, ubx=ubx, x0=w0,
-                          lam_x0=self.lam_x, lam_a0=self.lam_a)
+        sol = self.solver(
+            h=self.H, g=g, a=a_num, lba=lba, uba=uba, lbx=lbx, ubx=ubx, x0=w0, lam_x0=self.lam_x, lam_a0=self.lam_a
+        )
         stats = self.solver.stats()
         w = np.asarray(sol["x"]).ravel()
         blocks = w[: n * self.block].reshape(n, self.block)
-        xs = np.concatenate([blocks[:, :nx], w[n * self.block:][None]], axis=0)
+        xs = np.concatenate([blocks[:, :nx], w[n * self.block :][None]], axis=0)
         us = blocks[:, nx:].copy()
         success = bool(stats.get("success", False))
         if success:

@@ -37,16 +37,16 @@ from core.config import RovConfig
 
 __all__ = [
     "ALLOCATION_A",
-    "THRUSTER_K",
     "N_STATES",
-    "rigid_body_inertia",
-    "mass_matrix",
+    "THRUSTER_K",
+    "allocate",
+    "command_to_wrench",
     "make_dynamics",
     "make_rk4_step",
-    "allocate",
-    "thrusts_to_wrench",
-    "command_to_wrench",
+    "mass_matrix",
     "restoring_heave_force_n",
+    "rigid_body_inertia",
+    "thrusts_to_wrench",
 ]
 
 N_STATES = 12

@@ -38,7 +38,7 @@ from core.types import (
     VehicleEvent,
 )
 
-__all__ = ["MessageEncoder", "MessageDecoder", "encode_cloud", "decode_cloud", "EncodedMessage"]
+__all__ = ["EncodedMessage", "MessageDecoder", "MessageEncoder", "decode_cloud", "encode_cloud"]
 
 EncodedMessage = tuple[str, int, bytes]
 """(topic, MCAP log time [ns], the message's bytes on that topic's channel)."""
@@ -46,7 +46,7 @@ EncodedMessage = tuple[str, int, bytes]
 
 def _ns(t_s: float) -> int:
     """Seconds -> MCAP log time [ns] (clamped at 0: MCAP times are unsigned)."""
-    return max(0, int(round(float(t_s) * 1e9)))
+    return max(0, round(float(t_s) * 1e9))
 
 
 def _stamp(t_s: float) -> dict[str, int]:
@@ -57,7 +57,10 @@ def _stamp(t_s: float) -> dict[str, int]:
 # Run-length deflate without PNG row filters: on speckled sonar images about 3x faster than
 # OpenCV's default filtering and no larger (measured on simulated fans: 1.2 ms, 94 kB a frame).
 _PNG_FAST = [
-    cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE,
+    cv2.IMWRITE_PNG_STRATEGY,
+    cv2.IMWRITE_PNG_STRATEGY_RLE,
+    cv2.IMWRITE_PNG_FILTER,
+    cv2.IMWRITE_PNG_FILTER_NONE,
 ]
 
 
@@ -228,13 +231,19 @@ class MessageEncoder:
             spec_id = self._spec_id(m.spec, out, m.t_s)
             image = _b64(_png(m.image, self.png_level))
             out.append(
-                ("/sonar/image", _ns(m.t_s), {"timestamp": _stamp(m.t_s), "frame_id": SONAR_FRAME, "data": image,
-                                              "format": "png"})
+                (
+                    "/sonar/image",
+                    _ns(m.t_s),
+                    {"timestamp": _stamp(m.t_s), "frame_id": SONAR_FRAME, "data": image, "format": "png"},
+                )
             )
             polar = _b64(_png(m.polar, self.png_level)) if (self.polar and m.polar is not None) else None
             out.append(
-                ("/sonar/frame", _ns(m.t_s), {"t_s": m.t_s, "frame_id": m.frame_id, "spec_id": spec_id,
-                                              "polar_png": polar})
+                (
+                    "/sonar/frame",
+                    _ns(m.t_s),
+                    {"t_s": m.t_s, "frame_id": m.frame_id, "spec_id": spec_id, "polar_png": polar},
+                )
             )
         elif isinstance(m, Odometry):
             p, q = m.pose.position_m, m.pose.quaternion_wxyz
@@ -439,4 +448,3 @@ class MessageDecoder:
             polar=polar,
             frame_id=obj["frame_id"],
         )
-

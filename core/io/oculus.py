@@ -51,8 +51,18 @@ import numpy as np
 
 from core.types import SonarFrame, SonarSpec
 
-__all__ = ["OculusPing", "OculusError", "parse_ping", "read_pings", "iter_stream", "TcpPingReader",
-           "ping_to_frame", "is_oculus_file", "OCULUS_ID", "SIMPLE_PING_RESULT"]
+__all__ = [
+    "OCULUS_ID",
+    "SIMPLE_PING_RESULT",
+    "OculusError",
+    "OculusPing",
+    "TcpPingReader",
+    "is_oculus_file",
+    "iter_stream",
+    "parse_ping",
+    "ping_to_frame",
+    "read_pings",
+]
 
 logger = logging.getLogger(__name__)
 
@@ -120,49 +130,105 @@ def parse_ping(message: bytes, *, offset: int = 0) -> OculusPing:
     place in the message) of the first inconsistency."""
     n = len(message)
     if n < _BEARINGS_AT:
-        raise OculusError(f"message at offset {offset}: {n} bytes, a SimplePingResult needs at least {_BEARINGS_AT}", offset=offset)
+        raise OculusError(
+            f"message at offset {offset}: {n} bytes, a SimplePingResult needs at least {_BEARINGS_AT}", offset=offset
+        )
     oid, _src, _dst, msg_id, version, payload, _spare = _HEADER.unpack_from(message, 0)
     if oid != OCULUS_ID:
         raise OculusError(f"oculusId at offset {offset}: 0x{oid:04x}, expected 0x{OCULUS_ID:04x}", offset=offset)
     if msg_id != SIMPLE_PING_RESULT:
-        raise OculusError(f"msgId at offset {offset + 6}: 0x{msg_id:02x} is not SimplePingResult (0x23)", offset=offset + 6)
+        raise OculusError(
+            f"msgId at offset {offset + 6}: 0x{msg_id:02x} is not SimplePingResult (0x23)", offset=offset + 6
+        )
     if version not in (0, 1):
-        raise OculusError(f"msgVersion at offset {offset + 8}: {version} (only SimplePingResult versions 0 and 1 are read)",
-                          offset=offset + 8)
+        raise OculusError(
+            f"msgVersion at offset {offset + 8}: {version} (only SimplePingResult versions 0 and 1 are read)",
+            offset=offset + 8,
+        )
     if HEADER_SIZE + payload != n:
-        raise OculusError(f"payloadSize at offset {offset + 10}: {payload} + 16 header bytes != message length {n}",
-                          offset=offset + 10)
+        raise OculusError(
+            f"payloadSize at offset {offset + 10}: {payload} + 16 header bytes != message length {n}",
+            offset=offset + 10,
+        )
     mode, _rate, _net, _gamma, flags, rng, gain, _sos, _sal = _FIRE.unpack_from(message, 16)
-    (ping_id, status, freq, _temp, _press, sos_used, start, data_size, res, n_ranges, n_beams, image_offset,
-     image_size, message_size) = _RESULT.unpack_from(message, 53)
+    (
+        ping_id,
+        status,
+        freq,
+        _temp,
+        _press,
+        sos_used,
+        start,
+        data_size,
+        res,
+        n_ranges,
+        n_beams,
+        image_offset,
+        image_size,
+        message_size,
+    ) = _RESULT.unpack_from(message, 53)
     if message_size != n:
-        raise OculusError(f"messageSize at offset {offset + 118}: {message_size} != message length {n}", offset=offset + 118)
+        raise OculusError(
+            f"messageSize at offset {offset + 118}: {message_size} != message length {n}", offset=offset + 118
+        )
     if n_beams < 2 or n_ranges < 2:
-        raise OculusError(f"nRanges/nBeams at offset {offset + 106}: {n_ranges} x {n_beams}, need at least 2 x 2",
-                          offset=offset + 106)
+        raise OculusError(
+            f"nRanges/nBeams at offset {offset + 106}: {n_ranges} x {n_beams}, need at least 2 x 2", offset=offset + 106
+        )
     if not (math.isfinite(res) and res > 0):
-        raise OculusError(f"rangeResolution at offset {offset + 98}: {res} is not a positive length", offset=offset + 98)
+        raise OculusError(
+            f"rangeResolution at offset {offset + 98}: {res} is not a positive length", offset=offset + 98
+        )
     if data_size not in (0, 1):
-        raise OculusError(f"dataSize at offset {offset + 97}: {data_size} (only 8- and 16-bit images are read)", offset=offset + 97)
+        raise OculusError(
+            f"dataSize at offset {offset + 97}: {data_size} (only 8- and 16-bit images are read)", offset=offset + 97
+        )
     sample = 1 + data_size
     row = n_beams * sample + (4 if flags & 0x04 else 0)
     if image_size != n_ranges * row:
-        raise OculusError(f"imageSize at offset {offset + 114}: {image_size} != {n_ranges} rows x {row} bytes", offset=offset + 114)
+        raise OculusError(
+            f"imageSize at offset {offset + 114}: {image_size} != {n_ranges} rows x {row} bytes", offset=offset + 114
+        )
     if image_offset < _BEARINGS_AT + 2 * n_beams or image_offset + image_size > n:
-        raise OculusError(f"imageOffset at offset {offset + 110}: {image_offset} (+{image_size}) does not fit a {n}-byte message "
-                          f"after {n_beams} bearings", offset=offset + 110)
+        raise OculusError(
+            f"imageOffset at offset {offset + 110}: {image_offset} (+{image_size}) does not fit a {n}-byte message "
+            f"after {n_beams} bearings",
+            offset=offset + 110,
+        )
     bearings = np.frombuffer(message, "<i2", n_beams, _BEARINGS_AT).astype(np.float64) / 100.0
     if np.any(np.diff(bearings) <= 0):
-        raise OculusError(f"bearings at offset {offset + _BEARINGS_AT}: not strictly ascending", offset=offset + _BEARINGS_AT)
-    block = bytes(message[image_offset: image_offset + image_size])
+        raise OculusError(
+            f"bearings at offset {offset + _BEARINGS_AT}: not strictly ascending", offset=offset + _BEARINGS_AT
+        )
+    block = bytes(message[image_offset : image_offset + image_size])
     rows = np.frombuffer(block, np.uint8).reshape(n_ranges, row)
     gains = None
     if flags & 0x04:
         gains = rows[:, :4].copy().view("<u4").reshape(n_ranges)
         rows = rows[:, 4:]
     image = np.ascontiguousarray(rows).view("<u2" if sample == 2 else np.uint8).reshape(n_ranges, n_beams).copy()
-    return OculusPing(version, ping_id, status, mode, flags, rng, gain, freq, sos_used, start, res, n_ranges, n_beams,
-                      bearings, image_offset, image_size, image, gains, block, offset)
+    return OculusPing(
+        version,
+        ping_id,
+        status,
+        mode,
+        flags,
+        rng,
+        gain,
+        freq,
+        sos_used,
+        start,
+        res,
+        n_ranges,
+        n_beams,
+        bearings,
+        image_offset,
+        image_size,
+        image,
+        gains,
+        block,
+        offset,
+    )
 
 
 def _read_exact(read, n: int, what: str, offset: int) -> bytes:
@@ -189,10 +255,15 @@ def iter_stream(read, *, start_offset: int = 0, pings_only: bool = True) -> Iter
             return
         oid, _s, _d, msg_id, _v, payload, _sp = _HEADER.unpack(head)
         if oid != OCULUS_ID:
-            raise OculusError(f"oculusId at offset {offset}: 0x{oid:04x}, expected 0x{OCULUS_ID:04x} (not an Oculus stream, "
-                              "or out of step)", offset=offset)
+            raise OculusError(
+                f"oculusId at offset {offset}: 0x{oid:04x}, expected 0x{OCULUS_ID:04x} (not an Oculus stream, "
+                "or out of step)",
+                offset=offset,
+            )
         if payload > _MAX_MESSAGE:
-            raise OculusError(f"payloadSize at offset {offset + 10}: {payload} bytes is implausible", offset=offset + 10)
+            raise OculusError(
+                f"payloadSize at offset {offset + 10}: {payload} bytes is implausible", offset=offset + 10
+            )
         body = _read_exact(read, payload, f"message of {HEADER_SIZE + payload} bytes", offset)
         if msg_id == SIMPLE_PING_RESULT or not pings_only:
             yield parse_ping(head + body, offset=offset)
@@ -271,13 +342,27 @@ def ping_spec(ping: OculusPing, *, vfov_rad: float = math.radians(12.0)) -> Sona
     The vertical aperture is not in the message: ``vfov_rad`` gives it."""
     bearings = -np.deg2rad(ping.bearings_deg[::-1])
     steps = np.diff(bearings)
-    return SonarSpec(range_max_m=ping.range_m, hfov_rad=float(bearings[-1] - bearings[0]), vfov_rad=vfov_rad,
-                     n_beams=ping.n_beams, beam_width_rad=float(np.median(steps)), n_bins=ping.n_ranges, range_min_m=0.0,
-                     bearings_rad=bearings, sound_speed_m_s=ping.speed_of_sound_m_s if ping.speed_of_sound_m_s > 0 else 1500.0)
+    return SonarSpec(
+        range_max_m=ping.range_m,
+        hfov_rad=float(bearings[-1] - bearings[0]),
+        vfov_rad=vfov_rad,
+        n_beams=ping.n_beams,
+        beam_width_rad=float(np.median(steps)),
+        n_bins=ping.n_ranges,
+        range_min_m=0.0,
+        bearings_rad=bearings,
+        sound_speed_m_s=ping.speed_of_sound_m_s if ping.speed_of_sound_m_s > 0 else 1500.0,
+    )
 
 
-def ping_to_frame(ping: OculusPing, *, t_s: float, fan_height_px: int | None = None,
-                  vfov_rad: float = math.radians(12.0), frame_id: int | None = None) -> SonarFrame:
+def ping_to_frame(
+    ping: OculusPing,
+    *,
+    t_s: float,
+    fan_height_px: int | None = None,
+    vfov_rad: float = math.radians(12.0),
+    frame_id: int | None = None,
+) -> SonarFrame:
     """A :class:`SonarFrame` of one ping: the polar image (16-bit data scaled to 8 bits) with its
     columns in ascending port-positive bearing order, and its fan drawn through the real bearing
     table at ``fan_height_px`` (default: one pixel per range bin)."""
@@ -295,5 +380,10 @@ def ping_to_frame(ping: OculusPing, *, t_s: float, fan_height_px: int | None = N
             _RENDERERS.clear()
         renderer = _RENDERERS[key] = FanRenderer(spec, height_px=height)
     polar = np.ascontiguousarray(polar)
-    return SonarFrame(t_s=t_s, image=renderer.render(polar), spec=renderer.spec, polar=polar,
-                      frame_id=ping.ping_id if frame_id is None else frame_id)
+    return SonarFrame(
+        t_s=t_s,
+        image=renderer.render(polar),
+        spec=renderer.spec,
+        polar=polar,
+        frame_id=ping.ping_id if frame_id is None else frame_id,
+    )

@@ -18,7 +18,7 @@ from core.io.codec import MessageDecoder
 from core.io.scan import ScanReport, scan
 from core.io.schemas import TOPICS, RecordingError
 
-__all__ = ["RecordedMessage", "read_recording", "check_recording"]
+__all__ = ["RecordedMessage", "check_recording", "read_recording"]
 
 logger = logging.getLogger(__name__)
 
@@ -33,8 +33,13 @@ class RecordedMessage:
     value: Any
 
 
-def read_recording(path: str | os.PathLike[str], *, topics: Iterable[str] | None = None,
-                   report: ScanReport | None = None, strict: bool = False) -> Iterator[RecordedMessage]:
+def read_recording(
+    path: str | os.PathLike[str],
+    *,
+    topics: Iterable[str] | None = None,
+    report: ScanReport | None = None,
+    strict: bool = False,
+) -> Iterator[RecordedMessage]:
     """Decode the tiltscan messages of a recording in the order they were written.
 
     ``topics`` limits the output to those topics (the sonar's image, frame and spec topics are

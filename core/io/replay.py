@@ -49,7 +49,7 @@ from core.types import (
 )
 from core.vehicle import Vehicle
 
-__all__ = ["ReplayVehicle", "run_replay", "recording_kind", "cloud_digest"]
+__all__ = ["ReplayVehicle", "cloud_digest", "recording_kind", "run_replay"]
 
 logger = logging.getLogger(__name__)
 
@@ -57,7 +57,7 @@ _VEHICLE_TOPICS = ("/sonar/frame", "/odometry", "/tilt", "/vehicle/events")
 
 
 def recording_kind(path) -> str:
-    """"tiltscan" for our recordings, "ros2" for a ROS 2 bag (directory or .mcap). Raises
+    """ "tiltscan" for our recordings, "ros2" for a ROS 2 bag (directory or .mcap). Raises
     :class:`RecordingError` for a file that is not MCAP."""
     mcap_path = find_bag_mcap(path)
     try:
@@ -70,7 +70,7 @@ def recording_kind(path) -> str:
     profile = ""
     if len(head) >= 21 and head[8] == Opcode.HEADER:  # the header record's content starts with the profile
         (n,) = struct.unpack_from("<I", head, 17)
-        profile = head[21:21 + n].decode("utf-8", "replace")
+        profile = head[21 : 21 + n].decode("utf-8", "replace")
     if profile == PROFILE:
         return "tiltscan"
     if profile == "ros2" or Path(path).is_dir():
@@ -95,8 +95,16 @@ class ReplayVehicle(Vehicle):
     for a driver to apply; the first of each is ``config`` / ``mission``.
     """
 
-    def __init__(self, path, *, ros_topics: RosTopics | None = None, spec: SonarSpec | None = None,
-                 fan_height_px: int = 512, controls: bool = False, reorder_s: float = 0.5):
+    def __init__(
+        self,
+        path,
+        *,
+        ros_topics: RosTopics | None = None,
+        spec: SonarSpec | None = None,
+        fan_height_px: int = 512,
+        controls: bool = False,
+        reorder_s: float = 0.5,
+    ):
         self.path = Path(path)
         self.kind = recording_kind(self.path)
         self.report = ScanReport(str(self.path), 0)
@@ -128,8 +136,9 @@ class ReplayVehicle(Vehicle):
 
     def _read_initial(self) -> None:
         """The configuration and mission in force at the start (written first by a recorder)."""
-        for rec in read_recording(self.path, topics=("/config", "/mission", "/odometry"),
-                                  report=ScanReport(str(self.path), 0)):
+        for rec in read_recording(
+            self.path, topics=("/config", "/mission", "/odometry"), report=ScanReport(str(self.path), 0)
+        ):
             if rec.topic == "/config" and self.config is None:
                 self.config = rec.value.config
             elif rec.topic == "/mission" and self.mission is None:
@@ -191,12 +200,15 @@ class ReplayVehicle(Vehicle):
         try:
             with open(path, "rb") as f:
                 summary = make_reader(f).get_summary()
-        except Exception as exc:  # noqa: BLE001 - no usable summary: a damaged or unclosed bag
+        except Exception as exc:
             logger.info("%s: no usable summary (%s); finding the topics by reading the whole file", path, exc)
             summary = None
         if summary is not None and summary.channels:
-            return {c.topic: summary.schemas[c.schema_id].name for c in summary.channels.values()
-                    if c.schema_id in summary.schemas}
+            return {
+                c.topic: summary.schemas[c.schema_id].name
+                for c in summary.channels.values()
+                if c.schema_id in summary.schemas
+            }
         types: dict[str, str] = {}
         for raw in scan(path, report=ScanReport(str(path), 0)):
             types.setdefault(raw.topic, raw.schema_name)
@@ -259,8 +271,15 @@ class ReplayVehicle(Vehicle):
         self.commands_ignored += 1
 
 
-def run_replay(path, *, config=None, ros_topics: RosTopics | None = None, spec: SonarSpec | None = None,
-               max_s: float | None = None, structures: bool = True) -> dict:
+def run_replay(
+    path,
+    *,
+    config=None,
+    ros_topics: RosTopics | None = None,
+    spec: SonarSpec | None = None,
+    max_s: float | None = None,
+    structures: bool = True,
+) -> dict:
     """Play ``path`` through a fresh Autonomy, headless; return what it rebuilt as a JSON-ready
     dict: frames, points, the cloud's digest, whether it equals the recorded final map (bit for
     bit), the vertical structures fitted to it, and any damage found in the file.
@@ -322,15 +341,27 @@ def run_replay(path, *, config=None, ros_topics: RosTopics | None = None, spec: 
         rc = vehicle.recorded_cloud
         result["recorded_cloud_points"] = len(rc)
         result["cloud_matches_recording"] = bool(
-            np.array_equal(rc.points_m, cloud.points_m) and np.array_equal(rc.t_s, cloud.t_s)
-            and np.array_equal(rc.intensity, cloud.intensity))
+            np.array_equal(rc.points_m, cloud.points_m)
+            and np.array_equal(rc.t_s, cloud.t_s)
+            and np.array_equal(rc.intensity, cloud.intensity)
+        )
     if structures:
         from core.perception.structures import measure_structures
 
         fit = measure_structures(cloud.points_m) if len(cloud) else None
-        result["structures"] = [] if fit is None else [
-            {"center_m": [round(float(v), 3) for v in s.center_m], "diameter_m": round(float(s.diameter_m), 3),
-             "inliers": int(s.inliers), "slices": int(s.slices)} for s in fit.structures]
+        result["structures"] = (
+            []
+            if fit is None
+            else [
+                {
+                    "center_m": [round(float(v), 3) for v in s.center_m],
+                    "diameter_m": round(float(s.diameter_m), 3),
+                    "inliers": int(s.inliers),
+                    "slices": int(s.slices),
+                }
+                for s in fit.structures
+            ]
+        )
         result["spacings_m"] = [] if fit is None else [round(float(v), 3) for v in fit.spacings_m]
     result["wall_time_s"] = round(time.perf_counter() - wall0, 3)
     vehicle.close()

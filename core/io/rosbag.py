@@ -40,12 +40,23 @@ import numpy as np
 
 from core.types import Odometry, Pose, SonarFrame, SonarSpec, TiltAngle, Twist
 
-__all__ = ["RosTopics", "RosDecoder", "export_ros2_bag", "ros2_typestore", "find_bag_mcap", "SONAR_TYPES",
-           "MARINE_ACOUSTIC_MSGS"]
+__all__ = [
+    "MARINE_ACOUSTIC_MSGS",
+    "SONAR_TYPES",
+    "RosDecoder",
+    "RosTopics",
+    "export_ros2_bag",
+    "find_bag_mcap",
+    "ros2_typestore",
+]
 
 logger = logging.getLogger(__name__)
 
-SONAR_TYPES = ("marine_acoustic_msgs/msg/ProjectedSonarImage", "sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
+SONAR_TYPES = (
+    "marine_acoustic_msgs/msg/ProjectedSonarImage",
+    "sensor_msgs/msg/Image",
+    "sensor_msgs/msg/CompressedImage",
+)
 ODOMETRY_TYPE = "nav_msgs/msg/Odometry"
 JOINT_TYPE = "sensor_msgs/msg/JointState"
 _SEPARATOR = "=" * 80
@@ -53,15 +64,18 @@ _SEPARATOR = "=" * 80
 # The three marine_acoustic_msgs 2.0 types a projected sonar image needs: field types and names.
 MARINE_ACOUSTIC_MSGS = {
     "marine_acoustic_msgs/msg/PingInfo": (
-        "float32 frequency\nfloat32 sound_speed\nfloat32[] tx_beamwidths\nfloat32[] rx_beamwidths\n"),
+        "float32 frequency\nfloat32 sound_speed\nfloat32[] tx_beamwidths\nfloat32[] rx_beamwidths\n"
+    ),
     "marine_acoustic_msgs/msg/SonarImageData": (
         "uint32 DTYPE_UINT8=0\nuint32 DTYPE_INT8=1\nuint32 DTYPE_UINT16=2\nuint32 DTYPE_INT16=3\n"
         "uint32 DTYPE_UINT32=4\nuint32 DTYPE_INT32=5\nuint32 DTYPE_UINT64=6\nuint32 DTYPE_INT64=7\n"
         "uint32 DTYPE_FLOAT32=8\nuint32 DTYPE_FLOAT64=9\n"
-        "bool is_bigendian\nuint32 dtype\nuint32 beam_count\nuint8[] data\n"),
+        "bool is_bigendian\nuint32 dtype\nuint32 beam_count\nuint8[] data\n"
+    ),
     "marine_acoustic_msgs/msg/ProjectedSonarImage": (
         "std_msgs/Header header\nmarine_acoustic_msgs/PingInfo ping_info\n"
-        "geometry_msgs/Vector3[] beam_directions\nfloat32[] ranges\nmarine_acoustic_msgs/SonarImageData image\n"),
+        "geometry_msgs/Vector3[] beam_directions\nfloat32[] ranges\nmarine_acoustic_msgs/SonarImageData image\n"
+    ),
 }
 
 
@@ -127,7 +141,9 @@ class RosTopics:
 
     def __post_init__(self) -> None:
         if self.sonar_layout not in ("range_major", "beam_major"):
-            raise ValueError(f"RosTopics.sonar_layout: must be 'range_major' or 'beam_major', got {self.sonar_layout!r}")
+            raise ValueError(
+                f"RosTopics.sonar_layout: must be 'range_major' or 'beam_major', got {self.sonar_layout!r}"
+            )
         if self.tilt_sign not in (1.0, -1.0):
             raise ValueError(f"RosTopics.tilt_sign: must be +1 or -1, got {self.tilt_sign!r}")
 
@@ -155,8 +171,11 @@ class RosDecoder:
 
     def choose_topics(self, topic_types: dict[str, str]) -> dict[str, str]:
         """Pick the sonar, odometry and joint-state topics among ``topic -> ROS type``."""
-        wanted = {"sonar": (self.topics.sonar, SONAR_TYPES), "odometry": (self.topics.odometry, (ODOMETRY_TYPE,)),
-                  "tilt": (self.topics.joint_states, (JOINT_TYPE,))}
+        wanted = {
+            "sonar": (self.topics.sonar, SONAR_TYPES),
+            "odometry": (self.topics.odometry, (ODOMETRY_TYPE,)),
+            "tilt": (self.topics.joint_states, (JOINT_TYPE,)),
+        }
         chosen = {}
         for role, (topic, types) in wanted.items():
             if topic in topic_types and topic_types[topic] in types:
@@ -164,13 +183,18 @@ class RosDecoder:
                 continue
             fits = sorted(t for t, ty in topic_types.items() if ty in types)
             if len(fits) == 1:
-                logger.info("ROS 2 bag: no topic %r for %s; using %r, the one topic of a fitting type",
-                            topic, role, fits[0])
+                logger.info(
+                    "ROS 2 bag: no topic %r for %s; using %r, the one topic of a fitting type", topic, role, fits[0]
+                )
                 chosen[role] = fits[0]
             elif not fits:
-                logger.info("ROS 2 bag: no topic for %s (none named %r, none of type %s)", role, topic, " or ".join(types))
+                logger.info(
+                    "ROS 2 bag: no topic for %s (none named %r, none of type %s)", role, topic, " or ".join(types)
+                )
             else:
-                raise ValueError(f"ROS 2 bag: no topic {topic!r} for {role}, and several fit ({', '.join(fits)}): name one")
+                raise ValueError(
+                    f"ROS 2 bag: no topic {topic!r} for {role}, and several fit ({', '.join(fits)}): name one"
+                )
         self.chosen = chosen
         return chosen
 
@@ -189,7 +213,7 @@ class RosDecoder:
             return None
         try:
             msg = self.store.deserialize_cdr(data, typename)
-        except Exception as exc:  # noqa: BLE001 - rosbags raises several kinds
+        except Exception as exc:
             raise ValueError(f"{topic}: cannot decode {typename} ({exc})") from None
         if role == "odometry":
             p, q = msg.pose.pose.position, msg.pose.pose.orientation
@@ -198,9 +222,14 @@ class RosDecoder:
             norm = float(np.linalg.norm(quat))
             if not math.isfinite(norm) or norm < 1e-9:
                 raise ValueError(f"{topic}: pose.pose.orientation is not a rotation (norm {norm})")
-            return Odometry(self._time(_stamp_s(msg.header)), Pose(np.array([p.x, p.y, p.z]), quat / norm),
-                            Twist(np.array([tw.linear.x, tw.linear.y, tw.linear.z]),
-                                  np.array([tw.angular.x, tw.angular.y, tw.angular.z])))
+            return Odometry(
+                self._time(_stamp_s(msg.header)),
+                Pose(np.array([p.x, p.y, p.z]), quat / norm),
+                Twist(
+                    np.array([tw.linear.x, tw.linear.y, tw.linear.z]),
+                    np.array([tw.angular.x, tw.angular.y, tw.angular.z]),
+                ),
+            )
         if role == "tilt":
             names = list(msg.name)
             if self.topics.tilt_joint in names:
@@ -245,8 +274,10 @@ class RosDecoder:
         steps = np.diff(ranges)
         res = float(np.mean(steps))
         if res <= 0 or np.max(np.abs(steps - res)) > 0.01 * res:
-            raise ValueError(f"{topic}: ranges: bins must be evenly spaced and increasing "
-                             f"(steps {steps.min():.6g} .. {steps.max():.6g} m)")
+            raise ValueError(
+                f"{topic}: ranges: bins must be evenly spaced and increasing "
+                f"(steps {steps.min():.6g} .. {steps.max():.6g} m)"
+            )
         if img.dtype == 0:
             values = np.frombuffer(bytes(img.data), np.uint8)
         elif img.dtype == 2:
@@ -254,9 +285,15 @@ class RosDecoder:
         else:
             raise ValueError(f"{topic}: image.dtype {img.dtype} is not supported (0 uint8 or 2 uint16)")
         if values.size != n_beams * n_bins:
-            raise ValueError(f"{topic}: image.data holds {values.size} samples, {n_bins} ranges x {n_beams} beams = "
-                             f"{n_beams * n_bins} expected")
-        polar = values.reshape(n_bins, n_beams) if self.topics.sonar_layout == "range_major" else values.reshape(n_beams, n_bins).T
+            raise ValueError(
+                f"{topic}: image.data holds {values.size} samples, {n_bins} ranges x {n_beams} beams = "
+                f"{n_beams * n_bins} expected"
+            )
+        polar = (
+            values.reshape(n_bins, n_beams)
+            if self.topics.sonar_layout == "range_major"
+            else values.reshape(n_beams, n_bins).T
+        )
         bearings = np.array([math.atan2(-d.y, d.z) for d in dirs])
         order = np.argsort(bearings)
         bearings, polar = bearings[order], np.ascontiguousarray(polar[:, order])
@@ -267,11 +304,17 @@ class RosDecoder:
 
             range_min = max(0.0, float(ranges[0]) - res / 2.0)
             widths = list(msg.ping_info.rx_beamwidths)
-            spec = SonarSpec(range_max_m=float(ranges[-1]) + res / 2.0,
-                             hfov_rad=float(bearings[-1] - bearings[0]), vfov_rad=self.spec.vfov_rad, n_beams=n_beams,
-                             beam_width_rad=float(widths[0]) if widths and widths[0] > 0 else self.spec.beam_width_rad,
-                             n_bins=n_bins, range_min_m=range_min, bearings_rad=bearings,
-                             sound_speed_m_s=float(msg.ping_info.sound_speed) if msg.ping_info.sound_speed > 0 else 1500.0)
+            spec = SonarSpec(
+                range_max_m=float(ranges[-1]) + res / 2.0,
+                hfov_rad=float(bearings[-1] - bearings[0]),
+                vfov_rad=self.spec.vfov_rad,
+                n_beams=n_beams,
+                beam_width_rad=float(widths[0]) if widths and widths[0] > 0 else self.spec.beam_width_rad,
+                n_bins=n_bins,
+                range_min_m=range_min,
+                bearings_rad=bearings,
+                sound_speed_m_s=float(msg.ping_info.sound_speed) if msg.ping_info.sound_speed > 0 else 1500.0,
+            )
             renderer = FanRenderer(spec, height_px=self.fan_height_px)
             self._renderers[key] = renderer
         return SonarFrame(t, renderer.render(polar), renderer.spec, polar=polar, frame_id=self.frames)
@@ -283,12 +326,13 @@ class RosDecoder:
 def _header(store, t_s: float, frame_id: str):
     Header = store.types["std_msgs/msg/Header"]
     Time = store.types["builtin_interfaces/msg/Time"]
-    ns = max(0, int(round(t_s * 1e9)))
+    ns = max(0, round(t_s * 1e9))
     return Header(stamp=Time(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000), frame_id=frame_id)
 
 
-def export_ros2_bag(messages, out_dir, *, topics: RosTopics | None = None, stamp_offset_s: float = 0.0,
-                    sonar_as: str = "projected") -> dict:
+def export_ros2_bag(
+    messages, out_dir, *, topics: RosTopics | None = None, stamp_offset_s: float = 0.0, sonar_as: str = "projected"
+) -> dict:
     """Write ``core.types`` messages (SonarFrame, Odometry, TiltAngle; others are skipped) as a
     ROS 2 bag (MCAP storage) in the new directory ``out_dir``, using the rosbags writer.
 
@@ -305,7 +349,9 @@ def export_ros2_bag(messages, out_dir, *, topics: RosTopics | None = None, stamp
     counts: dict[str, int] = {}
     skipped = 0
     with Writer(Path(out_dir), version=9, storage_plugin=StoragePlugin.MCAP) as writer:
-        sonar_type = "marine_acoustic_msgs/msg/ProjectedSonarImage" if sonar_as == "projected" else "sensor_msgs/msg/Image"
+        sonar_type = (
+            "marine_acoustic_msgs/msg/ProjectedSonarImage" if sonar_as == "projected" else "sensor_msgs/msg/Image"
+        )
         conns = {
             "sonar": writer.add_connection(topics.sonar, sonar_type, typestore=store),
             "odometry": writer.add_connection(topics.odometry, ODOMETRY_TYPE, typestore=store),
@@ -316,7 +362,9 @@ def export_ros2_bag(messages, out_dir, *, topics: RosTopics | None = None, stamp
                 t = m.t_s + stamp_offset_s
                 if sonar_as == "projected":
                     if m.polar is None:
-                        raise ValueError(f"SonarFrame at t_s={m.t_s}: has no polar image to export as ProjectedSonarImage")
+                        raise ValueError(
+                            f"SonarFrame at t_s={m.t_s}: has no polar image to export as ProjectedSonarImage"
+                        )
                     s = m.spec
                     b = s.bearings_rad
                     dirs = [T["geometry_msgs/msg/Vector3"](x=0.0, y=-math.sin(a), z=math.cos(a)) for a in b]
@@ -324,17 +372,31 @@ def export_ros2_bag(messages, out_dir, *, topics: RosTopics | None = None, stamp
                     msg = T[sonar_type](
                         header=_header(store, t, "sonar"),
                         ping_info=T["marine_acoustic_msgs/msg/PingInfo"](
-                            frequency=np.float32(0.0), sound_speed=np.float32(s.sound_speed_m_s),
+                            frequency=np.float32(0.0),
+                            sound_speed=np.float32(s.sound_speed_m_s),
                             tx_beamwidths=np.zeros(0, np.float32),
-                            rx_beamwidths=np.full(s.n_beams, s.beam_width_rad, np.float32)),
-                        beam_directions=dirs, ranges=ranges,
+                            rx_beamwidths=np.full(s.n_beams, s.beam_width_rad, np.float32),
+                        ),
+                        beam_directions=dirs,
+                        ranges=ranges,
                         image=T["marine_acoustic_msgs/msg/SonarImageData"](
-                            is_bigendian=False, dtype=0, beam_count=s.n_beams,
-                            data=np.ascontiguousarray(m.polar).reshape(-1)))
+                            is_bigendian=False,
+                            dtype=0,
+                            beam_count=s.n_beams,
+                            data=np.ascontiguousarray(m.polar).reshape(-1),
+                        ),
+                    )
                 else:
                     h, w = m.image.shape
-                    msg = T[sonar_type](header=_header(store, t, "sonar"), height=h, width=w, encoding="mono8",
-                                        is_bigendian=0, step=w, data=np.ascontiguousarray(m.image).reshape(-1))
+                    msg = T[sonar_type](
+                        header=_header(store, t, "sonar"),
+                        height=h,
+                        width=w,
+                        encoding="mono8",
+                        is_bigendian=0,
+                        step=w,
+                        data=np.ascontiguousarray(m.image).reshape(-1),
+                    )
                 role = "sonar"
             elif isinstance(m, Odometry):
                 t = m.t_s + stamp_offset_s
@@ -342,31 +404,45 @@ def export_ros2_bag(messages, out_dir, *, topics: RosTopics | None = None, stamp
                 lin, ang = m.twist.linear_m_s, m.twist.angular_rad_s
                 cov = np.zeros(36)
                 msg = T[ODOMETRY_TYPE](
-                    header=_header(store, t, "world"), child_frame_id="base_link",
+                    header=_header(store, t, "world"),
+                    child_frame_id="base_link",
                     pose=T["geometry_msgs/msg/PoseWithCovariance"](
                         pose=T["geometry_msgs/msg/Pose"](
                             position=T["geometry_msgs/msg/Point"](x=p[0], y=p[1], z=p[2]),
-                            orientation=T["geometry_msgs/msg/Quaternion"](x=q[1], y=q[2], z=q[3], w=q[0])),
-                        covariance=cov),
+                            orientation=T["geometry_msgs/msg/Quaternion"](x=q[1], y=q[2], z=q[3], w=q[0]),
+                        ),
+                        covariance=cov,
+                    ),
                     twist=T["geometry_msgs/msg/TwistWithCovariance"](
                         twist=T["geometry_msgs/msg/Twist"](
                             linear=T["geometry_msgs/msg/Vector3"](x=lin[0], y=lin[1], z=lin[2]),
-                            angular=T["geometry_msgs/msg/Vector3"](x=ang[0], y=ang[1], z=ang[2])),
-                        covariance=cov))
+                            angular=T["geometry_msgs/msg/Vector3"](x=ang[0], y=ang[1], z=ang[2]),
+                        ),
+                        covariance=cov,
+                    ),
+                )
                 role = "odometry"
             elif isinstance(m, TiltAngle):
                 t = m.t_s + stamp_offset_s
-                msg = T[JOINT_TYPE](header=_header(store, t, "base_link"), name=[topics.tilt_joint],
-                                    position=np.array([topics.tilt_sign * m.angle_rad]), velocity=np.zeros(0),
-                                    effort=np.zeros(0))
+                msg = T[JOINT_TYPE](
+                    header=_header(store, t, "base_link"),
+                    name=[topics.tilt_joint],
+                    position=np.array([topics.tilt_sign * m.angle_rad]),
+                    velocity=np.zeros(0),
+                    effort=np.zeros(0),
+                )
                 role = "tilt"
             else:
                 skipped += 1
                 continue
             conn = conns[role]
-            ns = max(0, int(round(t * 1e9)))
+            ns = max(0, round(t * 1e9))
             writer.write(conn, ns, store.serialize_cdr(msg, conn.msgtype))
             counts[conn.topic] = counts.get(conn.topic, 0) + 1
-    logger.info("%s: ROS 2 bag written (%s); %d messages of other types skipped", out_dir,
-                ", ".join(f"{n} on {t}" for t, n in counts.items()) or "empty", skipped)
+    logger.info(
+        "%s: ROS 2 bag written (%s); %d messages of other types skipped",
+        out_dir,
+        ", ".join(f"{n} on {t}" for t, n in counts.items()) or "empty",
+        skipped,
+    )
     return counts

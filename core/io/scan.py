@@ -124,7 +124,7 @@ def scan(path: str | os.PathLike[str], *, report: ScanReport | None = None) -> I
     path = Path(path)
     try:
         size = path.stat().st_size
-        f = open(path, "rb")
+        f = open(path, "rb")  # noqa: SIM115 - closed by the `with f:` below, once open errors are translated
     except OSError as exc:
         raise RecordingError(f"{path}: cannot open ({exc})") from None
     rep = report if report is not None else ScanReport(str(path), size)
@@ -176,16 +176,22 @@ class _Scanner:
             head = f.read(_RECORD_HEAD.size)
             if not head:
                 if not footer_seen:
-                    self.damage(f"file ends at offset {offset} without a footer (the recording was not closed; "
-                                "every chunk before it is readable)", offset)
+                    self.damage(
+                        f"file ends at offset {offset} without a footer (the recording was not closed; "
+                        "every chunk before it is readable)",
+                        offset,
+                    )
                 break
             if len(head) < _RECORD_HEAD.size:
                 self.damage(f"truncated record header at offset {offset} ({len(head)} of 9 bytes)", offset)
                 break
             opcode, length = _RECORD_HEAD.unpack(head)
             if offset + 9 + length > size:
-                self.damage(f"truncated record at offset {offset}: opcode 0x{opcode:02x} claims {length} bytes, "
-                            f"the file ends {size - offset - 9} bytes later", offset)
+                self.damage(
+                    f"truncated record at offset {offset}: opcode 0x{opcode:02x} claims {length} bytes, "
+                    f"the file ends {size - offset - 9} bytes later",
+                    offset,
+                )
                 break
             body = f.read(length)
             try:
@@ -194,8 +200,9 @@ class _Scanner:
                     footer_seen = True
                     tail = f.read(8)
                     if tail != MCAP_MAGIC:
-                        self.damage(f"footer at offset {offset} is not followed by the closing magic",
-                                    offset + 9 + length)
+                        self.damage(
+                            f"footer at offset {offset} is not followed by the closing magic", offset + 9 + length
+                        )
                     offset += 9 + length + len(tail)
                     rep.readable_bytes = offset
                     break
@@ -241,9 +248,10 @@ class _Scanner:
             if len(data) != chunk.uncompressed_size:
                 raise RecordingError(f"uncompressed size {len(data)} != {chunk.uncompressed_size}")
             if chunk.uncompressed_crc and zlib.crc32(data) != chunk.uncompressed_crc:
-                raise RecordingError(f"CRC mismatch: stored 0x{chunk.uncompressed_crc:08x}, "
-                                     f"computed 0x{zlib.crc32(data):08x}")
-        except Exception as exc:  # noqa: BLE001 - any damage inside one chunk
+                raise RecordingError(
+                    f"CRC mismatch: stored 0x{chunk.uncompressed_crc:08x}, computed 0x{zlib.crc32(data):08x}"
+                )
+        except Exception as exc:
             rep.bad_chunks += 1
             self.damage(f"corrupt chunk at offset {offset} ({exc}); skipped", offset)
         else:
@@ -254,7 +262,7 @@ class _Scanner:
         pos = 0
         while pos < len(content):
             opcode, length = _RECORD_HEAD.unpack_from(content, pos)
-            body = content[pos + 9: pos + 9 + length]
+            body = content[pos + 9 : pos + 9 + length]
             if len(body) != length:
                 raise RecordingError("record runs past the end of the chunk", offset=where)
             if opcode == Opcode.SCHEMA:

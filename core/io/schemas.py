@@ -49,14 +49,14 @@ from collections.abc import Iterable
 from typing import Any
 
 __all__ = [
-    "RecordingError",
-    "SCHEMAS",
-    "TOPICS",
-    "PROFILE",
-    "FORMAT_VERSION",
-    "WORLD_FRAME",
     "BASE_FRAME",
+    "FORMAT_VERSION",
+    "PROFILE",
+    "SCHEMAS",
     "SONAR_FRAME",
+    "TOPICS",
+    "WORLD_FRAME",
+    "RecordingError",
 ]
 
 PROFILE = "tiltscan"

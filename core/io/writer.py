@@ -48,7 +48,7 @@ from core.types import (
     VehicleEvent,
 )
 
-__all__ = ["Recorder", "COMPRESSIONS"]
+__all__ = ["COMPRESSIONS", "Recorder"]
 
 logger = logging.getLogger(__name__)
 
@@ -56,8 +56,19 @@ COMPRESSIONS = ("zstd", "lz4", "none")
 """The chunk compressions a recorder can write."""
 
 _COMPRESSION_TYPES = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
-_RECORDABLE = (SonarFrame, Odometry, TiltAngle, VehicleEvent, ThrustCommand, TiltCommand, Mission, ConfigChange,
-               MpcPrediction, StageTimings, AutonomyEvent)
+_RECORDABLE = (
+    SonarFrame,
+    Odometry,
+    TiltAngle,
+    VehicleEvent,
+    ThrustCommand,
+    TiltCommand,
+    Mission,
+    ConfigChange,
+    MpcPrediction,
+    StageTimings,
+    AutonomyEvent,
+)
 _FLUSH = "__flush__"
 
 
@@ -78,26 +89,38 @@ class Recorder:
     chunks written before are readable either way).
     """
 
-    def __init__(self, path: str | os.PathLike[str], *, compression: str = "zstd", chunk_bytes: int = 1 << 20,
-                 flush_interval_s: float = 1.0, polar: bool = False, png_level: int = 1, threaded: bool = True,
-                 fsync: bool = False, viz_interval_s: float = 0.2):
+    def __init__(
+        self,
+        path: str | os.PathLike[str],
+        *,
+        compression: str = "zstd",
+        chunk_bytes: int = 1 << 20,
+        flush_interval_s: float = 1.0,
+        polar: bool = False,
+        png_level: int = 1,
+        threaded: bool = True,
+        fsync: bool = False,
+        viz_interval_s: float = 0.2,
+    ):
         if compression not in COMPRESSIONS:
             raise ValueError(f"compression: must be one of {COMPRESSIONS}, got {compression!r}")
         if isinstance(chunk_bytes, bool) or not isinstance(chunk_bytes, int) or chunk_bytes < 1024:
             raise ValueError(f"chunk_bytes: must be an integer >= 1024, got {chunk_bytes!r}")
-        if not (isinstance(flush_interval_s, (int, float)) and math.isfinite(flush_interval_s)
-                and flush_interval_s > 0):
+        if not (
+            isinstance(flush_interval_s, (int, float)) and math.isfinite(flush_interval_s) and flush_interval_s > 0
+        ):
             raise ValueError(f"flush_interval_s: must be a finite number > 0 [s], got {flush_interval_s!r}")
         if isinstance(png_level, bool) or not isinstance(png_level, int) or not 0 <= png_level <= 9:
             raise ValueError(f"png_level: must be an integer 0..9, got {png_level!r}")
         self.path = Path(path)
         try:
-            self._file = open(self.path, "wb")
+            self._file = open(self.path, "wb")  # noqa: SIM115 - the recorder owns the file; close() closes it
         except OSError as exc:
             raise RecordingError(f"{self.path}: cannot open for writing ({exc})") from None
         # Chunks are closed by this class (see _handle), not by the library's size rule.
-        self._writer = Writer(self._file, chunk_size=1 << 40, compression=_COMPRESSION_TYPES[compression],
-                              enable_data_crcs=True)
+        self._writer = Writer(
+            self._file, chunk_size=1 << 40, compression=_COMPRESSION_TYPES[compression], enable_data_crcs=True
+        )
         self._writer.start(profile=PROFILE, library=f"tiltscan recording v{FORMAT_VERSION}")
         self.compression = compression
         self.chunk_bytes = chunk_bytes
@@ -224,7 +247,7 @@ class Recorder:
                     return
                 if self._error is None:
                     self._handle(item)
-            except BaseException as exc:  # noqa: BLE001 - handed to the caller's next call
+            except BaseException as exc:
                 # Raised by the caller's next call; logged now in case no call comes (nothing more is written).
                 logger.warning("%s: recording failed on the writer thread: %s", self.path, exc)
                 self._error = exc
@@ -255,8 +278,10 @@ class Recorder:
             self._pending_bytes += len(data)
             if self._chunk_t0_ns is None:
                 self._chunk_t0_ns = log_ns
-            if (self._pending_bytes >= self.chunk_bytes
-                    or abs(log_ns - self._chunk_t0_ns) >= self.flush_interval_s * 1e9):
+            if (
+                self._pending_bytes >= self.chunk_bytes
+                or abs(log_ns - self._chunk_t0_ns) >= self.flush_interval_s * 1e9
+            ):
                 self._flush_chunk()
 
     def _flush_chunk(self) -> None:

@@ -104,8 +104,9 @@ class FanRenderer:
         if polar.dtype not in (np.uint8, np.float32):
             raise ValueError(f"polar: expected dtype uint8 or float32, got {polar.dtype}")
         src = np.ascontiguousarray(polar)
-        fan = cv2.remap(src, self._maps[0], self._maps[1], cv2.INTER_LINEAR,
-                        borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        fan = cv2.remap(
+            src, self._maps[0], self._maps[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0
+        )
         if fan.dtype != np.uint8:
             fan = np.clip(fan, 0.0, 255.0, out=fan)
             fan = np.rint(fan, out=fan).astype(np.uint8)

@@ -67,11 +67,11 @@ __all__ = [
     "CFAR_FLOOR_DEFAULT",
     "METHODS",
     "FrontierExtractor",
+    "beam_angles_deg",
     "extract_frontier",
+    "first_step_px",
     "frontier_reference",
     "scan_angles_deg",
-    "beam_angles_deg",
-    "first_step_px",
 ]
 
 METHODS = FRONTIER_METHODS  # the config's choices, one list
@@ -91,8 +91,9 @@ _EPS_DEG = 1e-9
 # --------------------------------------------------------------------------------------------
 
 
-def scan_angles_deg(*, angle_min_deg: float = 25.0, angle_max_deg: float = 155.0,
-                    angle_step_deg: float = 1.0) -> np.ndarray:
+def scan_angles_deg(
+    *, angle_min_deg: float = 25.0, angle_max_deg: float = 155.0, angle_step_deg: float = 1.0
+) -> np.ndarray:
     """The scan angles ``angle_min_deg, angle_min_deg + step, ... <= angle_max_deg`` [deg], float64.
 
     Image polar angles (90 deg = boresight, > 90 deg left). The defaults are Algorithm 1's
@@ -106,7 +107,7 @@ def scan_angles_deg(*, angle_min_deg: float = 25.0, angle_max_deg: float = 155.0
         raise ValueError(f"angle_min_deg, angle_max_deg: need 0 <= min <= max <= 180, got {lo}, {hi}")
     if step <= 0.0:
         raise ValueError(f"angle_step_deg: must be > 0, got {step}")
-    n = int(math.floor((hi - lo) / step + _EPS_DEG)) + 1
+    n = math.floor((hi - lo) / step + _EPS_DEG) + 1
     return np.minimum(lo + step * np.arange(n, dtype=np.float64), hi)  # no rounding past the end
 
 
@@ -126,7 +127,7 @@ def first_step_px(min_range_m: float, *, height_px: int, range_max_m: float) -> 
     if min_range_m <= 0.0:
         return 1
     metres_per_px = range_max_m / height_px
-    return max(1, int(math.ceil(min_range_m / metres_per_px - _EPS_PX)))
+    return max(1, math.ceil(min_range_m / metres_per_px - _EPS_PX))
 
 
 def _round_half_up(value: float) -> int:
@@ -206,11 +207,21 @@ def _checked_config(config) -> FrontierConfig:
 # --------------------------------------------------------------------------------------------
 
 
-def frontier_reference(image: np.ndarray, *, threshold: int, angles_deg, range_max_m: float,
-                       min_range_m: float = 0.0, method: str = "threshold", cfar_guard_px: int = 2,
-                       cfar_train_px: int = 10, cfar_scale: float = 3.0,
-                       cfar_floor: int = CFAR_FLOOR_DEFAULT, t_s: float = 0.0,
-                       frame_id: int = 0) -> FrontierPoints:
+def frontier_reference(
+    image: np.ndarray,
+    *,
+    threshold: int,
+    angles_deg,
+    range_max_m: float,
+    min_range_m: float = 0.0,
+    method: str = "threshold",
+    cfar_guard_px: int = 2,
+    cfar_train_px: int = 10,
+    cfar_scale: float = 3.0,
+    cfar_floor: int = CFAR_FLOOR_DEFAULT,
+    t_s: float = 0.0,
+    frame_id: int = 0,
+) -> FrontierPoints:
     """Algorithm 1 as written: for each angle, for r = first step .. H, test one pixel, stop at the first hit.
 
     Plain Python loops, one pixel at a time; the reference for :class:`FrontierExtractor` in the
@@ -336,8 +347,9 @@ def _first_threshold(samples: np.ndarray, n_valid: np.ndarray, threshold: int):
     return hit[rows, k] & (k < n_valid), k
 
 
-def _first_cfar(samples: np.ndarray, n_valid: np.ndarray, *, guard: int, train: int, scale: float,
-                floor: int, soca: bool):
+def _first_cfar(
+    samples: np.ndarray, n_valid: np.ndarray, *, guard: int, train: int, scale: float, floor: int, soca: bool
+):
     """(found, k) of the first CFAR detection on each ray; windows from cumulative sums."""
     n_rays, length = samples.shape
     k = np.arange(length, dtype=np.int64)[None, :]
@@ -363,11 +375,11 @@ def _first_cfar(samples: np.ndarray, n_valid: np.ndarray, *, guard: int, train: 
         if soca:
             lead_mean = lead_sum / lead_n
             lag_mean = lag_sum / lag_n
-            noise = np.where(lead_ok & lag_ok, np.minimum(lead_mean, lag_mean),
-                             np.where(lead_ok, lead_mean, lag_mean))
+            noise = np.where(lead_ok & lag_ok, np.minimum(lead_mean, lag_mean), np.where(lead_ok, lead_mean, lag_mean))
         else:
             noise = (np.where(lead_ok, lead_sum, 0) + np.where(lag_ok, lag_sum, 0)) / (
-                np.where(lead_ok, lead_n, 0) + np.where(lag_ok, lag_n, 0))
+                np.where(lead_ok, lead_n, 0) + np.where(lag_ok, lag_n, 0)
+            )
         detect = in_ray & usable & (samples >= floor) & (samples > scale * noise)
     first = np.argmax(detect, axis=1)
     return detect[np.arange(n_rays), first], first
@@ -384,13 +396,20 @@ class FrontierExtractor:
     last ``step``/``extract`` [ms], including smoothing and (on a new image shape) the table build.
     """
 
-    def __init__(self, config: FrontierConfig | None = None, *, angles_deg=None,
-                 clip_to_aperture: bool = True, cfar_floor: int = CFAR_FLOOR_DEFAULT) -> None:
+    def __init__(
+        self,
+        config: FrontierConfig | None = None,
+        *,
+        angles_deg=None,
+        clip_to_aperture: bool = True,
+        cfar_floor: int = CFAR_FLOOR_DEFAULT,
+    ) -> None:
         self._config = _checked_config(config)
         c = self._config
         if angles_deg is None:
-            angles = scan_angles_deg(angle_min_deg=c.angle_min_deg, angle_max_deg=c.angle_max_deg,
-                                     angle_step_deg=c.angle_step_deg)
+            angles = scan_angles_deg(
+                angle_min_deg=c.angle_min_deg, angle_max_deg=c.angle_max_deg, angle_step_deg=c.angle_step_deg
+            )
             angles.setflags(write=False)
         else:
             angles = _check_angles(angles_deg)
@@ -429,11 +448,19 @@ class FrontierExtractor:
             raise ValueError(f"frame: expected SonarFrame, got {type(frame).__name__}")
         b = frame.spec.bearings_rad
         hfov_rad = 2.0 * max(abs(float(b[0])), abs(float(b[-1])))
-        return self.extract(frame.image, range_max_m=frame.spec.range_max_m, hfov_rad=hfov_rad,
-                            t_s=frame.t_s, frame_id=frame.frame_id)
+        return self.extract(
+            frame.image, range_max_m=frame.spec.range_max_m, hfov_rad=hfov_rad, t_s=frame.t_s, frame_id=frame.frame_id
+        )
 
-    def extract(self, image: np.ndarray, *, range_max_m: float, hfov_rad: float | None = None,
-                t_s: float = 0.0, frame_id: int = 0) -> FrontierPoints:
+    def extract(
+        self,
+        image: np.ndarray,
+        *,
+        range_max_m: float,
+        hfov_rad: float | None = None,
+        t_s: float = 0.0,
+        frame_id: int = 0,
+    ) -> FrontierPoints:
         """The frontier of a fan image (H x W uint8, apex at (W/2, H-1), R_max = ``range_max_m``).
 
         ``hfov_rad`` is the fan's full horizontal aperture [rad], used to clip the scan angles
@@ -462,8 +489,15 @@ class FrontierExtractor:
                 found, first = _first_threshold(samples, table.n_valid, c.threshold)
             else:
                 guard, train, scale, floor = self._cfar
-                found, first = _first_cfar(samples, table.n_valid, guard=guard, train=train,
-                                           scale=scale, floor=floor, soca=c.method == "soca_cfar")
+                found, first = _first_cfar(
+                    samples,
+                    table.n_valid,
+                    guard=guard,
+                    train=train,
+                    scale=scale,
+                    floor=floor,
+                    soca=c.method == "soca_cfar",
+                )
         rays = np.flatnonzero(found)
         k = first[rays]
         y_px, x_px = np.divmod(flat_index[rays, k], w)
@@ -480,9 +514,17 @@ class FrontierExtractor:
         return points
 
 
-def extract_frontier(image: np.ndarray, *, range_max_m: float, config: FrontierConfig | None = None,
-                     hfov_rad: float | None = None, angles_deg=None, cfar_floor: int = CFAR_FLOOR_DEFAULT,
-                     t_s: float = 0.0, frame_id: int = 0) -> FrontierPoints:
+def extract_frontier(
+    image: np.ndarray,
+    *,
+    range_max_m: float,
+    config: FrontierConfig | None = None,
+    hfov_rad: float | None = None,
+    angles_deg=None,
+    cfar_floor: int = CFAR_FLOOR_DEFAULT,
+    t_s: float = 0.0,
+    frame_id: int = 0,
+) -> FrontierPoints:
     """One-shot :meth:`FrontierExtractor.extract` (the ray tables are cached across calls)."""
     extractor = FrontierExtractor(config, angles_deg=angles_deg, cfar_floor=cfar_floor)
     return extractor.extract(image, range_max_m=range_max_m, hfov_rad=hfov_rad, t_s=t_s, frame_id=frame_id)

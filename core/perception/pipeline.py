@@ -68,8 +68,14 @@ class Perception:
             return PerceptionResult(frame.t_s, frontier, drop_reason=projection.drop_reason, timings_ms=timings)
         delta = self.map.add(world, t_s=frame.t_s, intensity=frontier.intensity)
         timings["map"] = 1e3 * (time.perf_counter() - t2)
-        return PerceptionResult(frame.t_s, frontier, world_points_m=world, cloud_delta=delta,
-                                removed=self.map.last_removed, timings_ms=timings)
+        return PerceptionResult(
+            frame.t_s,
+            frontier,
+            world_points_m=world,
+            cloud_delta=delta,
+            removed=self.map.last_removed,
+            timings_ms=timings,
+        )
 
     def cloud(self) -> Cloud:
         """The whole filtered cloud."""

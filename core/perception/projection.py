@@ -34,7 +34,14 @@ from core.config import PanTiltConfig, SyncConfig
 from core.geometry import quat_normalize, quat_to_matrix, sonar_pose, transform_points
 from core.types import FrontierPoints, Odometry, ProjectionResult, TiltAngle
 
-__all__ = ["PoseHistory", "TiltHistory", "frontier_to_sonar", "nearest_horizontal_elevation", "Projector", "projection_reference"]
+__all__ = [
+    "PoseHistory",
+    "Projector",
+    "TiltHistory",
+    "frontier_to_sonar",
+    "nearest_horizontal_elevation",
+    "projection_reference",
+]
 
 
 def _slerp(q0: np.ndarray, q1: np.ndarray, a: float) -> np.ndarray:
@@ -133,10 +140,8 @@ class PoseHistory(_History):
         det = sw * swtt - swt * swt
         wp = (w[:, None] * positions).sum(axis=0)
         wtp = ((w * dt)[:, None] * positions).sum(axis=0)
-        if det <= 1e-12 * max(sw * swtt, 1e-300):
-            position = wp / sw
-        else:
-            position = (swtt * wp - swt * wtp) / det
+        degenerate = det <= 1e-12 * max(sw * swtt, 1e-300)  # all samples at one time: the weighted mean
+        position = wp / sw if degenerate else (swtt * wp - swt * wtp) / det
         return position, quat_normalize(q)
 
 
@@ -167,7 +172,9 @@ def frontier_to_sonar(points: FrontierPoints, *, elevation_rad: float = 0.0) -> 
     plane, the paper's z = z0)."""
     r, b = points.range_m, points.bearing_rad
     ce = math.cos(elevation_rad)
-    return np.column_stack([r * ce * np.cos(b), r * ce * np.sin(b), np.full_like(r, r.dtype.type(0)) + r * math.sin(elevation_rad)])
+    return np.column_stack(
+        [r * ce * np.cos(b), r * ce * np.sin(b), np.full_like(r, r.dtype.type(0)) + r * math.sin(elevation_rad)]
+    )
 
 
 def nearest_horizontal_elevation(sonar_quat_wxyz, *, vfov_rad: float) -> float:
@@ -255,7 +262,9 @@ class Projector:
         return sum(self.dropped.values())
 
 
-def projection_reference(points: FrontierPoints, history: PoseHistory, tilt_rad: float, mount_m, offset_m) -> np.ndarray:
+def projection_reference(
+    points: FrontierPoints, history: PoseHistory, tilt_rad: float, mount_m, offset_m
+) -> np.ndarray:
     """The projection written out per point, as the paper states it: the base pose smoothed by a
     Python loop over the odometry window (Gaussian weights, local-linear fit), then for each point
     eq. 6 (polar to S) and eq. 7-9 (S to W through the tilt and the base rotation). The reference of the
@@ -264,7 +273,7 @@ def projection_reference(points: FrontierPoints, history: PoseHistory, tilt_rad:
     times, ps, qs = list(history.t), list(history.p), list(history.q)
     sw = swt = swtt = 0.0
     wp, wtp = [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]
-    for t, p in zip(times, ps):
+    for t, p in zip(times, ps, strict=True):
         dt = t - t_s
         if abs(dt) > 3.0 * history.sigma_s:
             continue

@@ -42,6 +42,7 @@ Method (our choices; the paper only says "by fitting the point cloud data"):
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass, field
 
@@ -146,8 +147,9 @@ def _taubin(xy: np.ndarray) -> tuple[np.ndarray, float] | None:
     return center, math.sqrt(disc) / (2.0 * abs(a))
 
 
-def _geometric(xy: np.ndarray, center: np.ndarray, radius: float, *, loss: str = "linear",
-               f_scale: float = 1.0) -> tuple[np.ndarray, float]:
+def _geometric(
+    xy: np.ndarray, center: np.ndarray, radius: float, *, loss: str = "linear", f_scale: float = 1.0
+) -> tuple[np.ndarray, float]:
     """Geometric least squares: minimise sum rho((|p - c| - r)^2) over (c, r)."""
     ref = xy.mean(axis=0)  # solve in coordinates centred on the data (conditioning)
     p = xy - ref
@@ -161,8 +163,18 @@ def _geometric(xy: np.ndarray, center: np.ndarray, radius: float, *, loss: str =
         return np.column_stack([-dx / dist, -dy / dist, -np.ones(len(p))])
 
     x0 = np.array([center[0] - ref[0], center[1] - ref[1], radius], dtype=np.float64)
-    sol = least_squares(residual, x0, jac=jacobian, method="trf" if loss != "linear" else "lm",
-                        loss=loss, f_scale=f_scale, xtol=1e-15, ftol=1e-15, gtol=1e-15, max_nfev=200)
+    sol = least_squares(
+        residual,
+        x0,
+        jac=jacobian,
+        method="trf" if loss != "linear" else "lm",
+        loss=loss,
+        f_scale=f_scale,
+        xtol=1e-15,
+        ftol=1e-15,
+        gtol=1e-15,
+        max_nfev=200,
+    )
     x = sol.x
     return np.array([x[0] + ref[0], x[1] + ref[1]]), float(abs(x[2]))
 
@@ -205,8 +217,14 @@ def _arc_deg(xy: np.ndarray, center: np.ndarray) -> float:
     return math.degrees(2.0 * math.pi - float(gaps.max()))
 
 
-def fit_circle_ransac(xy, *, inlier_tol_m: float = 0.08, radius_range_m=(0.2, 3.0), iterations: int = 400,
-                      seed: int | np.random.Generator = 0):
+def fit_circle_ransac(
+    xy,
+    *,
+    inlier_tol_m: float = 0.08,
+    radius_range_m=(0.2, 3.0),
+    iterations: int = 400,
+    seed: int | np.random.Generator = 0,
+):
     """Robust circle in planar points ``xy`` (N, 2) [m]: RANSAC on three-point circles (MSAC score,
     radius within ``radius_range_m``), then Taubin and geometric least-squares refits of the
     consensus set. Returns ``(center (2,), radius, inlier mask (N,))`` or None when no circle in
@@ -231,7 +249,7 @@ def fit_circle_ransac(xy, *, inlier_tol_m: float = 0.08, radius_range_m=(0.2, 3.
     centers, radii = centers[ok], radii[ok]
     best_cost, best = math.inf, None
     for start in range(0, len(radii), 128):  # bounded memory: 128 hypotheses x scoring points
-        c, r = centers[start:start + 128], radii[start:start + 128]
+        c, r = centers[start : start + 128], radii[start : start + 128]
         res = np.abs(np.hypot(ps[None, :, 0] - c[:, None, 0], ps[None, :, 1] - c[:, None, 1]) - r[:, None])
         cost = np.minimum(res, tol) ** 2
         cost = cost.sum(axis=1)
@@ -289,11 +307,26 @@ def _weighted_median(values: np.ndarray, weights: np.ndarray) -> float:
     return float(v[np.searchsorted(c, 0.5 * c[-1])])
 
 
-def _slice_circles(points: np.ndarray, z_mid: float, *, lo: float, hi: float, tol: float, min_points: int,
-                   eps: float, min_arc: float, max_inside: float, iterations: int, rng) -> list[SliceCircle]:
+def _slice_circles(
+    points: np.ndarray,
+    z_mid: float,
+    *,
+    lo: float,
+    hi: float,
+    tol: float,
+    min_points: int,
+    eps: float,
+    min_arc: float,
+    max_inside: float,
+    iterations: int,
+    rng,
+) -> list[SliceCircle]:
     xy0 = np.column_stack([points[:, 0], points[:, 1], np.zeros(len(points))])
-    labels = np.asarray(o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xy0)).cluster_dbscan(
-        eps=eps, min_points=min(5, min_points), print_progress=False))
+    labels = np.asarray(
+        o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xy0)).cluster_dbscan(
+            eps=eps, min_points=min(5, min_points), print_progress=False
+        )
+    )
     out = []
     for label in range(int(labels.max()) + 1 if len(labels) else 0):
         cluster = points[labels == label]
@@ -306,8 +339,9 @@ def _slice_circles(points: np.ndarray, z_mid: float, *, lo: float, hi: float, to
         for _ in range(_MAX_CIRCLES_PER_CLUSTER):
             if len(remaining) < min_points:
                 break
-            fit = fit_circle_ransac(remaining[:, :2], inlier_tol_m=tol, radius_range_m=(lo, hi),
-                                    iterations=iterations, seed=rng)
+            fit = fit_circle_ransac(
+                remaining[:, :2], inlier_tol_m=tol, radius_range_m=(lo, hi), iterations=iterations, seed=rng
+            )
             if fit is None:
                 break
             center, radius, inl = fit
@@ -318,20 +352,34 @@ def _slice_circles(points: np.ndarray, z_mid: float, *, lo: float, hi: float, to
             if n_in < min_points or arc < min_arc or inside > max_inside * n_in:
                 break
             res = dist[inl] - radius
-            out.append(SliceCircle(z_m=z_mid, center_m=center, radius_m=radius, inliers=n_in, arc_deg=arc,
-                                   rms_m=float(np.sqrt(np.mean(res * res))), points_m=remaining[inl]))
+            out.append(
+                SliceCircle(
+                    z_m=z_mid,
+                    center_m=center,
+                    radius_m=radius,
+                    inliers=n_in,
+                    arc_deg=arc,
+                    rms_m=float(np.sqrt(np.mean(res * res))),
+                    points_m=remaining[inl],
+                )
+            )
             remaining = remaining[~inl & (dist >= radius - 2.0 * tol)]
     return out
 
 
-def _merge(circles: list[SliceCircle], *, merge_distance: float, tol: float, min_slices: int,
-           lo: float, hi: float) -> list[Structure]:
+def _merge(
+    circles: list[SliceCircle], *, merge_distance: float, tol: float, min_slices: int, lo: float, hi: float
+) -> list[Structure]:
     if not circles:
         return []
     centers = np.array([c.center_m for c in circles])
     pairs = cKDTree(centers).query_pairs(merge_distance, output_type="ndarray")
     n = len(circles)
-    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n)) if len(pairs) else coo_matrix((n, n))
+    graph = (
+        coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+        if len(pairs)
+        else coo_matrix((n, n))
+    )
     _, group = connected_components(graph, directed=False)
     out = []
     for g in np.unique(group):
@@ -347,7 +395,7 @@ def _merge(circles: list[SliceCircle], *, merge_distance: float, tol: float, min
         c_dev = np.hypot(*(c - c_med).T)
         c_mad = 1.4826 * float(np.median(c_dev))
         keep = (np.abs(r - r_med) <= max(3.0 * r_mad, tol)) & (c_dev <= max(3.0 * c_mad, tol))
-        kept = [m for m, k in zip(members, keep) if k]
+        kept = [m for m, k in zip(members, keep, strict=True) if k]
         if len(kept) < min_slices:
             continue
         pts = np.concatenate([m.points_m for m in kept])
@@ -358,17 +406,19 @@ def _merge(circles: list[SliceCircle], *, merge_distance: float, tol: float, min
             continue
         res = np.hypot(pts[:, 0] - center[0], pts[:, 1] - center[1]) - radius
         inl = np.abs(res) < tol
-        out.append(Structure(
-            center_m=center,
-            diameter_m=2.0 * radius,
-            inliers=int(inl.sum()),
-            slices=len(kept),
-            z_min_m=float(pts[inl, 2].min()) if inl.any() else float(pts[:, 2].min()),
-            z_max_m=float(pts[inl, 2].max()) if inl.any() else float(pts[:, 2].max()),
-            diameter_spread_m=2.0 * 1.4826 * float(np.median(np.abs(rk - np.median(rk)))),
-            rms_m=float(np.sqrt(np.mean(res[inl] ** 2))) if inl.any() else float("nan"),
-            slice_circles=tuple(kept),
-        ))
+        out.append(
+            Structure(
+                center_m=center,
+                diameter_m=2.0 * radius,
+                inliers=int(inl.sum()),
+                slices=len(kept),
+                z_min_m=float(pts[inl, 2].min()) if inl.any() else float(pts[:, 2].min()),
+                z_max_m=float(pts[inl, 2].max()) if inl.any() else float(pts[:, 2].max()),
+                diameter_spread_m=2.0 * 1.4826 * float(np.median(np.abs(rk - np.median(rk)))),
+                rms_m=float(np.sqrt(np.mean(res[inl] ** 2))) if inl.any() else float("nan"),
+                slice_circles=tuple(kept),
+            )
+        )
     return out
 
 
@@ -390,15 +440,27 @@ def order_along_line(structures) -> list[Structure]:
 def spacings(structures) -> list[float]:
     """Centre-to-centre distances [m] (plan view) between neighbours along the principal line."""
     ordered = order_along_line(structures)
-    return [float(np.hypot(*(np.asarray(b.center_m[:2]) - np.asarray(a.center_m[:2]))))
-            for a, b in zip(ordered[:-1], ordered[1:])]
+    return [
+        float(np.hypot(*(np.asarray(b.center_m[:2]) - np.asarray(a.center_m[:2]))))
+        for a, b in itertools.pairwise(ordered)
+    ]
 
 
-def fit_vertical_cylinders(points_m, *, slice_m: float = 0.5, min_points: int = 20, radius_range_m=(0.2, 3.0),
-                           seed: int = 0, cluster_eps_m: float = 0.3, inlier_tol_m: float = 0.08,
-                           min_arc_deg: float = 45.0, max_inside_fraction: float = 0.25,
-                           merge_distance_m: float = 0.6, min_slices: int = 2,
-                           ransac_iterations: int = 400) -> list[Structure]:
+def fit_vertical_cylinders(
+    points_m,
+    *,
+    slice_m: float = 0.5,
+    min_points: int = 20,
+    radius_range_m=(0.2, 3.0),
+    seed: int = 0,
+    cluster_eps_m: float = 0.3,
+    inlier_tol_m: float = 0.08,
+    min_arc_deg: float = 45.0,
+    max_inside_fraction: float = 0.25,
+    merge_distance_m: float = 0.6,
+    min_slices: int = 2,
+    ransac_iterations: int = 400,
+) -> list[Structure]:
     """Vertical cylinders in a world cloud ``points_m`` (N, 3) [m] (z up), ordered along their
     principal line. See the module docstring for the method and the meaning of each option:
     ``slice_m`` slice thickness [m]; ``min_points`` inliers per slice circle; ``radius_range_m``
@@ -421,7 +483,7 @@ def fit_vertical_cylinders(points_m, *, slice_m: float = 0.5, min_points: int = 
     tol = _positive("inlier_tol_m", inlier_tol_m)
     if not 0.0 <= float(min_arc_deg) <= 360.0:
         raise ValueError(f"min_arc_deg: must be within 0 .. 360, got {min_arc_deg!r}")
-    if not 0.0 <= float(max_inside_fraction) or not math.isfinite(float(max_inside_fraction)):
+    if not float(max_inside_fraction) >= 0.0 or not math.isfinite(float(max_inside_fraction)):
         raise ValueError(f"max_inside_fraction: must be finite and >= 0, got {max_inside_fraction!r}")
     merge = _positive("merge_distance_m", merge_distance_m)
     min_slices = _count("min_slices", min_slices, 1)
@@ -440,9 +502,19 @@ def fit_vertical_cylinders(points_m, *, slice_m: float = 0.5, min_points: int = 
         if len(part) < min_points:
             continue
         z_mid = (float(idx[part[0]]) + 0.5) * slice_m
-        circles += _slice_circles(pts[part], z_mid, lo=lo, hi=hi, tol=tol, min_points=min_points, eps=eps,
-                                  min_arc=float(min_arc_deg), max_inside=float(max_inside_fraction),
-                                  iterations=iterations, rng=rng)
+        circles += _slice_circles(
+            pts[part],
+            z_mid,
+            lo=lo,
+            hi=hi,
+            tol=tol,
+            min_points=min_points,
+            eps=eps,
+            min_arc=float(min_arc_deg),
+            max_inside=float(max_inside_fraction),
+            iterations=iterations,
+            rng=rng,
+        )
     structures = _merge(circles, merge_distance=merge, tol=tol, min_slices=min_slices, lo=lo, hi=hi)
     return order_along_line(structures)
 

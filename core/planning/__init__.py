@@ -13,4 +13,4 @@ from core.planning.ego import EgoPlanner, PlanResult
 from core.planning.occupancy import Occupancy
 from core.planning.replan import Planner
 
-__all__ = ["AStarResult", "astar", "UniformBSpline", "EgoPlanner", "PlanResult", "Occupancy", "Planner"]
+__all__ = ["AStarResult", "EgoPlanner", "Occupancy", "PlanResult", "Planner", "UniformBSpline", "astar"]

@@ -25,9 +25,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from core.types import as_array
-
 from core.planning.occupancy import BLOCKED, Occupancy
+from core.types import as_array
 
 __all__ = ["AStarResult", "astar"]
 
@@ -51,12 +50,21 @@ def _point(name: str, value) -> np.ndarray:
     return np.array(as_array(name, value, (3,)))
 
 
-def astar(occupancy: Occupancy, start_m, goal_m, *, max_nodes: int = 30000, time_budget_ms: float | None = 30.0,
-          heuristic_weight: float = 1.0, near_cost: float = 0.0) -> AStarResult:
+def astar(
+    occupancy: Occupancy,
+    start_m,
+    goal_m,
+    *,
+    max_nodes: int = 30000,
+    time_budget_ms: float | None = 30.0,
+    heuristic_weight: float = 1.0,
+    near_cost: float = 0.0,
+) -> AStarResult:
     """Search a free path from ``start_m`` to ``goal_m`` (each (3,) in W, inside the map).
     ``time_budget_ms`` None: no wall-time budget, only ``max_nodes`` (a result that depends on
-    the inputs alone, not on the machine's load). ``near_cost`` > 0 makes a move into a cell of the occupancy's near layer cost
-    ``1 + near_cost`` times its length, so that paths avoid slots barely wider than a cell."""
+    the inputs alone, not on the machine's load). ``near_cost`` > 0 makes a move into a cell of
+    the occupancy's near layer cost ``1 + near_cost`` times its length, so that paths avoid slots
+    barely wider than a cell."""
     t_start = time.perf_counter()
     start = _point("start_m", start_m)
     goal = _point("goal_m", goal_m)
@@ -129,7 +137,9 @@ def astar(occupancy: Occupancy, start_m, goal_m, *, max_nodes: int = 30000, time
             c = cls[n]
             if c == 2 or n in closed:
                 continue
-            if sides and (cls[cur + sides[0]] == 2 or cls[cur + sides[1]] == 2 or (len(sides) == 3 and cls[cur + sides[2]] == 2)):
+            if sides and (
+                cls[cur + sides[0]] == 2 or cls[cur + sides[1]] == 2 or (len(sides) == 3 and cls[cur + sides[2]] == 2)
+            ):
                 continue
             ng = gc + (near_cost_step if c else cost)
             old = g_score.get(n)

@@ -36,11 +36,11 @@ from core.types import as_array
 __all__ = [
     "BASIS",
     "UniformBSpline",
-    "evaluate",
-    "segment_weights",
     "boundary_control_points",
-    "fit",
     "control_point_derivatives",
+    "evaluate",
+    "fit",
+    "segment_weights",
 ]
 
 
@@ -98,8 +98,16 @@ def boundary_control_points(position_m, velocity_m_s, acceleration_m_s2, dt_s: f
     return np.stack([q1 - dt * v + dt * dt * a / 2.0, q1, q1 + dt * v + dt * dt * a / 2.0])
 
 
-def fit(samples_m, dt_s: float, *, start_velocity_m_s=(0.0, 0.0, 0.0), start_acceleration_m_s2=(0.0, 0.0, 0.0),
-        end_velocity_m_s=(0.0, 0.0, 0.0), end_acceleration_m_s2=(0.0, 0.0, 0.0), boundary_weight: float = 100.0) -> np.ndarray:
+def fit(
+    samples_m,
+    dt_s: float,
+    *,
+    start_velocity_m_s=(0.0, 0.0, 0.0),
+    start_acceleration_m_s2=(0.0, 0.0, 0.0),
+    end_velocity_m_s=(0.0, 0.0, 0.0),
+    end_acceleration_m_s2=(0.0, 0.0, 0.0),
+    boundary_weight: float = 100.0,
+) -> np.ndarray:
     """Control points (K + 2, 3) of the curve through ``samples_m`` (K >= 2, 3) taken at times
     ``k * dt_s``, with the given velocity and acceleration at both ends.
 
@@ -138,8 +146,8 @@ def fit(samples_m, dt_s: float, *, start_velocity_m_s=(0.0, 0.0, 0.0), start_acc
     b[k + 3] = ae
     w[k:] = boundary_weight
     # scale derivative rows to position units so that the weights mean the same thing
-    w[k:k + 4:2] *= dt
-    w[k + 1:k + 4:2] *= dt * dt
+    w[k : k + 4 : 2] *= dt
+    w[k + 1 : k + 4 : 2] *= dt * dt
     sol, *_ = np.linalg.lstsq(a * w[:, None], b * w[:, None], rcond=None)
     return sol
 

@@ -154,8 +154,17 @@ def trapezoid_profile(distance_m: float, v_start_m_s: float, v_max_m_s: float, a
     return total, s_of_t
 
 
-def lbfgs(fun, x0: np.ndarray, *, max_iterations: int, memory: int = 8, first_step: float = 0.1,
-          gtol: float = 1e-7, ftol: float = 1e-10, inverse_hessian0=None) -> tuple[np.ndarray, int, int]:
+def lbfgs(
+    fun,
+    x0: np.ndarray,
+    *,
+    max_iterations: int,
+    memory: int = 8,
+    first_step: float = 0.1,
+    gtol: float = 1e-7,
+    ftol: float = 1e-10,
+    inverse_hessian0=None,
+) -> tuple[np.ndarray, int, int]:
     """Minimise ``fun(x) -> (f, grad)`` from ``x0`` with limited-memory BFGS (Nocedal & Wright,
     Numerical Optimization, Algorithm 7.4/7.5: the two-loop recursion) and a backtracking Armijo
     line search; a pair (s, y) is kept only when s.y > 0, so the implied Hessian stays positive
@@ -178,7 +187,7 @@ def lbfgs(fun, x0: np.ndarray, *, max_iterations: int, memory: int = 8, first_st
             break
         q = g.copy()
         alphas = []
-        for s, y, rho in zip(reversed(s_hist), reversed(y_hist), reversed(rho_hist)):
+        for s, y, rho in zip(reversed(s_hist), reversed(y_hist), reversed(rho_hist), strict=True):
             a = rho * float(s @ q)
             q -= a * y
             alphas.append(a)
@@ -188,15 +197,18 @@ def lbfgs(fun, x0: np.ndarray, *, max_iterations: int, memory: int = 8, first_st
             q *= float(s_hist[-1] @ y_hist[-1]) / float(y_hist[-1] @ y_hist[-1])
         else:
             q *= min(1.0, first_step / max(float(np.linalg.norm(g)), 1e-300))
-        for s, y, rho, a in zip(s_hist, y_hist, rho_hist, reversed(alphas)):
+        for s, y, rho, a in zip(s_hist, y_hist, rho_hist, reversed(alphas), strict=True):
             b = rho * float(y @ q)
             q += (a - b) * s
         d = -q
         slope = float(g @ d)
         if slope >= 0.0:  # not a descent direction: restart from steepest descent
             s_hist.clear(), y_hist.clear(), rho_hist.clear()
-            d = -(inverse_hessian0(g) if inverse_hessian0 is not None else
-                  g * min(1.0, first_step / max(float(np.linalg.norm(g)), 1e-300)))
+            d = -(
+                inverse_hessian0(g)
+                if inverse_hessian0 is not None
+                else g * min(1.0, first_step / max(float(np.linalg.norm(g)), 1e-300))
+            )
             slope = float(g @ d)
         step = 1.0
         while True:
@@ -237,7 +249,7 @@ def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
     d = np.diff(np.concatenate([[0], mask.astype(np.int8), [0]]))
     starts = np.flatnonzero(d == 1)
     ends = np.flatnonzero(d == -1) - 1
-    return list(zip(starts.tolist(), ends.tolist()))
+    return list(zip(starts.tolist(), ends.tolist(), strict=True))
 
 
 class EgoPlanner:
@@ -258,8 +270,16 @@ class EgoPlanner:
 
     # -- public --------------------------------------------------------------------------------
 
-    def plan(self, *, start_m, goal_m, start_velocity_m_s=(0.0, 0.0, 0.0), start_acceleration_m_s2=(0.0, 0.0, 0.0),
-             t0_s: float = 0.0, yaw0_rad: float = 0.0) -> PlanResult:
+    def plan(
+        self,
+        *,
+        start_m,
+        goal_m,
+        start_velocity_m_s=(0.0, 0.0, 0.0),
+        start_acceleration_m_s2=(0.0, 0.0, 0.0),
+        t0_s: float = 0.0,
+        yaw0_rad: float = 0.0,
+    ) -> PlanResult:
         """Plan from the start state to rest at ``goal_m`` (all (3,) in W; the trajectory starts at
         ``t0_s``, ``yaw0_rad`` is held until the vehicle moves). Raises ValueError for non-finite
         input or a start or goal outside the map; returns ``ok=False`` with a reason when no safe
@@ -275,19 +295,34 @@ class EgoPlanner:
         occ = self.occupancy
         inside = occ.contains(np.stack([start, goal]))
         if not inside[0]:
-            raise ValueError(f"start_m: {start.tolist()} lies outside the planner's map "
-                             f"{occ.origin_m.tolist()} .. {occ.upper_m.tolist()}")
+            raise ValueError(
+                f"start_m: {start.tolist()} lies outside the planner's map "
+                f"{occ.origin_m.tolist()} .. {occ.upper_m.tolist()}"
+            )
         if not inside[1]:
-            raise ValueError(f"goal_m: {goal.tolist()} lies outside the planner's map "
-                             f"{occ.origin_m.tolist()} .. {occ.upper_m.tolist()}")
+            raise ValueError(
+                f"goal_m: {goal.tolist()} lies outside the planner's map "
+                f"{occ.origin_m.tolist()} .. {occ.upper_m.tolist()}"
+            )
         cfg = self.config
         v0 = _clip_norm(v0, cfg.max_vel_m_s)
         a0 = _clip_norm(a0, cfg.max_acc_m_s2)
         self._deadline = t_start + cfg.plan_time_budget_ms / 1e3 if cfg.wall_budgets else math.inf
         self._guides = []
-        stats = {"rounds": 0, "astar_calls": 0, "astar_expanded": 0, "astar_ms": 0.0, "iterations": 0,
-                 "optimise_ms": 0.0, "pairs": 0, "reallocations": 0, "time_ratio": 1.0,
-                 "start_velocity_scaled": False, "fallback": False, "escalation": 1.0}
+        stats = {
+            "rounds": 0,
+            "astar_calls": 0,
+            "astar_expanded": 0,
+            "astar_ms": 0.0,
+            "iterations": 0,
+            "optimise_ms": 0.0,
+            "pairs": 0,
+            "reallocations": 0,
+            "time_ratio": 1.0,
+            "start_velocity_scaled": False,
+            "fallback": False,
+            "escalation": 1.0,
+        }
 
         def done(ok: bool, traj, reason: str = "") -> PlanResult:
             return PlanResult(ok, traj, reason, 1e3 * (time.perf_counter() - t_start), stats, tuple(self._guides))
@@ -320,8 +355,16 @@ class EgoPlanner:
         traj = Trajectory(q, dt, t0_s, yaw0_rad=yaw0_rad, yaw_min_speed_m_s=cfg.yaw_min_speed_m_s)
         return done(True, traj)
 
-    def straight(self, *, start_m, goal_m, start_velocity_m_s=(0.0, 0.0, 0.0), start_acceleration_m_s2=(0.0, 0.0, 0.0),
-                 t0_s: float = 0.0, yaw0_rad: float = 0.0) -> Trajectory:
+    def straight(
+        self,
+        *,
+        start_m,
+        goal_m,
+        start_velocity_m_s=(0.0, 0.0, 0.0),
+        start_acceleration_m_s2=(0.0, 0.0, 0.0),
+        t0_s: float = 0.0,
+        yaw0_rad: float = 0.0,
+    ) -> Trajectory:
         """The initial trajectory only (straight, timed, within the limits; no obstacle check):
         what a short escape move out of the inflation uses."""
         start = _vec("start_m", start_m)
@@ -345,7 +388,7 @@ class EgoPlanner:
         direction = (path[1] - path[0]) / seg[0] if seg[0] > 0 else np.zeros(3)
         total, s_of_t = trapezoid_profile(length, float(v0 @ direction), vmax, amax)
         dt_nominal = cfg.control_point_spacing_m / cfg.max_vel_m_s
-        n_seg = max(MIN_SEGMENTS, int(math.ceil(total / dt_nominal - 1e-9)))
+        n_seg = max(MIN_SEGMENTS, math.ceil(total / dt_nominal - 1e-9))
         dt = max(total, 1e-3) / n_seg
         samples = _along_polyline(path, s_of_t(np.arange(n_seg + 1) * dt))
         q = bspline.fit(samples, dt, start_velocity_m_s=v0, start_acceleration_m_s2=a0)
@@ -407,9 +450,12 @@ class EgoPlanner:
             if added == 0 and not pairs[0]:
                 return None, "collision near the fixed start or end control points"
             if time.perf_counter() > self._deadline:
-                return None, f"plan time budget of {cfg.plan_time_budget_ms:g} ms exhausted after {stats['rounds']} rounds"
+                return (
+                    None,
+                    f"plan time budget of {cfg.plan_time_budget_ms:g} ms exhausted after {stats['rounds']} rounds",
+                )
             stats["rounds"] += 1
-            stats["escalation"] = min(escalation0 * COLLISION_ESCALATION ** round_in_loop, MAX_ESCALATION)
+            stats["escalation"] = min(escalation0 * COLLISION_ESCALATION**round_in_loop, MAX_ESCALATION)
             q = self._optimise(q, dt, pairs, stats, escalation=stats["escalation"])
         return None, f"collisions left after {stats['rounds']} optimisation rounds"
 
@@ -421,9 +467,15 @@ class EgoPlanner:
         cfg = self.config
         w = cfg.astar_heuristic_weight
         for near_cost, weight in ((cfg.astar_near_cost, w), (cfg.astar_near_cost, 3.0 * w)):
-            guide = astar(self.occupancy, a_pt, b_pt, max_nodes=cfg.astar_max_nodes,
-                          time_budget_ms=cfg.astar_time_budget_ms if cfg.wall_budgets else None,
-                          heuristic_weight=weight, near_cost=near_cost)
+            guide = astar(
+                self.occupancy,
+                a_pt,
+                b_pt,
+                max_nodes=cfg.astar_max_nodes,
+                time_budget_ms=cfg.astar_time_budget_ms if cfg.wall_budgets else None,
+                heuristic_weight=weight,
+                near_cost=near_cost,
+            )
             stats["astar_calls"] += 1
             stats["astar_expanded"] += guide.expanded
             stats["astar_ms"] += guide.elapsed_ms
@@ -434,7 +486,6 @@ class EgoPlanner:
         return guide
 
     def _add_pairs(self, q, a_pt, b_pt, seg_a, seg_b, pairs, stats) -> tuple[int, str]:
-        cfg = self.config
         occ = self.occupancy
         guide = self._guide(a_pt, b_pt, stats)
         if not guide.ok:
@@ -529,7 +580,7 @@ class EgoPlanner:
         spacing = self.occupancy.resolution_m / 2.0
         step = np.linalg.norm(np.diff(q, axis=0), axis=1)  # |dQ_j|, j = 0 .. m-2
         longest = float(step.max())
-        n = max(2, int(math.ceil(longest / spacing)))
+        n = max(2, math.ceil(longest / spacing))
         w = self._weights(n)
         window = q[np.arange(n_seg)[:, None] + np.arange(4)]  # (S, 4, 3)
         pts = np.einsum("uk,skd->sud", w, window).reshape(-1, 3)
@@ -554,7 +605,7 @@ class EgoPlanner:
             rows = np.arange(m - 3)
             for k, c in enumerate((-1.0, 3.0, -3.0, 1.0)):
                 d[rows, rows + k] = c
-            h = 2.0 * ks * (d.T @ d)[3:m - 3, 3:m - 3] + shift * np.eye(m - 6)
+            h = 2.0 * ks * (d.T @ d)[3 : m - 3, 3 : m - 3] + shift * np.eye(m - 6)
             inv = np.linalg.inv(h)
             if len(self._precond_cache) > 64:
                 self._precond_cache.clear()
@@ -579,9 +630,13 @@ class EgoPlanner:
         window = q[np.arange(n_seg)[:, None] + np.arange(4)]  # (S, 4, 3)
         coef = np.einsum("pk,skd->spd", bspline.BASIS, window) / dt  # position coefficients of u^p
         c0, c1, c2 = coef[:, 1], 2.0 * coef[:, 2], 3.0 * coef[:, 3]  # velocity = c0 + c1 u + c2 u^2
-        e = [np.einsum("sd,sd->s", c0, c0), 2.0 * np.einsum("sd,sd->s", c0, c1),
-             np.einsum("sd,sd->s", c1, c1) + 2.0 * np.einsum("sd,sd->s", c0, c2),
-             2.0 * np.einsum("sd,sd->s", c1, c2), np.einsum("sd,sd->s", c2, c2)]
+        e = [
+            np.einsum("sd,sd->s", c0, c0),
+            2.0 * np.einsum("sd,sd->s", c0, c1),
+            np.einsum("sd,sd->s", c1, c1) + 2.0 * np.einsum("sd,sd->s", c0, c2),
+            2.0 * np.einsum("sd,sd->s", c1, c2),
+            np.einsum("sd,sd->s", c2, c2),
+        ]
         u = np.linspace(0.0, 1.0, SPEED_SAMPLES_PER_SEGMENT + 1)[None, :]
         speed2 = (((e[4][:, None] * u + e[3][:, None]) * u + e[2][:, None]) * u + e[1][:, None]) * u + e[0][:, None]
         speed = math.sqrt(max(float(speed2.max()), 0.0))
@@ -653,8 +708,15 @@ class EgoPlanner:
         def h0(vec):
             return (pinv @ vec.reshape(-1, 3)).ravel()
 
-        x, nit, _ = lbfgs(cost, x0, max_iterations=int(cfg.optimizer_iterations),
-                          first_step=0.1 * cfg.control_point_spacing_m, inverse_hessian0=h0, gtol=1e-6, ftol=1e-7)
+        x, nit, _ = lbfgs(
+            cost,
+            x0,
+            max_iterations=int(cfg.optimizer_iterations),
+            first_step=0.1 * cfg.control_point_spacing_m,
+            inverse_hessian0=h0,
+            gtol=1e-6,
+            ftol=1e-7,
+        )
         stats["iterations"] += nit
         stats["optimise_ms"] += 1e3 * (time.perf_counter() - t0)
         out = q.copy()

@@ -40,7 +40,7 @@ import numpy as np
 
 from core.config import PlannerConfig
 
-__all__ = ["Occupancy", "FREE", "NEAR", "BLOCKED"]
+__all__ = ["BLOCKED", "FREE", "NEAR", "Occupancy"]
 
 _SCATTER_CHUNK = 2_000_000  # flat indices per scatter call (bounds the temporary memory)
 FREE, NEAR, BLOCKED = 0, 1, 2  # cell classes of the padded grid
@@ -93,12 +93,12 @@ class Occupancy:
         size = np.asarray(config.map_size_m, dtype=np.float64)
         cx, cy = (float(v) for v in config.map_center_xy_m)
         self.origin_m = np.array([cx - size[0] / 2.0, cy - size[1] / 2.0, float(config.ground_height_m)])
-        self.shape = tuple(int(math.ceil(s / self.resolution_m - 1e-9)) for s in size)
+        self.shape = tuple(math.ceil(s / self.resolution_m - 1e-9) for s in size)
         self.upper_m = self.origin_m + np.asarray(self.shape) * self.resolution_m
         res, infl = self.resolution_m, self.inflation_m
         # Ball offsets by cube-to-cube distance: sum(max(|i| - 1, 0)^2) * res^2 < radius^2.
         outer = infl + self.near_margin_m
-        r = int(math.ceil(outer / res)) + 1
+        r = math.ceil(outer / res) + 1
         self.pad = r
         rng = np.arange(-r, r + 1)
         grid = np.stack(np.meshgrid(rng, rng, rng, indexing="ij"), axis=-1).reshape(-1, 3)
@@ -224,11 +224,11 @@ class Occupancy:
         if self._near_flat.size:
             chunk = max(1, _SCATTER_CHUNK // self._near_flat.size)
             for i in range(0, base.size, chunk):
-                idx_near = (base[i:i + chunk, None] + self._near_flat[None, :]).reshape(-1)
+                idx_near = (base[i : i + chunk, None] + self._near_flat[None, :]).reshape(-1)
                 cls[idx_near] = np.maximum(cls[idx_near], NEAR)
         chunk = max(1, _SCATTER_CHUNK // self._ball_flat.size)
         for i in range(0, base.size, chunk):
-            cls[(base[i:i + chunk, None] + self._ball_flat[None, :]).reshape(-1)] = BLOCKED
+            cls[(base[i : i + chunk, None] + self._ball_flat[None, :]).reshape(-1)] = BLOCKED
 
     def _reclassify(self, reset: np.ndarray, sources_flat_mask: np.ndarray) -> None:
         """Set the cells of ``reset`` (bool, map shape) back to the floor and ceiling bands, then
@@ -310,7 +310,7 @@ class Occupancy:
             return np.zeros(0, bool), np.zeros(0)
         d = b - a
         length = np.linalg.norm(d, axis=1)
-        steps = int(math.ceil(float(length.max()) / step)) + 1
+        steps = math.ceil(float(length.max()) / step) + 1
         s = np.minimum(np.arange(steps)[None, :] * step, length[:, None])  # (N, L) distances
         frac = np.divide(s, length[:, None], out=np.zeros_like(s), where=length[:, None] > 0)
         pts = a[:, None, :] + frac[..., None] * d[:, None, :]
@@ -332,7 +332,7 @@ class Occupancy:
         p = _points("point_m", point_m)
         if p.shape[0] != 1:
             raise ValueError(f"point_m: expected one point, got {p.shape[0]}")
-        r = int(math.ceil(max_radius_m / self.resolution_m))
+        r = math.ceil(max_radius_m / self.resolution_m)
         rng = np.arange(-r, r + 1)
         grid = np.stack(np.meshgrid(rng, rng, rng, indexing="ij"), axis=-1).reshape(-1, 3)
         centre_idx = self.cell_index(p)[0]

@@ -16,8 +16,8 @@ status and the events. The policy:
   waypoint (the trajectory comes to rest on each waypoint, as EGO's waypoint mode does). When it
   lies in or within half a cell of an inflated cell it is moved back along the leg, a quarter cell
   at a time, to the first point clear of that ("clipped to known free space": the cloud only tells
-  occupied from not-occupied, so free means not inflated). If the waypoint itself is inflated and the vehicle has come as close as
-  that allows, the planner holds and says so.
+  occupied from not-occupied, so free means not inflated). If the waypoint itself is inflated and
+  the vehicle has come as close as that allows, the planner holds and says so.
 - **When.** At ``replan_rate_hz``; at once for a new mission, a waypoint reached, a config change;
   and at once (``collision_replan``) when a cloud delta makes the rest of the current trajectory
   touch an inflated cell.
@@ -78,10 +78,17 @@ from core.types import (
     as_array,
 )
 
-__all__ = ["Planner", "TRANSITIONS"]
+__all__ = ["TRANSITIONS", "Planner"]
 
-_MAP_FIELDS = ("map_size_m", "resolution_m", "inflation_m", "ground_height_m", "ceiling_z_m", "map_center_xy_m",
-               "astar_near_margin_m")
+_MAP_FIELDS = (
+    "map_size_m",
+    "resolution_m",
+    "inflation_m",
+    "ground_height_m",
+    "ceiling_z_m",
+    "map_center_xy_m",
+    "astar_near_margin_m",
+)
 
 _IDLE, _TRACKING, _HOLDING, _DONE = PlannerMode.IDLE, PlannerMode.TRACKING, PlannerMode.HOLDING, PlannerMode.DONE
 
@@ -158,8 +165,16 @@ class Planner:
 
     # -- the step ------------------------------------------------------------------------------
 
-    def step(self, t_s: float, *, position_m, velocity_m_s, yaw_rad: float | None = None, cloud: Cloud | None = None,
-             waypoints_m=None) -> PlannerOutput:
+    def step(
+        self,
+        t_s: float,
+        *,
+        position_m,
+        velocity_m_s,
+        yaw_rad: float | None = None,
+        cloud: Cloud | None = None,
+        waypoints_m=None,
+    ) -> PlannerOutput:
         """One planning step at ``t_s`` [s]: ``position_m`` (3,) and ``velocity_m_s`` (3,) in W
         (from odometry), optional ``yaw_rad``, the cloud *delta* since
         the last step (or None) and the mission's waypoints (K, 3) [m] when set or changed (None
@@ -183,7 +198,11 @@ class Planner:
 
         if waypoints_m is not None:
             wps = self._check_waypoints(waypoints_m)
-            if self._waypoints is None or wps.shape != self._waypoints.shape or not np.array_equal(wps, self._waypoints):
+            if (
+                self._waypoints is None
+                or wps.shape != self._waypoints.shape
+                or not np.array_equal(wps, self._waypoints)
+            ):
                 self._waypoints = wps
                 self._index = 0
                 self._leg_start = pos.copy()
@@ -198,7 +217,11 @@ class Planner:
             return self._output(t, events)
 
         while self._mode is not _DONE and np.linalg.norm(pos - self._waypoints[self._index]) <= cfg.goal_tolerance_m:
-            events.append(PlannerEvent(t, "waypoint_reached", f"waypoint {self._index} {self._waypoints[self._index].round(2).tolist()}"))
+            events.append(
+                PlannerEvent(
+                    t, "waypoint_reached", f"waypoint {self._index} {self._waypoints[self._index].round(2).tolist()}"
+                )
+            )
             self._leg_start = self._waypoints[self._index].copy()
             self._index += 1
             self._replan_requested = True
@@ -214,8 +237,15 @@ class Planner:
 
         if self._mode is _DONE:
             if collides or self._trajectory is None:
-                self._set_hold(t, pos, yaw_now, "mission complete; the end of the trajectory met a new obstacle"
-                               if collides else "mission complete", events)
+                self._set_hold(
+                    t,
+                    pos,
+                    yaw_now,
+                    "mission complete; the end of the trajectory met a new obstacle"
+                    if collides
+                    else "mission complete",
+                    events,
+                )
             return self._output(t, events)
 
         period_over = t - self._last_attempt_s >= 1.0 / cfg.replan_rate_hz - 1e-9
@@ -251,8 +281,10 @@ class Planner:
                 raise ValueError(f"waypoints_m[{i}]: must be finite, got {w.tolist()}")
         inside = self.occupancy.contains(wps)
         for i in np.flatnonzero(~inside):
-            raise ValueError(f"waypoints_m[{i}]: {wps[i].tolist()} lies outside the planner's map "
-                             f"{self.occupancy.origin_m.tolist()} .. {self.occupancy.upper_m.tolist()}")
+            raise ValueError(
+                f"waypoints_m[{i}]: {wps[i].tolist()} lies outside the planner's map "
+                f"{self.occupancy.origin_m.tolist()} .. {self.occupancy.upper_m.tolist()}"
+            )
         return wps
 
     def _current_yaw(self, t: float, yaw_rad: float | None) -> float:
@@ -320,8 +352,9 @@ class Planner:
             if goal is None:
                 keep_allowed = False  # the mission itself is blocked: say so by holding
             else:
-                result = self.ego.plan(start_m=p0, goal_m=goal, start_velocity_m_s=v0, start_acceleration_m_s2=a0,
-                                       t0_s=t, yaw0_rad=yaw_now)
+                result = self.ego.plan(
+                    start_m=p0, goal_m=goal, start_velocity_m_s=v0, start_acceleration_m_s2=a0, t0_s=t, yaw0_rad=yaw_now
+                )
                 planned = True
                 self._guides = result.guides_m
                 ok, traj, reason = result.ok, result.trajectory, result.reason
@@ -329,7 +362,7 @@ class Planner:
                 if result.stats.get("start_velocity_scaled"):
                     note = f", start speed scaled by {1.0 / result.stats['time_ratio']:.2f} to meet the limits"
         if not ok and planned and self._backoff_allowed(p0):
-            back, back_reason = self._escape(t, p0, v0, a0, yaw_now, back_off=True)
+            back, _back_reason = self._escape(t, p0, v0, a0, yaw_now, back_off=True)
             if back is not None:
                 ok, traj, kind = True, back, "escape"
                 note = f" (backing off from the inflation: {reason})"
@@ -341,7 +374,9 @@ class Planner:
             assert traj is not None
             self.replans += 1
             self._follow(traj, hold=False)
-            events.append(PlannerEvent(t, kind, f"{ms:.1f} ms, {traj.duration_s:.1f} s to {traj.end_m.round(2).tolist()}{note}"))
+            events.append(
+                PlannerEvent(t, kind, f"{ms:.1f} ms, {traj.duration_s:.1f} s to {traj.end_m.round(2).tolist()}{note}")
+            )
             return
         self.failures += 1
         cur = self._trajectory
@@ -365,9 +400,10 @@ class Planner:
         target = occ.nearest_free(p0, max_radius_m=reach, clear_of_near=back_off)
         if target is None:
             return None, "the vehicle lies deep inside the inflation: no free cell nearby to escape to"
-        traj = self.ego.straight(start_m=p0, goal_m=target, start_velocity_m_s=v0, start_acceleration_m_s2=a0,
-                                 t0_s=t, yaw0_rad=yaw_now)
-        n = max(2, int(math.ceil(traj.duration_s * self.config.max_vel_m_s / (occ.resolution_m / 4.0))) + 1)
+        traj = self.ego.straight(
+            start_m=p0, goal_m=target, start_velocity_m_s=v0, start_acceleration_m_s2=a0, t0_s=t, yaw0_rad=yaw_now
+        )
+        n = max(2, math.ceil(traj.duration_s * self.config.max_vel_m_s / (occ.resolution_m / 4.0)) + 1)
         pos, _, _ = traj.sample_many(np.linspace(traj.t0_s, traj.t_end_s, n))
         if (occ.inflated(pos) if back_off else occ.occupied(pos)).any():
             return None, "the escape from the inflation would cross an occupied cell"
@@ -392,9 +428,14 @@ class Planner:
         assert traj is not None  # every step sets one before its output
         n = 0 if self._waypoints is None else int(self._waypoints.shape[0])
         status = PlannerStatus(
-            t_s=t, mode=self._mode.value, waypoint_index=self._index, waypoint_count=n,
-            local_goal_m=None if traj.is_hold else traj.end_m, replan_ms=self._last_replan_ms,
-            replans=self.replans, failures=self.failures, reason=traj.hold_reason,
+            t_s=t,
+            mode=self._mode.value,
+            waypoint_index=self._index,
+            waypoint_count=n,
+            local_goal_m=None if traj.is_hold else traj.end_m,
+            replan_ms=self._last_replan_ms,
+            replans=self.replans,
+            failures=self.failures,
+            reason=traj.hold_reason,
         )
         return PlannerOutput(traj, status, tuple(events), self._guides)
-

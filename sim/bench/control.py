@@ -46,10 +46,12 @@ from sim.odometry import OdometrySensor
 from sim.scenario import Scenario, parse_scenario
 from sim.simulator import Simulator
 
-__all__ = ["bench_control", "open_water_scenario", "run_closed_loop", "circle_reference", "settle_time_s"]
+__all__ = ["bench_control", "circle_reference", "open_water_scenario", "run_closed_loop", "settle_time_s"]
 
-SMALL_SONAR = {"sonar": {"n_beams": 64, "n_bins": 64, "fan_height_px": 64, "frame_rate_hz": 1.0},
-               "raycast": {"elevation_rays": 1}}
+SMALL_SONAR = {
+    "sonar": {"n_beams": 64, "n_bins": 64, "fan_height_px": 64, "frame_rate_hz": 1.0},
+    "raycast": {"elevation_rays": 1},
+}
 CIRCLE_RADIUS_M = 2.0
 CIRCLE_SPEED_M_S = 0.3
 DEPTH_M = 5.0
@@ -76,9 +78,9 @@ def _quiet():
             os.close(fd)
 
 
-
-def open_water_scenario(*, start_m=(0.0, 0.0, -DEPTH_M), start_yaw_deg: float = 0.0,
-                        overrides: dict | None = None) -> Scenario:
+def open_water_scenario(
+    *, start_m=(0.0, 0.0, -DEPTH_M), start_yaw_deg: float = 0.0, overrides: dict | None = None
+) -> Scenario:
     """A 60 x 60 x 25 m open-water world with nothing in it, the head held level and a small,
     slow sonar (the controller is what is measured here)."""
     data = {
@@ -94,8 +96,13 @@ def open_water_scenario(*, start_m=(0.0, 0.0, -DEPTH_M), start_yaw_deg: float = 
     return parse_scenario(data, source="open-water.toml")
 
 
-def circle_reference(*, centre_m=(0.0, 0.0), radius_m: float = CIRCLE_RADIUS_M, speed_m_s: float = CIRCLE_SPEED_M_S,
-                     depth_m: float = DEPTH_M) -> Callable[[float], np.ndarray]:
+def circle_reference(
+    *,
+    centre_m=(0.0, 0.0),
+    radius_m: float = CIRCLE_RADIUS_M,
+    speed_m_s: float = CIRCLE_SPEED_M_S,
+    depth_m: float = DEPTH_M,
+) -> Callable[[float], np.ndarray]:
     """eta_d(t) on a counter-clockwise circle starting at (centre + (radius, 0)), heading along it."""
     omega = speed_m_s / radius_m
     cx, cy = centre_m
@@ -176,12 +183,22 @@ def _wrap(a):
 
 # -- solve-time benchmark -----------------------------------------------------------------------
 
+
 def _manoeuvre_reference(start: np.ndarray) -> np.ndarray:
     return np.array([start[0] + 2.0, start[1] + 1.0, start[2] - 1.0, start[5] + math.pi / 2.0])
 
 
-def _time_solver(config: Config, *, n: int, solver: str, codegen: bool, native: bool, ticks: int,
-                 budget_s: float, u_first_ref: np.ndarray | None = None) -> dict:
+def _time_solver(
+    config: Config,
+    *,
+    n: int,
+    solver: str,
+    codegen: bool,
+    native: bool,
+    ticks: int,
+    budget_s: float,
+    u_first_ref: np.ndarray | None = None,
+) -> dict:
     c = config.copy()
     c.mpc.steps = n
     entry = {"N": n, "solver": solver, "codegen": codegen}
@@ -189,14 +206,23 @@ def _time_solver(config: Config, *, n: int, solver: str, codegen: bool, native: 
     try:
         mpc = Nmpc(c.mpc, c.rov, qp_solver=solver, codegen=codegen, native_hpipm=native)
     except Exception as exc:  # a plugin that cannot even be built is reported, not fatal
-        entry.update({"backend": None, "error": f"{type(exc).__name__}: {str(exc)[:200]}", "solves": 0,
-                      "failures": 0, **_stats([]), "first_ms": None, "truncated": False})
+        entry.update(
+            {
+                "backend": None,
+                "error": f"{type(exc).__name__}: {str(exc)[:200]}",
+                "solves": 0,
+                "failures": 0,
+                **_stats([]),
+                "first_ms": None,
+                "truncated": False,
+            }
+        )
         return entry
     build_s = time.perf_counter() - t_build
     dyn = VehicleDynamics(c, start_m=(0.0, 0.0, -DEPTH_M), start_yaw_rad=0.0, seed=0)
     ref = _manoeuvre_reference(dyn.state)
     dt = 1.0 / c.mpc.rate_hz
-    substeps = int(round(dt / dyn.dt_s))
+    substeps = round(dt / dyn.dt_s)
     times = []
     wall0 = time.perf_counter()
     truncated = False
@@ -213,10 +239,18 @@ def _time_solver(config: Config, *, n: int, solver: str, codegen: bool, native: 
         if time.perf_counter() - wall0 > budget_s and k + 1 < ticks:
             truncated = True
             break
-    entry.update({"backend": mpc.backend, "solves": len(times), "failures": mpc.failures,
-                  **_stats(times[1:] if len(times) > 1 else times), "first_ms": round(times[0], 3),
-                  "truncated": truncated, "build_s": round(build_s, 2),
-                  "final_error_m": round(float(np.linalg.norm(dyn.state[0:3] - ref[0:3])), 4)})
+    entry.update(
+        {
+            "backend": mpc.backend,
+            "solves": len(times),
+            "failures": mpc.failures,
+            **_stats(times[1:] if len(times) > 1 else times),
+            "first_ms": round(times[0], 3),
+            "truncated": truncated,
+            "build_s": round(build_s, 2),
+            "final_error_m": round(float(np.linalg.norm(dyn.state[0:3] - ref[0:3])), 4),
+        }
+    )
     if mpc.codegen_error:
         entry["codegen_error"] = mpc.codegen_error[:200]
     return entry
@@ -243,13 +277,21 @@ def _reference_rti(config: Config, *, ticks: int, budget_s: float) -> dict:
     for k in range(n):
         g.append(stage(xs[:, k], us[:, k])[0] - xs[:, k + 1])
         g.append(ca.mtimes(ca.DM(ALLOCATION_A[:4]), us[:, k]))
-        e = ca.vertcat(xs[0:3, k + 1] - p[nx:nx + 3], xs[5, k + 1] - p[nx + 3])
+        e = ca.vertcat(xs[0:3, k + 1] - p[nx : nx + 3], xs[5, k + 1] - p[nx + 3])
         cost += ca.sumsqr(ca.sqrt(ca.DM(q[[0, 1, 2, 5]])) * e) + ca.sumsqr(ca.sqrt(ca.DM(r)) * us[:, k])
     w = ca.vertcat(ca.vec(xs), ca.vec(us))
     nlp = {"x": w, "p": p, "f": cost, "g": ca.vertcat(*g)}
-    opts = {"qpsol": "osqp", "max_iter": 1, "print_header": False, "print_iteration": False, "print_time": False,
-            "print_status": False, "error_on_fail": False, "convexify_strategy": "regularize",
-            "qpsol_options": {"osqp": {"verbose": False}, "error_on_fail": False}}
+    opts = {
+        "qpsol": "osqp",
+        "max_iter": 1,
+        "print_header": False,
+        "print_iteration": False,
+        "print_time": False,
+        "print_status": False,
+        "error_on_fail": False,
+        "convexify_strategy": "regularize",
+        "qpsol_options": {"osqp": {"verbose": False}, "error_on_fail": False},
+    }
     solver = ca.nlpsol("reference_rti", "sqpmethod", nlp, opts)
     lbu = np.array(c.mpc.u_min)
     ubu = np.array(c.mpc.u_max)
@@ -264,19 +306,27 @@ def _reference_rti(config: Config, *, ticks: int, budget_s: float) -> dict:
     lam_x = np.zeros(w0.size)
     lam_g = np.zeros(lbg.size)
     dt_ctrl = 1.0 / c.mpc.rate_hz
-    substeps = int(round(dt_ctrl / dyn.dt_s))
+    substeps = round(dt_ctrl / dyn.dt_s)
     times, failures = [], 0
     wall0 = time.perf_counter()
     for _ in range(ticks):
         t0 = time.perf_counter()
         try:
-            sol = solver(x0=w0, p=np.concatenate([dyn.state, ref]), lbx=lbw, ubx=ubw, lbg=lbg, ubg=ubg,
-                         lam_x0=lam_x, lam_g0=lam_g)
+            sol = solver(
+                x0=w0,
+                p=np.concatenate([dyn.state, ref]),
+                lbx=lbw,
+                ubx=ubw,
+                lbg=lbg,
+                ubg=ubg,
+                lam_x0=lam_x,
+                lam_g0=lam_g,
+            )
             wv = np.asarray(sol["x"]).ravel()
         except RuntimeError:
             wv = np.full(w0.size, np.nan)
         times.append(1e3 * (time.perf_counter() - t0))
-        u0 = wv[nx * (n + 1):nx * (n + 1) + nu]
+        u0 = wv[nx * (n + 1) : nx * (n + 1) + nu]
         if not np.all(np.isfinite(wv)):
             failures += 1
             u0 = np.zeros(nu)
@@ -287,12 +337,18 @@ def _reference_rti(config: Config, *, ticks: int, budget_s: float) -> dict:
             dyn.step()
         if time.perf_counter() - wall0 > budget_s:
             break
-    return {"implementation": "casadi nlpsol sqpmethod + osqp, max_iter 1 (RTI), warm-started", "N": n,
-            "solves": len(times), "failures": failures, **_stats(times[1:] if len(times) > 1 else times),
-            "first_ms": round(times[0], 3)}
+    return {
+        "implementation": "casadi nlpsol sqpmethod + osqp, max_iter 1 (RTI), warm-started",
+        "N": n,
+        "solves": len(times),
+        "failures": failures,
+        **_stats(times[1:] if len(times) > 1 else times),
+        "first_ms": round(times[0], 3),
+    }
 
 
 # -- tracking -------------------------------------------------------------------------------------
+
 
 def _step_runs(config: Config, *, seconds: float) -> dict:
     settle, overshoot, final, within_bounds = {}, {}, {}, True
@@ -302,8 +358,12 @@ def _step_runs(config: Config, *, seconds: float) -> dict:
         start = np.array([0.0, 0.0, -DEPTH_M, 0.0])
         target = start.copy()
         target[index] += size
-        run = run_closed_loop(config=scenario.config(config), scenario=scenario,
-                              reference=lambda t, target=target: target, seconds=seconds)
+        run = run_closed_loop(
+            config=scenario.config(config),
+            scenario=scenario,
+            reference=lambda t, target=target: target,
+            seconds=seconds,
+        )
         eta = run["truth"][:, [0, 1, 2, 5]]
         err = eta[:, index] - target[index]
         if axis == "psi":
@@ -313,12 +373,17 @@ def _step_runs(config: Config, *, seconds: float) -> dict:
         overshoot[axis] = round(float(max(0.0, np.max(np.sign(size) * err))), 4)  # past the target
         final[axis] = round(float(abs(err[-1])), 4)
         within_bounds &= bool(np.all(run["u"] >= u_min - 1e-9) and np.all(run["u"] <= u_max + 1e-9))
-    return {"step_settle_s": {k: (round(v, 2) if v is not None else None) for k, v in settle.items()},
-            "step_overshoot": overshoot, "step_final_error": final, "inputs_within_bounds": within_bounds}
+    return {
+        "step_settle_s": {k: (round(v, 2) if v is not None else None) for k, v in settle.items()},
+        "step_overshoot": overshoot,
+        "step_final_error": final,
+        "inputs_within_bounds": within_bounds,
+    }
 
 
-def _circle_run(config: Config, *, seconds: float, pose: str = "truth", sigma_m: float = 0.0,
-                estimator: bool = False) -> dict:
+def _circle_run(
+    config: Config, *, seconds: float, pose: str = "truth", sigma_m: float = 0.0, estimator: bool = False
+) -> dict:
     overrides = {"odometry": {"sigma_m": sigma_m, "noise": "white"}, "estimator": {"enabled": estimator}}
     scenario = open_water_scenario(start_m=(CIRCLE_RADIUS_M, 0.0, -DEPTH_M), start_yaw_deg=90.0, overrides=overrides)
     ref = circle_reference()
@@ -326,8 +391,12 @@ def _circle_run(config: Config, *, seconds: float, pose: str = "truth", sigma_m:
     keep = run["t_s"] >= 5.0
     err = run["truth"][keep, 0:3] - run["reference"][keep, 0:3]
     norm = np.linalg.norm(err, axis=1)
-    return {"rms_m": round(float(np.sqrt(np.mean(norm**2))), 4), "max_m": round(float(norm.max()), 4),
-            "solve_ms": _stats(run["solve_ms"]), "failures": run["mpc"].failures}
+    return {
+        "rms_m": round(float(np.sqrt(np.mean(norm**2))), 4),
+        "max_m": round(float(norm.max()), 4),
+        "solve_ms": _stats(run["solve_ms"]),
+        "failures": run["mpc"].failures,
+    }
 
 
 def _straight_run_estimator(config: Config, *, seconds: float, seed: int = 1) -> dict:
@@ -354,9 +423,14 @@ def _straight_run_estimator(config: Config, *, seconds: float, seed: int = 1) ->
         return float(np.sqrt(np.mean(np.sum(np.asarray(e) ** 2, axis=1))))
 
     raw, filt, sm = rms(raw_e), rms(est_e), rms(sm_e)
-    return {"raw_rms_m": round(raw, 4), "estimator_rms_m": round(filt, 4), "smoother_rms_m": round(sm, 4),
-            "estimator_reduction": round(raw / filt, 2), "smoother_reduction": round(raw / sm, 2),
-            "gated": est.gated}
+    return {
+        "raw_rms_m": round(raw, 4),
+        "estimator_rms_m": round(filt, 4),
+        "smoother_rms_m": round(sm, 4),
+        "estimator_reduction": round(raw / filt, 2),
+        "smoother_reduction": round(raw / sm, 2),
+        "gated": est.gated,
+    }
 
 
 def bench_control(*, quick: bool = False) -> dict:
@@ -380,14 +454,33 @@ def bench_control(*, quick: bool = False) -> dict:
                 continue
             prev = previous.get((solver, codegen, native))
             if prev and prev.get("median_ms") and (prev["median_ms"] > 100.0 or prev["max_ms"] > 250.0):
-                nmpc.append({"N": n, "solver": solver, "codegen": codegen, "backend": prev.get("backend"),
-                             "solves": 0, "failures": 0, **_stats([]), "first_ms": None, "truncated": True,
-                             "skipped": f"too slow at N = {prev['N']} (median {prev['median_ms']} ms, "
-                                        f"max {prev['max_ms']} ms)"})
+                nmpc.append(
+                    {
+                        "N": n,
+                        "solver": solver,
+                        "codegen": codegen,
+                        "backend": prev.get("backend"),
+                        "solves": 0,
+                        "failures": 0,
+                        **_stats([]),
+                        "first_ms": None,
+                        "truncated": True,
+                        "skipped": f"too slow at N = {prev['N']} (median {prev['median_ms']} ms, "
+                        f"max {prev['max_ms']} ms)",
+                    }
+                )
                 continue
             with _quiet():
-                entry = _time_solver(config, n=n, solver=solver, codegen=codegen, native=native, ticks=ticks,
-                                     budget_s=budget, u_first_ref=u_ref)
+                entry = _time_solver(
+                    config,
+                    n=n,
+                    solver=solver,
+                    codegen=codegen,
+                    native=native,
+                    ticks=ticks,
+                    budget_s=budget,
+                    u_first_ref=u_ref,
+                )
             if u_ref is None and entry.get("first_u") is not None:
                 u_ref = np.array(entry["first_u"])  # the compiled HPIPM runs first
             entry["native"] = native
@@ -395,10 +488,18 @@ def bench_control(*, quick: bool = False) -> dict:
             nmpc.append(entry)
     # the configuration Nmpc(config.mpc, config.rov) builds: the first run tuple (native allowed)
     default = config.mpc
-    chosen_entry = next(e for e in nmpc if e["N"] == default.steps and e["solver"] == default.qp_solver
-                        and e["codegen"] == default.codegen and e.get("native", False))
-    chosen = {k: chosen_entry.get(k) for k in ("N", "solver", "backend", "min_ms", "median_ms", "p99_ms", "max_ms",
-                                               "first_ms")}
+    chosen_entry = next(
+        e
+        for e in nmpc
+        if e["N"] == default.steps
+        and e["solver"] == default.qp_solver
+        and e["codegen"] == default.codegen
+        and e.get("native", False)
+    )
+    chosen = {
+        k: chosen_entry.get(k)
+        for k in ("N", "solver", "backend", "min_ms", "median_ms", "p99_ms", "max_ms", "first_ms")
+    }
     with _quiet():
         reference = _reference_rti(config, ticks=6 if quick else 30, budget_s=3.0 if quick else 10.0)
     if reference.get("median_ms") and chosen["median_ms"]:
@@ -409,15 +510,26 @@ def bench_control(*, quick: bool = False) -> dict:
     circle_s = 15.0 if quick else 5.0 + lap_s
     steps = _step_runs(config, seconds=step_s)
     circle = _circle_run(config, seconds=circle_s)
-    tracking = {"circle_rms_m": circle["rms_m"], "circle_max_m": circle["max_m"],
-                "circle": {"radius_m": CIRCLE_RADIUS_M, "speed_m_s": CIRCLE_SPEED_M_S, "seconds": round(circle_s, 1),
-                           "solve_ms": circle["solve_ms"], "failures": circle["failures"]},
-                **steps}
+    tracking = {
+        "circle_rms_m": circle["rms_m"],
+        "circle_max_m": circle["max_m"],
+        "circle": {
+            "radius_m": CIRCLE_RADIUS_M,
+            "speed_m_s": CIRCLE_SPEED_M_S,
+            "seconds": round(circle_s, 1),
+            "solve_ms": circle["solve_ms"],
+            "failures": circle["failures"],
+        },
+        **steps,
+    }
     if not quick:
         noisy_est = _circle_run(config, seconds=circle_s, pose="odometry", sigma_m=0.25, estimator=True)
         noisy_sm = _circle_run(config, seconds=circle_s, pose="odometry", sigma_m=0.25, estimator=False)
-        tracking["circle_rms_noisy_odometry_m"] = {"sigma_m": 0.25, "estimator": noisy_est["rms_m"],
-                                                   "smoother": noisy_sm["rms_m"]}
+        tracking["circle_rms_noisy_odometry_m"] = {
+            "sigma_m": 0.25,
+            "estimator": noisy_est["rms_m"],
+            "smoother": noisy_sm["rms_m"],
+        }
     estimator = _straight_run_estimator(config, seconds=30.0 if quick else 60.0)
     return {
         "nmpc": nmpc,
@@ -425,7 +537,11 @@ def bench_control(*, quick: bool = False) -> dict:
         "reference": reference,
         "tracking": tracking,
         "estimator": estimator,
-        "machine": {"cpus": os.cpu_count(), "processor": platform.processor() or platform.machine(),
-                    "casadi": ca.__version__, "quick": quick},
+        "machine": {
+            "cpus": os.cpu_count(),
+            "processor": platform.processor() or platform.machine(),
+            "casadi": ca.__version__,
+            "quick": quick,
+        },
         "wall_s": round(time.perf_counter() - wall0, 1),
     }

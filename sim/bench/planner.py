@@ -36,12 +36,11 @@ from core.planning.replan import Planner
 from core.timing import timing_stats
 from core.types import Cloud, Odometry, SonarFrame, TiltAngle, Trajectory
 
-__all__ = ["bench_planner", "pool_cloud", "forest_cloud", "random_pairs", "trajectory_report"]
+__all__ = ["bench_planner", "forest_cloud", "pool_cloud", "random_pairs", "trajectory_report"]
 
 FOREST_PILLARS = 50
 PAIRS_PER_MAP = 100
 QUICK_PAIRS_PER_MAP = 10
-
 
 
 def pool_cloud(*, quick: bool = False, occupancy: Occupancy | None = None) -> tuple[Cloud, list[float], np.ndarray]:
@@ -55,7 +54,12 @@ def pool_cloud(*, quick: bool = False, occupancy: Occupancy | None = None) -> tu
     scenario = load_scenario("pool")
     config = scenario.config()
     perception = Perception(config)
-    poses = [((-8.0, -3.0, -2.0), 0.0), ((8.0, 3.0, -4.0), math.pi), ((-8.0, 3.0, -4.0), 0.0), ((8.0, -3.0, -6.0), math.pi)]
+    poses = [
+        ((-8.0, -3.0, -2.0), 0.0),
+        ((8.0, 3.0, -4.0), math.pi),
+        ((-8.0, 3.0, -4.0), 0.0),
+        ((8.0, -3.0, -6.0), math.pi),
+    ]
     seconds = 7.0
     if quick:
         poses, seconds = poses[:2], 3.5
@@ -82,7 +86,9 @@ def pool_cloud(*, quick: bool = False, occupancy: Occupancy | None = None) -> tu
     return perception.cloud(), update_ms, seen_points
 
 
-def forest_cloud(*, seed: int = 0, count: int = FOREST_PILLARS, config: PlannerConfig | None = None) -> tuple[Cloud, np.ndarray]:
+def forest_cloud(
+    *, seed: int = 0, count: int = FOREST_PILLARS, config: PlannerConfig | None = None
+) -> tuple[Cloud, np.ndarray]:
     """``count`` pillars in the planner's map: returns the cloud and the pillars (K, 3) rows
     (x, y, radius)."""
     cfg = config or PlannerConfig()
@@ -102,7 +108,7 @@ def forest_cloud(*, seed: int = 0, count: int = FOREST_PILLARS, config: PlannerC
     z = np.arange(cfg.ground_height_m + 0.05, 0.0, 0.1)
     chunks = []
     for x, y, r in pillars:
-        n = max(8, int(math.ceil(2 * math.pi * r / 0.1)))
+        n = max(8, math.ceil(2 * math.pi * r / 0.1))
         a = np.arange(n) * 2 * math.pi / n
         ring = np.column_stack([x + r * np.cos(a), y + r * np.sin(a)])
         pts = np.column_stack([np.tile(ring, (z.size, 1)), np.repeat(z, n)])
@@ -112,8 +118,16 @@ def forest_cloud(*, seed: int = 0, count: int = FOREST_PILLARS, config: PlannerC
     return Cloud(pts.astype(np.float32), np.zeros(n), np.full(n, 200, np.uint8)), np.asarray(pillars)
 
 
-def random_pairs(occupancy: Occupancy, n: int, *, lo, hi, rng: np.random.Generator, min_distance_m: float = 3.0,
-                 max_distance_m: float = 30.0) -> list[tuple[np.ndarray, np.ndarray]]:
+def random_pairs(
+    occupancy: Occupancy,
+    n: int,
+    *,
+    lo,
+    hi,
+    rng: np.random.Generator,
+    min_distance_m: float = 3.0,
+    max_distance_m: float = 30.0,
+) -> list[tuple[np.ndarray, np.ndarray]]:
     """``n`` start/goal pairs uniform in the box lo .. hi, min .. max apart, both with half a cell
     of free space around them (what :meth:`EgoPlanner.plan` asks of a goal)."""
     lo, hi = np.asarray(lo, float), np.asarray(hi, float)
@@ -134,12 +148,13 @@ def random_pairs(occupancy: Occupancy, n: int, *, lo, hi, rng: np.random.Generat
     return out
 
 
-def trajectory_report(traj: Trajectory, occupancy: Occupancy, config: PlannerConfig, *, tree=None,
-                      spacing_m: float = 0.02) -> dict:
+def trajectory_report(
+    traj: Trajectory, occupancy: Occupancy, config: PlannerConfig, *, tree=None, spacing_m: float = 0.02
+) -> dict:
     """An independent check of one trajectory: samples every ``spacing_m`` of path (by time at
     the speed limit), inflated hits, limit excess and (with a cKDTree of the map points) the
     smallest distance to the map."""
-    n = max(2, int(math.ceil(traj.duration_s * config.max_vel_m_s / spacing_m)) + 1)
+    n = max(2, math.ceil(traj.duration_s * config.max_vel_m_s / spacing_m) + 1)
     t = np.linspace(traj.t0_s, traj.t_end_s, n)
     pos, vel, _ = traj.sample_many(t)
     from core.planning.bspline import evaluate
@@ -151,7 +166,9 @@ def trajectory_report(traj: Trajectory, occupancy: Occupancy, config: PlannerCon
         "collides": bool(occupancy.inflated(pos).any()),
         "max_speed_m_s": float(speed.max()),
         "max_acc_m_s2": float(accel.max()),
-        "limit_violation": bool(speed.max() > config.max_vel_m_s * (1 + 1e-6) or accel.max() > config.max_acc_m_s2 * (1 + 1e-6)),
+        "limit_violation": bool(
+            speed.max() > config.max_vel_m_s * (1 + 1e-6) or accel.max() > config.max_acc_m_s2 * (1 + 1e-6)
+        ),
     }
     if tree is not None:
         out["min_clearance_m"] = float(tree.query(pos)[0].min())
@@ -183,11 +200,19 @@ def _run_pairs(occupancy: Occupancy, config: PlannerConfig, pairs, points: np.nd
         violations += int(rep["limit_violation"])
         clearance = min(clearance, rep["min_clearance_m"])
     avoid = timing_stats(avoid_ms)
-    return {**timing_stats(ms), "pairs": len(pairs), "failures": failures, "collisions": collisions,
-            "limit_violations": violations, "fallbacks": fallbacks, "time_reallocated": realloc,
-            "start_velocity_scaled": scaled, "avoiding": {"pairs": len(avoid_ms), "median_ms": avoid["median_ms"],
-                                                          "max_ms": avoid["max_ms"]},
-            "min_clearance_m": round(clearance, 3) if math.isfinite(clearance) else None, "failure_reasons": reasons}
+    return {
+        **timing_stats(ms),
+        "pairs": len(pairs),
+        "failures": failures,
+        "collisions": collisions,
+        "limit_violations": violations,
+        "fallbacks": fallbacks,
+        "time_reallocated": realloc,
+        "start_velocity_scaled": scaled,
+        "avoiding": {"pairs": len(avoid_ms), "median_ms": avoid["median_ms"], "max_ms": avoid["max_ms"]},
+        "min_clearance_m": round(clearance, 3) if math.isfinite(clearance) else None,
+        "failure_reasons": reasons,
+    }
 
 
 def _fly_mission(config: Config, cloud: Cloud, *, quick: bool) -> dict:
@@ -216,8 +241,15 @@ def _fly_mission(config: Config, cloud: Cloud, *, quick: bool) -> dict:
         out = planner.step(t, position_m=position, velocity_m_s=velocity)
         holds += sum(e.kind == "hold" for e in out.events)
     ms = planner.replan_ms
-    return {**timing_stats(ms), "replans": len(ms), "completed": out.status.mode == "done", "time_s": round(t, 1),
-            "collisions": collisions, "holds": holds, "failures": planner.failures}
+    return {
+        **timing_stats(ms),
+        "replans": len(ms),
+        "completed": out.status.mode == "done",
+        "time_s": round(t, 1),
+        "collisions": collisions,
+        "holds": holds,
+        "failures": planner.failures,
+    }
 
 
 def bench_planner(*, quick: bool = False, seed: int = 0) -> dict:
@@ -257,10 +289,14 @@ def bench_planner(*, quick: bool = False, seed: int = 0) -> dict:
         "collisions": pool["collisions"] + forest_result["collisions"],
         "failures": pool["failures"] + forest_result["failures"],
         "limit_violations": pool["limit_violations"] + forest_result["limit_violations"],
-        "occupancy": {**upd, "deltas": len(update_ms), "rebuild_ms": round(rebuild_ms, 3),
-                      "ratio": round(rebuild_ms / upd["median_ms"], 1) if upd["median_ms"] else None,
-                      "same_as_rebuild": bool(np.array_equal(occ_pool.blocked_flat(), occ_ref.blocked_flat())),
-                      "occupied_cells": occ_pool.occupied_count},
+        "occupancy": {
+            **upd,
+            "deltas": len(update_ms),
+            "rebuild_ms": round(rebuild_ms, 3),
+            "ratio": round(rebuild_ms / upd["median_ms"], 1) if upd["median_ms"] else None,
+            "same_as_rebuild": bool(np.array_equal(occ_pool.blocked_flat(), occ_ref.blocked_flat())),
+            "occupied_cells": occ_pool.occupied_count,
+        },
         "mission": mission,
         "quick": quick,
     }

@@ -36,7 +36,9 @@ PARTS = ("perception", "planner", "control", "sim", "loop")
 CLOSED_LOOP_TARGET = 5.0
 
 
-def stage_row(stats: dict, *, reference: str, reference_stats: dict | None = None, budget_ms: float | None = None) -> dict:
+def stage_row(
+    stats: dict, *, reference: str, reference_stats: dict | None = None, budget_ms: float | None = None
+) -> dict:
     """One row of the table from a :func:`core.timing.timing_stats` dict and its reference, either
     measured (``reference_stats``) or a budget (``budget_ms``)."""
     row = {k: _ms(stats.get(k)) for k in ("min_ms", "median_ms", "max_ms")}
@@ -68,14 +70,20 @@ def _perception(quick: bool, stages: dict, details: dict) -> None:
     )
     p = bench_projection(repeats=50 if quick else 200)
     details["projection"] = p
-    stages["projection"] = stage_row(p, reference=p["reference"],
-                                     reference_stats={"median_ms": p["reference_median_ms"], "max_ms": p["reference_max_ms"]})
+    stages["projection"] = stage_row(
+        p,
+        reference=p["reference"],
+        reference_stats={"median_ms": p["reference_median_ms"], "max_ms": p["reference_max_ms"]},
+    )
     sizes = (10000, 100000) if quick else (10000, 100000, 300000)
     m = bench_map(sizes=sizes, frames=10 if quick else 50)
     details["map"] = m
     for size, row in m.items():
-        stages[f"map_{size}"] = stage_row(row, reference="full open3d statistical filter of the whole map",
-                                          reference_stats={"median_ms": row["full_filter_ms"], "max_ms": row["full_filter_ms"]})
+        stages[f"map_{size}"] = stage_row(
+            row,
+            reference="full open3d statistical filter of the whole map",
+            reference_stats={"median_ms": row["full_filter_ms"], "max_ms": row["full_filter_ms"]},
+        )
 
 
 def _planner(quick: bool, stages: dict, details: dict) -> None:
@@ -84,8 +92,11 @@ def _planner(quick: bool, stages: dict, details: dict) -> None:
     pl = bench_planner(quick=quick)
     details["planner"] = pl
     occ = pl["occupancy"]
-    stages["occupancy_update"] = stage_row(occ, reference="occupancy grid rebuilt from the whole cloud",
-                                           reference_stats={"median_ms": occ["rebuild_ms"], "max_ms": occ["rebuild_ms"]})
+    stages["occupancy_update"] = stage_row(
+        occ,
+        reference="occupancy grid rebuilt from the whole cloud",
+        reference_stats={"median_ms": occ["rebuild_ms"], "max_ms": occ["rebuild_ms"]},
+    )
     budget = 1e3 / Config().planner.replan_rate_hz
     for key in ("pool", "forest"):
         stages[f"replan_{key}"] = stage_row(pl[key], reference="budget: one replan period", budget_ms=budget)
@@ -97,7 +108,9 @@ def _control(quick: bool, stages: dict, details: dict) -> None:
     c = bench_control(quick=quick)
     details["control"] = c
     ref = c.get("reference") or {}
-    stages["nmpc_step"] = stage_row(c["chosen"], reference=ref.get("implementation", "sqpmethod + osqp RTI"), reference_stats=ref)
+    stages["nmpc_step"] = stage_row(
+        c["chosen"], reference=ref.get("implementation", "sqpmethod + osqp RTI"), reference_stats=ref
+    )
 
 
 def _sim(quick: bool, stages: dict, details: dict) -> None:
@@ -105,12 +118,16 @@ def _sim(quick: bool, stages: dict, details: dict) -> None:
 
     s = bench_sim(quick=quick)
     details["sim"] = s
-    stages["sonar_frame"] = stage_row(s["sonar_frame"], reference="the same pings on a world of PyBullet primitives",
-                                      reference_stats=s["primitive_world_frame"])
+    stages["sonar_frame"] = stage_row(
+        s["sonar_frame"],
+        reference="the same pings on a world of PyBullet primitives",
+        reference_stats=s["primitive_world_frame"],
+    )
     physics_ms = s["physics_step_ms"]
     physics = {"min_ms": physics_ms, "median_ms": physics_ms, "max_ms": physics_ms}
-    stages["physics_step"] = stage_row(physics, reference="budget: real time, one physics period",
-                                       budget_ms=1e3 / s["physics_hz"])
+    stages["physics_step"] = stage_row(
+        physics, reference="budget: real time, one physics period", budget_ms=1e3 / s["physics_hz"]
+    )
     stages["physics_step"]["note"] = "mean over the run (steps are too short to time one by one)"
 
 
@@ -121,8 +138,13 @@ def _loop(quick: bool, stages: dict, details: dict) -> None:
     rtf = result["realtime_factor"]
     details["closed_loop"] = result
     stages["closed_loop"] = {
-        "sim_time_s": result["sim_time_s"], "wall_time_s": result["wall_time_s"], "realtime_factor": rtf,
-        "reference": "real time", "ratio": rtf, "target_ratio": CLOSED_LOOP_TARGET, "meets_target": bool(rtf >= CLOSED_LOOP_TARGET),
+        "sim_time_s": result["sim_time_s"],
+        "wall_time_s": result["wall_time_s"],
+        "realtime_factor": rtf,
+        "reference": "real time",
+        "ratio": rtf,
+        "target_ratio": CLOSED_LOOP_TARGET,
+        "meets_target": bool(rtf >= CLOSED_LOOP_TARGET),
         "complete_mission": not quick,
     }
 
@@ -146,9 +168,19 @@ def bench(*, parts=PARTS, quick: bool = False) -> dict:
     out = {"stages": stages, "details": details}
     if "frontier" in details:
         f = details["frontier"]
-        out["frontier"] = {"median_ms": f["median_ms"], "max_ms": f["max_ms"], "reference_median_ms": f["reference_median_ms"], "speedup": f["speedup"]}
+        out["frontier"] = {
+            "median_ms": f["median_ms"],
+            "max_ms": f["max_ms"],
+            "reference_median_ms": f["reference_median_ms"],
+            "speedup": f["speedup"],
+        }
         out["map"] = {size: {"median_ms": m["median_ms"], "max_ms": m["max_ms"]} for size, m in details["map"].items()}
-    out["machine"] = {"cpus": _cpus(), "processor": platform.machine(), "python": platform.python_version(), "quick": quick}
+    out["machine"] = {
+        "cpus": _cpus(),
+        "processor": platform.machine(),
+        "python": platform.python_version(),
+        "quick": quick,
+    }
     out["wall_s"] = round(time.perf_counter() - wall0, 1)
     return out
 
@@ -164,17 +196,24 @@ def _cpus() -> int:
 
 def table_text(result: dict) -> str:
     """The stage table as aligned text, one line per stage."""
-    lines = [f"{'stage':<18}{'min ms':>9}{'median ms':>11}{'max ms':>9}   {'reference median / max ms':<27}{'ratio':>7}  reference"]
+    lines = [
+        f"{'stage':<18}{'min ms':>9}{'median ms':>11}{'max ms':>9}   "
+        f"{'reference median / max ms':<27}{'ratio':>7}  reference"
+    ]
     for name, row in result["stages"].items():
         if name == "closed_loop":
-            lines.append(f"{name:<18}realtime factor {row['realtime_factor']:.2f} over {row['sim_time_s']:.0f} s sim "
-                         f"(target {row['target_ratio']:.0f}, {'met' if row['meets_target'] else 'NOT met'})")
+            lines.append(
+                f"{name:<18}realtime factor {row['realtime_factor']:.2f} over {row['sim_time_s']:.0f} s sim "
+                f"(target {row['target_ratio']:.0f}, {'met' if row['meets_target'] else 'NOT met'})"
+            )
             continue
 
         def f(v, w, d=3):
             return f"{v:>{w}.{d}f}" if isinstance(v, (int, float)) and math.isfinite(v) else f"{'-':>{w}}"
 
         ref = f"{f(row['reference_median_ms'], 10)} / {f(row['reference_max_ms'], 10)}   "
-        lines.append(f"{name:<18}{f(row['min_ms'], 9)}{f(row['median_ms'], 11)}{f(row['max_ms'], 9)}   {ref:<27}{f(row['ratio'], 7, 1)}  {row['reference']}")
+        lines.append(
+            f"{name:<18}{f(row['min_ms'], 9)}{f(row['median_ms'], 11)}{f(row['max_ms'], 9)}   "
+            f"{ref:<27}{f(row['ratio'], 7, 1)}  {row['reference']}"
+        )
     return "\n".join(lines)
-

@@ -6,6 +6,7 @@ odometry errors and everything random follow from it), run in parallel worker pr
 
 from __future__ import annotations
 
+import contextlib
 import json
 import sys
 import time
@@ -27,8 +28,9 @@ def _trial(args: tuple) -> dict:
     from sim.scenario import load_scenario
 
     scenario = load_scenario(scenario_ref)
-    result = run_mission(scenario, sigma_m=sigma, noise=noise, seed=seed, estimator=estimator, budgets=budgets,
-                         max_sim_s=max_sim_s)
+    result = run_mission(
+        scenario, sigma_m=sigma, noise=noise, seed=seed, estimator=estimator, budgets=budgets, max_sim_s=max_sim_s
+    )
     result.pop("timings_ms", None)
     return result
 
@@ -38,7 +40,9 @@ def _progress(done: int, total: int, started: float) -> None:
     filled = int(width * done / max(total, 1))
     elapsed = time.perf_counter() - started
     eta = elapsed / done * (total - done) if done else 0.0
-    sys.stderr.write(f"\r[{'#' * filled}{'.' * (width - filled)}] {done}/{total} trials, {elapsed:.0f} s, eta {eta:.0f} s")
+    sys.stderr.write(
+        f"\r[{'#' * filled}{'.' * (width - filled)}] {done}/{total} trials, {elapsed:.0f} s, eta {eta:.0f} s"
+    )
     sys.stderr.flush()
     if done == total:
         sys.stderr.write("\n")
@@ -65,24 +69,24 @@ def run_avoidance(
 
     if budgets not in BUDGETS:
         raise ValueError(f"budgets: must be 'wall' or 'work', got {budgets!r}")
-    jobs = [(scenario, float(s), noise, estimator, budgets, seed + k, max_sim_s) for s in sigmas_m for k in range(trials)]
+    jobs = [
+        (scenario, float(s), noise, estimator, budgets, seed + k, max_sim_s) for s in sigmas_m for k in range(trials)
+    ]
     results: list[dict] = []
     started = time.perf_counter()
-    sink = open(out, "w", encoding="utf-8") if out else None
-    try:
-        with ProcessPoolExecutor(max_workers=max(1, workers)) as pool:
-            futures = [pool.submit(_trial, job) for job in jobs]
-            for i, future in enumerate(as_completed(futures), 1):
-                result = future.result()
-                results.append(result)
-                if sink is not None:
-                    sink.write(json.dumps(result) + "\n")
-                    sink.flush()
-                if progress:
-                    _progress(i, len(jobs), started)
-    finally:
-        if sink is not None:
-            sink.close()
+    with (
+        open(out, "w", encoding="utf-8") if out else contextlib.nullcontext() as sink,
+        ProcessPoolExecutor(max_workers=max(1, workers)) as pool,
+    ):
+        futures = [pool.submit(_trial, job) for job in jobs]
+        for i, future in enumerate(as_completed(futures), 1):
+            result = future.result()
+            results.append(result)
+            if sink is not None:
+                sink.write(json.dumps(result) + "\n")
+                sink.flush()
+            if progress:
+                _progress(i, len(jobs), started)
     rows = []
     for s in sigmas_m:
         group = [r for r in results if abs(r["sigma_m"] - float(s)) < 1e-12]
@@ -93,7 +97,9 @@ def run_avoidance(
                 "trials": len(group),
                 "successes": len(successes),
                 "success_rate": round(len(successes) / len(group), 3) if group else None,
-                "mean_mission_time_s": round(float(np.mean([r["sim_time_s"] for r in successes])), 1) if successes else None,
+                "mean_mission_time_s": round(float(np.mean([r["sim_time_s"] for r in successes])), 1)
+                if successes
+                else None,
                 "collisions": int(sum(r["collisions"] for r in group)),
                 "collided_trials": int(sum(r["collided"] for r in group)),
             }
@@ -113,7 +119,8 @@ def run_avoidance(
 def table_markdown(result: dict) -> str:
     """The paper's Table 6 as a Markdown table."""
     lines = [
-        f"Avoidance on `{result['scenario']}`, {result['noise']} noise, estimator {'on' if result['estimator'] else 'off'}, "
+        f"Avoidance on `{result['scenario']}`, {result['noise']} noise, "
+        f"estimator {'on' if result['estimator'] else 'off'}, "
         f"planner budgets: {result.get('budgets', 'wall')}",
         "",
         "| sigma (m) | trials | successes | success rate | paper | mean mission time (s) | collisions |",

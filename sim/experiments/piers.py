@@ -20,17 +20,16 @@ import time
 
 import numpy as np
 
+from core.autonomy import Autonomy, step_closed_loop
 from core.config import Config
-from core.autonomy import Autonomy
 from core.geometry import wrap_angle
 from core.perception.structures import fit_vertical_cylinders
 from core.perception.survey import compare_with_truth
 from core.types import Mission
-from core.autonomy import step_closed_loop
 from sim.scenario import Scenario, ScenarioError, truth_cylinders
 from sim.simulator import Simulator
 
-__all__ = ["run_piers", "run_random_layouts", "scan_headings_rad", "pier_layout"]
+__all__ = ["pier_layout", "run_piers", "run_random_layouts", "scan_headings_rad"]
 
 
 def _sweep_period_s(config: Config) -> float:
@@ -39,8 +38,9 @@ def _sweep_period_s(config: Config) -> float:
     return 2.0 * (p.sweep_max_deg - p.sweep_min_deg) / rate
 
 
-def scan_headings_rad(scenario: Scenario, station_m, *, hfov_deg: float, range_m: float,
-                      margin_deg: float = 4.0) -> list[float]:
+def scan_headings_rad(
+    scenario: Scenario, station_m, *, hfov_deg: float, range_m: float, margin_deg: float = 4.0
+) -> list[float]:
     """The headings to scan from at one station: the scenario's own, or else as few as will show
     every cylinder within range whole. Each cylinder covers the bearings of its silhouette,
     centre bearing +- asin(radius / distance), widened by ``margin_deg`` on each side (the beam
@@ -75,7 +75,9 @@ def scan_headings_rad(scenario: Scenario, station_m, *, hfov_deg: float, range_m
     return [0.5 * (lo + hi) for lo, hi in groups]
 
 
-def pier_layout(*, n_piers: int, diameters_m, spacings_m, standoff_m: float = 5.5, depth_m: float = 8.0, name: str = "layout") -> dict:
+def pier_layout(
+    *, n_piers: int, diameters_m, spacings_m, standoff_m: float = 5.5, depth_m: float = 8.0, name: str = "layout"
+) -> dict:
     """A scenario (as a dict for :func:`sim.scenario.parse_scenario`) of ``n_piers`` round piers on
     the line y = 0, and a scan station ``standoff_m`` off the line abeam of every pier, as an ROV
     pilot works along a bridge: each pier is then seen face-on from its own station and obliquely
@@ -93,11 +95,20 @@ def pier_layout(*, n_piers: int, diameters_m, spacings_m, standoff_m: float = 5.
     half_x = float(abs(xs).max() + 10.0)
     return {
         "name": name,
-        "world": {"size_m": [2 * half_x, 2 * (standoff_m + 10.0), depth_m + 1.0], "floor_depth_m": depth_m, "walls": False},
+        "world": {
+            "size_m": [2 * half_x, 2 * (standoff_m + 10.0), depth_m + 1.0],
+            "floor_depth_m": depth_m,
+            "walls": False,
+        },
         "obstacle": [
-            {"name": f"pier {i + 1}", "kind": "cylinder", "center_m": [float(x), 0.0, -depth_m + (depth_m + 1.0) / 2],
-             "radius_m": float(d) / 2.0, "height_m": depth_m + 1.0}
-            for i, (x, d) in enumerate(zip(xs, diameters_m))
+            {
+                "name": f"pier {i + 1}",
+                "kind": "cylinder",
+                "center_m": [float(x), 0.0, -depth_m + (depth_m + 1.0) / 2],
+                "radius_m": float(d) / 2.0,
+                "height_m": depth_m + 1.0,
+            }
+            for i, (x, d) in enumerate(zip(xs, diameters_m, strict=True))
         ],
         "vehicle": {"start_m": stations[0], "start_yaw_deg": 90.0},
         "mission": {"hold": True, "scan_stations_m": stations[1:]},
@@ -105,7 +116,9 @@ def pier_layout(*, n_piers: int, diameters_m, spacings_m, standoff_m: float = 5.
     }
 
 
-def run_piers(scenario: Scenario, *, seed: int | None = None, config: Config | None = None, settle_tolerance_deg: float = 3.0) -> dict:
+def run_piers(
+    scenario: Scenario, *, seed: int | None = None, config: Config | None = None, settle_tolerance_deg: float = 3.0
+) -> dict:
     """Run the station-keeping scan and the cylinder fit; return the summary dict."""
     truth = truth_cylinders(scenario)
     if not truth:
@@ -131,7 +144,9 @@ def run_piers(scenario: Scenario, *, seed: int | None = None, config: Config | N
                 legs = max(1, int(np.linalg.norm(station - start) / (0.3 * control_dt)))
                 for k in range(1, legs + 1):
                     tick(start + (station - start) * k / legs, heading)
-            headings = scan_headings_rad(scenario, station, hfov_deg=config.sonar.hfov_deg, range_m=config.sonar.range_m)
+            headings = scan_headings_rad(
+                scenario, station, hfov_deg=config.sonar.hfov_deg, range_m=config.sonar.range_m
+            )
             for heading in headings:
                 settled_at = None
                 t_heading = sim.time_s
@@ -172,7 +187,9 @@ def run_piers(scenario: Scenario, *, seed: int | None = None, config: Config | N
 def _layout(k: int, n: int, diameters, spacings, seed: int) -> dict:
     from sim.scenario import parse_scenario
 
-    scenario = parse_scenario(pier_layout(n_piers=n, diameters_m=diameters, spacings_m=spacings, name=f"layout {k}"), source=f"layout-{k}")
+    scenario = parse_scenario(
+        pier_layout(n_piers=n, diameters_m=diameters, spacings_m=spacings, name=f"layout {k}"), source=f"layout-{k}"
+    )
     result = run_piers(scenario, seed=seed)
     return {
         "piers": n,
@@ -204,14 +221,14 @@ def run_random_layouts(*, count: int, seed: int = 0, workers: int = 1) -> dict:
         from concurrent.futures import ProcessPoolExecutor
 
         with ProcessPoolExecutor(max_workers=min(workers, count)) as pool:
-            layouts = list(pool.map(_layout, *zip(*jobs)))
+            layouts = list(pool.map(_layout, *zip(*jobs, strict=True)))
     else:
         layouts = [_layout(*job) for job in jobs]
-    errors = [l["max_error_m"] for l in layouts if l["max_error_m"] is not None]
+    errors = [layout["max_error_m"] for layout in layouts if layout["max_error_m"] is not None]
     complete = bool(errors) and len(errors) == len(layouts)
     return {
         "layouts": layouts,
-        "all_found": all(l["all_found"] for l in layouts),
+        "all_found": all(layout["all_found"] for layout in layouts),
         "min_max_error_m": min(errors) if complete else None,
         "median_max_error_m": round(float(np.median(errors)), 4) if errors else None,
         "max_error_m": max(errors) if complete else None,

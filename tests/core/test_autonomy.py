@@ -54,8 +54,10 @@ def test_bad_messages_are_counted_and_the_loop_goes_on():
         assert all(o.guides_m is None for o in outs if o.trajectory is None)
         assert all(o.prediction is not None and o.prediction.shape[1] == 12 for o in good)
         # a source that bypassed the type checks: a NaN inside an odometry message
-        odom = Odometry(sim.time_s + 0.01, *(lambda o: (o.pose, o.twist))(
-            [m for m in sim.step(0.05) if isinstance(m, Odometry)][-1]))
+        odom = Odometry(
+            sim.time_s + 0.01,
+            *(lambda o: (o.pose, o.twist))([m for m in sim.step(0.05) if isinstance(m, Odometry)][-1]),
+        )
         object.__setattr__(odom.pose, "position_m", np.array([np.nan, 0.0, -2.0]))
         out = autonomy.step(odom)
         assert autonomy.rejected == 1 and autonomy.gated == 0 and out.thrust is None
@@ -114,7 +116,7 @@ def test_the_head_is_told_to_sweep_and_config_changes_apply_next_step():
         tilts = [o.tilt for o in outs if o.tilt is not None]
         assert len(tilts) == 1 and math.isclose(tilts[0].min_rad, math.radians(-20.0))
         assert autonomy.perception.extractor.config.threshold == 150
-        with pytest.raises(ValueError, match="frontier.threshold"):
+        with pytest.raises(ValueError, match=r"frontier.threshold"):
             autonomy.set_config(config.set("frontier.threshold", 999))
 
 
@@ -130,7 +132,7 @@ def test_gated_odometry_keeps_control_alive_on_the_filters_prediction():
         while sim.time_s < end - 1e-9:  # one second of odometry jumping 5 m sideways
             for m in sim.step(0.05):
                 if isinstance(m, Odometry):
-                    m = Odometry(m.t_s, Pose(m.pose.position_m + [0.0, 5.0, 0.0], m.pose.quaternion_wxyz), m.twist)
+                    m = Odometry(m.t_s, Pose(m.pose.position_m + np.array([0.0, 5.0, 0.0]), m.pose.quaternion_wxyz), m.twist)
                 out = autonomy.step(m)
                 outs.append(out)
                 if out.thrust is not None:

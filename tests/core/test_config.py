@@ -84,12 +84,17 @@ def test_each_choice_list_has_one_source():
     from core.perception.frontier import METHODS
     from core.types import TILT_MODES, TiltMode
 
-    assert QP_SOLVERS == get_args(QpSolver) and QP_SOLVERS[0] == "hpipm"
+    assert get_args(QpSolver) == QP_SOLVERS and QP_SOLVERS[0] == "hpipm"
     assert TILT_MODES == get_args(TiltMode) == ("triangle", "hold")
-    for path, choices in (("mpc.qp_solver", QP_SOLVERS), ("pantilt.mode", TILT_MODES),
-                          ("frontier.method", FRONTIER_METHODS), ("frontier.smoothing", SMOOTHINGS),
-                          ("sync.elevation_model", ELEVATION_MODELS), ("odometry.noise", ODOMETRY_NOISES)):
+    for path, choices in (
+        ("mpc.qp_solver", QP_SOLVERS),
+        ("pantilt.mode", TILT_MODES),
+        ("frontier.method", FRONTIER_METHODS),
+        ("frontier.smoothing", SMOOTHINGS),
+        ("sync.elevation_model", ELEVATION_MODELS),
+        ("odometry.noise", ODOMETRY_NOISES),
+    ):
         assert Config.describe(path)["choices"] is choices, path
     assert METHODS is FRONTIER_METHODS
-    with pytest.raises(ConfigError, match="mpc.qp_solver"):
+    with pytest.raises(ConfigError, match=r"mpc.qp_solver"):
         Config().set("mpc.qp_solver", "cplex")

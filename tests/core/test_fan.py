@@ -20,8 +20,14 @@ def uneven_spec(*, n_beams: int = 96, range_min_m: float = 0.0) -> SonarSpec:
     """Bearings packed towards the edges (a sine table, like real Oculus tables are uneven)."""
     half = math.radians(65.0) / 2.0
     bearings = half * np.sin(np.linspace(-math.pi / 2.0, math.pi / 2.0, n_beams))
-    return SonarSpec(n_beams=n_beams, n_bins=200, range_max_m=20.0, range_min_m=range_min_m,
-                     hfov_rad=2.0 * half, bearings_rad=bearings)
+    return SonarSpec(
+        n_beams=n_beams,
+        n_bins=200,
+        range_max_m=20.0,
+        range_min_m=range_min_m,
+        hfov_rad=2.0 * half,
+        bearings_rad=bearings,
+    )
 
 
 def blob_centroid(fan: np.ndarray) -> tuple[float, float]:

@@ -61,9 +61,7 @@ def test_product_is_composition(a, b):
     np.testing.assert_allclose(
         g.quat_to_matrix(g.quat_multiply(a, b)), g.quat_to_matrix(a) @ g.quat_to_matrix(b), atol=1e-12
     )
-    np.testing.assert_allclose(
-        g.quat_to_matrix(g.quat_multiply(a, g.quat_conjugate(a))), np.eye(3), atol=1e-12
-    )
+    np.testing.assert_allclose(g.quat_to_matrix(g.quat_multiply(a, g.quat_conjugate(a))), np.eye(3), atol=1e-12)
 
 
 @settings(max_examples=50)

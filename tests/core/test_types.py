@@ -9,9 +9,9 @@ from core.types import Odometry, Pose, SonarFrame, SonarSpec, ThrustCommand, Til
 
 
 def test_pose_checks_shape_and_norm():
-    with pytest.raises(ValueError, match="Pose.position_m.*shape"):
+    with pytest.raises(ValueError, match=r"Pose.position_m.*shape"):
         Pose([0, 0], [1, 0, 0, 0])
-    with pytest.raises(ValueError, match="Pose.quaternion_wxyz.*unit norm"):
+    with pytest.raises(ValueError, match=r"Pose.quaternion_wxyz.*unit norm"):
         Pose([0, 0, 0], [1, 1, 0, 0])
     p = Pose([1, 2, 3])
     with pytest.raises(ValueError):
@@ -19,9 +19,9 @@ def test_pose_checks_shape_and_norm():
 
 
 def test_non_finite_thrust_never_constructs():
-    with pytest.raises(ValueError, match="ThrustCommand.thrusts_n.*non-finite"):
+    with pytest.raises(ValueError, match=r"ThrustCommand.thrusts_n.*non-finite"):
         ThrustCommand(0.0, np.zeros(4), [0, 0, np.nan, 0, 0, 0])
-    with pytest.raises(ValueError, match="ThrustCommand.u"):
+    with pytest.raises(ValueError, match=r"ThrustCommand.u"):
         ThrustCommand(0.0, [np.inf, 0, 0, 0], np.zeros(6))
 
 
@@ -31,24 +31,24 @@ def test_sonar_spec_and_frame():
     assert math.isclose(spec.bearings_rad[-1], math.radians(35.0))
     with pytest.raises(ValueError, match="ascending"):
         SonarSpec(n_beams=3, n_bins=16, bearings_rad=[0.1, 0.0, 0.2])
-    with pytest.raises(ValueError, match="SonarSpec.range_max_m"):
+    with pytest.raises(ValueError, match=r"SonarSpec.range_max_m"):
         SonarSpec(range_max_m=-1.0)
     h, w = spec.fan_size_px(100)
     assert h == 100 and w >= 2 * 100 * math.sin(math.radians(35.0))
-    with pytest.raises(ValueError, match="SonarFrame.image.*uint8"):
+    with pytest.raises(ValueError, match=r"SonarFrame.image.*uint8"):
         SonarFrame(0.0, np.zeros((10, 10), np.float32), spec)
-    with pytest.raises(ValueError, match="SonarFrame.polar.*shape"):
+    with pytest.raises(ValueError, match=r"SonarFrame.polar.*shape"):
         SonarFrame(0.0, np.zeros((10, 10), np.uint8), spec, polar=np.zeros((3, 3), np.uint8))
     frame = SonarFrame(1.0, np.zeros((100, w), np.uint8), spec, polar=np.zeros((16, 8), np.uint8))
     assert math.isclose(frame.metres_per_pixel, 0.1)
 
 
 def test_small_messages():
-    with pytest.raises(ValueError, match="TiltAngle.angle_rad"):
+    with pytest.raises(ValueError, match=r"TiltAngle.angle_rad"):
         TiltAngle(0.0, float("nan"))
-    with pytest.raises(ValueError, match="TiltCommand.mode"):
+    with pytest.raises(ValueError, match=r"TiltCommand.mode"):
         TiltCommand(0.0, mode="spin")
-    with pytest.raises(ValueError, match="TiltCommand.min_rad"):
+    with pytest.raises(ValueError, match=r"TiltCommand.min_rad"):
         TiltCommand(0.0, min_rad=0.5, max_rad=0.1)
-    with pytest.raises(ValueError, match="Odometry.pose"):
+    with pytest.raises(ValueError, match=r"Odometry.pose"):
         Odometry(0.0, "here", Twist([0, 0, 0], [0, 0, 0]))

@@ -33,7 +33,9 @@ def test_headings_show_every_pier_whole():
 
     hfov = 70.0
     for diameters, spacings in (([2.0] * 3, [7.0, 7.0]), ([3.0, 1.0, 3.0], [4.0, 4.0]), ([1.0, 2.5], [9.0])):
-        scenario = parse_scenario(pier_layout(n_piers=len(diameters), diameters_m=diameters, spacings_m=spacings), source="layout.toml")
+        scenario = parse_scenario(
+            pier_layout(n_piers=len(diameters), diameters_m=diameters, spacings_m=spacings), source="layout.toml"
+        )
         for station in [scenario.start_m, *scenario.scan_stations_m]:
             headings = scan_headings_rad(scenario, station, hfov_deg=hfov, range_m=10.0, margin_deg=4.0)
             for o in scenario.obstacles:

@@ -57,10 +57,17 @@ def test_run_refuses_a_hold_mission_and_a_bad_file(tmp_path):
     with pytest.raises(ValueError, match="waypoints"):
         run_mission(load_scenario("piers"))
     bad = tmp_path / "bad.toml"
-    bad.write_text("[world]\nsize_m = [10, 10, 5]\n[vehicle]\nstart_m = [0, 0, -1]\n[mission]\nwaypoints_m = [[1, 0]]\n")
+    bad.write_text(
+        "[world]\nsize_m = [10, 10, 5]\n[vehicle]\nstart_m = [0, 0, -1]\n[mission]\nwaypoints_m = [[1, 0]]\n"
+    )
     exe = Path(sys.executable).with_name("tiltscan")
-    result = subprocess.run([str(exe), "run", "--scenario", str(bad), "--json"], capture_output=True, text=True, timeout=120,
-                            env=dict(os.environ))
+    result = subprocess.run(
+        [str(exe), "run", "--scenario", str(bad), "--json"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env=dict(os.environ),
+    )
     assert result.returncode == 2
     assert "bad.toml" in result.stderr and "waypoints_m[0]" in result.stderr
 

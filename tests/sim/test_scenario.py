@@ -35,7 +35,7 @@ def test_shipped_scenarios_load():
 
 def test_pool_pillars_stand_on_the_mission_path():
     pool = load_scenario("pool")
-    legs = list(zip((pool.start_m, *pool.waypoints_m[:-1]), pool.waypoints_m))
+    legs = list(zip((pool.start_m, *pool.waypoints_m[:-1]), pool.waypoints_m, strict=True))
     for o in pool.obstacles:
         c = np.array(o.center_m[:2])
         dists = []
@@ -74,11 +74,20 @@ def test_random_is_seeded():
     "extra,words",
     [
         ("[sonar]\nrange_mm = 5\n", ["s.toml", "[sonar]", "range_mm"]),
-        ("[[obstacle]]\nkind = 'box'\ncenter_m = [0, 0, -1]\nsize_m = [1, 1, -1]\n", ["s.toml", "[[obstacle]][0].size_m[2]", "> 0"]),
+        (
+            "[[obstacle]]\nkind = 'box'\ncenter_m = [0, 0, -1]\nsize_m = [1, 1, -1]\n",
+            ["s.toml", "[[obstacle]][0].size_m[2]", "> 0"],
+        ),
         ("[[obstacle]]\nkind = 'cone'\ncenter_m = [0, 0, -1]\n", ["[[obstacle]][0].kind", "cone"]),
-        ("[[obstacle]]\nkind = 'cylinder'\ncenter_m = [0, 0, -1]\nradius_m = 'big'\nheight_m = 2\n", ["[[obstacle]][0].radius_m", "number"]),
+        (
+            "[[obstacle]]\nkind = 'cylinder'\ncenter_m = [0, 0, -1]\nradius_m = 'big'\nheight_m = 2\n",
+            ["[[obstacle]][0].radius_m", "number"],
+        ),
         ("[[obstacle]]\nkind = 'box'\ncenter_m = [0, 0, -1]\nradius_m = 1\n", ["[[obstacle]][0].radius_m", "box"]),
-        ("[[obstacle]]\nkind = 'mesh'\ncenter_m = [0, 0, -1]\nfile = 'nope.obj'\n", ["[[obstacle]][0].file", "nope.obj"]),
+        (
+            "[[obstacle]]\nkind = 'mesh'\ncenter_m = [0, 0, -1]\nfile = 'nope.obj'\n",
+            ["[[obstacle]][0].file", "nope.obj"],
+        ),
         ("[odometry]\nnoise = 'pink'\n", ["s.toml", "odometry.noise", "pink"]),
         ("colour = 'red'\n", ["colour", "unknown key"]),
     ],
@@ -113,9 +122,9 @@ def test_bad_values_name_the_key(tmp_path, old, new, words):
 
 
 def test_unknown_name_and_bad_toml(tmp_path):
-    with pytest.raises(ScenarioError, match="unknown scenario 'atlantis'.*pool"):
+    with pytest.raises(ScenarioError, match=r"unknown scenario 'atlantis'.*pool"):
         load_scenario("atlantis")
-    with pytest.raises(ScenarioError, match="s.toml: not valid TOML"):
+    with pytest.raises(ScenarioError, match=r"s.toml: not valid TOML"):
         load_scenario(_write(tmp_path, "[world\n"))
 
 

@@ -45,10 +45,10 @@ def test_same_seed_same_images_and_odometry():
         runs.append(msgs)
     frames = [[m.image for m in r if isinstance(m, SonarFrame)] for r in runs]
     odom = [[m.pose.position_m for m in r if isinstance(m, Odometry)] for r in runs]
-    assert all(np.array_equal(a, b) for a, b in zip(frames[0], frames[1]))
-    assert all(np.array_equal(a, b) for a, b in zip(odom[0], odom[1]))
-    assert not all(np.array_equal(a, b) for a, b in zip(frames[0], frames[2]))
-    assert not all(np.array_equal(a, b) for a, b in zip(odom[0], odom[2]))
+    assert all(np.array_equal(a, b) for a, b in zip(frames[0], frames[1], strict=True))
+    assert all(np.array_equal(a, b) for a, b in zip(odom[0], odom[1], strict=True))
+    assert not all(np.array_equal(a, b) for a, b in zip(frames[0], frames[2], strict=True))
+    assert not all(np.array_equal(a, b) for a, b in zip(odom[0], odom[2], strict=True))
 
 
 def test_driving_into_a_pillar_is_counted_once_and_stops_the_hull():

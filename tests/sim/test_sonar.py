@@ -32,8 +32,9 @@ def client():
 def add_box(cid: int, half_extents, position, *, yaw_rad: float = 0.0) -> int:
     shape = pybullet.createCollisionShape(pybullet.GEOM_BOX, halfExtents=list(half_extents), physicsClientId=cid)
     orn = pybullet.getQuaternionFromEuler([0.0, 0.0, yaw_rad])
-    return pybullet.createMultiBody(baseMass=0, baseCollisionShapeIndex=shape, basePosition=list(position),
-                                    baseOrientation=orn, physicsClientId=cid)
+    return pybullet.createMultiBody(
+        baseMass=0, baseCollisionShapeIndex=shape, basePosition=list(position), baseOrientation=orn, physicsClientId=cid
+    )
 
 
 def add_wall_ahead(cid: int, range_m: float) -> int:
@@ -41,10 +42,19 @@ def add_wall_ahead(cid: int, range_m: float) -> int:
     return add_box(cid, [0.1, 30.0, 30.0], [SONAR_AT[0] + range_m + 0.1, 0.0, SONAR_AT[2]])
 
 
-def make(cid: int, *, spec: SonarSpec = SPEC, config: RaycastConfig = CLEAN, seed: int = 0,
-         reflectivity=None, **kw) -> SonarRaycaster:
-    return SonarRaycaster(cid, spec=spec, config=config, reflectivity=reflectivity or {},
-                          default_reflectivity=1.0, fan_height_px=FAN_H, seed=seed, **kw)
+def make(
+    cid: int, *, spec: SonarSpec = SPEC, config: RaycastConfig = CLEAN, seed: int = 0, reflectivity=None, **kw
+) -> SonarRaycaster:
+    return SonarRaycaster(
+        cid,
+        spec=spec,
+        config=config,
+        reflectivity=reflectivity or {},
+        default_reflectivity=1.0,
+        fan_height_px=FAN_H,
+        seed=seed,
+        **kw,
+    )
 
 
 def expected_bin(spec: SonarSpec, range_m):
@@ -64,7 +74,7 @@ def range_centroid(polar: np.ndarray) -> np.ndarray:
 def test_wall_ahead_lands_in_the_right_bins(client):
     add_wall_ahead(client, 6.0)
     sonar = make(client)
-    polar, fan = sonar.ping(SONAR_AT, IDENTITY)
+    polar, _fan = sonar.ping(SONAR_AT, IDENTITY)
     assert polar.shape == (SPEC.n_bins, SPEC.n_beams) and polar.dtype == np.uint8
     expected = expected_bin(SPEC, 6.0 / np.cos(SPEC.bearings_rad))
     got = range_centroid(polar)
@@ -131,7 +141,7 @@ def test_same_seed_same_images_other_seed_other_speckle(client):
     c = make(client, config=RaycastConfig(), seed=8)
     pa = [a.ping(SONAR_AT, q) for _ in range(2)]
     pb = [b.ping(SONAR_AT, q) for _ in range(2)]
-    for (polar_a, fan_a), (polar_b, fan_b) in zip(pa, pb):
+    for (polar_a, fan_a), (polar_b, fan_b) in zip(pa, pb, strict=True):
         assert np.array_equal(polar_a, polar_b) and np.array_equal(fan_a, fan_b)
     assert not np.array_equal(pa[0][0], pa[1][0]), "speckle changes from ping to ping"
     polar_c, fan_c = c.ping(SONAR_AT, q)
@@ -216,9 +226,9 @@ def test_multipath_ghost(client):
     ghosted, _ = make(client, config=dataclasses.replace(CLEAN, multipath_gain=0.5)).ping(SONAR_AT, IDENTITY)
     centre = SPEC.n_beams // 2
     r_g = (4.0 + math.sqrt(16.0 + 4.0 * depth * depth)) / 2.0
-    g = int(round(expected_bin(SPEC, r_g)))
-    assert plain[g - 2:g + 3, centre].max() == 0
-    assert ghosted[g - 2:g + 3, centre].max() > 100
+    g = round(expected_bin(SPEC, r_g))
+    assert plain[g - 2 : g + 3, centre].max() == 0
+    assert ghosted[g - 2 : g + 3, centre].max() > 100
 
 
 def test_bad_arguments_name_themselves(client):
@@ -230,8 +240,15 @@ def test_bad_arguments_name_themselves(client):
     with pytest.raises(ValueError, match="reflectivity"):
         make(client, reflectivity={0: -1.0})
     with pytest.raises(ValueError, match="client_id"):
-        SonarRaycaster(client + 100, spec=SPEC, config=CLEAN, reflectivity={}, default_reflectivity=1.0,
-                       fan_height_px=FAN_H, seed=0)
+        SonarRaycaster(
+            client + 100,
+            spec=SPEC,
+            config=CLEAN,
+            reflectivity={},
+            default_reflectivity=1.0,
+            fan_height_px=FAN_H,
+            seed=0,
+        )
     with pytest.raises(ValueError, match="seed"):
         make(client, seed=-1)
     with pytest.raises(ValueError, match="echo"):

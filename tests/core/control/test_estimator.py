@@ -87,10 +87,10 @@ def test_nan_and_jumps_are_gated_counted_and_do_not_move_the_estimate():
             msg = _forged(msg, [np.nan, msg.pose.position_m[1], msg.pose.position_m[2]])
             injected["nonfinite"] += 1
         elif k > 100 and k % 23 == 0:
-            msg = _forged(msg, msg.pose.position_m + [6.0, -3.0, 0.0])
+            msg = _forged(msg, msg.pose.position_m + np.array([6.0, -3.0, 0.0]))
             injected["position"] += 1
         elif k > 100 and k % 41 == 0:
-            msg = _forged(msg, msg.pose.position_m + [0.0, 0.0, 2.0])
+            msg = _forged(msg, msg.pose.position_m + np.array([0.0, 0.0, 2.0]))
             injected["depth"] += 1
         result = est.on_odometry(msg)
         got = result.odometry
@@ -162,8 +162,11 @@ def test_smoother_averages_positions_and_passes_the_rest():
     rng = np.random.default_rng(0)
     outs = []
     for k in range(200):
-        msg = Odometry(k / RATE_HZ, Pose(np.array([1.0, 2.0, -3.0]) + rng.normal(0, 0.2, 3), quat),
-                       Twist([0.1, 0.0, 0.0], [0.0, 0.0, 0.05]))
+        msg = Odometry(
+            k / RATE_HZ,
+            Pose(np.array([1.0, 2.0, -3.0]) + rng.normal(0, 0.2, 3), quat),
+            Twist([0.1, 0.0, 0.0], [0.0, 0.0, 0.05]),
+        )
         got = smoother.on_odometry(msg).odometry
         outs.append(got.pose.position_m)
         np.testing.assert_array_equal(got.pose.quaternion_wxyz, quat)
@@ -214,11 +217,17 @@ def test_closed_loop_never_feeds_nan_or_jumps_to_the_mpc():
             return _forged(msg, [np.nan, np.nan, np.nan])
         if count["n"] > 40 and count["n"] % 17 == 0:
             count["bad"] += 1
-            return _forged(msg, msg.pose.position_m + [5.0, 5.0, 0.0])
+            return _forged(msg, msg.pose.position_m + np.array([5.0, 5.0, 0.0]))
         return msg
 
-    run = run_closed_loop(config=config, scenario=scenario, reference=lambda t: target, seconds=15.0,
-                          pose="odometry", odometry_hook=corrupt)
+    run = run_closed_loop(
+        config=config,
+        scenario=scenario,
+        reference=lambda t: target,
+        seconds=15.0,
+        pose="odometry",
+        odometry_hook=corrupt,
+    )
     fed, truth = run["fed"], run["truth"]
     est = run["pose_source"]
     assert count["bad"] > 10 and est.gated == count["bad"]

@@ -111,10 +111,12 @@ def test_compiled_libraries_are_cached_by_content(monkeypatch, tmp_path):
 def test_yaw_error_is_wrapped_the_short_way():
     c = _config(SMALL_N)
     moments = {}
-    for psi0, psi_ref, sign in ((math.radians(-179.0), math.radians(179.0), -1.0),
-                                (math.radians(179.0), math.radians(-179.0), 1.0),
-                                (0.0, math.radians(2.0), 1.0),
-                                (0.0, math.radians(-2.0), -1.0)):
+    for psi0, psi_ref, sign in (
+        (math.radians(-179.0), math.radians(179.0), -1.0),
+        (math.radians(179.0), math.radians(-179.0), 1.0),
+        (0.0, math.radians(2.0), 1.0),
+        (0.0, math.radians(-2.0), -1.0),
+    ):
         mpc = Nmpc(c.mpc, c.rov)
         cmd = mpc.step(t_s=0.0, state=_at(psi=psi0), reference=np.array([0.0, 0.0, -5.0, psi_ref])).command
         assert np.sign(cmd.u[3]) == sign, (psi0, psi_ref, cmd.u)
@@ -135,7 +137,7 @@ def test_a_failed_solve_never_reaches_the_thrusters_and_repeated_failures_hold_p
 
     def advance(x, cmd):
         tau = m.thrusts_to_wrench(cmd.thrusts_n)
-        for _ in range(int(round(dt / 0.005))):
+        for _ in range(round(dt / 0.005)):
             x = np.asarray(step_model(x, tau, np.zeros(3))).ravel()
         return x
 
@@ -160,7 +162,7 @@ def test_a_failed_solve_never_reaches_the_thrusters_and_repeated_failures_hold_p
     assert r1.failed and r1.error and not r1.holding
     np.testing.assert_array_equal(r1.prediction, first.prediction)  # the last accepted plan's
     cmd1 = r1.command
-    k = int(round(dt / mpc.dt_s))
+    k = round(dt / mpc.dt_s)
     np.testing.assert_allclose(cmd1.u, np.clip(plan_u[k], c.mpc.u_min, c.mpc.u_max))  # the shifted plan
     assert np.all(np.isfinite(cmd1.thrusts_n))
     assert mpc.failures == 1 and mpc.consecutive_failures == 1 and not mpc.holding

@@ -83,7 +83,6 @@ def test_constant_surge_force_reaches_its_terminal_speed():
 
 
 def test_coriolis_does_no_work():
-    f = m.make_dynamics(PARAMS)
     rng = np.random.default_rng(1)
     mass = m.mass_matrix(PARAMS)
     for _ in range(20):

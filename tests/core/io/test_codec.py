@@ -52,24 +52,42 @@ def _same(a, b) -> bool:
 @pytest.mark.parametrize("compression,threaded", [("zstd", True), ("lz4", False), ("none", True)])
 def test_every_message_type_round_trips_exactly(tmp_path, all_messages, compression, threaded):
     rng = np.random.default_rng(7)
-    spec, messages, cloud, traj, hold = all_messages(rng)
+    _spec, messages, cloud, traj, hold = all_messages(rng)
     path = tmp_path / "all.mcap"
     with Recorder(path, compression=compression, threaded=threaded, polar=True) as rec:
         for m in messages:
             rec.write(m)
-        rec.write_step(StepOutput(t_s=1.2, cloud_delta=cloud, trajectory=traj, prediction=rng.normal(size=(3, 12)),
-                                  thrust=ThrustCommand(1.2, np.ones(4), np.arange(6.0)), tilt=TiltCommand(1.2),
-                                  events=[AutonomyEvent(1.2, "replanned", "periodic")], timings_ms={"planner": 3.5}))
+        rec.write_step(
+            StepOutput(
+                t_s=1.2,
+                cloud_delta=cloud,
+                trajectory=traj,
+                prediction=rng.normal(size=(3, 12)),
+                thrust=ThrustCommand(1.2, np.ones(4), np.arange(6.0)),
+                tilt=TiltCommand(1.2),
+                events=[AutonomyEvent(1.2, "replanned", "periodic")],
+                timings_ms={"planner": 3.5},
+            )
+        )
         rec.write_step(StepOutput(t_s=1.3, trajectory=hold))
         rec.write_cloud(cloud, t_s=1.4, snapshot=True)
     got = list(read_recording(path, strict=True))
     values = [r.value for r in got]
     for original, back in zip(messages, values[: len(messages)], strict=True):
         assert _same(original, back)
-    rest = values[len(messages):]
+    rest = values[len(messages) :]
     kinds = [type(v).__name__ for v in rest]
-    assert kinds == ["Cloud", "Trajectory", "MpcPrediction", "ThrustCommand", "TiltCommand", "AutonomyEvent",
-                     "StageTimings", "Trajectory", "Cloud"]
+    assert kinds == [
+        "Cloud",
+        "Trajectory",
+        "MpcPrediction",
+        "ThrustCommand",
+        "TiltCommand",
+        "AutonomyEvent",
+        "StageTimings",
+        "Trajectory",
+        "Cloud",
+    ]
     assert _same(rest[0], cloud) and _same(rest[-1], cloud)
     assert _same(rest[1], traj) and _same(rest[7], hold) and rest[7].is_hold
     assert got[-1].topic == "/map/cloud" and got[0].topic == "/config"
@@ -79,8 +97,10 @@ def test_every_message_type_round_trips_exactly(tmp_path, all_messages, compress
 
 
 @settings(max_examples=40, deadline=None)
-@given(arrays(np.float32, st.tuples(st.integers(0, 30), st.just(3)), elements=st.floats(-1e6, 1e6, width=32)),
-       st.floats(-1e9, 1e9))
+@given(
+    arrays(np.float32, st.tuples(st.integers(0, 30), st.just(3)), elements=st.floats(-1e6, 1e6, width=32)),
+    st.floats(-1e9, 1e9),
+)
 def test_cloud_encoding_is_lossless(points, t0):
     n = points.shape[0]
     cloud = Cloud(points, t0 + np.arange(n) / 3.0, (np.arange(n) * 37 % 256).astype(np.uint8))

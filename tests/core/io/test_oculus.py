@@ -30,12 +30,18 @@ def _oculus_dir() -> Path:
 
 def _check(ping, i: int) -> None:
     assert ping.ping_id == KNOWN_IDS[i] and ping.image_crc32 == KNOWN_CRCS[i]
-    assert (ping.n_ranges, ping.n_beams) == (703, 256) and ping.image.shape == (703, 256) and ping.image.dtype == np.uint8
+    assert (
+        (ping.n_ranges, ping.n_beams) == (703, 256) and ping.image.shape == (703, 256) and ping.image.dtype == np.uint8
+    )
     assert ping.image_offset == 2048 and ping.image_size == 179968 and ping.flags == 0x19 and ping.gains is None
     assert ping.bearings_deg[0] == -30.0 and ping.bearings_deg[-1] == 30.0
     steps = np.diff(ping.bearings_deg)
     assert 0.21 < steps.min() < 0.23 and 0.25 < steps.max() < 0.27  # uneven, as the sonar's table is
-    assert ping.frequency_hz == pytest.approx(2.0989e6, rel=1e-4) and ping.range_demand == 2.0 and ping.gain_percent == 50.0
+    assert (
+        ping.frequency_hz == pytest.approx(2.0989e6, rel=1e-4)
+        and ping.range_demand == 2.0
+        and ping.gain_percent == 50.0
+    )
     assert ping.speed_of_sound_m_s == pytest.approx(1490.66, abs=0.01)
     assert ping.range_resolution_m == pytest.approx(0.0028422, rel=1e-4)
     assert ping.image.max() <= 254 and abs(ping.image.mean() - 55.9) < 0.5
@@ -83,7 +89,9 @@ def test_ping_becomes_a_frame_through_the_uneven_bearing_table():
     from core.config import FrontierConfig
     from core.perception.frontier import FrontierExtractor
 
-    points = FrontierExtractor(FrontierConfig()).extract(frame.image, range_max_m=spec.range_max_m, hfov_rad=spec.hfov_rad)
+    points = FrontierExtractor(FrontierConfig()).extract(
+        frame.image, range_max_m=spec.range_max_m, hfov_rad=spec.hfov_rad
+    )
     assert len(points) > 20 and np.all(points.range_m < spec.range_max_m)
 
 
@@ -98,7 +106,7 @@ def _serve(data: bytes, pieces: int):
         with conn:
             step = max(1, len(data) // pieces)
             for i in range(0, len(data), step):
-                conn.sendall(data[i: i + step])
+                conn.sendall(data[i : i + step])
         server.close()
 
     thread = threading.Thread(target=run, daemon=True)
@@ -121,10 +129,12 @@ def test_tcp_stream_cut_mid_ping_names_the_offset():
     data = (_oculus_dir() / "three_pings_8bit.raw").read_bytes()
     port, thread = _serve(data[: 182016 + 1000], pieces=3)
     got = []
-    with TcpPingReader("127.0.0.1", port, timeout_s=10.0) as reader:
-        with pytest.raises(OculusError, match="at offset 182016: stream ended") as exc:
-            for p in reader:
-                got.append(p)
+    with (
+        TcpPingReader("127.0.0.1", port, timeout_s=10.0) as reader,
+        pytest.raises(OculusError, match="at offset 182016: stream ended") as exc,
+    ):
+        for p in reader:
+            got.append(p)
     thread.join(timeout=10)
     assert len(got) == 1 and exc.value.offset == 182016
 

@@ -21,7 +21,10 @@ STAMP0 = 1_700_000_000  # bags carry wall-clock stamps; the replay's clock start
 
 def _shared() -> Path:
     root = Path(os.environ.get("TILTSCAN_SHARED_DATA", REPO.parent / "shared" / "data"))
-    if not (root / "oculus" / "three_pings_8bit.raw").is_file() or not (root / "msgs" / "marine_acoustic_msgs").is_dir():
+    if (
+        not (root / "oculus" / "three_pings_8bit.raw").is_file()
+        or not (root / "msgs" / "marine_acoustic_msgs").is_dir()
+    ):
         pytest.skip(f"the real Oculus pings and ROS msg definitions are not under {root} (set TILTSCAN_SHARED_DATA)")
     return root
 
@@ -40,9 +43,10 @@ def _typestore_from_msg_files(msgs_dir: Path):
 
 def _header(store, t: float, frame: str):
     T = store.types
-    sec = int(math.floor(t))
-    return T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](sec=STAMP0 + sec, nanosec=int(round((t - sec) * 1e9))),
-                                    frame_id=frame)
+    sec = math.floor(t)
+    return T["std_msgs/msg/Header"](
+        stamp=T["builtin_interfaces/msg/Time"](sec=STAMP0 + sec, nanosec=round((t - sec) * 1e9)), frame_id=frame
+    )
 
 
 def _write_real_ping_bag(path: Path, root: Path, *, sonar_topic="/oculus/sonar_image"):
@@ -63,34 +67,55 @@ def _write_real_ping_bag(path: Path, root: Path, *, sonar_topic="/oculus/sonar_i
             t = 0.05 * i
             cov = np.zeros(36)
             msg = T["nav_msgs/msg/Odometry"](
-                header=_header(store, t, "world"), child_frame_id="base_link",
-                pose=T["geometry_msgs/msg/PoseWithCovariance"](pose=T["geometry_msgs/msg/Pose"](
-                    position=T["geometry_msgs/msg/Point"](x=0.0, y=0.0, z=-3.0),
-                    orientation=T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0)), covariance=cov),
-                twist=T["geometry_msgs/msg/TwistWithCovariance"](twist=T["geometry_msgs/msg/Twist"](
-                    linear=T["geometry_msgs/msg/Vector3"](x=0.0, y=0.0, z=0.0),
-                    angular=T["geometry_msgs/msg/Vector3"](x=0.0, y=0.0, z=0.0)), covariance=cov))
+                header=_header(store, t, "world"),
+                child_frame_id="base_link",
+                pose=T["geometry_msgs/msg/PoseWithCovariance"](
+                    pose=T["geometry_msgs/msg/Pose"](
+                        position=T["geometry_msgs/msg/Point"](x=0.0, y=0.0, z=-3.0),
+                        orientation=T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0),
+                    ),
+                    covariance=cov,
+                ),
+                twist=T["geometry_msgs/msg/TwistWithCovariance"](
+                    twist=T["geometry_msgs/msg/Twist"](
+                        linear=T["geometry_msgs/msg/Vector3"](x=0.0, y=0.0, z=0.0),
+                        angular=T["geometry_msgs/msg/Vector3"](x=0.0, y=0.0, z=0.0),
+                    ),
+                    covariance=cov,
+                ),
+            )
             items.append((t, odom, store.serialize_cdr(msg, odom.msgtype)))
-            js = T["sensor_msgs/msg/JointState"](header=_header(store, t, "base_link"), name=["pan", "tilt_joint"],
-                                                  position=np.array([0.0, math.radians(-10.0)]), velocity=np.zeros(0),
-                                                  effort=np.zeros(0))
+            js = T["sensor_msgs/msg/JointState"](
+                header=_header(store, t, "base_link"),
+                name=["pan", "tilt_joint"],
+                position=np.array([0.0, math.radians(-10.0)]),
+                velocity=np.zeros(0),
+                effort=np.zeros(0),
+            )
             items.append((t, joints, store.serialize_cdr(js, joints.msgtype)))
         for t, p in zip(ping_t, pings, strict=True):
             # The sonar's bearings are positive to starboard: direction (x up, y starboard, z forward).
-            dirs = [T["geometry_msgs/msg/Vector3"](x=0.0, y=math.sin(math.radians(b)), z=math.cos(math.radians(b)))
-                    for b in p.bearings_deg]
+            dirs = [
+                T["geometry_msgs/msg/Vector3"](x=0.0, y=math.sin(math.radians(b)), z=math.cos(math.radians(b)))
+                for b in p.bearings_deg
+            ]
             msg = T["marine_acoustic_msgs/msg/ProjectedSonarImage"](
                 header=_header(store, t, "sonar"),
-                ping_info=T["marine_acoustic_msgs/msg/PingInfo"](frequency=p.frequency_hz, sound_speed=p.speed_of_sound_m_s,
-                                                                  tx_beamwidths=np.zeros(0, np.float32),
-                                                                  rx_beamwidths=np.zeros(0, np.float32)),
+                ping_info=T["marine_acoustic_msgs/msg/PingInfo"](
+                    frequency=p.frequency_hz,
+                    sound_speed=p.speed_of_sound_m_s,
+                    tx_beamwidths=np.zeros(0, np.float32),
+                    rx_beamwidths=np.zeros(0, np.float32),
+                ),
                 beam_directions=dirs,
                 ranges=((np.arange(p.n_ranges) + 0.5) * p.range_resolution_m).astype(np.float32),
-                image=T["marine_acoustic_msgs/msg/SonarImageData"](is_bigendian=False, dtype=0, beam_count=p.n_beams,
-                                                                    data=p.image.reshape(-1)))  # range-major
+                image=T["marine_acoustic_msgs/msg/SonarImageData"](
+                    is_bigendian=False, dtype=0, beam_count=p.n_beams, data=p.image.reshape(-1)
+                ),
+            )  # range-major
             items.append((t, sonar, store.serialize_cdr(msg, sonar.msgtype)))
         for t, conn, data in sorted(items, key=lambda x: x[0]):
-            w.write(conn, int(round((STAMP0 + t) * 1e9)), data)
+            w.write(conn, round((STAMP0 + t) * 1e9), data)
     return pings
 
 
@@ -134,8 +159,14 @@ def test_exported_bag_is_read_by_rosbags_and_replays(tmp_path):
         q = np.array([math.cos(0.05 * i), 0.0, 0.0, math.sin(0.05 * i)])
         msgs.append(Odometry(t, Pose(np.array([t, 1.0, -2.0]), q), Twist(np.array([0.1, 0, 0]), np.array([0, 0, 0.1]))))
         msgs.append(TiltAngle(t, -0.01 * i))
-        msgs.append(SonarFrame(t + 0.05, rng.integers(0, 255, (30, 44), dtype=np.uint8), spec,
-                               polar=rng.integers(0, 255, (40, 32), dtype=np.uint8)))
+        msgs.append(
+            SonarFrame(
+                t + 0.05,
+                rng.integers(0, 255, (30, 44), dtype=np.uint8),
+                spec,
+                polar=rng.integers(0, 255, (40, 32), dtype=np.uint8),
+            )
+        )
     for sonar_as in ("projected", "image"):
         bag = tmp_path / f"export_{sonar_as}"
         counts = export_ros2_bag(msgs, bag, stamp_offset_s=STAMP0, sonar_as=sonar_as)
@@ -144,9 +175,12 @@ def test_exported_bag_is_read_by_rosbags_and_replays(tmp_path):
             seen = {c.topic: c.msgtype for c in reader.connections}
             odoms = [reader.deserialize(raw, c.msgtype) for c, _, raw in reader.messages() if c.topic == "/odom"]
         assert seen["/odom"] == "nav_msgs/msg/Odometry" and seen["/joint_states"] == "sensor_msgs/msg/JointState"
-        assert seen["/sonar/image"] == ("marine_acoustic_msgs/msg/ProjectedSonarImage" if sonar_as == "projected"
-                                        else "sensor_msgs/msg/Image")
-        assert odoms[3].pose.pose.position.x == pytest.approx(0.3) and odoms[3].pose.pose.orientation.w == pytest.approx(math.cos(0.15))
+        assert seen["/sonar/image"] == (
+            "marine_acoustic_msgs/msg/ProjectedSonarImage" if sonar_as == "projected" else "sensor_msgs/msg/Image"
+        )
+        assert odoms[3].pose.pose.position.x == pytest.approx(0.3) and odoms[
+            3
+        ].pose.pose.orientation.w == pytest.approx(math.cos(0.15))
 
         vehicle = ReplayVehicle(bag, spec=spec, ros_topics=RosTopics())
         back = []
@@ -179,8 +213,15 @@ def test_bag_without_a_usable_sonar_topic_choice_is_refused_clearly(tmp_path):
     with Writer(tmp_path / "two", version=9, storage_plugin=StoragePlugin.MCAP) as w:
         for topic in ("/left", "/right"):
             c = w.add_connection(topic, "sensor_msgs/msg/Image", typestore=store)
-            img = store.types["sensor_msgs/msg/Image"](header=_header(store, 0.0, "s"), height=2, width=2, encoding="mono8",
-                                                       is_bigendian=0, step=2, data=np.zeros(4, np.uint8))
+            img = store.types["sensor_msgs/msg/Image"](
+                header=_header(store, 0.0, "s"),
+                height=2,
+                width=2,
+                encoding="mono8",
+                is_bigendian=0,
+                step=2,
+                data=np.zeros(4, np.uint8),
+            )
             w.write(c, 1, store.serialize_cdr(img, c.msgtype))
     with pytest.raises(ValueError, match="several fit"):
         ReplayVehicle(tmp_path / "two")

@@ -29,7 +29,7 @@ def _record_offsets(data: bytes, opcode: int) -> list[int]:
     pos = 8
     while pos < len(data):
         op = data[pos]
-        length = int.from_bytes(data[pos + 1: pos + 9], "little")
+        length = int.from_bytes(data[pos + 1 : pos + 9], "little")
         if op == opcode:
             offsets.append(pos)
         if op == Opcode.FOOTER:
@@ -46,7 +46,7 @@ def test_corrupt_chunk_is_named_by_offset_and_the_rest_still_plays(tmp_path, ran
     offsets = _record_offsets(bytes(data), Opcode.CHUNK)
     assert len(offsets) > 4
     bad = offsets[1]
-    data[bad + 80: bad + 90] = bytes(10)
+    data[bad + 80 : bad + 90] = bytes(10)
     path.write_bytes(bytes(data))
     report = check_recording(path)
     assert not report["complete"] and report["bad_chunks"] == 1

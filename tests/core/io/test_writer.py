@@ -53,9 +53,8 @@ def test_recorder_refuses_bad_options_and_foreign_messages(tmp_path):
         Recorder(tmp_path / "a.mcap", compression="gzip")
     with pytest.raises(ValueError, match="flush_interval_s"):
         Recorder(tmp_path / "b.mcap", flush_interval_s=math.nan)
-    with Recorder(tmp_path / "c.mcap") as rec:
-        with pytest.raises(RecordingError, match="cannot record a str"):
-            rec.write("hello")
+    with Recorder(tmp_path / "c.mcap") as rec, pytest.raises(RecordingError, match="cannot record a str"):
+        rec.write("hello")
     with pytest.raises(RecordingError, match="closed"):
         rec.write(TiltAngle(0.0, 0.0))
 
@@ -81,8 +80,9 @@ _KILL_SCRIPT = textwrap.dedent("""
 def test_kill_9_during_recording_keeps_every_chunk_written(tmp_path):
     path = tmp_path / "killed.mcap"
     env = dict(os.environ, PYTHONPATH=str(REPO))
-    proc = subprocess.Popen([sys.executable, "-c", _KILL_SCRIPT, str(path)], cwd=REPO, env=env, stdout=subprocess.PIPE,
-                            text=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-c", _KILL_SCRIPT, str(path)], cwd=REPO, env=env, stdout=subprocess.PIPE, text=True
+    )
     try:
         line = proc.stdout.readline()
         assert line.strip() == "ready", line

@@ -5,9 +5,23 @@ import math
 import numpy as np
 import pytest
 
+VFOV_RAD = math.radians(12.0)
 
-def _fan_ping(rng, *, origin_m, bearings_rad, tilt_rad, piers_xy, radius_m, floor_z_m=-8.0,
-              vfov_rad=np.radians(12.0), range_noise_m=0.02, speckle=0.03, range_max_m=10.0):
+
+def _fan_ping(
+    rng,
+    *,
+    origin_m,
+    bearings_rad,
+    tilt_rad,
+    piers_xy,
+    radius_m,
+    floor_z_m=-8.0,
+    vfov_rad=VFOV_RAD,
+    range_noise_m=0.02,
+    speckle=0.03,
+    range_max_m=10.0,
+):
     """One sonar-like ping as world points: a ray per bearing at a random elevation in the
     aperture around ``tilt_rad``, first hit on a flat floor or a vertical round pier, Gaussian
     range noise and a fraction ``speckle`` of returns at random ranges."""

@@ -180,21 +180,35 @@ def _random_image(seed, h, w, bright):
     step=st.floats(0.05, 10.0),
     min_range_frac=st.sampled_from([0.0, 0.0, 0.1, 0.37, 0.9, 1.5]),
 )
-def test_reference_and_vectorised_agree_exactly_in_threshold_mode(case, threshold, angle_min, span, step, min_range_frac):
+def test_reference_and_vectorised_agree_exactly_in_threshold_mode(
+    case, threshold, angle_min, span, step, min_range_frac
+):
     image = _random_image(*case)
     range_max_m = 3.7
-    config = FrontierConfig(threshold=threshold, angle_min_deg=angle_min, angle_max_deg=min(180.0, angle_min + span),
-                            angle_step_deg=step, min_range_m=min_range_frac * range_max_m)
+    config = FrontierConfig(
+        threshold=threshold,
+        angle_min_deg=angle_min,
+        angle_max_deg=min(180.0, angle_min + span),
+        angle_step_deg=step,
+        min_range_m=min_range_frac * range_max_m,
+    )
     extractor = FrontierExtractor(config)
     got = extractor.extract(image, range_max_m=range_max_m)
-    want = frontier_reference(image, threshold=threshold, angles_deg=extractor.angles_deg, range_max_m=range_max_m,
-                              min_range_m=config.min_range_m)
+    want = frontier_reference(
+        image,
+        threshold=threshold,
+        angles_deg=extractor.angles_deg,
+        range_max_m=range_max_m,
+        min_range_m=config.min_range_m,
+    )
     _assert_same(got, want)
     assert np.all(got.intensity >= threshold)
 
 
 @settings(max_examples=60, deadline=None)
-@given(case=_image_cases, angles=st.lists(st.floats(0.0, 180.0), min_size=1, max_size=40), threshold=st.integers(0, 255))
+@given(
+    case=_image_cases, angles=st.lists(st.floats(0.0, 180.0), min_size=1, max_size=40), threshold=st.integers(0, 255)
+)
 def test_reference_and_vectorised_agree_on_arbitrary_angle_sets(case, angles, threshold):
     image = _random_image(*case)
     got = extract_frontier(image, range_max_m=1.0, angles_deg=angles, config=FrontierConfig(threshold=threshold))
@@ -214,13 +228,28 @@ def test_reference_and_vectorised_agree_on_arbitrary_angle_sets(case, angles, th
 )
 def test_cfar_matches_a_cell_by_cell_reference(case, method, guard, train, scale, floor, min_range_frac):
     image = _random_image(*case)
-    config = FrontierConfig(method=method, cfar_guard_px=guard, cfar_train_px=train, cfar_scale=scale,
-                            min_range_m=min_range_frac * 2.0, angle_step_deg=3.0)
+    config = FrontierConfig(
+        method=method,
+        cfar_guard_px=guard,
+        cfar_train_px=train,
+        cfar_scale=scale,
+        min_range_m=min_range_frac * 2.0,
+        angle_step_deg=3.0,
+    )
     extractor = FrontierExtractor(config, cfar_floor=floor)
     got = extractor.extract(image, range_max_m=2.0)
-    want = frontier_reference(image, threshold=180, angles_deg=extractor.angles_deg, range_max_m=2.0,
-                              min_range_m=config.min_range_m, method=method, cfar_guard_px=guard,
-                              cfar_train_px=train, cfar_scale=scale, cfar_floor=floor)
+    want = frontier_reference(
+        image,
+        threshold=180,
+        angles_deg=extractor.angles_deg,
+        range_max_m=2.0,
+        min_range_m=config.min_range_m,
+        method=method,
+        cfar_guard_px=guard,
+        cfar_train_px=train,
+        cfar_scale=scale,
+        cfar_floor=floor,
+    )
     _assert_same(got, want)
 
 
@@ -245,7 +274,7 @@ def test_cfar_finds_a_weak_target_where_a_fixed_threshold_fails():
     clutter = 20.0 + 130.0 * np.exp(-range_m / 1.5)  # strong near field, quiet far field
     polar = rng.gamma(4.0, 0.25, size=(spec.n_bins, spec.n_beams)) * clutter[:, None]
     i0 = int(7.0 / spec.range_resolution_m)
-    polar[i0:i0 + 5] += 90.0  # weak target at 7 m: about 110 grey levels on a background of 20
+    polar[i0 : i0 + 5] += 90.0  # weak target at 7 m: about 110 grey levels on a background of 20
     frame = SonarFrame(0.0, renderer.render(np.clip(polar, 0, 255).astype(np.float32)), spec)
     target_m, tol_m = i0 * spec.range_resolution_m, 3 * renderer.metres_per_px
 
@@ -271,7 +300,7 @@ def test_soca_keeps_the_leading_edge_that_ca_masks():
     rho = np.hypot(xs - w / 2.0, (h - 1.0) - ys)
     image[(rho >= 80) & (rho < 84)] = 60  # weak leading edge
     image[rho >= 84] = 200  # strong extended return behind it
-    base = dict(cfar_guard_px=1, cfar_train_px=8, cfar_scale=2.5, angle_min_deg=60.0, angle_max_deg=120.0)
+    base = {"cfar_guard_px": 1, "cfar_train_px": 8, "cfar_scale": 2.5, "angle_min_deg": 60.0, "angle_max_deg": 120.0}
     soca = extract_frontier(image, range_max_m=2.0, config=FrontierConfig(method="soca_cfar", **base))
     ca = extract_frontier(image, range_max_m=2.0, config=FrontierConfig(method="ca_cfar", **base))
     m_per_px = 2.0 / h
@@ -303,13 +332,13 @@ def test_bad_arguments_and_config_raise_value_error_naming_them():
     image = np.zeros((20, 20), np.uint8)
     with pytest.raises(ValueError, match="range_max_m"):
         extract_frontier(image, range_max_m=0.0)
-    with pytest.raises(ValueError, match="frontier.threshold"):
+    with pytest.raises(ValueError, match=r"frontier.threshold"):
         FrontierExtractor(FrontierConfig(threshold=300))
-    with pytest.raises(ValueError, match="frontier.method"):
+    with pytest.raises(ValueError, match=r"frontier.method"):
         FrontierExtractor(FrontierConfig(method="cfar"))
-    with pytest.raises(ValueError, match="frontier.smoothing_kernel_px"):
+    with pytest.raises(ValueError, match=r"frontier.smoothing_kernel_px"):
         FrontierExtractor(FrontierConfig(smoothing="median", smoothing_kernel_px=4))
-    with pytest.raises(ValueError, match="frontier.angle_min_deg"):
+    with pytest.raises(ValueError, match=r"frontier.angle_min_deg"):
         FrontierExtractor(FrontierConfig(angle_min_deg=120.0, angle_max_deg=60.0))
     with pytest.raises(ValueError, match="config"):
         FrontierExtractor({"threshold": 180})
@@ -349,7 +378,9 @@ def test_cli_function_writes_overlay_and_json(tmp_path):
         assert abs(p["bearing_deg"]) <= 30.0 + 1e-9
         # eq. 6 of the pixel agrees with the ray's polar coordinates up to the pixel rounding
         b = math.radians(p["bearing_deg"])
-        assert math.hypot(p["x_m"] - p["range_m"] * math.cos(b), p["y_m"] - p["range_m"] * math.sin(b)) <= 0.71 * 6.0 / h
+        assert (
+            math.hypot(p["x_m"] - p["range_m"] * math.cos(b), p["y_m"] - p["range_m"] * math.sin(b)) <= 0.71 * 6.0 / h
+        )
         assert (p["y_m"] > 0) == (p["x_px"] < w / 2) or p["x_px"] == w / 2
     assert result["ms"] >= 0.0
 
@@ -365,11 +396,11 @@ def test_cli_function_writes_overlay_and_json(tmp_path):
 
 def test_cli_function_errors_name_the_file_or_argument(tmp_path):
     missing = tmp_path / "nope.png"
-    with pytest.raises(ValueError, match="nope.png"):
+    with pytest.raises(ValueError, match=r"nope.png"):
         run_frontier_command(missing, range_m=10.0, hfov_deg=70.0)
     junk = tmp_path / "junk.png"
     junk.write_bytes(b"not an image at all")
-    with pytest.raises(ValueError, match="junk.png.*decode"):
+    with pytest.raises(ValueError, match=r"junk.png.*decode"):
         run_frontier_command(junk, range_m=10.0, hfov_deg=70.0)
     good = tmp_path / "ok.png"
     cv2.imwrite(str(good), np.zeros((50, 60), np.uint8))

@@ -20,7 +20,7 @@ def _snapshot(m: Map):
 
 
 def _same(a, b) -> bool:
-    return a[0] == b[0] and all(np.array_equal(x, y) for x, y in zip(a[1:], b[1:]))
+    return a[0] == b[0] and all(np.array_equal(x, y) for x, y in zip(a[1:], b[1:], strict=True))
 
 
 def test_bounded_memory_and_keep_newest():
@@ -110,7 +110,7 @@ def test_set_config_k_alpha_and_store_rebuild(sweep_frames):
     c = m.counts
     assert c["raw"] == raw and c["stored"] <= 3 * c["voxels"] < len(stored)
     assert m.config.voxel_m == 0.2
-    with pytest.raises(ConfigError, match="mapping.voxel_m"):
+    with pytest.raises(ConfigError, match=r"mapping.voxel_m"):
         m.set_config(MappingConfig(voxel_m=-1.0))
     with pytest.raises(ValueError, match="config"):
         m.set_config({"voxel_m": 0.1})

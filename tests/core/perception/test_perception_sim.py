@@ -5,9 +5,9 @@ import math
 import numpy as np
 import pytest
 
+from core.geometry import quat_from_euler, sonar_pose
 from core.perception.pipeline import Perception
 from core.perception.projection import nearest_horizontal_elevation
-from core.geometry import quat_from_euler, sonar_pose
 from core.types import Odometry, SonarFrame, TiltAngle
 from sim.scenario import parse_scenario
 from sim.simulator import Simulator
@@ -69,7 +69,7 @@ def test_beam_centre_points_lie_within_the_aperture_of_the_true_wall(tilt_deg):
 
 
 def test_nearest_horizontal_recovers_a_vertical_wall_exactly():
-    points, truth, config = _frame_points(-25.0, "nearest_horizontal")
+    points, _truth, config = _frame_points(-25.0, "nearest_horizontal")
     # Per point, speckle on the echo's rising edge moves the threshold crossing by a few fan
     # pixels either way (1 px = 0.02 m here); the wall itself comes back unbiased.
     error = np.abs(points[:, 0] - WALL_X)

@@ -27,11 +27,11 @@ def test_bad_messages_raise_and_the_stage_goes_on():
         t = 0.05 * k
         perception.on_odometry(Odometry(t, Pose([0, 0, -3], q), ZERO))
         perception.on_tilt(TiltAngle(t, 0.0))
-    with pytest.raises(ValueError, match="Odometry.t_s"):
+    with pytest.raises(ValueError, match=r"Odometry.t_s"):
         perception.on_odometry(Odometry(0.1, Pose([9, 9, -3], q), ZERO))  # goes back in time
-    with pytest.raises(ValueError, match="Pose.position_m"):
+    with pytest.raises(ValueError, match=r"Pose.position_m"):
         Odometry(0.3, Pose([np.nan, 0, -3], q), ZERO)  # a NaN pose never becomes a message
-    with pytest.raises(ValueError, match="SonarFrame.image"):
+    with pytest.raises(ValueError, match=r"SonarFrame.image"):
         SonarFrame(0.2, np.zeros((10, 10), np.float32), spec)
     with pytest.raises(ValueError, match="image"):
         perception.extractor.extract(np.zeros((10, 10, 3), np.uint8), range_max_m=10.0)

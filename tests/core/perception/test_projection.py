@@ -94,7 +94,9 @@ def test_projection_is_eq6_then_the_sonar_pose():
     points = FrontierPoints(0.05, np.zeros((2, 2)), [5.0, 4.0], [0.0, math.radians(10.0)], [200, 255])
     result = projector.on_frontier(points)
     world = result.world_points_m
-    sp, sq = sonar_pose(base, quat_from_euler(0, 0, yaw), tilt, mount_m=config.pantilt.mount_m, offset_m=config.pantilt.offset_m)
+    sp, sq = sonar_pose(
+        base, quat_from_euler(0, 0, yaw), tilt, mount_m=config.pantilt.mount_m, offset_m=config.pantilt.offset_m
+    )
     np.testing.assert_allclose(result.sonar_pose[0], sp, atol=1e-9)
     expected = frontier_to_sonar(points) @ quat_to_matrix(sq).T + sp
     np.testing.assert_allclose(world, expected, atol=1e-9)

@@ -37,13 +37,13 @@ def _piers_scene(seed: int):
     sensor = centres.mean(axis=0) + 8.0 * np.array([-u[1], u[0]])
     noise, outliers, arc = rng.uniform(0.02, 0.05), rng.uniform(0.10, 0.20), rng.uniform(100.0, 150.0)
     parts = []
-    for c, d in zip(centres, diameters):
+    for c, d in zip(centres, diameters, strict=True):
         look = math.atan2(sensor[1] - c[1], sensor[0] - c[0])
         a = look + np.radians(rng.uniform(-arc / 2, arc / 2, 2000))
         r = d / 2 + rng.normal(0.0, noise, 2000)
         parts.append(np.c_[c[0] + r * np.cos(a), c[1] + r * np.sin(a), rng.uniform(-7.0, -2.0, 2000)])
     pts = np.concatenate(parts)
-    lo, hi = pts.min(axis=0) - [2, 2, 0], pts.max(axis=0) + [2, 2, 0]
+    lo, hi = pts.min(axis=0) - np.array([2, 2, 0]), pts.max(axis=0) + np.array([2, 2, 0])
     pts = np.concatenate([pts, rng.uniform(lo, hi, (int(outliers / (1 - outliers) * len(pts)), 3))])
     rng.shuffle(pts)
     return pts, centres, diameters
@@ -58,8 +58,12 @@ def _match(structures, centres):
 
 @settings(max_examples=60, deadline=None)
 @given(
-    cx=st.floats(-50, 50), cy=st.floats(-50, 50), r=st.floats(0.2, 5.0),
-    start=st.floats(0, 2 * math.pi), span_deg=st.floats(30, 360), n=st.integers(3, 60),
+    cx=st.floats(-50, 50),
+    cy=st.floats(-50, 50),
+    r=st.floats(0.2, 5.0),
+    start=st.floats(0, 2 * math.pi),
+    span_deg=st.floats(30, 360),
+    n=st.integers(3, 60),
 )
 def test_fit_circle_recovers_exact_points(cx, cy, r, start, span_deg, n):
     span = math.radians(span_deg)
@@ -159,7 +163,9 @@ def _sonar_frames(fan_ping, seed=0):
             step = i % 36
             tilt = math.radians(-30 + (step if i < 36 else 35 - step))
             bearing = math.radians(heading) + np.linspace(-math.radians(35), math.radians(35), 300)
-            frames.append(fan_ping(rng, origin_m=p0, bearings_rad=bearing, tilt_rad=tilt, piers_xy=piers, radius_m=radius))
+            frames.append(
+                fan_ping(rng, origin_m=p0, bearings_rad=bearing, tilt_rad=tilt, piers_xy=piers, radius_m=radius)
+            )
     return frames, piers, radius
 
 
@@ -172,5 +178,5 @@ def test_table2_layout_through_the_map(fan_ping):
     assert len(found) == 3
     matched = _match(found, piers)
     errors = [abs(s.diameter_m - 2 * radius) for s in matched]
-    errors += [abs(a - b) for a, b in zip(spacings(matched), (6.178, 6.702))]
+    errors += [abs(a - b) for a, b in zip(spacings(matched), (6.178, 6.702), strict=True)]
     assert max(errors) <= 0.10, errors

@@ -16,14 +16,16 @@ def small_config(**overrides) -> PlannerConfig:
     """A 20 x 20 x 10 m map (z -10 .. 0) at the Table 4 resolution, inflation and limits, with
     generous time budgets (so that a busy machine cannot turn a test about geometry into a test
     about wall time; the budgets have tests of their own)."""
-    base = dict(map_size_m=[20.0, 20.0, 10.0], astar_time_budget_ms=2000.0, plan_time_budget_ms=10000.0)
+    base = {"map_size_m": [20.0, 20.0, 10.0], "astar_time_budget_ms": 2000.0, "plan_time_budget_ms": 10000.0}
     base.update(overrides)
     return dataclasses.replace(PlannerConfig(), **base)
 
 
-def pillar_points(x: float, y: float, radius: float, *, z_lo: float = -10.0, z_hi: float = 0.0, step: float = 0.1) -> np.ndarray:
+def pillar_points(
+    x: float, y: float, radius: float, *, z_lo: float = -10.0, z_hi: float = 0.0, step: float = 0.1
+) -> np.ndarray:
     """Points on the surface of a vertical cylinder (a pillar), every ``step`` metres."""
-    n = max(8, int(math.ceil(2 * math.pi * radius / step)))
+    n = max(8, math.ceil(2 * math.pi * radius / step))
     a = np.arange(n) * 2 * math.pi / n
     z = np.arange(z_lo + step / 2, z_hi, step)
     ring = np.column_stack([x + radius * np.cos(a), y + radius * np.sin(a)])

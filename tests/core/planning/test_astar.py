@@ -1,6 +1,5 @@
 """Budgeted 3D A*: paths through free cells, clear failures, the node and time budgets."""
 
-
 import numpy as np
 import pytest
 
@@ -78,9 +77,9 @@ def test_blocked_ends_and_bad_input(build):
     assert not r.ok and "start" in r.reason
     r = astar(occ, [4.0, 0.0, -5.0], [0.0, 0.9, -5.0])
     assert not r.ok and "goal" in r.reason
-    with pytest.raises(ValueError, match="goal_m.*outside"):
+    with pytest.raises(ValueError, match=r"goal_m.*outside"):
         astar(occ, [4.0, 0.0, -5.0], [40.0, 0.0, -5.0])
-    with pytest.raises(ValueError, match="start_m.*non-finite"):
+    with pytest.raises(ValueError, match=r"start_m.*non-finite"):
         astar(occ, [np.nan, 0.0, -5.0], [4.0, 0.0, -5.0])
     with pytest.raises(ValueError, match="max_nodes"):
         astar(occ, [4.0, 0.0, -5.0], [5.0, 0.0, -5.0], max_nodes=0)

@@ -10,7 +10,8 @@ from core.planning import bspline
 from core.types import Trajectory
 
 control_points = st.integers(min_value=4, max_value=12).flatmap(
-    lambda m: arrays(np.float64, (m, 3), elements=st.floats(-5.0, 5.0, allow_nan=False, width=64)))
+    lambda m: arrays(np.float64, (m, 3), elements=st.floats(-5.0, 5.0, allow_nan=False, width=64))
+)
 knot_intervals = st.floats(0.2, 2.0)
 
 

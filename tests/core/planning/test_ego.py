@@ -22,8 +22,9 @@ def _dense(traj, n=4000):
 
 def _within_limits(traj, cfg):
     _, _, vel, acc, _ = _dense(traj, 20000)
-    return (np.linalg.norm(vel, axis=1).max() <= cfg.max_vel_m_s * (1 + 1e-6)
-            and np.linalg.norm(acc, axis=1).max() <= cfg.max_acc_m_s2 * (1 + 1e-6))
+    return np.linalg.norm(vel, axis=1).max() <= cfg.max_vel_m_s * (1 + 1e-6) and np.linalg.norm(
+        acc, axis=1
+    ).max() <= cfg.max_acc_m_s2 * (1 + 1e-6)
 
 
 def test_a_straight_line_when_free(build):
@@ -69,7 +70,9 @@ def test_without_wall_budgets_only_the_work_budgets_bound_a_plan(build):
         cfg = build.config(plan_time_budget_ms=1.0, astar_time_budget_ms=0.01, wall_budgets=wall)
         occ = Occupancy(cfg)
         occ.add(build.pillar(0.0, 0.0, 0.5))
-        results[wall] = [EgoPlanner(cfg, occ).plan(start_m=[-5.0, 0.0, -5.0], goal_m=[5.0, 0.2, -5.0]) for _ in range(2)]
+        results[wall] = [
+            EgoPlanner(cfg, occ).plan(start_m=[-5.0, 0.0, -5.0], goal_m=[5.0, 0.2, -5.0]) for _ in range(2)
+        ]
     assert not results[True][0].ok and "time budget" in results[True][0].reason
     a, b = results[False]
     assert a.ok and b.ok, (a.reason, b.reason)
@@ -83,7 +86,9 @@ def test_respects_max_vel_and_max_acc_from_a_moving_start_and_joins_it(build):
     planner = EgoPlanner(cfg, occ)
     v0, a0 = np.array([0.35, -0.2, 0.05]), np.array([0.05, 0.1, 0.0])
     start = np.array([-4.0, 1.0, -5.0])
-    r = planner.plan(start_m=start, goal_m=[4.0, -0.5, -6.0], start_velocity_m_s=v0, start_acceleration_m_s2=a0, t0_s=10.0)
+    r = planner.plan(
+        start_m=start, goal_m=[4.0, -0.5, -6.0], start_velocity_m_s=v0, start_acceleration_m_s2=a0, t0_s=10.0
+    )
     assert r.ok, r.reason
     traj = r.trajectory
     assert _within_limits(traj, cfg)
@@ -104,7 +109,7 @@ def test_yaw_follows_the_direction_of_horizontal_motion(build):
     occ.add(build.pillar(0.0, 0.0, 0.5))
     r = EgoPlanner(cfg, occ).plan(start_m=[-5.0, 0.0, -5.0], goal_m=[5.0, 0.0, -5.0], yaw0_rad=2.5)
     assert r.ok
-    t, _, vel, _, yaw = _dense(r.trajectory, 3000)
+    _t, _, vel, _, yaw = _dense(r.trajectory, 3000)
     speed_h = np.hypot(vel[:, 0], vel[:, 1])
     moving = speed_h > 2 * cfg.yaw_min_speed_m_s
     err = np.angle(np.exp(1j * (yaw[moving] - np.arctan2(vel[moving, 1], vel[moving, 0]))))
@@ -131,13 +136,13 @@ def test_blocked_or_enclosed_ends_fail_with_a_reason_and_no_trajectory(build):
 def test_bad_input_gets_a_clear_error(build):
     cfg = build.config()
     planner = EgoPlanner(cfg, Occupancy(cfg))
-    with pytest.raises(ValueError, match="goal_m.*finite"):
+    with pytest.raises(ValueError, match=r"goal_m.*finite"):
         planner.plan(start_m=[0.0, 0.0, -5.0], goal_m=[np.nan, 0.0, -5.0])
-    with pytest.raises(ValueError, match="goal_m.*outside the planner's map"):
+    with pytest.raises(ValueError, match=r"goal_m.*outside the planner's map"):
         planner.plan(start_m=[0.0, 0.0, -5.0], goal_m=[30.0, 0.0, -5.0])
-    with pytest.raises(ValueError, match="start_m.*outside"):
+    with pytest.raises(ValueError, match=r"start_m.*outside"):
         planner.plan(start_m=[0.0, 0.0, 2.0], goal_m=[1.0, 0.0, -5.0])
-    with pytest.raises(ValueError, match="start_velocity_m_s.*shape"):
+    with pytest.raises(ValueError, match=r"start_velocity_m_s.*shape"):
         planner.plan(start_m=[0.0, 0.0, -5.0], goal_m=[1.0, 0.0, -5.0], start_velocity_m_s=[0.0, 0.0])
 
 

@@ -9,8 +9,9 @@ from scipy.spatial import cKDTree
 
 from core.planning.occupancy import Occupancy
 
-points_in_box = arrays(np.float64, st.tuples(st.integers(1, 40), st.just(3)),
-                       elements=st.floats(-3.0, 3.0, allow_nan=False, width=64))
+points_in_box = arrays(
+    np.float64, st.tuples(st.integers(1, 40), st.just(3)), elements=st.floats(-3.0, 3.0, allow_nan=False, width=64)
+)
 
 
 @settings(max_examples=30, deadline=None)
@@ -20,7 +21,7 @@ def test_incremental_updates_equal_a_rebuild(build, points, cuts):
     shifted = points + np.array([0.0, 0.0, -5.0])
     inc = Occupancy(cfg)
     added = 0
-    for chunk in np.split(shifted, sorted(set(min(c, len(points)) for c in cuts))):
+    for chunk in np.split(shifted, sorted({min(c, len(points)) for c in cuts})):
         added += inc.add(chunk)
     ref = Occupancy(cfg)
     assert ref.rebuild(shifted) == added == inc.occupied_count
@@ -63,8 +64,10 @@ def test_sync_counts_and_clears_a_removed_pillar(build):
 
 
 @settings(max_examples=25, deadline=None)
-@given(arrays(np.float64, (6, 3), elements=st.floats(-2.0, 2.0, width=64)),
-       arrays(np.float64, (300, 3), elements=st.floats(-4.0, 4.0, width=64)))
+@given(
+    arrays(np.float64, (6, 3), elements=st.floats(-2.0, 2.0, width=64)),
+    arrays(np.float64, (300, 3), elements=st.floats(-4.0, 4.0, width=64)),
+)
 def test_free_space_is_at_least_the_inflation_from_every_point_and_nothing_nearer_is_free(build, cloud, queries):
     cfg = build.config()
     occ = Occupancy(cfg)
@@ -127,9 +130,9 @@ def test_nearest_free_cell(build):
 
 def test_bad_input_names_the_argument(build):
     occ = Occupancy(build.config())
-    with pytest.raises(ValueError, match="points_m.*shape"):
+    with pytest.raises(ValueError, match=r"points_m.*shape"):
         occ.add(np.zeros((4, 2)))
-    with pytest.raises(ValueError, match="points_m.*non-finite"):
+    with pytest.raises(ValueError, match=r"points_m.*non-finite"):
         occ.inflated([[0.0, np.nan, -5.0]])
     with pytest.raises(ValueError, match="ends_m"):
         occ.first_hit(np.zeros((2, 3)), np.zeros((3, 3)))

@@ -1,5 +1,6 @@
 """The planning stage: waypoints in order, local goals, replanning triggers, stop-and-hold."""
 
+import itertools
 import math
 
 import numpy as np
@@ -50,7 +51,7 @@ def test_replans_at_the_configured_rate(build):
     planner = Planner(build.config(replan_rate_hz=2.0))
     out = planner.step(0.0, position_m=[-8.0, 0.0, -5.0], velocity_m_s=[0, 0, 0], waypoints_m=[[8.0, 0.0, -5.0]])
     first = list(out.events)
-    out, t, events = _fly(planner, out, 0.0, 5.0)
+    out, _t, events = _fly(planner, out, 0.0, 5.0)
     times = [e.t_s for e in first + events if e.kind == "replanned"]
     assert len(times) == 11  # t = 0, 0.5, ..., 5.0
     assert np.allclose(np.diff(times), 0.5)
@@ -104,7 +105,7 @@ def test_a_failed_periodic_replan_keeps_a_still_safe_trajectory(build, monkeypat
     monkeypatch.setattr(planner.ego, "plan", lambda **kw: PlanResult(False, None, "simulated failure"))
     out, _, events = _fly(planner, out, 0.0, 1.0)
     assert out.trajectory is first and not out.trajectory.is_hold
-    assert [e.detail for e in events if e.kind == "failure"][0] == "simulated failure; keeping the previous trajectory"
+    assert next(e.detail for e in events if e.kind == "failure") == "simulated failure; keeping the previous trajectory"
 
 
 def test_the_local_goal_is_at_the_horizon_and_clipped_to_free_space(build):
@@ -114,7 +115,9 @@ def test_the_local_goal_is_at_the_horizon_and_clipped_to_free_space(build):
     np.testing.assert_allclose(out.status.local_goal_m, [-3.0, 0.0, -5.0], atol=1e-9)
     # an obstacle where the horizon point falls: the goal moves back along the path, to free space
     planner = Planner(build.config(planning_horizon_m=8.0))
-    planner.step(0.0, position_m=[-8.0, 0.0, -5.0], velocity_m_s=[0, 0, 0], cloud=build.cloud(build.pillar(0.0, 0.0, 0.5)))
+    planner.step(
+        0.0, position_m=[-8.0, 0.0, -5.0], velocity_m_s=[0, 0, 0], cloud=build.cloud(build.pillar(0.0, 0.0, 0.5))
+    )
     out = planner.step(0.1, position_m=[-8.0, 0.0, -5.0], velocity_m_s=[0, 0, 0], waypoints_m=[[8.0, 0.0, -5.0]])
     end = out.trajectory.end_m
     assert not planner.occupancy.inflated(end[None])[0]
@@ -123,7 +126,9 @@ def test_the_local_goal_is_at_the_horizon_and_clipped_to_free_space(build):
 
 def test_a_waypoint_inside_an_obstacle_ends_in_a_hold_that_says_so(build):
     planner = Planner(build.config())
-    planner.step(0.0, position_m=[-3.0, 0.0, -5.0], velocity_m_s=[0, 0, 0], cloud=build.cloud(build.pillar(0.0, 0.0, 0.5)))
+    planner.step(
+        0.0, position_m=[-3.0, 0.0, -5.0], velocity_m_s=[0, 0, 0], cloud=build.cloud(build.pillar(0.0, 0.0, 0.5))
+    )
     out = planner.step(0.1, position_m=[-3.0, 0.0, -5.0], velocity_m_s=[0, 0, 0], waypoints_m=[[0.0, 0.0, -5.0]])
     out, _, events = _fly(planner, out, 0.1, 40.0)
     assert out.trajectory.is_hold and "inside an inflated obstacle" in out.status.reason
@@ -132,7 +137,9 @@ def test_a_waypoint_inside_an_obstacle_ends_in_a_hold_that_says_so(build):
 
 def test_escape_from_inside_the_inflation(build):
     planner = Planner(build.config())
-    planner.step(0.0, position_m=[-5.0, 0.0, -5.0], velocity_m_s=[0, 0, 0], cloud=build.cloud(build.pillar(0.0, 0.0, 0.5)))
+    planner.step(
+        0.0, position_m=[-5.0, 0.0, -5.0], velocity_m_s=[0, 0, 0], cloud=build.cloud(build.pillar(0.0, 0.0, 0.5))
+    )
     inside = np.array([-0.95, 0.0, -5.0])  # 0.45 m from the surface: inside the 0.6 m inflation
     assert planner.occupancy.inflated(inside[None])[0]
     out = planner.step(0.1, position_m=inside, velocity_m_s=[0, 0, 0], waypoints_m=[[-5.0, 0.0, -5.0]])
@@ -141,7 +148,7 @@ def test_escape_from_inside_the_inflation(build):
     assert not planner.occupancy.inflated(traj.end_m[None])[0]
     pts = traj.sample_many(np.linspace(traj.t0_s, traj.t_end_s, 500))[0]
     assert not planner.occupancy.occupied(pts).any()
-    out, _, events = _fly(planner, out, 0.1, 60.0)
+    out, _, _events = _fly(planner, out, 0.1, 60.0)
     assert out.status.mode == "done"
 
 
@@ -161,7 +168,7 @@ def test_the_modes_are_one_enum_and_move_only_along_the_transitions(build):
     out = planner.step(t + 0.1, position_m=[-2.0, 0.0, -5.0], velocity_m_s=[0, 0, 0], waypoints_m=[[-4.0, 0.0, -5.0]])
     seen.append(planner.mode)
     assert seen == [PlannerMode.IDLE, PlannerMode.IDLE, PlannerMode.TRACKING, PlannerMode.DONE, PlannerMode.TRACKING]
-    assert all(b in TRANSITIONS[a] or a is b for a, b in zip(seen, seen[1:]))
+    assert all(b in TRANSITIONS[a] or a is b for a, b in itertools.pairwise(seen))
 
 
 def test_no_mission_is_an_idle_hold_with_the_given_yaw(build):
@@ -179,7 +186,7 @@ def test_bad_input_gets_a_clear_error(build):
         planner.step(0.0, position_m=[0, 0, -5], velocity_m_s=[0, 0, 0], waypoints_m=[[1, 0, -5], [np.nan, 0, -5]])
     with pytest.raises(ValueError, match=r"waypoints_m\[0\].*outside the planner's map"):
         planner.step(0.0, position_m=[0, 0, -5], velocity_m_s=[0, 0, 0], waypoints_m=[[50.0, 0, -5]])
-    with pytest.raises(ValueError, match="waypoints_m.*shape"):
+    with pytest.raises(ValueError, match=r"waypoints_m.*shape"):
         planner.step(0.0, position_m=[0, 0, -5], velocity_m_s=[0, 0, 0], waypoints_m=[1.0, 2.0])
     with pytest.raises(ValueError, match="position_m"):
         planner.step(0.0, position_m=[0, np.nan, -5], velocity_m_s=[0, 0, 0])
@@ -193,7 +200,9 @@ def test_config_changes_regrid_the_map_and_reset_map_rebuilds_it(build):
     import dataclasses
 
     planner = Planner(build.config())
-    planner.step(0.0, position_m=[-5.0, 0.0, -5.0], velocity_m_s=[0, 0, 0], cloud=build.cloud(build.pillar(0.0, 0.0, 0.5)))
+    planner.step(
+        0.0, position_m=[-5.0, 0.0, -5.0], velocity_m_s=[0, 0, 0], cloud=build.cloud(build.pillar(0.0, 0.0, 0.5))
+    )
     probe = np.array([[1.25, 0.0, -5.0]])  # 0.75 m from the pillar's surface
     assert not planner.occupancy.inflated(probe)[0]
     planner.set_config(dataclasses.replace(planner.config, inflation_m=1.0))
@@ -209,14 +218,18 @@ def test_a_failed_plan_from_just_outside_the_inflation_backs_off_first(build, mo
     from core.planning.occupancy import FREE, NEAR
 
     planner = Planner(build.config())
-    planner.step(0.0, position_m=[-5.0, 0.0, -5.0], velocity_m_s=[0, 0, 0], cloud=build.cloud(build.pillar(0.0, 0.0, 0.5)))
+    planner.step(
+        0.0, position_m=[-5.0, 0.0, -5.0], velocity_m_s=[0, 0, 0], cloud=build.cloud(build.pillar(0.0, 0.0, 0.5))
+    )
     occ = planner.occupancy
     near = np.array([-1.3, 0.0, -5.0])  # 0.8 m from the surface: outside the inflated cells, in the near shell
     assert occ.classes(near[None])[0] == NEAR
     target = occ.nearest_free(near, max_radius_m=1.0, clear_of_near=True)
     assert occ.classes(target[None])[0] == FREE and np.linalg.norm(target - near) < 0.5
     # the curve cannot be planned from there (as when its fixed first control points cut a corner)
-    monkeypatch.setattr(planner.ego, "plan", lambda **kw: PlanResult(False, None, "collisions left after 16 optimisation rounds"))
+    monkeypatch.setattr(
+        planner.ego, "plan", lambda **kw: PlanResult(False, None, "collisions left after 16 optimisation rounds")
+    )
     out = planner.step(0.1, position_m=near, velocity_m_s=[0, 0, 0], waypoints_m=[[5.0, 0.0, -5.0]])
     escape = [e for e in out.events if e.kind == "escape"]
     assert escape and "backing off from the inflation: collisions left" in escape[0].detail

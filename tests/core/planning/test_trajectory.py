@@ -28,10 +28,16 @@ def test_defined_before_the_start_and_beyond_the_end():
 
 
 def test_yaw_follows_horizontal_motion_and_is_kept_while_moving_vertically():
-    q = [[0, 0, -5]] * 3 + [[0, -1, -5], [0, -2, -5]] + [[0, -2, -5]] * 2 + [[0, -2, -6], [0, -2, -7]] + [[0, -2, -7]] * 3
+    q = (
+        [[0, 0, -5]] * 3
+        + [[0, -1, -5], [0, -2, -5]]
+        + [[0, -2, -5]] * 2
+        + [[0, -2, -6], [0, -2, -7]]
+        + [[0, -2, -7]] * 3
+    )
     traj = _line(q, dt=1.0, yaw0_rad=0.3)
     t = np.linspace(0.0, traj.duration_s, 1000)
-    pos, vel, yaw = traj.sample_many(t)
+    _pos, vel, yaw = traj.sample_many(t)
     moving_h = np.hypot(vel[:, 0], vel[:, 1]) > 0.1
     np.testing.assert_allclose(yaw[moving_h], -math.pi / 2, atol=1e-6)
     diving = (np.abs(vel[:, 2]) > 0.1) & (np.hypot(vel[:, 0], vel[:, 1]) < 1e-9)
@@ -76,13 +82,13 @@ def test_hold_and_validation():
     assert yaw == pytest.approx(0.5)
     with pytest.raises(ValueError, match="reason"):
         Trajectory.hold([0, 0, 0], t0_s=0.0, yaw_rad=0.0, reason="")
-    with pytest.raises(ValueError, match="Trajectory.control_points_m.*M >= 4"):
+    with pytest.raises(ValueError, match=r"Trajectory.control_points_m.*M >= 4"):
         Trajectory(np.zeros((3, 3)), 1.0, 0.0)
-    with pytest.raises(ValueError, match="Trajectory.control_points_m.*non-finite"):
+    with pytest.raises(ValueError, match=r"Trajectory.control_points_m.*non-finite"):
         Trajectory(np.full((4, 3), np.nan), 1.0, 0.0)
-    with pytest.raises(ValueError, match="Trajectory.dt_s"):
+    with pytest.raises(ValueError, match=r"Trajectory.dt_s"):
         Trajectory(np.zeros((4, 3)), 0.0, 0.0)
-    with pytest.raises(ValueError, match="Trajectory.t0_s"):
+    with pytest.raises(ValueError, match=r"Trajectory.t0_s"):
         Trajectory(np.zeros((4, 3)), 1.0, math.nan)
     with pytest.raises(ValueError, match="t_s"):
         h.sample(math.inf)
@@ -92,14 +98,14 @@ def test_hold_and_validation():
 
 def test_planner_messages_validate():
     h = Trajectory.hold([0, 0, -1], t0_s=0.0, yaw_rad=0.0, reason="x")
-    with pytest.raises(ValueError, match="PlannerEvent.kind"):
+    with pytest.raises(ValueError, match=r"PlannerEvent.kind"):
         PlannerEvent(0.0, "exploded")
-    with pytest.raises(ValueError, match="PlannerStatus.mode"):
+    with pytest.raises(ValueError, match=r"PlannerStatus.mode"):
         PlannerStatus(0.0, "flying")
     status = PlannerStatus(0.0, "holding", local_goal_m=[1, 2, 3], reason="x")
     out = PlannerOutput(h, status, [PlannerEvent(0.0, "hold", "x")])
     assert isinstance(out.events, tuple) and out.events[0].kind == "hold"
-    with pytest.raises(ValueError, match="PlannerOutput.events"):
+    with pytest.raises(ValueError, match=r"PlannerOutput.events"):
         PlannerOutput(h, status, ["hold"])
-    with pytest.raises(ValueError, match="PlannerOutput.trajectory"):
+    with pytest.raises(ValueError, match=r"PlannerOutput.trajectory"):
         PlannerOutput(None, status)

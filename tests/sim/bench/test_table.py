@@ -9,8 +9,11 @@ from sim.bench.table import PARTS, bench, stage_row, table_text
 
 
 def test_stage_row_ratio_against_measured_and_budget_references():
-    row = stage_row({"min_ms": 1.0, "median_ms": 2.0, "max_ms": 4.0}, reference="ref",
-                    reference_stats={"median_ms": 20.0, "max_ms": 30.0})
+    row = stage_row(
+        {"min_ms": 1.0, "median_ms": 2.0, "max_ms": 4.0},
+        reference="ref",
+        reference_stats={"median_ms": 20.0, "max_ms": 30.0},
+    )
     assert row["ratio"] == 10.0 and row["reference_max_ms"] == 30.0
     row = stage_row({"min_ms": 1.0, "median_ms": 4.0, "max_ms": 4.0}, reference="budget", budget_ms=100.0)
     assert row["ratio"] == 25.0 and row["reference_median_ms"] == 100.0
