@@ -24,7 +24,9 @@ from pathlib import Path
 import numpy as np
 
 from console.access import Access, AccessError
-from console.session import REPLAY_FIXED, SPEEDS, Session
+from console.session import SPEEDS, Session
+from console.session.pacing import DEFAULT_SPEED
+from console.session.replay import replay_fixed
 from console.ui.controls import TUNABLES, config_value, control_spec
 from console.ui.panels import Plots, status_markdown, structures_markdown
 from console.ui.scene import SceneView
@@ -39,8 +41,7 @@ _SLIDER_HANDS_OFF_S = 1.5  # ... but not while (or just after) the client moves 
 
 
 def _fixed_in_replay(path: str) -> bool:
-    base = path.partition("[")[0]
-    return base in REPLAY_FIXED or base.partition(".")[0] in REPLAY_FIXED
+    return replay_fixed(path.partition("[")[0])
 
 
 class ClientPanel:
@@ -64,15 +65,15 @@ class ClientPanel:
                 self.unlock = gui.add_button("Unlock pilot", icon=None)
                 self.unlock.on_click(lambda e: self._unlock())
         self.estop = gui.add_button("EMERGENCY STOP", color="red", hint="hold the vehicle where it is, at once", order=12)
-        self.estop.on_click(lambda e: self._do(lambda r: s.emergency_stop(True, role=r)))
+        self.estop.on_click(lambda e: self._do(lambda r: s.commands.emergency_stop(True, role=r)))
         self.release = gui.add_button("Release stop", color="gray", order=13)
-        self.release.on_click(lambda e: self._do(lambda r: s.emergency_stop(False, role=r)))
-        current = next((k for k, v in SPEEDS.items() if v == s.speed), "1x")
+        self.release.on_click(lambda e: self._do(lambda r: s.commands.emergency_stop(False, role=r)))
+        current = next((k for k, v in SPEEDS.items() if v == s.speed), DEFAULT_SPEED)
         self.speed = gui.add_dropdown("speed", tuple(SPEEDS), initial_value=current, order=14,
                                       hint="pause, 1x, 2x, 5x real time, or as fast as the machine allows")
         self.speed.on_update(self._on_speed)
         self.step = gui.add_button("Step (one control tick)", order=15)
-        self.step.on_click(lambda e: self._do(lambda r: (s.set_speed(0.0, role=r), s.step_once(role=r))))
+        self.step.on_click(lambda e: self._do(lambda r: (s.commands.set_speed(0.0, role=r), s.commands.step_once(role=r))))
         self.pilot_only += [self.estop, self.release, self.speed, self.step]
         self.live_only += [self.estop, self.release]
         self.timeline = self.play = self.time_md = None
@@ -115,7 +116,7 @@ class ClientPanel:
                                                hint="a click in the scene adds a waypoint, or moves the nearest, at the depth below")
             self.click_depth = gui.add_number("click depth z [m]", -4.0, min=-s.scenario.floor_depth_m, max=0.0, step=0.1)
             self.clear = gui.add_button("Clear waypoints (hold here)")
-            self.clear.on_click(lambda e: self._do(lambda r: s.set_waypoints([], role=r)))
+            self.clear.on_click(lambda e: self._do(lambda r: s.commands.set_waypoints([], role=r)))
             start_heading = s.scenario.start_yaw_deg
             self.heading = gui.add_number("hold heading [deg]", start_heading, min=-180.0, max=360.0, step=1.0,
                                           hint="while holding station: turn in place to this yaw (counter-clockwise from +x)")
@@ -125,18 +126,18 @@ class ClientPanel:
         with gui.add_folder("Scenario", order=42, expand_by_default=False):
             self.scenario = gui.add_dropdown("scenario", app.scenario_choices, initial_value=app.scenario_choices[0])
             self.switch = gui.add_button("Load scenario")
-            self.switch.on_click(lambda e: self._do(lambda r: s.switch_scenario(self.scenario.value, role=r)))
+            self.switch.on_click(lambda e: self._do(lambda r: s.commands.switch_scenario(self.scenario.value, role=r)))
             self.reset = gui.add_button("Reset")
-            self.reset.on_click(lambda e: self._do(lambda r: s.reset(role=r)))
+            self.reset.on_click(lambda e: self._do(lambda r: s.commands.reset(role=r)))
             self.save_path = gui.add_text("config file", "out/console_config.toml")
             self.save = gui.add_button("Save config")
-            self.save.on_click(lambda e: self._do(lambda r: self._saved(s.save_config(self.save_path.value, role=r))))
+            self.save.on_click(lambda e: self._do(lambda r: self._saved(s.commands.save_config(self.save_path.value, role=r))))
             self.pilot_only += [self.scenario, self.switch, self.reset, self.save_path, self.save]
             self.live_only += [self.scenario, self.switch]
         with gui.add_folder("Structures", order=43, expand_by_default=True):
             self.measure = gui.add_button("Measure piers", hint="fit vertical cylinders to the map as it is now (the paper's Table 2); "
                                           "the fits are drawn in the scene")
-            self.measure.on_click(lambda e: self._do(lambda r: s.measure_structures(role=r)))
+            self.measure.on_click(lambda e: self._do(lambda r: s.commands.measure_structures(role=r)))
             self.structures_md = gui.add_markdown(structures_markdown(s.structures))
         self.pilot_only += list(self.controls.values())
         self._apply_role()
@@ -192,7 +193,7 @@ class ClientPanel:
     def _on_param(self, event, path: str, handle) -> None:
         if event.client is None:  # our own sync from the session's config: nothing to apply
             return
-        if not self._do(lambda r: self.app.session.set_param(path, handle.value, role=r)):
+        if not self._do(lambda r: self.app.session.commands.set_param(path, handle.value, role=r)):
             handle.value = config_value(self.app.session.config, path)  # show what is in force
 
     def _time_text(self, t_s: float, seek) -> str:
@@ -218,27 +219,27 @@ class ClientPanel:
             return
         self._touched_slider = time.monotonic()
         s = self.app.session
-        self._do(lambda r: s.seek(min(s.replay.t0_s + float(self.timeline.value), s.replay.t1_s), role=r))
+        self._do(lambda r: s.commands.seek(min(s.replay.t0_s + float(self.timeline.value), s.replay.t1_s), role=r))
 
     def _toggle_play(self, role: str) -> None:
         s = self.app.session
         if s.speed == 0.0:
             chosen = SPEEDS.get(self.speed.value, 0.0)
-            s.set_speed(chosen if chosen > 0.0 else self._play_speed, role=role)
+            s.commands.set_speed(chosen if chosen > 0.0 else self._play_speed, role=role)
         else:
             self._play_speed = s.speed
-            s.set_speed(0.0, role=role)
+            s.commands.set_speed(0.0, role=role)
 
     def _on_record(self, event) -> None:
         if event.client is None:  # our own sync from the session's state
             return
         s = self.app.session
         if self.record.value:
-            if self._do(lambda r: self._recording_to(s.start_recording(self.record_path.value.strip() or None, role=r))):
+            if self._do(lambda r: self._recording_to(s.commands.start_recording(self.record_path.value.strip() or None, role=r))):
                 return
             self.record.value = False  # refused: show that nothing records
         else:
-            self._do(lambda r: s.stop_recording(role=r))
+            self._do(lambda r: s.commands.stop_recording(role=r))
 
     def _recording_to(self, path: Path) -> None:
         self.client.add_notification("Recording", f"to {path}", auto_close_seconds=4.0, color="green")
@@ -250,13 +251,13 @@ class ClientPanel:
     def _on_heading(self, event) -> None:
         if event.client is None:
             return
-        self._do(lambda r: self.app.session.set_hold_heading(float(self.heading.value), role=r))
+        self._do(lambda r: self.app.session.commands.set_hold_heading(float(self.heading.value), role=r))
 
     def _on_speed(self, event) -> None:
         if event.client is None:
             return
         s = self.app.session
-        self._do(lambda r: s.set_speed(SPEEDS[self.speed.value], role=r))
+        self._do(lambda r: s.commands.set_speed(SPEEDS[self.speed.value], role=r))
 
     def _on_view(self, event, name: str, value) -> None:
         if event.client is None:
@@ -278,14 +279,14 @@ class ClientPanel:
         p = o + d * (z - o[2]) / d[2]
         s = self.app.session
         if mode == "add waypoint":
-            self._do(lambda r: s.add_waypoint(p, role=r))
+            self._do(lambda r: s.commands.add_waypoint(p, role=r))
         else:
             wps = s.waypoints_m
             if not len(wps):
-                self._do(lambda r: s.add_waypoint(p, role=r))
+                self._do(lambda r: s.commands.add_waypoint(p, role=r))
             else:
                 i = int(np.argmin(np.linalg.norm(wps[:, :2] - p[:2], axis=1)))
-                self._do(lambda r: s.move_waypoint(i, p, role=r))
+                self._do(lambda r: s.commands.move_waypoint(i, p, role=r))
 
     def show_structures(self, structures: dict | None) -> None:
         self.structures_md.content = structures_markdown(structures)

@@ -17,6 +17,7 @@ import numpy as np
 from console.browser import free_port, open_chromium
 from console.app import ConsoleApp
 from console.session import Session
+from console.session.autonomy_api import perception_map
 from sim.scenario import load_scenario
 
 __all__ = ["bench_console"]
@@ -32,7 +33,7 @@ def _preload(session: Session, points: int, seed: int = 0) -> float:
     t0 = time.perf_counter()
     batch = 20_000
     for _ in range(4 * points // batch + 1):  # the voxel cap and the filters drop some: add until the map holds enough
-        if len(session.autonomy.perception.map.cloud()) >= points:
+        if len(perception_map(session.autonomy).cloud()) >= points:
             break
         n = batch
         u = rng.uniform(-0.5, 0.5, (n, 2))
@@ -46,7 +47,7 @@ def _preload(session: Session, points: int, seed: int = 0) -> float:
         m = side == 4
         p[m, 0], p[m, 1], p[m, 2] = u[m, 0] * sx, u[m, 1] * sy, -sc.floor_depth_m
         p += rng.normal(0.0, 0.03, p.shape)
-        delta = session.autonomy.perception.map.add(p.astype(np.float32), t_s=0.0, intensity=np.full(n, 200, np.uint8))
+        delta = perception_map(session.autonomy).add(p.astype(np.float32), t_s=0.0, intensity=np.full(n, 200, np.uint8))
         session.chunks.add(delta, t_s=0.0)
     session.chunks.rebuild(session.autonomy.perception.cloud())
     session.autonomy.planner.reset_map(session.autonomy.perception.cloud())
@@ -94,7 +95,7 @@ def bench_console(*, points: int = 200_000, alone_s: float = 15.0, joined_s: flo
     phases: dict[str, tuple[float, float]] = {}
     try:
         app.start()
-        session.set_speed(1.0, role="pilot")
+        session.commands.set_speed(1.0, role="pilot")
         with open_chromium() as browser:
             page = browser.new_page(viewport={"width": 1280, "height": 900})
 

@@ -11,6 +11,8 @@ import json
 import sys
 import time
 
+from console.session.pacing import DEFAULT_SPEED, SPEEDS
+
 __all__ = ["main", "build_parser"]
 
 
@@ -104,7 +106,7 @@ def _cmd_console(args) -> int:
 
     from console.app import ConsoleApp
     from console.access import PASSCODE_ENV
-    from console.session import SPEEDS, Session
+    from console.session import Session
     from sim.scenario import list_scenarios, load_scenario
 
     passcode = args.passcode if args.passcode is not None else os.environ.get(PASSCODE_ENV)
@@ -354,7 +356,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1; any other needs a passcode)")
     p.add_argument("--port", type=int, default=8080, help="port (default 8080)")
     p.add_argument("--passcode", default=None, help="unlocks the pilot role (default: the TILTSCAN_PASSCODE environment variable)")
-    p.add_argument("--speed", choices=("pause", "1x", "2x", "5x", "max"), default="1x", help="starting speed (default 1x)")
+    p.add_argument("--speed", choices=tuple(SPEEDS), default=DEFAULT_SPEED, help=f"starting speed (default {DEFAULT_SPEED})")
     p.add_argument("--seconds", type=float, default=None, help="stop after this many seconds of wall time (default: until Ctrl-C)")
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--stats-json", default=None, help="write loop tick times and view counts as JSON here on exit")

@@ -147,11 +147,11 @@ def test_the_record_toggle_records_the_session_to_a_file(console, tmp_path):
 def test_measure_piers_fits_and_draws_the_cylinders(console, tmp_path):
     app, page = console
     s = app.session
-    s.switch_scenario("piers", role="pilot")  # the set-up, through the session; the feature, through the page
+    s.commands.switch_scenario("piers", role="pilot")  # the set-up, through the session; the feature, through the page
     wait_until(lambda: s.scenario.name == "piers", 10, "the piers scenario")
-    s.set_speed(math.inf, role="pilot")
+    s.commands.set_speed(math.inf, role="pilot")
     wait_until(lambda: s.vehicle.time_s > 12.0, 60, "12 s of sim time (more than one sweep)")
-    s.set_speed(1.0, role="pilot")
+    s.commands.set_speed(1.0, role="pilot")
     page.get_by_text("Measure piers").click()
     wait_until(lambda: s.structures is not None, 30, "the measurement")
     found = s.structures["structures"]
@@ -166,9 +166,9 @@ def test_measure_piers_fits_and_draws_the_cylinders(console, tmp_path):
     field.press("Tab")
     wait_until(lambda: abs(math.degrees(s.autonomy.hold_yaw_rad) - 39.0) < 1e-6, 10, "the heading in the autonomy")
     t0 = s.vehicle.time_s
-    s.set_speed(math.inf, role="pilot")
+    s.commands.set_speed(math.inf, role="pilot")
     wait_until(lambda: s.vehicle.time_s > t0 + 15.0, 60, "15 s more of sim time")
-    s.set_speed(1.0, role="pilot")
+    s.commands.set_speed(1.0, role="pilot")
     version = s.structures_version
     page.get_by_text("Measure piers").click()
     wait_until(lambda: s.structures_version > version, 30, "the second measurement")

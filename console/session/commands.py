@@ -1,0 +1,382 @@
+"""The session's commands: checked in the caller's thread, applied by the loop.
+
+Every command a UI gives the session goes through :class:`Commands` (``session.commands``): it
+checks the caller's role and the arguments at once (a bad value raises ``ConfigError`` /
+``ValueError`` naming the field, a caller without the pilot role gets ``AccessError``), then
+puts one of the command values below in the :class:`CommandQueue`; the loop applies the queue at
+the start of its next tick (:meth:`console.session.Session.apply_commands`). Nothing here touches
+the loop, the vehicle or the Autonomy: the loop hands :class:`Commands` what it needs (the queue,
+the :class:`Settings` in force, the replay and recording controls).
+"""
+
+from __future__ import annotations
+
+import math
+import queue
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, ClassVar
+
+import numpy as np
+
+from console.access import ROLES, require_pilot
+from console.session.pacing import check_speed
+from console.session.recording import RecordingControl, check_recorder, recording_file
+from console.session.replay import ReplayControl
+from core.config import Config, ConfigError, save_config
+
+__all__ = [
+    "ApplyConfig",
+    "ApplyOverrides",
+    "AttachRecorder",
+    "Command",
+    "CommandQueue",
+    "Commands",
+    "EmergencyStop",
+    "MeasureStructures",
+    "Reset",
+    "Seek",
+    "SetHeading",
+    "SetMission",
+    "SetSpeed",
+    "Settings",
+    "Step",
+    "StopRecording",
+    "SwitchScenario",
+    "check_heading",
+    "check_role",
+    "check_waypoints",
+    "config_with_param",
+    "refuse_in_replay",
+    "scenario_config",
+]
+
+
+@dataclass(frozen=True)
+class Command:
+    """A queued command. ``on_close``: still applied when the session closes with it in the
+    queue (what opens or closes a file must not be dropped)."""
+
+    on_close: ClassVar[bool] = False
+
+
+@dataclass(frozen=True)
+class SetSpeed(Command):
+    speed: float
+
+
+@dataclass(frozen=True)
+class Step(Command):
+    """While paused: one control tick."""
+
+
+@dataclass(frozen=True)
+class ApplyConfig(Command):
+    config: Config
+
+
+@dataclass(frozen=True)
+class ApplyOverrides(Command):
+    """Replay: the fields the pilot changed, path -> value."""
+
+    overrides: dict
+
+
+@dataclass(frozen=True)
+class SetMission(Command):
+    """Waypoints (K, 3) [m] in W; none: hold where the vehicle is."""
+
+    waypoints_m: np.ndarray
+
+
+@dataclass(frozen=True)
+class SetHeading(Command):
+    yaw_rad: float
+
+
+@dataclass(frozen=True)
+class EmergencyStop(Command):
+    engaged: bool
+
+
+@dataclass(frozen=True)
+class Reset(Command):
+    pass
+
+
+@dataclass(frozen=True)
+class SwitchScenario(Command):
+    scenario: Any
+    config: Config
+
+
+@dataclass(frozen=True)
+class MeasureStructures(Command):
+    pass
+
+
+@dataclass(frozen=True)
+class Seek(Command):
+    t_s: float
+
+
+@dataclass(frozen=True)
+class AttachRecorder(Command):
+    recorder: Any
+    path: Path | None
+    on_close: ClassVar[bool] = True
+
+
+@dataclass(frozen=True)
+class StopRecording(Command):
+    on_close: ClassVar[bool] = True
+
+
+# -- checks ----------------------------------------------------------------------------------
+
+
+def check_role(role: str) -> None:
+    """ValueError unless ``role`` is one of :data:`console.access.ROLES` (for what any role may ask)."""
+    if role not in ROLES:
+        raise ValueError(f"role: must be one of {ROLES}, got {role!r}")
+
+
+def scenario_config(scenario: Any) -> Config:
+    """The config a scenario's mission starts with: the scenario's, with its goal tolerance."""
+    return scenario.config().updated({"planner": {"goal_tolerance_m": scenario.tolerance_m}}, source="scenario mission")
+
+
+def config_with_param(config: Config, path: str, value: Any) -> Config:
+    """``config`` with one field changed (``"section.field"``, or ``"section.field[i]"`` for one
+    element of a list field); ConfigError naming the field."""
+    section, _, key = str(path).partition(".")
+    if key.endswith("]") and "[" in key:
+        key, _, index = key[:-1].partition("[")
+        Config.describe(f"{section}.{key}")  # unknown names fail here, by name
+        current = list(getattr(getattr(config, section), key))
+        try:
+            i = int(index)
+            current[i] = value
+        except (ValueError, IndexError):
+            raise ConfigError(f"{path}: index {index!r} is not in 0..{len(current) - 1}") from None
+        value = current
+    return config.set(f"{section}.{key}", value)
+
+
+def check_waypoints(waypoints_m: Any, scenario: Any) -> np.ndarray:
+    """``waypoints_m`` as a (K, 3) array [m] in W, every point finite and in the scenario's
+    water; ValueError naming the first that is not."""
+    wps = np.asarray(waypoints_m, dtype=float).reshape(-1, 3) if len(waypoints_m) else np.zeros((0, 3))
+    if not np.all(np.isfinite(wps)):
+        raise ValueError("mission: waypoints must be finite numbers")
+    sx, sy, _ = scenario.world_size_m
+    for i, (x, y, z) in enumerate(wps):
+        if abs(x) > sx / 2 or abs(y) > sy / 2 or not -scenario.floor_depth_m <= z <= 0.0:
+            raise ValueError(f"mission: waypoint {i} ({x:.2f}, {y:.2f}, {z:.2f}) lies outside the water")
+    return wps
+
+
+def check_heading(heading_deg: object) -> float:
+    """``heading_deg`` (yaw in W, degrees) in radians, or ValueError."""
+    if isinstance(heading_deg, bool) or not isinstance(heading_deg, (int, float)) or not math.isfinite(heading_deg):
+        raise ValueError(f"heading: must be a finite number of degrees, got {heading_deg!r}")
+    return math.radians(float(heading_deg))
+
+
+def refuse_in_replay(replaying: bool, what: str) -> None:
+    """ValueError when ``what`` is asked of a replay (it acts on a live vehicle)."""
+    if replaying:
+        raise ValueError(f"{what}: not available in a replay (the recording is played as it was; "
+                         f"perception, planner and control parameters can be changed)")
+
+
+# -- the queue, the settings, the commands ---------------------------------------------------
+
+
+class CommandQueue:
+    """Commands from any thread to the loop; :meth:`put` wakes the loop's ``wake`` event."""
+
+    def __init__(self, wake: threading.Event):
+        self._queue: queue.SimpleQueue[Command] = queue.SimpleQueue()
+        self._wake = wake
+
+    def put(self, command: Command) -> None:
+        self._queue.put(command)
+        self._wake.set()
+
+    def take(self) -> Command | None:
+        """The oldest command, or None when the queue is empty."""
+        try:
+            return self._queue.get_nowait()
+        except queue.Empty:
+            return None
+
+    def empty(self) -> bool:
+        return self._queue.empty()
+
+
+@dataclass
+class Settings:
+    """The scenario, config and mission in force as the UIs see them. A command sets them at once,
+    in the caller's thread (the next command builds on them), before the loop applies it; the
+    loop sets them on a reset, a scenario switch and a change recorded in a replay. The versions
+    count the changes (the views redraw on a new one)."""
+
+    scenario: Any
+    config: Config
+    config_version: int = 0
+    waypoints_m: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # (K, 3) [m] in W
+    mission_version: int = -1
+
+
+class Commands:
+    """The role-checked commands of one session, for any thread (the UIs'). ``settings``,
+    ``commands``, ``recording`` and ``replay`` (None: a live session) are the loop's, handed
+    over; ``scenario_loader(name_or_path)`` loads a scenario for :meth:`switch_scenario`
+    (default :func:`sim.scenario.load_scenario`)."""
+
+    def __init__(self, settings: Settings, commands: CommandQueue, *, recording: RecordingControl,
+                 replay: ReplayControl | None = None, scenario_loader: Callable[[str], Any] | None = None):
+        self._settings = settings
+        self._queue = commands
+        self._recording = recording
+        self._replay = replay
+        self._scenario_loader = scenario_loader
+
+    def set_speed(self, speed: float, *, role: str) -> None:
+        """0 pauses, ``math.inf`` runs as fast as possible, else a real-time factor."""
+        require_pilot(role, "speed")
+        self._queue.put(SetSpeed(check_speed(speed)))
+
+    def step_once(self, *, role: str) -> None:
+        """While paused: advance one control tick."""
+        require_pilot(role, "step")
+        self._queue.put(Step())
+
+    def set_param(self, path: str, value: Any, *, role: str) -> Config:
+        """Change one config field (``"section.field"``, or ``"section.field[i]"`` for one element
+        of a list field). Checked now (ConfigError naming the field), applied on the next step."""
+        require_pilot(role, path)
+        new = config_with_param(self._settings.config, path, value)
+        self.set_config(new, role=role)
+        return new
+
+    def set_config(self, config: Config, *, role: str) -> None:
+        """Use ``config`` from the next step on. In a replay only the fields a recording does not
+        fix may differ (:data:`console.session.replay.REPLAY_FIXED`); they stay in force."""
+        require_pilot(role, "config")
+        config = config.copy()  # validated; the caller's object stays theirs
+        command: Command
+        if self._replay is not None:
+            command = ApplyOverrides(self._replay.overrides_for(self._settings.config, config))
+        else:
+            command = ApplyConfig(config)
+        self._settings.config = config
+        self._settings.config_version += 1
+        self._queue.put(command)
+
+    def save_config(self, path: Any, *, role: str) -> Path:
+        """Write the current config as TOML (every field; ``load_config`` reads it back)."""
+        require_pilot(role, "save config")
+        path = Path(path)
+        if path.suffix != ".toml":
+            raise ValueError(f"save config: the file name must end in .toml, got {str(path)!r}")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        save_config(self._settings.config, path)
+        return path
+
+    def set_waypoints(self, waypoints_m: Any, *, role: str) -> None:
+        """Replace the mission (K, 3) [m] in W; an empty list holds where the vehicle is."""
+        require_pilot(role, "mission")
+        refuse_in_replay(self._replay is not None, "mission")
+        wps = check_waypoints(waypoints_m, self._settings.scenario)
+        self._settings.waypoints_m = wps
+        self._settings.mission_version += 1
+        self._queue.put(SetMission(wps))
+
+    def add_waypoint(self, point_m: Any, *, role: str) -> None:
+        wps = self._settings.waypoints_m
+        self.set_waypoints(np.vstack([wps, np.asarray(point_m, dtype=float).reshape(1, 3)]), role=role)
+
+    def move_waypoint(self, index: int, point_m: Any, *, role: str) -> None:
+        wps = self._settings.waypoints_m
+        if not 0 <= int(index) < len(wps):
+            raise ValueError(f"mission: no waypoint {index} (the mission has {len(wps)})")
+        wps = wps.copy()
+        wps[int(index)] = np.asarray(point_m, dtype=float).reshape(3)
+        self.set_waypoints(wps, role=role)
+
+    def set_hold_heading(self, heading_deg: float, *, role: str) -> None:
+        """Turn in place to ``heading_deg`` (yaw in W, degrees, counter-clockwise from +x) while
+        holding station, e.g. to sweep each pier of a bridge in turn."""
+        require_pilot(role, "heading")
+        refuse_in_replay(self._replay is not None, "heading")
+        self._queue.put(SetHeading(check_heading(heading_deg)))
+
+    def emergency_stop(self, engaged: bool = True, *, role: str) -> None:
+        """Hold the vehicle where it is, at once (the loop applies it before its next step)."""
+        require_pilot(role, "emergency stop")
+        refuse_in_replay(self._replay is not None, "emergency stop")
+        self._queue.put(EmergencyStop(bool(engaged)))
+
+    def reset(self, *, role: str) -> None:
+        """Start the scenario again (same config): vehicle at its start, map and mission anew."""
+        require_pilot(role, "reset")
+        self._queue.put(Reset())
+
+    def switch_scenario(self, name_or_path: str, *, role: str) -> None:
+        """Load another scenario (by name or file) and start it with its own config."""
+        require_pilot(role, "scenario")
+        refuse_in_replay(self._replay is not None, "scenario")
+        if self._scenario_loader is None:
+            from sim.scenario import load_scenario
+
+            self._scenario_loader = load_scenario
+        scenario = self._scenario_loader(name_or_path)  # a bad name fails here, in the caller
+        self._queue.put(SwitchScenario(scenario, scenario_config(scenario)))
+
+    def seek(self, t_s: float, *, role: str) -> None:
+        """Replay: go to recording time ``t_s`` (within the recording's span). The loop rebuilds
+        the map up to there as fast as it can; ``Snapshot.seek`` shows its progress."""
+        require_pilot(role, "seek")
+        if self._replay is None:
+            raise ValueError("seek: only a replay has a timeline (start the console with --replay FILE)")
+        self._queue.put(Seek(self._replay.check_seek(t_s)))
+
+    def start_recording(self, path: Any = None, *, role: str, compression: str = "zstd") -> Path:
+        """Record the live session to an MCAP file from now on (default
+        :func:`console.session.recording.default_recording_path`). The file is opened here (a bad
+        path fails here, naming it); the loop writes the config and the mission in force first,
+        then every message."""
+        require_pilot(role, "record")
+        refuse_in_replay(self._replay is not None, "record")
+        if self._recording.active:
+            raise ValueError(f"record: already recording to {self._recording.path}")
+        from core.recording import Recorder
+
+        path = recording_file(path, self._settings.scenario.name)
+        recorder = Recorder(path, compression=compression)
+        self._queue.put(AttachRecorder(recorder, path))
+        return path
+
+    def stop_recording(self, *, role: str) -> None:
+        """Stop recording: the loop closes the file after the last message it wrote."""
+        require_pilot(role, "record")
+        self._queue.put(StopRecording())
+
+    def attach_recorder(self, recorder: Any) -> None:
+        """Send every message, step output, applied config and mission to ``recorder`` from now on."""
+        check_recorder(recorder)
+        self._queue.put(AttachRecorder(recorder, getattr(recorder, "path", None)))
+
+    def measure_structures(self, *, role: str) -> None:
+        """Fit vertical cylinders (bridge piers) to the map as it is now: the paper's Table 2
+        measurement (:func:`core.perception.structures.measure_structures`). The loop copies the
+        cloud at its next tick and a child process fits it, so the loop goes on; the result
+        comes as ``Snapshot.structures`` (with the errors against the scenario's true cylinders
+        on a simulated session) and an alert. Any role may ask, since it changes nothing; one
+        measurement at a time (``Session.measuring``)."""
+        check_role(role)
+        self._queue.put(MeasureStructures())

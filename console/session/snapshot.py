@@ -1,0 +1,161 @@
+"""What the views draw: the :class:`Snapshot` of one loop tick, what the loop keeps of the run
+for it (:class:`RunView`), and building a snapshot from plain inputs (:func:`build_snapshot`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from console.session.autonomy_api import AutonomyView
+from core.config import Config
+from core.geometry import quat_from_euler, sonar_pose
+from core.types import SonarFrame, TiltAngle, VehicleEvent
+
+__all__ = ["RunView", "Snapshot", "build_snapshot"]
+
+_PATH_STEP_M = 0.1  # the travelled path keeps a point every this far
+
+
+@dataclass(frozen=True)
+class Snapshot:
+    """Everything the views draw, at one loop tick. Arrays are copies (the loop goes on)."""
+
+    seq: int
+    t_s: float
+    wall_s: float
+    speed: float
+    paused: bool
+    realtime_factor: float
+    tick_ms: float
+    fan_image: np.ndarray | None
+    sonar_spec: Any
+    frontier_px: np.ndarray  # (N, 2) pixel x, y of the last frame's frontier
+    frontier_count: int
+    tilt_rad: float
+    vehicle_state: np.ndarray | None  # (12,) the pose drawn: truth when the vehicle knows it, else the estimate
+    estimate_state: np.ndarray | None
+    sonar_position_m: np.ndarray | None
+    sonar_quat_wxyz: np.ndarray | None
+    trajectory_id: int
+    trajectory_m: np.ndarray | None  # (K, 3) samples of the planned B-spline
+    trajectory_hold: str
+    guides_m: tuple  # A* guide paths of the last plan, each (K, 3)
+    prediction_m: np.ndarray | None  # (N + 1, 3) the MPC's predicted positions
+    path_m: np.ndarray  # (K, 3) the travelled path (truth if known), decimated
+    waypoints_m: np.ndarray  # (M, 3)
+    mission_version: int
+    waypoint_index: int
+    planner_mode: str
+    series: dict  # name -> np.ndarray, sampled at SERIES_RATE_HZ over SERIES_WINDOW_S (console.session.series)
+    timings_ms: dict
+    points: int
+    clearance_m: float | None
+    failsafes: dict
+    emergency_stop: bool
+    collisions: int
+    config: Config
+    config_version: int
+    scenario_name: str
+    scenario_generation: int
+    finished: bool
+    replay: dict | None = None  # {"path", "kind", "t0_s", "t1_s"} when playing a recording
+    seek: dict | None = None  # {"target_s", "progress"} while a seek runs
+    recording: dict | None = None  # {"path", "bytes", "messages", "seconds"} while recording
+    last_recording: dict | None = None  # the same, of the last recording closed, and "complete"
+    structures: dict | None = None  # the last structure measurement (see Session.measure_structures)
+    structures_version: int = 0
+
+
+@dataclass
+class RunView:
+    """What the loop keeps of the current run for the views, updated as it ticks (by the loop
+    thread only; a reset starts a new one)."""
+
+    path: list[np.ndarray]  # the travelled path, a point every 0.1 m
+    last_frame: SonarFrame | None = None
+    tilt_rad: float = 0.0  # the last tilt angle reported
+    timings_ms: dict[str, float] = field(default_factory=dict)  # the last time of each stage
+    trajectory_id: int = 0  # counts the plans
+    trajectory_samples: np.ndarray | None = None
+    guides: tuple = ()
+    last_trajectory: Any = None
+    collisions: int = 0
+    clearance_m: float | None = None  # to the nearest obstacle, at the last snapshot with the truth
+
+    @classmethod
+    def starting_at(cls, start_m: Any) -> RunView:
+        return cls(path=[np.array(start_m, dtype=float)])
+
+    def on_message(self, message: object, timings_ms: dict[str, float]) -> None:
+        """One message the Autonomy took, and the timings of its step."""
+        if isinstance(message, SonarFrame):
+            self.last_frame = message
+        elif isinstance(message, TiltAngle):
+            self.tilt_rad = message.angle_rad
+        elif isinstance(message, VehicleEvent) and message.kind == "collision":
+            self.collisions += 1
+        for k, v in timings_ms.items():
+            self.timings_ms[k] = v
+
+    def on_trajectory(self, traj: Any, guides_m: tuple) -> None:
+        """A new plan: its B-spline sampled for drawing, and the guide paths it followed."""
+        self.trajectory_id += 1
+        n = max(2, min(200, int(traj.duration_s / 0.1) + 1))
+        pos, _, _ = traj.sample_many(np.linspace(traj.t0_s, traj.t_end_s, n))
+        self.trajectory_samples = pos.astype(np.float32)
+        self.guides = tuple(np.asarray(g, dtype=np.float32) for g in guides_m)
+        self.last_trajectory = traj
+
+    def moved_to(self, position_m: np.ndarray | None) -> None:
+        """The vehicle's position after a tick (None before it has one): the path grows by it
+        when it is 0.1 m or more from the path's last point."""
+        if position_m is not None and np.linalg.norm(position_m - self.path[-1]) >= _PATH_STEP_M:
+            self.path.append(np.array(position_m, dtype=float))
+
+
+def build_snapshot(*, seq: int, wall_s: float, t_s: float, speed: float, realtime_factor: float, tick_ms: float,
+                   sonar_spec: Any, truth: Any, autonomy: AutonomyView, run: RunView, series: dict,
+                   waypoints_m: np.ndarray, mission_version: int, points: int, config: Config, config_version: int,
+                   scenario_name: str, scenario_generation: int, finished: bool, replay: dict | None = None,
+                   seek: dict | None = None, recording: dict | None = None, last_recording: dict | None = None,
+                   structures: dict | None = None, structures_version: int = 0) -> Snapshot:
+    """The snapshot of one tick. ``truth``: the vehicle's truth (``state``, ``sonar_position_m``,
+    ``sonar_quat_wxyz``, ``tilt_rad``) when it knows it, else None: the pose drawn is then the
+    estimate, with the sonar placed by the last tilt angle reported."""
+    shown = truth.state if truth is not None else autonomy.state
+    if truth is not None:
+        sonar_p, sonar_q = truth.sonar_position_m, truth.sonar_quat_wxyz
+        tilt = truth.tilt_rad
+    elif shown is not None:
+        c = autonomy.pantilt
+        sonar_p, sonar_q = sonar_pose(shown[0:3], quat_from_euler(*shown[3:6]), run.tilt_rad,
+                                      mount_m=c.mount_m, offset_m=c.offset_m)
+        tilt = run.tilt_rad
+    else:
+        sonar_p = sonar_q = None
+        tilt = run.tilt_rad
+    frontier_px = autonomy.frontier_px
+    return Snapshot(
+        seq=seq, t_s=t_s, wall_s=wall_s, speed=speed, paused=speed == 0.0,
+        realtime_factor=realtime_factor, tick_ms=tick_ms,
+        fan_image=None if run.last_frame is None else run.last_frame.image,
+        sonar_spec=sonar_spec, frontier_px=frontier_px, frontier_count=len(frontier_px),
+        tilt_rad=float(tilt), vehicle_state=None if shown is None else np.array(shown),
+        estimate_state=None if autonomy.state is None else autonomy.state.copy(),
+        sonar_position_m=None if sonar_p is None else np.array(sonar_p),
+        sonar_quat_wxyz=None if sonar_q is None else np.array(sonar_q),
+        trajectory_id=run.trajectory_id, trajectory_m=run.trajectory_samples,
+        trajectory_hold="" if run.last_trajectory is None else run.last_trajectory.hold_reason,
+        guides_m=run.guides, prediction_m=autonomy.prediction_m, path_m=np.array(run.path, dtype=np.float32),
+        waypoints_m=waypoints_m.copy(), mission_version=mission_version,
+        waypoint_index=autonomy.waypoint_index, planner_mode=autonomy.planner_mode,
+        series=series, timings_ms=dict(run.timings_ms), points=points,
+        clearance_m=run.clearance_m, failsafes=autonomy.failsafes, emergency_stop=autonomy.emergency_stop,
+        collisions=run.collisions, config=config, config_version=config_version,
+        scenario_name=scenario_name, scenario_generation=scenario_generation, finished=finished,
+        replay=replay, seek=seek, recording=recording, last_recording=last_recording,
+        structures=structures, structures_version=structures_version,
+    )

@@ -1,0 +1,39 @@
+"""The speed table, its check, and the pace the loop keeps."""
+
+import math
+
+import pytest
+
+from console.cli import build_parser
+from console.session.pacing import DEFAULT_SPEED, SPEEDS, Pacer, check_speed
+
+
+def test_speed_is_checked():
+    with pytest.raises(ValueError, match="speed"):
+        check_speed(-1.0)
+    with pytest.raises(ValueError, match="speed"):
+        check_speed(math.nan)
+    with pytest.raises(ValueError, match="speed"):
+        check_speed(True)
+    assert check_speed(2) == 2.0 and check_speed(math.inf) == math.inf
+
+
+def test_the_command_line_offers_the_session_speeds():
+    parser = build_parser()
+    assert parser.parse_args(["console"]).speed == DEFAULT_SPEED
+    for name in SPEEDS:
+        assert parser.parse_args(["console", "--speed", name]).speed == name
+    with pytest.raises(SystemExit):
+        parser.parse_args(["console", "--speed", "3x"])
+
+
+def test_the_pace_counts_from_an_anchor_and_restarts_when_far_behind():
+    p = Pacer()
+    assert p.restarted
+    assert p.deadline(100.0, 5.0, 2.0) == 100.0  # the anchor: due now
+    assert not p.restarted
+    assert p.deadline(100.1, 6.0, 2.0) == pytest.approx(100.5)  # 1 s of vehicle time at 2x
+    assert p.deadline(102.0, 6.5, 2.0) is None  # 1.25 s behind: pace from now
+    assert p.deadline(102.0, 7.0, 2.0) == pytest.approx(102.25)
+    p.restart()
+    assert p.restarted and p.deadline(200.0, 7.0, 1.0) == 200.0
