@@ -147,8 +147,10 @@ def test_the_record_toggle_records_the_session_to_a_file(console, tmp_path):
 def test_measure_piers_fits_and_draws_the_cylinders(console, tmp_path):
     app, page = console
     s = app.session
+    generation = s.scenario_generation
     s.commands.switch_scenario("piers", role="pilot")  # the set-up, through the session; the feature, through the page
-    wait_until(lambda: s.scenario.name == "piers", 10, "the piers scenario")
+    # the new vehicle in place (the name changes before it is built, while the old one still runs)
+    wait_until(lambda: s.scenario_generation > generation and s.scenario.name == "piers", 10, "the piers scenario")
     s.commands.set_speed(math.inf, role="pilot")
     wait_until(lambda: s.vehicle.time_s > 12.0, 60, "12 s of sim time (more than one sweep)")
     s.commands.set_speed(1.0, role="pilot")
