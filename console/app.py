@@ -24,8 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from console.access import Access, AccessError
-from console.session import SPEEDS, Session
-from console.session.pacing import DEFAULT_SPEED
+from console.session import DEFAULT_SPEED, SPEEDS, Session
 from console.session.replay import replay_fixed
 from console.ui.controls import TUNABLES, config_value, control_spec
 from console.ui.panels import Plots, status_markdown, structures_markdown

@@ -11,7 +11,7 @@ import json
 import sys
 import time
 
-from console.session.pacing import DEFAULT_SPEED, SPEEDS
+from console.session import DEFAULT_SPEED, SPEEDS
 
 __all__ = ["main", "build_parser"]
 

@@ -3,7 +3,8 @@
 The session owns a :class:`core.vehicle.Vehicle` (the simulator, or later a recording or a live
 vehicle) and one :class:`core.autonomy.Autonomy`, and exchanges messages between them with
 :func:`core.autonomy.exchange`, the same call the headless runner makes. It runs at real time times
-a speed factor (paused, single step, 1x, 2x, 5x, or as fast as possible: :data:`SPEEDS`).
+a speed factor (paused, single step, 1x, 2x, 5x, or as fast as possible: :data:`SPEEDS`,
+:data:`DEFAULT_SPEED` to start with).
 
 What crosses threads, and how (the loop never waits for a browser):
 
@@ -56,7 +57,7 @@ from __future__ import annotations
 import importlib
 from typing import TYPE_CHECKING, Any
 
-from console.session.pacing import SPEEDS
+from console.session.pacing import DEFAULT_SPEED, SPEEDS
 
 if TYPE_CHECKING:
     from console.session.alerts import Alert
@@ -65,7 +66,7 @@ if TYPE_CHECKING:
     from console.session.replay import REPLAY_FIXED
     from console.session.snapshot import Snapshot
 
-__all__ = ["REPLAY_FIXED", "SPEEDS", "Alert", "Commands", "Session", "Snapshot"]
+__all__ = ["DEFAULT_SPEED", "REPLAY_FIXED", "SPEEDS", "Alert", "Commands", "Session", "Snapshot"]
 
 _WHERE = {"Session": "loop", "Snapshot": "snapshot", "Alert": "alerts", "Commands": "commands",
           "REPLAY_FIXED": "replay"}  # name -> the module that defines it

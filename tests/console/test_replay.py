@@ -31,15 +31,16 @@ def test_open_replay_gives_the_span_the_recorded_config_and_a_world_without_obst
 
 def test_a_file_that_cannot_be_played_is_refused_naming_it(tmp_path, recording, capsys):
     missing = tmp_path / "nope.mcap"
-    with pytest.raises(RecordingError, match="nope.mcap: no such file"):
+    with pytest.raises(RecordingError, match=r"nope\.mcap: no such file"):
         open_replay(missing)
     text = tmp_path / "text.mcap"
     text.write_text("not a recording")
-    with pytest.raises(RecordingError, match="text.mcap: not an MCAP file"):
+    with pytest.raises(RecordingError, match=r"text\.mcap: not an MCAP file"):
         open_replay(text)
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(recording.read_bytes()[:3000])
-    with pytest.raises(RecordingError, match=r"cut.mcap: holds no sonar, odometry or tilt messages.*damaged at byte \d+"):
+    damaged = r"cut\.mcap: holds no sonar, odometry or tilt messages.*damaged at byte \d+"
+    with pytest.raises(RecordingError, match=damaged):
         open_replay(cut)
     for bad in (missing, text, cut):
         assert main(["console", "--replay", str(bad), "--port", "0", "--seconds", "1"]) == 2

@@ -38,9 +38,9 @@ def test_a_parameter_applies_on_the_next_step(session):
 def test_bad_values_are_refused_by_name_and_nothing_changes(session):
     c = session.commands
     version = session.config_version
-    with pytest.raises(ConfigError, match="frontier.threshold"):
+    with pytest.raises(ConfigError, match=r"frontier\.threshold"):
         c.set_param("frontier.threshold", 300, role="pilot")
-    with pytest.raises(ConfigError, match="pantilt.sweep_min_deg"):
+    with pytest.raises(ConfigError, match=r"pantilt\.sweep_min_deg"):
         c.set_param("pantilt.sweep_min_deg", 10.0, role="pilot")  # above sweep_max_deg
     with pytest.raises(ConfigError, match="nosuch"):
         c.set_param("planner.nosuch", 1.0, role="pilot")
@@ -65,7 +65,7 @@ def test_save_config_writes_toml_that_loads_back_equal(session, tmp_path):
     session.commands.set_param("planner.inflation_m", 0.75, role="pilot")
     path = session.commands.save_config(tmp_path / "tuned.toml", role="pilot")
     assert load_config(path) == session.config
-    with pytest.raises(ValueError, match=".toml"):
+    with pytest.raises(ValueError, match=r"\.toml"):
         session.commands.save_config(tmp_path / "tuned.txt", role="pilot")
 
 
