@@ -354,6 +354,10 @@ class Autonomy:
 
     # -- reporting ---------------------------------------------------------------------------
 
+    def cloud(self) -> Cloud:
+        """The whole filtered map, as perception holds it now (a copy)."""
+        return self.perception.cloud()
+
     def timing_summary(self) -> dict[str, dict[str, float]]:
         """Per stage: median and max [ms] over the run."""
         return {

@@ -147,7 +147,7 @@ def run_mission(
         wall = time.perf_counter() - wall0
         sim_time = sim.time_s
         collisions = sim.collisions
-        cloud = autonomy.perception.cloud()
+        cloud = autonomy.cloud()
         cloud_points = len(cloud)
         if recorder is not None:
             recorder.write_cloud(cloud, t_s=sim_time, snapshot=True)

@@ -314,7 +314,7 @@ def run_replay(
                 vehicle.command_tilt(out.tilt)
             for e in out.events:
                 events[e.kind] = events.get(e.kind, 0) + 1
-    cloud = autonomy.perception.cloud()
+    cloud = autonomy.cloud()
     result = {
         "source": str(path),
         "kind": vehicle.kind,
