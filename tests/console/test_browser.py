@@ -166,7 +166,7 @@ def test_measure_piers_fits_and_draws_the_cylinders(console, tmp_path):
     field = page.locator("label", has_text="hold heading").locator("xpath=ancestor::div[2]//input")
     field.fill("39")
     field.press("Tab")
-    wait_until(lambda: abs(math.degrees(s.autonomy.hold_yaw_rad) - 39.0) < 1e-6, 10, "the heading in the autonomy")
+    wait_until(lambda: abs(math.degrees(s.autonomy.mission.hold_yaw_rad) - 39.0) < 1e-6, 10, "the heading in the autonomy")
     t0 = s.vehicle.time_s
     s.commands.set_speed(math.inf, role="pilot")
     wait_until(lambda: s.vehicle.time_s > t0 + 15.0, 60, "15 s more of sim time")
