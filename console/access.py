@@ -7,7 +7,7 @@ from __future__ import annotations
 import hmac
 import ipaddress
 
-__all__ = ["ROLES", "PASSCODE_ENV", "AccessError", "Access", "is_loopback", "require_pilot"]
+__all__ = ["PASSCODE_ENV", "ROLES", "Access", "AccessError", "is_loopback", "require_pilot"]
 
 ROLES = ("observer", "pilot")
 PASSCODE_ENV = "TILTSCAN_PASSCODE"
@@ -56,8 +56,6 @@ class Access:
             return "pilot"
         ok = hmac.compare_digest(str(attempt).encode(), self._passcode.encode())
         return "pilot" if ok else "observer"
-
-
 
 
 def require_pilot(role: str, what: str) -> None:

@@ -49,7 +49,7 @@ def _fixed_in_replay(path: str) -> bool:
 class ClientPanel:
     """One client's controls and role."""
 
-    def __init__(self, app: "ConsoleApp", client):
+    def __init__(self, app: ConsoleApp, client):
         self.app = app
         self.client = client
         self.role = app.access.initial_role()
@@ -66,16 +66,25 @@ class ClientPanel:
                 self.passcode = gui.add_text("passcode", "", hint="the console's passcode unlocks the pilot role")
                 self.unlock = gui.add_button("Unlock pilot", icon=None)
                 self.unlock.on_click(lambda e: self._unlock())
-        self.estop = gui.add_button("EMERGENCY STOP", color="red", hint="hold the vehicle where it is, at once", order=12)
+        self.estop = gui.add_button(
+            "EMERGENCY STOP", color="red", hint="hold the vehicle where it is, at once", order=12
+        )
         self.estop.on_click(lambda e: self._do(lambda r: s.commands.emergency_stop(True, role=r)))
         self.release = gui.add_button("Release stop", color="gray", order=13)
         self.release.on_click(lambda e: self._do(lambda r: s.commands.emergency_stop(False, role=r)))
         current = next((k for k, v in SPEEDS.items() if v == s.speed), DEFAULT_SPEED)
-        self.speed = gui.add_dropdown("speed", tuple(SPEEDS), initial_value=current, order=14,
-                                      hint="pause, 1x, 2x, 5x real time, or as fast as the machine allows")
+        self.speed = gui.add_dropdown(
+            "speed",
+            tuple(SPEEDS),
+            initial_value=current,
+            order=14,
+            hint="pause, 1x, 2x, 5x real time, or as fast as the machine allows",
+        )
         self.speed.on_update(self._on_speed)
         self.step = gui.add_button("Step (one control tick)", order=15)
-        self.step.on_click(lambda e: self._do(lambda r: (s.commands.set_speed(0.0, role=r), s.commands.step_once(role=r))))
+        self.step.on_click(
+            lambda e: self._do(lambda r: (s.commands.set_speed(0.0, role=r), s.commands.step_once(role=r)))
+        )
         self.pilot_only += [self.estop, self.release, self.speed, self.step]
         self.live_only += [self.estop, self.release]
         self.timeline = self.play = self.time_md = None
@@ -85,21 +94,33 @@ class ClientPanel:
                 self.time_md = gui.add_markdown(self._time_text(s.vehicle.time_s, None))
                 self.play = gui.add_button("Play / pause", hint="pause, or play at the speed chosen below (1x if none)")
                 self.play.on_click(lambda e: self._do(self._toggle_play))
-                self.timeline = gui.add_slider("time [s]", 0.0, max(round(r.duration_s, 1), 0.1), 0.1, 0.0,
-                                               hint=f"seek in {r.path.name}: the map is rebuilt up to there as fast as possible")
+                self.timeline = gui.add_slider(
+                    "time [s]",
+                    0.0,
+                    max(round(r.duration_s, 1), 0.1),
+                    0.1,
+                    0.0,
+                    hint=f"seek in {r.path.name}: the map is rebuilt up to there as fast as possible",
+                )
                 self.timeline.on_update(self._on_seek)
             self.pilot_only += [self.play, self.timeline]
         else:
             with gui.add_folder("Recording", order=16, expand_by_default=False):
-                self.record_path = gui.add_text("recording file", "", hint="an .mcap file; empty: out/recordings/<scenario>-<time>.mcap")
-                self.record = gui.add_checkbox("Record", s.recorder is not None, hint="record this session to the file (MCAP) until unticked")
+                self.record_path = gui.add_text(
+                    "recording file", "", hint="an .mcap file; empty: out/recordings/<scenario>-<time>.mcap"
+                )
+                self.record = gui.add_checkbox(
+                    "Record", s.recorder is not None, hint="record this session to the file (MCAP) until unticked"
+                )
                 self.record.on_update(self._on_record)
             self.pilot_only += [self.record_path, self.record]
         folders = {}
         for t in TUNABLES:
             spec = control_spec(s.config, t)
             if spec["folder"] not in folders:
-                folders[spec["folder"]] = gui.add_folder(spec["folder"], order=20 + len(folders), expand_by_default=spec["folder"] == "Perception")
+                folders[spec["folder"]] = gui.add_folder(
+                    spec["folder"], order=20 + len(folders), expand_by_default=spec["folder"] == "Perception"
+                )
             with folders[spec["folder"]]:
                 self.controls[t.path] = self._make_control(gui, spec)
             if _fixed_in_replay(t.path):
@@ -114,14 +135,26 @@ class ClientPanel:
             self.truth.on_update(lambda e: self._on_view(e, "truth", self.truth.value))
             self.pilot_only += [self.palette, self.gain, self.contrast, self.truth]
         with gui.add_folder("Mission", order=41, expand_by_default=False):
-            self.click_mode = gui.add_dropdown("click in 3D", ("off", "add waypoint", "move nearest"), initial_value="off",
-                                               hint="a click in the scene adds a waypoint, or moves the nearest, at the depth below")
-            self.click_depth = gui.add_number("click depth z [m]", -4.0, min=-s.scenario.floor_depth_m, max=0.0, step=0.1)
+            self.click_mode = gui.add_dropdown(
+                "click in 3D",
+                ("off", "add waypoint", "move nearest"),
+                initial_value="off",
+                hint="a click in the scene adds a waypoint, or moves the nearest, at the depth below",
+            )
+            self.click_depth = gui.add_number(
+                "click depth z [m]", -4.0, min=-s.scenario.floor_depth_m, max=0.0, step=0.1
+            )
             self.clear = gui.add_button("Clear waypoints (hold here)")
             self.clear.on_click(lambda e: self._do(lambda r: s.commands.set_waypoints([], role=r)))
             start_heading = s.scenario.start_yaw_deg
-            self.heading = gui.add_number("hold heading [deg]", start_heading, min=-180.0, max=360.0, step=1.0,
-                                          hint="while holding station: turn in place to this yaw (counter-clockwise from +x)")
+            self.heading = gui.add_number(
+                "hold heading [deg]",
+                start_heading,
+                min=-180.0,
+                max=360.0,
+                step=1.0,
+                hint="while holding station: turn in place to this yaw (counter-clockwise from +x)",
+            )
             self.heading.on_update(self._on_heading)
             self.pilot_only += [self.click_mode, self.click_depth, self.clear, self.heading]
             self.live_only += [self.click_mode, self.click_depth, self.clear, self.heading]
@@ -133,12 +166,17 @@ class ClientPanel:
             self.reset.on_click(lambda e: self._do(lambda r: s.commands.reset(role=r)))
             self.save_path = gui.add_text("config file", "out/console_config.toml")
             self.save = gui.add_button("Save config")
-            self.save.on_click(lambda e: self._do(lambda r: self._saved(s.commands.save_config(self.save_path.value, role=r))))
+            self.save.on_click(
+                lambda e: self._do(lambda r: self._saved(s.commands.save_config(self.save_path.value, role=r)))
+            )
             self.pilot_only += [self.scenario, self.switch, self.reset, self.save_path, self.save]
             self.live_only += [self.scenario, self.switch]
         with gui.add_folder("Structures", order=43, expand_by_default=True):
-            self.measure = gui.add_button("Measure piers", hint="fit vertical cylinders to the map as it is now (the paper's Table 2); "
-                                          "the fits are drawn in the scene")
+            self.measure = gui.add_button(
+                "Measure piers",
+                hint="fit vertical cylinders to the map as it is now (the paper's Table 2); "
+                "the fits are drawn in the scene",
+            )
             self.measure.on_click(lambda e: self._do(lambda r: s.commands.measure_structures(role=r)))
             self.structures_md = gui.add_markdown(structures_markdown(s.structures))
         self.pilot_only += list(self.controls.values())
@@ -160,7 +198,9 @@ class ClientPanel:
     # -- role ------------------------------------------------------------------------------------
 
     def _role_text(self) -> str:
-        return f"**{self.role}** · {'controls unlocked' if self.role == 'pilot' else 'watching: controls are read-only'}"
+        return (
+            f"**{self.role}** · {'controls unlocked' if self.role == 'pilot' else 'watching: controls are read-only'}"
+        )
 
     def _apply_role(self) -> None:
         replay = self.app.session.replay is not None
@@ -237,7 +277,9 @@ class ClientPanel:
             return
         s = self.app.session
         if self.record.value:
-            if self._do(lambda r: self._recording_to(s.commands.start_recording(self.record_path.value.strip() or None, role=r))):
+            if self._do(
+                lambda r: self._recording_to(s.commands.start_recording(self.record_path.value.strip() or None, role=r))
+            ):
                 return
             self.record.value = False  # refused: show that nothing records
         else:
@@ -265,7 +307,9 @@ class ClientPanel:
         if event.client is None:
             return
         if self.role != "pilot":
-            self.client.add_notification("Not allowed", "view settings: needs the pilot role", auto_close_seconds=4.0, color="red")
+            self.client.add_notification(
+                "Not allowed", "view settings: needs the pilot role", auto_close_seconds=4.0, color="red"
+            )
             return
         self.app.set_view(name, value)
 
@@ -276,7 +320,9 @@ class ClientPanel:
         o, d = np.array(event.ray_origin), np.array(event.ray_direction)
         z = float(self.click_depth.value)
         if abs(d[2]) < 1e-6 or (z - o[2]) / d[2] <= 0.0:
-            self.client.add_notification("Click", "the ray does not meet the plane at that depth", auto_close_seconds=3.0)
+            self.client.add_notification(
+                "Click", "the ray does not meet the plane at that depth", auto_close_seconds=3.0
+            )
             return
         p = o + d * (z - o[2]) / d[2]
         s = self.app.session
@@ -315,8 +361,15 @@ GIL_SWITCH_INTERVAL_S = 0.001
 class ConsoleApp:
     """The viser server, the shared views, one :class:`ClientPanel` per client and the publisher."""
 
-    def __init__(self, session: Session, *, host: str = "127.0.0.1", port: int = 8080, passcode: str | None = None,
-                 scenario_choices: tuple[str, ...] | None = None):
+    def __init__(
+        self,
+        session: Session,
+        *,
+        host: str = "127.0.0.1",
+        port: int = 8080,
+        passcode: str | None = None,
+        scenario_choices: tuple[str, ...] | None = None,
+    ):
         import viser
 
         if isinstance(port, bool) or not isinstance(port, int) or not 0 <= port <= 65535:
@@ -327,7 +380,9 @@ class ConsoleApp:
             from sim.scenario import list_scenarios
 
             names = list_scenarios()
-            scenario_choices = tuple(dict.fromkeys([session.scenario.name, *names] if session.scenario.name in names else names))
+            scenario_choices = tuple(
+                dict.fromkeys([session.scenario.name, *names] if session.scenario.name in names else names)
+            )
         self.scenario_choices = tuple(scenario_choices)
         self.view = {"palette": "copper", "gain": 1.0, "contrast": 1.0}
         self._view_version = 0
@@ -336,7 +391,9 @@ class ConsoleApp:
         self.server.gui.configure_theme(control_width="large", show_share_button=False, dark_mode=True)
         gui = self.server.gui
         self.status = gui.add_markdown("connecting to the session...", order=0)
-        self.sonar = gui.add_image(np.zeros((64, 64, 3), np.uint8), label="sonar", format="jpeg", jpeg_quality=70, order=1)
+        self.sonar = gui.add_image(
+            np.zeros((64, 64, 3), np.uint8), label="sonar", format="jpeg", jpeg_quality=70, order=1
+        )
         with gui.add_folder("Plots", order=2, expand_by_default=True):
             self.plots = Plots(gui)
         sx, sy, _ = session.scenario.world_size_m
@@ -434,10 +491,18 @@ class ConsoleApp:
                     for p in self.panels():
                         p.heading.value = self.session.scenario.start_yaw_deg
                 self.status.content = status_markdown(snap)
-                if snap.fan_image is not None and (snap.fan_image is not last_frame or self._view_version != view_version):
+                if snap.fan_image is not None and (
+                    snap.fan_image is not last_frame or self._view_version != view_version
+                ):
                     last_frame = snap.fan_image
-                    self.sonar.image = render_fan(snap.fan_image, snap.sonar_spec, frontier_px=snap.frontier_px,
-                                                  palette=self.view["palette"], gain=self.view["gain"], contrast=self.view["contrast"])
+                    self.sonar.image = render_fan(
+                        snap.fan_image,
+                        snap.sonar_spec,
+                        frontier_px=snap.frontier_px,
+                        palette=self.view["palette"],
+                        gain=self.view["gain"],
+                        contrast=self.view["contrast"],
+                    )
                 self.points_sent += self.scene.update(snap, self.session.chunks)
                 if t0 - last_plot >= _PLOT_PERIOD_S:
                     last_plot = t0
@@ -447,8 +512,12 @@ class ConsoleApp:
                 for a in alerts[-5:]:
                     color = {"error": "red", "warning": "yellow"}.get(a.level, "blue")
                     for p in panels:
-                        p.client.add_notification(f"{a.title} ({a.t_s:.1f} s)", a.body, auto_close_seconds=6.0, color=color)
-                if snap.replay is not None and (t0 - last_timeline >= _TIMELINE_PERIOD_S or snap.seek is None and seeking):
+                        p.client.add_notification(
+                            f"{a.title} ({a.t_s:.1f} s)", a.body, auto_close_seconds=6.0, color=color
+                        )
+                if snap.replay is not None and (
+                    t0 - last_timeline >= _TIMELINE_PERIOD_S or (snap.seek is None and seeking)
+                ):
                     last_timeline = t0
                     for p in panels:
                         p.show_time(snap)

@@ -14,15 +14,13 @@ import time
 
 import numpy as np
 
-from console.browser import free_port, open_chromium
 from console.app import ConsoleApp
+from console.browser import free_port, open_chromium
 from console.session import Session
 from console.session.autonomy_api import perception_map
 from sim.scenario import load_scenario
 
 __all__ = ["bench_console"]
-
-
 
 
 def _preload(session: Session, points: int, seed: int = 0) -> float:
@@ -139,14 +137,20 @@ def bench_console(*, points: int = 200_000, alone_s: float = 15.0, joined_s: flo
         "initial_load_bytes": backlog,
         "initial_load_s": round(phases["one_client"][0] - t_join1, 2),
         "bytes_per_s_one_client": round(steady / (a1 - a0)),
-        "bytes_per_s_one_client_all_phases": round(sum(n for t, n in received if t >= a0) / max(1e-9, received[-1][0] - a0)) if received else 0,
-        "view_push_ms": {"median": round(float(np.median(app.push_ms)), 2), "max": round(float(np.max(app.push_ms)), 2)} if app.push_ms else None,
+        "bytes_per_s_one_client_all_phases": round(
+            sum(n for t, n in received if t >= a0) / max(1e-9, received[-1][0] - a0)
+        )
+        if received
+        else 0,
+        "view_push_ms": {"median": round(float(np.median(app.push_ms)), 2), "max": round(float(np.max(app.push_ms)), 2)}
+        if app.push_ms
+        else None,
         "browser_niceness": BROWSER_NICE,
         "phases": {},
     }
     for name, (w0, w1) in phases.items():
         stats = session.tick_stats(since_wall_s=w0, until_wall_s=w1)
-        ticks = [(w, ) for w in session.tick_wall_s if w0 <= w <= w1]
+        ticks = [(w,) for w in session.tick_wall_s if w0 <= w <= w1]
         stats["wall_s"] = round(w1 - w0, 2)
         stats["realtime_factor"] = round(len(ticks) * session.dt_s / (w1 - w0), 3)
         result["phases"][name] = stats

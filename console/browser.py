@@ -10,8 +10,15 @@ import time
 
 __all__ = ["CHROMIUM_ARGS", "free_port", "open_chromium", "wait_until"]
 
-CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-                 "--disable-component-update", "--disable-sync", "--no-first-run"]
+CHROMIUM_ARGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+]
 """Debian's chromium, headless, without a sandbox (root in CI) or a GPU, and quiet on the network."""
 
 

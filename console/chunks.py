@@ -10,7 +10,7 @@ import numpy as np
 
 from core.types import Cloud
 
-__all__ = ["ChunkOp", "ChunkBook"]
+__all__ = ["ChunkBook", "ChunkOp"]
 
 
 @dataclass(frozen=True)
@@ -38,10 +38,22 @@ class ChunkBook:
     gets a reset with the live chunks, as for a new generation.
     """
 
-    def __init__(self, *, min_chunk_points: int = 1000, max_wait_s: float = 1.0, merge_every: int = 16,
-                 rebuild_fraction: float = 0.2, rebuild_chunk_points: int = 50_000, max_ops: int = 256):
-        for name, value in (("min_chunk_points", min_chunk_points), ("merge_every", merge_every),
-                            ("rebuild_chunk_points", rebuild_chunk_points), ("max_ops", max_ops)):
+    def __init__(
+        self,
+        *,
+        min_chunk_points: int = 1000,
+        max_wait_s: float = 1.0,
+        merge_every: int = 16,
+        rebuild_fraction: float = 0.2,
+        rebuild_chunk_points: int = 50_000,
+        max_ops: int = 256,
+    ):
+        for name, value in (
+            ("min_chunk_points", min_chunk_points),
+            ("merge_every", merge_every),
+            ("rebuild_chunk_points", rebuild_chunk_points),
+            ("max_ops", max_ops),
+        ):
             if int(value) != value or value < 1:
                 raise ValueError(f"{name}: must be an integer >= 1, got {value}")
         if not max_wait_s > 0.0:
@@ -137,7 +149,7 @@ class ChunkBook:
             self._pending, self._pending_since_s = [], None
             self.removed_since_rebuild = 0
             for start in range(0, len(points), self.rebuild_chunk_points):
-                self._add_locked(points[start:start + self.rebuild_chunk_points])
+                self._add_locked(points[start : start + self.rebuild_chunk_points])
 
     def clear(self) -> None:
         self.rebuild(Cloud.empty())
@@ -150,4 +162,4 @@ class ChunkBook:
             if generation != self.generation or cursor < self._ops_base:
                 live = [ChunkOp("add", cid, pts) for cid, pts in self._chunks.items()]
                 return self.generation, live, end, True
-            return generation, self._ops[cursor - self._ops_base:], end, False
+            return generation, self._ops[cursor - self._ops_base :], end, False

@@ -13,7 +13,12 @@ import sys
 import time
 from pathlib import Path
 
+from console.frontier_cmd import MODES as FRONTIER_MODES
 from console.session import DEFAULT_SPEED, SPEEDS
+from core.config import BUDGETS, ODOMETRY_NOISES
+from core.io.rosbag import EXPORT_SONAR_AS, SONAR_LAYOUTS
+from core.io.schemas import COMPRESSIONS
+from sim.bench.table import PARTS as BENCH_PARTS
 
 __all__ = ["build_parser", "configure_logging", "main"]
 
@@ -51,7 +56,12 @@ def _cmd_frontier(args) -> int:
     from console.frontier_cmd import run_frontier_command
 
     result = run_frontier_command(
-        args.image, range_m=args.range_m, hfov_deg=args.hfov_deg, threshold=args.threshold, mode=args.mode, out=args.out,
+        args.image,
+        range_m=args.range_m,
+        hfov_deg=args.hfov_deg,
+        threshold=args.threshold,
+        mode=args.mode,
+        out=args.out,
         ping=args.ping,
     )
     if args.json:
@@ -80,8 +90,17 @@ def _cmd_run(args) -> int:
 
         recorder = Recorder(args.record, compression=args.record_compression)
     try:
-        result = run_mission(scenario, sigma_m=args.sigma, noise=args.noise, seed=args.seed or 0, estimator=estimator,
-                             budgets=args.budgets, max_sim_s=args.max_sim_s, log=log, recorder=recorder)
+        result = run_mission(
+            scenario,
+            sigma_m=args.sigma,
+            noise=args.noise,
+            seed=args.seed or 0,
+            estimator=estimator,
+            budgets=args.budgets,
+            max_sim_s=args.max_sim_s,
+            log=log,
+            recorder=recorder,
+        )
     finally:
         if recorder is not None:
             import time
@@ -90,8 +109,12 @@ def _cmd_run(args) -> int:
             recorder.close()
             close_s = time.perf_counter() - t0
     if recorder is not None:
-        result["recording"] = {"path": str(args.record), "messages": recorder.messages,
-                               "chunks": recorder.chunks_flushed, "close_s": round(close_s, 3)}
+        result["recording"] = {
+            "path": str(args.record),
+            "messages": recorder.messages,
+            "chunks": recorder.chunks_flushed,
+            "close_s": round(close_s, 3),
+        }
     if args.plots:
         from sim.plots import write_plots
 
@@ -100,17 +123,21 @@ def _cmd_run(args) -> int:
         print(json.dumps(result, indent=2))
     else:
         r = result
-        print(f"{r['scenario']}: {'success' if r['success'] else 'FAILED'}, {r['waypoints_reached']}/{r['waypoints_total']} waypoints, "
-              f"{r['collisions']} collisions, {r['sim_time_s']:.0f} s simulated at {r['realtime_factor']:.1f}x real time, "
-              f"min clearance {r['min_clearance_m']} m")
+        print(
+            f"{r['scenario']}: {'success' if r['success'] else 'FAILED'}, "
+            f"{r['waypoints_reached']}/{r['waypoints_total']} waypoints, "
+            f"{r['collisions']} collisions, {r['sim_time_s']:.0f} s simulated at {r['realtime_factor']:.1f}x real "
+            "time, "
+            f"min clearance {r['min_clearance_m']} m"
+        )
     return 0
 
 
 def _cmd_console(args) -> int:
     import os
 
-    from console.app import ConsoleApp
     from console.access import PASSCODE_ENV
+    from console.app import ConsoleApp
     from console.session import Session
     from sim.scenario import list_scenarios, load_scenario
 
@@ -128,8 +155,11 @@ def _cmd_console(args) -> int:
         session.close()
         raise
     app.start()
-    print(f"tiltscan console: {app.url}  (scenario {scenario.name}; "
-          f"{'pilot role needs the passcode' if app.access.needs_passcode else 'every client is a pilot'}; Ctrl-C stops)", flush=True)
+    print(
+        f"tiltscan console: {app.url}  (scenario {scenario.name}; "
+        f"{'pilot role needs the passcode' if app.access.needs_passcode else 'every client is a pilot'}; Ctrl-C stops)",
+        flush=True,
+    )
     t0 = time.monotonic()
     try:
         while args.seconds is None or time.monotonic() - t0 < args.seconds:
@@ -137,8 +167,14 @@ def _cmd_console(args) -> int:
     except KeyboardInterrupt:
         pass
     finally:
-        stats = {"url": app.url, "sim_time_s": round(session.vehicle.time_s, 3), "ticks": session.tick_stats(),
-                 "view_pushes": app.pushes, "cloud_points_sent": app.points_sent, "errors": app.errors + session.errors}
+        stats = {
+            "url": app.url,
+            "sim_time_s": round(session.vehicle.time_s, 3),
+            "ticks": session.tick_stats(),
+            "view_pushes": app.pushes,
+            "cloud_points_sent": app.points_sent,
+            "errors": app.errors + session.errors,
+        }
         app.close()
     if args.stats_json:
         with open(args.stats_json, "w", encoding="utf-8") as fh:
@@ -149,8 +185,13 @@ def _cmd_console(args) -> int:
 def _ros_topics(args):
     from core.io.rosbag import RosTopics
 
-    return RosTopics(sonar=args.sonar_topic, odometry=args.odom_topic, joint_states=args.joint_topic,
-                     tilt_joint=args.tilt_joint, sonar_layout=args.sonar_layout)
+    return RosTopics(
+        sonar=args.sonar_topic,
+        odometry=args.odom_topic,
+        joint_states=args.joint_topic,
+        tilt_joint=args.tilt_joint,
+        sonar_layout=args.sonar_layout,
+    )
 
 
 def _cmd_replay(args) -> int:
@@ -172,9 +213,11 @@ def _cmd_replay(args) -> int:
     else:
         r = result
         match = {None: "", True: ", equal to the recorded map bit for bit", False: ", DIFFERENT from the recorded map"}
-        print(f"{r['source']} ({r['kind']}): {r['replayed_s']:.1f} s, {r['frames']} frames, {r['odometry']} odometry, "
-              f"{r['tilt']} tilt; {r['cloud_points']} points{match[r['cloud_matches_recording']]}; "
-              f"{len(r.get('structures', []))} structures")
+        print(
+            f"{r['source']} ({r['kind']}): {r['replayed_s']:.1f} s, {r['frames']} frames, {r['odometry']} odometry, "
+            f"{r['tilt']} tilt; {r['cloud_points']} points{match[r['cloud_matches_recording']]}; "
+            f"{len(r.get('structures', []))} structures"
+        )
         for s in r.get("structures", []):
             print(f"  structure at {s['center_m']} m, diameter {s['diameter_m']} m")
         if r["file_error"]:
@@ -196,8 +239,10 @@ def _cmd_recording(args) -> int:
             print(json.dumps(report, indent=2))
         else:
             state = "complete" if report["complete"] else "INCOMPLETE"
-            print(f"{report['path']}: {state}, {report['size_bytes']} bytes, {report['chunks']} chunks "
-                  f"({report['bad_chunks']} bad), {report['messages']} messages over {report['duration_s']} s")
+            print(
+                f"{report['path']}: {state}, {report['size_bytes']} bytes, {report['chunks']} chunks "
+                f"({report['bad_chunks']} bad), {report['messages']} messages over {report['duration_s']} s"
+            )
             for topic, n in report["messages_by_topic"].items():
                 print(f"  {topic:22s} {n:7d}  {report['schemas_by_topic'].get(topic, '')}")
             for p in report["problems"][:20]:
@@ -212,8 +257,11 @@ def _cmd_recording(args) -> int:
             return 2
         messages = (r.value for r in read_recording(args.file, topics=("/sonar/frame", "/odometry", "/tilt")))
         counts = export_ros2_bag(messages, args.ros2, topics=_ros_topics(args), sonar_as=args.sonar_as)
-        print(json.dumps({"bag": str(args.ros2), "messages": counts}, indent=2) if args.json else
-              f"{args.ros2}: " + ", ".join(f"{n} on {t}" for t, n in counts.items()))
+        print(
+            json.dumps({"bag": str(args.ros2), "messages": counts}, indent=2)
+            if args.json
+            else f"{args.ros2}: " + ", ".join(f"{n} on {t}" for t, n in counts.items())
+        )
         return 0
     raise ValueError(f"recording: unknown action {args.action!r}")
 
@@ -223,11 +271,23 @@ def _add_ros_topic_options(p) -> None:
 
     d = RosTopics()
     p.add_argument("--sonar-topic", default=d.sonar, help=f"ROS 2 bags: the sonar topic (default {d.sonar})")
-    p.add_argument("--odom-topic", default=d.odometry, help=f"ROS 2 bags: nav_msgs/Odometry topic (default {d.odometry})")
-    p.add_argument("--joint-topic", default=d.joint_states, help=f"ROS 2 bags: sensor_msgs/JointState topic (default {d.joint_states})")
-    p.add_argument("--tilt-joint", default=d.tilt_joint, help=f"ROS 2 bags: the tilt joint's name (default {d.tilt_joint})")
-    p.add_argument("--sonar-layout", choices=("range_major", "beam_major"), default=d.sonar_layout,
-                   help="ROS 2 bags: ProjectedSonarImage data layout (default range_major)")
+    p.add_argument(
+        "--odom-topic", default=d.odometry, help=f"ROS 2 bags: nav_msgs/Odometry topic (default {d.odometry})"
+    )
+    p.add_argument(
+        "--joint-topic",
+        default=d.joint_states,
+        help=f"ROS 2 bags: sensor_msgs/JointState topic (default {d.joint_states})",
+    )
+    p.add_argument(
+        "--tilt-joint", default=d.tilt_joint, help=f"ROS 2 bags: the tilt joint's name (default {d.tilt_joint})"
+    )
+    p.add_argument(
+        "--sonar-layout",
+        choices=SONAR_LAYOUTS,
+        default=d.sonar_layout,
+        help="ROS 2 bags: ProjectedSonarImage data layout (default range_major)",
+    )
 
 
 def _floats(text: str) -> list[float]:
@@ -247,9 +307,18 @@ def _cmd_experiment(args) -> int:
         from sim.experiments.avoidance import run_avoidance, table_markdown
 
         load_scenario(args.scenario or "pool")  # a bad scenario fails here, before any worker starts
-        result = run_avoidance(scenario=args.scenario or "pool", sigmas_m=args.sigma, noise=args.noise,
-                               estimator=args.estimator != "off", budgets=args.budgets or "wall", trials=args.trials, workers=args.workers,
-                               seed=args.seed or 0, out=args.out, max_sim_s=args.max_sim_s)
+        result = run_avoidance(
+            scenario=args.scenario or "pool",
+            sigmas_m=args.sigma,
+            noise=args.noise,
+            estimator=args.estimator != "off",
+            budgets=args.budgets or "wall",
+            trials=args.trials,
+            workers=args.workers,
+            seed=args.seed or 0,
+            out=args.out,
+            max_sim_s=args.max_sim_s,
+        )
         if args.json:
             print(json.dumps(result, indent=2))
         if args.markdown or not args.json:
@@ -260,10 +329,13 @@ def _cmd_experiment(args) -> int:
 
         if args.layouts:
             result = run_random_layouts(count=args.layouts, seed=args.seed or 0, workers=args.workers)
-            print(json.dumps(result, indent=2) if args.json else
-                  f"{len(result['layouts'])} layouts, worst error per layout: min {result['min_max_error_m']} m, "
-                  f"median {result['median_max_error_m']} m, max {result['max_error_m']} m "
-                  f"(target <= {result['target_max_error_m']} m, paper {result['paper_max_error_m']} m)")
+            print(
+                json.dumps(result, indent=2)
+                if args.json
+                else f"{len(result['layouts'])} layouts, worst error per layout: min {result['min_max_error_m']} m, "
+                f"median {result['median_max_error_m']} m, max {result['max_error_m']} m "
+                f"(target <= {result['target_max_error_m']} m, paper {result['paper_max_error_m']} m)"
+            )
             return 0
         scenario = load_scenario(args.scenario or "piers", seed=args.seed)
         result = run_piers(scenario, seed=args.seed)
@@ -271,10 +343,19 @@ def _cmd_experiment(args) -> int:
             print(json.dumps(result, indent=2))
         else:
             for p in result["piers"]:
-                print(f"{p['name']:10s} diameter true {p['true_diameter_m']:.3f} m  est {p['est_diameter_m']} m  error {p['error_m']} m")
+                print(
+                    f"{p['name']:10s} diameter true {p['true_diameter_m']:.3f} m  est {p['est_diameter_m']} m  error "
+                    f"{p['error_m']} m"
+                )
             for s in result["spacings"]:
-                print(f"{s['between'][0]} - {s['between'][1]}: true {s['true_m']:.3f} m  est {s['est_m']} m  error {s['error_m']} m")
-            print(f"max error {result['max_error_m']} m (paper: {result['paper_max_error_m']} m), {result['cloud_points']} points")
+                print(
+                    f"{s['between'][0]} - {s['between'][1]}: true {s['true_m']:.3f} m  est {s['est_m']} m  error "
+                    f"{s['error_m']} m"
+                )
+            print(
+                f"max error {result['max_error_m']} m (paper: {result['paper_max_error_m']} m), "
+                f"{result['cloud_points']} points"
+            )
         return 0
     raise ValueError(f"experiment: unknown experiment {args.name!r}")
 
@@ -331,47 +412,79 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     p.set_defaults(func=_cmd_sim)
 
-    p = sub.add_parser("frontier", help="extract the frontier (Algorithm 1) from a fan image file; print points, draw an overlay")
+    p = sub.add_parser(
+        "frontier", help="extract the frontier (Algorithm 1) from a fan image file; print points, draw an overlay"
+    )
     p.add_argument("image", help="a fan image (PNG or JPEG; apex at the bottom centre) or an Oculus ping file")
-    p.add_argument("--range-m", type=float, default=None, help="the sonar range the image spans [m] (an Oculus file: its own)")
-    p.add_argument("--hfov-deg", type=float, default=None, help="the horizontal aperture [deg] (an Oculus file: its own)")
+    p.add_argument(
+        "--range-m", type=float, default=None, help="the sonar range the image spans [m] (an Oculus file: its own)"
+    )
+    p.add_argument(
+        "--hfov-deg", type=float, default=None, help="the horizontal aperture [deg] (an Oculus file: its own)"
+    )
     p.add_argument("--ping", type=int, default=0, help="an Oculus file: which ping (default 0)")
     p.add_argument("--threshold", type=int, default=None, help="I_th (threshold mode, default 180) or the CFAR floor")
-    p.add_argument("--mode", choices=("threshold", "cfar", "ca_cfar", "soca_cfar"), default="threshold")
+    p.add_argument("--mode", choices=FRONTIER_MODES, default="threshold")
     p.add_argument("--out", default=None, help="write an overlay PNG of the points on the image")
     p.add_argument("--json", action="store_true", help="print the points as JSON")
     p.set_defaults(func=_cmd_frontier)
 
     p = sub.add_parser("run", help="fly one closed-loop mission headless and print its outcome")
     p.add_argument("--scenario", required=True, help="scenario name or TOML file")
-    p.add_argument("--sigma", type=float, default=None, help="odometry noise std on x and y [m] (default: the scenario's)")
-    p.add_argument("--noise", choices=("white", "drift"), default=None)
+    p.add_argument(
+        "--sigma", type=float, default=None, help="odometry noise std on x and y [m] (default: the scenario's)"
+    )
+    p.add_argument("--noise", choices=ODOMETRY_NOISES, default=None)
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--estimator", choices=("on", "off"), default=None, help="the Kalman filter as the pose source")
-    p.add_argument("--budgets", choices=("wall", "work"), default=None,
-                   help="planner budgets: wall time as live (default), or work only (the result depends on the seed alone)")
+    p.add_argument(
+        "--budgets",
+        choices=BUDGETS,
+        default=None,
+        help="planner budgets: wall time as live (default), or work only (the result depends on the seed alone)",
+    )
     p.add_argument("--max-sim-s", type=float, default=300.0, help="time limit of the mission [s]")
     p.add_argument("--plots", default=None, help="write the paper's figures (PNG) into this folder")
-    p.add_argument("--record", default=None, metavar="FILE.mcap", help="record every message of the run to this MCAP file")
-    p.add_argument("--record-compression", choices=("zstd", "lz4", "none"), default="zstd", help="chunk compression (default zstd)")
+    p.add_argument(
+        "--record", default=None, metavar="FILE.mcap", help="record every message of the run to this MCAP file"
+    )
+    p.add_argument(
+        "--record-compression", choices=COMPRESSIONS, default="zstd", help="chunk compression (default zstd)"
+    )
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_run)
 
-    p = sub.add_parser("console", help="the operator console in the browser: live sonar, 3D cloud, plans, thrusters, live tuning")
+    p = sub.add_parser(
+        "console", help="the operator console in the browser: live sonar, 3D cloud, plans, thrusters, live tuning"
+    )
     p.add_argument("--scenario", default="pool", help="scenario name or TOML file (default pool)")
-    p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1; any other needs a passcode)")
+    p.add_argument(
+        "--host", default="127.0.0.1", help="address to bind (default 127.0.0.1; any other needs a passcode)"
+    )
     p.add_argument("--port", type=int, default=8080, help="port (default 8080)")
-    p.add_argument("--passcode", default=None, help="unlocks the pilot role (default: the TILTSCAN_PASSCODE environment variable)")
-    p.add_argument("--speed", choices=tuple(SPEEDS), default=DEFAULT_SPEED, help=f"starting speed (default {DEFAULT_SPEED})")
-    p.add_argument("--seconds", type=float, default=None, help="stop after this many seconds of wall time (default: until Ctrl-C)")
+    p.add_argument(
+        "--passcode", default=None, help="unlocks the pilot role (default: the TILTSCAN_PASSCODE environment variable)"
+    )
+    p.add_argument(
+        "--speed", choices=tuple(SPEEDS), default=DEFAULT_SPEED, help=f"starting speed (default {DEFAULT_SPEED})"
+    )
+    p.add_argument(
+        "--seconds", type=float, default=None, help="stop after this many seconds of wall time (default: until Ctrl-C)"
+    )
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--stats-json", default=None, help="write loop tick times and view counts as JSON here on exit")
-    p.add_argument("--replay", default=None, metavar="FILE.mcap",
-                   help="play a recording or a ROS 2 bag in the console, with a timeline, instead of the simulator")
+    p.add_argument(
+        "--replay",
+        default=None,
+        metavar="FILE.mcap",
+        help="play a recording or a ROS 2 bag in the console, with a timeline, instead of the simulator",
+    )
     _add_ros_topic_options(p)
     p.set_defaults(func=_cmd_console)
 
-    p = sub.add_parser("replay", help="play a recording or a ROS 2 bag (MCAP) through the autonomy headless; print what it rebuilt")
+    p = sub.add_parser(
+        "replay", help="play a recording or a ROS 2 bag (MCAP) through the autonomy headless; print what it rebuilt"
+    )
     p.add_argument("file", help="a tiltscan recording (.mcap) or a ROS 2 bag (directory or .mcap)")
     p.add_argument("--config", default=None, help="a TOML config to use instead of the recorded one")
     p.add_argument("--max-s", type=float, default=None, help="replay at most this many seconds of the file")
@@ -379,38 +492,61 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_replay)
 
-    p = sub.add_parser("recording", help="check a recording (content, completeness, damage), or export it as a ROS 2 bag")
+    p = sub.add_parser(
+        "recording", help="check a recording (content, completeness, damage), or export it as a ROS 2 bag"
+    )
     p.add_argument("action", choices=("check", "export"))
     p.add_argument("file", help="an MCAP file")
     p.add_argument("--ros2", default=None, metavar="DIR", help="export: the new ROS 2 bag directory")
-    p.add_argument("--sonar-as", choices=("projected", "image"), default="image",
-                   help="export: sonar as marine_acoustic_msgs/ProjectedSonarImage (needs polar images) or sensor_msgs/Image")
+    p.add_argument(
+        "--sonar-as",
+        choices=EXPORT_SONAR_AS,
+        default="image",
+        help="export: sonar as marine_acoustic_msgs/ProjectedSonarImage (needs polar images) or sensor_msgs/Image",
+    )
     _add_ros_topic_options(p)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_recording)
 
-    p = sub.add_parser("experiment", help="run one of the paper's experiments headless (avoidance: Table 6; piers: Table 2)")
+    p = sub.add_parser(
+        "experiment", help="run one of the paper's experiments headless (avoidance: Table 6; piers: Table 2)"
+    )
     p.add_argument("name", choices=("avoidance", "piers"))
     p.add_argument("--sigma", type=_floats, default=[0.0, 0.25, 0.5], help="avoidance: noise levels, e.g. 0,0.25,0.5")
-    p.add_argument("--noise", choices=("white", "drift"), default="white")
+    p.add_argument("--noise", choices=ODOMETRY_NOISES, default="white")
     p.add_argument("--estimator", choices=("on", "off"), default="on")
-    p.add_argument("--budgets", choices=("wall", "work"), default=None,
-                   help="avoidance: planner budgets, wall time as live (default) or work only (the table depends on the seeds alone)")
+    p.add_argument(
+        "--budgets",
+        choices=BUDGETS,
+        default=None,
+        help="avoidance: planner budgets, wall time as live (default) or work only (the table depends on the seeds "
+        "alone)",
+    )
     p.add_argument("--trials", type=int, default=10)
     p.add_argument("--workers", type=int, default=2, help="processes for the avoidance trials and the piers layouts")
     p.add_argument("--max-sim-s", type=float, default=300.0)
     p.add_argument("--markdown", action="store_true", help="avoidance: print the table as Markdown")
     p.add_argument("--out", default=None, help="avoidance: write every trial's result as JSON lines")
     p.add_argument("--scenario", default=None, help="scenario name or TOML file (default: the experiment's own)")
-    p.add_argument("--layouts", type=int, default=0, help="piers: measure this many random layouts instead (2-5 piers, 1-3 m, 4-9 m apart)")
+    p.add_argument(
+        "--layouts",
+        type=int,
+        default=0,
+        help="piers: measure this many random layouts instead (2-5 piers, 1-3 m, 4-9 m apart)",
+    )
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_experiment)
 
     p = sub.add_parser("bench", help="time the stages, each beside its reference, min/median/max")
-    p.add_argument("which", nargs="?", choices=("perception", "planner", "control", "sim", "loop", "console", "all"), default="all",
-                   help="one part (loop = the closed-loop realtime factor of the pool mission; console = the console "
-                        "loop with browsers joining, not part of all), or all")
+    p.add_argument(
+        "which",
+        nargs="?",
+        choices=(*BENCH_PARTS, "console", "all"),
+        default="all",
+        help="one part (loop = the closed-loop realtime factor of the pool mission; console = the console "
+        "loop with browsers joining, not part of all), or all",
+    )
     p.add_argument("--quick", action="store_true", help="fewer repeats and sizes (a smoke run)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_bench)
@@ -430,10 +566,19 @@ def _add_logging_options(p: argparse.ArgumentParser, *, top: bool) -> None:
     """``-v`` and ``--log-file``, before or after the command's name (``tiltscan -v run`` or
     ``tiltscan run -v``): only the top level gives defaults, so a command's own copy does not
     overwrite what was given before it."""
-    p.add_argument("-v", "--verbose", action="count", default=0 if top else argparse.SUPPRESS,
-                   help="more log output on stderr: -v for info, -vv for debug (default: warnings and errors)")
-    p.add_argument("--log-file", metavar="PATH", default=None if top else argparse.SUPPRESS,
-                   help="also append the log, at debug level, to PATH")
+    p.add_argument(
+        "-v",
+        "--verbose",
+        action="count",
+        default=0 if top else argparse.SUPPRESS,
+        help="more log output on stderr: -v for info, -vv for debug (default: warnings and errors)",
+    )
+    p.add_argument(
+        "--log-file",
+        metavar="PATH",
+        default=None if top else argparse.SUPPRESS,
+        help="also append the log, at debug level, to PATH",
+    )
 
 
 def configure_logging(*, verbosity: int = 0, log_file: str | Path | None = None) -> None:

@@ -16,13 +16,15 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from core.config import FrontierConfig
+from core.config import FRONTIER_METHODS, FrontierConfig
 from core.perception.frontier import CFAR_FLOOR_DEFAULT, FrontierExtractor
 
-__all__ = ["run_frontier_command", "MODES"]
+__all__ = ["ALIASES", "MODES", "run_frontier_command"]
 
-MODES = ("threshold", "cfar", "ca_cfar", "soca_cfar")
+ALIASES = {"cfar": "soca_cfar"}
 """``cfar`` is SOCA-CFAR (the variant that keeps a target's own echo from masking its leading edge)."""
+MODES = (*FRONTIER_METHODS, *ALIASES)
+"""The ``--mode`` choices: the frontier methods of :mod:`core.config`, and their aliases."""
 
 _POINT_BGR = (0, 0, 255)  # red frontier dots
 _FAN_BGR = (0, 200, 0)  # green aperture outline
@@ -43,14 +45,15 @@ def _overlay(image: np.ndarray, points, *, hfov_deg: float) -> np.ndarray:
     h, w = image.shape
     canvas = cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
     cx, cy = w / 2.0, h - 1.0
-    apex = (int(round(cx)), int(round(cy)))
+    apex = (round(cx), round(cy))
     half = math.radians(hfov_deg) / 2.0
     for b in (-half, half):  # bearing positive left: x = cx - r sin b, y = cy - r cos b
-        end = (int(round(cx - h * math.sin(b))), int(round(cy - h * math.cos(b))))
+        end = (round(cx - h * math.sin(b)), round(cy - h * math.cos(b)))
         cv2.line(canvas, apex, end, _FAN_BGR, 1, cv2.LINE_AA)
     # cv2 ellipse angles are clockwise from +x in image coordinates: -90 deg points up.
-    cv2.ellipse(canvas, apex, (h, h), 0.0, -90.0 - math.degrees(half), -90.0 + math.degrees(half),
-                _FAN_BGR, 1, cv2.LINE_AA)
+    cv2.ellipse(
+        canvas, apex, (h, h), 0.0, -90.0 - math.degrees(half), -90.0 + math.degrees(half), _FAN_BGR, 1, cv2.LINE_AA
+    )
     for x, y in points.pixels_xy.astype(int).tolist():
         cv2.circle(canvas, (x, y), 1, _POINT_BGR, -1)
     return canvas
@@ -71,8 +74,16 @@ def _read_oculus(path: Path, ping: int):
     return ping_to_frame(pings[ping], t_s=0.0), len(pings)
 
 
-def run_frontier_command(image_path, *, range_m: float | None = None, hfov_deg: float | None = None,
-                         threshold: int | None = None, mode: str = "threshold", out=None, ping: int = 0) -> dict:
+def run_frontier_command(
+    image_path,
+    *,
+    range_m: float | None = None,
+    hfov_deg: float | None = None,
+    threshold: int | None = None,
+    mode: str = "threshold",
+    out=None,
+    ping: int = 0,
+) -> dict:
     """Extract the frontier of the fan image at ``image_path`` and describe it as a JSON-ready dict.
 
     ``image_path`` is a PNG/JPEG fan image, or a file of Oculus SimplePingResult messages: then
@@ -101,21 +112,32 @@ def run_frontier_command(image_path, *, range_m: float | None = None, hfov_deg: 
 
         if is_oculus_file(image_path):
             frame, count = _read_oculus(image_path, ping)
-            oculus = {"ping": ping, "pings": count, "ping_id": frame.frame_id, "n_beams": frame.spec.n_beams,
-                      "n_ranges": frame.spec.n_bins}
+            oculus = {
+                "ping": ping,
+                "pings": count,
+                "ping_id": frame.frame_id,
+                "n_beams": frame.spec.n_beams,
+                "n_ranges": frame.spec.n_bins,
+            }
             range_m = frame.spec.range_max_m if range_m is None else range_m
             hfov_deg = math.degrees(frame.spec.hfov_rad) if hfov_deg is None else hfov_deg
     if range_m is None or hfov_deg is None:
         raise ValueError(f"{image_path}: a fan image file needs --range-m and --hfov-deg")
     if isinstance(range_m, bool) or not isinstance(range_m, (int, float)) or not math.isfinite(range_m) or range_m <= 0:
         raise ValueError(f"range_m: must be a finite number > 0, got {range_m!r}")
-    if (isinstance(hfov_deg, bool) or not isinstance(hfov_deg, (int, float)) or not math.isfinite(hfov_deg)
-            or not 0 < hfov_deg < 180):
+    if (
+        isinstance(hfov_deg, bool)
+        or not isinstance(hfov_deg, (int, float))
+        or not math.isfinite(hfov_deg)
+        or not 0 < hfov_deg < 180
+    ):
         raise ValueError(f"hfov_deg: must be in (0, 180) deg, got {hfov_deg!r}")
     if mode not in MODES:
         raise ValueError(f"mode: must be one of {MODES}, got {mode!r}")
-    method = {"cfar": "soca_cfar"}.get(mode, mode)
-    if threshold is not None and (isinstance(threshold, bool) or not isinstance(threshold, int) or not 0 <= threshold <= 255):
+    method = ALIASES.get(mode, mode)
+    if threshold is not None and (
+        isinstance(threshold, bool) or not isinstance(threshold, int) or not 0 <= threshold <= 255
+    ):
         raise ValueError(f"threshold: expected an integer grey level 0..255, got {threshold!r}")
 
     image = frame.image if oculus is not None else _read_grey(image_path)
@@ -143,12 +165,24 @@ def run_frontier_command(image_path, *, range_m: float | None = None, hfov_deg: 
     dr = range_m / h
     cx, cy = w / 2.0, h - 1.0
     rows = []
-    for (x, y), r, b, v in zip(points.pixels_xy.tolist(), points.range_m.tolist(),
-                               points.bearing_rad.tolist(), points.intensity.tolist()):
-        rows.append({
-            "x_px": int(x), "y_px": int(y), "range_m": r, "bearing_deg": math.degrees(b),
-            "x_m": (cy - y) * dr, "y_m": (cx - x) * dr, "intensity": int(v),
-        })
+    for (x, y), r, b, v in zip(
+        points.pixels_xy.tolist(),
+        points.range_m.tolist(),
+        points.bearing_rad.tolist(),
+        points.intensity.tolist(),
+        strict=False,
+    ):
+        rows.append(
+            {
+                "x_px": int(x),
+                "y_px": int(y),
+                "range_m": r,
+                "bearing_deg": math.degrees(b),
+                "x_m": (cy - y) * dr,
+                "y_m": (cx - x) * dr,
+                "intensity": int(v),
+            }
+        )
 
     overlay_path = None
     if out is not None:

@@ -56,7 +56,9 @@ def _positions_and_span(path: Path, kind: str, ros_topics, t_first: float) -> tu
     """The recorded positions (K, 3) and the first and last vehicle message times."""
     pos, t0, t1 = [], t_first, t_first
     if kind == "tiltscan":  # only the small topics: no sonar image is decoded for the index
-        for rec in read_recording(path, topics=("/odometry", "/tilt", "/vehicle/events"), report=ScanReport(str(path), 0)):
+        for rec in read_recording(
+            path, topics=("/odometry", "/tilt", "/vehicle/events"), report=ScanReport(str(path), 0)
+        ):
             t1 = max(t1, rec.value.t_s)
             if isinstance(rec.value, Odometry):
                 pos.append(rec.value.pose.position_m)
@@ -85,13 +87,25 @@ def _scenario(name: str, source: str, config: Config, mission: Mission | None, p
     if config.mapping.depth_filter:  # a recorded depth filter says where the floor was thought to be
         floor = max(floor, -config.mapping.depth_min_z_m)
     start = tuple(float(v) for v in p[0])
-    waypoints = () if mission is None or mission.waypoints_m is None else tuple(tuple(float(v) for v in w) for w in mission.waypoints_m)
+    waypoints = (
+        ()
+        if mission is None or mission.waypoints_m is None
+        else tuple(tuple(float(v) for v in w) for w in mission.waypoints_m)
+    )
     hold = mission is not None and mission.hold_m is not None
     return Scenario(
-        name=name, source=source, world_size_m=(2.0 * float(half[0]), 2.0 * float(half[1]), floor), floor_depth_m=floor,
-        walls=False, obstacles=(), start_m=start,
-        start_yaw_deg=math.degrees(mission.hold_yaw_rad) if hold else 0.0, waypoints_m=waypoints,
-        tolerance_m=config.planner.goal_tolerance_m, hold=hold, scan_headings_deg=(),
+        name=name,
+        source=source,
+        world_size_m=(2.0 * float(half[0]), 2.0 * float(half[1]), floor),
+        floor_depth_m=floor,
+        walls=False,
+        obstacles=(),
+        start_m=start,
+        start_yaw_deg=math.degrees(mission.hold_yaw_rad) if hold else 0.0,
+        waypoints_m=waypoints,
+        tolerance_m=config.planner.goal_tolerance_m,
+        hold=hold,
+        scan_headings_deg=(),
         description="a recording: the world box is drawn around the recorded poses; the true obstacles are unknown",
     )
 
@@ -110,10 +124,19 @@ def open_replay(path, *, ros_topics: RosTopics | None = None) -> ReplayInfo:
     probe.close()
     if empty:
         where = f" (the file is damaged at byte {report.error_offset}: {report.error})" if report.error else ""
-        raise RecordingError(f"{path}: holds no sonar, odometry or tilt messages to play{where}", offset=report.error_offset)
+        raise RecordingError(
+            f"{path}: holds no sonar, odometry or tilt messages to play{where}", offset=report.error_offset
+        )
     positions, t0, t1 = _positions_and_span(path, kind, ros_topics, t_first)
     config = (config or Config()).copy()
     name = path.name if path.is_dir() else path.stem
-    return ReplayInfo(path=path, kind=kind, t0_s=float(t0), t1_s=float(max(t1, t0)), config=config, mission=mission,
-                      scenario=_scenario(f"replay {name}", str(path), config, mission, positions),
-                      ros_topics=ros_topics)
+    return ReplayInfo(
+        path=path,
+        kind=kind,
+        t0_s=float(t0),
+        t1_s=float(max(t1, t0)),
+        config=config,
+        mission=mission,
+        scenario=_scenario(f"replay {name}", str(path), config, mission, positions),
+        ros_topics=ros_topics,
+    )

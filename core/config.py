@@ -24,12 +24,14 @@ import tomli_w
 from core.types import TILT_MODES, TiltMode
 
 __all__ = [
+    "BUDGETS",
     "ELEVATION_MODELS",
     "FRONTIER_METHODS",
     "ODOMETRY_NOISES",
     "QP_SOLVERS",
     "SMOOTHINGS",
     "AutonomyConfig",
+    "Budgets",
     "Config",
     "ConfigError",
     "ElevationModel",
@@ -66,6 +68,11 @@ QpSolver = Literal["hpipm", "osqp", "qrqp", "qpoases", "daqp", "highs", "proxqp"
 QP_SOLVERS: tuple[QpSolver, ...] = get_args(QpSolver)
 OdometryNoise = Literal["white", "drift"]
 ODOMETRY_NOISES: tuple[OdometryNoise, ...] = get_args(OdometryNoise)
+Budgets = Literal["wall", "work"]
+"""Which planner budgets act in a run: "wall" the wall-time ones too (as live,
+``planner.wall_budgets`` on), "work" only the work budgets (expansions, rounds, iterations), so
+that a run depends on its seeds alone."""
+BUDGETS: tuple[Budgets, ...] = get_args(Budgets)
 
 
 class ConfigError(ValueError):

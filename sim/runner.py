@@ -11,12 +11,11 @@ import gc
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Literal, get_args
 
 import numpy as np
 
 from core.autonomy import Autonomy, step_closed_loop
-from core.config import Config
+from core.config import BUDGETS, Budgets, Config
 from core.geometry import quat_from_euler
 from core.timing import freeze_long_lived
 from core.types import Mission
@@ -24,12 +23,7 @@ from sim.openloop import stats_ms
 from sim.scenario import Scenario
 from sim.simulator import Simulator
 
-__all__ = ["BUDGETS", "Budgets", "RunLog", "mission_config", "run_mission"]
-
-Budgets = Literal["wall", "work"]
-"""Which planner budgets act in a run: "wall" the wall-time ones too (as live), "work" only the
-work budgets (expansions, rounds, iterations), so that the run depends on its seed alone."""
-BUDGETS: tuple[Budgets, ...] = get_args(Budgets)
+__all__ = ["RunLog", "mission_config", "run_mission"]
 
 
 @dataclass

@@ -68,8 +68,13 @@ if TYPE_CHECKING:
 
 __all__ = ["DEFAULT_SPEED", "REPLAY_FIXED", "SPEEDS", "Alert", "Commands", "Session", "Snapshot"]
 
-_WHERE = {"Session": "loop", "Snapshot": "snapshot", "Alert": "alerts", "Commands": "commands",
-          "REPLAY_FIXED": "replay"}  # name -> the module that defines it
+_WHERE = {
+    "Session": "loop",
+    "Snapshot": "snapshot",
+    "Alert": "alerts",
+    "Commands": "commands",
+    "REPLAY_FIXED": "replay",
+}  # name -> the module that defines it
 
 
 def __getattr__(name: str) -> Any:

@@ -29,8 +29,9 @@ __all__ = [
 ]
 
 
-def start_autonomy(config: Config, scenario: Any, *, replaying: bool = False,
-                   recorded: Mission | None = None) -> tuple[Autonomy, np.ndarray]:
+def start_autonomy(
+    config: Config, scenario: Any, *, replaying: bool = False, recorded: Mission | None = None
+) -> tuple[Autonomy, np.ndarray]:
     """The Autonomy a run starts with, and the waypoints (K, 3) [m] the views show: in a replay the
     recorded mission (``recorded``; None, a ROS 2 bag: none), as :func:`core.io.replay.run_replay`
     builds it; else the scenario's waypoints, or station keeping at its start."""
@@ -107,9 +108,7 @@ def autonomy_view(autonomy: Autonomy, *, frontier: Any, prediction: np.ndarray |
         pantilt=a.config.pantilt,
         frontier_px=np.zeros((0, 2)) if frontier is None else np.array(frontier.pixels_xy),
         waypoint_index=0 if status is None else status.waypoint_index,
-        planner_mode="holding station"
-        if a.mission.hold_m is not None
-        else ("idle" if status is None else status.mode),
+        planner_mode="holding station" if a.mission.hold_m is not None else ("idle" if status is None else status.mode),
         prediction_m=None if prediction is None else np.array(prediction[:, 0:3], dtype=np.float32),
         failsafes=dict(a.active),
         emergency_stop=a.emergency_stop,

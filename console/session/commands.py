@@ -50,7 +50,6 @@ __all__ = [
     "check_waypoints",
     "config_with_param",
     "refuse_in_replay",
-    "scenario_config",
 ]
 
 
@@ -143,11 +142,6 @@ def check_role(role: str) -> None:
         raise ValueError(f"role: must be one of {ROLES}, got {role!r}")
 
 
-def scenario_config(scenario: Any) -> Config:
-    """The config a scenario's mission starts with: the scenario's, with its goal tolerance."""
-    return scenario.config().updated({"planner": {"goal_tolerance_m": scenario.tolerance_m}}, source="scenario mission")
-
-
 def config_with_param(config: Config, path: str, value: Any) -> Config:
     """``config`` with one field changed (``"section.field"``, or ``"section.field[i]"`` for one
     element of a list field); ConfigError naming the field."""
@@ -188,8 +182,10 @@ def check_heading(heading_deg: object) -> float:
 def refuse_in_replay(replaying: bool, what: str) -> None:
     """ValueError when ``what`` is asked of a replay (it acts on a live vehicle)."""
     if replaying:
-        raise ValueError(f"{what}: not available in a replay (the recording is played as it was; "
-                         f"perception, planner and control parameters can be changed)")
+        raise ValueError(
+            f"{what}: not available in a replay (the recording is played as it was; "
+            f"perception, planner and control parameters can be changed)"
+        )
 
 
 # -- the queue, the settings, the commands ---------------------------------------------------
@@ -237,8 +233,15 @@ class Commands:
     over; ``scenario_loader(name_or_path)`` loads a scenario for :meth:`switch_scenario`
     (default :func:`sim.scenario.load_scenario`)."""
 
-    def __init__(self, settings: Settings, commands: CommandQueue, *, recording: RecordingControl,
-                 replay: ReplayControl | None = None, scenario_loader: Callable[[str], Any] | None = None):
+    def __init__(
+        self,
+        settings: Settings,
+        commands: CommandQueue,
+        *,
+        recording: RecordingControl,
+        replay: ReplayControl | None = None,
+        scenario_loader: Callable[[str], Any] | None = None,
+    ):
         self._settings = settings
         self._queue = commands
         self._recording = recording
@@ -335,7 +338,7 @@ class Commands:
 
             self._scenario_loader = load_scenario
         scenario = self._scenario_loader(name_or_path)  # a bad name fails here, in the caller
-        self._queue.put(SwitchScenario(scenario, scenario_config(scenario)))
+        self._queue.put(SwitchScenario(scenario, scenario.mission_config()))
 
     def seek(self, t_s: float, *, role: str) -> None:
         """Replay: go to recording time ``t_s`` (within the recording's span). The loop rebuilds

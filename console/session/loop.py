@@ -21,7 +21,6 @@ from console.session.autonomy_api import (
     autonomy_view,
     current_mission,
     follow_or_hold,
-    perception_map,
     set_mission,
     start_autonomy,
     turn_in_place,
@@ -44,7 +43,6 @@ from console.session.commands import (
     Step,
     StopRecording,
     SwitchScenario,
-    scenario_config,
 )
 from console.session.pacing import Pacer, TickTimes, check_speed
 from console.session.recording import RecordingControl
@@ -82,10 +80,19 @@ class Session:
     The UIs give commands through :attr:`commands` (:class:`console.session.commands.Commands`).
     """
 
-    def __init__(self, scenario: Any, *, config: Config | None = None, seed: int | None = None,
-                 vehicle_factory: Callable[..., Vehicle] | None = None, speed: float = 1.0,
-                 view_rate_hz: float = 10.0, chunk_book: ChunkBook | None = None,
-                 scenario_loader: Callable[[str], Any] | None = None, replay: Any = None):
+    def __init__(
+        self,
+        scenario: Any,
+        *,
+        config: Config | None = None,
+        seed: int | None = None,
+        vehicle_factory: Callable[..., Vehicle] | None = None,
+        speed: float = 1.0,
+        view_rate_hz: float = 10.0,
+        chunk_book: ChunkBook | None = None,
+        scenario_loader: Callable[[str], Any] | None = None,
+        replay: Any = None,
+    ):
         if not 0.0 < float(view_rate_hz) <= 60.0:
             raise ValueError(f"view_rate_hz: must be in (0, 60], got {view_rate_hz}")
         check_speed(speed)
@@ -99,7 +106,7 @@ class Session:
         self.view_rate_hz = float(view_rate_hz)
         self.chunks = chunk_book or ChunkBook()
         self.speed = float(speed)
-        self._settings = Settings(scenario, (config or scenario_config(scenario)).validate())
+        self._settings = Settings(scenario, (config or scenario.mission_config()).validate())
         self._replay = None if replay is None else ReplayControl(replay)
         self._rec = RecordingControl()
         self._fit = StructureFit()
@@ -108,8 +115,9 @@ class Session:
         self._wake = threading.Event()
         self._stop = threading.Event()
         self._commands = CommandQueue(self._wake)
-        self.commands = Commands(self._settings, self._commands, recording=self._rec, replay=self._replay,
-                                 scenario_loader=scenario_loader)
+        self.commands = Commands(
+            self._settings, self._commands, recording=self._rec, replay=self._replay, scenario_loader=scenario_loader
+        )
         self._thread: threading.Thread | None = None
         self._snapshot: Snapshot | None = None
         self._snapshot_cond = threading.Condition()
@@ -196,8 +204,9 @@ class Session:
     def wait_snapshot(self, after_seq: int, timeout_s: float) -> Snapshot | None:
         """The newest snapshot with ``seq > after_seq``, waiting up to ``timeout_s``; else None."""
         with self._snapshot_cond:
-            self._snapshot_cond.wait_for(lambda: self._snapshot is not None and self._snapshot.seq > after_seq,
-                                         timeout_s)
+            self._snapshot_cond.wait_for(
+                lambda: self._snapshot is not None and self._snapshot.seq > after_seq, timeout_s
+            )
             snap = self._snapshot
         return snap if snap is not None and snap.seq > after_seq else None
 
@@ -215,8 +224,9 @@ class Session:
             st.config = replay.start_config()
             st.config_version += 1
         self.vehicle: Vehicle = self._vehicle_factory(st.scenario, st.config, self.seed)
-        self.autonomy, st.waypoints_m = start_autonomy(st.config, st.scenario, replaying=replay is not None,
-                                                       recorded=None if replay is None else replay.mission)
+        self.autonomy, st.waypoints_m = start_autonomy(
+            st.config, st.scenario, replaying=replay is not None, recorded=None if replay is None else replay.mission
+        )
         st.mission_version += 1
         self.scenario_generation += 1
         if self.structures is not None:  # measured on the map just cleared
@@ -270,8 +280,13 @@ class Session:
                     self._alert(Notice("warning", "Heading", "only while holding station: clear the waypoints first"))
             case EmergencyStop(engaged=engaged):
                 self.autonomy.stop(engaged)
-                self._alert(Notice("error" if engaged else "info", "Emergency stop" if engaged else "Stop released",
-                                   "holding position" if engaged else "the mission resumes"))
+                self._alert(
+                    Notice(
+                        "error" if engaged else "info",
+                        "Emergency stop" if engaged else "Stop released",
+                        "holding position" if engaged else "the mission resumes",
+                    )
+                )
             case Reset():
                 self._apply_reset()
             case SwitchScenario(scenario=scenario, config=config):
@@ -288,8 +303,11 @@ class Session:
                     self._alert(self._rec.refuse(recorder))
                 else:
                     t = self.vehicle.time_s
-                    self._alert(self._rec.attach(recorder, path, t_s=t, config=self.config,
-                                                 mission=current_mission(self.autonomy, t)))
+                    self._alert(
+                        self._rec.attach(
+                            recorder, path, t_s=t, config=self.config, mission=current_mission(self.autonomy, t)
+                        )
+                    )
             case StopRecording():
                 self._alert(self._rec.close(None))
             case _:
@@ -421,6 +439,7 @@ class Session:
         publishes between slices)."""
         if replay.seek_goes_back(self.vehicle.time_s):  # the map is cumulative: start again
             self._build()
+
         def reached() -> bool:
             return replay.seek_reached(self.vehicle.time_s, finished=self.vehicle.finished)
 
@@ -466,8 +485,15 @@ class Session:
         a = self.autonomy
         run.moved_to(truth[0:3] if truth is not None else (None if a.state is None else a.state[0:3]))
         if self._series.due(t):
-            self._series.sample(t, thrust=a.last_thrust, estimate=a.state, trajectory=a.trajectory, hold_m=a.mission.hold_m,
-                                truth=truth, tilt_rad=run.tilt_rad)
+            self._series.sample(
+                t,
+                thrust=a.last_thrust,
+                estimate=a.state,
+                trajectory=a.trajectory,
+                hold_m=a.mission.hold_m,
+                truth=truth,
+                tilt_rad=run.tilt_rad,
+            )
         self._ticks.add(t_wall0, time.perf_counter(), t)
         if self._rec.failed:
             self._alert(self._rec.close(None))
@@ -503,17 +529,33 @@ class Session:
             self._run_view.clearance_m = world.clearance_m(truth.state[0:3], quat_from_euler(*truth.state[3:6]))
         st, replay = self._settings, self._replay
         return build_snapshot(
-            seq=self._seq, wall_s=wall, t_s=t, speed=self.speed, realtime_factor=self.realtime_factor(),
-            tick_ms=self._ticks.last_ms, sonar_spec=self.vehicle.sonar_spec, truth=truth,
-            autonomy=autonomy_view(self.autonomy, frontier=self._run_view.frontier,
-                                   prediction=self._run_view.prediction), run=self._run_view, series=self._series.arrays(),
-            waypoints_m=st.waypoints_m, mission_version=st.mission_version,
-            points=self.chunks.drawn_points + self.chunks.pending_points, config=st.config,
-            config_version=st.config_version, scenario_name=st.scenario.name,
-            scenario_generation=self.scenario_generation, finished=bool(self.vehicle.finished),
-            replay=None if replay is None else replay.status(), seek=None if replay is None else replay.seek_status(t),
-            recording=self._rec.status(), last_recording=self._rec.last,
-            structures=self.structures, structures_version=self.structures_version,
+            seq=self._seq,
+            wall_s=wall,
+            t_s=t,
+            speed=self.speed,
+            realtime_factor=self.realtime_factor(),
+            tick_ms=self._ticks.last_ms,
+            sonar_spec=self.vehicle.sonar_spec,
+            truth=truth,
+            autonomy=autonomy_view(
+                self.autonomy, frontier=self._run_view.frontier, prediction=self._run_view.prediction
+            ),
+            run=self._run_view,
+            series=self._series.arrays(),
+            waypoints_m=st.waypoints_m,
+            mission_version=st.mission_version,
+            points=self.chunks.drawn_points + self.chunks.pending_points,
+            config=st.config,
+            config_version=st.config_version,
+            scenario_name=st.scenario.name,
+            scenario_generation=self.scenario_generation,
+            finished=bool(self.vehicle.finished),
+            replay=None if replay is None else replay.status(),
+            seek=None if replay is None else replay.seek_status(t),
+            recording=self._rec.status(),
+            last_recording=self._rec.last,
+            structures=self.structures,
+            structures_version=self.structures_version,
         )
 
     def tick_stats(self, *, since_wall_s: float = -math.inf, until_wall_s: float = math.inf) -> dict:

@@ -92,9 +92,15 @@ class TickTimes:
         many took longer than ``budget_ms``."""
         import numpy as np  # here: the command line imports this module for the speed table
 
-        ms = np.array([m for m, w in zip(self.ms, self.wall_s, strict=False) if since_wall_s <= w <= until_wall_s])
+        ms = np.array([m for m, w in zip(self.ms, self.wall_s, strict=True) if since_wall_s <= w <= until_wall_s])
         if ms.size == 0:
             return {"ticks": 0}
-        return {"ticks": int(ms.size), "min_ms": round(float(ms.min()), 3), "median_ms": round(float(np.median(ms)), 3),
-                "max_ms": round(float(ms.max()), 3), "p99_ms": round(float(np.percentile(ms, 99)), 3),
-                "budget_ms": round(budget_ms, 3), "over_budget": int((ms > budget_ms).sum())}
+        return {
+            "ticks": int(ms.size),
+            "min_ms": round(float(ms.min()), 3),
+            "median_ms": round(float(np.median(ms)), 3),
+            "max_ms": round(float(ms.max()), 3),
+            "p99_ms": round(float(np.percentile(ms, 99)), 3),
+            "budget_ms": round(budget_ms, 3),
+            "over_budget": int((ms > budget_ms).sum()),
+        }

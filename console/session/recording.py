@@ -64,7 +64,7 @@ class GuardedRecorder:
             return
         try:
             fn(*args, **kw)
-        except Exception as exc:  # noqa: BLE001 - reported by the loop, which closes the file
+        except Exception as exc:
             self.error = f"{type(exc).__name__}: {exc}"
 
     def write(self, message: Any) -> None:
@@ -84,8 +84,12 @@ class GuardedRecorder:
                 size = self.path.stat().st_size
             except OSError:
                 size = None
-        return {"path": None if self.path is None else str(self.path), "bytes": size,
-                "messages": getattr(self.recorder, "messages", None), "seconds": round(self.t_s - self.t0_s, 3)}
+        return {
+            "path": None if self.path is None else str(self.path),
+            "bytes": size,
+            "messages": getattr(self.recorder, "messages", None),
+            "seconds": round(self.t_s - self.t0_s, 3),
+        }
 
     def close(self) -> str | None:
         """Flush and close the file (recorders without ``close`` are left to their owner);
@@ -94,7 +98,7 @@ class GuardedRecorder:
         if callable(close):
             try:
                 close()
-            except Exception as exc:  # noqa: BLE001
+            except Exception as exc:
                 self.error = self.error or f"{type(exc).__name__}: {exc}"
         return self.error
 
@@ -171,5 +175,8 @@ class RecordingControl:
         size = "" if status["bytes"] is None else f", {status['bytes'] / 1e6:.1f} MB"
         if error is not None:
             return Notice("error", "Recording failed", f"{where}{error}")
-        return Notice("info", "Recording stopped" if why is None else f"Recording stopped ({why})",
-                      f"{where}{status['seconds']:.1f} s{size}")
+        return Notice(
+            "info",
+            "Recording stopped" if why is None else f"Recording stopped ({why})",
+            f"{where}{status['seconds']:.1f} s{size}",
+        )

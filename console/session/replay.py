@@ -18,9 +18,21 @@ __all__ = ["REPLAY_FIXED", "SEEK_SLICE_S", "ReplayControl", "changed_fields", "r
 
 # Config fields a replay cannot change: they act on the simulated vehicle or the head's motion,
 # which a recording fixed ("section" for a whole section, "section.field" for one field).
-REPLAY_FIXED = ("odometry", "sim", "raycast", "sonar", "pantilt.mode", "pantilt.sweep_min_deg", "pantilt.sweep_max_deg",
-                "pantilt.rate_deg_s", "pantilt.hold_deg", "pantilt.max_rate_deg_s", "pantilt.mech_min_deg",
-                "pantilt.mech_max_deg", "pantilt.report_rate_hz")
+REPLAY_FIXED = (
+    "odometry",
+    "sim",
+    "raycast",
+    "sonar",
+    "pantilt.mode",
+    "pantilt.sweep_min_deg",
+    "pantilt.sweep_max_deg",
+    "pantilt.rate_deg_s",
+    "pantilt.hold_deg",
+    "pantilt.max_rate_deg_s",
+    "pantilt.mech_min_deg",
+    "pantilt.mech_max_deg",
+    "pantilt.report_rate_hz",
+)
 SEEK_SLICE_S = 0.05  # wall time a seek runs between taking commands and publishing
 
 
@@ -65,8 +77,10 @@ class ReplayControl:
         changed = changed_fields(current, new)
         for path in changed:
             if replay_fixed(path):
-                raise ValueError(f"{path}: fixed by the recording in a replay (it sets the vehicle or the head's "
-                                 f"motion, which the recording holds)")
+                raise ValueError(
+                    f"{path}: fixed by the recording in a replay (it sets the vehicle or the head's "
+                    f"motion, which the recording holds)"
+                )
         return {path: getattr(getattr(new, path.partition(".")[0]), path.partition(".")[2]) for path in changed}
 
     def add_overrides(self, overrides: dict[str, Any]) -> None:

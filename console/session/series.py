@@ -13,8 +13,18 @@ __all__ = ["SERIES_NAMES", "SERIES_RATE_HZ", "SERIES_WINDOW_S", "PlotSeries"]
 
 SERIES_WINDOW_S = 30.0
 SERIES_RATE_HZ = 10.0
-SERIES_NAMES = ("t", *(f"thrust{i}" for i in range(6)), *(f"u{i}" for i in range(4)),
-                "x", "y", "z", "ref_x", "ref_y", "ref_z", "tilt_deg")
+SERIES_NAMES = (
+    "t",
+    *(f"thrust{i}" for i in range(6)),
+    *(f"u{i}" for i in range(4)),
+    "x",
+    "y",
+    "z",
+    "ref_x",
+    "ref_y",
+    "ref_z",
+    "tilt_deg",
+)
 
 
 class PlotSeries:
@@ -31,8 +41,17 @@ class PlotSeries:
         self._next_t = t_s + 1.0 / SERIES_RATE_HZ
         return True
 
-    def sample(self, t_s: float, *, thrust: Any, estimate: np.ndarray | None, trajectory: Any,
-               hold_m: np.ndarray | None, truth: np.ndarray | None, tilt_rad: float) -> None:
+    def sample(
+        self,
+        t_s: float,
+        *,
+        thrust: Any,
+        estimate: np.ndarray | None,
+        trajectory: Any,
+        hold_m: np.ndarray | None,
+        truth: np.ndarray | None,
+        tilt_rad: float,
+    ) -> None:
         """One sample: ``thrust`` the last ThrustCommand (or None), ``estimate`` and ``truth`` the
         (12,) states (the truth is drawn when known), the reference is the station held, else the
         planned trajectory at ``t_s``, else the estimate."""

@@ -123,12 +123,34 @@ class RunView:
             self.path.append(np.array(position_m, dtype=float))
 
 
-def build_snapshot(*, seq: int, wall_s: float, t_s: float, speed: float, realtime_factor: float, tick_ms: float,
-                   sonar_spec: Any, truth: Any, autonomy: AutonomyView, run: RunView, series: dict,
-                   waypoints_m: np.ndarray, mission_version: int, points: int, config: Config, config_version: int,
-                   scenario_name: str, scenario_generation: int, finished: bool, replay: dict | None = None,
-                   seek: dict | None = None, recording: dict | None = None, last_recording: dict | None = None,
-                   structures: dict | None = None, structures_version: int = 0) -> Snapshot:
+def build_snapshot(
+    *,
+    seq: int,
+    wall_s: float,
+    t_s: float,
+    speed: float,
+    realtime_factor: float,
+    tick_ms: float,
+    sonar_spec: Any,
+    truth: Any,
+    autonomy: AutonomyView,
+    run: RunView,
+    series: dict,
+    waypoints_m: np.ndarray,
+    mission_version: int,
+    points: int,
+    config: Config,
+    config_version: int,
+    scenario_name: str,
+    scenario_generation: int,
+    finished: bool,
+    replay: dict | None = None,
+    seek: dict | None = None,
+    recording: dict | None = None,
+    last_recording: dict | None = None,
+    structures: dict | None = None,
+    structures_version: int = 0,
+) -> Snapshot:
     """The snapshot of one tick. ``truth``: the vehicle's truth (``state``, ``sonar_position_m``,
     ``sonar_quat_wxyz``, ``tilt_rad``) when it knows it, else None: the pose drawn is then the
     estimate, with the sonar placed by the last tilt angle reported."""
@@ -138,31 +160,57 @@ def build_snapshot(*, seq: int, wall_s: float, t_s: float, speed: float, realtim
         tilt = truth.tilt_rad
     elif shown is not None:
         c = autonomy.pantilt
-        sonar_p, sonar_q = sonar_pose(shown[0:3], quat_from_euler(*shown[3:6]), run.tilt_rad,
-                                      mount_m=c.mount_m, offset_m=c.offset_m)
+        sonar_p, sonar_q = sonar_pose(
+            shown[0:3], quat_from_euler(*shown[3:6]), run.tilt_rad, mount_m=c.mount_m, offset_m=c.offset_m
+        )
         tilt = run.tilt_rad
     else:
         sonar_p = sonar_q = None
         tilt = run.tilt_rad
     frontier_px = autonomy.frontier_px
     return Snapshot(
-        seq=seq, t_s=t_s, wall_s=wall_s, speed=speed, paused=speed == 0.0,
-        realtime_factor=realtime_factor, tick_ms=tick_ms,
+        seq=seq,
+        t_s=t_s,
+        wall_s=wall_s,
+        speed=speed,
+        paused=speed == 0.0,
+        realtime_factor=realtime_factor,
+        tick_ms=tick_ms,
         fan_image=None if run.last_frame is None else run.last_frame.image,
-        sonar_spec=sonar_spec, frontier_px=frontier_px, frontier_count=len(frontier_px),
-        tilt_rad=float(tilt), vehicle_state=None if shown is None else np.array(shown),
+        sonar_spec=sonar_spec,
+        frontier_px=frontier_px,
+        frontier_count=len(frontier_px),
+        tilt_rad=float(tilt),
+        vehicle_state=None if shown is None else np.array(shown),
         estimate_state=None if autonomy.state is None else autonomy.state.copy(),
         sonar_position_m=None if sonar_p is None else np.array(sonar_p),
         sonar_quat_wxyz=None if sonar_q is None else np.array(sonar_q),
-        trajectory_id=run.trajectory_id, trajectory_m=run.trajectory_samples,
+        trajectory_id=run.trajectory_id,
+        trajectory_m=run.trajectory_samples,
         trajectory_hold="" if run.last_trajectory is None else run.last_trajectory.hold_reason,
-        guides_m=run.guides, prediction_m=autonomy.prediction_m, path_m=np.array(run.path, dtype=np.float32),
-        waypoints_m=waypoints_m.copy(), mission_version=mission_version,
-        waypoint_index=autonomy.waypoint_index, planner_mode=autonomy.planner_mode,
-        series=series, timings_ms=dict(run.timings_ms), points=points,
-        clearance_m=run.clearance_m, failsafes=autonomy.failsafes, emergency_stop=autonomy.emergency_stop,
-        collisions=run.collisions, config=config, config_version=config_version,
-        scenario_name=scenario_name, scenario_generation=scenario_generation, finished=finished,
-        replay=replay, seek=seek, recording=recording, last_recording=last_recording,
-        structures=structures, structures_version=structures_version,
+        guides_m=run.guides,
+        prediction_m=autonomy.prediction_m,
+        path_m=np.array(run.path, dtype=np.float32),
+        waypoints_m=waypoints_m.copy(),
+        mission_version=mission_version,
+        waypoint_index=autonomy.waypoint_index,
+        planner_mode=autonomy.planner_mode,
+        series=series,
+        timings_ms=dict(run.timings_ms),
+        points=points,
+        clearance_m=run.clearance_m,
+        failsafes=autonomy.failsafes,
+        emergency_stop=autonomy.emergency_stop,
+        collisions=run.collisions,
+        config=config,
+        config_version=config_version,
+        scenario_name=scenario_name,
+        scenario_generation=scenario_generation,
+        finished=finished,
+        replay=replay,
+        seek=seek,
+        recording=recording,
+        last_recording=last_recording,
+        structures=structures,
+        structures_version=structures_version,
     )

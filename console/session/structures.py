@@ -32,9 +32,18 @@ def fit_structures(points: np.ndarray, truth: list) -> tuple[list, list, dict | 
 
     fit = measure_structures(points, seed=0)
     versus = compare_with_truth(truth, fit.structures) if truth else None
-    rows = [{"center_m": [round(float(v), 3) for v in st.center_m[:2]], "diameter_m": round(float(st.diameter_m), 3),
-             "z_min_m": round(st.z_min_m, 2), "z_max_m": round(st.z_max_m, 2), "slices": st.slices,
-             "true_diameter_m": None, "error_m": None} for st in fit.structures]
+    rows = [
+        {
+            "center_m": [round(float(v), 3) for v in st.center_m[:2]],
+            "diameter_m": round(float(st.diameter_m), 3),
+            "z_min_m": round(st.z_min_m, 2),
+            "z_max_m": round(st.z_max_m, 2),
+            "slices": st.slices,
+            "true_diameter_m": None,
+            "error_m": None,
+        }
+        for st in fit.structures
+    ]
     for pier in [] if versus is None else versus["piers"]:  # each true cylinder, onto the fit matched to it
         if pier["structure_index"] is not None:
             rows[pier["structure_index"]].update(true_diameter_m=pier["true_diameter_m"], error_m=pier["error_m"])
@@ -80,8 +89,9 @@ class StructureFit:
         ``truth`` (empty: none known); a warning when a fit is still running."""
         if self.running:
             return Notice("warning", "Structures", "a measurement is still running")
-        self._waiting = threading.Thread(target=self._fit, args=(points, t_s, truth, generation),
-                                         name="tiltscan-structures", daemon=True)
+        self._waiting = threading.Thread(
+            target=self._fit, args=(points, t_s, truth, generation), name="tiltscan-structures", daemon=True
+        )
         self._waiting.start()
         return None
 
@@ -100,14 +110,20 @@ class StructureFit:
         t0 = time.perf_counter()
         try:
             rows, spacings, versus = self._process().submit(fit_structures, points, truth).result()
-        except Exception as exc:  # noqa: BLE001 - a bad cloud, or a child that died: say so, go on
+        except Exception as exc:
             if isinstance(exc, BrokenProcessPool):  # the next fit starts a new child
                 self.close()
             failed = Notice("error", "Structures", f"the fit failed: {type(exc).__name__}: {exc}")
             self._done(FitOutcome(generation, None, failed))
             return
-        result = {"t_s": t_s, "points": int(len(points)), "elapsed_s": round(time.perf_counter() - t0, 2),
-                  "structures": rows, "spacings_m": spacings, "truth": versus}
+        result = {
+            "t_s": t_s,
+            "points": len(points),
+            "elapsed_s": round(time.perf_counter() - t0, 2),
+            "structures": rows,
+            "spacings_m": spacings,
+            "truth": versus,
+        }
         worst = ""
         if versus is not None and versus["max_error_m"] is not None:
             worst = f"; max error against the truth {versus['max_error_m']:.3f} m"

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 from core.config import Config
 
-__all__ = ["Tunable", "TUNABLES", "control_spec", "config_value"]
+__all__ = ["TUNABLES", "Tunable", "config_value", "control_spec"]
 
 
 @dataclass(frozen=True)
@@ -91,5 +91,9 @@ def control_spec(config: Config, t: Tunable) -> dict:
         integer = isinstance(value, int)
         step = t.step if t.step is not None else (1 if integer else 0.01)
         spec.update(lo=lo, hi=hi, step=step, integer=integer)
-        spec["kind"] = "slider" if lo is not None and hi is not None and math.isfinite(hi - lo) and (hi - lo) / step <= 2000 else "number"
+        spec["kind"] = (
+            "slider"
+            if lo is not None and hi is not None and math.isfinite(hi - lo) and (hi - lo) / step <= 2000
+            else "number"
+        )
     return spec

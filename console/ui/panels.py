@@ -9,7 +9,7 @@ import numpy as np
 
 from console.session import Snapshot
 
-__all__ = ["status_markdown", "structures_markdown", "Plots"]
+__all__ = ["Plots", "status_markdown", "structures_markdown"]
 
 
 def _fmt(v, unit: str = "", digits: int = 2) -> str:
@@ -29,20 +29,25 @@ def status_markdown(snap: Snapshot) -> str:
     if snap.replay is not None:
         r = snap.replay
         state = "end of the recording" if snap.finished else ("seeking" if snap.seek is not None else speed)
-        lines += (f"replay **{max(0.0, snap.t_s - r['t0_s']):.1f} s** of {r['t1_s'] - r['t0_s']:.1f} s · {state} · "
-                  f"{Path(r['path']).name} ({r['kind']})  \n")
+        lines += (
+            f"replay **{max(0.0, snap.t_s - r['t0_s']):.1f} s** of {r['t1_s'] - r['t0_s']:.1f} s · {state} · "
+            f"{Path(r['path']).name} ({r['kind']})  \n"
+        )
     if snap.recording is not None:
         rec = snap.recording
         size = "-" if rec["bytes"] is None else f"{rec['bytes'] / 1e6:.2f} MB"
         lines += f"**REC** {rec['path']} · {rec['seconds']:.1f} s · {size}  \n"
     elif snap.last_recording is not None:
         rec = snap.last_recording
-        lines += f"last recording: {rec['path']} ({'closed' if rec['complete'] else 'FAILED'}, {rec['seconds']:.1f} s)  \n"
+        lines += (
+            f"last recording: {rec['path']} ({'closed' if rec['complete'] else 'FAILED'}, {rec['seconds']:.1f} s)  \n"
+        )
     return lines + (
         f"**{snap.scenario_name}** · sim **{snap.t_s:.1f} s** · {speed} · realtime **{snap.realtime_factor:.2f}x** "
         f"· tick {snap.tick_ms:.1f} ms  \n"
         f"ms per stage: {stages or '-'}  \n"
-        f"points **{snap.points}** · frontier **{snap.frontier_count}** · tilt {math.degrees(snap.tilt_rad):+.1f} deg  \n"
+        f"points **{snap.points}** · frontier **{snap.frontier_count}** · tilt {math.degrees(snap.tilt_rad):+.1f} "
+        "deg  \n"
         f"mission: {mission} · nearest obstacle {_fmt(snap.clearance_m, ' m')} · collisions {snap.collisions}  \n"
         f"failsafe: {fails}"
     )
@@ -54,7 +59,10 @@ def structures_markdown(structures: dict | None) -> str:
     if structures is None:
         return "no measurement yet"
     found = structures["structures"]
-    head = f"{len(found)} found in {structures['points']} points at {structures['t_s']:.1f} s ({structures['elapsed_s']:.2f} s)"
+    head = (
+        f"{len(found)} found in {structures['points']} points at {structures['t_s']:.1f} s "
+        f"({structures['elapsed_s']:.2f} s)"
+    )
     if not found:
         return head
     lines = [head, "", "| centre x, y [m] | diameter [m] | true [m] | error [m] |", "|---|---|---|---|"]
@@ -87,10 +95,27 @@ class Plots:
                 out.append(s)
             return tuple(out)
 
-        self.thrust = gui.add_uplot((t,) + (z,) * 6, series([f"T{i + 1} [N]" for i in range(6)]), title="thruster commands [N]", aspect=2.2, scales=_SCALES)
-        self.u = gui.add_uplot((t,) + (z,) * 4, series(["X [N]", "Y [N]", "Z [N]", "N [N m]"]), title="u (surge, sway, heave, yaw)", aspect=2.2, scales=_SCALES)
-        self.pos = gui.add_uplot((t,) + (z,) * 6, series(["x", "y", "z", "x ref", "y ref", "z ref"], dashed=(3, 4, 5)),
-                                 title="position vs reference [m]", aspect=2.2, scales=_SCALES)
+        self.thrust = gui.add_uplot(
+            (t,) + (z,) * 6,
+            series([f"T{i + 1} [N]" for i in range(6)]),
+            title="thruster commands [N]",
+            aspect=2.2,
+            scales=_SCALES,
+        )
+        self.u = gui.add_uplot(
+            (t,) + (z,) * 4,
+            series(["X [N]", "Y [N]", "Z [N]", "N [N m]"]),
+            title="u (surge, sway, heave, yaw)",
+            aspect=2.2,
+            scales=_SCALES,
+        )
+        self.pos = gui.add_uplot(
+            (t,) + (z,) * 6,
+            series(["x", "y", "z", "x ref", "y ref", "z ref"], dashed=(3, 4, 5)),
+            title="position vs reference [m]",
+            aspect=2.2,
+            scales=_SCALES,
+        )
         self.tilt = gui.add_uplot((t, z), series(["tilt [deg]"]), title="tilt angle [deg]", aspect=3.0, scales=_SCALES)
 
     def update(self, snap: Snapshot) -> None:

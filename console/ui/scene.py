@@ -20,8 +20,17 @@ from core.geometry import quat_from_euler
 
 __all__ = ["SceneView", "depth_colors"]
 
-_TURBO_STOPS = np.array([  # a blue -> cyan -> green -> yellow -> red ramp, for depth
-    [48, 18, 59], [70, 134, 251], [27, 229, 181], [164, 252, 59], [251, 185, 56], [122, 4, 3]], dtype=float)
+_TURBO_STOPS = np.array(
+    [  # a blue -> cyan -> green -> yellow -> red ramp, for depth
+        [48, 18, 59],
+        [70, 134, 251],
+        [27, 229, 181],
+        [164, 252, 59],
+        [251, 185, 56],
+        [122, 4, 3],
+    ],
+    dtype=float,
+)
 
 
 def depth_colors(z_m: np.ndarray, *, floor_depth_m: float) -> np.ndarray:
@@ -40,12 +49,22 @@ def _polyline_segments(points: np.ndarray) -> np.ndarray:
 def _cylinder_mesh(radius: float, height: float, facets: int = 24):
     a = np.linspace(0.0, 2.0 * math.pi, facets, endpoint=False)
     ring = np.stack([radius * np.cos(a), radius * np.sin(a)], axis=1)
-    v = np.vstack([np.column_stack([ring, np.full(facets, -height / 2)]), np.column_stack([ring, np.full(facets, height / 2)]),
-                   [[0.0, 0.0, -height / 2], [0.0, 0.0, height / 2]]])
+    v = np.vstack(
+        [
+            np.column_stack([ring, np.full(facets, -height / 2)]),
+            np.column_stack([ring, np.full(facets, height / 2)]),
+            [[0.0, 0.0, -height / 2], [0.0, 0.0, height / 2]],
+        ]
+    )
     faces = []
     for k in range(facets):
         n = (k + 1) % facets
-        faces += [[k, n, facets + n], [k, facets + n, facets + k], [2 * facets, n, k], [2 * facets + 1, facets + k, facets + n]]
+        faces += [
+            [k, n, facets + n],
+            [k, facets + n, facets + k],
+            [2 * facets, n, k],
+            [2 * facets + 1, facets + k, facets + n],
+        ]
     return v.astype(np.float32), np.array(faces, dtype=np.int32)
 
 
@@ -68,7 +87,9 @@ class SceneView:
         self._floor_depth_m = 10.0
         self.points_drawn = 0
         # node name -> handle, by group, so that a group can be removed as a whole
-        self._groups: dict[str, dict[str, object]] = {g: {} for g in ("world", "obstacles", "rov", "plan", "guides", "path", "mission", "structures")}
+        self._groups: dict[str, dict[str, object]] = {
+            g: {} for g in ("world", "obstacles", "rov", "plan", "guides", "path", "mission", "structures")
+        }
         self.scene.set_up_direction("+z")
 
     def _put(self, group: str, handle):
@@ -98,33 +119,86 @@ class SceneView:
         sx, sy, _ = scenario.world_size_m
         floor = -scenario.floor_depth_m
         self._floor_depth_m = scenario.floor_depth_m
-        self._put("world", sc.add_grid("/world/floor", width=sx, height=sy, plane="xy", position=(0.0, 0.0, floor), cell_size=1.0,
-                    section_size=5.0, plane_color=(205, 200, 185), plane_opacity=0.35))
+        self._put(
+            "world",
+            sc.add_grid(
+                "/world/floor",
+                width=sx,
+                height=sy,
+                plane="xy",
+                position=(0.0, 0.0, floor),
+                cell_size=1.0,
+                section_size=5.0,
+                plane_color=(205, 200, 185),
+                plane_opacity=0.35,
+            ),
+        )
         top = 0.0
-        corners = np.array([[-sx / 2, -sy / 2], [sx / 2, -sy / 2], [sx / 2, sy / 2], [-sx / 2, sy / 2], [-sx / 2, -sy / 2]])
+        corners = np.array(
+            [[-sx / 2, -sy / 2], [sx / 2, -sy / 2], [sx / 2, sy / 2], [-sx / 2, sy / 2], [-sx / 2, -sy / 2]]
+        )
         rims = [np.column_stack([corners, np.full(5, z)]) for z in (floor, top)]
         segs = [_polyline_segments(r) for r in rims]
         if scenario.walls:
-            segs.append(np.stack([np.column_stack([corners[:4], np.full(4, floor)]), np.column_stack([corners[:4], np.full(4, top)])], axis=1).astype(np.float32))
-        self._put("world", sc.add_line_segments("/world/outline", np.concatenate(segs), colors=(70, 110, 150), thickness=2.0, thickness_units="screen"))
+            segs.append(
+                np.stack(
+                    [
+                        np.column_stack([corners[:4], np.full(4, floor)]),
+                        np.column_stack([corners[:4], np.full(4, top)]),
+                    ],
+                    axis=1,
+                ).astype(np.float32)
+            )
+        self._put(
+            "world",
+            sc.add_line_segments(
+                "/world/outline", np.concatenate(segs), colors=(70, 110, 150), thickness=2.0, thickness_units="screen"
+            ),
+        )
         for i, o in enumerate(scenario.obstacles):
             name = f"/world/obstacles/{i}"
             q = quat_from_euler(0.0, 0.0, math.radians(o.yaw_deg))
             if o.kind == "box":
-                self._put("obstacles", sc.add_box(name, color=(150, 150, 160), dimensions=tuple(o.size_m), position=tuple(o.center_m), wxyz=tuple(q), opacity=0.55))
+                self._put(
+                    "obstacles",
+                    sc.add_box(
+                        name,
+                        color=(150, 150, 160),
+                        dimensions=tuple(o.size_m),
+                        position=tuple(o.center_m),
+                        wxyz=tuple(q),
+                        opacity=0.55,
+                    ),
+                )
             elif o.kind == "cylinder":
                 v, f = _cylinder_mesh(o.radius_m, o.height_m)
-                self._put("obstacles", sc.add_mesh_simple(name, v, f, color=(150, 150, 160), position=tuple(o.center_m), wxyz=tuple(q), opacity=0.55))
+                self._put(
+                    "obstacles",
+                    sc.add_mesh_simple(
+                        name, v, f, color=(150, 150, 160), position=tuple(o.center_m), wxyz=tuple(q), opacity=0.55
+                    ),
+                )
             else:  # a mesh obstacle: its footprint as a marker (the sonar sees the real one)
                 r = o.footprint_radius_m()
                 v, f = _cylinder_mesh(r, 0.2)
-                self._put("obstacles", sc.add_mesh_simple(name, v, f, color=(150, 150, 160), position=tuple(o.center_m), opacity=0.3))
+                self._put(
+                    "obstacles",
+                    sc.add_mesh_simple(name, v, f, color=(150, 150, 160), position=tuple(o.center_m), opacity=0.3),
+                )
         self.set_truth_visible(self.show_truth)
         r = config.rov
         self._rov = self._put("rov", sc.add_frame("/rov", show_axes=True, axes_length=0.5, axes_radius=0.02))
-        self._put("rov", sc.add_box("/rov/hull", color=(250, 190, 40), dimensions=(r.length_m, r.width_m, r.height_m), opacity=0.9))
+        self._put(
+            "rov",
+            sc.add_box("/rov/hull", color=(250, 190, 40), dimensions=(r.length_m, r.width_m, r.height_m), opacity=0.9),
+        )
         self._sonar = self._put("rov", sc.add_frame("/sonar", show_axes=False))
-        self._put("rov", sc.add_line_segments("/sonar/fan", self._fan_segments(config), colors=(255, 90, 60), thickness=1.5, thickness_units="screen"))
+        self._put(
+            "rov",
+            sc.add_line_segments(
+                "/sonar/fan", self._fan_segments(config), colors=(255, 90, 60), thickness=1.5, thickness_units="screen"
+            ),
+        )
 
     @staticmethod
     def _fan_segments(config) -> np.ndarray:
@@ -153,10 +227,18 @@ class SceneView:
             z0, z1 = st["z_min_m"], st["z_max_m"]
             height = max(z1 - z0, 0.1)
             v, f = _cylinder_mesh(st["diameter_m"] / 2.0, height)
-            self._put("structures", self.scene.add_mesh_simple(f"/structures/{i}", v, f, color=(255, 140, 0), opacity=0.45,
-                                                                position=(x, y, 0.5 * (z0 + z1))))
-            self._put("structures", self.scene.add_label(f"/structures/{i}/label", f"{st['diameter_m']:.2f} m",
-                                                         position=(0.0, 0.0, 0.5 * height + 0.3)))
+            self._put(
+                "structures",
+                self.scene.add_mesh_simple(
+                    f"/structures/{i}", v, f, color=(255, 140, 0), opacity=0.45, position=(x, y, 0.5 * (z0 + z1))
+                ),
+            )
+            self._put(
+                "structures",
+                self.scene.add_label(
+                    f"/structures/{i}/label", f"{st['diameter_m']:.2f} m", position=(0.0, 0.0, 0.5 * height + 0.3)
+                ),
+            )
 
     def set_truth_visible(self, visible: bool) -> None:
         self.show_truth = bool(visible)
@@ -179,14 +261,36 @@ class SceneView:
         if snap.trajectory_id != self._trajectory_id:
             self._trajectory_id = snap.trajectory_id
             if snap.trajectory_m is not None and len(snap.trajectory_m) >= 2:
-                self._put("plan", sc.add_spline_catmull_rom("/plan/bspline", snap.trajectory_m, color=(40, 220, 90), thickness=3.0, thickness_units="screen"))
+                self._put(
+                    "plan",
+                    sc.add_spline_catmull_rom(
+                        "/plan/bspline", snap.trajectory_m, color=(40, 220, 90), thickness=3.0, thickness_units="screen"
+                    ),
+                )
             self._clear("guides")
             for i, g in enumerate(snap.guides_m[:8]):
                 if len(g) >= 2:
-                    self._put("guides", sc.add_line_segments(f"/plan/guide{i}", _polyline_segments(g), colors=(200, 80, 220), thickness=2.0, thickness_units="screen"))
+                    self._put(
+                        "guides",
+                        sc.add_line_segments(
+                            f"/plan/guide{i}",
+                            _polyline_segments(g),
+                            colors=(200, 80, 220),
+                            thickness=2.0,
+                            thickness_units="screen",
+                        ),
+                    )
         if snap.prediction_m is not None and len(snap.prediction_m) >= 2:
-            self._put("plan", sc.add_line_segments("/plan/mpc", _polyline_segments(snap.prediction_m[::4] if len(snap.prediction_m) > 30 else snap.prediction_m),
-                                 colors=(255, 60, 200), thickness=4.0, thickness_units="screen"))
+            self._put(
+                "plan",
+                sc.add_line_segments(
+                    "/plan/mpc",
+                    _polyline_segments(snap.prediction_m[::4] if len(snap.prediction_m) > 30 else snap.prediction_m),
+                    colors=(255, 60, 200),
+                    thickness=4.0,
+                    thickness_units="screen",
+                ),
+            )
         self._update_path(snap.path_m)
         if snap.mission_version != self._mission_version or getattr(self, "_wp_index", None) != snap.waypoint_index:
             self._mission_version = snap.mission_version
@@ -206,8 +310,14 @@ class SceneView:
             name = f"/cloud/g{gen}_{op.chunk_id}"
             if op.kind == "add":
                 self._chunk_nodes[op.chunk_id] = self.scene.add_point_cloud(
-                    name, op.points_m, colors=depth_colors(op.points_m[:, 2], floor_depth_m=self._floor_depth_m),
-                    point_size=self.point_size_m, precision="float32", point_shape="rounded", point_shading="flat")
+                    name,
+                    op.points_m,
+                    colors=depth_colors(op.points_m[:, 2], floor_depth_m=self._floor_depth_m),
+                    point_size=self.point_size_m,
+                    precision="float32",
+                    point_shape="rounded",
+                    point_shading="flat",
+                )
                 sent += len(op.points_m)
                 self.points_drawn += len(op.points_m)
             else:
@@ -227,17 +337,57 @@ class SceneView:
         piece = 50
         while self._path_done + piece < n:
             a = self._path_done
-            self._put("path", self.scene.add_line_segments(f"/path/p{a}", _polyline_segments(path[a:a + piece + 1]), colors=(250, 250, 250), thickness=2.0, thickness_units="screen"))
+            self._put(
+                "path",
+                self.scene.add_line_segments(
+                    f"/path/p{a}",
+                    _polyline_segments(path[a : a + piece + 1]),
+                    colors=(250, 250, 250),
+                    thickness=2.0,
+                    thickness_units="screen",
+                ),
+            )
             self._path_done += piece
-        tail = path[self._path_done:]
+        tail = path[self._path_done :]
         if len(tail) >= 2:
-            self._put("path", self.scene.add_line_segments("/path/tail", _polyline_segments(tail), colors=(250, 250, 250), thickness=2.0, thickness_units="screen"))
+            self._put(
+                "path",
+                self.scene.add_line_segments(
+                    "/path/tail",
+                    _polyline_segments(tail),
+                    colors=(250, 250, 250),
+                    thickness=2.0,
+                    thickness_units="screen",
+                ),
+            )
 
     def _draw_mission(self, waypoints: np.ndarray, index: int) -> None:
         self._clear("mission")
         for i, w in enumerate(waypoints):
             done = i < index
-            self._put("mission", self.scene.add_icosphere(f"/mission/wp{i}", radius=0.2, color=(120, 120, 120) if done else (30, 140, 255), position=tuple(float(v) for v in w)))
-            self._put("mission", self.scene.add_label(f"/mission/label{i}", f"{i}", position=(float(w[0]), float(w[1]), float(w[2]) + 0.35)))
+            self._put(
+                "mission",
+                self.scene.add_icosphere(
+                    f"/mission/wp{i}",
+                    radius=0.2,
+                    color=(120, 120, 120) if done else (30, 140, 255),
+                    position=tuple(float(v) for v in w),
+                ),
+            )
+            self._put(
+                "mission",
+                self.scene.add_label(
+                    f"/mission/label{i}", f"{i}", position=(float(w[0]), float(w[1]), float(w[2]) + 0.35)
+                ),
+            )
         if len(waypoints) >= 2:
-            self._put("mission", self.scene.add_line_segments("/mission/legs", _polyline_segments(waypoints), colors=(30, 140, 255), thickness=1.0, thickness_units="screen"))
+            self._put(
+                "mission",
+                self.scene.add_line_segments(
+                    "/mission/legs",
+                    _polyline_segments(waypoints),
+                    colors=(30, 140, 255),
+                    thickness=1.0,
+                    thickness_units="screen",
+                ),
+            )

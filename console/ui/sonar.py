@@ -33,10 +33,7 @@ def palette_lut(name: str, gain: float, contrast: float) -> np.ndarray:
     import matplotlib
 
     level = np.clip(gain * np.arange(256) / 255.0, 0.0, 1.0) ** contrast
-    if name == "gray":
-        rgb = np.repeat(level[:, None], 3, axis=1)
-    else:
-        rgb = matplotlib.colormaps[name](level)[:, :3]
+    rgb = np.repeat(level[:, None], 3, axis=1) if name == "gray" else matplotlib.colormaps[name](level)[:, :3]
     lut = np.rint(255.0 * rgb).astype(np.uint8)
     lut.setflags(write=False)
     return lut
@@ -61,8 +58,17 @@ def _grid(h: int, w: int, range_max_m: float, half_rad: float) -> tuple[np.ndarr
     for k in range(1, int(range_max_m / step + 1e-9) + 1):
         r = k * step * px_per_m
         # cv2 angles: 0 along +x, clockwise in image coordinates; the fan spans 270 -/+ half.
-        cv2.ellipse(canvas, (int(round(cx)), int(round(cy))), (int(round(r)), int(round(r))), 0.0,
-                    270.0 - math.degrees(half_rad), 270.0 + math.degrees(half_rad), 255, 1, cv2.LINE_AA)
+        cv2.ellipse(
+            canvas,
+            (round(cx), round(cy)),
+            (round(r), round(r)),
+            0.0,
+            270.0 - math.degrees(half_rad),
+            270.0 + math.degrees(half_rad),
+            255,
+            1,
+            cv2.LINE_AA,
+        )
         lx = cx + r * math.sin(half_rad) + 3
         ly = cy - r * math.cos(half_rad)
         cv2.putText(canvas, f"{k * step:g} m", (int(lx), int(ly)), cv2.FONT_HERSHEY_SIMPLEX, 0.38, 255, 1, cv2.LINE_AA)
@@ -70,9 +76,17 @@ def _grid(h: int, w: int, range_max_m: float, half_rad: float) -> tuple[np.ndarr
     for deg in range(-int(math.degrees(half_rad) // 15) * 15, int(math.degrees(half_rad)) + 1, 15):
         b = math.radians(deg)
         x1, y1 = cx - r_max * math.sin(b), cy - r_max * math.cos(b)
-        cv2.line(canvas, (int(round(cx)), int(round(cy))), (int(round(x1)), int(round(y1))), 255, 1, cv2.LINE_AA)
-        cv2.putText(canvas, f"{deg:+d}" if deg else "0", (int(x1) - 10, max(10, int(y1) - 4)),
-                    cv2.FONT_HERSHEY_SIMPLEX, 0.38, 255, 1, cv2.LINE_AA)
+        cv2.line(canvas, (round(cx), round(cy)), (round(x1), round(y1)), 255, 1, cv2.LINE_AA)
+        cv2.putText(
+            canvas,
+            f"{deg:+d}" if deg else "0",
+            (int(x1) - 10, max(10, int(y1) - 4)),
+            cv2.FONT_HERSHEY_SIMPLEX,
+            0.38,
+            255,
+            1,
+            cv2.LINE_AA,
+        )
     mask = canvas > 96
     mask.setflags(write=False)
     return mask, np.array(_LINE, dtype=np.uint8)
@@ -81,17 +95,30 @@ def _grid(h: int, w: int, range_max_m: float, half_rad: float) -> tuple[np.ndarr
 _LINE = (90, 200, 255)
 
 
-def render_fan(image: np.ndarray, spec, *, frontier_px=None, palette: str = "copper", gain: float = 1.0,
-               contrast: float = 1.0, rings: bool = True, frontier: bool = True, max_height_px: int = 420) -> np.ndarray:
+def render_fan(
+    image: np.ndarray,
+    spec,
+    *,
+    frontier_px=None,
+    palette: str = "copper",
+    gain: float = 1.0,
+    contrast: float = 1.0,
+    rings: bool = True,
+    frontier: bool = True,
+    max_height_px: int = 420,
+) -> np.ndarray:
     """The fan image (H x W uint8) as an RGB picture with overlays, scaled to at most
     ``max_height_px`` high (the grid is drawn at the shown size, once per geometry, so it stays
     crisp and costs nothing per frame)."""
     if not isinstance(image, np.ndarray) or image.ndim != 2 or image.dtype != np.uint8:
-        raise ValueError(f"image: expected an H x W uint8 fan image, got {getattr(image, 'shape', None)} {getattr(image, 'dtype', None)}")
+        raise ValueError(
+            f"image: expected an H x W uint8 fan image, got {getattr(image, 'shape', None)} "
+            f"{getattr(image, 'dtype', None)}"
+        )
     h, w = image.shape
     scale = min(1.0, max_height_px / h)
     if scale < 1.0:  # scale the grey image, then colour it: a third of the work of scaling RGB
-        image = cv2.resize(image, (int(round(w * scale)), int(round(h * scale))), interpolation=cv2.INTER_AREA)
+        image = cv2.resize(image, (round(w * scale), round(h * scale)), interpolation=cv2.INTER_AREA)
     rgb = palette_lut(palette, float(gain), float(contrast))[image]
     hs, ws = image.shape
     if rings:

@@ -34,6 +34,7 @@ import logging
 import math
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal, get_args
 
 import cv2
 import numpy as np
@@ -41,14 +42,26 @@ import numpy as np
 from core.types import Odometry, Pose, SonarFrame, SonarSpec, TiltAngle, Twist
 
 __all__ = [
+    "EXPORT_SONAR_AS",
     "MARINE_ACOUSTIC_MSGS",
+    "SONAR_LAYOUTS",
     "SONAR_TYPES",
+    "ExportSonarAs",
     "RosDecoder",
     "RosTopics",
+    "SonarLayout",
     "export_ros2_bag",
     "find_bag_mcap",
     "ros2_typestore",
 ]
+
+SonarLayout = Literal["range_major", "beam_major"]
+"""How a ProjectedSonarImage's data is ordered: range-major (all beams of range bin 0 first) or
+beam-major."""
+SONAR_LAYOUTS: tuple[SonarLayout, ...] = get_args(SonarLayout)
+ExportSonarAs = Literal["projected", "image"]
+"""What an exported bag carries sonar frames as: ProjectedSonarImage or a fan sensor_msgs/Image."""
+EXPORT_SONAR_AS: tuple[ExportSonarAs, ...] = get_args(ExportSonarAs)
 
 logger = logging.getLogger(__name__)
 
@@ -137,13 +150,11 @@ class RosTopics:
     joint_states: str = "/joint_states"
     tilt_joint: str = "tilt_joint"
     tilt_sign: float = 1.0
-    sonar_layout: str = "range_major"
+    sonar_layout: SonarLayout = "range_major"
 
     def __post_init__(self) -> None:
-        if self.sonar_layout not in ("range_major", "beam_major"):
-            raise ValueError(
-                f"RosTopics.sonar_layout: must be 'range_major' or 'beam_major', got {self.sonar_layout!r}"
-            )
+        if self.sonar_layout not in SONAR_LAYOUTS:
+            raise ValueError(f"RosTopics.sonar_layout: must be one of {SONAR_LAYOUTS}, got {self.sonar_layout!r}")
         if self.tilt_sign not in (1.0, -1.0):
             raise ValueError(f"RosTopics.tilt_sign: must be +1 or -1, got {self.tilt_sign!r}")
 
@@ -331,7 +342,12 @@ def _header(store, t_s: float, frame_id: str):
 
 
 def export_ros2_bag(
-    messages, out_dir, *, topics: RosTopics | None = None, stamp_offset_s: float = 0.0, sonar_as: str = "projected"
+    messages,
+    out_dir,
+    *,
+    topics: RosTopics | None = None,
+    stamp_offset_s: float = 0.0,
+    sonar_as: ExportSonarAs = "projected",
 ) -> dict:
     """Write ``core.types`` messages (SonarFrame, Odometry, TiltAngle; others are skipped) as a
     ROS 2 bag (MCAP storage) in the new directory ``out_dir``, using the rosbags writer.
@@ -341,8 +357,8 @@ def export_ros2_bag(
     ``t_s + stamp_offset_s``. Returns the counts per topic."""
     from rosbags.rosbag2 import StoragePlugin, Writer
 
-    if sonar_as not in ("projected", "image"):
-        raise ValueError(f"sonar_as: must be 'projected' or 'image', got {sonar_as!r}")
+    if sonar_as not in EXPORT_SONAR_AS:
+        raise ValueError(f"sonar_as: must be one of {EXPORT_SONAR_AS}, got {sonar_as!r}")
     topics = topics or RosTopics()
     store = ros2_typestore()
     T = store.types

@@ -46,18 +46,24 @@ not follow this format (or cannot be opened).
 from __future__ import annotations
 
 from collections.abc import Iterable
-from typing import Any
+from typing import Any, Literal, get_args
 
 __all__ = [
     "BASE_FRAME",
+    "COMPRESSIONS",
     "FORMAT_VERSION",
     "PROFILE",
     "SCHEMAS",
     "SONAR_FRAME",
     "TOPICS",
     "WORLD_FRAME",
+    "Compression",
     "RecordingError",
 ]
+
+Compression = Literal["zstd", "lz4", "none"]
+COMPRESSIONS: tuple[Compression, ...] = get_args(Compression)
+"""The chunk compressions a recording can be written with."""
 
 PROFILE = "tiltscan"
 """The MCAP profile of a tiltscan recording (in its header record)."""

@@ -31,7 +31,7 @@ from typing import Any
 from mcap.writer import CompressionType, Writer
 
 from core.io.codec import MessageEncoder
-from core.io.schemas import FORMAT_VERSION, PROFILE, SCHEMAS, TOPICS, RecordingError
+from core.io.schemas import COMPRESSIONS, FORMAT_VERSION, PROFILE, SCHEMAS, TOPICS, Compression, RecordingError
 from core.types import (
     AutonomyEvent,
     Cloud,
@@ -48,12 +48,10 @@ from core.types import (
     VehicleEvent,
 )
 
-__all__ = ["COMPRESSIONS", "Recorder"]
+__all__ = ["Recorder"]
 
 logger = logging.getLogger(__name__)
 
-COMPRESSIONS = ("zstd", "lz4", "none")
-"""The chunk compressions a recorder can write."""
 
 _COMPRESSION_TYPES = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
 _RECORDABLE = (
@@ -75,7 +73,7 @@ _FLUSH = "__flush__"
 class Recorder:
     """Writes every message it is given to an MCAP file at ``path``.
 
-    ``compression`` is one of :data:`COMPRESSIONS`. A chunk is closed and written through to the
+    ``compression`` is one of :data:`core.io.schemas.COMPRESSIONS`. A chunk is closed and written through to the
     operating system when it holds ``chunk_bytes`` of messages or spans ``flush_interval_s`` of
     recorded time, whichever comes first; ``fsync=True`` also forces each to the disk. With
     ``polar`` the raw polar image of each sonar frame is kept too (PNG, beside the fan).
@@ -93,7 +91,7 @@ class Recorder:
         self,
         path: str | os.PathLike[str],
         *,
-        compression: str = "zstd",
+        compression: Compression = "zstd",
         chunk_bytes: int = 1 << 20,
         flush_interval_s: float = 1.0,
         polar: bool = False,

@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 if TYPE_CHECKING:
-    from sim.runner import Budgets
+    from core.config import Budgets
 
 __all__ = ["run_avoidance", "table_markdown"]
 
@@ -65,7 +65,7 @@ def run_avoidance(
     """Run ``trials`` missions per sigma; return the table rows and every trial's result.
     ``budgets`` "work" turns the planner's wall-time budgets off (see :func:`sim.runner.mission_config`):
     the table then depends on the seeds alone, on any machine and under any load."""
-    from sim.runner import BUDGETS
+    from core.config import BUDGETS
 
     if budgets not in BUDGETS:
         raise ValueError(f"budgets: must be 'wall' or 'work', got {budgets!r}")

@@ -1,7 +1,8 @@
 """The console in a real browser (Debian's chromium driven by Playwright), on the real session.
 
 One console and one browser serve every test of this module, in order: connect, the views
-update, observer vs pilot, the threshold slider, e-stop, the record toggle, measuring piers; screenshots are taken on the way
+update, observer vs pilot, the threshold slider, e-stop, the record toggle, measuring piers; screenshots
+are taken on the way
 (``TILTSCAN_UPDATE_SCREENSHOT=1`` writes them to the README's ``docs/images/console*.png``)."""
 
 import math
@@ -14,9 +15,9 @@ import pytest
 
 pytest.importorskip("playwright.sync_api")
 
-from console.browser import wait_until  # noqa: E402
-from console.session import Session  # noqa: E402
-from sim.scenario import load_scenario  # noqa: E402
+from console.browser import wait_until
+from console.session import Session
+from sim.scenario import load_scenario
 
 pytestmark = pytest.mark.slow
 # The README's screenshot is refreshed only on request, so a test run leaves the tree as it was.
@@ -40,7 +41,9 @@ def _number(status: str, word: str) -> int:
 
 
 def _sonar_src(page) -> str:
-    srcs = page.eval_on_selector_all("img", "els => els.map(e => e.src).filter(s => s.startsWith('blob:') || s.startsWith('data:image/jpeg'))")
+    srcs = page.eval_on_selector_all(
+        "img", "els => els.map(e => e.src).filter(s => s.startsWith('blob:') || s.startsWith('data:image/jpeg'))"
+    )
     return srcs[0] if srcs else ""
 
 
@@ -77,11 +80,15 @@ def test_an_observer_cannot_change_a_parameter_and_a_pilot_can(console):
     page.keyboard.press("End")
     time.sleep(1.0)
     assert app.session.config.frontier.threshold == 180
-    page.locator("input.mantine-TextInput-input").filter(has=page.locator("xpath=self::*[not(@value)] | self::*[@value='']")).first.fill("wrong")
+    page.locator("input.mantine-TextInput-input").filter(
+        has=page.locator("xpath=self::*[not(@value)] | self::*[@value='']")
+    ).first.fill("wrong")
     page.get_by_text("Unlock pilot").click()
     page.wait_for_selector("text=Wrong passcode", timeout=10_000)
     assert slider.get_attribute("aria-disabled") == "true"
-    page.locator("input.mantine-TextInput-input").filter(has=page.locator("xpath=self::*[not(@value)] | self::*[@value='']")).first.fill("reef")
+    page.locator("input.mantine-TextInput-input").filter(
+        has=page.locator("xpath=self::*[not(@value)] | self::*[@value='']")
+    ).first.fill("reef")
     page.get_by_text("Unlock pilot").click()
     page.wait_for_selector("text=controls unlocked", timeout=10_000)
     wait_until(lambda: slider.get_attribute("aria-disabled") == "false", 10, "the slider to be enabled")
@@ -159,14 +166,20 @@ def test_measure_piers_fits_and_draws_the_cylinders(console, tmp_path):
     found = s.structures["structures"]
     assert found and any(st["error_m"] is not None and st["error_m"] < 0.1 for st in found), found
     wait_until(lambda: page.get_by_text("true [m]").count() > 0, 15, "the table of fits in the panel")
-    wait_until(lambda: len(app.scene._groups["structures"]) == 2 * len(found), 15, "a cylinder and a label per fit in the scene")
+    wait_until(
+        lambda: len(app.scene._groups["structures"]) == 2 * len(found),
+        15,
+        "a cylinder and a label per fit in the scene",
+    )
 
     # turn in place to pier III (39.4 deg from the station), sweep it, measure again: two piers
     page.get_by_text("Mission", exact=True).first.click()  # open the folder
     field = page.locator("label", has_text="hold heading").locator("xpath=ancestor::div[2]//input")
     field.fill("39")
     field.press("Tab")
-    wait_until(lambda: abs(math.degrees(s.autonomy.mission.hold_yaw_rad) - 39.0) < 1e-6, 10, "the heading in the autonomy")
+    wait_until(
+        lambda: abs(math.degrees(s.autonomy.mission.hold_yaw_rad) - 39.0) < 1e-6, 10, "the heading in the autonomy"
+    )
     t0 = s.vehicle.time_s
     s.commands.set_speed(math.inf, role="pilot")
     wait_until(lambda: s.vehicle.time_s > t0 + 15.0, 60, "15 s more of sim time")

@@ -14,7 +14,9 @@ from console.cli import main
 def _tiltscan(*args, timeout=300):
     exe = Path(sys.executable).with_name("tiltscan")
     cmd = [str(exe), *args] if exe.exists() else [sys.executable, "-m", "console.cli", *args]
-    return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env={**os.environ, "PYTHONHASHSEED": "0"})
+    return subprocess.run(
+        cmd, capture_output=True, text=True, timeout=timeout, env={**os.environ, "PYTHONHASHSEED": "0"}
+    )
 
 
 def test_help_lists_the_subcommands():
@@ -40,7 +42,7 @@ def test_sim_json_summary_and_images(tmp_path):
 
 def test_bad_scenario_exits_2_naming_the_key(tmp_path, capsys):
     bad = tmp_path / "bad.toml"
-    bad.write_text('[world]\nsize_m = [10, 10, -5]\n[vehicle]\nstart_m = [0, 0, -1]\n[mission]\nhold = true\n')
+    bad.write_text("[world]\nsize_m = [10, 10, -5]\n[vehicle]\nstart_m = [0, 0, -1]\n[mission]\nhold = true\n")
     assert main(["sim", "--scenario", str(bad), "--seconds", "1"]) == 2
     err = capsys.readouterr().err
     assert "bad.toml" in err and "[world].size_m[2]" in err

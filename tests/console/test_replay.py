@@ -21,8 +21,13 @@ def test_open_replay_gives_the_span_the_recorded_config_and_a_world_without_obst
     info = open_replay(recording)
     assert info.kind == "tiltscan"
     assert info.t0_s == pytest.approx(0.0, abs=0.06) and info.t1_s == pytest.approx(15.0, abs=0.06)
-    assert info.config.to_dict() == load_scenario("pool").config().updated(
-        {"planner": {"goal_tolerance_m": load_scenario("pool").tolerance_m}}).to_dict()
+    assert (
+        info.config.to_dict()
+        == load_scenario("pool")
+        .config()
+        .updated({"planner": {"goal_tolerance_m": load_scenario("pool").tolerance_m}})
+        .to_dict()
+    )
     assert info.scenario.obstacles == ()
     assert np.allclose(info.scenario.waypoints_m, load_scenario("pool").waypoints_m)
     sx, sy, _ = info.scenario.world_size_m

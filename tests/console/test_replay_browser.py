@@ -9,17 +9,17 @@ import pytest
 
 pytest.importorskip("playwright.sync_api")
 
-from console.browser import wait_until  # noqa: E402
-from console.session import Session  # noqa: E402
+from console.browser import wait_until
+from console.session import Session
 
 pytestmark = pytest.mark.slow
 
 
-
-
 @pytest.fixture(scope="module")
 def console(pool_recording, chromium_console):
-    session = Session.from_recording(pool_recording, speed=0.0)  # what `tiltscan console --replay FILE --speed pause` builds
+    session = Session.from_recording(
+        pool_recording, speed=0.0
+    )  # what `tiltscan console --replay FILE --speed pause` builds
     with chromium_console(session) as served:
         yield served
 
@@ -38,7 +38,7 @@ def _timeline(page):
 
 
 def test_the_timeline_shows_and_live_controls_are_disabled(console):
-    app, page = console
+    _app, page = console
     page.wait_for_selector("text=time [s]", timeout=60_000)
     page.wait_for_selector("text=Play / pause", timeout=10_000)
     wait_until(lambda: _replay_time(page) is not None, 30, "the replay time in the status")
@@ -49,7 +49,9 @@ def test_the_timeline_shows_and_live_controls_are_disabled(console):
     assert slider.get_attribute("aria-valuemax") == "15" and slider.get_attribute("aria-disabled") == "false"
     # the sweep limits are fixed by the recording: their sliders are disabled although we are pilot
     sweep = page.locator("[role=slider][aria-valuemin='-60']")
-    assert sweep.count() >= 2 and all(sweep.nth(i).get_attribute("aria-disabled") == "true" for i in range(sweep.count()))
+    assert sweep.count() >= 2 and all(
+        sweep.nth(i).get_attribute("aria-disabled") == "true" for i in range(sweep.count())
+    )
 
 
 def test_seeking_with_the_slider_moves_the_replay_in_time(console):

@@ -24,7 +24,7 @@ def test_grid_and_frontier_are_drawn_at_the_shown_size():
     assert line.sum() > 1000  # rings, bearing lines and labels
     # the apex (bottom centre) is where the bearing lines meet
     h, w = grid.shape[:2]
-    assert line[h - 3:h, w // 2 - 3:w // 2 + 4].any()
+    assert line[h - 3 : h, w // 2 - 3 : w // 2 + 4].any()
     dots = render_fan(fan, SPEC, rings=False, frontier_px=np.array([[100.0, 200.0]]), palette="gray")
     assert np.all(dots[int(200 * 420 / 512), int(100 * 420 / 512)] == (60, 255, 60))
 

@@ -132,7 +132,9 @@ def test_gated_odometry_keeps_control_alive_on_the_filters_prediction():
         while sim.time_s < end - 1e-9:  # one second of odometry jumping 5 m sideways
             for m in sim.step(0.05):
                 if isinstance(m, Odometry):
-                    m = Odometry(m.t_s, Pose(m.pose.position_m + np.array([0.0, 5.0, 0.0]), m.pose.quaternion_wxyz), m.twist)
+                    m = Odometry(
+                        m.t_s, Pose(m.pose.position_m + np.array([0.0, 5.0, 0.0]), m.pose.quaternion_wxyz), m.twist
+                    )
                 out = autonomy.step(m)
                 outs.append(out)
                 if out.thrust is not None:

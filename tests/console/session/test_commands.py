@@ -13,11 +13,13 @@ from core.config import Config, ConfigError, load_config
 def test_an_observer_cannot_change_anything(session):
     c = session.commands
     before = session.config.frontier.threshold
-    for call in (lambda: c.set_param("frontier.threshold", 200, role="observer"),
-                 lambda: c.emergency_stop(True, role="observer"),
-                 lambda: c.set_speed(1.0, role="observer"),
-                 lambda: c.set_waypoints([[0.0, 0.0, -2.0]], role="observer"),
-                 lambda: c.reset(role="observer")):
+    for call in (
+        lambda: c.set_param("frontier.threshold", 200, role="observer"),
+        lambda: c.emergency_stop(True, role="observer"),
+        lambda: c.set_speed(1.0, role="observer"),
+        lambda: c.set_waypoints([[0.0, 0.0, -2.0]], role="observer"),
+        lambda: c.reset(role="observer"),
+    ):
         with pytest.raises(AccessError, match="pilot"):
             call()
     assert session.config.frontier.threshold == before

@@ -6,7 +6,6 @@ import math
 import numpy as np
 
 
-
 def test_the_session_cloud_follows_the_map(session):
     session.commands.reset(role="pilot")
     session.apply_commands()

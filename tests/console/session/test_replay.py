@@ -38,8 +38,11 @@ def _seek(s: Session, t_s: float) -> None:
 def _wait_end(s: Session, timeout_s: float):
     """The snapshot published after the last tick (``vehicle.finished`` turns true within the
     tick, before the Autonomy has taken the last messages)."""
-    return wait_until(lambda: s.snapshot if s.snapshot is not None and s.snapshot.finished else None, timeout_s,
-                 "the end of the recording")
+    return wait_until(
+        lambda: s.snapshot if s.snapshot is not None and s.snapshot.finished else None,
+        timeout_s,
+        "the end of the recording",
+    )
 
 
 def _digest(s: Session) -> str:
@@ -90,8 +93,11 @@ def test_a_seek_shows_its_progress_and_a_newer_seek_replaces_it(recording):
     try:
         t0 = s.replay.t0_s
         s.commands.seek(t0 + 14.0, role="pilot")
-        snap = wait_until(lambda: s.snapshot if s.snapshot is not None and s.snapshot.seek is not None else None, 30,
-                          "a seek in progress")
+        snap = wait_until(
+            lambda: s.snapshot if s.snapshot is not None and s.snapshot.seek is not None else None,
+            30,
+            "a seek in progress",
+        )
         assert snap.seek["target_s"] == pytest.approx(t0 + 14.0) and 0.0 <= snap.seek["progress"] < 1.0
         s.commands.seek(t0 + 2.0, role="pilot")  # while the first runs
         wait_until(lambda: s.seeks_completed == 1, 60, "the second seek")
@@ -104,11 +110,13 @@ def test_a_seek_shows_its_progress_and_a_newer_seek_replaces_it(recording):
 def test_live_actions_are_refused_and_perception_can_be_tuned_and_rerun(recording, headless):
     s = _replay_session(recording)
     try:
-        for call, what in ((lambda: s.commands.emergency_stop(True, role="pilot"), "emergency stop"),
-                           (lambda: s.commands.set_waypoints([[0.0, 0.0, -2.0]], role="pilot"), "mission"),
-                           (lambda: s.commands.add_waypoint([0.0, 0.0, -2.0], role="pilot"), "mission"),
-                           (lambda: s.commands.switch_scenario("piers", role="pilot"), "scenario"),
-                           (lambda: s.commands.start_recording(role="pilot"), "record")):
+        for call, what in (
+            (lambda: s.commands.emergency_stop(True, role="pilot"), "emergency stop"),
+            (lambda: s.commands.set_waypoints([[0.0, 0.0, -2.0]], role="pilot"), "mission"),
+            (lambda: s.commands.add_waypoint([0.0, 0.0, -2.0], role="pilot"), "mission"),
+            (lambda: s.commands.switch_scenario("piers", role="pilot"), "scenario"),
+            (lambda: s.commands.start_recording(role="pilot"), "record"),
+        ):
             with pytest.raises(ValueError, match=f"{what}: not available in a replay"):
                 call()
         for path, value in (("odometry.sigma_m", 0.3), ("pantilt.sweep_min_deg", -20.0)):
