@@ -7,6 +7,7 @@ and what they have to say comes back to it as return values.
 from __future__ import annotations
 
 import gc
+import logging
 import math
 import threading
 import time
@@ -56,6 +57,8 @@ from core.types import ConfigChange, Mission, SonarFrame
 from core.vehicle import Vehicle
 
 __all__ = ["Session"]
+
+logger = logging.getLogger(__name__)
 
 
 def _default_vehicle(scenario: Any, config: Config, seed: int | None) -> Vehicle:
@@ -256,6 +259,7 @@ class Session:
                 self._apply(command)
             except Exception as exc:  # a command must not kill the loop; say what failed
                 self.errors.append(f"{type(exc).__name__}: {exc}")
+                logger.exception("command %s failed", type(command).__name__)
                 self._alert(Notice("error", "Command failed", str(exc)))
 
     def _apply(self, command: Command) -> None:
@@ -385,6 +389,7 @@ class Session:
             self._thread.join(timeout=10.0)
             if self._thread.is_alive():  # a tick that does not end: the file still gets closed, last
                 self.errors.append("close: the session loop did not stop within 10 s")
+                logger.error("the session loop did not stop within 10 s; closing the recording regardless")
             self._thread = None
         self._apply_queued(closing=True)  # a recording started or stopped just before
         self._alert(self._rec.close("the console stopped"))

@@ -8,6 +8,7 @@ loop to record.
 
 from __future__ import annotations
 
+import logging
 import time
 from pathlib import Path
 from typing import Any
@@ -17,6 +18,8 @@ from core.config import Config
 from core.types import Mission
 
 __all__ = ["GuardedRecorder", "RecordingControl", "check_recorder", "default_recording_path", "recording_file"]
+
+logger = logging.getLogger(__name__)
 
 
 def default_recording_path(scenario_name: str) -> Path:
@@ -66,6 +69,7 @@ class GuardedRecorder:
             fn(*args, **kw)
         except Exception as exc:
             self.error = f"{type(exc).__name__}: {exc}"
+            logger.exception("the recording failed; it stops here and the session goes on")
 
     def write(self, message: Any) -> None:
         self.t_s = max(self.t_s, float(getattr(message, "t_s", self.t_s)))
@@ -100,6 +104,7 @@ class GuardedRecorder:
                 close()
             except Exception as exc:
                 self.error = self.error or f"{type(exc).__name__}: {exc}"
+                logger.exception("closing the recording failed")
         return self.error
 
 

@@ -9,6 +9,7 @@ result and the alert itself.
 
 from __future__ import annotations
 
+import logging
 import multiprocessing
 import threading
 import time
@@ -21,6 +22,8 @@ import numpy as np
 from console.session.alerts import Notice
 
 __all__ = ["FitOutcome", "StructureFit", "fit_structures"]
+
+logger = logging.getLogger(__name__)
 
 
 def fit_structures(points: np.ndarray, truth: list) -> tuple[list, list, dict | None]:
@@ -111,6 +114,7 @@ class StructureFit:
         try:
             rows, spacings, versus = self._process().submit(fit_structures, points, truth).result()
         except Exception as exc:
+            logger.exception("the structure fit failed")
             if isinstance(exc, BrokenProcessPool):  # the next fit starts a new child
                 self.close()
             failed = Notice("error", "Structures", f"the fit failed: {type(exc).__name__}: {exc}")
