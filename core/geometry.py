@@ -2,7 +2,7 @@
 
 Quaternions are (w, x, y, z) and rotate child-frame vectors into the parent frame. Euler angles
 are roll phi, pitch theta, yaw psi in the Z-Y-X order of the paper's eq. 8 (R = Rz Ry Rx), which is
-also Fossen's convention for eq. 14. Frames are those of DESIGN.md (W z-up, B and S x forward,
+also Fossen's convention for eq. 14. Frames are those of docs/architecture.md (W z-up, B and S x forward,
 y left, z up); the pan-tilt head turns S about the body y axis, and a tilt angle > 0 looks up,
 so the head's rotation is R_y(-tilt).
 """

@@ -3,7 +3,7 @@ current tilt, the cloud coloured by depth (float32, drawn chunk by chunk), the p
 the A* guides, the MPC's predicted horizon, the travelled path, the mission's waypoints and the
 last structure measurement (fitted cylinders).
 
-World frame W is z up (DESIGN.md), so the scene's up direction is +z. Everything here is
+World frame W is z up (docs/architecture.md), so the scene's up direction is +z. Everything here is
 broadcast (``server.scene``): every client sees the same scene, and a client joining later gets
 the nodes that exist (viser replays them), so nothing is re-sent whole on a tick.
 """

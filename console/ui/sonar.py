@@ -1,7 +1,7 @@
 """The live sonar fan as the pilot sees it: a palette, gain and contrast, range rings with their
 labels, bearing lines with theirs, and the frontier points of the frame on top.
 
-Fan geometry is the one of DESIGN.md (eq. 4): H x W, apex at (W/2, H - 1), range grows upward at
+Fan geometry is the one of docs/architecture.md (eq. 4): H x W, apex at (W/2, H - 1), range grows upward at
 ``range_max_m / H`` metres per pixel, bearing positive to the left of the centre line.
 """
 

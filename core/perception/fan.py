@@ -1,6 +1,6 @@
 """Polar sonar image -> fan image (the picture sonar software shows), and the fan's pixel geometry.
 
-Geometry (DESIGN.md, paper eq. 4 and 6): the fan image is H x W with the apex at
+Geometry (docs/architecture.md, paper eq. 4 and 6): the fan image is H x W with the apex at
 ``(cx, cy) = (W / 2, H - 1)`` in pixel coordinates (x to the right, y down). Range grows upward at
 ``spec.range_max_m / H`` metres per pixel. The image polar angle is
 ``theta = atan2(cy - y, x - cx)`` (90 deg on the boresight) and the bearing is
