@@ -54,6 +54,7 @@ from core.types import (
     Odometry,
     PlannerMode,
     PlannerOutput,
+    SensorMessage,
     SonarFrame,
     StepOutput,
     ThrustCommand,
@@ -151,7 +152,7 @@ class Autonomy:
 
     # -- the step ----------------------------------------------------------------------------
 
-    def step(self, message: SonarFrame | Odometry | TiltAngle | VehicleEvent) -> StepOutput:
+    def step(self, message: SensorMessage) -> StepOutput:
         """Take one message (anything else is refused and counted in ``rejected``)."""
         t = float(getattr(message, "t_s", math.nan))
         out = StepOutput(t_s=t)
@@ -379,7 +380,7 @@ def step_closed_loop(
     *,
     recorder: StepRecorder | None = None,
     on_control: Callable[[ConfigChange | Mission], None] | None = None,
-) -> list[tuple[Message, StepOutput]]:
+) -> list[tuple[SensorMessage, StepOutput]]:
     """One control period of the closed loop: ``vehicle`` advances ``dt_s`` [s], the Autonomy
     steps on each of its messages in order, and each step's tilt and thrust commands go back to
     the vehicle at once, before the next message. Returns ``[(message, StepOutput), ...]``.
@@ -389,7 +390,7 @@ def step_closed_loop(
     with ``controls`` also gives the ConfigChange and Mission messages recorded during the run:
     they go, in their place in the stream, to ``on_control(message)`` (dropped without one), not
     to the Autonomy and not to the recorder."""
-    pairs: list[tuple[Message, StepOutput]] = []
+    pairs: list[tuple[SensorMessage, StepOutput]] = []
     for message in vehicle.step(dt_s):
         if isinstance(message, (ConfigChange, Mission)):
             if on_control is not None:

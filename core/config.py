@@ -501,7 +501,11 @@ SECTIONS: dict[str, type] = {
 def _check_value(where: str, f: dataclasses.Field, value: Any) -> Any:
     """Type- and range-check one value against its field; return it normalised (ints to floats...)."""
     meta = f.metadata
-    default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
+    if f.default is not dataclasses.MISSING:
+        default = f.default
+    else:
+        assert f.default_factory is not dataclasses.MISSING, f"{where}: every config field has a default"
+        default = f.default_factory()
     if isinstance(default, bool):
         if not isinstance(value, bool):
             raise ConfigError(f"{where}: expected true or false, got {value!r}")

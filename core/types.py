@@ -24,11 +24,14 @@ from __future__ import annotations
 import enum
 import math
 from dataclasses import dataclass, field
-from typing import Literal, TypeAlias, get_args
+from typing import TYPE_CHECKING, Literal, TypeAlias, get_args
 
 import numpy as np
 
 from core import spline
+
+if TYPE_CHECKING:
+    from core.config import Config
 
 __all__ = [
     "PLANNER_EVENT_KINDS",
@@ -57,6 +60,7 @@ __all__ = [
     # pose sources and control
     "PoseResult",
     "ProjectionResult",
+    "SensorMessage",
     "SonarFrame",
     "SonarSpec",
     "StageTimings",
@@ -69,6 +73,7 @@ __all__ = [
     "Trajectory",
     "Twist",
     "VehicleEvent",
+    "VehicleOutput",
     "as_array",
 ]
 
@@ -185,6 +190,7 @@ class SonarSpec:
 
     def fan_size_px(self, height_px: int) -> tuple[int, int]:
         """(H, W) of the fan image for a given height: W just holds the widest bearing."""
+        assert self.bearings_rad is not None  # set by __post_init__
         half = max(abs(float(self.bearings_rad[0])), abs(float(self.bearings_rad[-1])))
         width = 2 * math.ceil(height_px * math.sin(half)) + 2
         return int(height_px), width
@@ -202,6 +208,7 @@ class SonarSpec:
             "range_min_m",
             "sound_speed_m_s",
         )
+        assert self.bearings_rad is not None and other.bearings_rad is not None  # set by __post_init__
         return all(getattr(self, k) == getattr(other, k) for k in scalars) and np.array_equal(
             self.bearings_rad, other.bearings_rad
         )
@@ -395,7 +402,10 @@ class Cloud:
         return Cloud(np.zeros((0, 3), np.float32), np.zeros(0), np.zeros(0, np.uint8))
 
 
-Message: TypeAlias = SonarFrame | Odometry | TiltAngle | ThrustCommand | TiltCommand | VehicleEvent
+SensorMessage: TypeAlias = SonarFrame | Odometry | TiltAngle | VehicleEvent
+"""What a Vehicle's sensors emit: what ``Autonomy.step`` takes."""
+
+Message: TypeAlias = SensorMessage | ThrustCommand | TiltCommand
 """What a Vehicle emits or accepts."""
 
 
@@ -520,6 +530,9 @@ class Trajectory:
     yaw0_rad: float = 0.0
     yaw_min_speed_m_s: float = 0.05
     hold_reason: str = ""
+    # The yaw table, made by __post_init__ (not arguments, not compared, not shown).
+    _yaw_tau_s: np.ndarray = field(init=False, repr=False, compare=False)
+    _yaw_table_rad: np.ndarray = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         q = np.asarray(self.control_points_m, dtype=np.float64)
@@ -766,16 +779,21 @@ class Mission:
 @dataclass(frozen=True)
 class ConfigChange:
     """The configuration in force from ``t_s`` on: ``config`` is a ``core.config.Config``
-    (not imported here: this module depends on nothing of the project but the neutral
-    :mod:`core.spline`)."""
+    (imported for type checking only: at run time this module depends on nothing of the project
+    but the neutral :mod:`core.spline`)."""
 
     t_s: float
-    config: object
+    config: Config
 
     def __post_init__(self) -> None:
         _set(self, "t_s", _finite("ConfigChange.t_s", self.t_s))
         if not callable(getattr(self.config, "to_dict", None)):
             raise ValueError(f"ConfigChange.config: expected a Config, got {type(self.config).__name__}")
+
+
+VehicleOutput: TypeAlias = SensorMessage | ConfigChange | Mission
+"""What ``Vehicle.step`` returns: sensor messages, and from a recording played with its controls
+also the ``ConfigChange`` and ``Mission`` messages recorded during the run."""
 
 
 @dataclass(frozen=True)

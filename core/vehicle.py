@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import abc
 
-from core.types import Message, SonarSpec, ThrustCommand, TiltCommand
+from core.types import SonarSpec, ThrustCommand, TiltCommand, VehicleOutput
 
 __all__ = ["Vehicle"]
 
@@ -29,10 +29,11 @@ class Vehicle(abc.ABC):
         """The geometry of the frames this vehicle's sonar produces."""
 
     @abc.abstractmethod
-    def step(self, dt_s: float) -> list[Message]:
+    def step(self, dt_s: float) -> list[VehicleOutput]:
         """Advance the source by ``dt_s`` seconds and return the messages stamped in
-        (time_s, time_s + dt_s], oldest first. A finished recording returns an empty list and
-        sets :attr:`finished`."""
+        (time_s, time_s + dt_s], oldest first: sensor messages, and from a recording played with
+        its controls also its ``ConfigChange`` and ``Mission`` messages. A finished recording
+        returns an empty list and sets :attr:`finished`."""
 
     @abc.abstractmethod
     def command_thrust(self, command: ThrustCommand) -> None:

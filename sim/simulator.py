@@ -21,7 +21,7 @@ import numpy as np
 
 from core.config import Config, OdometryConfig
 from core.geometry import quat_from_euler, sonar_pose
-from core.types import Message, SonarFrame, ThrustCommand, TiltAngle, TiltCommand, VehicleEvent
+from core.types import SonarFrame, ThrustCommand, TiltAngle, TiltCommand, VehicleEvent, VehicleOutput
 from core.vehicle import Vehicle
 from sim.dynamics import VehicleDynamics
 from sim.odometry import OdometrySensor
@@ -112,11 +112,11 @@ class Simulator(Vehicle):
     def command_tilt(self, command: TiltCommand) -> None:
         self.pantilt.command(command)
 
-    def step(self, dt_s: float) -> list[Message]:
+    def step(self, dt_s: float) -> list[VehicleOutput]:
         if not dt_s >= 0.0 or not math.isfinite(dt_s):
             raise ValueError(f"dt_s: must be a finite number >= 0, got {dt_s}")
         end_tick = round((self.time_s + dt_s) / self.dt_s)
-        out: list[Message] = []
+        out: list[VehicleOutput] = []
         while self._tick < end_tick:
             t0 = time.perf_counter()
             self.dynamics.step()

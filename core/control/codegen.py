@@ -125,7 +125,7 @@ def build_shared_library(
             " ".join(CFLAGS),
             " ".join(link),
             _compiler_id(compiler),
-            ca.__version__,
+            ca.__version__,  # type: ignore[attr-defined]  # casadi's stubs omit __version__
             platform.machine(),
             platform.system(),
         ]
@@ -170,8 +170,8 @@ def compile_function(fn: ca.Function, *, check_inputs: list | None = None, rtol:
     args = check_inputs if check_inputs is not None else [np.zeros(fn.size_in(i)) for i in range(fn.n_in())]
     want = fn.call([ca.DM(a) for a in args])
     got = compiled.call([ca.DM(a) for a in args])
-    for i, (a, b) in enumerate(zip(want, got, strict=True)):
-        a, b = np.asarray(a), np.asarray(b)
+    for i, (want_i, got_i) in enumerate(zip(want, got, strict=True)):
+        a, b = np.asarray(want_i), np.asarray(got_i)
         if a.shape != b.shape or not np.allclose(a, b, rtol=rtol, atol=rtol, equal_nan=False):
             raise CodegenError(f"compiled {fn.name()} disagrees with the interpreted one on output {i}")
     return compiled
@@ -199,7 +199,8 @@ def hpipm_location() -> Path:
     needed = [root / "include" / "hpipm_d_ocp_qp_ipm.h", root / "include" / "blasfeo_target.h"]
     libs = list(root.glob("libhpipm.so*")) and list(root.glob("libblasfeo.so*"))
     if not all(p.is_file() for p in needed) or not libs:
-        raise CodegenError(f"this casadi ({ca.__version__}) ships no HPIPM headers or libraries in {root}")
+        version = ca.__version__  # type: ignore[attr-defined]  # casadi's stubs omit __version__
+        raise CodegenError(f"this casadi ({version}) ships no HPIPM headers or libraries in {root}")
     return root
 
 
@@ -248,7 +249,8 @@ class NativeRti:
             else [ca.MX.sym("x", nx), ca.MX.sym("u", nu)]
         )
         outs = [ca.densify(o) for o in stage_fn.call(sx_in)]
-        stage = ca.Function("ts_stage", sx_in, outs, ["x", "u"], ["x_next", "A", "B"])
+        # casadi's stubs overload Function per symbol type; they cannot take this SX-or-MX list.
+        stage = ca.Function("ts_stage", sx_in, outs, ["x", "u"], ["x_next", "A", "B"])  # type: ignore[arg-type]
         gen = ca.CodeGenerator("ts_stage_cg.c", {"with_header": False})
         gen.add(stage)
         source = gen.dump() + "\n" + _rti_source()

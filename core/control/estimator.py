@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Callable
 from typing import Protocol
 
 import numpy as np
@@ -114,9 +115,10 @@ def finite_message(message) -> bool:
 class _RovEkf(ExtendedKalmanFilter):
     """filterpy's EKF with the nonlinear state prediction supplied per step."""
 
-    motion = None
+    motion: Callable[[np.ndarray], np.ndarray] | None = None
 
     def predict_x(self, u=0):
+        assert self.motion is not None, "set motion before predict()"
         self.x = self.motion(self.x)
 
 
@@ -187,6 +189,7 @@ class Estimator:
         if not self._initialised:
             self._initialise(pos, psi_meas, vel)
         else:
+            assert self._last_t is not None  # set with the message that initialised the filter
             self._predict(t - self._last_t)
         self._last_t = t
         self._last_inputs = (phi, theta, rates)
@@ -269,6 +272,7 @@ class Estimator:
         self.resets += 1
 
     def _predict(self, dt: float) -> None:
+        assert self._last_inputs is not None  # set with the message that initialised the filter
         phi, theta, rates = self._last_inputs
         c = self.config
         psi_rate = (math.sin(phi) * rates[1] + math.cos(phi) * rates[2]) / math.cos(theta)  # eq. 15

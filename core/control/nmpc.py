@@ -192,14 +192,15 @@ class Nmpc:
 
         stage = make_stage_function(rov, dt_s=self.dt_s, name=f"rov_stage_{n}")
         self.codegen_error: str | None = None
-        self._backend = None
+        backend: _NativeBackend | _ConicBackend | None = None
         if self.qp_solver == "hpipm" and use_codegen and native_hpipm:
             try:
-                self._backend = _NativeBackend(self, stage, ng=ng, mode=hpipm_mode)
+                backend = _NativeBackend(self, stage, ng=ng, mode=hpipm_mode)
             except CodegenError as exc:
                 self.codegen_error = str(exc)
-        if self._backend is None:
-            self._backend = _ConicBackend(self, stage, ng=ng, codegen=use_codegen, mode=hpipm_mode, options=qp_options)
+        if backend is None:
+            backend = _ConicBackend(self, stage, ng=ng, codegen=use_codegen, mode=hpipm_mode, options=qp_options)
+        self._backend: _NativeBackend | _ConicBackend = backend
         self.backend = self._backend.name
 
         self.failures = 0
@@ -281,6 +282,7 @@ class Nmpc:
             raise ValueError(f"state: contains non-finite values {x0}")
         ref = self._sample_reference(reference, t_s)  # checked even while holding
         if self.holding:
+            assert self.hold_reference is not None  # set whenever holding is
             ref = np.tile(self.hold_reference, (self.N + 1, 1))
 
         xbar, ubar = self._warm_start(t_s, x0)
@@ -365,6 +367,7 @@ class Nmpc:
             ubar = np.zeros((n, NU))
         else:
             xs, us = self._plan_x, self._plan_u
+            assert xs is not None and us is not None  # set with _plan_t
             xbar = np.concatenate([xs[shift:], np.repeat(xs[-1:], shift, axis=0)])
             ubar = np.concatenate([us[shift:], np.repeat(us[-1:], shift, axis=0)])
             turns = round((xbar[0, 5] - x0[5]) / _TWO_PI)
@@ -389,6 +392,7 @@ class Nmpc:
         if self._plan_t is not None:
             k = round((t_s - self._plan_t) / self.dt_s)
             if 0 <= k < self.N:
+                assert self._plan_u is not None  # set with _plan_t
                 return self._plan_u[k].copy()
         return np.zeros(NU)
 
@@ -465,16 +469,24 @@ class _ConicBackend:
             base = k * (nx * nx + nx * nu)
             for j in range(nx):
                 for i in range(nx):
-                    rows.append(r0 + i), cols.append(cx + j), src.append(base + j * nx + i)
+                    rows.append(r0 + i)
+                    cols.append(cx + j)
+                    src.append(base + j * nx + i)
             for j in range(nu):
                 for i in range(nx):
-                    rows.append(r0 + i), cols.append(cu + j), src.append(base + nx * nx + j * nx + i)
+                    rows.append(r0 + i)
+                    cols.append(cu + j)
+                    src.append(base + nx * nx + j * nx + i)
             for i in range(nx):
-                rows.append(r0 + i), cols.append(cn + i), src.append(n_dyn)
+                rows.append(r0 + i)
+                cols.append(cn + i)
+                src.append(n_dyn)
             for i in range(ng):
                 for j in range(nu):
                     if mpc._D[i, j] != 0.0:
-                        rows.append(r0 + nx + i), cols.append(cu + j), src.append(n_dyn + 1 + i * nu + j)
+                        rows.append(r0 + nx + i)
+                        cols.append(cu + j)
+                        src.append(n_dyn + 1 + i * nu + j)
         sp = ca.Sparsity.triplet(self.na, self.nw, rows, cols)
         # the order of the structural non-zeros (column-major) relative to our triplets
         order = np.lexsort((np.asarray(rows), np.asarray(cols)))

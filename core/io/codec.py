@@ -142,6 +142,7 @@ def decode_cloud(obj: dict[str, Any], *, what: str = "cloud") -> Cloud:
 
 
 def _spec_json(spec: SonarSpec, spec_id: int) -> dict[str, Any]:
+    assert spec.bearings_rad is not None  # SonarSpec.__post_init__ always sets it
     return {
         "spec_id": spec_id,
         "range_max_m": spec.range_max_m,

@@ -373,6 +373,7 @@ def ping_to_frame(
     if polar.dtype != np.uint8:
         polar = (polar >> 8).astype(np.uint8)
     height = int(fan_height_px or ping.n_ranges)
+    assert spec.bearings_rad is not None  # SonarSpec.__post_init__ always sets it
     key = (spec.bearings_rad.tobytes(), spec.range_max_m, spec.n_bins, height, spec.vfov_rad)
     renderer = _RENDERERS.get(key)
     if renderer is None:

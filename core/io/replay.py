@@ -46,6 +46,7 @@ from core.types import (
     TiltAngle,
     TiltCommand,
     VehicleEvent,
+    VehicleOutput,
 )
 from core.vehicle import Vehicle
 
@@ -243,12 +244,12 @@ class ReplayVehicle(Vehicle):
     def finished(self) -> bool:
         return self._exhausted and not self._heap
 
-    def step(self, dt_s: float) -> list:
+    def step(self, dt_s: float) -> list[VehicleOutput]:
         if not (isinstance(dt_s, (int, float)) and math.isfinite(dt_s) and dt_s >= 0):
             raise ValueError(f"dt_s: must be a finite number >= 0, got {dt_s!r}")
         t_end = self._time_s + dt_s
         self._fill(t_end)
-        out = []
+        out: list[VehicleOutput] = []
         while self._heap and self._heap[0][2] <= t_end:
             _, _, _, msg = heapq.heappop(self._heap)
             out.append(msg)

@@ -367,6 +367,7 @@ def export_ros2_bag(
                         )
                     s = m.spec
                     b = s.bearings_rad
+                    assert b is not None  # SonarSpec.__post_init__ always sets it
                     dirs = [T["geometry_msgs/msg/Vector3"](x=0.0, y=-math.sin(a), z=math.cos(a)) for a in b]
                     ranges = (s.range_min_m + (np.arange(s.n_bins) + 0.5) * s.range_resolution_m).astype(np.float32)
                     msg = T[sonar_type](

@@ -48,6 +48,7 @@ class FanRenderer:
         ys, xs = np.mgrid[0:h, 0:w].astype(np.float64)
         range_m, bearing_rad = self.pixel_to_range_bearing(xs, ys)
         bearings = spec.bearings_rad
+        assert bearings is not None  # SonarSpec.__post_init__ always sets it
         in_bearing = (bearing_rad >= bearings[0]) & (bearing_rad <= bearings[-1])
         in_range = (range_m >= spec.range_min_m) & (range_m <= spec.range_max_m)
         valid = in_bearing & in_range

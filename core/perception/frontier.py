@@ -119,6 +119,7 @@ def beam_angles_deg(spec: SonarSpec) -> np.ndarray:
     """
     if not isinstance(spec, SonarSpec):
         raise ValueError(f"spec: expected SonarSpec, got {type(spec).__name__}")
+    assert spec.bearings_rad is not None  # SonarSpec.__post_init__ always sets it
     return 90.0 + np.degrees(spec.bearings_rad)
 
 
@@ -447,6 +448,7 @@ class FrontierExtractor:
         if not isinstance(frame, SonarFrame):
             raise ValueError(f"frame: expected SonarFrame, got {type(frame).__name__}")
         b = frame.spec.bearings_rad
+        assert b is not None  # SonarSpec.__post_init__ always sets it
         hfov_rad = 2.0 * max(abs(float(b[0])), abs(float(b[-1])))
         return self.extract(
             frame.image, range_max_m=frame.spec.range_max_m, hfov_rad=hfov_rad, t_s=frame.t_s, frame_id=frame.frame_id

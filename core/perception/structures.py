@@ -247,7 +247,8 @@ def fit_circle_ransac(
     if not ok.any():
         return None
     centers, radii = centers[ok], radii[ok]
-    best_cost, best = math.inf, None
+    best_cost = math.inf
+    best: tuple[np.ndarray, float] | None = None
     for start in range(0, len(radii), 128):  # bounded memory: 128 hypotheses x scoring points
         c, r = centers[start : start + 128], radii[start : start + 128]
         res = np.abs(np.hypot(ps[None, :, 0] - c[:, None, 0], ps[None, :, 1] - c[:, None, 1]) - r[:, None])
@@ -256,6 +257,7 @@ def fit_circle_ransac(
         j = int(np.argmin(cost))
         if cost[j] < best_cost:
             best_cost, best = float(cost[j]), (c[j], float(r[j]))
+    assert best is not None  # ok.any(): at least one finite hypothesis was scored
     center, radius = best
     for _ in range(3):  # consensus -> refit -> consensus
         inl = np.abs(np.hypot(p[:, 0] - center[0], p[:, 1] - center[1]) - radius) < tol

@@ -86,7 +86,7 @@ def astar(
         return AStarResult(False, np.zeros((0, 3)), reason, expanded, 1e3 * (time.perf_counter() - t_start))
 
     s_flat, g_flat = (int(v) for v in occupancy.flat_index(np.stack([start, goal])))
-    cls = memoryview(occupancy.cell_classes())
+    cls = occupancy.cell_classes().data  # a memoryview of the flat uint8 grid
     if cls[s_flat] == BLOCKED:
         return fail("A*: start lies inside an inflated obstacle")
     if cls[g_flat] == BLOCKED:

@@ -203,7 +203,9 @@ def lbfgs(
         d = -q
         slope = float(g @ d)
         if slope >= 0.0:  # not a descent direction: restart from steepest descent
-            s_hist.clear(), y_hist.clear(), rho_hist.clear()
+            s_hist.clear()
+            y_hist.clear()
+            rho_hist.clear()
             d = -(
                 inverse_hessian0(g)
                 if inverse_hessian0 is not None
@@ -553,7 +555,9 @@ class EgoPlanner:
         h = np.broadcast_to(np.asarray(margin_m, dtype=np.float64), (pts.shape[0],))
         signs = np.array([[i, j, k] for i in (-1.0, 1.0) for j in (-1.0, 1.0) for k in (-1.0, 1.0)])
         corners = pts[:, None, :] + h[:, None, None] * signs[None]
-        return self.occupancy.inflated(corners.reshape(-1, 3)).reshape(-1, 8).any(axis=1)
+        blocked = self.occupancy.inflated(corners.reshape(-1, 3)).reshape(-1, 8).any(axis=1)
+        assert isinstance(blocked, np.ndarray)  # a 2-D array reduced along one axis
+        return blocked
 
     def curve_blocked(self, q: np.ndarray, *, from_knots: float = 0.0) -> np.ndarray:
         """Sample the curve (control points ``q``) at most half a cell apart and return (S,) bool,

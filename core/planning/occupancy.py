@@ -316,6 +316,7 @@ class Occupancy:
         pts = a[:, None, :] + frac[..., None] * d[:, None, :]
         occ = self.inflated(pts.reshape(-1, 3)).reshape(n, steps)
         hit = occ.any(axis=1)
+        assert isinstance(hit, np.ndarray)  # a 2-D array reduced along one axis
         first = np.argmax(occ, axis=1)
         dist = np.where(hit, s[np.arange(n), first], np.inf)
         return hit, dist

@@ -280,9 +280,9 @@ class Planner:
             if not np.all(np.isfinite(w)):
                 raise ValueError(f"waypoints_m[{i}]: must be finite, got {w.tolist()}")
         inside = self.occupancy.contains(wps)
-        for i in np.flatnonzero(~inside):
+        for k in np.flatnonzero(~inside):
             raise ValueError(
-                f"waypoints_m[{i}]: {wps[i].tolist()} lies outside the planner's map "
+                f"waypoints_m[{k}]: {wps[k].tolist()} lies outside the planner's map "
                 f"{self.occupancy.origin_m.tolist()} .. {self.occupancy.upper_m.tolist()}"
             )
         return wps
@@ -313,6 +313,7 @@ class Planner:
     def _local_goal(self, start: np.ndarray) -> tuple[np.ndarray | None, str]:
         cfg = self.config
         a = self._leg_start
+        assert a is not None and self._waypoints is not None  # set together with the waypoints
         b = self._waypoints[self._index]
         leg = b - a
         length = float(np.linalg.norm(leg))
