@@ -115,6 +115,7 @@ def finite_message(message) -> bool:
 class _RovEkf(ExtendedKalmanFilter):
     """filterpy's EKF with the nonlinear state prediction supplied per step."""
 
+    x: np.ndarray
     motion: Callable[[np.ndarray], np.ndarray] | None = None
 
     def predict_x(self, u=0):

@@ -69,6 +69,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
+from typing import TypeAlias
 
 import numpy as np
 
@@ -90,6 +91,9 @@ FEASIBILITY_TARGET = 0.97  # the refinement aims a little below the limits
 PRECONDITION_SHIFT = 10.0  # the preconditioner's diagonal shift, times the collision curvature scale kc / c^2
 COLLISION_ESCALATION = 2.0  # the collision weight doubles with every rebound round of one loop
 MAX_ESCALATION = 64.0  # ... up to this factor (stiffer only kinks the curve)
+
+_Pairs: TypeAlias = tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray]]
+"""The rebound pairs, one array per round: (control point indices, surface points p, directions v)."""
 
 
 @dataclass
@@ -403,12 +407,12 @@ class EgoPlanner:
         reallocation. Returns (control points, dt, "") or (None, None, reason)."""
         cfg = self.config
         q, dt = self._initial(path, start, v0, a0, goal)
-        pairs = ([], [], [])  # control point index, p, v
+        pairs: _Pairs = ([], [], [])  # control point index, p, v
         q, reason = self._rebound_loop(q, dt, pairs, stats)
         if q is None:
             return None, None, reason
         moving = bool(np.any(v0 != 0.0) or np.any(a0 != 0.0))
-        best = None  # the collision-free candidate needing the least stretch: (ratio, q, dt)
+        best: tuple[float, np.ndarray, float] | None = None  # the least stretched candidate: (ratio, q, dt)
         for _ in range(cfg.max_time_reallocations + 1):
             ratio = self._limit_ratio(q, dt)
             if best is None or ratio < best[0]:
@@ -426,6 +430,7 @@ class EgoPlanner:
             if q2 is None:
                 break  # keep the best candidate so far
             q = q2
+        assert best is not None  # the loop runs at least once (max_time_reallocations >= 0)
         ratio, q, dt = best
         if ratio > 1.0:
             dt *= ratio * (1.0 + 1e-6)
