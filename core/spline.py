@@ -15,6 +15,7 @@ The functions here do not check their input: callers do.
 from __future__ import annotations
 
 import numpy as np
+import numpy.typing as npt
 
 __all__ = ["BASIS", "evaluate", "position_velocity", "segment_weights"]
 
@@ -23,7 +24,7 @@ BASIS = np.array([[1.0, 4.0, 1.0, 0.0], [-3.0, 0.0, 3.0, 0.0], [3.0, -6.0, 3.0, 
 the 4 control points of a segment."""
 
 
-def segment_weights(u, derivative: int = 0) -> np.ndarray:
+def segment_weights(u: npt.ArrayLike, derivative: int = 0) -> np.ndarray:
     """Weights (N, 4) on a segment's 4 control points at parameters ``u`` (N,) for the
     ``derivative``-th derivative with respect to u (divide by dt**derivative for time)."""
     u = np.atleast_1d(np.asarray(u, dtype=np.float64))
@@ -53,7 +54,8 @@ def evaluate(control_points: np.ndarray, dt_s: float, tau_s: np.ndarray, derivat
     [0, duration]. ``control_points`` (M >= 4, 3) float64, ``dt_s`` > 0, ``tau_s`` finite (N,)."""
     seg, u = _locate(control_points.shape[0] - 3, dt_s, tau_s)
     w = segment_weights(u, derivative) / dt_s**derivative
-    return np.einsum("nk,nkd->nd", w, control_points[seg[:, None] + np.arange(4)])
+    out: np.ndarray = np.einsum("nk,nkd->nd", w, control_points[seg[:, None] + np.arange(4)])
+    return out
 
 
 def position_velocity(control_points: np.ndarray, dt_s: float, tau_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -5,14 +5,14 @@ from __future__ import annotations
 
 import gc
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 
 import numpy as np
 
 __all__ = ["freeze_long_lived", "time_calls", "timing_stats"]
 
 
-def timing_stats(values_ms) -> dict:
+def timing_stats(values_ms: Iterable[float]) -> dict[str, float | None]:
     """``{"min_ms", "median_ms", "p99_ms", "max_ms"}`` of durations in milliseconds, rounded to
     1 us; all None when there are none."""
     arr = np.asarray(list(values_ms), dtype=float)

@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Literal, TypeAlias, get_args
 
 import numpy as np
+import numpy.typing as npt
 
 from core import spline
 
@@ -80,7 +81,9 @@ __all__ = [
 QUATERNION_NORM_TOLERANCE = 1e-6
 
 
-def as_array(name: str, value, shape: tuple, dtype=np.float64, *, finite: bool = True) -> np.ndarray:
+def as_array(
+    name: str, value: npt.ArrayLike, shape: tuple[int, ...], dtype: npt.DTypeLike = np.float64, *, finite: bool = True
+) -> np.ndarray:
     """Return ``value`` as a read-only array of ``shape`` (``-1`` = any length), or raise.
 
     The error names ``name``, the expected and the actual shape, so a caller sees at once which
@@ -105,7 +108,7 @@ def _finite(name: str, value: float) -> float:
     return value
 
 
-def _set(obj, name: str, value) -> None:
+def _set(obj: object, name: str, value: object) -> None:
     object.__setattr__(obj, name, value)
 
 
@@ -249,7 +252,7 @@ class SonarFrame:
     @property
     def metres_per_pixel(self) -> float:
         """Radial scale of the fan image: R_max / H (eq. 6's Delta_r)."""
-        return self.spec.range_max_m / self.image.shape[0]
+        return self.spec.range_max_m / int(self.image.shape[0])
 
 
 @dataclass(frozen=True)
@@ -395,7 +398,7 @@ class Cloud:
         _set(self, "intensity", as_array("Cloud.intensity", self.intensity, (n,), np.uint8))
 
     def __len__(self) -> int:
-        return self.points_m.shape[0]
+        return int(self.points_m.shape[0])
 
     @staticmethod
     def empty() -> Cloud:
@@ -565,7 +568,7 @@ class Trajectory:
 
     @property
     def duration_s(self) -> float:
-        return (self.control_points_m.shape[0] - 3) * self.dt_s
+        return (int(self.control_points_m.shape[0]) - 3) * self.dt_s
 
     @property
     def t_end_s(self) -> float:
@@ -579,9 +582,11 @@ class Trajectory:
     @property
     def end_m(self) -> np.ndarray:
         """The final point (where the trajectory comes to rest)."""
-        return spline.position_velocity(self.control_points_m, self.dt_s, np.array([self.duration_s]))[0][0]
+        positions, _ = spline.position_velocity(self.control_points_m, self.dt_s, np.array([self.duration_s]))
+        end: np.ndarray = positions[0]
+        return end
 
-    def sample_many(self, t_s) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def sample_many(self, t_s: npt.ArrayLike) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Positions (N, 3) [m], velocities (N, 3) [m/s] and yaws (N,) [rad] at times ``t_s`` (N,).
 
         The yaws are continuous along the samples (unwrapped, no 2 pi jumps between neighbours)
@@ -604,14 +609,14 @@ class Trajectory:
         pos, vel, yaw = self.sample_many(np.array([_finite("t_s", t_s)]))
         return pos[0], vel[0], float(yaw[0])
 
-    def reference(self, t_s) -> np.ndarray:
+    def reference(self, t_s: npt.ArrayLike) -> np.ndarray:
         """(N, 4) rows ``(x, y, z, psi)`` at times ``t_s``, psi continuous along the rows: the MPC's
         eta_d (eq. 20)."""
         pos, _, yaw = self.sample_many(t_s)
         return np.column_stack([pos, yaw])
 
     @staticmethod
-    def hold(position_m, *, t0_s: float, yaw_rad: float, reason: str) -> Trajectory:
+    def hold(position_m: npt.ArrayLike, *, t0_s: float, yaw_rad: float, reason: str) -> Trajectory:
         """A stop-and-hold trajectory: stay at ``position_m`` with ``yaw_rad``, for ``reason``."""
         if not reason:
             raise ValueError("Trajectory.hold: reason must not be empty")
@@ -697,8 +702,8 @@ class PlannerOutput:
 
     trajectory: Trajectory
     status: PlannerStatus
-    events: tuple = ()
-    guides_m: tuple = ()
+    events: tuple[PlannerEvent, ...] = ()
+    guides_m: tuple[np.ndarray, ...] = ()
 
     def __post_init__(self) -> None:
         if not isinstance(self.trajectory, Trajectory):
@@ -743,7 +748,7 @@ class StepOutput:
     frontier: FrontierPoints | None = None  # on sonar frames
     map_removed: int = 0  # on sonar frames
     trajectory: Trajectory | None = None  # set when the trajectory changed
-    guides_m: tuple | None = None  # set with trajectory
+    guides_m: tuple[np.ndarray, ...] | None = None  # set with trajectory
     prediction: np.ndarray | None = None  # (N+1, 12) MPC prediction, on control ticks
     thrust: ThrustCommand | None = None
     tilt: TiltCommand | None = None
@@ -814,7 +819,7 @@ class StageTimings:
     """Wall time each stage took in one autonomy step at ``t_s``: ``timings_ms`` name -> ms."""
 
     t_s: float
-    timings_ms: dict
+    timings_ms: dict[str, float]
 
     def __post_init__(self) -> None:
         _set(self, "t_s", _finite("StageTimings.t_s", self.t_s))

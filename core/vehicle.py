@@ -54,5 +54,5 @@ class Vehicle(abc.ABC):
     def __enter__(self) -> Vehicle:
         return self
 
-    def __exit__(self, *exc) -> None:
+    def __exit__(self, *exc: object) -> None:
         self.close()
