@@ -15,13 +15,14 @@ from __future__ import annotations
 import dataclasses
 import math
 import tomllib
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, get_args
 
 import tomli_w
 
-from core.types import TILT_MODES, TiltMode
+from core.types import TILT_MODES, SonarSpec, TiltMode
 
 __all__ = [
     "ELEVATION_MODELS",
@@ -72,7 +73,16 @@ class ConfigError(ValueError):
     """A bad configuration value; the message names the section, field and (if any) the file."""
 
 
-def _f(default, doc: str, *, unit: str = "", lo=None, hi=None, choices=None, length=None):
+def _f(
+    default: Any,
+    doc: str,
+    *,
+    unit: str = "",
+    lo: float | None = None,
+    hi: float | None = None,
+    choices: tuple[str, ...] | None = None,
+    length: int | None = None,
+) -> Any:
     """A config field with its metadata. ``lo``/``hi`` are inclusive bounds on every element."""
     meta = {"doc": doc, "unit": unit, "lo": lo, "hi": hi, "choices": choices, "length": length}
     if isinstance(default, list):
@@ -97,10 +107,8 @@ class SonarConfig:
     frame_rate_hz: float = _f(10.0, "ping rate (ours; the paper does not give it)", unit="Hz", lo=0.1, hi=100.0)
     sound_speed_m_s: float = _f(1500.0, "speed of sound", unit="m/s", lo=1300.0, hi=1700.0)
 
-    def spec(self):
+    def spec(self) -> SonarSpec:
         """The :class:`core.types.SonarSpec` these settings describe (even bearing table)."""
-        from core.types import SonarSpec
-
         return SonarSpec(
             range_max_m=self.range_m,
             range_min_m=self.range_min_m,
@@ -125,10 +133,10 @@ class PanTiltConfig:
     mech_min_deg: float = _f(-60.0, "mechanical lower limit (75 deg of travel in all)", unit="deg", lo=-90.0, hi=90.0)
     mech_max_deg: float = _f(15.0, "mechanical upper limit", unit="deg", lo=-90.0, hi=90.0)
     max_rate_deg_s: float = _f(30.0, "motor rate limit", unit="deg/s", lo=0.1, hi=360.0)
-    mount_m: list = _f(
+    mount_m: list[float] = _f(
         [0.25, 0.0, 0.15], "tilt axis position in the body frame (ours)", unit="m", lo=-2.0, hi=2.0, length=3
     )
-    offset_m: list = _f(
+    offset_m: list[float] = _f(
         [0.05, 0.0, 0.0],
         "sonar position from the tilt axis, in the head frame (ours)",
         unit="m",
@@ -233,7 +241,7 @@ class MappingConfig:
 class PlannerConfig:
     """The EGO-style local planner (Table 4)."""
 
-    map_size_m: list = _f([30.0, 30.0, 15.0], "local map size (Table 4)", unit="m", lo=1.0, hi=1000.0, length=3)
+    map_size_m: list[float] = _f([30.0, 30.0, 15.0], "local map size (Table 4)", unit="m", lo=1.0, hi=1000.0, length=3)
     resolution_m: float = _f(0.2, "occupancy grid resolution (ours)", unit="m", lo=0.02, hi=2.0)
     inflation_m: float = _f(0.6, "obstacle inflation (Table 4)", unit="m", lo=0.0, hi=10.0)
     local_map_margin_m: float = _f(10.0, "local map margin (Table 4)", unit="m", lo=0.0, hi=100.0)
@@ -245,7 +253,7 @@ class PlannerConfig:
     lambda_collision: float = _f(0.7, "collision weight (Table 4)", lo=0.0, hi=100.0)
     lambda_feasibility: float = _f(0.1, "feasibility weight (Table 4)", lo=0.0, hi=100.0)
     replan_rate_hz: float = _f(2.0, "periodic replanning rate (ours)", unit="Hz", lo=0.05, hi=50.0)
-    map_center_xy_m: list = _f(
+    map_center_xy_m: list[float] = _f(
         [0.0, 0.0],
         "x, y of the map's centre in W; z spans ground_height_m .. ground_height_m + map_size_m[2] (ours; EGO "
         "centres its map on the origin)",
@@ -332,18 +340,20 @@ class MpcConfig:
 
     horizon_s: float = _f(1.0, "prediction horizon (Table 5)", unit="s", lo=0.05, hi=20.0)
     steps: int = _f(100, "shooting intervals over the horizon (Table 5)", lo=2, hi=400)
-    q_diag: list = _f(
+    q_diag: list[float] = _f(
         [200.0, 200.0, 300.0, 0.0, 0.0, 150.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
         "state weights (x, y, z, phi, theta, psi, u, v, w, p, q, r) (Table 5)",
         lo=0.0,
         hi=1e6,
         length=12,
     )
-    r_diag: list = _f([0.008, 0.008, 0.001, 0.008], "input weights (Table 5)", lo=0.0, hi=1e6, length=4)
-    u_min: list = _f(
+    r_diag: list[float] = _f([0.008, 0.008, 0.001, 0.008], "input weights (Table 5)", lo=0.0, hi=1e6, length=4)
+    u_min: list[float] = _f(
         [-100.0, -100.0, -200.0, -150.0], "input lower bounds, N and N m (Table 5)", lo=-1e4, hi=0.0, length=4
     )
-    u_max: list = _f([150.0, 150.0, 200.0, 150.0], "input upper bounds, N and N m (Table 5)", lo=0.0, hi=1e4, length=4)
+    u_max: list[float] = _f(
+        [150.0, 150.0, 200.0, 150.0], "input upper bounds, N and N m (Table 5)", lo=0.0, hi=1e4, length=4
+    )
     qp_solver: QpSolver = _f(
         "hpipm", "QP solver of the SQP-RTI step (hpipm measured fastest: core/control/nmpc.py)", choices=QP_SOLVERS
     )
@@ -417,7 +427,7 @@ class RovConfig:
     net_buoyancy_kg: float = _f(0.20, "buoyancy minus weight, as a mass (Table 3)", unit="kg", lo=-100.0, hi=100.0)
     gravity_m_s2: float = _f(9.81, "g (Table 3)", unit="m/s^2", lo=9.7, hi=9.9)
     water_density_kg_m3: float = _f(1025.0, "sea water density", unit="kg/m^3", lo=990.0, hi=1050.0)
-    cg_m: list = _f(
+    cg_m: list[float] = _f(
         [0.0, 0.0, -0.06],
         "centre of gravity in B (below the centre of buoyancy, for passive roll/pitch stability)",
         unit="m",
@@ -425,22 +435,22 @@ class RovConfig:
         hi=1.0,
         length=3,
     )
-    cb_m: list = _f([0.0, 0.0, 0.0], "centre of buoyancy in B", unit="m", lo=-1.0, hi=1.0, length=3)
-    added_mass: list = _f(
+    cb_m: list[float] = _f([0.0, 0.0, 0.0], "centre of buoyancy in B", unit="m", lo=-1.0, hi=1.0, length=3)
+    added_mass: list[float] = _f(
         [22.0, 38.0, 55.0, 2.0, 2.0, 2.0],
         "added mass -X_udot, -Y_vdot, -Z_wdot [kg], -K_pdot, -M_qdot, -N_rdot [kg m^2]",
         lo=0.0,
         hi=1e4,
         length=6,
     )
-    linear_damping: list = _f(
+    linear_damping: list[float] = _f(
         [25.0, 30.0, 40.0, 8.0, 8.0, 6.0],
         "linear damping -X_u, -Y_v, -Z_w [N s/m], -K_p, -M_q, -N_r [N m s/rad]",
         lo=0.0,
         hi=1e5,
         length=6,
     )
-    quadratic_damping: list = _f(
+    quadratic_damping: list[float] = _f(
         [205.0, 172.0, 228.0, 10.0, 10.0, 8.0],
         "quadratic damping -X_uu, -Y_vv, -Z_ww [N s^2/m^2], -K_pp, -M_qq, -N_rr [N m s^2/rad^2]",
         lo=0.0,
@@ -476,7 +486,7 @@ class SimConfig:
 
     physics_hz: float = _f(200.0, "rigid-body integration rate", unit="Hz", lo=50.0, hi=5000.0)
     collision_hz: float = _f(50.0, "rate of hull collision checks", unit="Hz", lo=1.0, hi=1000.0)
-    current_m_s: list = _f([0.0, 0.0, 0.0], "constant water current in W", unit="m/s", lo=-5.0, hi=5.0, length=3)
+    current_m_s: list[float] = _f([0.0, 0.0, 0.0], "constant water current in W", unit="m/s", lo=-5.0, hi=5.0, length=3)
     force_noise_n: float = _f(0.0, "std of a random disturbance force per axis, held 1 s", unit="N", lo=0.0, hi=1000.0)
     seed: int = _f(0, "seed of every random process of the simulator", lo=0, hi=2**63 - 1)
 
@@ -498,7 +508,7 @@ SECTIONS: dict[str, type] = {
 }
 
 
-def _check_value(where: str, f: dataclasses.Field, value: Any) -> Any:
+def _check_value(where: str, f: dataclasses.Field[Any], value: Any) -> Any:
     """Type- and range-check one value against its field; return it normalised (ints to floats...)."""
     meta = f.metadata
     if f.default is not dataclasses.MISSING:
@@ -526,7 +536,7 @@ def _check_value(where: str, f: dataclasses.Field, value: Any) -> Any:
     return _check_number(where, meta, value, kind)
 
 
-def _check_number(where: str, meta, value, kind):
+def _check_number(where: str, meta: Mapping[str, Any], value: object, kind: type) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise ConfigError(f"{where}: expected a number, got {value!r}")
     if kind is int:
