@@ -89,8 +89,9 @@ def _unb64(text: Any, what: str) -> bytes:
         raise RecordingError(f"{what}: not base64 ({exc})") from None
 
 
-def _list(a: Any) -> list:
-    return np.asarray(a, dtype=np.float64).tolist()
+def _list(a: Any) -> list[Any]:
+    values: list[Any] = np.asarray(a, dtype=np.float64).tolist()
+    return values
 
 
 # ------------------------------------------------------------------------------ point clouds
@@ -157,7 +158,9 @@ def _spec_json(spec: SonarSpec, spec_id: int) -> dict[str, Any]:
     }
 
 
-def _line_entity(entity_id: str, t_s: float, points: np.ndarray, rgba: tuple[float, float, float, float]) -> dict:
+def _line_entity(
+    entity_id: str, t_s: float, points: np.ndarray, rgba: tuple[float, float, float, float]
+) -> dict[str, Any]:
     r, g, b, a = rgba
     line = {
         "type": 0,
@@ -215,7 +218,7 @@ class MessageEncoder:
         self._last_viz_ns[topic] = ns
         return True
 
-    def _spec_id(self, spec: SonarSpec, out: list, t_s: float) -> int:
+    def _spec_id(self, spec: SonarSpec, out: list[tuple[str, int, dict[str, Any]]], t_s: float) -> int:
         for i, known in enumerate(self._specs):
             if known is spec or known == spec:
                 if i == len(self._specs) - 1:

@@ -39,17 +39,21 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import socket
 import struct
 import zlib
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import BinaryIO
+from typing import TYPE_CHECKING, BinaryIO
 
 import numpy as np
 
 from core.types import SonarFrame, SonarSpec
+
+if TYPE_CHECKING:
+    from core.perception.fan import FanRenderer
 
 __all__ = [
     "OCULUS_ID",
@@ -231,7 +235,7 @@ def parse_ping(message: bytes, *, offset: int = 0) -> OculusPing:
     )
 
 
-def _read_exact(read, n: int, what: str, offset: int) -> bytes:
+def _read_exact(read: Callable[[int], bytes], n: int, what: str, offset: int) -> bytes:
     chunks, got = [], 0
     while got < n:
         part = read(n - got)
@@ -244,7 +248,9 @@ def _read_exact(read, n: int, what: str, offset: int) -> bytes:
     return b"".join(chunks)
 
 
-def iter_stream(read, *, start_offset: int = 0, pings_only: bool = True) -> Iterator[OculusPing]:
+def iter_stream(
+    read: Callable[[int], bytes], *, start_offset: int = 0, pings_only: bool = True
+) -> Iterator[OculusPing]:
     """Messages from a byte source ``read(n) -> bytes`` (a file's or a socket's), one after the
     other; messages other than SimplePingResult are skipped. Ends cleanly at the end of the
     source between messages; a message cut short raises :class:`OculusError` with its offset."""
@@ -270,7 +276,7 @@ def iter_stream(read, *, start_offset: int = 0, pings_only: bool = True) -> Iter
         offset += HEADER_SIZE + payload
 
 
-def read_pings(path) -> list[OculusPing]:
+def read_pings(path: str | os.PathLike[str]) -> list[OculusPing]:
     """Every SimplePingResult in a file of recorded Oculus traffic, in order."""
     path = Path(path)
     try:
@@ -282,7 +288,7 @@ def read_pings(path) -> list[OculusPing]:
         raise OculusError(f"{path}: {exc}", offset=exc.offset) from None
 
 
-def is_oculus_file(path) -> bool:
+def is_oculus_file(path: str | os.PathLike[str]) -> bool:
     """True when the file starts with an Oculus message header."""
     try:
         with open(path, "rb") as f:
@@ -330,11 +336,11 @@ class TcpPingReader:
     def __enter__(self) -> TcpPingReader:
         return self
 
-    def __exit__(self, *exc) -> None:
+    def __exit__(self, *exc: object) -> None:
         self.close()
 
 
-_RENDERERS: dict = {}
+_RENDERERS: dict[tuple[bytes, float, int, int, float], FanRenderer] = {}
 
 
 def ping_spec(ping: OculusPing, *, vfov_rad: float = math.radians(12.0)) -> SonarSpec:

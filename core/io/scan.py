@@ -22,7 +22,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass, field
 from io import BytesIO
 from pathlib import Path
-from typing import BinaryIO
+from typing import Any, BinaryIO
 
 from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
@@ -55,19 +55,19 @@ class ScanReport:
     chunks: int = 0
     bad_chunks: int = 0
     messages: int = 0
-    messages_by_topic: dict = field(default_factory=dict)
-    schemas_by_topic: dict = field(default_factory=dict)
-    compressions: dict = field(default_factory=dict)
+    messages_by_topic: dict[str, int] = field(default_factory=dict)
+    schemas_by_topic: dict[str, str] = field(default_factory=dict)
+    compressions: dict[str, int] = field(default_factory=dict)
     start_ns: int | None = None
     end_ns: int | None = None
     readable_bytes: int = 0  # the data up to here was read without damage
     error: str | None = None
     error_offset: int | None = None
-    problems: list = field(default_factory=list)
+    problems: list[str] = field(default_factory=list)
     has_summary: bool = False
     bad_messages: int = 0  # messages that were read but did not decode (each one in problems)
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         dur = None if self.start_ns is None or self.end_ns is None else round((self.end_ns - self.start_ns) / 1e9, 6)
         return {
             "path": self.path,
@@ -141,7 +141,8 @@ def _decompress(chunk: Chunk) -> bytes:
     if chunk.compression == "lz4":
         import lz4.frame
 
-        return lz4.frame.decompress(chunk.data)
+        data: bytes = lz4.frame.decompress(chunk.data)  # lz4 is untyped
+        return data
     if chunk.compression == "":
         return bytes(chunk.data)
     raise RecordingError(f"unknown chunk compression {chunk.compression!r}")

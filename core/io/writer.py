@@ -208,7 +208,7 @@ class Recorder:
                 self._queue.put(None)
                 self._thread.join()
             if self._error is None:
-                self._writer.finish()
+                self._writer.finish()  # type: ignore[no-untyped-call]  # mcap's Writer is unannotated
         finally:
             self._file.close()
         if self._error is None:
@@ -287,7 +287,7 @@ class Recorder:
     def _flush_chunk(self) -> None:
         if self._pending_bytes == 0:
             return
-        self._writer.flush()  # closes the chunk, writes it and its indexes, flushes the stream
+        self._writer.flush()  # type: ignore[no-untyped-call]  # mcap's Writer is unannotated; closes the chunk, writes it and its indexes, flushes the stream
         if self.fsync:
             os.fsync(self._file.fileno())
         self._pending_bytes = 0

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
+import numpy.typing as npt
 
 from core.types import SonarSpec
 
@@ -60,7 +61,7 @@ class FanRenderer:
         map_y = np.where(valid, bin_idx, _OUTSIDE).astype(np.float32)
         # Fixed-point maps: remap is several times faster with them than with float maps.
         self._maps = cv2.convertMaps(map_x, map_y, cv2.CV_16SC2)
-        self._valid = valid
+        self._valid: np.ndarray = valid
         self._valid.setflags(write=False)
 
     @property
@@ -113,7 +114,7 @@ class FanRenderer:
             fan = np.rint(fan, out=fan).astype(np.uint8)
         return fan
 
-    def pixel_to_range_bearing(self, x_px, y_px) -> tuple[np.ndarray, np.ndarray]:
+    def pixel_to_range_bearing(self, x_px: npt.ArrayLike, y_px: npt.ArrayLike) -> tuple[np.ndarray, np.ndarray]:
         """(range_m, bearing_rad) of fan pixel coordinates (x right, y down; broadcast arrays).
 
         ``range = hypot(x - cx, cy - y) * metres_per_px``; ``bearing = atan2(cx - x, cy - y)``,
@@ -125,7 +126,9 @@ class FanRenderer:
         dy = self._cy - y  # > 0 above the apex
         return np.hypot(dx, dy) * self._m_per_px, np.arctan2(dx, dy)
 
-    def range_bearing_to_pixel(self, range_m, bearing_rad) -> tuple[np.ndarray, np.ndarray]:
+    def range_bearing_to_pixel(
+        self, range_m: npt.ArrayLike, bearing_rad: npt.ArrayLike
+    ) -> tuple[np.ndarray, np.ndarray]:
         """(x_px, y_px) of points at ``range_m`` and ``bearing_rad`` (broadcast arrays).
 
         The exact inverse of :meth:`pixel_to_range_bearing` for range > 0 and bearing in (-pi, pi].
@@ -136,7 +139,7 @@ class FanRenderer:
         return self._cx - rho_px * np.sin(b), self._cy - rho_px * np.cos(b)
 
 
-def _finite_array(name: str, value) -> np.ndarray:
+def _finite_array(name: str, value: npt.ArrayLike) -> np.ndarray:
     try:
         arr = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError) as exc:

@@ -27,8 +27,10 @@ from __future__ import annotations
 import bisect
 import math
 from collections import deque
+from collections.abc import Sequence
 
 import numpy as np
+import numpy.typing as npt
 
 from core.config import PanTiltConfig, SyncConfig
 from core.geometry import quat_normalize, quat_to_matrix, sonar_pose, transform_points
@@ -177,7 +179,7 @@ def frontier_to_sonar(points: FrontierPoints, *, elevation_rad: float = 0.0) -> 
     )
 
 
-def nearest_horizontal_elevation(sonar_quat_wxyz, *, vfov_rad: float) -> float:
+def nearest_horizontal_elevation(sonar_quat_wxyz: npt.ArrayLike, *, vfov_rad: float) -> float:
     """The elevation in S, within the vertical aperture, of the ray nearest the horizontal plane of
     W: where a vertical surface returns its first echo. A beam tilted 30 deg down with a 12 deg
     aperture gets -24 deg; one that spans the horizontal gets the elevation that is level."""
@@ -263,7 +265,11 @@ class Projector:
 
 
 def projection_reference(
-    points: FrontierPoints, history: PoseHistory, tilt_rad: float, mount_m, offset_m
+    points: FrontierPoints,
+    history: PoseHistory,
+    tilt_rad: float,
+    mount_m: np.ndarray | Sequence[float],
+    offset_m: np.ndarray | Sequence[float],
 ) -> np.ndarray:
     """The projection written out per point, as the paper states it: the base pose smoothed by a
     Python loop over the odometry window (Gaussian weights, local-linear fit), then for each point

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import itertools
 from collections.abc import Iterable, Sequence
-from typing import TYPE_CHECKING, TypedDict
+from typing import TYPE_CHECKING, Any, TypedDict
 
 import numpy as np
 
@@ -61,7 +61,7 @@ def _match(
     return pairs
 
 
-def compare_with_truth(truth: Sequence[TrueCylinder], structures: Iterable[Structure]) -> dict:
+def compare_with_truth(truth: Sequence[TrueCylinder], structures: Iterable[Structure]) -> dict[str, Any]:
     """Fitted ``structures`` (:class:`core.perception.structures.Structure`) against the true
     cylinders (see the module docstring), matched by nearest centre: ``piers`` (true and
     estimated centre and diameter, the diameter error, and ``structure_index``, the position in

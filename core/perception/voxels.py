@@ -38,7 +38,8 @@ MAX_BLOCK_VOXELS = 16
 def pack_keys(ijk: np.ndarray) -> np.ndarray:
     """(n, 3) int64 cell coordinates -> (n,) int64 keys, 21 bits per axis."""
     u = ijk + _BIAS
-    return (u[:, 0] << (2 * _BITS)) | (u[:, 1] << _BITS) | u[:, 2]
+    keys: np.ndarray = (u[:, 0] << (2 * _BITS)) | (u[:, 1] << _BITS) | u[:, 2]
+    return keys
 
 
 def cube_offsets(r: int) -> np.ndarray:
@@ -113,7 +114,7 @@ class VoxelStore:
         n, K = self.n_voxels, self.cap
         s = n * K
 
-        def grow(a, shape, used):
+        def grow(a: np.ndarray, shape: int | tuple[int, ...], used: int) -> np.ndarray:
             b = np.zeros(shape, dtype=a.dtype)
             b[:used] = a[:used]
             return b

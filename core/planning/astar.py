@@ -24,6 +24,7 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
+import numpy.typing as npt
 
 from core.planning.occupancy import BLOCKED, Occupancy
 from core.types import as_array
@@ -45,15 +46,15 @@ class AStarResult:
     length_m: float = math.inf
 
 
-def _point(name: str, value) -> np.ndarray:
+def _point(name: str, value: npt.ArrayLike) -> np.ndarray:
     """A finite 3-vector as a writable float64 array, or a ValueError naming ``name``."""
     return np.array(as_array(name, value, (3,)))
 
 
 def astar(
     occupancy: Occupancy,
-    start_m,
-    goal_m,
+    start_m: npt.ArrayLike,
+    goal_m: npt.ArrayLike,
     *,
     max_nodes: int = 30000,
     time_budget_ms: float | None = 30.0,
