@@ -31,9 +31,11 @@ import shutil
 import subprocess
 import tempfile
 import threading
+from collections.abc import Callable
 from functools import lru_cache
 from importlib import resources
 from pathlib import Path
+from typing import TypeVar
 
 import casadi as ca
 import numpy as np
@@ -67,6 +69,7 @@ HPIPM_STATUS = {
 }
 
 _lock = threading.Lock()
+_T = TypeVar("_T")
 
 
 class CodegenError(RuntimeError):
@@ -177,7 +180,7 @@ def compile_function(fn: ca.Function, *, check_inputs: list | None = None, rtol:
     return compiled
 
 
-def _load(build, load):
+def _load(build: Callable[[bool], Path], load: Callable[[Path], _T]) -> _T:
     """``load(build(False))``; if a cached library will not load (damaged, or built against
     something that moved), build it once more and retry. Raises :class:`CodegenError`."""
     with _lock:

@@ -82,7 +82,8 @@ def state_from_odometry(message: Odometry) -> np.ndarray:
 
 def world_velocity(state: np.ndarray) -> np.ndarray:
     """The velocity (3,) [m/s] in W of a 12-state, whose (u, v, w) are in B."""
-    return euler_to_matrix(state[3], state[4], state[5]) @ state[6:9]
+    out: np.ndarray = euler_to_matrix(state[3], state[4], state[5]) @ state[6:9]
+    return out
 
 
 class PoseSource(Protocol):

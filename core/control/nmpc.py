@@ -393,7 +393,8 @@ class Nmpc:
             k = round((t_s - self._plan_t) / self.dt_s)
             if 0 <= k < self.N:
                 assert self._plan_u is not None  # set with _plan_t
-                return self._plan_u[k].copy()
+                u: np.ndarray = self._plan_u[k].copy()
+                return u
         return np.zeros(NU)
 
 

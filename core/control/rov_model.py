@@ -215,7 +215,8 @@ def allocate(u, *, thruster_max_n: float) -> np.ndarray:
         raise ValueError(f"u: expected shape (4,), got {u.shape}")
     if not np.all(np.isfinite(u)):
         raise ValueError(f"u: contains non-finite values {u}")
-    return np.clip(ALLOCATION_A @ u, -thruster_max_n, thruster_max_n)
+    out: np.ndarray = np.clip(ALLOCATION_A @ u, -thruster_max_n, thruster_max_n)
+    return out
 
 
 def thrusts_to_wrench(thrusts_n) -> np.ndarray:
@@ -223,7 +224,8 @@ def thrusts_to_wrench(thrusts_n) -> np.ndarray:
     t = np.asarray(thrusts_n, dtype=np.float64)
     if t.shape != (6,):
         raise ValueError(f"thrusts_n: expected shape (6,), got {t.shape}")
-    return THRUSTER_K @ t
+    out: np.ndarray = THRUSTER_K @ t
+    return out
 
 
 def command_to_wrench(u, *, thruster_max_n: float) -> np.ndarray:

@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -116,7 +117,7 @@ def _register_schema(store, name: str, text: str) -> None:
         store.register(types)
 
 
-def find_bag_mcap(path) -> Path:
+def find_bag_mcap(path: str | os.PathLike[str]) -> Path:
     """The MCAP file of a ROS 2 bag: ``path`` itself, or the one .mcap file in a bag directory."""
     path = Path(path)
     if path.is_dir():

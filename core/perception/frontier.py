@@ -120,7 +120,8 @@ def beam_angles_deg(spec: SonarSpec) -> np.ndarray:
     if not isinstance(spec, SonarSpec):
         raise ValueError(f"spec: expected SonarSpec, got {type(spec).__name__}")
     assert spec.bearings_rad is not None  # SonarSpec.__post_init__ always sets it
-    return 90.0 + np.degrees(spec.bearings_rad)
+    angles: np.ndarray = 90.0 + np.degrees(spec.bearings_rad)
+    return angles
 
 
 def first_step_px(min_range_m: float, *, height_px: int, range_max_m: float) -> int:
@@ -153,7 +154,7 @@ def _check_image(image) -> np.ndarray:
     return image
 
 
-def _check_positive(name: str, value) -> float:
+def _check_positive(name: str, value: object) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
         raise ValueError(f"{name}: expected a number, got {value!r}")
     value = float(value)

@@ -440,7 +440,8 @@ class OutlierFilter:
         f = self._store.points[slots].astype(np.float64) - self._store.block_ijk[own] * S
         g = np.stack([S - f, np.minimum(S + f, 2 * S - f), f], axis=1)  # (n, 3 offsets, 3 axes)
         per = g[:, offs + 1, np.arange(3)].min(axis=2)  # (n, 27)
-        return np.where(member, per, -np.inf).max(axis=1)
+        out: np.ndarray = np.where(member, per, -np.inf).max(axis=1)
+        return out
 
     @staticmethod
     def _distances_to_d(dist: np.ndarray, k: int, radius: float):

@@ -28,6 +28,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+import numpy.typing as npt
 
 from core import spline
 from core.spline import BASIS, segment_weights
@@ -44,13 +45,13 @@ __all__ = [
 ]
 
 
-def _check_points(name: str, q) -> np.ndarray:
-    q = np.asarray(q, dtype=np.float64)
-    if q.ndim != 2 or q.shape[1] != 3 or q.shape[0] < 4:
-        raise ValueError(f"{name}: expected shape (M >= 4, 3), got {q.shape}")
-    if not np.all(np.isfinite(q)):
+def _check_points(name: str, q: npt.ArrayLike) -> np.ndarray:
+    arr = np.asarray(q, dtype=np.float64)
+    if arr.ndim != 2 or arr.shape[1] != 3 or arr.shape[0] < 4:
+        raise ValueError(f"{name}: expected shape (M >= 4, 3), got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
         raise ValueError(f"{name}: contains non-finite values")
-    return q
+    return arr
 
 
 def _check_dt(dt_s) -> float:
@@ -148,7 +149,7 @@ def fit(
     # scale derivative rows to position units so that the weights mean the same thing
     w[k : k + 4 : 2] *= dt
     w[k + 1 : k + 4 : 2] *= dt * dt
-    sol, *_ = np.linalg.lstsq(a * w[:, None], b * w[:, None], rcond=None)
+    sol: np.ndarray = np.linalg.lstsq(a * w[:, None], b * w[:, None], rcond=None)[0]
     return sol
 
 
@@ -168,7 +169,7 @@ class UniformBSpline:
 
     @property
     def duration_s(self) -> float:
-        return (self.control_points_m.shape[0] - 3) * self.dt_s
+        return (int(self.control_points_m.shape[0]) - 3) * self.dt_s
 
     def position(self, tau_s) -> np.ndarray:
         return evaluate(self.control_points_m, self.dt_s, tau_s, derivative=0)

@@ -572,7 +572,8 @@ class EgoPlanner:
         checked as points (the start is where the vehicle is; the goal was checked free). Samples
         before ``from_knots`` (local time / dt) are reported False."""
         _, _, bad = self._check(q, from_knots=from_knots)
-        return bad
+        blocked: np.ndarray = bad
+        return blocked
 
     def _check(self, q, *, from_knots: float = 0.0):
         pts, seg, u_knots, margin = self._dense(q)

@@ -250,7 +250,8 @@ class Occupancy:
         """Cell indices (N, 3) int64 of points (N, 3); outside the map they fall outside
         ``[0, shape)``."""
         p = _points("points_m", points_m)
-        return np.floor((p - self.origin_m) / self.resolution_m).astype(np.int64)
+        out: np.ndarray = np.floor((p - self.origin_m) / self.resolution_m).astype(np.int64)
+        return out
 
     def cell_centre(self, index) -> np.ndarray:
         """World centres (N, 3) of cell indices (N, 3)."""
@@ -259,7 +260,8 @@ class Occupancy:
     def contains(self, points_m) -> np.ndarray:
         """(N,) bool: the points lie inside the map's box."""
         p = _points("points_m", points_m)
-        return np.all((p >= self.origin_m) & (p < self.upper_m), axis=1)
+        out: np.ndarray = np.all((p >= self.origin_m) & (p < self.upper_m), axis=1)
+        return out
 
     def inflated(self, points_m) -> np.ndarray:
         """(N,) bool: the points lie in an inflated cell (or outside the map): places the planned
@@ -345,7 +347,8 @@ class Occupancy:
         free = self.classes(cand) == FREE if clear_of_near else ~self.inflated(cand)
         if not np.any(free):
             return None
-        return cand[int(np.argmax(free))]
+        out: np.ndarray = cand[int(np.argmax(free))]
+        return out
 
     def occupied_centres(self) -> np.ndarray:
         """Centres (K, 3) of the occupied cells."""
@@ -361,14 +364,16 @@ class Occupancy:
 
     def blocked_flat(self) -> np.ndarray:
         """A copy of the inflated layer as a flat bool array in the same indexing."""
-        return self._cls_pad.reshape(-1) == BLOCKED
+        out: np.ndarray = self._cls_pad.reshape(-1) == BLOCKED
+        return out
 
     def flat_index(self, points_m) -> np.ndarray:
         """Flat indices (N,) into :meth:`blocked_flat` of points inside the map."""
         idx = self.cell_index(points_m)
         if not np.all((idx >= 0) & (idx < np.asarray(self.shape))):
             raise ValueError("points_m: some points lie outside the map")
-        return (idx + self.pad) @ np.asarray(self.strides)
+        out: np.ndarray = (idx + self.pad) @ np.asarray(self.strides)
+        return out
 
     def flat_to_world(self, flat) -> np.ndarray:
         """World cell centres (N, 3) of flat padded indices."""
