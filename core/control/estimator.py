@@ -38,7 +38,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from collections.abc import Callable
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
@@ -98,7 +98,7 @@ class PoseSource(Protocol):
         ...
 
 
-def finite_message(message) -> bool:
+def finite_message(message: Any) -> bool:
     """True when every number of an Odometry-like message is finite."""
     try:
         parts = (
@@ -113,13 +113,13 @@ def finite_message(message) -> bool:
         return False
 
 
-class _RovEkf(ExtendedKalmanFilter):
+class _RovEkf(ExtendedKalmanFilter):  # type: ignore[misc]  # filterpy has no type hints
     """filterpy's EKF with the nonlinear state prediction supplied per step."""
 
     x: np.ndarray
     motion: Callable[[np.ndarray], np.ndarray] | None = None
 
-    def predict_x(self, u=0):
+    def predict_x(self, u: object = 0) -> None:
         assert self.motion is not None, "set motion before predict()"
         self.x = self.motion(self.x)
 
@@ -329,7 +329,7 @@ class OdometrySmoother:
     def __init__(self, config: SyncConfig, *, propagate: bool = False):
         self.config = config
         self.propagate = bool(propagate)
-        self._buffer: deque = deque()
+        self._buffer: deque[tuple[float, np.ndarray, np.ndarray]] = deque()  # (t_s, position, world velocity)
         self._last_t: float | None = None
         self.accepted = 0
         self.gated = 0

@@ -25,9 +25,12 @@ import heapq
 import itertools
 import logging
 import math
+import os
 import struct
 import time
+from collections.abc import Iterator
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -50,6 +53,9 @@ from core.types import (
 )
 from core.vehicle import Vehicle
 
+if TYPE_CHECKING:
+    from core.config import Config
+
 __all__ = ["ReplayVehicle", "cloud_digest", "recording_kind", "run_replay"]
 
 logger = logging.getLogger(__name__)
@@ -57,7 +63,7 @@ logger = logging.getLogger(__name__)
 _VEHICLE_TOPICS = ("/sonar/frame", "/odometry", "/tilt", "/vehicle/events")
 
 
-def recording_kind(path) -> str:
+def recording_kind(path: str | os.PathLike[str]) -> str:
     """ "tiltscan" for our recordings, "ros2" for a ROS 2 bag (directory or .mcap). Raises
     :class:`RecordingError` for a file that is not MCAP."""
     mcap_path = find_bag_mcap(path)
@@ -98,27 +104,27 @@ class ReplayVehicle(Vehicle):
 
     def __init__(
         self,
-        path,
+        path: str | os.PathLike[str],
         *,
         ros_topics: RosTopics | None = None,
         spec: SonarSpec | None = None,
         fan_height_px: int = 512,
         controls: bool = False,
         reorder_s: float = 0.5,
-    ):
+    ) -> None:
         self.path = Path(path)
         self.kind = recording_kind(self.path)
         self.report = ScanReport(str(self.path), 0)
         self.controls = bool(controls)
         self.reorder_s = float(reorder_s)
-        self.config = None
+        self.config: Config | None = None
         self.mission: Mission | None = None
         self.recorded_cloud: Cloud | None = None
         self.decode_errors: list[str] = []
         self.counts = {"sonar": 0, "odometry": 0, "tilt": 0, "events": 0}
         self.commands_ignored = 0
         self._seq = itertools.count()
-        self._heap: list = []
+        self._heap: list[tuple[float, int, float, VehicleOutput]] = []  # (order key, seq, t_s, message)
         self._exhausted = False
         self._spec = spec or SonarSpec()
         if self.kind == "tiltscan":
@@ -147,7 +153,7 @@ class ReplayVehicle(Vehicle):
             if rec.topic == "/odometry" or (self.config is not None and self.mission is not None):
                 break
 
-    def _ours(self):
+    def _ours(self) -> Iterator[tuple[float, VehicleOutput]]:
         first_cfg = first_mission = True
         for rec in read_recording(self.path, report=self.report):
             if rec.topic == "/map/cloud":
@@ -168,7 +174,7 @@ class ReplayVehicle(Vehicle):
                 self._vehicle_seen = True
                 yield rec.value.t_s, rec.value
 
-    def _ros(self):
+    def _ros(self) -> Iterator[tuple[float, VehicleOutput]]:
         path = find_bag_mcap(self.path)
         topic_types = self._ros_topic_types(path)
         self.decoder.choose_topics(topic_types)
@@ -273,14 +279,14 @@ class ReplayVehicle(Vehicle):
 
 
 def run_replay(
-    path,
+    path: str | os.PathLike[str],
     *,
-    config=None,
+    config: Config | None = None,
     ros_topics: RosTopics | None = None,
     spec: SonarSpec | None = None,
     max_s: float | None = None,
     structures: bool = True,
-) -> dict:
+) -> dict[str, Any]:
     """Play ``path`` through a fresh Autonomy, headless; return what it rebuilt as a JSON-ready
     dict: frames, points, the cloud's digest, whether it equals the recorded final map (bit for
     bit), the vertical structures fitted to it, and any damage found in the file.

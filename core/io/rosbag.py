@@ -207,7 +207,7 @@ class RosDecoder:
             self.time_offset_s = t
         return t - self.time_offset_s
 
-    def decode(self, topic: str, typename: str, data: bytes):
+    def decode(self, topic: str, typename: str, data: bytes) -> SonarFrame | Odometry | TiltAngle | None:
         """The ``core.types`` message of one raw message, or None for a topic not chosen."""
         role = next((r for r, t in self.chosen.items() if t == topic), None)
         if role is None:

@@ -29,8 +29,10 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 
 from core.config import Config, MappingConfig
 from core.perception.outliers import OutlierFilter
@@ -40,7 +42,7 @@ from core.types import Cloud
 __all__ = ["Map"]
 
 
-def _check_mapping_config(config) -> MappingConfig:
+def _check_mapping_config(config: object) -> MappingConfig:
     if not isinstance(config, MappingConfig):
         raise ValueError(f"config: expected MappingConfig, got {type(config).__name__}")
     checked = Config(mapping=dataclasses.replace(config)).validate()  # ConfigError names mapping.<field>
@@ -83,7 +85,7 @@ class Map:
         self._pending: MappingConfig | None = None
         self._last_ms = 0.0
         self._last_removed = 0
-        self._last_info: dict = {}
+        self._last_info: dict[str, Any] = {}
         self._reset()
 
     # ------------------------------------------------------------------ public API
@@ -104,7 +106,7 @@ class Map:
         return self._last_removed
 
     @property
-    def last_info(self) -> dict:
+    def last_info(self) -> dict[str, Any]:
         """Diagnostics of the last step: ``full_pass``; ``queried`` points whose ``d_i`` was
         searched, ``stale`` of them for drift, ``support`` points searched among, ``fallback``
         sparse points searched wider, ``far`` of them estimated from block summaries;
@@ -113,7 +115,7 @@ class Map:
         return dict(self._last_info)
 
     @property
-    def counts(self) -> dict:
+    def counts(self) -> dict[str, int]:
         """``raw`` points ever accepted by :meth:`add` since the last :meth:`clear`; ``stored`` in the
         store now; ``kept`` passing eq. 11 and 12; ``rejected_outlier`` failing eq. 11;
         ``rejected_depth`` passing eq. 11 but failing eq. 12; ``voxels`` occupied voxels."""
@@ -151,14 +153,14 @@ class Map:
         """Every stored point (before the filters), in store order."""
         return self._store.cloud_of(self._store.alive_slots())
 
-    def labels(self) -> dict:
+    def labels(self) -> dict[str, np.ndarray]:
         """Per stored point, aligned with :meth:`stored`: ``inlier`` (N,) bool (eq. 11), ``kept``
         (N,) bool (eq. 11 and 12), ``d_m`` (N,) float64 the cached mean k-NN distance of eq. 10."""
         idx = self._store.alive_slots()
         filt = self._filter
         return {"inlier": filt.inlier[idx].copy(), "kept": filt.kept[idx].copy(), "d_m": filt.d_m[idx].copy()}
 
-    def add(self, points_m, *, t_s, intensity=None) -> Cloud:
+    def add(self, points_m: npt.ArrayLike, *, t_s: npt.ArrayLike, intensity: npt.ArrayLike | None = None) -> Cloud:
         """Add one frame of world points and filter; return the delta of newly kept points.
 
         ``points_m`` (N, 3) finite world coordinates [m] (any real dtype, stored as float32);
@@ -170,7 +172,7 @@ class Map:
         pts, ts, inten = self._validate(points_m, t_s, intensity)
         kept_before = self._filter.n_kept
         delta: list[np.ndarray] = []
-        info: dict = {"full_pass": False, "queried": 0, "support": 0, "fallback": 0}
+        info: dict[str, Any] = {"full_pass": False, "queried": 0, "support": 0, "fallback": 0}
         need_full = self._apply_pending(delta)  # may rebuild: the store and the filter are new then
 
         touched = np.empty(0, np.int64)
@@ -208,7 +210,9 @@ class Map:
         )
         self._raw = 0
 
-    def _validate(self, points_m, t_s, intensity):
+    def _validate(
+        self, points_m: npt.ArrayLike, t_s: npt.ArrayLike, intensity: npt.ArrayLike | None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         try:
             raw = np.asarray(points_m)
         except Exception as exc:  # anything unconvertible is a bad argument
@@ -255,7 +259,7 @@ class Map:
         self._filter.on_insert(replaced, written)
         return touched, written, old_pts
 
-    def _apply_pending(self, delta: list) -> bool:
+    def _apply_pending(self, delta: list[np.ndarray]) -> bool:
         """Apply a pending configuration; return True when a full pass is needed."""
         new = self._pending
         if new is None:

@@ -54,19 +54,19 @@ def _check_points(name: str, q: npt.ArrayLike) -> np.ndarray:
     return arr
 
 
-def _check_dt(dt_s) -> float:
+def _check_dt(dt_s: float) -> float:
     dt = float(dt_s)
     if not math.isfinite(dt) or dt <= 0.0:
         raise ValueError(f"dt_s: must be a finite number > 0, got {dt_s}")
     return dt
 
 
-def _check_vec(name: str, value) -> np.ndarray:
+def _check_vec(name: str, value: npt.ArrayLike) -> np.ndarray:
     """A finite 3-vector as a writable float64 array, or a ValueError naming ``name``."""
     return np.array(as_array(name, value, (3,)))
 
 
-def evaluate(control_points, dt_s: float, tau_s, *, derivative: int = 0) -> np.ndarray:
+def evaluate(control_points: npt.ArrayLike, dt_s: float, tau_s: npt.ArrayLike, *, derivative: int = 0) -> np.ndarray:
     """The ``derivative``-th time derivative (0 position [m], 1 velocity [m/s], 2 acceleration
     [m/s^2], 3 jerk [m/s^3]) at local times ``tau_s`` (N,) [s], clamped to [0, duration].
     Returns (N, 3)."""
@@ -78,7 +78,7 @@ def evaluate(control_points, dt_s: float, tau_s, *, derivative: int = 0) -> np.n
     return spline.evaluate(q, dt, tau, derivative)
 
 
-def control_point_derivatives(control_points, dt_s: float, order: int) -> np.ndarray:
+def control_point_derivatives(control_points: npt.ArrayLike, dt_s: float, order: int) -> np.ndarray:
     """The control points of the ``order``-th derivative curve: (M - order, 3) finite differences
     divided by dt**order (velocity, acceleration, jerk control points)."""
     q = _check_points("control_points", control_points)
@@ -88,7 +88,9 @@ def control_point_derivatives(control_points, dt_s: float, order: int) -> np.nda
     return np.diff(q, n=order, axis=0) / dt**order
 
 
-def boundary_control_points(position_m, velocity_m_s, acceleration_m_s2, dt_s: float) -> np.ndarray:
+def boundary_control_points(
+    position_m: npt.ArrayLike, velocity_m_s: npt.ArrayLike, acceleration_m_s2: npt.ArrayLike, dt_s: float
+) -> np.ndarray:
     """The 3 control points (3, 3) that give a knot the state (p, v, a): the first three of a
     curve starting in that state (or, reversed in time, the last three of one ending in it)."""
     p = _check_vec("position_m", position_m)
@@ -100,13 +102,13 @@ def boundary_control_points(position_m, velocity_m_s, acceleration_m_s2, dt_s: f
 
 
 def fit(
-    samples_m,
+    samples_m: npt.ArrayLike,
     dt_s: float,
     *,
-    start_velocity_m_s=(0.0, 0.0, 0.0),
-    start_acceleration_m_s2=(0.0, 0.0, 0.0),
-    end_velocity_m_s=(0.0, 0.0, 0.0),
-    end_acceleration_m_s2=(0.0, 0.0, 0.0),
+    start_velocity_m_s: npt.ArrayLike = (0.0, 0.0, 0.0),
+    start_acceleration_m_s2: npt.ArrayLike = (0.0, 0.0, 0.0),
+    end_velocity_m_s: npt.ArrayLike = (0.0, 0.0, 0.0),
+    end_acceleration_m_s2: npt.ArrayLike = (0.0, 0.0, 0.0),
     boundary_weight: float = 100.0,
 ) -> np.ndarray:
     """Control points (K + 2, 3) of the curve through ``samples_m`` (K >= 2, 3) taken at times
@@ -171,16 +173,16 @@ class UniformBSpline:
     def duration_s(self) -> float:
         return (int(self.control_points_m.shape[0]) - 3) * self.dt_s
 
-    def position(self, tau_s) -> np.ndarray:
+    def position(self, tau_s: npt.ArrayLike) -> np.ndarray:
         return evaluate(self.control_points_m, self.dt_s, tau_s, derivative=0)
 
-    def velocity(self, tau_s) -> np.ndarray:
+    def velocity(self, tau_s: npt.ArrayLike) -> np.ndarray:
         return evaluate(self.control_points_m, self.dt_s, tau_s, derivative=1)
 
-    def acceleration(self, tau_s) -> np.ndarray:
+    def acceleration(self, tau_s: npt.ArrayLike) -> np.ndarray:
         return evaluate(self.control_points_m, self.dt_s, tau_s, derivative=2)
 
-    def jerk(self, tau_s) -> np.ndarray:
+    def jerk(self, tau_s: npt.ArrayLike) -> np.ndarray:
         return evaluate(self.control_points_m, self.dt_s, tau_s, derivative=3)
 
     def derivative_control_points(self, order: int) -> np.ndarray:
