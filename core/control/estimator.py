@@ -37,7 +37,8 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from typing import Protocol
+from collections.abc import Callable
+from typing import Any, Protocol
 
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
@@ -81,7 +82,8 @@ def state_from_odometry(message: Odometry) -> np.ndarray:
 
 def world_velocity(state: np.ndarray) -> np.ndarray:
     """The velocity (3,) [m/s] in W of a 12-state, whose (u, v, w) are in B."""
-    return euler_to_matrix(state[3], state[4], state[5]) @ state[6:9]
+    out: np.ndarray = euler_to_matrix(state[3], state[4], state[5]) @ state[6:9]
+    return out
 
 
 class PoseSource(Protocol):
@@ -96,7 +98,7 @@ class PoseSource(Protocol):
         ...
 
 
-def finite_message(message) -> bool:
+def finite_message(message: Any) -> bool:
     """True when every number of an Odometry-like message is finite."""
     try:
         parts = (
@@ -111,12 +113,14 @@ def finite_message(message) -> bool:
         return False
 
 
-class _RovEkf(ExtendedKalmanFilter):
+class _RovEkf(ExtendedKalmanFilter):  # type: ignore[misc]  # filterpy has no type hints
     """filterpy's EKF with the nonlinear state prediction supplied per step."""
 
-    motion = None
+    x: np.ndarray
+    motion: Callable[[np.ndarray], np.ndarray] | None = None
 
-    def predict_x(self, u=0):
+    def predict_x(self, u: object = 0) -> None:
+        assert self.motion is not None, "set motion before predict()"
         self.x = self.motion(self.x)
 
 
@@ -187,6 +191,7 @@ class Estimator:
         if not self._initialised:
             self._initialise(pos, psi_meas, vel)
         else:
+            assert self._last_t is not None  # set with the message that initialised the filter
             self._predict(t - self._last_t)
         self._last_t = t
         self._last_inputs = (phi, theta, rates)
@@ -269,6 +274,7 @@ class Estimator:
         self.resets += 1
 
     def _predict(self, dt: float) -> None:
+        assert self._last_inputs is not None  # set with the message that initialised the filter
         phi, theta, rates = self._last_inputs
         c = self.config
         psi_rate = (math.sin(phi) * rates[1] + math.cos(phi) * rates[2]) / math.cos(theta)  # eq. 15
@@ -323,7 +329,7 @@ class OdometrySmoother:
     def __init__(self, config: SyncConfig, *, propagate: bool = False):
         self.config = config
         self.propagate = bool(propagate)
-        self._buffer: deque = deque()
+        self._buffer: deque[tuple[float, np.ndarray, np.ndarray]] = deque()  # (t_s, position, world velocity)
         self._last_t: float | None = None
         self.accepted = 0
         self.gated = 0

@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal, get_args
@@ -129,7 +130,7 @@ def _register_schema(store, name: str, text: str) -> None:
         store.register(types)
 
 
-def find_bag_mcap(path) -> Path:
+def find_bag_mcap(path: str | os.PathLike[str]) -> Path:
     """The MCAP file of a ROS 2 bag: ``path`` itself, or the one .mcap file in a bag directory."""
     path = Path(path)
     if path.is_dir():
@@ -217,7 +218,7 @@ class RosDecoder:
             self.time_offset_s = t
         return t - self.time_offset_s
 
-    def decode(self, topic: str, typename: str, data: bytes):
+    def decode(self, topic: str, typename: str, data: bytes) -> SonarFrame | Odometry | TiltAngle | None:
         """The ``core.types`` message of one raw message, or None for a topic not chosen."""
         role = next((r for r, t in self.chosen.items() if t == topic), None)
         if role is None:
@@ -383,6 +384,7 @@ def export_ros2_bag(
                         )
                     s = m.spec
                     b = s.bearings_rad
+                    assert b is not None  # SonarSpec.__post_init__ always sets it
                     dirs = [T["geometry_msgs/msg/Vector3"](x=0.0, y=-math.sin(a), z=math.cos(a)) for a in b]
                     ranges = (s.range_min_m + (np.arange(s.n_bins) + 0.5) * s.range_resolution_m).astype(np.float32)
                     msg = T[sonar_type](

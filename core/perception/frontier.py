@@ -119,7 +119,9 @@ def beam_angles_deg(spec: SonarSpec) -> np.ndarray:
     """
     if not isinstance(spec, SonarSpec):
         raise ValueError(f"spec: expected SonarSpec, got {type(spec).__name__}")
-    return 90.0 + np.degrees(spec.bearings_rad)
+    assert spec.bearings_rad is not None  # SonarSpec.__post_init__ always sets it
+    angles: np.ndarray = 90.0 + np.degrees(spec.bearings_rad)
+    return angles
 
 
 def first_step_px(min_range_m: float, *, height_px: int, range_max_m: float) -> int:
@@ -152,7 +154,7 @@ def _check_image(image) -> np.ndarray:
     return image
 
 
-def _check_positive(name: str, value) -> float:
+def _check_positive(name: str, value: object) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
         raise ValueError(f"{name}: expected a number, got {value!r}")
     value = float(value)
@@ -447,6 +449,7 @@ class FrontierExtractor:
         if not isinstance(frame, SonarFrame):
             raise ValueError(f"frame: expected SonarFrame, got {type(frame).__name__}")
         b = frame.spec.bearings_rad
+        assert b is not None  # SonarSpec.__post_init__ always sets it
         hfov_rad = 2.0 * max(abs(float(b[0])), abs(float(b[-1])))
         return self.extract(
             frame.image, range_max_m=frame.spec.range_max_m, hfov_rad=hfov_rad, t_s=frame.t_s, frame_id=frame.frame_id

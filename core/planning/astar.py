@@ -24,6 +24,7 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
+import numpy.typing as npt
 
 from core.planning.occupancy import BLOCKED, Occupancy
 from core.types import as_array
@@ -45,15 +46,15 @@ class AStarResult:
     length_m: float = math.inf
 
 
-def _point(name: str, value) -> np.ndarray:
+def _point(name: str, value: npt.ArrayLike) -> np.ndarray:
     """A finite 3-vector as a writable float64 array, or a ValueError naming ``name``."""
     return np.array(as_array(name, value, (3,)))
 
 
 def astar(
     occupancy: Occupancy,
-    start_m,
-    goal_m,
+    start_m: npt.ArrayLike,
+    goal_m: npt.ArrayLike,
     *,
     max_nodes: int = 30000,
     time_budget_ms: float | None = 30.0,
@@ -86,7 +87,7 @@ def astar(
         return AStarResult(False, np.zeros((0, 3)), reason, expanded, 1e3 * (time.perf_counter() - t_start))
 
     s_flat, g_flat = (int(v) for v in occupancy.flat_index(np.stack([start, goal])))
-    cls = memoryview(occupancy.cell_classes())
+    cls = occupancy.cell_classes().data  # a memoryview of the flat uint8 grid
     if cls[s_flat] == BLOCKED:
         return fail("A*: start lies inside an inflated obstacle")
     if cls[g_flat] == BLOCKED:

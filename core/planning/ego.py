@@ -69,6 +69,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
+from typing import TypeAlias
 
 import numpy as np
 
@@ -90,6 +91,9 @@ FEASIBILITY_TARGET = 0.97  # the refinement aims a little below the limits
 PRECONDITION_SHIFT = 10.0  # the preconditioner's diagonal shift, times the collision curvature scale kc / c^2
 COLLISION_ESCALATION = 2.0  # the collision weight doubles with every rebound round of one loop
 MAX_ESCALATION = 64.0  # ... up to this factor (stiffer only kinks the curve)
+
+_Pairs: TypeAlias = tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray]]
+"""The rebound pairs, one array per round: (control point indices, surface points p, directions v)."""
 
 
 @dataclass
@@ -203,7 +207,9 @@ def lbfgs(
         d = -q
         slope = float(g @ d)
         if slope >= 0.0:  # not a descent direction: restart from steepest descent
-            s_hist.clear(), y_hist.clear(), rho_hist.clear()
+            s_hist.clear()
+            y_hist.clear()
+            rho_hist.clear()
             d = -(
                 inverse_hessian0(g)
                 if inverse_hessian0 is not None
@@ -401,12 +407,12 @@ class EgoPlanner:
         reallocation. Returns (control points, dt, "") or (None, None, reason)."""
         cfg = self.config
         q, dt = self._initial(path, start, v0, a0, goal)
-        pairs = ([], [], [])  # control point index, p, v
+        pairs: _Pairs = ([], [], [])  # control point index, p, v
         q, reason = self._rebound_loop(q, dt, pairs, stats)
         if q is None:
             return None, None, reason
         moving = bool(np.any(v0 != 0.0) or np.any(a0 != 0.0))
-        best = None  # the collision-free candidate needing the least stretch: (ratio, q, dt)
+        best: tuple[float, np.ndarray, float] | None = None  # the least stretched candidate: (ratio, q, dt)
         for _ in range(cfg.max_time_reallocations + 1):
             ratio = self._limit_ratio(q, dt)
             if best is None or ratio < best[0]:
@@ -424,6 +430,7 @@ class EgoPlanner:
             if q2 is None:
                 break  # keep the best candidate so far
             q = q2
+        assert best is not None  # the loop runs at least once (max_time_reallocations >= 0)
         ratio, q, dt = best
         if ratio > 1.0:
             dt *= ratio * (1.0 + 1e-6)
@@ -553,7 +560,9 @@ class EgoPlanner:
         h = np.broadcast_to(np.asarray(margin_m, dtype=np.float64), (pts.shape[0],))
         signs = np.array([[i, j, k] for i in (-1.0, 1.0) for j in (-1.0, 1.0) for k in (-1.0, 1.0)])
         corners = pts[:, None, :] + h[:, None, None] * signs[None]
-        return self.occupancy.inflated(corners.reshape(-1, 3)).reshape(-1, 8).any(axis=1)
+        blocked = self.occupancy.inflated(corners.reshape(-1, 3)).reshape(-1, 8).any(axis=1)
+        assert isinstance(blocked, np.ndarray)  # a 2-D array reduced along one axis
+        return blocked
 
     def curve_blocked(self, q: np.ndarray, *, from_knots: float = 0.0) -> np.ndarray:
         """Sample the curve (control points ``q``) at most half a cell apart and return (S,) bool,
@@ -563,7 +572,8 @@ class EgoPlanner:
         checked as points (the start is where the vehicle is; the goal was checked free). Samples
         before ``from_knots`` (local time / dt) are reported False."""
         _, _, bad = self._check(q, from_knots=from_knots)
-        return bad
+        blocked: np.ndarray = bad
+        return blocked
 
     def _check(self, q, *, from_knots: float = 0.0):
         pts, seg, u_knots, margin = self._dense(q)
