@@ -1,6 +1,7 @@
 # tiltscan: two commands set everything up on a fresh Debian machine.
 #   make run    the operator console on the simulator (pool scenario), at http://127.0.0.1:8080
-#   make test   the whole test suite (fast tests, then the slow closed-loop and browser ones)
+#   make test   lint (ruff), types (mypy on core/), then the whole test suite (fast tests, then the
+#               slow closed-loop and browser ones)
 SHELL := /bin/bash
 PYTHON ?= python3
 VENV := .venv
@@ -16,7 +17,7 @@ test: PACKAGES = $(APT_PACKAGES) $(TEST_APT_PACKAGES)
 OUT ?= out/sim
 PORT ?= 8080
 
-.PHONY: run test test-fast sysdeps clean
+.PHONY: run test test-fast lint format sysdeps clean
 
 sysdeps:
 	@missing=""; \
@@ -44,10 +45,19 @@ run: sysdeps $(STAMP)
 	@echo "operator console: open http://127.0.0.1:$(PORT) (Ctrl-C stops)"
 	$(VENV)/bin/tiltscan console --scenario pool --port $(PORT)
 
-test: sysdeps $(STAMP)
+lint: $(STAMP)
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
+	$(VENV)/bin/mypy
+
+format: $(STAMP)
+	$(VENV)/bin/ruff check --fix .
+	$(VENV)/bin/ruff format .
+
+test: sysdeps $(STAMP) lint
 	$(PY) -m pytest -q
 
-test-fast: sysdeps $(STAMP)
+test-fast: sysdeps $(STAMP) lint
 	$(PY) -m pytest -q -m "not slow"
 
 clean:
