@@ -39,6 +39,7 @@ from typing import TypeVar
 
 import casadi as ca
 import numpy as np
+import numpy.typing as npt
 
 __all__ = [
     "HPIPM_MODES",
@@ -288,7 +289,7 @@ class NativeRti:
         self._check(stage)
 
     @staticmethod
-    def _bind(lib) -> None:
+    def _bind(lib: ctypes.CDLL) -> None:
         lib.ts_rti_create.restype = ctypes.c_void_p
         lib.ts_rti_create.argtypes = [ctypes.c_int] * 6 + [ctypes.c_double, ctypes.c_int]
         lib.ts_rti_free.restype = None
@@ -322,7 +323,17 @@ class NativeRti:
         if status != 0 or not np.allclose(us[0], u, atol=1e-6) or not np.allclose(xs[1], xn.ravel(), atol=1e-6):
             raise CodegenError(f"compiled RTI self-check failed (status {status})")
 
-    def set_constant(self, *, Q, R, lbu, ubu, D, lg, ug) -> None:
+    def set_constant(
+        self,
+        *,
+        Q: npt.ArrayLike,
+        R: npt.ArrayLike,
+        lbu: npt.ArrayLike,
+        ubu: npt.ArrayLike,
+        D: npt.ArrayLike,
+        lg: npt.ArrayLike,
+        ug: npt.ArrayLike,
+    ) -> None:
         """Cost matrices and bounds that do not change between steps (see the C comment)."""
         n, nx, nu, ng = self.N, self.nx, self.nu, self.ng
         self._const = [
@@ -371,14 +382,14 @@ class NativeRti:
             self._handle = None
 
 
-def _contig(name: str, value, shape: tuple) -> np.ndarray:
+def _contig(name: str, value: npt.ArrayLike, shape: tuple) -> np.ndarray:
     arr = np.ascontiguousarray(value, dtype=np.float64)
     if arr.shape != shape:
         raise ValueError(f"{name}: expected shape {shape}, got {arr.shape}")
     return arr
 
 
-def _block_colmajor(name: str, value, shape: tuple) -> np.ndarray:
+def _block_colmajor(name: str, value: npt.ArrayLike, shape: tuple) -> np.ndarray:
     """Blocks (k, rows, cols) laid out column-major per block, as HPIPM's setters read them."""
     arr = np.asarray(value, dtype=np.float64)
     if arr.shape != shape:
@@ -386,5 +397,5 @@ def _block_colmajor(name: str, value, shape: tuple) -> np.ndarray:
     return np.ascontiguousarray(arr.transpose(0, 2, 1))
 
 
-def _ptr(arr: np.ndarray):
+def _ptr(arr: np.ndarray) -> ctypes._Pointer[ctypes.c_double]:
     return arr.ctypes.data_as(_DP)

@@ -78,9 +78,11 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 
 import casadi as ca
 import numpy as np
+import numpy.typing as npt
 
 from core.config import QP_SOLVERS, MpcConfig, QpSolver, RovConfig
 from core.control import rov_model
@@ -262,7 +264,9 @@ class Nmpc:
             "codegen_error": self.codegen_error,
         }
 
-    def step(self, *, t_s: float, state, reference) -> NmpcResult:
+    def step(
+        self, *, t_s: float, state: npt.ArrayLike, reference: npt.ArrayLike | Callable[[float], npt.ArrayLike]
+    ) -> NmpcResult:
         """One control tick: the command to apply from ``t_s`` on, with this tick's prediction,
         failure (and its error) and whether the controller holds (:class:`core.types.NmpcResult`).
 
@@ -330,7 +334,7 @@ class Nmpc:
 
     # -- internals ---------------------------------------------------------------------------
 
-    def _sample_reference(self, reference, t_s: float) -> np.ndarray:
+    def _sample_reference(self, reference: npt.ArrayLike | Callable[[float], npt.ArrayLike], t_s: float) -> np.ndarray:
         n = self.N
         if callable(reference):
             times = self.horizon_times(t_s)
@@ -398,7 +402,7 @@ class Nmpc:
         return np.zeros(NU)
 
 
-def _vector(name: str, value, n: int) -> np.ndarray:
+def _vector(name: str, value: npt.ArrayLike, n: int) -> np.ndarray:
     arr = np.asarray(value, dtype=np.float64)
     if arr.shape != (n,) or not np.all(np.isfinite(arr)):
         raise ValueError(f"{name}: expected {n} finite numbers, got {value!r}")

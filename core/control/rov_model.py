@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import casadi as ca
 import numpy as np
+import numpy.typing as npt
 
 from core.config import RovConfig
 
@@ -87,7 +88,7 @@ def _skew(v):
     )
 
 
-def _skew_np(v) -> np.ndarray:
+def _skew_np(v: np.ndarray) -> np.ndarray:
     return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
 
@@ -107,14 +108,15 @@ def mass_matrix(params: RovConfig) -> np.ndarray:
     return rigid_body_inertia(params) + np.diag(np.asarray(params.added_mass, dtype=float))
 
 
-def _coriolis(mat: np.ndarray, nu):
+def _coriolis(mat: np.ndarray, nu: ca.SX) -> ca.SX:
     """Fossen's skew-symmetric C(nu) of a 6x6 inertia matrix (Thm. 3.2 / eq. 6.43)."""
     m11, m12, m21, m22 = mat[:3, :3], mat[:3, 3:], mat[3:, :3], mat[3:, 3:]
     nu1, nu2 = nu[:3], nu[3:]
     a = ca.mtimes(ca.DM(m11), nu1) + ca.mtimes(ca.DM(m12), nu2)
     b = ca.mtimes(ca.DM(m21), nu1) + ca.mtimes(ca.DM(m22), nu2)
     z = ca.DM.zeros(3, 3)
-    return ca.vertcat(ca.horzcat(z, -_skew(a)), ca.horzcat(-_skew(a), -_skew(b)))
+    c: ca.SX = ca.vertcat(ca.horzcat(z, -_skew(a)), ca.horzcat(-_skew(a), -_skew(b)))
+    return c
 
 
 def _rotation(phi, theta, psi):
@@ -204,7 +206,7 @@ def make_rk4_step(dynamics: ca.Function, *, dt_s: float, substeps: int = 1, name
     return ca.Function(name, [x, tau, v_c], [xk], ["x", "tau", "v_current"], ["x_next"])
 
 
-def allocate(u, *, thruster_max_n: float) -> np.ndarray:
+def allocate(u: npt.ArrayLike, *, thruster_max_n: float) -> np.ndarray:
     """Eq. 18 with per-thruster saturation: the six thruster forces [N] for u (4,) =
     (surge N, sway N, heave N, yaw N m), each clipped to +-``thruster_max_n``.
 
@@ -219,7 +221,7 @@ def allocate(u, *, thruster_max_n: float) -> np.ndarray:
     return out
 
 
-def thrusts_to_wrench(thrusts_n) -> np.ndarray:
+def thrusts_to_wrench(thrusts_n: npt.ArrayLike) -> np.ndarray:
     """Eq. 19: tau (6,) in B from the six thruster forces [N]."""
     t = np.asarray(thrusts_n, dtype=np.float64)
     if t.shape != (6,):
@@ -228,6 +230,6 @@ def thrusts_to_wrench(thrusts_n) -> np.ndarray:
     return out
 
 
-def command_to_wrench(u, *, thruster_max_n: float) -> np.ndarray:
+def command_to_wrench(u: npt.ArrayLike, *, thruster_max_n: float) -> np.ndarray:
     """tau = K sat(A u): what a generalised command does to the vehicle."""
     return thrusts_to_wrench(allocate(u, thruster_max_n=thruster_max_n))

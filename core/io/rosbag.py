@@ -33,8 +33,10 @@ from __future__ import annotations
 import logging
 import math
 import os
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -80,26 +82,26 @@ MARINE_ACOUSTIC_MSGS = {
 }
 
 
-def ros2_typestore(*, extra_msgs: dict | None = None):
+def ros2_typestore(*, extra_msgs: dict[str, str] | None = None) -> Any:  # a rosbags Typestore (rosbags is untyped)
     """A rosbags type store of ROS 2 Humble's messages plus the marine_acoustic_msgs above
     (and ``extra_msgs``: type name -> .msg text)."""
     from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
     store = get_typestore(Stores.ROS2_HUMBLE)
-    types: dict = {}
+    types: dict[str, Any] = {}
     for name, text in {**MARINE_ACOUSTIC_MSGS, **(extra_msgs or {})}.items():
         types.update(get_types_from_msg(text, name))
     store.register(types)
     return store
 
 
-def _register_schema(store, name: str, text: str) -> None:
+def _register_schema(store: Any, name: str, text: str) -> None:
     """Register ``name`` and its dependencies from a ROS 2 MCAP schema (ros2msg text with
     ``MSG: pkg/Type`` sections after 80-character ``=`` lines) unless already known."""
     from rosbags.typesys import get_types_from_msg
 
     parts = text.split(_SEPARATOR + "\n")
-    types: dict = {}
+    types: dict[str, Any] = {}
     for i, part in enumerate(parts):
         if i == 0:
             typename, body = name, part
@@ -149,7 +151,7 @@ class RosTopics:
             raise ValueError(f"RosTopics.tilt_sign: must be +1 or -1, got {self.tilt_sign!r}")
 
 
-def _stamp_s(header) -> float:
+def _stamp_s(header: Any) -> float:
     return float(header.stamp.sec) + 1e-9 * float(header.stamp.nanosec)
 
 
@@ -244,7 +246,7 @@ class RosDecoder:
             return TiltAngle(self._time(_stamp_s(msg.header)), self.topics.tilt_sign * float(msg.position[i]))
         return self._sonar(topic, typename, msg)
 
-    def _sonar(self, topic: str, typename: str, msg) -> SonarFrame:
+    def _sonar(self, topic: str, typename: str, msg: Any) -> SonarFrame:
         t = self._time(_stamp_s(msg.header))
         self.frames += 1
         if typename == "sensor_msgs/msg/Image":
@@ -262,7 +264,7 @@ class RosDecoder:
             return SonarFrame(t, grey, self.spec, frame_id=self.frames)
         return self._projected(topic, t, msg)
 
-    def _projected(self, topic: str, t: float, msg) -> SonarFrame:
+    def _projected(self, topic: str, t: float, msg: Any) -> SonarFrame:
         img = msg.image
         n_beams = int(img.beam_count)
         dirs = msg.beam_directions
@@ -324,7 +326,7 @@ class RosDecoder:
 # ------------------------------------------------------------------------------ writing
 
 
-def _header(store, t_s: float, frame_id: str):
+def _header(store: Any, t_s: float, frame_id: str) -> Any:
     Header = store.types["std_msgs/msg/Header"]
     Time = store.types["builtin_interfaces/msg/Time"]
     ns = max(0, round(t_s * 1e9))
@@ -332,8 +334,13 @@ def _header(store, t_s: float, frame_id: str):
 
 
 def export_ros2_bag(
-    messages, out_dir, *, topics: RosTopics | None = None, stamp_offset_s: float = 0.0, sonar_as: str = "projected"
-) -> dict:
+    messages: Iterable[object],
+    out_dir: str | os.PathLike[str],
+    *,
+    topics: RosTopics | None = None,
+    stamp_offset_s: float = 0.0,
+    sonar_as: str = "projected",
+) -> dict[str, int]:
     """Write ``core.types`` messages (SonarFrame, Odometry, TiltAngle; others are skipped) as a
     ROS 2 bag (MCAP storage) in the new directory ``out_dir``, using the rosbags writer.
 

@@ -59,6 +59,7 @@ from typing import NamedTuple
 
 import cv2
 import numpy as np
+import numpy.typing as npt
 
 from core.config import FRONTIER_METHODS, Config, FrontierConfig
 from core.types import FrontierPoints, SonarFrame, SonarSpec
@@ -142,7 +143,7 @@ def _round_half_up(value: float) -> int:
 # --------------------------------------------------------------------------------------------
 
 
-def _check_image(image) -> np.ndarray:
+def _check_image(image: npt.ArrayLike) -> np.ndarray:
     if not isinstance(image, np.ndarray):
         raise ValueError(f"image: expected a numpy array, got {type(image).__name__}")
     if image.dtype != np.uint8:
@@ -163,7 +164,7 @@ def _check_positive(name: str, value: object) -> float:
     return value
 
 
-def _check_grey(name: str, value) -> int:
+def _check_grey(name: str, value: object) -> int:
     if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
         raise ValueError(f"{name}: expected an integer grey level 0..255, got {value!r}")
     if int(value) != value or not 0 <= value <= 255:
@@ -171,7 +172,7 @@ def _check_grey(name: str, value) -> int:
     return int(value)
 
 
-def _check_angles(angles_deg) -> np.ndarray:
+def _check_angles(angles_deg: npt.ArrayLike | None) -> np.ndarray:
     try:
         angles = np.array(angles_deg, dtype=np.float64)
     except (TypeError, ValueError) as exc:
@@ -186,14 +187,14 @@ def _check_angles(angles_deg) -> np.ndarray:
     return angles
 
 
-def _check_cfar(guard_px, train_px, scale, floor) -> tuple[int, int, float, int]:
+def _check_cfar(guard_px: int, train_px: int, scale: float, floor: int) -> tuple[int, int, float, int]:
     for name, value, lo in (("cfar_guard_px", guard_px, 0), ("cfar_train_px", train_px, 1)):
         if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < lo:
             raise ValueError(f"{name}: expected an integer >= {lo}, got {value!r}")
     return int(guard_px), int(train_px), _check_positive("cfar_scale", scale), _check_grey("cfar_floor", floor)
 
 
-def _checked_config(config) -> FrontierConfig:
+def _checked_config(config: object) -> FrontierConfig:
     """A validated, normalised copy of ``config`` (the same rules as ``Config.validate``)."""
     if config is None:
         return FrontierConfig()
@@ -213,7 +214,7 @@ def frontier_reference(
     image: np.ndarray,
     *,
     threshold: int,
-    angles_deg,
+    angles_deg: npt.ArrayLike | None,
     range_max_m: float,
     min_range_m: float = 0.0,
     method: str = "threshold",
@@ -340,7 +341,7 @@ def _smooth(image: np.ndarray, kind: str, kernel_px: int) -> np.ndarray:
     return cv2.GaussianBlur(image, (kernel_px, kernel_px), 0)
 
 
-def _first_threshold(samples: np.ndarray, n_valid: np.ndarray, threshold: int):
+def _first_threshold(samples: np.ndarray, n_valid: np.ndarray, threshold: int) -> tuple[np.ndarray, np.ndarray]:
     """(found, k): for each ray, whether and where the first sample >= threshold lies."""
     hit = samples >= threshold
     k = np.argmax(hit, axis=1)
@@ -351,7 +352,7 @@ def _first_threshold(samples: np.ndarray, n_valid: np.ndarray, threshold: int):
 
 def _first_cfar(
     samples: np.ndarray, n_valid: np.ndarray, *, guard: int, train: int, scale: float, floor: int, soca: bool
-):
+) -> tuple[np.ndarray, np.ndarray]:
     """(found, k) of the first CFAR detection on each ray; windows from cumulative sums."""
     n_rays, length = samples.shape
     k = np.arange(length, dtype=np.int64)[None, :]
@@ -402,7 +403,7 @@ class FrontierExtractor:
         self,
         config: FrontierConfig | None = None,
         *,
-        angles_deg=None,
+        angles_deg: npt.ArrayLike | None = None,
         clip_to_aperture: bool = True,
         cfar_floor: int = CFAR_FLOOR_DEFAULT,
     ) -> None:
@@ -523,7 +524,7 @@ def extract_frontier(
     range_max_m: float,
     config: FrontierConfig | None = None,
     hfov_rad: float | None = None,
-    angles_deg=None,
+    angles_deg: npt.ArrayLike | None = None,
     cfar_floor: int = CFAR_FLOOR_DEFAULT,
     t_s: float = 0.0,
     frame_id: int = 0,

@@ -56,6 +56,7 @@ import math
 import time
 
 import numpy as np
+import numpy.typing as npt
 import open3d as o3d
 import open3d.core as o3c
 
@@ -112,7 +113,7 @@ def _knn_distances(support: np.ndarray, queries: np.ndarray, knn: int) -> np.nda
     return _Index(support).query(queries, knn)[1]
 
 
-def filter_full(points_m, *, k: int, alpha: float, depth_min_z_m: float | None = None) -> np.ndarray:
+def filter_full(points_m: npt.ArrayLike, *, k: int, alpha: float, depth_min_z_m: float | None = None) -> np.ndarray:
     """Reference (non-incremental) filter with open3d: the kept mask (N,) bool of eq. 11, and of
     eq. 12 too when ``depth_min_z_m`` is given.
 
@@ -444,7 +445,7 @@ class OutlierFilter:
         return out
 
     @staticmethod
-    def _distances_to_d(dist: np.ndarray, k: int, radius: float):
+    def _distances_to_d(dist: np.ndarray, k: int, radius: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Mean k-NN distance (eq. 10) from sorted distances including the query itself, with an
         exactness flag (k-th distance within ``radius``); beyond it, missing neighbours count at
         ``max(radius, farthest found)`` (an estimate for sparse points)."""

@@ -44,9 +44,12 @@ from __future__ import annotations
 
 import itertools
 import math
+from collections.abc import Iterable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 import open3d as o3d
 from scipy.optimize import least_squares
 from scipy.sparse import coo_matrix
@@ -114,7 +117,7 @@ class StructureFit:
 # ---------------------------------------------------------------------- circle fits
 
 
-def _check_xy(xy, name: str = "xy") -> np.ndarray:
+def _check_xy(xy: npt.ArrayLike, name: str = "xy") -> np.ndarray:
     arr = np.asarray(xy, dtype=np.float64)
     if arr.ndim != 2 or arr.shape[1] != 2:
         raise ValueError(f"{name}: expected shape (N, 2), got {arr.shape}")
@@ -179,7 +182,7 @@ def _geometric(
     return np.array([x[0] + ref[0], x[1] + ref[1]]), float(abs(x[2]))
 
 
-def fit_circle(xy, *, loss: str = "linear", f_scale_m: float = 0.05) -> tuple[np.ndarray, float]:
+def fit_circle(xy: npt.ArrayLike, *, loss: str = "linear", f_scale_m: float = 0.05) -> tuple[np.ndarray, float]:
     """Circle through planar points ``xy`` (N, 2) [m], N >= 3: Taubin's algebraic fit refined by
     geometric least squares. Returns ``(center (2,), radius)``. ``loss`` is a
     ``scipy.optimize.least_squares`` loss ("linear" = plain least squares; "soft_l1" or "huber"
@@ -194,7 +197,7 @@ def fit_circle(xy, *, loss: str = "linear", f_scale_m: float = 0.05) -> tuple[np
     return _geometric(pts, init[0], init[1], loss=loss, f_scale=f_scale_m)
 
 
-def _circumcircles(a: np.ndarray, b: np.ndarray, c: np.ndarray):
+def _circumcircles(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Circles through point triples (vectorised): centres (n, 2), radii (n,), NaN if collinear."""
     ax, ay, bx, by, cx, cy = a[:, 0], a[:, 1], b[:, 0], b[:, 1], c[:, 0], c[:, 1]
     d = 2.0 * (ax * (by - cy) + bx * (cy - ay) + cx * (ay - by))
@@ -218,13 +221,13 @@ def _arc_deg(xy: np.ndarray, center: np.ndarray) -> float:
 
 
 def fit_circle_ransac(
-    xy,
+    xy: npt.ArrayLike,
     *,
     inlier_tol_m: float = 0.08,
-    radius_range_m=(0.2, 3.0),
+    radius_range_m: tuple[float, float] = (0.2, 3.0),
     iterations: int = 400,
     seed: int | np.random.Generator = 0,
-):
+) -> tuple[np.ndarray, float, np.ndarray] | None:
     """Robust circle in planar points ``xy`` (N, 2) [m]: RANSAC on three-point circles (MSAC score,
     radius within ``radius_range_m``), then Taubin and geometric least-squares refits of the
     consensus set. Returns ``(center (2,), radius, inlier mask (N,))`` or None when no circle in
@@ -276,7 +279,7 @@ def fit_circle_ransac(
 # ---------------------------------------------------------------------- cylinders
 
 
-def _positive(name: str, value) -> float:
+def _positive(name: str, value: float) -> float:
     try:
         v = float(value)
     except (TypeError, ValueError):
@@ -286,7 +289,7 @@ def _positive(name: str, value) -> float:
     return v
 
 
-def _check_range(radius_range_m) -> tuple[float, float]:
+def _check_range(radius_range_m: tuple[float, float]) -> tuple[float, float]:
     try:
         lo, hi = (float(v) for v in radius_range_m)
     except (TypeError, ValueError):
@@ -296,7 +299,7 @@ def _check_range(radius_range_m) -> tuple[float, float]:
     return lo, hi
 
 
-def _count(name: str, value, lo: int) -> int:
+def _count(name: str, value: float, lo: int) -> int:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < lo:
         raise ValueError(f"{name}: must be an integer >= {lo}, got {value!r}")
     return int(value)
@@ -321,7 +324,7 @@ def _slice_circles(
     min_arc: float,
     max_inside: float,
     iterations: int,
-    rng,
+    rng: np.random.Generator,
 ) -> list[SliceCircle]:
     xy0 = np.column_stack([points[:, 0], points[:, 1], np.zeros(len(points))])
     labels = np.asarray(
@@ -424,7 +427,7 @@ def _merge(
     return out
 
 
-def order_along_line(structures) -> list[Structure]:
+def order_along_line(structures: Iterable[Structure]) -> list[Structure]:
     """The structures sorted along the first principal axis of their centres (plan view); the
     axis points towards +x (or +y when it is perpendicular to x), so the order is deterministic."""
     items = list(structures)
@@ -439,7 +442,7 @@ def order_along_line(structures) -> list[Structure]:
     return [items[i] for i in order]
 
 
-def spacings(structures) -> list[float]:
+def spacings(structures: Iterable[Structure]) -> list[float]:
     """Centre-to-centre distances [m] (plan view) between neighbours along the principal line."""
     ordered = order_along_line(structures)
     return [
@@ -449,11 +452,11 @@ def spacings(structures) -> list[float]:
 
 
 def fit_vertical_cylinders(
-    points_m,
+    points_m: npt.ArrayLike,
     *,
     slice_m: float = 0.5,
     min_points: int = 20,
-    radius_range_m=(0.2, 3.0),
+    radius_range_m: tuple[float, float] = (0.2, 3.0),
     seed: int = 0,
     cluster_eps_m: float = 0.3,
     inlier_tol_m: float = 0.08,
@@ -521,7 +524,7 @@ def fit_vertical_cylinders(
     return order_along_line(structures)
 
 
-def measure_structures(points_m, **options) -> StructureFit:
+def measure_structures(points_m: npt.ArrayLike, **options: Any) -> StructureFit:
     """:func:`fit_vertical_cylinders` and :func:`spacings` in one result (Table 2's rows)."""
     found = fit_vertical_cylinders(points_m, **options)
     return StructureFit(structures=tuple(found), spacings_m=tuple(spacings(found)))

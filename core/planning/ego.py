@@ -68,10 +68,12 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import TypeAlias
+from typing import Any, TypeAlias
 
 import numpy as np
+import numpy.typing as npt
 
 from core.config import PlannerConfig
 from core.planning import bspline
@@ -112,7 +114,7 @@ class PlanResult:
     guides_m: tuple = ()
 
 
-def _vec(name: str, value) -> np.ndarray:
+def _vec(name: str, value: npt.ArrayLike) -> np.ndarray:
     """A finite 3-vector as a writable float64 array, or a ValueError naming ``name``."""
     return np.array(as_array(name, value, (3,)))
 
@@ -122,7 +124,9 @@ def _clip_norm(v: np.ndarray, limit: float) -> np.ndarray:
     return v * (limit / n) if n > limit else v
 
 
-def trapezoid_profile(distance_m: float, v_start_m_s: float, v_max_m_s: float, a_max_m_s2: float):
+def trapezoid_profile(
+    distance_m: float, v_start_m_s: float, v_max_m_s: float, a_max_m_s2: float
+) -> tuple[float, Callable[[npt.ArrayLike], np.ndarray]]:
     """A 1-D speed profile along a path of ``distance_m``: from ``v_start`` (clipped to
     [0, v_max] and to what can still stop in the distance) up to at most ``v_max`` and down to rest
     at the end, with smooth-step speed ramps (``v = v0 + (v1 - v0)(3x^2 - 2x^3)``, peak
@@ -159,7 +163,7 @@ def trapezoid_profile(distance_m: float, v_start_m_s: float, v_max_m_s: float, a
 
 
 def lbfgs(
-    fun,
+    fun: Callable[[np.ndarray], tuple[float, np.ndarray]],
     x0: np.ndarray,
     *,
     max_iterations: int,
@@ -167,7 +171,7 @@ def lbfgs(
     first_step: float = 0.1,
     gtol: float = 1e-7,
     ftol: float = 1e-10,
-    inverse_hessian0=None,
+    inverse_hessian0: Callable[[np.ndarray], np.ndarray] | None = None,
 ) -> tuple[np.ndarray, int, int]:
     """Minimise ``fun(x) -> (f, grad)`` from ``x0`` with limited-memory BFGS (Nocedal & Wright,
     Numerical Optimization, Algorithm 7.4/7.5: the two-loop recursion) and a backtracking Armijo
@@ -279,10 +283,10 @@ class EgoPlanner:
     def plan(
         self,
         *,
-        start_m,
-        goal_m,
-        start_velocity_m_s=(0.0, 0.0, 0.0),
-        start_acceleration_m_s2=(0.0, 0.0, 0.0),
+        start_m: npt.ArrayLike,
+        goal_m: npt.ArrayLike,
+        start_velocity_m_s: npt.ArrayLike = (0.0, 0.0, 0.0),
+        start_acceleration_m_s2: npt.ArrayLike = (0.0, 0.0, 0.0),
         t0_s: float = 0.0,
         yaw0_rad: float = 0.0,
     ) -> PlanResult:
@@ -330,7 +334,7 @@ class EgoPlanner:
             "escalation": 1.0,
         }
 
-        def done(ok: bool, traj, reason: str = "") -> PlanResult:
+        def done(ok: bool, traj: Trajectory | None, reason: str = "") -> PlanResult:
             return PlanResult(ok, traj, reason, 1e3 * (time.perf_counter() - t_start), stats, tuple(self._guides))
 
         blocked = occ.inflated(np.stack([start, goal]))
@@ -364,10 +368,10 @@ class EgoPlanner:
     def straight(
         self,
         *,
-        start_m,
-        goal_m,
-        start_velocity_m_s=(0.0, 0.0, 0.0),
-        start_acceleration_m_s2=(0.0, 0.0, 0.0),
+        start_m: npt.ArrayLike,
+        goal_m: npt.ArrayLike,
+        start_velocity_m_s: npt.ArrayLike = (0.0, 0.0, 0.0),
+        start_acceleration_m_s2: npt.ArrayLike = (0.0, 0.0, 0.0),
         t0_s: float = 0.0,
         yaw0_rad: float = 0.0,
     ) -> Trajectory:
@@ -438,7 +442,9 @@ class EgoPlanner:
         stats["time_ratio"] = ratio
         return q, dt, ""
 
-    def _rebound_loop(self, q, dt, pairs, stats, *, escalation0: float = 1.0):
+    def _rebound_loop(
+        self, q: np.ndarray, dt: float, pairs: _Pairs, stats: dict[str, Any], *, escalation0: float = 1.0
+    ) -> tuple[np.ndarray | None, str]:
         cfg = self.config
         for round_in_loop in range(cfg.max_rebounds + 1):
             pts, seg, bad = self._check(q)
@@ -492,7 +498,16 @@ class EgoPlanner:
             self._guides.append(np.array(guide.path_m))
         return guide
 
-    def _add_pairs(self, q, a_pt, b_pt, seg_a, seg_b, pairs, stats) -> tuple[int, str]:
+    def _add_pairs(
+        self,
+        q: np.ndarray,
+        a_pt: np.ndarray,
+        b_pt: np.ndarray,
+        seg_a: np.ndarray,
+        seg_b: np.ndarray,
+        pairs: _Pairs,
+        stats: dict[str, Any],
+    ) -> tuple[int, str]:
         occ = self.occupancy
         guide = self._guide(a_pt, b_pt, stats)
         if not guide.ok:
@@ -546,14 +561,14 @@ class EgoPlanner:
         stats["pairs"] += int(js.size)
         return int(js.size), ""
 
-    def goal_clear(self, points_m) -> np.ndarray:
+    def goal_clear(self, points_m: npt.ArrayLike) -> np.ndarray:
         """(N,) bool: the cube of half-edge half a cell around each point is free. A goal must be
         this clear: the curve's last samples (within a quarter cell of it) then pass their own
         margin checks (see :meth:`curve_blocked`)."""
         pts = np.asarray(points_m, dtype=np.float64).reshape(-1, 3)
         return ~self.blocked_samples(pts, GOAL_MARGIN_CELLS * self.occupancy.resolution_m)
 
-    def blocked_samples(self, pts: np.ndarray, margin_m) -> np.ndarray:
+    def blocked_samples(self, pts: np.ndarray, margin_m: npt.ArrayLike) -> np.ndarray:
         """(S,) bool: the cube of half-edge ``margin_m`` (scalar or (S,)) around each sample
         touches an inflated cell (or leaves the map). A margin of at most half a cell makes its 8
         corners enough: such a cube meets only the cells its corners lie in."""
@@ -575,7 +590,7 @@ class EgoPlanner:
         blocked: np.ndarray = bad
         return blocked
 
-    def _check(self, q, *, from_knots: float = 0.0):
+    def _check(self, q: np.ndarray, *, from_knots: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         pts, seg, u_knots, margin = self._dense(q)
         margin[0] = margin[-1] = 0.0
         bad = self.blocked_samples(pts, margin)
@@ -629,7 +644,7 @@ class EgoPlanner:
             self._weights_cache[n] = w
         return w
 
-    def _limit_ratio(self, q, dt) -> float:
+    def _limit_ratio(self, q: np.ndarray, dt: float) -> float:
         """max(1, max speed / max_vel, sqrt(max |acc| / max_acc)) of the curve. The acceleration
         is piecewise linear: its maximum norm is at a knot, exactly ``max |A_i|``. The squared
         speed is a quartic per segment, evaluated from its coefficients at 64 points per segment
@@ -652,7 +667,16 @@ class EgoPlanner:
         speed = math.sqrt(max(float(speed2.max()), 0.0))
         return max(1.0, speed / (cfg.max_vel_m_s * (1.0 - SPEED_MARGIN)), math.sqrt(float(acc) / cfg.max_acc_m_s2))
 
-    def _optimise(self, q, dt, pairs, stats, *, escalation: float = 1.0, refine: bool = False):
+    def _optimise(
+        self,
+        q: np.ndarray,
+        dt: float,
+        pairs: _Pairs,
+        stats: dict[str, Any],
+        *,
+        escalation: float = 1.0,
+        refine: bool = False,
+    ) -> np.ndarray:
         cfg = self.config
         t0 = time.perf_counter()
         m = q.shape[0]

@@ -37,6 +37,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import numpy.typing as npt
 
 from core.config import PlannerConfig
 
@@ -60,13 +61,13 @@ def _grow(blocks: np.ndarray) -> np.ndarray:
     return out
 
 
-def _upsample(blocks: np.ndarray, b: int, shape) -> np.ndarray:
+def _upsample(blocks: np.ndarray, b: int, shape: tuple[int, ...]) -> np.ndarray:
     """Block mask -> cell mask of ``shape`` (each block is ``b`` cells a side)."""
     full = np.repeat(np.repeat(np.repeat(blocks, b, axis=0), b, axis=1), b, axis=2)
     return full[: shape[0], : shape[1], : shape[2]]
 
 
-def _points(name: str, points) -> np.ndarray:
+def _points(name: str, points: npt.ArrayLike) -> np.ndarray:
     p = np.asarray(points, dtype=np.float64)
     if p.ndim == 1 and p.shape == (3,):
         p = p[None, :]
@@ -135,13 +136,13 @@ class Occupancy:
         self._cls_pad[r:-r, r:-r, r:-r] = self._band_classes[None, None, :]
         self.version += 1
 
-    def rebuild(self, points_m) -> int:
+    def rebuild(self, points_m: npt.ArrayLike) -> int:
         """Start again from a whole cloud's points (N, 3); returns the occupied cell count."""
         self.clear()
         self.add(points_m)
         return self.occupied_count
 
-    def add(self, points_m) -> int:
+    def add(self, points_m: npt.ArrayLike) -> int:
         """Add points (N, 3) [m] in W (a cloud delta); returns how many cells became occupied.
         Points outside the map are counted in ``dropped_points`` and otherwise ignored."""
         flat = self._cells(_points("points_m", points_m))
@@ -156,7 +157,7 @@ class Occupancy:
         self.version += 1
         return int(new.size)
 
-    def sync(self, points_m) -> tuple[int, int]:
+    def sync(self, points_m: npt.ArrayLike) -> tuple[int, int]:
         """Make the grid exactly what :meth:`rebuild` of these points (N, 3) [m] would make, but
         touch only what changed: returns ``(added, removed)`` occupied-cell counts.
 
@@ -246,24 +247,24 @@ class Occupancy:
     def occupied_count(self) -> int:
         return int(np.count_nonzero(self._occ))
 
-    def cell_index(self, points_m) -> np.ndarray:
+    def cell_index(self, points_m: npt.ArrayLike) -> np.ndarray:
         """Cell indices (N, 3) int64 of points (N, 3); outside the map they fall outside
         ``[0, shape)``."""
         p = _points("points_m", points_m)
         out: np.ndarray = np.floor((p - self.origin_m) / self.resolution_m).astype(np.int64)
         return out
 
-    def cell_centre(self, index) -> np.ndarray:
+    def cell_centre(self, index: npt.ArrayLike) -> np.ndarray:
         """World centres (N, 3) of cell indices (N, 3)."""
         return self.origin_m + (np.asarray(index, dtype=np.float64) + 0.5) * self.resolution_m
 
-    def contains(self, points_m) -> np.ndarray:
+    def contains(self, points_m: npt.ArrayLike) -> np.ndarray:
         """(N,) bool: the points lie inside the map's box."""
         p = _points("points_m", points_m)
         out: np.ndarray = np.all((p >= self.origin_m) & (p < self.upper_m), axis=1)
         return out
 
-    def inflated(self, points_m) -> np.ndarray:
+    def inflated(self, points_m: npt.ArrayLike) -> np.ndarray:
         """(N,) bool: the points lie in an inflated cell (or outside the map): places the planned
         trajectory must not go."""
         idx = self.cell_index(points_m)
@@ -274,7 +275,7 @@ class Occupancy:
             out[inside] = self._cls_pad.reshape(-1)[flat] == BLOCKED
         return out
 
-    def classes(self, points_m) -> np.ndarray:
+    def classes(self, points_m: npt.ArrayLike) -> np.ndarray:
         """(N,) uint8: each point's cell class, ``FREE``, ``NEAR`` or ``BLOCKED`` (outside the map
         is blocked)."""
         idx = self.cell_index(points_m)
@@ -285,7 +286,7 @@ class Occupancy:
             out[inside] = self._cls_pad.reshape(-1)[flat]
         return out
 
-    def occupied(self, points_m) -> np.ndarray:
+    def occupied(self, points_m: npt.ArrayLike) -> np.ndarray:
         """(N,) bool: the points lie in a cell holding a cloud point (or outside the map)."""
         idx = self.cell_index(points_m)
         inside = np.all((idx >= 0) & (idx < np.asarray(self.shape)), axis=1)
@@ -294,7 +295,9 @@ class Occupancy:
             out[inside] = self._occ[tuple(idx[inside].T)]
         return out
 
-    def first_hit(self, starts_m, ends_m, *, step_m: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+    def first_hit(
+        self, starts_m: npt.ArrayLike, ends_m: npt.ArrayLike, *, step_m: float | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
         """The nearest inflated point along each segment start -> end, for N segments at once.
 
         Returns ``(hit (N,) bool, distance_m (N,))``: the distance from the start of the first
@@ -323,12 +326,14 @@ class Occupancy:
         dist = np.where(hit, s[np.arange(n), first], np.inf)
         return hit, dist
 
-    def segment_free(self, starts_m, ends_m) -> np.ndarray:
+    def segment_free(self, starts_m: npt.ArrayLike, ends_m: npt.ArrayLike) -> np.ndarray:
         """(N,) bool: the whole segment is free (sampled every quarter cell)."""
         hit, _ = self.first_hit(starts_m, ends_m)
         return ~hit
 
-    def nearest_free(self, point_m, *, max_radius_m: float, clear_of_near: bool = False) -> np.ndarray | None:
+    def nearest_free(
+        self, point_m: npt.ArrayLike, *, max_radius_m: float, clear_of_near: bool = False
+    ) -> np.ndarray | None:
         """The centre of the free cell nearest to ``point_m`` (by cell-centre distance) within
         ``max_radius_m``, or None. With ``clear_of_near`` the cell must also lie outside the near
         shell (at least ``astar_near_margin_m`` from the inflation)."""
@@ -367,7 +372,7 @@ class Occupancy:
         out: np.ndarray = self._cls_pad.reshape(-1) == BLOCKED
         return out
 
-    def flat_index(self, points_m) -> np.ndarray:
+    def flat_index(self, points_m: npt.ArrayLike) -> np.ndarray:
         """Flat indices (N,) into :meth:`blocked_flat` of points inside the map."""
         idx = self.cell_index(points_m)
         if not np.all((idx >= 0) & (idx < np.asarray(self.shape))):
@@ -375,7 +380,7 @@ class Occupancy:
         out: np.ndarray = (idx + self.pad) @ np.asarray(self.strides)
         return out
 
-    def flat_to_world(self, flat) -> np.ndarray:
+    def flat_to_world(self, flat: npt.ArrayLike) -> np.ndarray:
         """World cell centres (N, 3) of flat padded indices."""
         f = np.asarray(flat, dtype=np.int64)
         i, rem = np.divmod(f, self.strides[0])

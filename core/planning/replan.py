@@ -62,6 +62,7 @@ import math
 import time
 
 import numpy as np
+import numpy.typing as npt
 
 from core.config import PlannerConfig
 from core.planning import bspline
@@ -101,7 +102,7 @@ TRANSITIONS: dict[PlannerMode, frozenset[PlannerMode]] = {
 """The planner's allowed state changes (see the module docstring)."""
 
 
-def _vec(name: str, value) -> np.ndarray:
+def _vec(name: str, value: npt.ArrayLike) -> np.ndarray:
     """A finite 3-vector as a writable float64 array, or a ValueError naming ``name``."""
     return np.array(as_array(name, value, (3,)))
 
@@ -169,11 +170,11 @@ class Planner:
         self,
         t_s: float,
         *,
-        position_m,
-        velocity_m_s,
+        position_m: npt.ArrayLike,
+        velocity_m_s: npt.ArrayLike,
         yaw_rad: float | None = None,
         cloud: Cloud | None = None,
-        waypoints_m=None,
+        waypoints_m: npt.ArrayLike | None = None,
     ) -> PlannerOutput:
         """One planning step at ``t_s`` [s]: ``position_m`` (3,) and ``velocity_m_s`` (3,) in W
         (from odometry), optional ``yaw_rad``, the cloud *delta* since
@@ -269,7 +270,7 @@ class Planner:
         if self._mode not in (_IDLE, _DONE):
             self._enter(_HOLDING if hold else _TRACKING)
 
-    def _check_waypoints(self, waypoints_m) -> np.ndarray:
+    def _check_waypoints(self, waypoints_m: npt.ArrayLike | None) -> np.ndarray:
         try:
             wps = np.array(waypoints_m, dtype=np.float64)
         except (TypeError, ValueError) as exc:
@@ -298,7 +299,7 @@ class Planner:
         tau = min(max(t - traj.t0_s, 0.0), traj.duration_s)
         return bool(self.ego.curve_blocked(np.asarray(traj.control_points_m), from_knots=tau / traj.dt_s).any())
 
-    def _start_state(self, t: float, pos: np.ndarray, vel: np.ndarray):
+    def _start_state(self, t: float, pos: np.ndarray, vel: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         cur = self._trajectory
         if cur is not None:
             p_ref, v_ref, _ = cur.sample(t)
@@ -336,7 +337,9 @@ class Planner:
                 return None, f"waypoint {self._index} {b.round(2).tolist()} lies inside an inflated obstacle"
         return goal, ""
 
-    def _replan(self, t: float, pos, vel, yaw_now: float, *, collision: bool, events: list) -> None:
+    def _replan(
+        self, t: float, pos: np.ndarray, vel: np.ndarray, yaw_now: float, *, collision: bool, events: list[PlannerEvent]
+    ) -> None:
         self._last_attempt_s = t
         self._replan_requested = False
         t0 = time.perf_counter()
@@ -386,12 +389,14 @@ class Planner:
         if not keep:
             self._set_hold(t, pos, yaw_now, reason, events)
 
-    def _backoff_allowed(self, p0) -> bool:
+    def _backoff_allowed(self, p0: np.ndarray) -> bool:
         """A failed plan from a start in the near shell (just outside the inflation, where the
         curve's fixed first control points leave it no room to turn) backs off first."""
         return bool(self.occupancy.classes(p0[None])[0] == NEAR)
 
-    def _escape(self, t: float, p0, v0, a0, yaw_now: float, *, back_off: bool = False) -> tuple[Trajectory | None, str]:
+    def _escape(
+        self, t: float, p0: np.ndarray, v0: np.ndarray, a0: np.ndarray, yaw_now: float, *, back_off: bool = False
+    ) -> tuple[Trajectory | None, str]:
         """A short straight move: out of the inflation to the nearest free cell, or (``back_off``)
         from the near shell to the nearest cell clear of it, never through an inflated cell."""
         occ = self.occupancy
@@ -410,7 +415,9 @@ class Planner:
             return None, "the escape from the inflation would cross an occupied cell"
         return traj, ""
 
-    def _set_hold(self, t: float, pos, yaw: float, reason: str, events: list, *, announce: bool = True) -> None:
+    def _set_hold(
+        self, t: float, pos: np.ndarray, yaw: float, reason: str, events: list[PlannerEvent], *, announce: bool = True
+    ) -> None:
         cur = self._trajectory
         if cur is not None and cur.is_hold:
             if cur.hold_reason == reason:
@@ -424,7 +431,7 @@ class Planner:
         if announce:
             events.append(PlannerEvent(t, "hold", reason))
 
-    def _output(self, t: float, events: list) -> PlannerOutput:
+    def _output(self, t: float, events: list[PlannerEvent]) -> PlannerOutput:
         traj = self._trajectory
         assert traj is not None  # every step sets one before its output
         n = 0 if self._waypoints is None else int(self._waypoints.shape[0])
