@@ -349,7 +349,9 @@ class NativeRti:
         if rc != 0:
             raise CodegenError(f"ts_rti_set_constant failed ({rc})")
 
-    def step(self, *, xbar, ubar, x0, q, r):
+    def step(
+        self, *, xbar: np.ndarray, ubar: np.ndarray, x0: np.ndarray, q: np.ndarray, r: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, int, int, np.ndarray]:
         """One RTI step; returns (xs (N+1, nx), us (N, nu), status, iterations, residuals (4,)).
         ``status`` is 0 on success; :data:`HPIPM_STATUS` names the others."""
         n, nx, nu = self.N, self.nx, self.nu
@@ -375,7 +377,7 @@ class NativeRti:
         )
         return self._xs.copy(), self._us.copy(), int(status), int(self._info[1]), self._info[2:6].copy()
 
-    def __del__(self):
+    def __del__(self) -> None:
         handle, lib = getattr(self, "_handle", None), getattr(self, "_lib", None)
         if handle and lib is not None:
             lib.ts_rti_free(handle)

@@ -426,7 +426,9 @@ class _NativeBackend:
         )
         self.name = f"hpipm (compiled C, mode {mode})"
 
-    def solve(self, *, xbar, ubar, x0, q, r):
+    def solve(
+        self, *, xbar: np.ndarray, ubar: np.ndarray, x0: np.ndarray, q: np.ndarray, r: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, str, int]:
         xs, us, status, iters, _ = self.rti.step(xbar=xbar, ubar=ubar, x0=x0, q=q, r=r)
         return xs, us, HPIPM_STATUS.get(status, f"status {status}"), iters
 
@@ -517,7 +519,9 @@ class _ConicBackend:
         self.lam_a = np.zeros(self.na)
         self.name = f"{mpc.qp_solver} (CasADi conic, {compiled} linearisation)"
 
-    def solve(self, *, xbar, ubar, x0, q, r):
+    def solve(
+        self, *, xbar: np.ndarray, ubar: np.ndarray, x0: np.ndarray, q: np.ndarray, r: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, str, int]:
         n, nx, nu, ng = self.n, NX, NU, self.ng
         xk = xbar[:n].copy()
         xk[0] = x0

@@ -80,7 +80,7 @@ THRUSTER_K = np.diag([-1.0, 1.0, -1.0, 1.0, 1.0, 1.0]) @ _K_PRINTED
 THRUSTER_K.setflags(write=False)
 
 
-def _skew(v):
+def _skew(v: ca.SX) -> ca.SX:
     return ca.vertcat(
         ca.horzcat(0, -v[2], v[1]),
         ca.horzcat(v[2], 0, -v[0]),
@@ -119,7 +119,7 @@ def _coriolis(mat: np.ndarray, nu: ca.SX) -> ca.SX:
     return c
 
 
-def _rotation(phi, theta, psi):
+def _rotation(phi: ca.SX, theta: ca.SX, psi: ca.SX) -> ca.SX:
     """Eq. 14: R = R_z(psi) R_y(theta) R_x(phi), body to world."""
     cf, sf = ca.cos(phi), ca.sin(phi)
     ct, st = ca.cos(theta), ca.sin(theta)
@@ -131,7 +131,7 @@ def _rotation(phi, theta, psi):
     )
 
 
-def _euler_rates(phi, theta):
+def _euler_rates(phi: ca.SX, theta: ca.SX) -> ca.SX:
     """Eq. 15: T(phi, theta), body rates to Euler-angle rates."""
     cf, sf = ca.cos(phi), ca.sin(phi)
     ct, tt = ca.cos(theta), ca.tan(theta)

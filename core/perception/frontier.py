@@ -362,7 +362,7 @@ def _first_cfar(
     csum = np.zeros((n_rays, length + 1), dtype=np.int64)
     np.cumsum(vals, axis=1, out=csum[:, 1:])
 
-    def window(lo, hi):
+    def window(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         lo = np.clip(lo, 0, n)
         hi = np.clip(hi, 0, n)
         total = np.take_along_axis(csum, hi, axis=1) - np.take_along_axis(csum, lo, axis=1)

@@ -157,10 +157,11 @@ def _geometric(
     ref = xy.mean(axis=0)  # solve in coordinates centred on the data (conditioning)
     p = xy - ref
 
-    def residual(x):
-        return np.hypot(p[:, 0] - x[0], p[:, 1] - x[1]) - x[2]
+    def residual(x: np.ndarray) -> np.ndarray:
+        res: np.ndarray = np.hypot(p[:, 0] - x[0], p[:, 1] - x[1]) - x[2]
+        return res
 
-    def jacobian(x):
+    def jacobian(x: np.ndarray) -> np.ndarray:
         dx, dy = p[:, 0] - x[0], p[:, 1] - x[1]
         dist = np.maximum(np.hypot(dx, dy), 1e-12)
         return np.column_stack([-dx / dist, -dy / dist, -np.ones(len(p))])

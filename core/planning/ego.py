@@ -77,7 +77,7 @@ import numpy.typing as npt
 
 from core.config import PlannerConfig
 from core.planning import bspline
-from core.planning.astar import astar
+from core.planning.astar import AStarResult, astar
 from core.planning.occupancy import Occupancy
 from core.types import Trajectory, as_array
 
@@ -145,11 +145,11 @@ def trapezoid_profile(
     t2 = max(d - d1 - d3, 0.0) / vc if vc > 0 else 0.0
     total = t1 + t2 + t3
 
-    def ramp_distance(x, v0, v1, duration):
+    def ramp_distance(x: np.ndarray, v0: float, v1: float, duration: float) -> np.ndarray:
         # integral of v0 + (v1 - v0)(3x^2 - 2x^3) over [0, x] times the duration
         return duration * (v0 * x + (v1 - v0) * (x**3 - 0.5 * x**4))
 
-    def s_of_t(t):
+    def s_of_t(t: npt.ArrayLike) -> np.ndarray:
         t = np.clip(np.asarray(t, dtype=np.float64), 0.0, total)
         x1 = np.clip(t / t1, 0.0, 1.0) if t1 > 0 else np.ones_like(t)
         s1 = ramp_distance(x1, vs, vc, t1)
@@ -345,8 +345,10 @@ class EgoPlanner:
         if not self.goal_clear(goal[None])[0]:
             return done(False, None, f"goal lies within {GOAL_MARGIN_CELLS:g} cell of an inflated cell")
         if float(np.linalg.norm(goal - start)) < 1e-6 and float(np.linalg.norm(v0)) < 1e-6:
-            q = np.repeat(goal[None, :], 4, axis=0)
-            return done(True, Trajectory(q, 1.0, t0_s, yaw0_rad=yaw0_rad, yaw_min_speed_m_s=cfg.yaw_min_speed_m_s))
+            at_goal = np.repeat(goal[None, :], 4, axis=0)
+            return done(
+                True, Trajectory(at_goal, 1.0, t0_s, yaw0_rad=yaw0_rad, yaw_min_speed_m_s=cfg.yaw_min_speed_m_s)
+            )
 
         path = np.stack([start, goal])
         q, dt, reason = self._solve(path, start, v0, a0, goal, stats)
@@ -362,6 +364,7 @@ class EgoPlanner:
                 return done(False, None, f"{reason}; from the A* path: {reason2}")
         elif q is None:
             return done(False, None, f"{reason}; plan time budget of {cfg.plan_time_budget_ms:g} ms exhausted")
+        assert dt is not None  # _solve gives dt with q
         traj = Trajectory(q, dt, t0_s, yaw0_rad=yaw0_rad, yaw_min_speed_m_s=cfg.yaw_min_speed_m_s)
         return done(True, traj)
 
@@ -390,7 +393,9 @@ class EgoPlanner:
 
     # -- the method ----------------------------------------------------------------------------
 
-    def _initial(self, path, start, v0, a0, goal):
+    def _initial(
+        self, path: np.ndarray, start: np.ndarray, v0: np.ndarray, a0: np.ndarray, goal: np.ndarray
+    ) -> tuple[np.ndarray, float]:
         cfg = self.config
         vmax, amax = PROFILE_FRACTION * cfg.max_vel_m_s, PROFILE_FRACTION * cfg.max_acc_m_s2
         seg = np.linalg.norm(np.diff(path, axis=0), axis=1)
@@ -406,13 +411,21 @@ class EgoPlanner:
         q[-3:] = goal
         return q, dt
 
-    def _solve(self, path, start, v0, a0, goal, stats):
+    def _solve(
+        self,
+        path: np.ndarray,
+        start: np.ndarray,
+        v0: np.ndarray,
+        a0: np.ndarray,
+        goal: np.ndarray,
+        stats: dict[str, Any],
+    ) -> tuple[np.ndarray, float, str] | tuple[None, None, str]:
         """Initial trajectory along ``path``, then pairs / optimisation / rebound / time
         reallocation. Returns (control points, dt, "") or (None, None, reason)."""
         cfg = self.config
-        q, dt = self._initial(path, start, v0, a0, goal)
+        q0, dt = self._initial(path, start, v0, a0, goal)
         pairs: _Pairs = ([], [], [])  # control point index, p, v
-        q, reason = self._rebound_loop(q, dt, pairs, stats)
+        q, reason = self._rebound_loop(q0, dt, pairs, stats)
         if q is None:
             return None, None, reason
         moving = bool(np.any(v0 != 0.0) or np.any(a0 != 0.0))
@@ -472,7 +485,7 @@ class EgoPlanner:
             q = self._optimise(q, dt, pairs, stats, escalation=stats["escalation"])
         return None, f"collisions left after {stats['rounds']} optimisation rounds"
 
-    def _guide(self, a_pt, b_pt, stats):
+    def _guide(self, a_pt: np.ndarray, b_pt: np.ndarray, stats: dict[str, Any]) -> AStarResult:
         """A* from a_pt to b_pt with the near-shell cost (paths that keep clear of slots too
         narrow for a smooth curve); if that ran out of budget or found nothing, once more with
         three times the heuristic weight (greedier: a long detour through clutter needs many
@@ -597,7 +610,7 @@ class EgoPlanner:
         bad[u_knots < from_knots - 1e-9] = False
         return pts, seg, bad
 
-    def _dense(self, q):
+    def _dense(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Samples at most half a cell apart: points (S, 3), segment (S,), local time in knots
         (S,), margin (S,) [m] (half the bound on the path to the next or previous sample)."""
         m = q.shape[0]
@@ -695,7 +708,7 @@ class EgoPlanner:
         free = slice(3, m - 3)
         counts_shape = (m, 3)
 
-        def cost(x):
+        def cost(x: np.ndarray) -> tuple[float, np.ndarray]:
             qq = base.copy()
             qq[free] = x.reshape(-1, 3)
             g = np.zeros(counts_shape)
@@ -739,8 +752,9 @@ class EgoPlanner:
             return q.copy()
         pinv = self._smoothness_inverse(m, ks, PRECONDITION_SHIFT * kc / sf**2)
 
-        def h0(vec):
-            return (pinv @ vec.reshape(-1, 3)).ravel()
+        def h0(vec: np.ndarray) -> np.ndarray:
+            out: np.ndarray = (pinv @ vec.reshape(-1, 3)).ravel()
+            return out
 
         x, nit, _ = lbfgs(
             cost,
