@@ -158,7 +158,9 @@ def build_shared_library(
     return target
 
 
-def compile_function(fn: ca.Function, *, check_inputs: list | None = None, rtol: float = 1e-9) -> ca.Function:
+def compile_function(
+    fn: ca.Function, *, check_inputs: list[np.ndarray] | None = None, rtol: float = 1e-9
+) -> ca.Function:
     """``fn`` compiled to C and loaded with ``casadi.external`` (same name, inputs, outputs).
 
     ``check_inputs`` (one numeric value per input; zeros when None) is evaluated by both and the
@@ -384,14 +386,14 @@ class NativeRti:
             self._handle = None
 
 
-def _contig(name: str, value: npt.ArrayLike, shape: tuple) -> np.ndarray:
+def _contig(name: str, value: npt.ArrayLike, shape: tuple[int, ...]) -> np.ndarray:
     arr = np.ascontiguousarray(value, dtype=np.float64)
     if arr.shape != shape:
         raise ValueError(f"{name}: expected shape {shape}, got {arr.shape}")
     return arr
 
 
-def _block_colmajor(name: str, value: npt.ArrayLike, shape: tuple) -> np.ndarray:
+def _block_colmajor(name: str, value: npt.ArrayLike, shape: tuple[int, ...]) -> np.ndarray:
     """Blocks (k, rows, cols) laid out column-major per block, as HPIPM's setters read them."""
     arr = np.asarray(value, dtype=np.float64)
     if arr.shape != shape:

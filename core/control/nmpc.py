@@ -79,6 +79,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -146,7 +147,7 @@ class Nmpc:
         thruster_limits: bool = True,
         terminal_weight: float = 1.0,
         hpipm_mode: str = "speed_abs",
-        qp_options: dict | None = None,
+        qp_options: dict[str, Any] | None = None,
         native_hpipm: bool = True,
     ):
         self.config = config
@@ -248,7 +249,7 @@ class Nmpc:
         self.consecutive_failures = 0
         self._hold_successes = 0
 
-    def stats(self) -> dict:
+    def stats(self) -> dict[str, Any]:
         """What the console and benchmarks report."""
         return {
             "backend": self.backend,
@@ -443,7 +444,9 @@ class _ConicBackend:
     mapped CasADi function, compiled when ``codegen`` is on and a compiler works.
     """
 
-    def __init__(self, mpc: Nmpc, stage: ca.Function, *, ng: int, codegen: bool, mode: str, options: dict | None):
+    def __init__(
+        self, mpc: Nmpc, stage: ca.Function, *, ng: int, codegen: bool, mode: str, options: dict[str, Any] | None
+    ):
         n, nx, nu = mpc.N, NX, NU
         self.n, self.ng = n, ng
         self.block = nx + nu
@@ -568,10 +571,10 @@ class _ConicBackend:
         return xs, us, status, int(iters) if isinstance(iters, (int, float)) else -1
 
 
-def _conic_options(solver: str, *, n: int, ng: int, mode: str) -> dict:
+def _conic_options(solver: str, *, n: int, ng: int, mode: str) -> dict[str, Any]:
     """Quiet, reasonably tight settings per CasADi conic plugin."""
     structure = {"N": n, "nx": [NX] * (n + 1), "nu": [NU] * n + [0], "ng": [ng] * n + [0]}
-    opts: dict = {"error_on_fail": False}
+    opts: dict[str, Any] = {"error_on_fail": False}
     if solver == "hpipm":
         opts.update(structure)
         opts["hpipm"] = {"mode": mode, "iter_max": 50}

@@ -36,12 +36,15 @@ import os
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import cv2
 import numpy as np
 
 from core.types import Odometry, Pose, SonarFrame, SonarSpec, TiltAngle, Twist
+
+if TYPE_CHECKING:
+    from core.perception.fan import FanRenderer
 
 __all__ = [
     "MARINE_ACOUSTIC_MSGS",
@@ -168,7 +171,7 @@ class RosDecoder:
         self.fan_height_px = int(fan_height_px)
         self.store = ros2_typestore()
         self.time_offset_s: float | None = None
-        self._renderers: dict = {}
+        self._renderers: dict[tuple[bytes, float, float, int], FanRenderer] = {}
         self.chosen: dict[str, str] = {}
         self.frames = 0
 

@@ -287,7 +287,8 @@ class Recorder:
     def _flush_chunk(self) -> None:
         if self._pending_bytes == 0:
             return
-        self._writer.flush()  # type: ignore[no-untyped-call]  # mcap's Writer is unannotated; closes the chunk, writes it and its indexes, flushes the stream
+        # closes the chunk, writes it and its indexes, flushes the stream
+        self._writer.flush()  # type: ignore[no-untyped-call]  # mcap's Writer is unannotated
         if self.fsync:
             os.fsync(self._file.fileno())
         self._pending_bytes = 0

@@ -54,6 +54,7 @@ from __future__ import annotations
 
 import math
 import time
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -203,7 +204,14 @@ class OutlierFilter:
         self.kept[written] = False
 
     def step(
-        self, written: np.ndarray, touched: np.ndarray, changed: np.ndarray, *, full: bool, delta: list, info: dict
+        self,
+        written: np.ndarray,
+        touched: np.ndarray,
+        changed: np.ndarray,
+        *,
+        full: bool,
+        delta: list[np.ndarray],
+        info: dict[str, Any],
     ) -> None:
         """One filter step after an insertion: ``written`` the new points' slots, ``touched`` their
         voxels, ``changed`` the positions of the points added and replaced; ``full`` forces a full
@@ -224,7 +232,7 @@ class OutlierFilter:
             self._incremental(written, touched, window, changed, delta, info)
         self._relabel_sweep(delta)
 
-    def relabel_all(self, delta: list) -> None:
+    def relabel_all(self, delta: list[np.ndarray]) -> None:
         """Re-label every stored point with the current threshold (after a change of ``outlier_alpha``
         or of the depth filter: no search)."""
         self._relabel(self._store.alive_slots(), self.threshold()[0], delta)
@@ -257,7 +265,7 @@ class OutlierFilter:
         sigma = math.sqrt(var)
         return mu + self.config.outlier_alpha * sigma, mu, sigma
 
-    def _relabel(self, slots: np.ndarray, thr: float, delta: list) -> None:
+    def _relabel(self, slots: np.ndarray, thr: float, delta: list[np.ndarray]) -> None:
         """Labels of unique ``slots`` with threshold ``thr``; append those entering the kept set."""
         if not len(slots):
             return
@@ -273,7 +281,7 @@ class OutlierFilter:
         self.kept[slots] = kept
         delta.append(slots[kept & ~old_kept])
 
-    def _relabel_sweep(self, delta: list) -> None:
+    def _relabel_sweep(self, delta: list[np.ndarray]) -> None:
         total = self._store.n_slots
         if not self._relabel_slots or not total:
             return
@@ -283,7 +291,7 @@ class OutlierFilter:
         s = np.unique(s[self._store.alive[s]])
         self._relabel(s, self.threshold()[0], delta)
 
-    def _full_pass(self, delta: list, info: dict) -> None:
+    def _full_pass(self, delta: list[np.ndarray], info: dict[str, Any]) -> None:
         """eq. 10-11 for every stored point (k-NN over the whole store); statistics from scratch."""
         k = self.config.outlier_k
         slots = self._store.alive_slots()
@@ -311,7 +319,13 @@ class OutlierFilter:
                 self._store.reindex_blocks(block)
 
     def _incremental(
-        self, written: np.ndarray, touched: np.ndarray, window: np.ndarray, changed: np.ndarray, delta: list, info: dict
+        self,
+        written: np.ndarray,
+        touched: np.ndarray,
+        window: np.ndarray,
+        changed: np.ndarray,
+        delta: list[np.ndarray],
+        info: dict[str, Any],
     ) -> None:
         """One incremental step of eq. 10-11 (see the module docstring).
 

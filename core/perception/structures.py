@@ -102,7 +102,7 @@ class Structure:
     z_max_m: float
     diameter_spread_m: float
     rms_m: float
-    slice_circles: tuple = field(repr=False, default=())
+    slice_circles: tuple[SliceCircle, ...] = field(repr=False, default=())
 
 
 @dataclass(frozen=True, eq=False)
@@ -110,8 +110,8 @@ class StructureFit:
     """The structures ordered along their principal line, and the ``spacings_m`` between
     consecutive ones (``len(structures) - 1`` values) [m]."""
 
-    structures: tuple
-    spacings_m: tuple
+    structures: tuple[Structure, ...]
+    spacings_m: tuple[float, ...]
 
 
 # ---------------------------------------------------------------------- circle fits

@@ -110,8 +110,8 @@ class PlanResult:
     trajectory: Trajectory | None
     reason: str = ""
     elapsed_ms: float = 0.0
-    stats: dict = field(default_factory=dict)
-    guides_m: tuple = ()
+    stats: dict[str, Any] = field(default_factory=dict)
+    guides_m: tuple[np.ndarray, ...] = ()
 
 
 def _vec(name: str, value: npt.ArrayLike) -> np.ndarray:
@@ -269,7 +269,7 @@ class EgoPlanner:
         self.config = config
         self.occupancy = occupancy
         self._weights_cache: dict[int, np.ndarray] = {}
-        self._precond_cache: dict[tuple, np.ndarray] = {}
+        self._precond_cache: dict[tuple[int, float, float], np.ndarray] = {}
         self._deadline = math.inf
         self._guides: list[np.ndarray] = []  # the A* guide paths of the plan in progress
 

@@ -122,11 +122,11 @@ class Planner:
         self._mode = _IDLE
         self._last_attempt_s = -math.inf
         self._replan_requested = False
-        self._guides: tuple = ()
+        self._guides: tuple[np.ndarray, ...] = ()
         self._last_replan_ms = 0.0
         self.replans = 0
         self.failures = 0
-        self.replan_ms: collections.deque = collections.deque(maxlen=100000)
+        self.replan_ms: collections.deque[float] = collections.deque(maxlen=100000)
         self.timings_ms = {"occupancy": 0.0, "check": 0.0, "replan": 0.0}
 
     # -- configuration and map -----------------------------------------------------------------
