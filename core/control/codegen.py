@@ -39,6 +39,7 @@ from typing import TypeVar
 
 import casadi as ca
 import numpy as np
+import numpy.typing as npt
 
 __all__ = [
     "HPIPM_MODES",
@@ -157,7 +158,9 @@ def build_shared_library(
     return target
 
 
-def compile_function(fn: ca.Function, *, check_inputs: list | None = None, rtol: float = 1e-9) -> ca.Function:
+def compile_function(
+    fn: ca.Function, *, check_inputs: list[np.ndarray] | None = None, rtol: float = 1e-9
+) -> ca.Function:
     """``fn`` compiled to C and loaded with ``casadi.external`` (same name, inputs, outputs).
 
     ``check_inputs`` (one numeric value per input; zeros when None) is evaluated by both and the
@@ -288,7 +291,7 @@ class NativeRti:
         self._check(stage)
 
     @staticmethod
-    def _bind(lib) -> None:
+    def _bind(lib: ctypes.CDLL) -> None:
         lib.ts_rti_create.restype = ctypes.c_void_p
         lib.ts_rti_create.argtypes = [ctypes.c_int] * 6 + [ctypes.c_double, ctypes.c_int]
         lib.ts_rti_free.restype = None
@@ -322,7 +325,17 @@ class NativeRti:
         if status != 0 or not np.allclose(us[0], u, atol=1e-6) or not np.allclose(xs[1], xn.ravel(), atol=1e-6):
             raise CodegenError(f"compiled RTI self-check failed (status {status})")
 
-    def set_constant(self, *, Q, R, lbu, ubu, D, lg, ug) -> None:
+    def set_constant(
+        self,
+        *,
+        Q: npt.ArrayLike,
+        R: npt.ArrayLike,
+        lbu: npt.ArrayLike,
+        ubu: npt.ArrayLike,
+        D: npt.ArrayLike,
+        lg: npt.ArrayLike,
+        ug: npt.ArrayLike,
+    ) -> None:
         """Cost matrices and bounds that do not change between steps (see the C comment)."""
         n, nx, nu, ng = self.N, self.nx, self.nu, self.ng
         self._const = [
@@ -338,7 +351,9 @@ class NativeRti:
         if rc != 0:
             raise CodegenError(f"ts_rti_set_constant failed ({rc})")
 
-    def step(self, *, xbar, ubar, x0, q, r):
+    def step(
+        self, *, xbar: np.ndarray, ubar: np.ndarray, x0: np.ndarray, q: np.ndarray, r: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, int, int, np.ndarray]:
         """One RTI step; returns (xs (N+1, nx), us (N, nu), status, iterations, residuals (4,)).
         ``status`` is 0 on success; :data:`HPIPM_STATUS` names the others."""
         n, nx, nu = self.N, self.nx, self.nu
@@ -364,21 +379,21 @@ class NativeRti:
         )
         return self._xs.copy(), self._us.copy(), int(status), int(self._info[1]), self._info[2:6].copy()
 
-    def __del__(self):
+    def __del__(self) -> None:
         handle, lib = getattr(self, "_handle", None), getattr(self, "_lib", None)
         if handle and lib is not None:
             lib.ts_rti_free(handle)
             self._handle = None
 
 
-def _contig(name: str, value, shape: tuple) -> np.ndarray:
+def _contig(name: str, value: npt.ArrayLike, shape: tuple[int, ...]) -> np.ndarray:
     arr = np.ascontiguousarray(value, dtype=np.float64)
     if arr.shape != shape:
         raise ValueError(f"{name}: expected shape {shape}, got {arr.shape}")
     return arr
 
 
-def _block_colmajor(name: str, value, shape: tuple) -> np.ndarray:
+def _block_colmajor(name: str, value: npt.ArrayLike, shape: tuple[int, ...]) -> np.ndarray:
     """Blocks (k, rows, cols) laid out column-major per block, as HPIPM's setters read them."""
     arr = np.asarray(value, dtype=np.float64)
     if arr.shape != shape:
@@ -386,5 +401,5 @@ def _block_colmajor(name: str, value, shape: tuple) -> np.ndarray:
     return np.ascontiguousarray(arr.transpose(0, 2, 1))
 
 
-def _ptr(arr: np.ndarray):
+def _ptr(arr: np.ndarray) -> ctypes._Pointer[ctypes.c_double]:
     return arr.ctypes.data_as(_DP)

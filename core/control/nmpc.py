@@ -78,9 +78,12 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
+from typing import Any
 
 import casadi as ca
 import numpy as np
+import numpy.typing as npt
 
 from core.config import QP_SOLVERS, MpcConfig, QpSolver, RovConfig
 from core.control import rov_model
@@ -144,7 +147,7 @@ class Nmpc:
         thruster_limits: bool = True,
         terminal_weight: float = 1.0,
         hpipm_mode: str = "speed_abs",
-        qp_options: dict | None = None,
+        qp_options: dict[str, Any] | None = None,
         native_hpipm: bool = True,
     ):
         self.config = config
@@ -246,7 +249,7 @@ class Nmpc:
         self.consecutive_failures = 0
         self._hold_successes = 0
 
-    def stats(self) -> dict:
+    def stats(self) -> dict[str, Any]:
         """What the console and benchmarks report."""
         return {
             "backend": self.backend,
@@ -262,7 +265,9 @@ class Nmpc:
             "codegen_error": self.codegen_error,
         }
 
-    def step(self, *, t_s: float, state, reference) -> NmpcResult:
+    def step(
+        self, *, t_s: float, state: npt.ArrayLike, reference: npt.ArrayLike | Callable[[float], npt.ArrayLike]
+    ) -> NmpcResult:
         """One control tick: the command to apply from ``t_s`` on, with this tick's prediction,
         failure (and its error) and whether the controller holds (:class:`core.types.NmpcResult`).
 
@@ -330,7 +335,7 @@ class Nmpc:
 
     # -- internals ---------------------------------------------------------------------------
 
-    def _sample_reference(self, reference, t_s: float) -> np.ndarray:
+    def _sample_reference(self, reference: npt.ArrayLike | Callable[[float], npt.ArrayLike], t_s: float) -> np.ndarray:
         n = self.N
         if callable(reference):
             times = self.horizon_times(t_s)
@@ -398,7 +403,7 @@ class Nmpc:
         return np.zeros(NU)
 
 
-def _vector(name: str, value, n: int) -> np.ndarray:
+def _vector(name: str, value: npt.ArrayLike, n: int) -> np.ndarray:
     arr = np.asarray(value, dtype=np.float64)
     if arr.shape != (n,) or not np.all(np.isfinite(arr)):
         raise ValueError(f"{name}: expected {n} finite numbers, got {value!r}")
@@ -422,7 +427,9 @@ class _NativeBackend:
         )
         self.name = f"hpipm (compiled C, mode {mode})"
 
-    def solve(self, *, xbar, ubar, x0, q, r):
+    def solve(
+        self, *, xbar: np.ndarray, ubar: np.ndarray, x0: np.ndarray, q: np.ndarray, r: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, str, int]:
         xs, us, status, iters, _ = self.rti.step(xbar=xbar, ubar=ubar, x0=x0, q=q, r=r)
         return xs, us, HPIPM_STATUS.get(status, f"status {status}"), iters
 
@@ -437,7 +444,9 @@ class _ConicBackend:
     mapped CasADi function, compiled when ``codegen`` is on and a compiler works.
     """
 
-    def __init__(self, mpc: Nmpc, stage: ca.Function, *, ng: int, codegen: bool, mode: str, options: dict | None):
+    def __init__(
+        self, mpc: Nmpc, stage: ca.Function, *, ng: int, codegen: bool, mode: str, options: dict[str, Any] | None
+    ):
         n, nx, nu = mpc.N, NX, NU
         self.n, self.ng = n, ng
         self.block = nx + nu
@@ -513,7 +522,9 @@ class _ConicBackend:
         self.lam_a = np.zeros(self.na)
         self.name = f"{mpc.qp_solver} (CasADi conic, {compiled} linearisation)"
 
-    def solve(self, *, xbar, ubar, x0, q, r):
+    def solve(
+        self, *, xbar: np.ndarray, ubar: np.ndarray, x0: np.ndarray, q: np.ndarray, r: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, str, int]:
         n, nx, nu, ng = self.n, NX, NU, self.ng
         xk = xbar[:n].copy()
         xk[0] = x0
@@ -560,10 +571,10 @@ class _ConicBackend:
         return xs, us, status, int(iters) if isinstance(iters, (int, float)) else -1
 
 
-def _conic_options(solver: str, *, n: int, ng: int, mode: str) -> dict:
+def _conic_options(solver: str, *, n: int, ng: int, mode: str) -> dict[str, Any]:
     """Quiet, reasonably tight settings per CasADi conic plugin."""
     structure = {"N": n, "nx": [NX] * (n + 1), "nu": [NU] * n + [0], "ng": [ng] * n + [0]}
-    opts: dict = {"error_on_fail": False}
+    opts: dict[str, Any] = {"error_on_fail": False}
     if solver == "hpipm":
         opts.update(structure)
         opts["hpipm"] = {"mode": mode, "iter_max": 50}

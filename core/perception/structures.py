@@ -44,9 +44,12 @@ from __future__ import annotations
 
 import itertools
 import math
+from collections.abc import Iterable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 import open3d as o3d
 from scipy.optimize import least_squares
 from scipy.sparse import coo_matrix
@@ -99,7 +102,7 @@ class Structure:
     z_max_m: float
     diameter_spread_m: float
     rms_m: float
-    slice_circles: tuple = field(repr=False, default=())
+    slice_circles: tuple[SliceCircle, ...] = field(repr=False, default=())
 
 
 @dataclass(frozen=True, eq=False)
@@ -107,14 +110,14 @@ class StructureFit:
     """The structures ordered along their principal line, and the ``spacings_m`` between
     consecutive ones (``len(structures) - 1`` values) [m]."""
 
-    structures: tuple
-    spacings_m: tuple
+    structures: tuple[Structure, ...]
+    spacings_m: tuple[float, ...]
 
 
 # ---------------------------------------------------------------------- circle fits
 
 
-def _check_xy(xy, name: str = "xy") -> np.ndarray:
+def _check_xy(xy: npt.ArrayLike, name: str = "xy") -> np.ndarray:
     arr = np.asarray(xy, dtype=np.float64)
     if arr.ndim != 2 or arr.shape[1] != 2:
         raise ValueError(f"{name}: expected shape (N, 2), got {arr.shape}")
@@ -154,10 +157,11 @@ def _geometric(
     ref = xy.mean(axis=0)  # solve in coordinates centred on the data (conditioning)
     p = xy - ref
 
-    def residual(x):
-        return np.hypot(p[:, 0] - x[0], p[:, 1] - x[1]) - x[2]
+    def residual(x: np.ndarray) -> np.ndarray:
+        res: np.ndarray = np.hypot(p[:, 0] - x[0], p[:, 1] - x[1]) - x[2]
+        return res
 
-    def jacobian(x):
+    def jacobian(x: np.ndarray) -> np.ndarray:
         dx, dy = p[:, 0] - x[0], p[:, 1] - x[1]
         dist = np.maximum(np.hypot(dx, dy), 1e-12)
         return np.column_stack([-dx / dist, -dy / dist, -np.ones(len(p))])
@@ -179,7 +183,7 @@ def _geometric(
     return np.array([x[0] + ref[0], x[1] + ref[1]]), float(abs(x[2]))
 
 
-def fit_circle(xy, *, loss: str = "linear", f_scale_m: float = 0.05) -> tuple[np.ndarray, float]:
+def fit_circle(xy: npt.ArrayLike, *, loss: str = "linear", f_scale_m: float = 0.05) -> tuple[np.ndarray, float]:
     """Circle through planar points ``xy`` (N, 2) [m], N >= 3: Taubin's algebraic fit refined by
     geometric least squares. Returns ``(center (2,), radius)``. ``loss`` is a
     ``scipy.optimize.least_squares`` loss ("linear" = plain least squares; "soft_l1" or "huber"
@@ -194,7 +198,7 @@ def fit_circle(xy, *, loss: str = "linear", f_scale_m: float = 0.05) -> tuple[np
     return _geometric(pts, init[0], init[1], loss=loss, f_scale=f_scale_m)
 
 
-def _circumcircles(a: np.ndarray, b: np.ndarray, c: np.ndarray):
+def _circumcircles(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Circles through point triples (vectorised): centres (n, 2), radii (n,), NaN if collinear."""
     ax, ay, bx, by, cx, cy = a[:, 0], a[:, 1], b[:, 0], b[:, 1], c[:, 0], c[:, 1]
     d = 2.0 * (ax * (by - cy) + bx * (cy - ay) + cx * (ay - by))
@@ -218,13 +222,13 @@ def _arc_deg(xy: np.ndarray, center: np.ndarray) -> float:
 
 
 def fit_circle_ransac(
-    xy,
+    xy: npt.ArrayLike,
     *,
     inlier_tol_m: float = 0.08,
-    radius_range_m=(0.2, 3.0),
+    radius_range_m: tuple[float, float] = (0.2, 3.0),
     iterations: int = 400,
     seed: int | np.random.Generator = 0,
-):
+) -> tuple[np.ndarray, float, np.ndarray] | None:
     """Robust circle in planar points ``xy`` (N, 2) [m]: RANSAC on three-point circles (MSAC score,
     radius within ``radius_range_m``), then Taubin and geometric least-squares refits of the
     consensus set. Returns ``(center (2,), radius, inlier mask (N,))`` or None when no circle in
@@ -276,7 +280,7 @@ def fit_circle_ransac(
 # ---------------------------------------------------------------------- cylinders
 
 
-def _positive(name: str, value) -> float:
+def _positive(name: str, value: float) -> float:
     try:
         v = float(value)
     except (TypeError, ValueError):
@@ -286,7 +290,7 @@ def _positive(name: str, value) -> float:
     return v
 
 
-def _check_range(radius_range_m) -> tuple[float, float]:
+def _check_range(radius_range_m: tuple[float, float]) -> tuple[float, float]:
     try:
         lo, hi = (float(v) for v in radius_range_m)
     except (TypeError, ValueError):
@@ -296,7 +300,7 @@ def _check_range(radius_range_m) -> tuple[float, float]:
     return lo, hi
 
 
-def _count(name: str, value, lo: int) -> int:
+def _count(name: str, value: float, lo: int) -> int:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < lo:
         raise ValueError(f"{name}: must be an integer >= {lo}, got {value!r}")
     return int(value)
@@ -321,7 +325,7 @@ def _slice_circles(
     min_arc: float,
     max_inside: float,
     iterations: int,
-    rng,
+    rng: np.random.Generator,
 ) -> list[SliceCircle]:
     xy0 = np.column_stack([points[:, 0], points[:, 1], np.zeros(len(points))])
     labels = np.asarray(
@@ -424,7 +428,7 @@ def _merge(
     return out
 
 
-def order_along_line(structures) -> list[Structure]:
+def order_along_line(structures: Iterable[Structure]) -> list[Structure]:
     """The structures sorted along the first principal axis of their centres (plan view); the
     axis points towards +x (or +y when it is perpendicular to x), so the order is deterministic."""
     items = list(structures)
@@ -439,7 +443,7 @@ def order_along_line(structures) -> list[Structure]:
     return [items[i] for i in order]
 
 
-def spacings(structures) -> list[float]:
+def spacings(structures: Iterable[Structure]) -> list[float]:
     """Centre-to-centre distances [m] (plan view) between neighbours along the principal line."""
     ordered = order_along_line(structures)
     return [
@@ -449,11 +453,11 @@ def spacings(structures) -> list[float]:
 
 
 def fit_vertical_cylinders(
-    points_m,
+    points_m: npt.ArrayLike,
     *,
     slice_m: float = 0.5,
     min_points: int = 20,
-    radius_range_m=(0.2, 3.0),
+    radius_range_m: tuple[float, float] = (0.2, 3.0),
     seed: int = 0,
     cluster_eps_m: float = 0.3,
     inlier_tol_m: float = 0.08,
@@ -521,7 +525,7 @@ def fit_vertical_cylinders(
     return order_along_line(structures)
 
 
-def measure_structures(points_m, **options) -> StructureFit:
+def measure_structures(points_m: npt.ArrayLike, **options: Any) -> StructureFit:
     """:func:`fit_vertical_cylinders` and :func:`spacings` in one result (Table 2's rows)."""
     found = fit_vertical_cylinders(points_m, **options)
     return StructureFit(structures=tuple(found), spacings_m=tuple(spacings(found)))

@@ -68,14 +68,16 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import TypeAlias
+from typing import Any, TypeAlias
 
 import numpy as np
+import numpy.typing as npt
 
 from core.config import PlannerConfig
 from core.planning import bspline
-from core.planning.astar import astar
+from core.planning.astar import AStarResult, astar
 from core.planning.occupancy import Occupancy
 from core.types import Trajectory, as_array
 
@@ -108,11 +110,11 @@ class PlanResult:
     trajectory: Trajectory | None
     reason: str = ""
     elapsed_ms: float = 0.0
-    stats: dict = field(default_factory=dict)
-    guides_m: tuple = ()
+    stats: dict[str, Any] = field(default_factory=dict)
+    guides_m: tuple[np.ndarray, ...] = ()
 
 
-def _vec(name: str, value) -> np.ndarray:
+def _vec(name: str, value: npt.ArrayLike) -> np.ndarray:
     """A finite 3-vector as a writable float64 array, or a ValueError naming ``name``."""
     return np.array(as_array(name, value, (3,)))
 
@@ -122,7 +124,9 @@ def _clip_norm(v: np.ndarray, limit: float) -> np.ndarray:
     return v * (limit / n) if n > limit else v
 
 
-def trapezoid_profile(distance_m: float, v_start_m_s: float, v_max_m_s: float, a_max_m_s2: float):
+def trapezoid_profile(
+    distance_m: float, v_start_m_s: float, v_max_m_s: float, a_max_m_s2: float
+) -> tuple[float, Callable[[npt.ArrayLike], np.ndarray]]:
     """A 1-D speed profile along a path of ``distance_m``: from ``v_start`` (clipped to
     [0, v_max] and to what can still stop in the distance) up to at most ``v_max`` and down to rest
     at the end, with smooth-step speed ramps (``v = v0 + (v1 - v0)(3x^2 - 2x^3)``, peak
@@ -141,11 +145,11 @@ def trapezoid_profile(distance_m: float, v_start_m_s: float, v_max_m_s: float, a
     t2 = max(d - d1 - d3, 0.0) / vc if vc > 0 else 0.0
     total = t1 + t2 + t3
 
-    def ramp_distance(x, v0, v1, duration):
+    def ramp_distance(x: np.ndarray, v0: float, v1: float, duration: float) -> np.ndarray:
         # integral of v0 + (v1 - v0)(3x^2 - 2x^3) over [0, x] times the duration
         return duration * (v0 * x + (v1 - v0) * (x**3 - 0.5 * x**4))
 
-    def s_of_t(t):
+    def s_of_t(t: npt.ArrayLike) -> np.ndarray:
         t = np.clip(np.asarray(t, dtype=np.float64), 0.0, total)
         x1 = np.clip(t / t1, 0.0, 1.0) if t1 > 0 else np.ones_like(t)
         s1 = ramp_distance(x1, vs, vc, t1)
@@ -159,7 +163,7 @@ def trapezoid_profile(distance_m: float, v_start_m_s: float, v_max_m_s: float, a
 
 
 def lbfgs(
-    fun,
+    fun: Callable[[np.ndarray], tuple[float, np.ndarray]],
     x0: np.ndarray,
     *,
     max_iterations: int,
@@ -167,7 +171,7 @@ def lbfgs(
     first_step: float = 0.1,
     gtol: float = 1e-7,
     ftol: float = 1e-10,
-    inverse_hessian0=None,
+    inverse_hessian0: Callable[[np.ndarray], np.ndarray] | None = None,
 ) -> tuple[np.ndarray, int, int]:
     """Minimise ``fun(x) -> (f, grad)`` from ``x0`` with limited-memory BFGS (Nocedal & Wright,
     Numerical Optimization, Algorithm 7.4/7.5: the two-loop recursion) and a backtracking Armijo
@@ -265,7 +269,7 @@ class EgoPlanner:
         self.config = config
         self.occupancy = occupancy
         self._weights_cache: dict[int, np.ndarray] = {}
-        self._precond_cache: dict[tuple, np.ndarray] = {}
+        self._precond_cache: dict[tuple[int, float, float], np.ndarray] = {}
         self._deadline = math.inf
         self._guides: list[np.ndarray] = []  # the A* guide paths of the plan in progress
 
@@ -279,10 +283,10 @@ class EgoPlanner:
     def plan(
         self,
         *,
-        start_m,
-        goal_m,
-        start_velocity_m_s=(0.0, 0.0, 0.0),
-        start_acceleration_m_s2=(0.0, 0.0, 0.0),
+        start_m: npt.ArrayLike,
+        goal_m: npt.ArrayLike,
+        start_velocity_m_s: npt.ArrayLike = (0.0, 0.0, 0.0),
+        start_acceleration_m_s2: npt.ArrayLike = (0.0, 0.0, 0.0),
         t0_s: float = 0.0,
         yaw0_rad: float = 0.0,
     ) -> PlanResult:
@@ -330,7 +334,7 @@ class EgoPlanner:
             "escalation": 1.0,
         }
 
-        def done(ok: bool, traj, reason: str = "") -> PlanResult:
+        def done(ok: bool, traj: Trajectory | None, reason: str = "") -> PlanResult:
             return PlanResult(ok, traj, reason, 1e3 * (time.perf_counter() - t_start), stats, tuple(self._guides))
 
         blocked = occ.inflated(np.stack([start, goal]))
@@ -341,8 +345,10 @@ class EgoPlanner:
         if not self.goal_clear(goal[None])[0]:
             return done(False, None, f"goal lies within {GOAL_MARGIN_CELLS:g} cell of an inflated cell")
         if float(np.linalg.norm(goal - start)) < 1e-6 and float(np.linalg.norm(v0)) < 1e-6:
-            q = np.repeat(goal[None, :], 4, axis=0)
-            return done(True, Trajectory(q, 1.0, t0_s, yaw0_rad=yaw0_rad, yaw_min_speed_m_s=cfg.yaw_min_speed_m_s))
+            at_goal = np.repeat(goal[None, :], 4, axis=0)
+            return done(
+                True, Trajectory(at_goal, 1.0, t0_s, yaw0_rad=yaw0_rad, yaw_min_speed_m_s=cfg.yaw_min_speed_m_s)
+            )
 
         path = np.stack([start, goal])
         q, dt, reason = self._solve(path, start, v0, a0, goal, stats)
@@ -358,16 +364,17 @@ class EgoPlanner:
                 return done(False, None, f"{reason}; from the A* path: {reason2}")
         elif q is None:
             return done(False, None, f"{reason}; plan time budget of {cfg.plan_time_budget_ms:g} ms exhausted")
+        assert dt is not None  # _solve gives dt with q
         traj = Trajectory(q, dt, t0_s, yaw0_rad=yaw0_rad, yaw_min_speed_m_s=cfg.yaw_min_speed_m_s)
         return done(True, traj)
 
     def straight(
         self,
         *,
-        start_m,
-        goal_m,
-        start_velocity_m_s=(0.0, 0.0, 0.0),
-        start_acceleration_m_s2=(0.0, 0.0, 0.0),
+        start_m: npt.ArrayLike,
+        goal_m: npt.ArrayLike,
+        start_velocity_m_s: npt.ArrayLike = (0.0, 0.0, 0.0),
+        start_acceleration_m_s2: npt.ArrayLike = (0.0, 0.0, 0.0),
         t0_s: float = 0.0,
         yaw0_rad: float = 0.0,
     ) -> Trajectory:
@@ -386,7 +393,9 @@ class EgoPlanner:
 
     # -- the method ----------------------------------------------------------------------------
 
-    def _initial(self, path, start, v0, a0, goal):
+    def _initial(
+        self, path: np.ndarray, start: np.ndarray, v0: np.ndarray, a0: np.ndarray, goal: np.ndarray
+    ) -> tuple[np.ndarray, float]:
         cfg = self.config
         vmax, amax = PROFILE_FRACTION * cfg.max_vel_m_s, PROFILE_FRACTION * cfg.max_acc_m_s2
         seg = np.linalg.norm(np.diff(path, axis=0), axis=1)
@@ -402,13 +411,21 @@ class EgoPlanner:
         q[-3:] = goal
         return q, dt
 
-    def _solve(self, path, start, v0, a0, goal, stats):
+    def _solve(
+        self,
+        path: np.ndarray,
+        start: np.ndarray,
+        v0: np.ndarray,
+        a0: np.ndarray,
+        goal: np.ndarray,
+        stats: dict[str, Any],
+    ) -> tuple[np.ndarray, float, str] | tuple[None, None, str]:
         """Initial trajectory along ``path``, then pairs / optimisation / rebound / time
         reallocation. Returns (control points, dt, "") or (None, None, reason)."""
         cfg = self.config
-        q, dt = self._initial(path, start, v0, a0, goal)
+        q0, dt = self._initial(path, start, v0, a0, goal)
         pairs: _Pairs = ([], [], [])  # control point index, p, v
-        q, reason = self._rebound_loop(q, dt, pairs, stats)
+        q, reason = self._rebound_loop(q0, dt, pairs, stats)
         if q is None:
             return None, None, reason
         moving = bool(np.any(v0 != 0.0) or np.any(a0 != 0.0))
@@ -438,7 +455,9 @@ class EgoPlanner:
         stats["time_ratio"] = ratio
         return q, dt, ""
 
-    def _rebound_loop(self, q, dt, pairs, stats, *, escalation0: float = 1.0):
+    def _rebound_loop(
+        self, q: np.ndarray, dt: float, pairs: _Pairs, stats: dict[str, Any], *, escalation0: float = 1.0
+    ) -> tuple[np.ndarray | None, str]:
         cfg = self.config
         for round_in_loop in range(cfg.max_rebounds + 1):
             pts, seg, bad = self._check(q)
@@ -466,7 +485,7 @@ class EgoPlanner:
             q = self._optimise(q, dt, pairs, stats, escalation=stats["escalation"])
         return None, f"collisions left after {stats['rounds']} optimisation rounds"
 
-    def _guide(self, a_pt, b_pt, stats):
+    def _guide(self, a_pt: np.ndarray, b_pt: np.ndarray, stats: dict[str, Any]) -> AStarResult:
         """A* from a_pt to b_pt with the near-shell cost (paths that keep clear of slots too
         narrow for a smooth curve); if that ran out of budget or found nothing, once more with
         three times the heuristic weight (greedier: a long detour through clutter needs many
@@ -492,7 +511,16 @@ class EgoPlanner:
             self._guides.append(np.array(guide.path_m))
         return guide
 
-    def _add_pairs(self, q, a_pt, b_pt, seg_a, seg_b, pairs, stats) -> tuple[int, str]:
+    def _add_pairs(
+        self,
+        q: np.ndarray,
+        a_pt: np.ndarray,
+        b_pt: np.ndarray,
+        seg_a: np.ndarray,
+        seg_b: np.ndarray,
+        pairs: _Pairs,
+        stats: dict[str, Any],
+    ) -> tuple[int, str]:
         occ = self.occupancy
         guide = self._guide(a_pt, b_pt, stats)
         if not guide.ok:
@@ -546,14 +574,14 @@ class EgoPlanner:
         stats["pairs"] += int(js.size)
         return int(js.size), ""
 
-    def goal_clear(self, points_m) -> np.ndarray:
+    def goal_clear(self, points_m: npt.ArrayLike) -> np.ndarray:
         """(N,) bool: the cube of half-edge half a cell around each point is free. A goal must be
         this clear: the curve's last samples (within a quarter cell of it) then pass their own
         margin checks (see :meth:`curve_blocked`)."""
         pts = np.asarray(points_m, dtype=np.float64).reshape(-1, 3)
         return ~self.blocked_samples(pts, GOAL_MARGIN_CELLS * self.occupancy.resolution_m)
 
-    def blocked_samples(self, pts: np.ndarray, margin_m) -> np.ndarray:
+    def blocked_samples(self, pts: np.ndarray, margin_m: npt.ArrayLike) -> np.ndarray:
         """(S,) bool: the cube of half-edge ``margin_m`` (scalar or (S,)) around each sample
         touches an inflated cell (or leaves the map). A margin of at most half a cell makes its 8
         corners enough: such a cube meets only the cells its corners lie in."""
@@ -575,14 +603,14 @@ class EgoPlanner:
         blocked: np.ndarray = bad
         return blocked
 
-    def _check(self, q, *, from_knots: float = 0.0):
+    def _check(self, q: np.ndarray, *, from_knots: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         pts, seg, u_knots, margin = self._dense(q)
         margin[0] = margin[-1] = 0.0
         bad = self.blocked_samples(pts, margin)
         bad[u_knots < from_knots - 1e-9] = False
         return pts, seg, bad
 
-    def _dense(self, q):
+    def _dense(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Samples at most half a cell apart: points (S, 3), segment (S,), local time in knots
         (S,), margin (S,) [m] (half the bound on the path to the next or previous sample)."""
         m = q.shape[0]
@@ -629,7 +657,7 @@ class EgoPlanner:
             self._weights_cache[n] = w
         return w
 
-    def _limit_ratio(self, q, dt) -> float:
+    def _limit_ratio(self, q: np.ndarray, dt: float) -> float:
         """max(1, max speed / max_vel, sqrt(max |acc| / max_acc)) of the curve. The acceleration
         is piecewise linear: its maximum norm is at a knot, exactly ``max |A_i|``. The squared
         speed is a quartic per segment, evaluated from its coefficients at 64 points per segment
@@ -652,7 +680,16 @@ class EgoPlanner:
         speed = math.sqrt(max(float(speed2.max()), 0.0))
         return max(1.0, speed / (cfg.max_vel_m_s * (1.0 - SPEED_MARGIN)), math.sqrt(float(acc) / cfg.max_acc_m_s2))
 
-    def _optimise(self, q, dt, pairs, stats, *, escalation: float = 1.0, refine: bool = False):
+    def _optimise(
+        self,
+        q: np.ndarray,
+        dt: float,
+        pairs: _Pairs,
+        stats: dict[str, Any],
+        *,
+        escalation: float = 1.0,
+        refine: bool = False,
+    ) -> np.ndarray:
         cfg = self.config
         t0 = time.perf_counter()
         m = q.shape[0]
@@ -671,7 +708,7 @@ class EgoPlanner:
         free = slice(3, m - 3)
         counts_shape = (m, 3)
 
-        def cost(x):
+        def cost(x: np.ndarray) -> tuple[float, np.ndarray]:
             qq = base.copy()
             qq[free] = x.reshape(-1, 3)
             g = np.zeros(counts_shape)
@@ -715,8 +752,9 @@ class EgoPlanner:
             return q.copy()
         pinv = self._smoothness_inverse(m, ks, PRECONDITION_SHIFT * kc / sf**2)
 
-        def h0(vec):
-            return (pinv @ vec.reshape(-1, 3)).ravel()
+        def h0(vec: np.ndarray) -> np.ndarray:
+            out: np.ndarray = (pinv @ vec.reshape(-1, 3)).ravel()
+            return out
 
         x, nit, _ = lbfgs(
             cost,
