@@ -61,4 +61,4 @@ test-fast: sysdeps $(STAMP) lint
 	$(PY) -m pytest -q -m "not slow"
 
 clean:
-	rm -rf $(VENV) out .pytest_cache
+	rm -rf $(VENV) out .pytest_cache .hypothesis .mypy_cache .ruff_cache
