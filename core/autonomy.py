@@ -97,7 +97,9 @@ class Autonomy:
         self.active: dict[str, str] = {}
         self.rejected = 0  # messages refused as malformed (NaN, wrong shape, time going backwards)
         self.gated = 0  # good odometry messages some of whose measurements the filter's gate refused
-        self.counts = {"sonar": 0, "odometry": 0, "tilt": 0, "control_ticks": 0}
+        # messages taken, control ticks, and NMPC ticks whose solve failed (over the whole run:
+        # a config change that rebuilds the NMPC does not reset it)
+        self.counts = {"sonar": 0, "odometry": 0, "tilt": 0, "control_ticks": 0, "mpc_failures": 0}
         self.timings_ms: dict[str, list[float]] = {}
         self.emergency_stop = False
         self._cloud_parts: list[Cloud] = []
@@ -312,6 +314,7 @@ class Autonomy:
         result = self.mpc.step(t_s=t, state=s, reference=reference)
         out.timings_ms["nmpc"] = 1e3 * (time.perf_counter() - t0)
         if result.failed:
+            self.counts["mpc_failures"] += 1
             out.events.append(AutonomyEvent(t, "mpc_failure", result.error or "solver failure"))
         self._set_failsafe("mpc_hold", result.holding, result.error or "consecutive solver failures", t, out)
         out.prediction = result.prediction

@@ -151,6 +151,7 @@ def run_mission(
         sim.close()
         gc.unfreeze()  # what this run made (and froze) may be collected again
     timings = {k: {"median": v["median"], "max": v["max"]} for k, v in autonomy.timing_summary().items()}
+    status = None if autonomy.planner_output is None else autonomy.planner_output.status
     timings["sonar_frame"] = {"median": stats_ms(sim.sonar_ms)["median"], "max": stats_ms(sim.sonar_ms)["max"]}
     return {
         "scenario": scenario.name,
@@ -169,9 +170,9 @@ def run_mission(
         "path_length_m": round(path, 3),
         "min_clearance_m": round(min_clearance, 3) if math.isfinite(min_clearance) else None,
         "cloud_points": cloud_points,
-        "replans": autonomy.planner.replans,
-        "planner_failures": autonomy.planner.failures,
-        "mpc_failures": autonomy.mpc.failures,
+        "replans": 0 if status is None else status.replans,
+        "planner_failures": 0 if status is None else status.failures,
+        "mpc_failures": autonomy.counts["mpc_failures"],
         "rejected_messages": autonomy.rejected,
         "gated_odometry": autonomy.gated,
         "failsafe_events": failsafe_events,
