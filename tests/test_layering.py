@@ -4,6 +4,8 @@
 - ``sim`` never imports ``console``.
 - The three stages (``core.perception``, ``core.planning``, ``core.control``) never import each
   other, nor ``core.autonomy`` (which composes them) or ``core.io`` (files, threads, sockets).
+- The console session's collaborators never import its loop (``console.session.loop``): the
+  loop owns them and hands them what they need; they do not call back.
 
 Every import counts, at module level or inside a function, absolute or relative.
 """
@@ -58,6 +60,12 @@ def _rule_broken(importer: str, imported: str) -> str | None:
         return "core never imports sim or console"
     if _within(importer, "sim") and _within(imported, "console"):
         return "sim never imports console"
+    if (
+        _within(importer, "console.session")
+        and importer not in ("console.session", "console.session.loop")
+        and _within(imported, "console.session.loop")
+    ):
+        return "the session's collaborators never import its loop"
     for stage in STAGES:
         if not _within(importer, stage):
             continue
@@ -102,6 +110,8 @@ def test_the_source_tree_keeps_the_import_rules():
         ("core.perception.pipeline", "core.perception.frontier", False),
         ("console.session", "sim.scenario", False),
         ("core.planning.bspline", "core.types", False),
+        ("console.session.replay", "console.session.loop", True),
+        ("console.session.loop", "console.session.replay", False),
     ],
 )
 def test_the_rules_tell_a_broken_import(importer, imported, broken):
