@@ -225,8 +225,9 @@ class _Scanner:
         (indexes, attachments, metadata, ...) are passed over."""
         rep = self.report
         if opcode == Opcode.HEADER:
-            h = Header.read(_stream(body))
-            rep.profile, rep.writer_library = h.profile, h.library  # the writer that made the file
+            header = Header.read(_stream(body))
+            rep.profile = header.profile
+            rep.writer_library = header.library  # the library that wrote the file
         elif opcode == Opcode.CHUNK:
             yield from self._chunk(Chunk.read(_stream(body)), offset)
         elif opcode in _CONTENT_RECORDS:
