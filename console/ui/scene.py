@@ -98,6 +98,18 @@ class SceneView:
         self._groups[group][handle.name] = handle
         return handle
 
+    def _put_polyline(
+        self, group: str, name: str, points: np.ndarray, color: tuple[int, int, int], thickness_px: float
+    ) -> None:
+        """Points (K >= 2, 3) in W drawn as one line through them, ``thickness_px`` screen pixels wide."""
+        segments = _polyline_segments(points)
+        self._put(
+            group,
+            self.scene.add_line_segments(
+                name, segments, colors=color, thickness=thickness_px, thickness_units="screen"
+            ),
+        )
+
     def _clear(self, group: str) -> None:
         for h in reversed(list(self._groups[group].values())):  # children (added after) first
             h.remove()
@@ -270,27 +282,10 @@ class SceneView:
             self._clear("guides")
             for i, g in enumerate(snap.guides_m[:8]):
                 if len(g) >= 2:
-                    self._put(
-                        "guides",
-                        sc.add_line_segments(
-                            f"/plan/guide{i}",
-                            _polyline_segments(g),
-                            colors=(200, 80, 220),
-                            thickness=2.0,
-                            thickness_units="screen",
-                        ),
-                    )
+                    self._put_polyline("guides", f"/plan/guide{i}", g, (200, 80, 220), 2.0)
         if snap.prediction_m is not None and len(snap.prediction_m) >= 2:
-            self._put(
-                "plan",
-                sc.add_line_segments(
-                    "/plan/mpc",
-                    _polyline_segments(snap.prediction_m[::4] if len(snap.prediction_m) > 30 else snap.prediction_m),
-                    colors=(255, 60, 200),
-                    thickness=4.0,
-                    thickness_units="screen",
-                ),
-            )
+            shown = snap.prediction_m[::4] if len(snap.prediction_m) > 30 else snap.prediction_m
+            self._put_polyline("plan", "/plan/mpc", shown, (255, 60, 200), 4.0)
         self._update_path(snap.path_m)
         if snap.mission_version != self._mission_version or getattr(self, "_wp_index", None) != snap.waypoint_index:
             self._mission_version = snap.mission_version
@@ -337,29 +332,11 @@ class SceneView:
         piece = 50
         while self._path_done + piece < n:
             a = self._path_done
-            self._put(
-                "path",
-                self.scene.add_line_segments(
-                    f"/path/p{a}",
-                    _polyline_segments(path[a : a + piece + 1]),
-                    colors=(250, 250, 250),
-                    thickness=2.0,
-                    thickness_units="screen",
-                ),
-            )
+            self._put_polyline("path", f"/path/p{a}", path[a : a + piece + 1], (250, 250, 250), 2.0)
             self._path_done += piece
         tail = path[self._path_done :]
         if len(tail) >= 2:
-            self._put(
-                "path",
-                self.scene.add_line_segments(
-                    "/path/tail",
-                    _polyline_segments(tail),
-                    colors=(250, 250, 250),
-                    thickness=2.0,
-                    thickness_units="screen",
-                ),
-            )
+            self._put_polyline("path", "/path/tail", tail, (250, 250, 250), 2.0)
 
     def _draw_mission(self, waypoints: np.ndarray, index: int) -> None:
         self._clear("mission")
@@ -381,13 +358,4 @@ class SceneView:
                 ),
             )
         if len(waypoints) >= 2:
-            self._put(
-                "mission",
-                self.scene.add_line_segments(
-                    "/mission/legs",
-                    _polyline_segments(waypoints),
-                    colors=(30, 140, 255),
-                    thickness=1.0,
-                    thickness_units="screen",
-                ),
-            )
+            self._put_polyline("mission", "/mission/legs", waypoints, (30, 140, 255), 1.0)
