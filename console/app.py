@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from console.access import Access, AccessError
+from console.access import Access, AccessError, peer_address
 from console.session import DEFAULT_SPEED, SPEEDS, Session
 from console.session.replay import replay_fixed
 from console.ui.controls import TUNABLES, config_value, control_spec
@@ -46,6 +46,13 @@ def _fixed_in_replay(path: str) -> bool:
     return replay_fixed(path.partition("[")[0])
 
 
+def _masked_input_style(handle) -> str:
+    """A style rule that shows the characters of ``handle``'s text field as discs (viser's text
+    field has no password mode). viser labels the field with ``<label for=UUID>`` three levels
+    below the row that holds it and its input; only that row's input is masked."""
+    return f'<style>*:has(> * > * > label[for="{handle._impl.uuid}"]) input {{ -webkit-text-security: disc; }}</style>'
+
+
 class ClientPanel:
     """One client's controls and role."""
 
@@ -61,9 +68,11 @@ class ClientPanel:
         gui = client.gui
         s = app.session
         self.role_md = gui.add_markdown(self._role_text(), order=10)
+        self.address = peer_address(app.server, client.client_id)
         if app.access.needs_passcode:
             with gui.add_folder("Pilot", order=11):
                 self.passcode = gui.add_text("passcode", "", hint="the console's passcode unlocks the pilot role")
+                self.passcode_mask = gui.add_html(_masked_input_style(self.passcode))
                 self.unlock = gui.add_button("Unlock pilot", icon=None)
                 self.unlock.on_click(lambda e: self._unlock())
         self.estop = gui.add_button(
@@ -209,13 +218,16 @@ class ClientPanel:
         self.role_md.content = self._role_text()
 
     def _unlock(self) -> None:
-        self.role = self.app.access.unlock(self.passcode.value)
-        self.passcode.value = ""
+        result = self.app.access.unlock(self.passcode.value, client=self.client.client_id, address=self.address)
+        if result.compared:  # a refused attempt (a wait, a lockout) changes nothing
+            self.role = result.role
         self._apply_role()
-        if self.role == "pilot":
-            self.client.add_notification("Pilot", "controls unlocked", auto_close_seconds=3.0, color="green")
+        self.passcode.value = ""
+        if result.role == "pilot":
+            self.client.add_notification("Pilot", result.message, auto_close_seconds=3.0, color="green")
         else:
-            self.client.add_notification("Wrong passcode", "still an observer", auto_close_seconds=4.0, color="red")
+            title = "Wrong passcode" if result.compared else "Not checked"
+            self.client.add_notification(title, result.message, auto_close_seconds=6.0, color="red")
 
     # -- callbacks (viser's threads) -------------------------------------------------------------
 

@@ -88,7 +88,7 @@ def bench_console(*, points: int = 200_000, alone_s: float = 15.0, joined_s: flo
         raise ValueError("bench console: needs Debian's chromium (apt-get install chromium)")
     session = Session(load_scenario("pool"), speed=0.0)
     preload_s = _preload(session, points)
-    app = ConsoleApp(session, host="127.0.0.1", port=free_port(), passcode="bench")
+    app = ConsoleApp(session, host="127.0.0.1", port=free_port(), passcode="bench-passcode")
     received: list[tuple[float, int]] = []
     phases: dict[str, tuple[float, float]] = {}
     try:

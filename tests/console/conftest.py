@@ -46,3 +46,51 @@ def chromium_console():
             app.close()
 
     return serve
+
+
+@pytest.fixture(scope="session")
+def viser_client():
+    """``with viser_client(port, source="127.0.0.2") as send``: a raw websocket client speaking
+    viser's protocol to a server on loopback ``port``, from the loopback address ``source``; it
+    sends the first camera message, after which viser counts it as connected. ``send(message)``
+    sends one of viser's messages (``viser._messages``)."""
+
+    @contextlib.contextmanager
+    def connect(port: int, *, source: str = "127.0.0.1"):
+        import socket
+
+        import msgspec.msgpack
+        import viser
+        from viser import _messages
+        from websockets.sync.client import connect as ws_connect
+
+        sock = socket.create_connection(("127.0.0.1", port), source_address=(source, 0), timeout=10)
+        with ws_connect(
+            f"ws://127.0.0.1:{port}",
+            sock=sock,
+            origin=f"http://127.0.0.1:{port}",
+            subprotocols=[f"viser-v{viser.__version__}"],
+            open_timeout=10,
+            max_queue=None,
+            max_size=None,
+        ) as ws:
+
+            def send(message) -> None:
+                ws.send(msgspec.msgpack.encode(message.as_serializable_dict()))
+
+            send(
+                _messages.ViewerCameraMessage(
+                    wxyz=(1.0, 0.0, 0.0, 0.0),
+                    position=(0.0, 0.0, 5.0),
+                    fov=1.0,
+                    near=0.01,
+                    far=100.0,
+                    image_height=600,
+                    image_width=800,
+                    look_at=(0.0, 0.0, 0.0),
+                    up_direction=(0.0, 0.0, 1.0),
+                )
+            )
+            yield send
+
+    return connect

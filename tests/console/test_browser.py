@@ -1,12 +1,13 @@
 """The console in a real browser (Debian's chromium driven by Playwright), on the real session.
 
 One console and one browser serve every test of this module, in order: connect, the views
-update, observer vs pilot, the threshold slider, e-stop, the record toggle, measuring piers; screenshots
-are taken on the way
+update, the masked passcode field, observer vs pilot, the threshold slider, e-stop, the record
+toggle, measuring piers; screenshots are taken on the way
 (``TILTSCAN_UPDATE_SCREENSHOT=1`` writes them to the README's ``docs/images/console*.png``)."""
 
 import math
 import os
+import re
 import time
 from pathlib import Path
 
@@ -15,6 +16,7 @@ import pytest
 
 pytest.importorskip("playwright.sync_api")
 
+from console.access import Access
 from console.browser import wait_until
 from console.session import Session
 from sim.scenario import load_scenario
@@ -25,10 +27,27 @@ UPDATE_SCREENSHOT = os.environ.get("TILTSCAN_UPDATE_SCREENSHOT") == "1"
 README_SCREENSHOT = Path(__file__).resolve().parents[2] / "docs" / "images" / "console.png"
 
 
+PASSCODE = "reef-pilot-7"
+
+
 @pytest.fixture(scope="module")
 def console(chromium_console):
-    with chromium_console(Session(load_scenario("pool")), passcode="reef") as served:
+    with chromium_console(Session(load_scenario("pool")), passcode=PASSCODE) as served:
         yield served
+
+
+class _Clock:
+    """Seconds that only move when a test moves them (for the wait after a wrong passcode)."""
+
+    def __init__(self):
+        self.t = 1000.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def _passcode_field(page):
+    return page.locator("label", has_text=re.compile("^passcode$")).locator("xpath=ancestor::div[2]//input")
 
 
 def _status(page) -> str:
@@ -71,8 +90,42 @@ def test_the_sonar_image_and_the_cloud_appear_and_update(console, tmp_path):
     assert shot.stat().st_size > 50_000
 
 
+def test_the_passcode_field_shows_discs_not_the_characters(console):
+    app, page = console
+    field = _passcode_field(page)
+    masks = page.eval_on_selector_all("input", "els => els.map(e => getComputedStyle(e).webkitTextSecurity)")
+    assert field.evaluate("e => getComputedStyle(e).webkitTextSecurity") == "disc"
+    assert masks.count("disc") == 1 and len(masks) > 10  # that field only: the others show their values
+
+    def shot(text: str) -> tuple[dict, bytes]:
+        field.fill(text)
+        page.wait_for_timeout(300)  # a frame or two with the new text
+        box = field.bounding_box()
+        return box, page.screenshot(clip=box)
+
+    def shots() -> tuple[bytes, bytes]:
+        """The field with two different texts of one length, at the same place on the page (the
+        status above it may wrap to another line count while the page updates: then again)."""
+        for _ in range(5):
+            (box1, wide), (box2, narrow) = shot("MWMWMWMWMWMW"), shot("il.il.il.il.")
+            if box1 == box2:
+                return wide, narrow
+        raise AssertionError("the passcode field kept moving")
+
+    wide, narrow = shots()
+    assert wide == narrow  # twelve discs either way: what is typed does not show
+    field.evaluate("e => e.style.setProperty('-webkit-text-security', 'none')")
+    wide, narrow = shots()
+    assert wide != narrow  # the same check sees the text once the mask is off
+    field.evaluate("e => e.style.removeProperty('-webkit-text-security')")
+    field.fill("")
+    wait_until(lambda: all(p.passcode.value == "" for p in app.panels()), 10, "the field cleared on the server")
+
+
 def test_an_observer_cannot_change_a_parameter_and_a_pilot_can(console):
     app, page = console
+    clock = _Clock()
+    app.access = Access(host="127.0.0.1", passcode=PASSCODE, clock=clock)  # the same rules, a stepped clock
     slider = page.locator("[role=slider]").first
     assert slider.get_attribute("aria-valuemax") == "255"  # the threshold I_th, first of the tuning
     assert slider.get_attribute("aria-disabled") == "true"
@@ -80,15 +133,16 @@ def test_an_observer_cannot_change_a_parameter_and_a_pilot_can(console):
     page.keyboard.press("End")
     time.sleep(1.0)
     assert app.session.config.frontier.threshold == 180
-    page.locator("input.mantine-TextInput-input").filter(
-        has=page.locator("xpath=self::*[not(@value)] | self::*[@value='']")
-    ).first.fill("wrong")
+    _passcode_field(page).fill("wrong-guess")
     page.get_by_text("Unlock pilot").click()
     page.wait_for_selector("text=Wrong passcode", timeout=10_000)
     assert slider.get_attribute("aria-disabled") == "true"
-    page.locator("input.mantine-TextInput-input").filter(
-        has=page.locator("xpath=self::*[not(@value)] | self::*[@value='']")
-    ).first.fill("reef")
+    _passcode_field(page).fill(PASSCODE)  # at once: within the wait, so not even compared
+    page.get_by_text("Unlock pilot").click()
+    page.wait_for_selector("text=wait 1 s before the next attempt", timeout=10_000)
+    assert slider.get_attribute("aria-disabled") == "true" and app.access.comparisons == 1
+    clock.t += 1.0
+    _passcode_field(page).fill(PASSCODE)
     page.get_by_text("Unlock pilot").click()
     page.wait_for_selector("text=controls unlocked", timeout=10_000)
     wait_until(lambda: slider.get_attribute("aria-disabled") == "false", 10, "the slider to be enabled")
