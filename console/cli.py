@@ -136,12 +136,16 @@ def _cmd_run(args) -> int:
 def _cmd_console(args) -> int:
     import os
 
-    from console.access import PASSCODE_ENV
+    from console.access import resolve_passcode
     from console.app import ConsoleApp
     from console.session import Session
     from sim.scenario import list_scenarios, load_scenario
 
-    passcode = args.passcode if args.passcode is not None else os.environ.get(PASSCODE_ENV)
+    # checked before anything starts; a bad one is a ValueError naming its source (exit 2)
+    passcode, passcode_source = resolve_passcode(
+        passcode=args.passcode, passcode_file=args.passcode_file, environ=os.environ
+    )
+    logger.info("console passcode: %s", "none" if passcode is None else f"from {passcode_source}")
     if args.replay:  # a file that cannot be played raises RecordingError (a ValueError: exit 2)
         session = Session.from_recording(args.replay, ros_topics=_ros_topics(args), speed=SPEEDS[args.speed])
         scenario = session.scenario
@@ -462,8 +466,19 @@ def build_parser() -> argparse.ArgumentParser:
         "--host", default="127.0.0.1", help="address to bind (default 127.0.0.1; any other needs a passcode)"
     )
     p.add_argument("--port", type=int, default=8080, help="port (default 8080)")
-    p.add_argument(
-        "--passcode", default=None, help="unlocks the pilot role (default: the TILTSCAN_PASSCODE environment variable)"
+    secret = p.add_mutually_exclusive_group()
+    secret.add_argument(
+        "--passcode-file",
+        default=None,
+        metavar="FILE",
+        help="unlocks the pilot role: the first line of FILE (keep it chmod 600); at least 8 characters. "
+        "Default: the TILTSCAN_PASSCODE environment variable; neither: no passcode (loopback only)",
+    )
+    secret.add_argument(
+        "--passcode",
+        default=None,
+        help="the passcode itself, on the command line, where every user of the machine sees it (ps): "
+        "prefer --passcode-file or TILTSCAN_PASSCODE",
     )
     p.add_argument(
         "--speed", choices=tuple(SPEEDS), default=DEFAULT_SPEED, help=f"starting speed (default {DEFAULT_SPEED})"

@@ -94,3 +94,35 @@ def test_an_unwritable_log_file_is_a_usage_error_naming_it(tmp_path):
     result = _tiltscan("scenario", "list", "--log-file", str(tmp_path / "missing" / "x.log"))
     assert result.returncode == 2
     assert "--log-file" in result.stderr and "missing" in result.stderr
+
+
+def test_console_refuses_a_bad_passcode_before_starting_naming_where_it_came_from(tmp_path, capsys, monkeypatch):
+    monkeypatch.delenv("TILTSCAN_PASSCODE", raising=False)
+    assert main(["console", "--passcode", "reef", "--port", "0", "--seconds", "1"]) == 2
+    assert "--passcode: the passcode has 4 characters; at least 8 are needed" in capsys.readouterr().err
+    missing = tmp_path / "passcode.txt"
+    assert main(["console", "--passcode-file", str(missing), "--port", "0", "--seconds", "1"]) == 2
+    assert f"--passcode-file {missing}: cannot read it" in capsys.readouterr().err
+    missing.write_text("\n")
+    assert main(["console", "--passcode-file", str(missing), "--port", "0", "--seconds", "1"]) == 2
+    assert "the first line is empty" in capsys.readouterr().err
+    monkeypatch.setenv("TILTSCAN_PASSCODE", "   ")
+    assert main(["console", "--port", "0", "--seconds", "1"]) == 2
+    assert "TILTSCAN_PASSCODE: the passcode is blank" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:
+        main(["console", "--passcode", "reef-pilot-7", "--passcode-file", str(missing)])
+    assert exc.value.code == 2
+    assert "not allowed with argument" in capsys.readouterr().err
+
+
+def test_console_takes_the_passcode_from_the_environment_and_warns_about_one_on_the_command_line(capsys, monkeypatch):
+    monkeypatch.setenv("TILTSCAN_PASSCODE", "reef-pilot-7")
+    assert main(["console", "--port", "0", "--seconds", "0.5"]) == 0
+    out = capsys.readouterr()
+    assert "pilot role needs the passcode" in out.out and "visible to every user" not in out.err
+    monkeypatch.delenv("TILTSCAN_PASSCODE")
+    assert main(["console", "--passcode", "reef-pilot-7", "--port", "0", "--seconds", "0.5"]) == 0
+    out = capsys.readouterr()
+    assert "pilot role needs the passcode" in out.out
+    assert "WARNING" in out.err and "visible to every user of this machine" in out.err and "--passcode-file" in out.err
+    assert "reef-pilot-7" not in out.err
