@@ -40,12 +40,15 @@ as a return value:
   ``write_step(step_output)`` and ``write_config(config, *, t_s)``) can be attached with
   ``commands.attach_recorder``; it sees every message, every step output and every config and
   mission the loop applies. ``commands.start_recording`` / ``stop_recording`` open an MCAP file
-  (:class:`core.io.writer.Recorder`) in the caller's thread and have the loop close it, after the
-  last message it got; a reset, a scenario switch or :meth:`Session.close` closes it too (a
-  recording covers one run of one scenario).
+  in the session's workspace (:class:`core.io.writer.Recorder`) in the caller's thread and have
+  the loop close it, after the last message it got; a reset, a scenario switch or
+  :meth:`Session.close` closes it too (a recording covers one run of one scenario).
 - ``structures``: the structure fit (bridge piers), in a spawned child process.
 - ``series``, ``snapshot``, ``alerts``: what the views draw and the alerts they show.
 - ``autonomy_api``: what the session reads of the Autonomy beyond its step outputs, in one place.
+
+Every file a command names (a config saved, a recording, a scenario loaded) is in the session's
+workspace (:class:`console.workspace.Workspace`, ``Session(workspace=...)``) or refused.
 
 Nothing here imports viser: the views live in ``console/ui``. This package's top level imports
 only the speed table: :class:`Session` and the rest load on first use, so that the command line

@@ -6,7 +6,12 @@ checks the caller's role and the arguments at once (a bad value raises ``ConfigE
 puts one of the command values below in the :class:`CommandQueue`; the loop applies the queue at
 the start of its next tick (:meth:`console.session.Session.apply_commands`). Nothing here touches
 the loop, the vehicle or the Autonomy: the loop hands :class:`Commands` what it needs (the queue,
-the :class:`Settings` in force, the replay and recording controls).
+the :class:`Settings` in force, the replay and recording controls, the workspace).
+
+Files: every file a command reads or writes is named relative to the session's workspace
+(:class:`console.workspace.Workspace`) and must stay inside it; nothing existing is replaced
+without ``overwrite=True``. A refusal is a :class:`console.workspace.WorkspaceError` (a
+``ValueError``) naming the file and the workspace.
 """
 
 from __future__ import annotations
@@ -25,6 +30,7 @@ from console.access import ROLES, require_pilot
 from console.session.pacing import check_speed
 from console.session.recording import RecordingControl, check_recorder, recording_file
 from console.session.replay import ReplayControl
+from console.workspace import Workspace
 from core.config import Config, ConfigError, save_config
 
 __all__ = [
@@ -231,7 +237,9 @@ class Commands:
     """The role-checked commands of one session, for any thread (the UIs'). ``settings``,
     ``commands``, ``recording`` and ``replay`` (None: a live session) are the loop's, handed
     over; ``scenario_loader(name_or_path)`` loads a scenario for :meth:`switch_scenario`
-    (default :func:`sim.scenario.load_scenario`)."""
+    (default :func:`sim.scenario.load_scenario`); ``workspace``: where the pilot's files are read
+    and written; ``allowed_scenarios``: names or files the operator gave (the command line's
+    ``--scenario``), loaded as they are wherever they lie."""
 
     def __init__(
         self,
@@ -241,12 +249,18 @@ class Commands:
         recording: RecordingControl,
         replay: ReplayControl | None = None,
         scenario_loader: Callable[[str], Any] | None = None,
+        workspace: Workspace,
+        allowed_scenarios: tuple[str, ...] = (),
     ):
+        if not isinstance(workspace, Workspace):
+            raise ValueError(f"workspace: must be a console.workspace.Workspace, got {workspace!r}")
         self._settings = settings
         self._queue = commands
         self._recording = recording
         self._replay = replay
         self._scenario_loader = scenario_loader
+        self.workspace = workspace
+        self._allowed_scenarios = tuple(str(s) for s in allowed_scenarios)
 
     def set_speed(self, speed: float, *, role: str) -> None:
         """0 pauses, ``math.inf`` runs as fast as possible, else a real-time factor."""
@@ -280,15 +294,22 @@ class Commands:
         self._settings.config_version += 1
         self._queue.put(command)
 
-    def save_config(self, path: Any, *, role: str) -> Path:
-        """Write the current config as TOML (every field; ``load_config`` reads it back)."""
+    def save_config(self, path: Any, *, role: str, overwrite: bool = False) -> Path:
+        """Write the current config as TOML (every field; ``load_config`` reads it back) to
+        ``path``, a ``.toml`` name in the workspace. An existing file is replaced only with
+        ``overwrite=True`` (else :class:`console.workspace.WorkspaceFileExists`). Returns the
+        file written (absolute)."""
         require_pilot(role, "save config")
-        path = Path(path)
-        if path.suffix != ".toml":
-            raise ValueError(f"save config: the file name must end in .toml, got {str(path)!r}")
-        path.parent.mkdir(parents=True, exist_ok=True)
-        save_config(self._settings.config, path)
-        return path
+        config = self._settings.config.validate()
+        target = self.workspace.writing(path, kind="config", overwrite=overwrite, what="save config")
+        try:
+            save_config(config, target)
+        except OSError as exc:
+            self.workspace.discard(target)  # the empty file made for it, if the write failed at once
+            raise ValueError(
+                f"save config: cannot write {self.workspace.relative(target)!r} ({exc.strerror or exc})"
+            ) from None
+        return target
 
     def set_waypoints(self, waypoints_m: Any, *, role: str) -> None:
         """Replace the mission (K, 3) [m] in W; an empty list holds where the vehicle is."""
@@ -330,14 +351,26 @@ class Commands:
         self._queue.put(Reset())
 
     def switch_scenario(self, name_or_path: str, *, role: str) -> None:
-        """Load another scenario (by name or file) and start it with its own config."""
+        """Load another scenario and start it with its own config: a shipped one by name
+        (:func:`sim.scenario.list_scenarios`), one the operator allowed, or a ``.toml`` file in
+        the workspace (any other file is refused, in the same words whether it exists or not)."""
         require_pilot(role, "scenario")
         refuse_in_replay(self._replay is not None, "scenario")
-        if self._scenario_loader is None:
-            from sim.scenario import load_scenario
+        from sim.scenario import list_scenarios, load_scenario
 
+        if self._scenario_loader is None:
             self._scenario_loader = load_scenario
-        scenario = self._scenario_loader(name_or_path)  # a bad name fails here, in the caller
+        shipped = list_scenarios()
+        if isinstance(name_or_path, str) and (name_or_path in shipped or name_or_path in self._allowed_scenarios):
+            source = name_or_path
+        elif isinstance(name_or_path, str) and "/" not in name_or_path and not name_or_path.endswith(".toml"):
+            raise ValueError(
+                f"scenario: unknown scenario {name_or_path[:80]!r}: not one of {', '.join(shipped)}, "
+                f"and not a .toml file in the workspace {self.workspace.root}"
+            )
+        else:
+            source = str(self.workspace.reading(name_or_path, kind="scenario", what="scenario"))
+        scenario = self._scenario_loader(source)  # a bad file fails here, in the caller
         self._queue.put(SwitchScenario(scenario, scenario.mission_config()))
 
     def seek(self, t_s: float, *, role: str) -> None:
@@ -348,19 +381,26 @@ class Commands:
             raise ValueError("seek: only a replay has a timeline (start the console with --replay FILE)")
         self._queue.put(Seek(self._replay.check_seek(t_s)))
 
-    def start_recording(self, path: Any = None, *, role: str, compression: str = "zstd") -> Path:
-        """Record the live session to an MCAP file from now on (default
-        :func:`console.session.recording.default_recording_path`). The file is opened here (a bad
-        path fails here, naming it); the loop writes the config and the mission in force first,
-        then every message."""
+    def start_recording(
+        self, path: Any = None, *, role: str, compression: str = "zstd", overwrite: bool = False
+    ) -> Path:
+        """Record the live session to an MCAP file from now on: ``path``, a ``.mcap`` name in the
+        workspace (default :func:`console.session.recording.default_recording_name`); an
+        existing file is replaced only with ``overwrite=True``. The file is opened here (a bad
+        name fails here, naming it); the loop writes the config and the mission in force first,
+        then every message. Returns the file (absolute)."""
         require_pilot(role, "record")
         refuse_in_replay(self._replay is not None, "record")
         if self._recording.active:
             raise ValueError(f"record: already recording to {self._recording.path}")
         from core.io.writer import Recorder
 
-        path = recording_file(path, self._settings.scenario.name)
-        recorder = Recorder(path, compression=compression)
+        path = recording_file(path, self._settings.scenario.name, workspace=self.workspace, overwrite=overwrite)
+        try:
+            recorder = Recorder(path, compression=compression)
+        except Exception:
+            self.workspace.discard(path)
+            raise
         self._queue.put(AttachRecorder(recorder, path))
         return path
 

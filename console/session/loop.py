@@ -9,6 +9,7 @@ from __future__ import annotations
 import gc
 import logging
 import math
+import os
 import threading
 import time
 from collections.abc import Callable
@@ -51,6 +52,7 @@ from console.session.replay import SEEK_SLICE_S, ReplayControl
 from console.session.series import PlotSeries
 from console.session.snapshot import RunView, Snapshot, build_snapshot
 from console.session.structures import StructureFit
+from console.workspace import Workspace
 from core.config import Config
 from core.geometry import quat_from_euler
 from core.types import ConfigChange, Mission, SonarFrame
@@ -78,7 +80,11 @@ class Session:
     ``scenario_loader(name_or_path)``: loads a scenario for a switch (default
     :func:`sim.scenario.load_scenario`);
     ``replay``: a :class:`console.replay.ReplayInfo` to play instead (:meth:`from_recording`
-    opens one).
+    opens one);
+    ``workspace``: the folder the pilot's files are read from and written to (a
+    :class:`console.workspace.Workspace` or a folder name; default ``out``, made on the first
+    write); ``allowed_scenarios``: scenario names or files the operator gave, which a switch may
+    load from wherever they are (any other file must be in the workspace).
 
     The UIs give commands through :attr:`commands` (:class:`console.session.commands.Commands`).
     """
@@ -95,6 +101,8 @@ class Session:
         chunk_book: ChunkBook | None = None,
         scenario_loader: Callable[[str], Any] | None = None,
         replay: Any = None,
+        workspace: Workspace | str | os.PathLike[str] = "out",
+        allowed_scenarios: tuple[str, ...] = (),
     ):
         if not 0.0 < float(view_rate_hz) <= 60.0:
             raise ValueError(f"view_rate_hz: must be in (0, 60], got {view_rate_hz}")
@@ -118,8 +126,15 @@ class Session:
         self._wake = threading.Event()
         self._stop = threading.Event()
         self._commands = CommandQueue(self._wake)
+        self.workspace = workspace if isinstance(workspace, Workspace) else Workspace(workspace)
         self.commands = Commands(
-            self._settings, self._commands, recording=self._rec, replay=self._replay, scenario_loader=scenario_loader
+            self._settings,
+            self._commands,
+            recording=self._rec,
+            replay=self._replay,
+            scenario_loader=scenario_loader,
+            workspace=self.workspace,
+            allowed_scenarios=allowed_scenarios,
         )
         self._thread: threading.Thread | None = None
         self._snapshot: Snapshot | None = None

@@ -1,5 +1,6 @@
 """The console's record toggle: the recorder the loop writes to, guarded so that a write that
-fails (a full disk) does not raise into the loop, and the file checks made when it is asked for.
+fails (a full disk) does not raise into the loop, and the file checks made when it is asked for
+(the file is in the session's workspace, :mod:`console.workspace`).
 
 The loop owns a :class:`RecordingControl` and hands it what it writes; what the control has to
 say (started, stopped, failed) comes back as a :class:`console.session.alerts.Notice` for the
@@ -14,34 +15,36 @@ from pathlib import Path
 from typing import Any
 
 from console.session.alerts import Notice
+from console.workspace import Workspace, WorkspaceError, WorkspaceFileExists
 from core.config import Config
 from core.types import Mission
 
-__all__ = ["GuardedRecorder", "RecordingControl", "check_recorder", "default_recording_path", "recording_file"]
+__all__ = ["GuardedRecorder", "RecordingControl", "check_recorder", "default_recording_name", "recording_file"]
 
 logger = logging.getLogger(__name__)
 
 
-def default_recording_path(scenario_name: str) -> Path:
-    """``out/recordings/<scenario>-<date>-<time>.mcap``."""
+def default_recording_name(scenario_name: str) -> str:
+    """``recordings/<scenario>-<date>-<time>.mcap``, a name in the workspace."""
     stamp = time.strftime("%Y%m%d-%H%M%S")
     name = "".join(c if c.isalnum() or c in "-_" else "_" for c in scenario_name)
-    return Path("out") / "recordings" / f"{name}-{stamp}.mcap"
+    return f"recordings/{name}-{stamp}.mcap"
 
 
-def recording_file(path: Any, scenario_name: str) -> Path:
-    """The file a recording is to be written to (``path``, or :func:`default_recording_path`),
-    checked (a new ``.mcap`` file) and its folder made; ValueError naming what is wrong."""
-    path = Path(path) if path not in (None, "") else default_recording_path(scenario_name)
-    if path.suffix != ".mcap":
-        raise ValueError(f"record: the file name must end in .mcap, got {str(path)!r}")
-    if path.exists():
-        raise ValueError(f"record: {path} exists already (choose another file name)")
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise ValueError(f"record: cannot create the folder {path.parent} ({exc})") from None
-    return path
+def recording_file(path: Any, scenario_name: str, *, workspace: Workspace, overwrite: bool = False) -> Path:
+    """The file a recording is to be written to, inside ``workspace``: ``path`` (a name relative
+    to it), or :func:`default_recording_name`; checked (a ``.mcap`` file, not an existing one
+    unless ``overwrite``), its folder made and the file created. A
+    :class:`console.workspace.WorkspaceError` (a ValueError) names what is wrong."""
+    if path not in (None, ""):
+        return workspace.writing(path, kind="recording", overwrite=overwrite, what="record")
+    stem = default_recording_name(scenario_name).removesuffix(".mcap")
+    for n in range(1, 100):  # two recordings started in the same second: -2, -3, ...
+        try:
+            return workspace.writing(f"{stem}.mcap" if n == 1 else f"{stem}-{n}.mcap", kind="recording", what="record")
+        except WorkspaceFileExists:
+            continue
+    raise WorkspaceError(f"record: {stem}.mcap and 98 more names like it exist already; give a file name")
 
 
 def check_recorder(recorder: Any) -> None:

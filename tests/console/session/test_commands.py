@@ -2,11 +2,17 @@
 what the loop applies from the queue (on a fresh session each, driven without its thread)."""
 
 import math
+import os
+from pathlib import Path
 
 import numpy as np
 import pytest
 
+import sim.scenario
 from console.access import AccessError
+from console.session import Session
+from console.session.recording import recording_file
+from console.workspace import WorkspaceError, WorkspaceFileExists
 from core.config import Config, ConfigError, load_config
 
 
@@ -63,12 +69,141 @@ def test_an_element_of_a_list_field_and_the_odometry_reach_the_vehicle(session):
     assert session.vehicle.odometry.config.sigma_m == 0.25
 
 
-def test_save_config_writes_toml_that_loads_back_equal(session, tmp_path):
-    session.commands.set_param("planner.inflation_m", 0.75, role="pilot")
-    path = session.commands.save_config(tmp_path / "tuned.toml", role="pilot")
-    assert load_config(path) == session.config
+@pytest.fixture
+def in_workspace(pool_scenario, tmp_path):
+    """A fresh pool session whose workspace is ``tmp/ws``, beside ``tmp/outside`` (a file there)."""
+    (tmp_path / "outside").mkdir()
+    (tmp_path / "outside" / "kept.toml").write_text("kept = true\n")
+    s = Session(pool_scenario, speed=0.0, workspace=tmp_path / "ws")
+    yield s
+    s.close()
+
+
+def _files(folder):
+    return sorted(str(p.relative_to(folder)) for p in folder.rglob("*") if p.is_file())
+
+
+def test_save_config_writes_toml_that_loads_back_equal(in_workspace, tmp_path):
+    s = in_workspace
+    s.commands.set_param("planner.inflation_m", 0.75, role="pilot")
+    path = s.commands.save_config("configs/tuned.toml", role="pilot")
+    assert path == tmp_path / "ws" / "configs" / "tuned.toml"
+    assert load_config(path) == s.config
     with pytest.raises(ValueError, match=r"\.toml"):
-        session.commands.save_config(tmp_path / "tuned.txt", role="pilot")
+        s.commands.save_config("tuned.txt", role="pilot")
+    with pytest.raises(AccessError):
+        s.commands.save_config("other.toml", role="observer")
+    assert _files(tmp_path / "ws") == ["configs/tuned.toml"]
+
+
+def test_save_config_outside_the_workspace_is_refused(in_workspace, tmp_path):
+    s = in_workspace
+    os.makedirs(tmp_path / "ws")
+    os.symlink(tmp_path / "outside", tmp_path / "ws" / "link")
+    for name, words in (
+        ("../outside/kept.toml", "outside the workspace"),
+        ("../../../../../../tmp/x.toml", "outside the workspace"),
+        ("link/kept.toml", "outside the workspace"),
+        ("link/new.toml", "outside the workspace"),
+        (str(tmp_path / "outside" / "kept.toml"), "absolute path"),
+        ("~/x.toml", "not expanded"),
+    ):
+        with pytest.raises(WorkspaceError, match=words) as err:
+            s.commands.save_config(name, role="pilot", overwrite=True)  # even confirmed
+        assert repr(name) in str(err.value) and str(tmp_path / "ws") in str(err.value)
+    assert (tmp_path / "outside" / "kept.toml").read_text() == "kept = true\n"
+    assert _files(tmp_path / "outside") == ["kept.toml"] and _files(tmp_path / "ws") == []
+
+
+def test_save_config_replaces_a_file_only_when_confirmed(in_workspace, tmp_path):
+    s = in_workspace
+    (tmp_path / "ws" / "configs").mkdir(parents=True)
+    existing = tmp_path / "ws" / "configs" / "mine.toml"
+    existing.write_text("[frontier]\nthreshold = 99\n")
+    with pytest.raises(WorkspaceFileExists, match=r"'configs/mine\.toml' exists already"):
+        s.commands.save_config("configs/mine.toml", role="pilot")
+    assert existing.read_text() == "[frontier]\nthreshold = 99\n"
+    assert s.commands.save_config("configs/mine.toml", role="pilot", overwrite=True) == existing
+    assert load_config(existing) == s.config
+
+
+def test_a_recording_goes_in_the_workspace(in_workspace, tmp_path):
+    s = in_workspace
+    absolute = tmp_path / "outside" / "rec.mcap"
+    with pytest.raises(WorkspaceError, match="absolute path") as err:
+        s.commands.start_recording(absolute, role="pilot")
+    assert str(absolute) in str(err.value) and str(tmp_path / "ws") in str(err.value)
+    with pytest.raises(WorkspaceError, match="outside the workspace"):
+        s.commands.start_recording("../outside/rec.mcap", role="pilot")
+    s.apply_commands()
+    assert not absolute.exists() and s.recorder is None
+    path = s.commands.start_recording(role="pilot")  # the default name
+    assert path.parent == tmp_path / "ws" / "recordings" and path.name.startswith("pool-") and path.suffix == ".mcap"
+    s.apply_commands()
+    assert s.recorder is not None
+    s.commands.stop_recording(role="pilot")
+    s.apply_commands()
+    assert s.last_recording["complete"] and s.last_recording["path"] == str(path)
+    with pytest.raises(WorkspaceFileExists, match="exists already"):
+        s.commands.start_recording(s.workspace.relative(path), role="pilot")
+    assert s.commands.start_recording(s.workspace.relative(path), role="pilot", overwrite=True) == path
+    s.apply_commands()
+    assert s.recorder is not None
+    assert _files(tmp_path / "outside") == ["kept.toml"]
+
+
+def test_two_default_recording_names_in_one_second_do_not_collide(in_workspace):
+    s = in_workspace
+    first = recording_file(None, "pool", workspace=s.workspace)
+    second = recording_file(None, "pool", workspace=s.workspace)
+    assert first != second and first.parent == second.parent == s.workspace.root / "recordings"
+
+
+def test_a_scenario_file_must_be_in_the_workspace(in_workspace, tmp_path):
+    s = in_workspace
+    shipped = Path(sim.scenario.__file__).parent / "scenarios" / "pool.toml"
+    mine = shipped.read_text().replace('name = "pool"', 'name = "mine"', 1)
+    (tmp_path / "outside" / "mine.toml").write_text(mine)
+    (tmp_path / "ws" / "scenarios").mkdir(parents=True)
+    (tmp_path / "ws" / "scenarios" / "mine.toml").write_text(mine)
+
+    def refusal(name):
+        with pytest.raises(WorkspaceError) as err:
+            s.commands.switch_scenario(name, role="pilot")
+        return str(err.value).replace(repr(name), "NAME")
+
+    # a file outside is refused in the same words whether it exists (and parses) or not
+    assert refusal("/etc/passwd") == refusal("/etc/no-such-file")
+    assert refusal("/etc/shadow") == refusal("/etc/no-such-file")
+    assert "absolute path" in refusal("/etc/passwd")
+    assert refusal("../outside/mine.toml") == refusal("../outside/none.toml")
+    assert "outside the workspace" in refusal("../outside/mine.toml")
+    assert refusal("../../../../../../etc/passwd") == refusal("../../../../../../etc/no-such-file")
+    with pytest.raises(WorkspaceError, match=r"no file 'scenarios/none\.toml' in the workspace"):
+        s.commands.switch_scenario("scenarios/none.toml", role="pilot")
+    with pytest.raises(ValueError, match="unknown scenario 'nowhere'"):
+        s.commands.switch_scenario("nowhere", role="pilot")
+    s.apply_commands()
+    assert s.scenario.name == "pool"  # nothing was queued
+    s.commands.switch_scenario("scenarios/mine.toml", role="pilot")
+    s.apply_commands()
+    assert s.scenario.name == "mine"
+    s.commands.switch_scenario("piers", role="pilot")  # a shipped one, by name
+    s.apply_commands()
+    assert s.scenario.name == "piers"
+
+
+def test_the_operators_own_scenario_file_may_lie_outside(pool_scenario, tmp_path):
+    shipped = Path(sim.scenario.__file__).parent / "scenarios" / "pool.toml"
+    theirs = tmp_path / "theirs.toml"
+    theirs.write_text(shipped.read_text().replace('name = "pool"', 'name = "theirs"', 1))
+    s = Session(pool_scenario, speed=0.0, workspace=tmp_path / "ws", allowed_scenarios=(str(theirs),))
+    try:
+        s.commands.switch_scenario(str(theirs), role="pilot")
+        s.apply_commands()
+        assert s.scenario.name == "theirs"
+    finally:
+        s.close()
 
 
 def test_mission_edits_are_checked_and_applied(session):

@@ -13,13 +13,14 @@ pytestmark = pytest.mark.slow  # a live session at 5x for several seconds of rec
 
 
 def test_the_record_toggle_writes_a_complete_replayable_file(tmp_path):
-    s = Session(load_scenario("pool"), speed=5.0)
+    s = Session(load_scenario("pool"), speed=5.0, workspace=tmp_path)
     s.start()
     try:
-        path = s.commands.start_recording(tmp_path / "rec" / "live.mcap", role="pilot")
+        path = s.commands.start_recording("rec/live.mcap", role="pilot")
+        assert path == tmp_path / "rec" / "live.mcap"
         wait_until(lambda: s.snapshot is not None and s.snapshot.recording is not None, 30, "the recording to start")
         with pytest.raises(ValueError, match="already recording"):
-            s.commands.start_recording(tmp_path / "other.mcap", role="pilot")
+            s.commands.start_recording("other.mcap", role="pilot")
         t_start = s.vehicle.time_s
         wait_until(lambda: s.vehicle.time_s > t_start + 4.0, 60, "4 s of recorded time")
         snap = s.snapshot
@@ -40,14 +41,14 @@ def test_the_record_toggle_writes_a_complete_replayable_file(tmp_path):
 
 
 def test_a_reset_or_closing_the_console_closes_the_recording(tmp_path):
-    s = Session(load_scenario("pool"), speed=5.0)
+    s = Session(load_scenario("pool"), speed=5.0, workspace=tmp_path)
     s.start()
-    first = s.commands.start_recording(tmp_path / "a.mcap", role="pilot")
+    first = s.commands.start_recording("a.mcap", role="pilot")
     wait_until(lambda: s.recorder is not None and s.vehicle.time_s > 1.0, 60, "recording")
     s.commands.reset(role="pilot")
     wait_until(lambda: s.last_recording is not None and s.recorder is None, 30, "the reset to close the file")
     assert s.last_recording["path"] == str(first)
-    second = s.commands.start_recording(tmp_path / "b.mcap", role="pilot")
+    second = s.commands.start_recording("b.mcap", role="pilot")
     wait_until(lambda: s.recorder is not None, 30, "the second recording")
     s.close()  # with the recording on
     for path in (first, second):
@@ -55,8 +56,8 @@ def test_a_reset_or_closing_the_console_closes_the_recording(tmp_path):
         assert report["complete"], report
         assert report["messages_by_topic"].get("/odometry", 0) > 0
     with pytest.raises(ValueError, match=r"must end in \.mcap"):
-        s.commands.start_recording(tmp_path / "c.txt", role="pilot")
+        s.commands.start_recording("c.txt", role="pilot")
     with pytest.raises(ValueError, match="exists already"):
-        s.commands.start_recording(first, role="pilot")
+        s.commands.start_recording("a.mcap", role="pilot")
     with pytest.raises(PermissionError):
-        s.commands.start_recording(tmp_path / "d.mcap", role="observer")
+        s.commands.start_recording("d.mcap", role="observer")
