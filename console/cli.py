@@ -133,23 +133,35 @@ def _cmd_run(args) -> int:
     return 0
 
 
+def console_scenario_choices(scenario: str, workspace) -> tuple[str, ...]:
+    """What the console's scenario list offers: ``scenario`` (the one it started with), the
+    shipped names, then the workspace's ``scenarios/*.toml`` files (names relative to it)."""
+    from sim.scenario import list_scenarios
+
+    return tuple(dict.fromkeys([scenario, *list_scenarios(), *workspace.files(kind="scenario", under="scenarios")]))
+
+
 def _cmd_console(args) -> int:
     import os
 
     from console.access import PASSCODE_ENV
     from console.app import ConsoleApp
     from console.session import Session
-    from sim.scenario import list_scenarios, load_scenario
+    from console.workspace import Workspace
+    from sim.scenario import load_scenario
 
     passcode = args.passcode if args.passcode is not None else os.environ.get(PASSCODE_ENV)
+    workspace = Workspace(args.workspace)  # a file in the way fails here (WorkspaceError: exit 2)
+    files = {"workspace": workspace, "allowed_scenarios": (args.scenario,)}
     if args.replay:  # a file that cannot be played raises RecordingError (a ValueError: exit 2)
-        session = Session.from_recording(args.replay, ros_topics=_ros_topics(args), speed=SPEEDS[args.speed])
+        session = Session.from_recording(args.replay, ros_topics=_ros_topics(args), speed=SPEEDS[args.speed], **files)
         scenario = session.scenario
     else:
         scenario = load_scenario(args.scenario, seed=args.seed)
-        session = Session(scenario, seed=args.seed, speed=SPEEDS[args.speed])
+        session = Session(scenario, seed=args.seed, speed=SPEEDS[args.speed], **files)
     try:
-        choices = tuple(dict.fromkeys([args.scenario, *list_scenarios()]))
+        workspace.create()
+        choices = console_scenario_choices(args.scenario, workspace)
         app = ConsoleApp(session, host=args.host, port=args.port, passcode=passcode, scenario_choices=choices)
     except Exception:
         session.close()
@@ -160,6 +172,7 @@ def _cmd_console(args) -> int:
         f"{'pilot role needs the passcode' if app.access.needs_passcode else 'every client is a pilot'}; Ctrl-C stops)",
         flush=True,
     )
+    print(f"tiltscan console: the pilot's files are read and written in {workspace.root}", flush=True)
     t0 = time.monotonic()
     try:
         while args.seconds is None or time.monotonic() - t0 < args.seconds:
@@ -478,6 +491,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         metavar="FILE.mcap",
         help="play a recording or a ROS 2 bag in the console, with a timeline, instead of the simulator",
+    )
+    p.add_argument(
+        "--workspace",
+        default="out",
+        metavar="DIR",
+        help="the folder the pilot's files are read from and written to (configs, scenarios, recordings); "
+        "names given in the console are relative to it and may not lead outside it (default out, made if missing)",
     )
     _add_ros_topic_options(p)
     p.set_defaults(func=_cmd_console)

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from console.cli import main
+from console.cli import build_parser, console_scenario_choices, main
 
 
 def _tiltscan(*args, timeout=300):
@@ -94,3 +94,33 @@ def test_an_unwritable_log_file_is_a_usage_error_naming_it(tmp_path):
     result = _tiltscan("scenario", "list", "--log-file", str(tmp_path / "missing" / "x.log"))
     assert result.returncode == 2
     assert "--log-file" in result.stderr and "missing" in result.stderr
+
+
+def test_console_workspace_is_made_and_a_file_in_the_way_is_refused(tmp_path, capsys):
+    ws = tmp_path / "new" / "ws"
+    assert main(["console", "--workspace", str(ws), "--port", "0", "--seconds", "1"]) == 0
+    assert ws.is_dir()
+    assert f"the pilot's files are read and written in {ws}" in capsys.readouterr().out
+    (tmp_path / "file").write_text("")
+    assert main(["console", "--workspace", str(tmp_path / "file"), "--port", "0", "--seconds", "1"]) == 2
+    assert f"workspace {tmp_path / 'file'}: is not a folder" in capsys.readouterr().err
+    assert build_parser().parse_args(["console"]).workspace == "out"
+
+
+def test_console_lists_the_workspaces_scenario_files(tmp_path):
+    from console.workspace import Workspace
+    from sim.scenario import list_scenarios
+
+    ws = Workspace(tmp_path)
+    (tmp_path / "scenarios" / "deep").mkdir(parents=True)
+    (tmp_path / "scenarios" / "mine.toml").write_text("")
+    (tmp_path / "scenarios" / "deep" / "b.toml").write_text("")
+    (tmp_path / "configs").mkdir()
+    (tmp_path / "configs" / "c.toml").write_text("")  # a config, not offered as a scenario
+    choices = console_scenario_choices("piers", ws)
+    assert choices == (
+        "piers",
+        *[n for n in list_scenarios() if n != "piers"],
+        "scenarios/deep/b.toml",
+        "scenarios/mine.toml",
+    )
