@@ -31,6 +31,7 @@ from console.ui.controls import TUNABLES, config_value, control_spec
 from console.ui.panels import Plots, status_markdown, structures_markdown
 from console.ui.scene import SceneView
 from console.ui.sonar import PALETTES, render_fan
+from console.workspace import WorkspaceFileExists
 from core.config import ConfigError
 
 __all__ = ["ConsoleApp"]
@@ -107,13 +108,18 @@ class ClientPanel:
         else:
             with gui.add_folder("Recording", order=16, expand_by_default=False):
                 self.record_path = gui.add_text(
-                    "recording file", "", hint="an .mcap file; empty: out/recordings/<scenario>-<time>.mcap"
+                    "recording file",
+                    "",
+                    hint=f"an .mcap file in the workspace {s.workspace.root}; empty: recordings/<scenario>-<time>.mcap",
+                )
+                self.record_overwrite = gui.add_checkbox(
+                    "overwrite recording", False, hint="replace the recording file if it exists (this once)"
                 )
                 self.record = gui.add_checkbox(
                     "Record", s.recorder is not None, hint="record this session to the file (MCAP) until unticked"
                 )
                 self.record.on_update(self._on_record)
-            self.pilot_only += [self.record_path, self.record]
+            self.pilot_only += [self.record_path, self.record_overwrite, self.record]
         folders = {}
         for t in TUNABLES:
             spec = control_spec(s.config, t)
@@ -164,12 +170,22 @@ class ClientPanel:
             self.switch.on_click(lambda e: self._do(lambda r: s.commands.switch_scenario(self.scenario.value, role=r)))
             self.reset = gui.add_button("Reset")
             self.reset.on_click(lambda e: self._do(lambda r: s.commands.reset(role=r)))
-            self.save_path = gui.add_text("config file", "out/console_config.toml")
+            self.save_path = gui.add_text(
+                "config file", "configs/console_config.toml", hint=f"a .toml file in the workspace {s.workspace.root}"
+            )
+            self.save_overwrite = gui.add_checkbox(
+                "overwrite config", False, hint="replace the config file if it exists (this once)"
+            )
             self.save = gui.add_button("Save config")
             self.save.on_click(
-                lambda e: self._do(lambda r: self._saved(s.commands.save_config(self.save_path.value, role=r)))
+                lambda e: self._do(
+                    lambda r: self._saved(
+                        s.commands.save_config(self.save_path.value, role=r, overwrite=self.save_overwrite.value)
+                    ),
+                    confirm="tick 'overwrite config' and click Save config again to replace it",
+                )
             )
-            self.pilot_only += [self.scenario, self.switch, self.reset, self.save_path, self.save]
+            self.pilot_only += [self.scenario, self.switch, self.reset, self.save_path, self.save_overwrite, self.save]
             self.live_only += [self.scenario, self.switch]
         with gui.add_folder("Structures", order=43, expand_by_default=True):
             self.measure = gui.add_button(
@@ -219,17 +235,26 @@ class ClientPanel:
 
     # -- callbacks (viser's threads) -------------------------------------------------------------
 
-    def _do(self, fn) -> bool:
+    def _do(self, fn, *, confirm: str = "") -> bool:
+        """``confirm``: how the pilot confirms replacing a file that exists (a command that writes one)."""
         try:
             fn(self.role)
             return True
         except AccessError as exc:
             self.client.add_notification("Not allowed", str(exc), auto_close_seconds=4.0, color="red")
+        except WorkspaceFileExists as exc:
+            self.client.add_notification(
+                "File exists",
+                f"{exc.name} exists already in the workspace: {confirm}",
+                auto_close_seconds=10.0,
+                color="yellow",
+            )
         except (ConfigError, ValueError, OSError) as exc:
             self.client.add_notification("Refused", str(exc), auto_close_seconds=6.0, color="red")
         return False
 
     def _saved(self, path: Path) -> None:
+        self.save_overwrite.value = False  # a confirmation holds for one save
         self.client.add_notification("Config saved", str(path), auto_close_seconds=4.0, color="green")
 
     def _on_param(self, event, path: str, handle) -> None:
@@ -278,7 +303,12 @@ class ClientPanel:
         s = self.app.session
         if self.record.value:
             if self._do(
-                lambda r: self._recording_to(s.commands.start_recording(self.record_path.value.strip() or None, role=r))
+                lambda r: self._recording_to(
+                    s.commands.start_recording(
+                        self.record_path.value.strip() or None, role=r, overwrite=self.record_overwrite.value
+                    )
+                ),
+                confirm="tick 'overwrite recording' and tick Record again to replace it",
             ):
                 return
             self.record.value = False  # refused: show that nothing records
@@ -286,6 +316,7 @@ class ClientPanel:
             self._do(lambda r: s.commands.stop_recording(role=r))
 
     def _recording_to(self, path: Path) -> None:
+        self.record_overwrite.value = False  # a confirmation holds for one recording
         self.client.add_notification("Recording", f"to {path}", auto_close_seconds=4.0, color="green")
 
     def sync_recording(self, recording: bool) -> None:

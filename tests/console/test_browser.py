@@ -26,8 +26,13 @@ README_SCREENSHOT = Path(__file__).resolve().parents[2] / "docs" / "images" / "c
 
 
 @pytest.fixture(scope="module")
-def console(chromium_console):
-    with chromium_console(Session(load_scenario("pool")), passcode="reef") as served:
+def workspace(tmp_path_factory):
+    return tmp_path_factory.mktemp("browser") / "ws"
+
+
+@pytest.fixture(scope="module")
+def console(chromium_console, workspace):
+    with chromium_console(Session(load_scenario("pool"), workspace=workspace), passcode="reef") as served:
         yield served
 
 
@@ -132,14 +137,14 @@ def test_emergency_stop_holds_the_vehicle(console):
     assert math.isfinite(app.session.tick_stats()["max_ms"])
 
 
-def test_the_record_toggle_records_the_session_to_a_file(console, tmp_path):
+def test_the_record_toggle_records_the_session_to_a_file(console, workspace):
     from core.io.reader import check_recording
 
     app, page = console
-    path = tmp_path / "from_the_browser.mcap"
+    path = workspace / "recordings" / "from_the_browser.mcap"
     page.get_by_text("Recording", exact=True).first.click()  # open the folder
     field = page.locator("label", has_text="recording file").locator("xpath=ancestor::div[2]//input")
-    field.fill(str(path))
+    field.fill("recordings/from_the_browser.mcap")
     wait_until(lambda: page.get_by_label("Record", exact=True).is_visible(), 10, "the Record toggle")
     page.get_by_label("Record", exact=True).check()
     wait_until(lambda: f"REC {path}" in _status(page), 20, "REC and the file in the status")
@@ -149,6 +154,56 @@ def test_the_record_toggle_records_the_session_to_a_file(console, tmp_path):
     wait_until(lambda: "last recording" in _status(page), 20, "the recording to be closed")
     report = check_recording(path)
     assert report["complete"] and report["messages_by_topic"]["/sonar/frame"] > 0
+
+
+def _notification(page, title: str) -> str:
+    """The text of the newest notification titled ``title`` (waited for), which is then closed."""
+    note = page.locator(".mantine-Notification-root", has_text=title).last
+    note.wait_for(timeout=10_000)
+    text = note.inner_text()
+    for close in page.locator(".mantine-Notification-closeButton").all():
+        close.click()
+    wait_until(lambda: page.locator(".mantine-Notification-root", has_text=title).count() == 0, 10, f"{title!r} closed")
+    return text
+
+
+def test_save_config_stays_in_the_workspace_and_asks_before_replacing(console, workspace):
+    from core.config import load_config
+
+    app, page = console
+    page.get_by_text("Scenario", exact=True).first.click()  # open the folder
+    field = page.locator("label", has_text="config file").locator("xpath=ancestor::div[2]//input")
+    save = page.get_by_role("button", name="Save config")
+    outside = workspace.parent / "x.toml"
+    field.fill("../x.toml")
+    field.press("Tab")
+    wait_until(lambda: any(p.save_path.value == "../x.toml" for p in app.panels()), 10, "the name in the panel")
+    save.click()
+    text = _notification(page, "Refused")
+    assert "'../x.toml' is outside the workspace" in text and str(workspace) in text
+    assert not outside.exists()
+
+    field.fill("configs/mine.toml")
+    field.press("Tab")
+    wait_until(lambda: any(p.save_path.value == "configs/mine.toml" for p in app.panels()), 10, "the name")
+    save.click()
+    assert "configs/mine.toml" in _notification(page, "Config saved")
+    saved = workspace / "configs" / "mine.toml"
+    first = saved.read_text()
+    assert load_config(saved) == app.session.config
+    saved.write_text(first + "# the pilot's own notes\n")
+    save.click()  # again: the file exists now
+    text = _notification(page, "File exists")
+    assert "configs/mine.toml exists already" in text and "tick 'overwrite config'" in text
+    assert saved.read_text().endswith("# the pilot's own notes\n")  # untouched
+    page.get_by_label("overwrite config", exact=True).check()
+    wait_until(lambda: any(p.save_overwrite.value for p in app.panels()), 10, "the confirmation in the panel")
+    save.click()
+    _notification(page, "Config saved")
+    assert saved.read_text() == first  # replaced
+    wait_until(lambda: not page.get_by_label("overwrite config", exact=True).is_checked(), 10, "the box unticked")
+    assert sorted(p.name for p in workspace.parent.iterdir()) == ["ws"]
+    page.get_by_text("Scenario", exact=True).first.click()  # fold it again
 
 
 def test_measure_piers_fits_and_draws_the_cylinders(console, tmp_path):
