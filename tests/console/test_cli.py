@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from console.cli import main
+from console.cli import build_parser, console_scenario_choices, main
 
 
 def _tiltscan(*args, timeout=300):
@@ -126,3 +126,33 @@ def test_console_takes_the_passcode_from_the_environment_and_warns_about_one_on_
     assert "pilot role needs the passcode" in out.out
     assert "WARNING" in out.err and "visible to every user of this machine" in out.err and "--passcode-file" in out.err
     assert "reef-pilot-7" not in out.err
+
+
+def test_console_workspace_is_made_and_a_file_in_the_way_is_refused(tmp_path, capsys):
+    ws = tmp_path / "new" / "ws"
+    assert main(["console", "--workspace", str(ws), "--port", "0", "--seconds", "1"]) == 0
+    assert ws.is_dir()
+    assert f"the pilot's files are read and written in {ws}" in capsys.readouterr().out
+    (tmp_path / "file").write_text("")
+    assert main(["console", "--workspace", str(tmp_path / "file"), "--port", "0", "--seconds", "1"]) == 2
+    assert f"workspace {tmp_path / 'file'}: is not a folder" in capsys.readouterr().err
+    assert build_parser().parse_args(["console"]).workspace == "out"
+
+
+def test_console_lists_the_workspaces_scenario_files(tmp_path):
+    from console.workspace import Workspace
+    from sim.scenario import list_scenarios
+
+    ws = Workspace(tmp_path)
+    (tmp_path / "scenarios" / "deep").mkdir(parents=True)
+    (tmp_path / "scenarios" / "mine.toml").write_text("")
+    (tmp_path / "scenarios" / "deep" / "b.toml").write_text("")
+    (tmp_path / "configs").mkdir()
+    (tmp_path / "configs" / "c.toml").write_text("")  # a config, not offered as a scenario
+    choices = console_scenario_choices("piers", ws)
+    assert choices == (
+        "piers",
+        *[n for n in list_scenarios() if n != "piers"],
+        "scenarios/deep/b.toml",
+        "scenarios/mine.toml",
+    )
