@@ -150,8 +150,7 @@ def bench_console(*, points: int = 200_000, alone_s: float = 15.0, joined_s: flo
     }
     for name, (w0, w1) in phases.items():
         stats = session.tick_stats(since_wall_s=w0, until_wall_s=w1)
-        ticks = [(w,) for w in session.tick_wall_s if w0 <= w <= w1]
         stats["wall_s"] = round(w1 - w0, 2)
-        stats["realtime_factor"] = round(len(ticks) * session.dt_s / (w1 - w0), 3)
+        stats["realtime_factor"] = round(stats["ticks"] * session.dt_s / (w1 - w0), 3)
         result["phases"][name] = stats
     return result

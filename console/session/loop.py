@@ -127,8 +127,10 @@ class Session:
         self._seq = 0
         self._step_requests = 0
         self._ticks = TickTimes()
-        self.tick_ms = self._ticks.ms  # [ms] of each tick (the last 100 000)
-        self.tick_wall_s = self._ticks.wall_s  # when each ended (time.perf_counter)
+        # [ms] of each tick (the last 100 000) and when each ended (time.perf_counter): the loop
+        # thread appends to these; another thread reads tick_stats() (a copy under a lock) instead
+        self.tick_ms = self._ticks.ms
+        self.tick_wall_s = self._ticks.wall_s
         self.errors: list[str] = []
         self.scenario_generation = 0
         self.structures: dict | None = None  # the last structure measurement (the loop sets and clears it)
@@ -565,6 +567,7 @@ class Session:
 
     def tick_stats(self, *, since_wall_s: float = -math.inf, until_wall_s: float = math.inf) -> dict:
         """min / median / max [ms] of the ticks that ended in the wall-time window, and how many
-        took longer than one real-time period (dt / speed)."""
+        took longer than one real-time period (dt / speed). Safe from any thread while the loop
+        runs (the command line reads it on Ctrl-C)."""
         budget = 1e3 * self.dt_s / (self.speed if 0.0 < self.speed < math.inf else 1.0)
         return self._ticks.stats(budget_ms=budget, since_wall_s=since_wall_s, until_wall_s=until_wall_s)

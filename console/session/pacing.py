@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import collections
 import math
+import threading
 
 __all__ = ["DEFAULT_SPEED", "SPEEDS", "Pacer", "TickTimes", "check_speed"]
 
@@ -60,9 +61,14 @@ class Pacer:
 
 class TickTimes:
     """How long the loop's ticks take [ms] and when they ended (wall time, ``time.perf_counter``),
-    and the realtime factor of the last 50 ticks."""
+    and the realtime factor of the last 50 ticks.
+
+    The loop thread adds; any thread may ask for :meth:`stats` or :meth:`copy` while it does
+    (the command line reads them on Ctrl-C, the benchmark between phases): both read a copy taken
+    under a lock, since iterating a deque that another thread appends to raises RuntimeError."""
 
     def __init__(self, maxlen: int = 100_000):
+        self._lock = threading.Lock()
         self.ms: collections.deque[float] = collections.deque(maxlen=maxlen)
         self.wall_s: collections.deque[float] = collections.deque(maxlen=maxlen)
         self._window: collections.deque[tuple[float, float]] = collections.deque(maxlen=50)  # (wall, vehicle time)
@@ -73,9 +79,15 @@ class TickTimes:
 
     def add(self, wall0_s: float, wall_s: float, t_s: float) -> None:
         """A tick that began at ``wall0_s``, ended at ``wall_s`` and reached vehicle time ``t_s``."""
-        self.ms.append(1e3 * (wall_s - wall0_s))
-        self.wall_s.append(wall_s)
+        with self._lock:
+            self.ms.append(1e3 * (wall_s - wall0_s))
+            self.wall_s.append(wall_s)
         self._window.append((wall_s, t_s))
+
+    def copy(self) -> tuple[list[float], list[float]]:
+        """The tick times [ms] and their end times [s], a consistent copy (any thread)."""
+        with self._lock:
+            return list(self.ms), list(self.wall_s)
 
     @property
     def last_ms(self) -> float:
@@ -92,7 +104,8 @@ class TickTimes:
         many took longer than ``budget_ms``."""
         import numpy as np  # here: the command line imports this module for the speed table
 
-        ms = np.array([m for m, w in zip(self.ms, self.wall_s, strict=True) if since_wall_s <= w <= until_wall_s])
+        all_ms, all_wall_s = self.copy()
+        ms = np.array([m for m, w in zip(all_ms, all_wall_s, strict=True) if since_wall_s <= w <= until_wall_s])
         if ms.size == 0:
             return {"ticks": 0}
         return {

@@ -35,3 +35,25 @@ def test_queued_commands_apply_in_order_and_one_the_loop_refuses_says_why(sessio
     assert [a.title for a in alerts][-1] == "Heading" and alerts[-1].level == "warning"
     session.apply_commands()  # the queue is empty now
     assert session.alerts_since(cursor) == ([], cursor)
+
+
+def test_tick_stats_read_while_the_loop_thread_runs(pool_scenario):
+    # what the command line does on Ctrl-C: the stats of a loop that is still ticking
+    from console.browser import wait_until
+    from console.session import Session
+
+    s = Session(pool_scenario, speed=math.inf)
+    s.start()
+    try:
+        reads = []
+
+        def enough() -> bool:
+            reads.append(s.tick_stats())
+            return reads[-1]["ticks"] >= 40 and len(reads) >= 200
+
+        wait_until(enough, 120, "40 loop ticks", poll_s=0.0)
+    finally:
+        s.close()
+    counts = [r["ticks"] for r in reads]
+    assert counts == sorted(counts)  # each read saw every tick before it, never a torn window
+    assert s.errors == []

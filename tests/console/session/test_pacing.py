@@ -1,11 +1,13 @@
 """The speed table, its check, and the pace the loop keeps."""
 
 import math
+import threading
+import time
 
 import pytest
 
 from console.cli import build_parser
-from console.session.pacing import DEFAULT_SPEED, SPEEDS, Pacer, check_speed
+from console.session.pacing import DEFAULT_SPEED, SPEEDS, Pacer, TickTimes, check_speed
 
 
 def test_speed_is_checked():
@@ -37,3 +39,32 @@ def test_the_pace_counts_from_an_anchor_and_restarts_when_far_behind():
     assert p.deadline(102.0, 7.0, 2.0) == pytest.approx(102.25)
     p.restart()
     assert p.restarted and p.deadline(200.0, 7.0, 1.0) == 200.0
+
+
+def test_tick_stats_read_from_another_thread_while_ticks_are_added():
+    # The command line reads the stats on Ctrl-C while the loop thread adds ticks: iterating the
+    # deques as they grew raised "RuntimeError: deque mutated during iteration".
+    ticks = TickTimes(maxlen=20_000)
+    added = 60_000  # three times the window: the deques also drop their oldest as they grow
+    done = threading.Event()
+
+    def loop() -> None:
+        for i in range(added):
+            ticks.add(float(i), i + 0.002, 0.05 * i)
+            if i % 64 == 0:
+                time.sleep(0)  # hand the interpreter to the reader now and then, as a tick does
+        done.set()
+
+    thread = threading.Thread(target=loop)
+    thread.start()
+    reads = 0
+    try:
+        while not done.is_set() or reads < 50:
+            stats = ticks.stats(budget_ms=50.0)
+            assert stats["ticks"] == 0 or stats["median_ms"] == pytest.approx(2.0, abs=1e-6)
+            reads += 1
+    finally:
+        thread.join()
+    assert ticks.stats(budget_ms=50.0)["ticks"] == 20_000
+    ms, wall_s = ticks.copy()
+    assert len(ms) == len(wall_s) == 20_000 and wall_s[-1] == pytest.approx(added - 1 + 0.002)
