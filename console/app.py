@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from console.access import Access, AccessError
+from console.gateway import Gateway, check_transport
 from console.session import DEFAULT_SPEED, SPEEDS, Session
 from console.session.replay import replay_fixed
 from console.ui.controls import TUNABLES, config_value, control_spec
@@ -369,12 +370,22 @@ class ConsoleApp:
         port: int = 8080,
         passcode: str | None = None,
         scenario_choices: tuple[str, ...] | None = None,
+        tls_cert: str | Path | None = None,
+        tls_key: str | Path | None = None,
+        insecure: bool = False,
+        allow_origins: tuple[str, ...] = (),
     ):
         import viser
+        import viser._messages as viser_messages
 
         if isinstance(port, bool) or not isinstance(port, int) or not 0 <= port <= 65535:
             raise ValueError(f"port: must be an integer in 0..65535, got {port!r}")
+        if not isinstance(insecure, bool):
+            raise ValueError(f"insecure: expected a bool, got {insecure!r}")
         self.access = Access(host=host, passcode=passcode)  # refuses a public host without a passcode
+        check_transport(host=host, passcode=self.access.needs_passcode, tls=tls_cert is not None, insecure=insecure)
+        # the socket (a busy port is an error here), TLS, and the Host / Origin checks before viser
+        self.gateway = Gateway(host=host, port=port, tls_cert=tls_cert, tls_key=tls_key, allow_origins=allow_origins)
         self.session = session
         if scenario_choices is None:
             from sim.scenario import list_scenarios
@@ -386,8 +397,24 @@ class ConsoleApp:
         self.scenario_choices = tuple(scenario_choices)
         self.view = {"palette": "copper", "gain": 1.0, "contrast": 1.0}
         self._view_version = 0
-        self.server = viser.ViserServer(host=host, port=port, label="tiltscan", verbose=False)
+        server = None
+        try:
+            with self.gateway.serving():
+                server = viser.ViserServer(host=host, port=self.gateway.port, label="tiltscan", verbose=False)
+            if server.get_port() != self.gateway.port:
+                raise RuntimeError(f"viser serves on port {server.get_port()}, not the gateway's {self.gateway.port}")
+        except BaseException:
+            if server is not None:
+                server.stop()
+            self.gateway.close()
+            raise
+        self.server = server
         self.host, self.port = host, self.server.get_port()
+        # viser lets any client ask for a public share link (a tunnel through viser's servers,
+        # around every check here): never for this console
+        self.share_refusals = 0
+        self.server._websock_server.unregister_handler(viser_messages.ShareUrlRequest)
+        self.server._websock_server.register_handler(viser_messages.ShareUrlRequest, self._refuse_share)
         self.server.gui.configure_theme(control_width="large", show_share_button=False, dark_mode=True)
         gui = self.server.gui
         self.status = gui.add_markdown("connecting to the session...", order=0)
@@ -415,7 +442,14 @@ class ConsoleApp:
 
     @property
     def url(self) -> str:
-        return f"http://{self.host}:{self.port}"
+        """Where to open the console: https with TLS; a wildcard bind (``0.0.0.0``, ``::``) gives
+        the loopback address (from another machine, use this machine's address instead)."""
+        host = {"": "127.0.0.1", "0.0.0.0": "127.0.0.1", "::": "::1"}.get(self.host, self.host)
+        return f"{self.gateway.scheme}://{f'[{host}]' if ':' in host else host}:{self.port}"
+
+    def _refuse_share(self, client_id, message) -> None:
+        self.share_refusals += 1
+        logger.warning("refused client %s's request for a public share link", client_id)
 
     # -- clients ---------------------------------------------------------------------------------
 
