@@ -133,7 +133,56 @@ def _cmd_run(args) -> int:
     return 0
 
 
+class _StopSignals:
+    """Ctrl-C (SIGINT) and SIGTERM, for the block, set :attr:`stop` instead of interrupting
+    whatever the main thread is doing: the console then shuts down in order (the loop stops, a
+    recording is closed, the stats are written) and exits 0. A second signal while it does is
+    only logged. Signal handlers can be set from the main thread only; elsewhere (a test
+    calling :func:`main` from a thread) this does nothing."""
+
+    SIGNALS = ("SIGINT", "SIGTERM")
+
+    def __init__(self) -> None:
+        import threading
+
+        self.stop = threading.Event()
+        self.received: str | None = None
+        self._previous: dict = {}
+
+    def _handle(self, signum, frame) -> None:
+        import signal
+
+        name = signal.Signals(signum).name
+        if self.stop.is_set():
+            logger.warning("%s: already stopping (closing the session and any recording)", name)
+            return
+        self.received = name
+        self.stop.set()
+
+    def __enter__(self) -> _StopSignals:
+        import signal
+        import threading
+
+        if threading.current_thread() is threading.main_thread():
+            for name in self.SIGNALS:
+                signum = getattr(signal, name)
+                self._previous[signum] = signal.signal(signum, self._handle)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        import signal
+
+        for signum, handler in self._previous.items():
+            signal.signal(signum, handler)
+        self._previous.clear()
+
+
 def _cmd_console(args) -> int:
+    with _StopSignals() as signals:  # from the start: a Ctrl-C during set-up also stops cleanly
+        return _run_console(args, signals)
+
+
+def _run_console(args, signals: _StopSignals) -> int:
     import os
 
     from console.access import PASSCODE_ENV
@@ -150,29 +199,45 @@ def _cmd_console(args) -> int:
         session = Session(scenario, seed=args.seed, speed=SPEEDS[args.speed])
     try:
         choices = tuple(dict.fromkeys([args.scenario, *list_scenarios()]))
-        app = ConsoleApp(session, host=args.host, port=args.port, passcode=passcode, scenario_choices=choices)
+        app = ConsoleApp(
+            session,
+            host=args.host,
+            port=args.port,
+            passcode=passcode,
+            scenario_choices=choices,
+            tls_cert=args.tls_cert,
+            tls_key=args.tls_key,
+            insecure=args.insecure,
+            allow_origins=tuple(args.allow_origin),
+        )
     except Exception:
         session.close()
         raise
     app.start()
+    where = ""
+    if args.host in ("", "0.0.0.0", "::"):
+        where = f"; every interface: from another machine, {app.gateway.scheme}://<its address>:{app.port}"
     print(
         f"tiltscan console: {app.url}  (scenario {scenario.name}; "
-        f"{'pilot role needs the passcode' if app.access.needs_passcode else 'every client is a pilot'}; Ctrl-C stops)",
+        f"{'pilot role needs the passcode' if app.access.needs_passcode else 'every client is a pilot'}{where}; "
+        "Ctrl-C stops)",
         flush=True,
     )
     t0 = time.monotonic()
     try:
-        while args.seconds is None or time.monotonic() - t0 < args.seconds:
-            time.sleep(0.2)
-    except KeyboardInterrupt:
-        pass
+        while not signals.stop.is_set() and (args.seconds is None or time.monotonic() - t0 < args.seconds):
+            signals.stop.wait(0.2)
     finally:
+        if signals.received is not None:
+            logger.info("%s: stopping the console", signals.received)
         stats = {
             "url": app.url,
             "sim_time_s": round(session.vehicle.time_s, 3),
             "ticks": session.tick_stats(),
             "view_pushes": app.pushes,
             "cloud_points_sent": app.points_sent,
+            "refused_requests": app.gateway.refusals,
+            "stopped_by": signals.received or "time",
             "errors": app.errors + session.errors,
         }
         app.close()
@@ -461,9 +526,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--host", default="127.0.0.1", help="address to bind (default 127.0.0.1; any other needs a passcode)"
     )
-    p.add_argument("--port", type=int, default=8080, help="port (default 8080)")
+    p.add_argument(
+        "--port", type=int, default=8080, help="port (default 8080; in use: an error; 0: any free port, printed)"
+    )
     p.add_argument(
         "--passcode", default=None, help="unlocks the pilot role (default: the TILTSCAN_PASSCODE environment variable)"
+    )
+    p.add_argument("--tls-cert", default=None, metavar="FILE", help="serve HTTPS/WSS with this PEM certificate")
+    p.add_argument("--tls-key", default=None, metavar="FILE", help="the certificate's PEM private key")
+    p.add_argument(
+        "--insecure",
+        action="store_true",
+        help="allow a passcode over plain HTTP off loopback (it then crosses the network in clear text)",
+    )
+    p.add_argument(
+        "--allow-origin",
+        action="append",
+        default=[],
+        metavar="ORIGIN",
+        help="also let pages of this origin (scheme://host[:port]) and this host name in; repeatable "
+        "(default: only the console's own page)",
     )
     p.add_argument(
         "--speed", choices=tuple(SPEEDS), default=DEFAULT_SPEED, help=f"starting speed (default {DEFAULT_SPEED})"

@@ -94,3 +94,150 @@ def test_an_unwritable_log_file_is_a_usage_error_naming_it(tmp_path):
     result = _tiltscan("scenario", "list", "--log-file", str(tmp_path / "missing" / "x.log"))
     assert result.returncode == 2
     assert "--log-file" in result.stderr and "missing" in result.stderr
+
+
+def _console_cmd(*args) -> list[str]:
+    exe = Path(sys.executable).with_name("tiltscan")
+    return [str(exe), "console", *args] if exe.exists() else [sys.executable, "-m", "console.cli", "console", *args]
+
+
+def test_a_busy_port_is_an_error_naming_it(tmp_path):
+    import socket
+
+    with socket.create_server(("127.0.0.1", 0)) as occupant:
+        port = occupant.getsockname()[1]
+        result = _tiltscan("console", "--port", str(port), "--seconds", "30", "--stats-json", str(tmp_path / "s.json"))
+    assert result.returncode == 2
+    assert "Traceback" not in result.stderr
+    ours = [line for line in result.stderr.splitlines() if line.startswith("tiltscan console:")]
+    assert ours == [f"tiltscan console: --port {port}: " + ours[0].split(f"--port {port}: ", 1)[1]]
+    assert "already in use" in ours[0] and "--port 0" in ours[0]
+    assert not (tmp_path / "s.json").exists()
+
+
+def _start_console(tmp_path, name: str, *extra: str) -> tuple[subprocess.Popen, Path]:
+    stats = tmp_path / f"{name}.json"
+    proc = subprocess.Popen(
+        _console_cmd("--port", "0", "--stats-json", str(stats), *extra),
+        cwd=tmp_path,  # a recording's default folder (out/recordings) lands here
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env={**os.environ, "PYTHONHASHSEED": "0"},
+    )
+    return proc, stats
+
+
+def _wait_for_url(proc) -> str:
+    for line in proc.stdout:
+        if line.startswith("tiltscan console: "):
+            return line.split()[2]
+    raise AssertionError(f"the console ended without serving: {proc.wait()} {proc.stderr.read()}")
+
+
+def _stop(proc, sig) -> tuple[int, str]:
+    proc.send_signal(sig)
+    try:
+        _, err = proc.communicate(timeout=120)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        _, err = proc.communicate()
+        raise AssertionError(f"the console did not stop on {sig.name}: {err}") from None
+    return proc.returncode, err
+
+
+@pytest.mark.slow
+def test_ctrl_c_and_sigterm_stop_the_console_cleanly_every_time(tmp_path):
+    import signal
+    import urllib.request
+
+    runs = [signal.SIGINT] * 10 + [signal.SIGTERM] * 3
+    outcomes = []
+    for i, sig in enumerate(runs):
+        proc, stats = _start_console(tmp_path, f"run{i}", "--speed", "max" if i % 2 else "1x")
+        try:
+            url = _wait_for_url(proc)
+            port = int(url.rsplit(":", 1)[1])
+            assert url == f"http://127.0.0.1:{port}" and port > 0  # --port 0: the port it really got
+            with urllib.request.urlopen(url, timeout=30) as r:
+                assert r.status == 200
+        except BaseException:
+            proc.kill()
+            proc.communicate()
+            raise
+        code, err = _stop(proc, sig)
+        outcomes.append((sig.name, code, "Traceback" in err))
+        assert code == 0, f"run {i} ({sig.name}): exit {code}\n{err}"
+        assert "Traceback" not in err, f"run {i} ({sig.name}):\n{err}"
+        written = json.loads(stats.read_text())
+        assert written["url"] == url and written["stopped_by"] == sig.name
+        assert written["errors"] == [] and "ticks" in written["ticks"]
+    assert outcomes == [(s.name, 0, False) for s in runs]
+
+
+@pytest.mark.slow
+def test_a_signal_during_set_up_still_stops_cleanly(tmp_path):
+    import signal
+
+    proc, stats = _start_console(tmp_path, "early")
+    proc.stdout.readline()  # viser's banner: the console is being built
+    code, err = _stop(proc, signal.SIGINT)
+    assert code == 0 and "Traceback" not in err, err
+    assert json.loads(stats.read_text())["stopped_by"] == "SIGINT"
+
+
+def _viser_messages(frame: bytes) -> list[dict]:
+    """The messages of one frame viser sent (16 bytes of sizes, zstd msgpack, binary buffers)."""
+    import msgspec
+    import zstandard
+
+    size, compressed = int.from_bytes(frame[:8], "little"), int.from_bytes(frame[8:16], "little")
+    inner = zstandard.ZstdDecompressor().decompress(frame[16 : 16 + compressed], max_output_size=size)
+    return msgspec.msgpack.decode(inner)["messages"]
+
+
+def _toggle_checkbox(url: str, label: str, value: bool) -> None:
+    """What the pilot's browser does, as a raw websocket client speaking viser's protocol: join
+    (a camera message), find the checkbox by its label in what the server sends, set it."""
+    import msgspec
+    import viser
+    import viser._messages as vm
+    from websockets.sync.client import connect
+
+    camera = vm.ViewerCameraMessage(
+        (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 5.0), 1.0, 0.01, 1000.0, 600, 800, (0.0, 0.0, 0.0), (0.0, 0.0, 1.0)
+    )
+    with connect(url.replace("http", "ws", 1), origin=url, subprotocols=[f"viser-v{viser.__version__}"]) as ws:
+        ws.send(msgspec.msgpack.encode(camera.as_serializable_dict()))
+        while True:  # until the panel's checkbox arrives (recv times out if it never does)
+            for m in _viser_messages(ws.recv(timeout=60)):
+                if m["type"] == "GuiCheckboxMessage" and m["props"]["label"] == label:
+                    update = vm.GuiUpdateMessage(m["uuid"], {"value": value})
+                    ws.send(msgspec.msgpack.encode(update.as_serializable_dict()))
+                    ws.recv(timeout=10)  # the connection stays up while the server takes it
+                    return
+
+
+@pytest.mark.slow
+def test_sigterm_closes_a_recording_in_progress(tmp_path):
+    import signal
+
+    from console.browser import wait_until
+    from core.io.reader import check_recording
+
+    proc, stats = _start_console(tmp_path, "recording")
+    try:
+        url = _wait_for_url(proc)
+        _toggle_checkbox(url, "Record", True)
+        files = wait_until(lambda: list((tmp_path / "out" / "recordings").glob("*.mcap")), 60, "a recording")
+        wait_until(lambda: files[0].stat().st_size > 100_000, 120, "the recording to grow")
+        code, err = _stop(proc, signal.SIGTERM)
+    except BaseException:
+        proc.kill()
+        proc.communicate()
+        raise
+    assert code == 0 and "Traceback" not in err, err
+    report = check_recording(files[0])
+    assert report["complete"], report["problems"]
+    assert report["messages_by_topic"].get("/sonar/frame", 0) > 0
+    assert json.loads(stats.read_text())["stopped_by"] == "SIGTERM"
