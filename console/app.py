@@ -15,6 +15,8 @@ recording's span) and the ones that act on a live vehicle are disabled; on a liv
 
 from __future__ import annotations
 
+import contextlib
+import io
 import logging
 import math
 import sys
@@ -360,7 +362,13 @@ GIL_SWITCH_INTERVAL_S = 0.001
 
 
 class ConsoleApp:
-    """The viser server, the shared views, one :class:`ClientPanel` per client and the publisher."""
+    """The viser server, the shared views, one :class:`ClientPanel` per client and the publisher.
+
+    viser serves through a :class:`console.gateway.Gateway`: on the socket it binds (``port`` 0:
+    any free port, :attr:`port` the real one; a busy port raises GatewayError naming it), with
+    TLS when ``tls_cert`` and ``tls_key`` are given, and behind its Host and Origin checks
+    (``allow_origins``: other origins let in). A passcode on a host that is not loopback needs
+    TLS, or ``insecure=True``."""
 
     def __init__(
         self,
@@ -399,8 +407,11 @@ class ConsoleApp:
         self._view_version = 0
         server = None
         try:
-            with self.gateway.serving():
+            # viser prints a banner with http:// and ws:// URLs whatever the transport: the command
+            # line prints the console's own URL instead
+            with self.gateway.serving(), contextlib.redirect_stdout(io.StringIO()) as banner:
                 server = viser.ViserServer(host=host, port=self.gateway.port, label="tiltscan", verbose=False)
+            logger.debug("viser started: %s", " ".join(banner.getvalue().split()))
             if server.get_port() != self.gateway.port:
                 raise RuntimeError(f"viser serves on port {server.get_port()}, not the gateway's {self.gateway.port}")
         except BaseException:

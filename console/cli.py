@@ -191,6 +191,7 @@ def _run_console(args, signals: _StopSignals) -> int:
     from sim.scenario import list_scenarios, load_scenario
 
     passcode = args.passcode if args.passcode is not None else os.environ.get(PASSCODE_ENV)
+    logger.info("console: setting up %s (Ctrl-C or SIGTERM stops it)", args.replay or f"scenario {args.scenario}")
     if args.replay:  # a file that cannot be played raises RecordingError (a ValueError: exit 2)
         session = Session.from_recording(args.replay, ros_topics=_ros_topics(args), speed=SPEEDS[args.speed])
         scenario = session.scenario

@@ -24,11 +24,16 @@ What is allowed:
   the machine's LAN address), and the host of each ``--allow-origin``; with the console's port
   (or, for an ``--allow-origin``, that origin's own port: a reverse proxy in front). Any other
   name, such as a DNS-rebinding attacker's, is refused.
-- ``Origin``, when present (browsers always send it on a websocket): the page's own origin
-  (scheme and ``Host`` of the request), the ``--host`` origin, and each ``--allow-origin``.
-  ``Origin: null`` (sandboxed frames, files) is refused. A request without ``Origin`` does not
-  come from a web page (a script, a raw client) and is let in: the passcode guards the pilot
-  role.
+- ``Origin``, when present (browsers always send it on a websocket): the console's own page,
+  by any of the names above (its scheme and port: ``http://localhost:8080`` and
+  ``http://127.0.0.1:8080`` are both this console), and each ``--allow-origin``. ``Origin:
+  null`` (sandboxed frames, files) is refused. A request without ``Origin`` does not come from a
+  web page (a script, a raw client) and is let in: the passcode guards the pilot role.
+
+Coupling to viser: :meth:`Gateway.serving` replaces ``websockets.asyncio.server.serve`` for the
+duration of one ``ViserServer(...)`` call (under a lock), and takes only the call whose handler
+is defined in ``viser.infra._infra``; it raises if viser did not call it, so an upgrade that
+serves another way stops the console from starting rather than running it unguarded.
 """
 
 from __future__ import annotations

@@ -179,8 +179,10 @@ def test_ctrl_c_and_sigterm_stop_the_console_cleanly_every_time(tmp_path):
 def test_a_signal_during_set_up_still_stops_cleanly(tmp_path):
     import signal
 
-    proc, stats = _start_console(tmp_path, "early")
-    proc.stdout.readline()  # viser's banner: the console is being built
+    proc, stats = _start_console(tmp_path, "early", "-v")
+    for line in proc.stderr:
+        if "console: setting up" in line:  # the scenario, the simulator and the server are being built
+            break
     code, err = _stop(proc, signal.SIGINT)
     assert code == 0 and "Traceback" not in err, err
     assert json.loads(stats.read_text())["stopped_by"] == "SIGINT"
