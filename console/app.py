@@ -113,7 +113,15 @@ class ClientPanel:
                     "Record", s.recorder is not None, hint="record this session to the file (MCAP) until unticked"
                 )
                 self.record.on_update(self._on_record)
-            self.pilot_only += [self.record_path, self.record]
+                self.record_fsync = gui.add_checkbox(
+                    "fsync each chunk",
+                    s.commands.recording_fsync,
+                    hint="force each closed chunk (about one a second) to the disk: a power cut loses only the last",
+                )
+                self.record_fsync.on_update(
+                    lambda e: self._do(lambda r: s.commands.set_recording_fsync(self.record_fsync.value, role=r))
+                )
+            self.pilot_only += [self.record_path, self.record, self.record_fsync]
         folders = {}
         for t in TUNABLES:
             spec = control_spec(s.config, t)

@@ -85,10 +85,12 @@ def _cmd_run(args) -> int:
         log = RunLog()
     estimator = None if args.estimator is None else args.estimator == "on"
     recorder = None
+    if args.fsync and not args.record:
+        raise ValueError("--fsync: syncs the chunks of a recording; give --record FILE.mcap too")
     if args.record:
         from core.io.writer import Recorder
 
-        recorder = Recorder(args.record, compression=args.record_compression)
+        recorder = Recorder(args.record, compression=args.record_compression, fsync=args.fsync)
     try:
         result = run_mission(
             scenario,
@@ -114,6 +116,7 @@ def _cmd_run(args) -> int:
             "messages": recorder.messages,
             "chunks": recorder.chunks_flushed,
             "close_s": round(close_s, 3),
+            "chunk_close": recorder.chunk_close_stats(),
         }
     if args.plots:
         from sim.plots import write_plots
@@ -142,12 +145,15 @@ def _cmd_console(args) -> int:
     from sim.scenario import list_scenarios, load_scenario
 
     passcode = args.passcode if args.passcode is not None else os.environ.get(PASSCODE_ENV)
+    if args.replay and args.fsync:
+        raise ValueError("--fsync: a replay records nothing (it acts on recordings of a live session)")
     if args.replay:  # a file that cannot be played raises RecordingError (a ValueError: exit 2)
         session = Session.from_recording(args.replay, ros_topics=_ros_topics(args), speed=SPEEDS[args.speed])
         scenario = session.scenario
     else:
         scenario = load_scenario(args.scenario, seed=args.seed)
         session = Session(scenario, seed=args.seed, speed=SPEEDS[args.speed])
+        session.commands.set_recording_fsync(args.fsync, role="pilot")  # the operator's choice at start
     try:
         choices = tuple(dict.fromkeys([args.scenario, *list_scenarios()]))
         app = ConsoleApp(session, host=args.host, port=args.port, passcode=passcode, scenario_choices=choices)
@@ -451,6 +457,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--record-compression", choices=COMPRESSIONS, default="zstd", help="chunk compression (default zstd)"
     )
+    p.add_argument(
+        "--fsync",
+        action="store_true",
+        help="force each closed chunk of the recording to the disk (survives a power cut)",
+    )
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_run)
 
@@ -473,6 +484,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--stats-json", default=None, help="write loop tick times and view counts as JSON here on exit")
+    p.add_argument(
+        "--fsync",
+        action="store_true",
+        help="recordings started in the console force each closed chunk to the disk (a toggle in Recording too)",
+    )
     p.add_argument(
         "--replay",
         default=None,

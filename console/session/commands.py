@@ -348,11 +348,14 @@ class Commands:
             raise ValueError("seek: only a replay has a timeline (start the console with --replay FILE)")
         self._queue.put(Seek(self._replay.check_seek(t_s)))
 
-    def start_recording(self, path: Any = None, *, role: str, compression: str = "zstd") -> Path:
+    def start_recording(
+        self, path: Any = None, *, role: str, compression: str = "zstd", fsync: bool | None = None
+    ) -> Path:
         """Record the live session to an MCAP file from now on (default
         :func:`console.session.recording.default_recording_path`). The file is opened here (a bad
         path fails here, naming it); the loop writes the config and the mission in force first,
-        then every message."""
+        then every message. ``fsync`` (None: the session's setting, :meth:`set_recording_fsync`)
+        forces each closed chunk to the disk."""
         require_pilot(role, "record")
         refuse_in_replay(self._replay is not None, "record")
         if self._recording.active:
@@ -360,9 +363,23 @@ class Commands:
         from core.io.writer import Recorder
 
         path = recording_file(path, self._settings.scenario.name)
-        recorder = Recorder(path, compression=compression)
+        recorder = Recorder(path, compression=compression, fsync=self._recording.fsync if fsync is None else fsync)
         self._queue.put(AttachRecorder(recorder, path))
         return path
+
+    @property
+    def recording_fsync(self) -> bool:
+        """Recordings force each closed chunk to the disk (:meth:`set_recording_fsync`)."""
+        return self._recording.fsync
+
+    def set_recording_fsync(self, on: bool, *, role: str) -> None:
+        """Force each closed chunk of a recording to the disk (``os.fsync``), so that a power cut
+        loses at most the chunk in progress: for the recordings started from now on and the one
+        in progress."""
+        require_pilot(role, "record fsync")
+        if not isinstance(on, bool):
+            raise ValueError(f"record fsync: must be True or False, got {on!r}")
+        self._recording.set_fsync(on)
 
     def stop_recording(self, *, role: str) -> None:
         """Stop recording: the loop closes the file after the last message it wrote."""

@@ -93,6 +93,7 @@ class GuardedRecorder:
             "bytes": size,
             "messages": getattr(self.recorder, "messages", None),
             "seconds": round(self.t_s - self.t0_s, 3),
+            "fsync": getattr(self.recorder, "fsync", None),
         }
 
     def close(self) -> str | None:
@@ -115,6 +116,15 @@ class RecordingControl:
     def __init__(self) -> None:
         self.current: GuardedRecorder | None = None  # what the loop passes to step_closed_loop
         self.last: dict | None = None  # status() of the last recording closed, with "complete"
+        self.fsync = False  # recordings force each closed chunk to the disk
+
+    def set_fsync(self, on: bool) -> None:
+        """fsync each closed chunk, from now on: the recordings started next and the one in
+        progress (the recorder reads its ``fsync`` at each chunk)."""
+        self.fsync = bool(on)
+        recorder = self.recorder
+        if recorder is not None and hasattr(recorder, "fsync"):
+            recorder.fsync = self.fsync
 
     @property
     def active(self) -> bool:

@@ -13,8 +13,13 @@ Writer API (stable; the console's record toggle uses it too)::
 Durability: the recorder closes a chunk and hands it to the operating system at least every
 ``flush_interval_s`` of recorded time or ``chunk_bytes`` of messages, so a process killed at any
 moment (kill -9) leaves a file whose every closed chunk is readable
-(:func:`core.io.scan.scan` reads it up to the damage). The format is :mod:`core.io.schemas`,
-the bytes of each message :mod:`core.io.codec`.
+(:func:`core.io.scan.scan` reads it up to the damage). The operating system writes it to the disk
+later: a power cut can still lose the last seconds. With ``fsync`` each closed chunk is also
+forced to the disk (``os.fsync`` of the file, and once of its folder, so that the new file's
+name survives too) before the next one is started; this runs on the writer thread, so the caller's
+loop does not wait for the disk unless the queue fills. :meth:`Recorder.chunk_close_stats` says
+what closing a chunk cost. The format is :mod:`core.io.schemas`, the bytes of each message
+:mod:`core.io.codec`.
 """
 
 from __future__ import annotations
@@ -24,7 +29,9 @@ import logging
 import math
 import os
 import queue
+import statistics
 import threading
+import time
 from pathlib import Path
 from typing import Any
 
@@ -110,6 +117,8 @@ class Recorder:
             raise ValueError(f"flush_interval_s: must be a finite number > 0 [s], got {flush_interval_s!r}")
         if isinstance(png_level, bool) or not isinstance(png_level, int) or not 0 <= png_level <= 9:
             raise ValueError(f"png_level: must be an integer 0..9, got {png_level!r}")
+        if not isinstance(fsync, bool):
+            raise ValueError(f"fsync: must be True or False, got {fsync!r}")
         self.path = Path(path)
         try:
             self._file = open(self.path, "wb")  # noqa: SIM115 - the recorder owns the file; close() closes it
@@ -123,7 +132,11 @@ class Recorder:
         self.compression = compression
         self.chunk_bytes = chunk_bytes
         self.flush_interval_s = float(flush_interval_s)
-        self.fsync = bool(fsync)
+        self.fsync = fsync  # read per chunk on the writer thread: may be changed while recording
+        self.fsyncs = 0  # os.fsync calls made on the file
+        self._folder_synced = False
+        self._chunk_close_ms: list[float] = []
+        self._fsync_ms: list[float] = []
         if not (isinstance(viz_interval_s, (int, float)) and math.isfinite(viz_interval_s) and viz_interval_s >= 0):
             raise ValueError(f"viz_interval_s: must be a finite number >= 0 [s], got {viz_interval_s!r}")
         self._encoder = MessageEncoder(polar=polar, png_level=png_level, viz_interval_s=float(viz_interval_s))
@@ -207,11 +220,35 @@ class Recorder:
                 self._thread.join()
             if self._error is None:
                 self._writer.finish()  # type: ignore[no-untyped-call]  # mcap's Writer is unannotated
+                if self.fsync:  # the summary and footer too
+                    self._file.flush()
+                    self._sync()
         finally:
             self._file.close()
         if self._error is None:
             logger.info("%s: closed after %d messages", self.path, self.messages)
         self._raise_pending()
+
+    def chunk_close_stats(self) -> dict[str, Any]:
+        """What closing a chunk cost so far: ``chunks`` closed, ``fsync`` (on or off now),
+        ``min_ms`` / ``median_ms`` / ``max_ms`` of the wall time [ms] from closing a chunk
+        (compressing it included) to its bytes being with the operating system, and on the disk
+        with fsync; ``fsync_ms``, the same of the ``os.fsync`` calls alone (None when none was
+        made). None before the first chunk."""
+
+        def spread(values: list[float]) -> dict[str, float | None]:
+            return {
+                key: round(float(fn(values)), 3) if values else None
+                for key, fn in (("min_ms", min), ("median_ms", statistics.median), ("max_ms", max))
+            }
+
+        times, syncs = list(self._chunk_close_ms), list(self._fsync_ms)
+        return {
+            "chunks": len(times),
+            "fsync": self.fsync,
+            **spread(times),
+            "fsync_ms": spread(syncs) if syncs else None,
+        }
 
     def __enter__(self) -> Recorder:
         return self
@@ -282,13 +319,29 @@ class Recorder:
             ):
                 self._flush_chunk()
 
+    def _sync(self) -> None:
+        """Force the file's written bytes to the disk (and, the first time, its folder's entry)."""
+        t0 = time.perf_counter()
+        os.fsync(self._file.fileno())
+        self._fsync_ms.append(1e3 * (time.perf_counter() - t0))
+        self.fsyncs += 1
+        if not self._folder_synced:
+            folder = os.open(self.path.parent, os.O_RDONLY)
+            try:
+                os.fsync(folder)
+            finally:
+                os.close(folder)
+            self._folder_synced = True
+
     def _flush_chunk(self) -> None:
         if self._pending_bytes == 0:
             return
-        # closes the chunk, writes it and its indexes, flushes the stream
+        t0 = time.perf_counter()
+        # closes the chunk, writes it and its indexes, flushes the stream to the operating system
         self._writer.flush()  # type: ignore[no-untyped-call]  # mcap's Writer is unannotated
         if self.fsync:
-            os.fsync(self._file.fileno())
+            self._sync()
+        self._chunk_close_ms.append(1e3 * (time.perf_counter() - t0))
         self._pending_bytes = 0
         self._chunk_t0_ns = None
         self.chunks_flushed += 1

@@ -1,7 +1,7 @@
 """The console in a real browser (Debian's chromium driven by Playwright), on the real session.
 
 One console and one browser serve every test of this module, in order: connect, the views
-update, observer vs pilot, the threshold slider, e-stop, the record toggle, measuring piers; screenshots
+update, observer vs pilot, the threshold slider, e-stop, the record and fsync toggles, measuring piers; screenshots
 are taken on the way
 (``TILTSCAN_UPDATE_SCREENSHOT=1`` writes them to the README's ``docs/images/console*.png``)."""
 
@@ -149,6 +149,19 @@ def test_the_record_toggle_records_the_session_to_a_file(console, tmp_path):
     wait_until(lambda: "last recording" in _status(page), 20, "the recording to be closed")
     report = check_recording(path)
     assert report["complete"] and report["messages_by_topic"]["/sonar/frame"] > 0
+
+
+def test_the_fsync_toggle_sets_whether_recordings_sync_each_chunk(console):
+    app, page = console
+    toggle = page.get_by_label("fsync each chunk", exact=True)
+    if not toggle.is_visible():
+        page.get_by_text("Recording", exact=True).first.click()  # open the folder
+    wait_until(toggle.is_visible, 10, "the fsync toggle")
+    assert app.session.commands.recording_fsync is False
+    toggle.check()
+    wait_until(lambda: app.session.commands.recording_fsync is True, 10, "fsync on in the session")
+    toggle.uncheck()
+    wait_until(lambda: app.session.commands.recording_fsync is False, 10, "fsync off again")
 
 
 def test_measure_piers_fits_and_draws_the_cylinders(console, tmp_path):

@@ -94,3 +94,21 @@ def test_an_unwritable_log_file_is_a_usage_error_naming_it(tmp_path):
     result = _tiltscan("scenario", "list", "--log-file", str(tmp_path / "missing" / "x.log"))
     assert result.returncode == 2
     assert "--log-file" in result.stderr and "missing" in result.stderr
+
+
+def test_fsync_needs_a_recording_and_a_live_session(tmp_path, capsys):
+    assert main(["run", "--scenario", "pool", "--fsync"]) == 2
+    assert "--fsync" in capsys.readouterr().err
+    assert main(["console", "--replay", str(tmp_path / "x.mcap"), "--fsync"]) == 2
+    assert "--fsync" in capsys.readouterr().err
+
+
+def test_run_record_fsync_reports_what_closing_a_chunk_cost(tmp_path, capsys):
+    path = tmp_path / "synced.mcap"
+    args = ["run", "--scenario", "pool", "--max-sim-s", "2", "--budgets", "work", "--json", "--record", str(path)]
+    assert main([*args, "--fsync"]) == 0
+    rec = json.loads(capsys.readouterr().out)["recording"]
+    close = rec["chunk_close"]
+    assert close["fsync"] is True and close["chunks"] == rec["chunks"] >= 1
+    assert 0.0 <= close["min_ms"] <= close["median_ms"] <= close["max_ms"]
+    assert close["fsync_ms"]["median_ms"] >= 0.0  # the disk's share of it

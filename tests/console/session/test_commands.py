@@ -94,3 +94,27 @@ def test_emergency_stop_reaches_the_autonomy_before_the_next_step(session):
     session.commands.emergency_stop(False, role="pilot")
     session.apply_commands()
     assert not session.autonomy.emergency_stop
+
+
+def test_the_fsync_setting_reaches_the_next_recording_and_the_one_in_progress(session, tmp_path):
+    c = session.commands
+    with pytest.raises(AccessError, match="pilot"):
+        c.set_recording_fsync(True, role="observer")
+    for bad in (1, "yes", None):
+        with pytest.raises(ValueError, match="record fsync"):
+            c.set_recording_fsync(bad, role="pilot")
+    assert c.recording_fsync is False
+    c.start_recording(tmp_path / "plain.mcap", role="pilot")
+    session.apply_commands()
+    assert session.recorder.fsync is False
+    c.set_recording_fsync(True, role="pilot")  # while recording: the chunks from now on
+    assert c.recording_fsync is True and session.recorder.fsync is True
+    session.tick()
+    c.stop_recording(role="pilot")
+    session.apply_commands()
+    assert session.last_recording["fsync"] is True and session.last_recording["complete"]
+    c.start_recording(tmp_path / "synced.mcap", role="pilot")
+    session.apply_commands()
+    assert session.recorder.fsync is True
+    c.stop_recording(role="pilot")
+    session.apply_commands()
