@@ -18,7 +18,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from core.io.schemas import BASE_FRAME, SONAR_FRAME, WORLD_FRAME, RecordingError
+from core.io.schemas import BASE_FRAME, SCENE_PRIMITIVES, SONAR_FRAME, WORLD_FRAME, RecordingError
 from core.types import (
     AutonomyEvent,
     Cloud,
@@ -179,8 +179,9 @@ def _line_entity(
         "lifetime": {"sec": 0, "nsec": 0},
         "frame_locked": False,
         "metadata": [],
-        "lines": [line],
+        **{name: [] for name in SCENE_PRIMITIVES},  # every primitive array is required, even empty
     }
+    entity["lines"] = [line]
     return {"deletions": [], "entities": [entity]}
 
 

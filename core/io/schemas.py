@@ -53,6 +53,7 @@ __all__ = [
     "COMPRESSIONS",
     "FORMAT_VERSION",
     "PROFILE",
+    "SCENE_PRIMITIVES",
     "SCHEMAS",
     "SONAR_FRAME",
     "TOPICS",
@@ -83,8 +84,11 @@ class RecordingError(ValueError):
         self.offset = offset
 
 
-# Written for this project from the field lists Foxglove documents for its well-known schemas
-# (JSON encoding: bytes as base64 strings, times as {sec, nsec}).
+# Written for this project from the field lists Foxglove publishes for its well-known schemas
+# (JSON encoding: bytes as base64 strings, times as {sec, nsec}). Every field of a Foxglove
+# object is required, as in Foxglove's published JSON schemas (foxglove/foxglove-sdk,
+# schemas/jsonschema/): a strict reader refuses an object that omits one, even an empty array.
+# tests/core/io/test_schemas.py holds these to a vendored copy of Foxglove's files.
 
 
 def _obj(props: dict[str, Any], required: Iterable[str] | None = None, title: str | None = None) -> dict[str, Any]:
@@ -94,6 +98,11 @@ def _obj(props: dict[str, Any], required: Iterable[str] | None = None, title: st
     if required:
         out["required"] = list(required)
     return out
+
+
+def _all(props: dict[str, Any], title: str) -> dict[str, Any]:
+    """A Foxglove object: every property required."""
+    return _obj(props, list(props), title)
 
 
 def _arr(items: dict[str, Any]) -> dict[str, Any]:
@@ -110,74 +119,139 @@ _TIME = _obj(
     ["sec", "nsec"],
     "time",
 )
-_VEC3 = _obj({"x": _NUM, "y": _NUM, "z": _NUM}, ["x", "y", "z"], "foxglove.Vector3")
-_QUAT = _obj({"x": _NUM, "y": _NUM, "z": _NUM, "w": _NUM}, ["x", "y", "z", "w"], "foxglove.Quaternion")
-_POSE = _obj({"position": _VEC3, "orientation": _QUAT}, ["position", "orientation"], "foxglove.Pose")
-_COLOR = _obj({"r": _NUM, "g": _NUM, "b": _NUM, "a": _NUM}, ["r", "g", "b", "a"], "foxglove.Color")
+_DURATION = _obj(
+    {"sec": {"type": "integer"}, "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999}},
+    ["sec", "nsec"],
+    "duration",
+)
+_VEC3 = _all({"x": _NUM, "y": _NUM, "z": _NUM}, "foxglove.Vector3")
+_POINT3 = _all({"x": _NUM, "y": _NUM, "z": _NUM}, "foxglove.Point3")
+_QUAT = _all({"x": _NUM, "y": _NUM, "z": _NUM, "w": _NUM}, "foxglove.Quaternion")
+_POSE = _all({"position": _VEC3, "orientation": _QUAT}, "foxglove.Pose")
+_COLOR = _all({"r": _NUM, "g": _NUM, "b": _NUM, "a": _NUM}, "foxglove.Color")
+_INDICES = _arr({"type": "integer", "minimum": 0})
 _NUMS = {"type": "array", "items": _NUM}
 _NULLABLE_NUMS = {"type": ["array", "null"], "items": _NUMS}
 
-_LINE = _obj(
+# The primitives of a foxglove.SceneEntity. Ours draw lines only; the other arrays are written
+# empty, and described in full so that the schema in the file says what a reader may meet.
+_PRIMITIVES: dict[str, dict[str, Any]] = {
+    "arrows": _all(
+        {
+            "pose": _POSE,
+            "shaft_length": _NUM,
+            "shaft_diameter": _NUM,
+            "head_length": _NUM,
+            "head_diameter": _NUM,
+            "color": _COLOR,
+        },
+        "foxglove.ArrowPrimitive",
+    ),
+    "cubes": _all({"pose": _POSE, "size": _VEC3, "color": _COLOR}, "foxglove.CubePrimitive"),
+    "spheres": _all({"pose": _POSE, "size": _VEC3, "color": _COLOR}, "foxglove.SpherePrimitive"),
+    "cylinders": _all(
+        {"pose": _POSE, "size": _VEC3, "bottom_scale": _NUM, "top_scale": _NUM, "color": _COLOR},
+        "foxglove.CylinderPrimitive",
+    ),
+    "lines": _all(
+        {
+            "type": {"type": "integer", "enum": [0, 1, 2], "description": "0 LINE_STRIP, 1 LINE_LOOP, 2 LINE_LIST"},
+            "pose": _POSE,
+            "thickness": _NUM,
+            "scale_invariant": _BOOL,
+            "points": _arr(_POINT3),
+            "color": _COLOR,
+            "colors": _arr(_COLOR),
+            "indices": _INDICES,
+        },
+        "foxglove.LinePrimitive",
+    ),
+    "triangles": _all(
+        {"pose": _POSE, "points": _arr(_POINT3), "color": _COLOR, "colors": _arr(_COLOR), "indices": _INDICES},
+        "foxglove.TriangleListPrimitive",
+    ),
+    "texts": _all(
+        {
+            "pose": _POSE,
+            "billboard": _BOOL,
+            "font_size": _NUM,
+            "scale_invariant": _BOOL,
+            "color": _COLOR,
+            "text": _STR,
+        },
+        "foxglove.TextPrimitive",
+    ),
+    "models": _all(
+        {
+            "pose": _POSE,
+            "scale": _VEC3,
+            "color": _COLOR,
+            "override_color": _BOOL,
+            "url": _STR,
+            "media_type": _STR,
+            "data": _B64,
+        },
+        "foxglove.ModelPrimitive",
+    ),
+}
+SCENE_PRIMITIVES: tuple[str, ...] = tuple(_PRIMITIVES)
+"""The primitive arrays of a foxglove.SceneEntity, every one required (ours fill ``lines``)."""
+
+_ENTITY = _all(
     {
-        "type": {"type": "integer", "description": "0 LINE_STRIP, 1 LINE_LOOP, 2 LINE_LIST"},
-        "pose": _POSE,
-        "thickness": _NUM,
-        "scale_invariant": _BOOL,
-        "points": _arr(_obj({"x": _NUM, "y": _NUM, "z": _NUM}, ["x", "y", "z"], "foxglove.Point3")),
-        "color": _COLOR,
-        "colors": _arr(_COLOR),
-        "indices": _arr(_INT),
+        "timestamp": _TIME,
+        "frame_id": _STR,
+        "id": _STR,
+        "lifetime": _DURATION,
+        "frame_locked": _BOOL,
+        "metadata": _arr(_all({"key": _STR, "value": _STR}, "foxglove.KeyValuePair")),
+        **{name: _arr(primitive) for name, primitive in _PRIMITIVES.items()},
     },
-    title="foxglove.LinePrimitive",
+    "foxglove.SceneEntity",
+)
+_DELETION = _all(
+    {
+        "timestamp": _TIME,
+        "type": {"type": "integer", "enum": [0, 1], "description": "0 MATCHING_ID, 1 ALL"},
+        "id": _STR,
+    },
+    "foxglove.SceneEntityDeletion",
 )
 
 SCHEMAS: dict[str, dict[str, Any]] = {
-    "foxglove.CompressedImage": _obj(
-        {"timestamp": _TIME, "frame_id": _STR, "data": _B64, "format": _STR},
-        ["timestamp", "frame_id", "data", "format"],
+    "foxglove.CompressedImage": _all(
+        {"timestamp": _TIME, "frame_id": _STR, "data": _B64, "format": _STR}, "foxglove.CompressedImage"
     ),
-    "foxglove.FrameTransform": _obj(
-        {"timestamp": _TIME, "parent_frame_id": _STR, "child_frame_id": _STR, "translation": _VEC3, "rotation": _QUAT}
+    "foxglove.FrameTransform": _all(
+        {"timestamp": _TIME, "parent_frame_id": _STR, "child_frame_id": _STR, "translation": _VEC3, "rotation": _QUAT},
+        "foxglove.FrameTransform",
     ),
-    "foxglove.PointCloud": _obj(
+    "foxglove.PointCloud": _all(
         {
             "timestamp": _TIME,
             "frame_id": _STR,
             "pose": _POSE,
-            "point_stride": _INT,
+            "point_stride": {"type": "integer", "minimum": 0},
             "fields": _arr(
-                _obj(
+                _all(
                     {
                         "name": _STR,
-                        "offset": _INT,
-                        "type": {"type": "integer", "description": "1 UINT8 ... 7 FLOAT32, 8 FLOAT64"},
+                        "offset": {"type": "integer", "minimum": 0},
+                        "type": {
+                            "type": "integer",
+                            "minimum": 0,
+                            "maximum": 8,
+                            "description": "1 UINT8 ... 7 FLOAT32, 8 FLOAT64",
+                        },
                     },
-                    ["name", "offset", "type"],
                     "foxglove.PackedElementField",
                 )
             ),
             "data": _B64,
-        }
+        },
+        "foxglove.PointCloud",
     ),
-    "foxglove.SceneUpdate": _obj(
-        {
-            "deletions": _arr(_obj({"timestamp": _TIME, "type": _INT, "id": _STR})),
-            "entities": _arr(
-                _obj(
-                    {
-                        "timestamp": _TIME,
-                        "frame_id": _STR,
-                        "id": _STR,
-                        "lifetime": _TIME,
-                        "frame_locked": _BOOL,
-                        "metadata": _arr(_obj({"key": _STR, "value": _STR})),
-                        "lines": _arr(_LINE),
-                    },
-                    title="foxglove.SceneEntity",
-                )
-            ),
-        }
-    ),
+    "foxglove.SceneUpdate": _all({"deletions": _arr(_DELETION), "entities": _arr(_ENTITY)}, "foxglove.SceneUpdate"),
     "tiltscan.SonarSpec": _obj(
         {
             "spec_id": _INT,
