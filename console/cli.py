@@ -219,6 +219,10 @@ def _cmd_replay(args) -> int:
     else:
         r = result
         match = {None: "", True: ", equal to the recorded map bit for bit", False: ", DIFFERENT from the recorded map"}
+        if r["cloud_matches_recording"] is False and r["cloud_agreement"] is not None:
+            match[False] += f" (Jaccard index of the point sets {r['cloud_agreement']['jaccard']:.4f})"
+        if r["snapshot"] is not None:
+            print(f"started from the session's snapshot at {r['snapshot']['t_s']:.1f} s")
         print(
             f"{r['source']} ({r['kind']}): {r['replayed_s']:.1f} s, {r['frames']} frames, {r['odometry']} odometry, "
             f"{r['tilt']} tilt; {r['cloud_points']} points{match[r['cloud_matches_recording']]}; "

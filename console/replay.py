@@ -23,6 +23,7 @@ from core.io.replay import ReplayVehicle, recording_kind
 from core.io.rosbag import RosTopics
 from core.io.scan import ScanReport
 from core.io.schemas import RecordingError
+from core.io.snapshot import StartSnapshot
 from core.types import Mission, Odometry
 
 __all__ = ["ReplayInfo", "open_replay"]
@@ -42,6 +43,7 @@ class ReplayInfo:
     mission: Mission | None
     scenario: object  # a sim.scenario.Scenario for the views, with no obstacles
     ros_topics: RosTopics | None = None
+    snapshot: StartSnapshot | None = None  # a recording begun in the middle of a session starts from it
 
     @property
     def duration_s(self) -> float:
@@ -118,7 +120,7 @@ def open_replay(path, *, ros_topics: RosTopics | None = None) -> ReplayInfo:
         raise RecordingError(f"{path}: no such file or directory")
     kind = recording_kind(path)  # not MCAP, or neither ours nor a bag: an error naming the file
     probe = ReplayVehicle(path, ros_topics=ros_topics, controls=False)
-    config, mission, report = probe.config, probe.mission, probe.report
+    config, mission, snapshot, report = probe.config, probe.mission, probe.snapshot, probe.report
     empty = probe.finished  # nothing to give out at all
     t_first = probe.time_s + 1e-6  # a ReplayVehicle starts just before its first message
     probe.close()
@@ -139,4 +141,5 @@ def open_replay(path, *, ros_topics: RosTopics | None = None) -> ReplayInfo:
         mission=mission,
         scenario=_scenario(f"replay {name}", str(path), config, mission, positions),
         ros_topics=ros_topics,
+        snapshot=snapshot,
     )

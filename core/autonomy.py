@@ -34,7 +34,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Literal, Protocol, get_args
 
 import numpy as np
@@ -151,6 +151,31 @@ class Autonomy:
     def stop(self, engaged: bool = True) -> None:
         """The pilot's emergency stop: hold the current position at once until released."""
         self.emergency_stop = bool(engaged)
+
+    @property
+    def sensor_times(self) -> dict[str, float | None]:
+        """What the timeouts run on [s]: the first message's time (``first_s``), the last sonar
+        frame's (``sonar_s``) and the last accepted odometry's (``odometry_s``); None: none yet."""
+        return {"first_s": self._t0, "sonar_s": self._last_sonar_t, "odometry_s": self._last_odom_t}
+
+    def resume(
+        self, *, emergency_stop: bool, failsafes: Mapping[str, str], sensor_times: Mapping[str, float | None]
+    ) -> None:
+        """Go on from the state another Autonomy had (a recording started in the middle of a
+        session, :mod:`core.io.snapshot`): the pilot's stop, the failsafes in force with their
+        reasons, and :attr:`sensor_times`, so that the timeouts trip and clear when they did.
+        Call it before the first step; an unknown failsafe raises ValueError naming it."""
+        unknown = sorted(set(failsafes) - set(FAILSAFES))
+        if unknown:
+            raise ValueError(f"failsafes: unknown {unknown} (known: {FAILSAFES})")
+        times = {key: sensor_times.get(key) for key in ("first_s", "sonar_s", "odometry_s")}
+        for key, value in times.items():
+            if value is not None and not math.isfinite(value):
+                raise ValueError(f"sensor_times.{key}: must be finite or None, got {value}")
+        self.stop(emergency_stop)
+        self.active = {str(k): str(v) for k, v in failsafes.items()}
+        self._t0, self._last_sonar_t, self._last_odom_t = times["first_s"], times["sonar_s"], times["odometry_s"]
+        self._last_arrival_t = times["odometry_s"]
 
     # -- the step ----------------------------------------------------------------------------
 

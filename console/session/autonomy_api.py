@@ -15,6 +15,7 @@ import numpy as np
 
 from core.autonomy import Autonomy
 from core.config import Config, PanTiltConfig
+from core.io.snapshot import StartSnapshot, apply_snapshot, take_snapshot
 from core.types import Mission
 
 __all__ = [
@@ -23,6 +24,8 @@ __all__ = [
     "current_mission",
     "follow_or_hold",
     "perception_map",
+    "recording_snapshot",
+    "resume_from_snapshot",
     "set_mission",
     "start_autonomy",
     "turn_in_place",
@@ -76,6 +79,19 @@ def current_mission(autonomy: Autonomy, t_s: float) -> Mission:
     """The mission ``autonomy`` has at vehicle time ``t_s``, as the message a recording holds."""
     m = autonomy.mission
     return Mission(t_s, waypoints_m=m.waypoints_m, hold_m=m.hold_m, hold_yaw_rad=m.hold_yaw_rad)
+
+
+def recording_snapshot(autonomy: Autonomy, t_s: float) -> StartSnapshot:
+    """The state a recording starting at vehicle time ``t_s`` begins with (map, e-stop,
+    failsafes, mission progress, perception's history)."""
+    return take_snapshot(autonomy, t_s=t_s)
+
+
+def resume_from_snapshot(autonomy: Autonomy, snapshot: StartSnapshot | None) -> None:
+    """Replay: a fresh ``autonomy`` starts where the recording's session was (nothing to do for a
+    recording started with its session, or a ROS 2 bag: ``snapshot`` None)."""
+    if snapshot is not None:
+        apply_snapshot(autonomy, snapshot)
 
 
 def perception_map(autonomy: Autonomy) -> Any:

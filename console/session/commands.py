@@ -353,9 +353,9 @@ class Commands:
     ) -> Path:
         """Record the live session to an MCAP file from now on (default
         :func:`console.session.recording.default_recording_path`). The file is opened here (a bad
-        path fails here, naming it); the loop writes the config and the mission in force first,
-        then every message. ``fsync`` (None: the session's setting, :meth:`set_recording_fsync`)
-        forces each closed chunk to the disk."""
+        path fails here, naming it); the loop writes the config, the mission and a snapshot of the
+        session (map, e-stop, failsafes) first, then every message. ``fsync`` (None: the session's
+        setting, :meth:`set_recording_fsync`) forces each closed chunk to the disk."""
         require_pilot(role, "record")
         refuse_in_replay(self._replay is not None, "record")
         if self._recording.active:

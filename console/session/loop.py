@@ -22,6 +22,8 @@ from console.session.autonomy_api import (
     autonomy_view,
     current_mission,
     follow_or_hold,
+    recording_snapshot,
+    resume_from_snapshot,
     set_mission,
     start_autonomy,
     turn_in_place,
@@ -53,7 +55,7 @@ from console.session.snapshot import RunView, Snapshot, build_snapshot
 from console.session.structures import StructureFit
 from core.config import Config
 from core.geometry import quat_from_euler
-from core.types import ConfigChange, Mission, SonarFrame
+from core.types import AutonomyEvent, ConfigChange, Mission, SonarFrame
 from core.vehicle import Vehicle
 
 __all__ = ["Session"]
@@ -220,7 +222,7 @@ class Session:
         old = getattr(self, "vehicle", None)
         if old is not None:
             if self._rec.active:  # the run it records ends here
-                self._alert(self._rec.close("the session was reset"))
+                self._alert(self._rec.close("the session was reset", final_map=self.autonomy.cloud))
             old.close()
         st, replay = self._settings, self._replay
         if replay is not None:
@@ -230,12 +232,16 @@ class Session:
         self.autonomy, st.waypoints_m = start_autonomy(
             st.config, st.scenario, replaying=replay is not None, recorded=None if replay is None else replay.mission
         )
+        if replay is not None:  # a recording begun in the middle of a session starts from its snapshot
+            resume_from_snapshot(self.autonomy, replay.snapshot)
         st.mission_version += 1
         self.scenario_generation += 1
         if self.structures is not None:  # measured on the map just cleared
             self.structures = None
             self.structures_version += 1
         self.chunks.clear()
+        if replay is not None and replay.snapshot is not None:
+            self.chunks.rebuild(replay.snapshot.cloud)  # the map the recording starts with, as it was live
         self._run_view = RunView.starting_at(st.scenario.start_m)
         self._series = PlotSeries()
         self._ticks.restart_window()
@@ -284,6 +290,8 @@ class Session:
                     self._alert(Notice("warning", "Heading", "only while holding station: clear the waypoints first"))
             case EmergencyStop(engaged=engaged):
                 self.autonomy.stop(engaged)
+                detail = "engaged by the pilot" if engaged else "released by the pilot"
+                self._rec.write(AutonomyEvent(self.vehicle.time_s, "emergency_stop", detail, active=engaged))
                 self._alert(
                     Notice(
                         "error" if engaged else "info",
@@ -309,11 +317,16 @@ class Session:
                     t = self.vehicle.time_s
                     self._alert(
                         self._rec.attach(
-                            recorder, path, t_s=t, config=self.config, mission=current_mission(self.autonomy, t)
+                            recorder,
+                            path,
+                            t_s=t,
+                            config=self.config,
+                            mission=current_mission(self.autonomy, t),
+                            snapshot=recording_snapshot(self.autonomy, t),
                         )
                     )
             case StopRecording():
-                self._alert(self._rec.close(None))
+                self._alert(self._rec.close(None, final_map=self.autonomy.cloud))
             case _:
                 raise TypeError(f"session: cannot apply {command!r}")
 
@@ -385,14 +398,17 @@ class Session:
         the vehicle."""
         self._stop.set()
         self._wake.set()
+        stuck = False
         if self._thread is not None:
             self._thread.join(timeout=10.0)
             if self._thread.is_alive():  # a tick that does not end: the file still gets closed, last
+                stuck = True
                 self.errors.append("close: the session loop did not stop within 10 s")
                 logger.error("the session loop did not stop within 10 s; closing the recording regardless")
             self._thread = None
         self._apply_queued(closing=True)  # a recording started or stopped just before
-        self._alert(self._rec.close("the console stopped"))
+        # the map ends the recording, unless a stuck tick may still be changing it
+        self._alert(self._rec.close("the console stopped", final_map=None if stuck else self.autonomy.cloud))
         self.vehicle.close()
         self._fit.close()
         gc.unfreeze()  # the loop froze the setup's objects; a closed session's may be collected

@@ -1,5 +1,8 @@
 """The console's record toggle: the recorder the loop writes to, guarded so that a write that
 fails (a full disk) does not raise into the loop, and the file checks made when it is asked for.
+A recording starts with the config, the mission and the session's start snapshot
+(:mod:`core.io.snapshot`: it may start in the middle of a session) and, closed cleanly, ends with
+the map as it is; ``fsync`` makes each closed chunk go to the disk.
 
 The loop owns a :class:`RecordingControl` and hands it what it writes; what the control has to
 say (started, stopped, failed) comes back as a :class:`console.session.alerts.Notice` for the
@@ -10,12 +13,14 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 from console.session.alerts import Notice
 from core.config import Config
-from core.types import Mission
+from core.io.snapshot import StartSnapshot
+from core.types import Cloud, Mission
 
 __all__ = ["GuardedRecorder", "RecordingControl", "check_recorder", "default_recording_path", "recording_file"]
 
@@ -80,6 +85,13 @@ class GuardedRecorder:
 
     def write_config(self, config: Config, *, t_s: float) -> None:
         self._guard(self.recorder.write_config, config, t_s=t_s)
+
+    def write_optional(self, name: str, *args: Any, **kw: Any) -> None:
+        """``recorder.<name>(...)`` when the recorder has it (``write_snapshot``, ``write_cloud``:
+        a recorder given by a caller may have neither)."""
+        fn = getattr(self.recorder, name, None)
+        if callable(fn):
+            self._guard(fn, *args, **kw)
 
     def status(self) -> dict:
         size = None
@@ -157,14 +169,26 @@ class RecordingControl:
         GuardedRecorder(recorder, path=None, t_s=0.0).close()
         return Notice("warning", "Recording", f"already recording to {self.path}")
 
-    def attach(self, recorder: Any, path: Any, *, t_s: float, config: Config, mission: Mission) -> Notice | None:
+    def attach(
+        self,
+        recorder: Any,
+        path: Any,
+        *,
+        t_s: float,
+        config: Config,
+        mission: Mission,
+        snapshot: StartSnapshot | None = None,
+    ) -> Notice | None:
         """Record to ``recorder`` from vehicle time ``t_s`` on, starting with the config and the
-        mission in force. Only while none records (see :meth:`refuse`)."""
+        mission in force and ``snapshot``, the session's state now (map, e-stop, failsafes,
+        mission progress: :mod:`core.io.snapshot`). Only while none records (see :meth:`refuse`)."""
         if self.current is not None:
             raise RuntimeError("recording: one is in progress already")
         rec = GuardedRecorder(recorder, path=None if path is None else Path(path), t_s=t_s)
         rec.write_config(config, t_s=t_s)
         rec.write(mission)
+        if snapshot is not None:
+            rec.write_optional("write_snapshot", snapshot)
         self.current = rec
         return None if rec.path is None else Notice("info", "Recording", f"to {rec.path}")
 
@@ -176,12 +200,15 @@ class RecordingControl:
         if self.current is not None:
             self.current.write_config(config, t_s=t_s)
 
-    def close(self, why: str | None) -> Notice | None:
+    def close(self, why: str | None, *, final_map: Callable[[], Cloud] | None = None) -> Notice | None:
         """Close the recording in progress, if any (``why``: the reason, when not the pilot's
-        toggle); the notice says how it ended."""
+        toggle), ending it with the map as it is (``final_map()``, on /map/cloud) unless a write
+        failed; the notice says how it ended."""
         rec, self.current = self.current, None
         if rec is None:
             return None
+        if final_map is not None and rec.error is None:
+            rec.write_optional("write_cloud", final_map(), t_s=rec.t_s, snapshot=True)
         error = rec.close()
         status = rec.status()
         status["complete"] = error is None

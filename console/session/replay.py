@@ -12,6 +12,7 @@ import math
 from typing import Any, cast
 
 from core.config import Config
+from core.io.snapshot import StartSnapshot
 from core.types import ConfigChange, Mission
 
 __all__ = ["REPLAY_FIXED", "SEEK_SLICE_S", "ReplayControl", "changed_fields", "replay_fixed"]
@@ -63,6 +64,12 @@ class ReplayControl:
     def mission(self) -> Mission | None:
         """The mission the recording starts with (None: a ROS 2 bag)."""
         return self.info.mission
+
+    @property
+    def snapshot(self) -> StartSnapshot | None:
+        """The session's state the recording starts from (:mod:`core.io.snapshot`; None: it
+        started with its session, or a ROS 2 bag): a (re)start of the replay begins there."""
+        return getattr(self.info, "snapshot", None)
 
     def status(self) -> dict:
         """``{"path", "kind", "t0_s", "t1_s"}`` for the views."""

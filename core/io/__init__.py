@@ -6,8 +6,12 @@ Recordings (one MCAP file of every message, see :mod:`core.io.schemas` for the f
   JSON schemas, frame names, the MCAP profile, and :class:`~core.io.schemas.RecordingError`;
 - :mod:`core.io.codec`: our message types to and from the JSON bytes on each channel, and the
   lossless point-cloud layout;
+- :mod:`core.io.snapshot`: the :class:`~core.io.snapshot.StartSnapshot` a recording begun in the
+  middle of a session starts with (map, e-stop, failsafes, mission progress), taken from a live
+  Autonomy and given to a replay's;
 - :mod:`core.io.writer`: the :class:`~core.io.writer.Recorder`, which encodes and writes on a
-  thread of its own and closes a chunk at least once a second, so a killed run stays readable;
+  thread of its own and closes a chunk at least once a second (and fsyncs it, if asked), so a
+  killed run stays readable;
 - :mod:`core.io.scan`: any MCAP file read front to back without its summary, every CRC checked,
   the first damage reported with its byte offset;
 - :mod:`core.io.reader`: a recording's messages decoded in order, and the check behind

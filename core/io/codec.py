@@ -1,9 +1,10 @@
 """Our message types to and from the bytes on each channel of a recording.
 
 :class:`MessageEncoder` turns one message into the (topic, log time, JSON bytes) items it is
-recorded as (a sonar frame is three: its spec when it changed, the fan image, the frame);
-:class:`MessageDecoder` turns the bytes of one channel's message back into the message (a sonar
-frame is put together from the spec and image read before it). The point-cloud layout is
+recorded as (a sonar frame is three: its spec when it changed, the fan image, the frame; a start
+snapshot four); :class:`MessageDecoder` turns the bytes of one channel's message back into the
+message (a sonar frame is put together from the spec and image read before it, a snapshot from
+its clouds and history when /snapshot/state comes). The point-cloud layout is
 :func:`encode_cloud` / :func:`decode_cloud`. The topics and schemas are in
 :mod:`core.io.schemas`.
 """
@@ -18,7 +19,8 @@ from typing import Any
 import cv2
 import numpy as np
 
-from core.io.schemas import BASE_FRAME, SCENE_PRIMITIVES, SONAR_FRAME, WORLD_FRAME, RecordingError
+from core.io.schemas import BASE_FRAME, SCENE_PRIMITIVES, SNAPSHOT_TOPICS, SONAR_FRAME, WORLD_FRAME, RecordingError
+from core.io.snapshot import StartSnapshot
 from core.types import (
     AutonomyEvent,
     Cloud,
@@ -308,6 +310,8 @@ class MessageEncoder:
         elif isinstance(m, AutonomyEvent):
             event = {"t_s": m.t_s, "kind": m.kind, "detail": m.detail, "active": m.active}
             out.append(("/autonomy/events", _ns(m.t_s), event))
+        elif isinstance(m, StartSnapshot):
+            out.extend(self._snapshot(m))
         elif isinstance(m, tuple) and len(m) == 3 and m[0] in ("trajectory", "cloud_delta", "cloud"):
             kind, t_s, value = m
             if kind == "trajectory":
@@ -318,6 +322,30 @@ class MessageEncoder:
         else:
             raise RecordingError(f"message: cannot record a {type(m).__name__}")
         return out
+
+    @staticmethod
+    def _snapshot(m: StartSnapshot) -> list[tuple[str, int, dict[str, Any]]]:
+        ns = _ns(m.t_s)
+        history = {
+            "t_s": m.t_s,
+            "pose_t_s": _list(m.pose_t_s),
+            "position_m": _list(m.pose_position_m),
+            "quaternion_wxyz": _list(m.pose_quaternion_wxyz),
+            "tilt_t_s": _list(m.tilt_t_s),
+            "tilt_rad": _list(m.tilt_rad),
+        }
+        state = {
+            "t_s": m.t_s,
+            "emergency_stop": m.emergency_stop,
+            "failsafes": dict(m.failsafes),
+            "waypoint_index": m.waypoint_index,
+            "planner_mode": m.planner_mode,
+            "sensor_times": dict(m.sensor_times),
+            "map_points": len(m.cloud),
+            "map_rejected_points": len(m.rejected),
+        }
+        parts = (encode_cloud(m.cloud, t_s=m.t_s), encode_cloud(m.rejected, t_s=m.t_s), history, state)
+        return [(topic, ns, obj) for topic, obj in zip(SNAPSHOT_TOPICS, parts, strict=True)]
 
     @staticmethod
     def _trajectory(t_s: float, tr: Trajectory) -> list[tuple[str, int, dict[str, Any]]]:
@@ -345,18 +373,21 @@ class MessageDecoder:
     """Turns the JSON bytes of one recorded message back into the message.
 
     Holds what a sonar frame is put together from: the specs recorded so far (by spec id) and
-    the fan image recorded just before the frame, at the same log time.
+    the fan image recorded just before the frame, at the same log time; and the parts of a start
+    snapshot until /snapshot/state completes it.
     """
 
     def __init__(self) -> None:
         self._specs: dict[int, SonarSpec] = {}
         self._image: tuple[int, bytes, Any] | None = None
+        self._snapshot_parts: dict[str, tuple[int, Any]] = {}
 
     def decode(self, topic: str, log_time_ns: int, data: bytes) -> object | None:
         """The message on ``topic`` (a ``core.types`` message, or a ``Cloud`` / ``Trajectory``
-        for the map and plan topics; the ``SonarSpec`` for /sonar/spec), or None for the fan
-        image (kept for the frame that follows it), display-only topics and topics of other
-        programs. A message that does not parse raises :class:`RecordingError` (or
+        for the map and plan topics; the ``SonarSpec`` for /sonar/spec; the whole
+        :class:`~core.io.snapshot.StartSnapshot` for /snapshot/state), or None for the fan image
+        and the other snapshot parts (kept for the message that completes them), display-only
+        topics and topics of other programs. A message that does not parse raises :class:`RecordingError` (or
         ``ValueError``), naming the topic and the field."""
         try:
             obj = json.loads(data)
@@ -433,7 +464,41 @@ class MessageDecoder:
             )
         if topic in ("/map/cloud", "/map/cloud_delta"):
             return decode_cloud(obj, what=topic)
+        if topic == "/snapshot/state":
+            return self._snapshot(log_time_ns, obj)
+        if topic in SNAPSHOT_TOPICS:  # a part of the snapshot /snapshot/state completes
+            part = obj if topic == "/snapshot/history" else decode_cloud(obj, what=topic)
+            self._snapshot_parts[topic] = (log_time_ns, part)
+            return None
         return None  # display-only topics (/tf, /viz/...) and topics of other programs
+
+    def _snapshot(self, log_time_ns: int, obj: dict[str, Any]) -> StartSnapshot:
+        parts, self._snapshot_parts = self._snapshot_parts, {}
+        for topic in SNAPSHOT_TOPICS[:-1]:
+            if topic not in parts or parts[topic][0] != log_time_ns:
+                raise RecordingError(f"/snapshot/state: no {topic} at the same log time precedes it")
+        cloud, rejected, history = (parts[topic][1] for topic in SNAPSHOT_TOPICS[:-1])
+        for what, c, key in (
+            ("/snapshot/map", cloud, "map_points"),
+            ("/snapshot/map_rejected", rejected, "map_rejected_points"),
+        ):
+            if len(c) != obj[key]:
+                raise RecordingError(f"/snapshot/state.{key}: {obj[key]} points, but {what} holds {len(c)}")
+        return StartSnapshot(
+            t_s=obj["t_s"],
+            cloud=cloud,
+            rejected=rejected,
+            emergency_stop=obj["emergency_stop"],
+            failsafes=obj["failsafes"],
+            waypoint_index=obj["waypoint_index"],
+            planner_mode=obj["planner_mode"],
+            sensor_times=obj["sensor_times"],
+            pose_t_s=np.array(history["pose_t_s"], dtype=float),
+            pose_position_m=np.array(history["position_m"], dtype=float).reshape(-1, 3),
+            pose_quaternion_wxyz=np.array(history["quaternion_wxyz"], dtype=float).reshape(-1, 4),
+            tilt_t_s=np.array(history["tilt_t_s"], dtype=float),
+            tilt_rad=np.array(history["tilt_rad"], dtype=float),
+        )
 
     def _frame(self, log_time_ns: int, obj: dict[str, Any]) -> SonarFrame:
         pending, self._image = self._image, None

@@ -16,7 +16,7 @@ from typing import Any
 
 from core.io.codec import MessageDecoder
 from core.io.scan import ScanReport, scan
-from core.io.schemas import TOPICS, RecordingError
+from core.io.schemas import SNAPSHOT_TOPICS, TOPICS, RecordingError
 
 __all__ = ["RecordedMessage", "check_recording", "read_recording"]
 
@@ -26,7 +26,8 @@ logger = logging.getLogger(__name__)
 @dataclass(frozen=True)
 class RecordedMessage:
     """One decoded message of a recording: its ``topic``, MCAP log time and the value, a
-    ``core.types`` message (or a ``Cloud`` / ``Trajectory`` for the map and plan topics)."""
+    ``core.types`` message (or a ``Cloud`` / ``Trajectory`` for the map and plan topics, the
+    :class:`~core.io.snapshot.StartSnapshot` for /snapshot/state)."""
 
     topic: str
     log_time_ns: int
@@ -43,14 +44,17 @@ def read_recording(
     """Decode the tiltscan messages of a recording in the order they were written.
 
     ``topics`` limits the output to those topics (the sonar's image, frame and spec topics are
-    read together). Display-only topics are skipped. A damaged file yields what is readable and
-    describes the damage in ``report``; with ``strict`` it raises :class:`RecordingError`
-    naming the offset instead, after yielding what came before it.
+    read together, and so are the start snapshot's, which comes out whole on /snapshot/state).
+    Display-only topics are skipped. A damaged file yields what is readable and describes the
+    damage in ``report``; with ``strict`` it raises :class:`RecordingError` naming the offset
+    instead, after yielding what came before it.
     """
     rep = report if report is not None else ScanReport(str(path), 0)
     wanted = None if topics is None else set(topics)
     if wanted is not None and "/sonar/frame" in wanted:
         wanted |= {"/sonar/image", "/sonar/spec"}
+    if wanted is not None and "/snapshot/state" in wanted:
+        wanted |= set(SNAPSHOT_TOPICS)
     decoder = MessageDecoder()
     for raw in scan(path, report=rep):
         if wanted is not None and raw.topic not in wanted:

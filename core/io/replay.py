@@ -5,7 +5,10 @@ same :class:`core.autonomy.Autonomy`.
 
 - a tiltscan recording (:mod:`core.io.reader`): the vehicle's messages come back exactly as
   they were recorded, in the order they were recorded, so the autonomy sees bit-identical
-  inputs; the recorded configuration and mission are available as ``config`` and ``mission``;
+  inputs; the recorded configuration and mission are available as ``config`` and ``mission``,
+  and the start snapshot of a recording begun in the middle of a session as ``snapshot``
+  (:mod:`core.io.snapshot`: give it to the replay's Autonomy with
+  :func:`~core.io.snapshot.apply_snapshot` before its first step, as :func:`run_replay` does);
 - a ROS 2 bag with MCAP storage (the bag directory or its .mcap file), decoded by
   :mod:`core.io.rosbag`; topics per :class:`core.io.rosbag.RosTopics` (defaults: sonar
   ``/sonar/image``, odometry ``/odom``, joint states ``/joint_states`` with joint
@@ -38,6 +41,7 @@ from core.io.reader import read_recording
 from core.io.rosbag import RosDecoder, RosTopics, find_bag_mcap
 from core.io.scan import MCAP_MAGIC, Opcode, ScanReport, scan
 from core.io.schemas import PROFILE, RecordingError
+from core.io.snapshot import StartSnapshot, apply_snapshot
 from core.types import (
     Cloud,
     ConfigChange,
@@ -56,7 +60,7 @@ from core.vehicle import Vehicle
 if TYPE_CHECKING:
     from core.config import Config
 
-__all__ = ["ReplayVehicle", "cloud_digest", "recording_kind", "run_replay"]
+__all__ = ["ReplayVehicle", "cloud_agreement", "cloud_digest", "recording_kind", "run_replay"]
 
 logger = logging.getLogger(__name__)
 
@@ -93,6 +97,28 @@ def cloud_digest(cloud: Cloud) -> str:
     return h.hexdigest()
 
 
+def cloud_agreement(a: Cloud, b: Cloud) -> dict[str, Any]:
+    """How far two maps hold the same points: ``points_a``, ``points_b``, ``common`` (points of
+    one found in the other: the same float32 position seen at the same time, any order) and
+    ``jaccard``, common / (points_a + points_b - common): 1.0 for the same set (also for two
+    empty maps), 0.0 for none in common. Repeated points count once."""
+
+    def keys(c: Cloud) -> set[bytes]:
+        rows = np.empty(len(c), dtype=[("p", "<f4", 3), ("t", "<f8")])
+        rows["p"], rows["t"] = c.points_m, c.t_s
+        return {r.tobytes() for r in rows}
+
+    ka, kb = keys(a), keys(b)
+    common = len(ka & kb)
+    union = len(ka) + len(kb) - common
+    return {
+        "points_a": len(a),
+        "points_b": len(b),
+        "common": common,
+        "jaccard": 1.0 if union == 0 else round(common / union, 6),
+    }
+
+
 class ReplayVehicle(Vehicle):
     """A recording or ROS 2 bag played back as a vehicle.
 
@@ -119,6 +145,7 @@ class ReplayVehicle(Vehicle):
         self.reorder_s = float(reorder_s)
         self.config: Config | None = None
         self.mission: Mission | None = None
+        self.snapshot: StartSnapshot | None = None
         self.recorded_cloud: Cloud | None = None
         self.decode_errors: list[str] = []
         self.counts = {"sonar": 0, "odometry": 0, "tilt": 0, "events": 0}
@@ -142,20 +169,26 @@ class ReplayVehicle(Vehicle):
     # -- sources -----------------------------------------------------------------------------
 
     def _read_initial(self) -> None:
-        """The configuration and mission in force at the start (written first by a recorder)."""
+        """The configuration, mission and start snapshot in force at the start (written first
+        by a recorder, all before the first vehicle message)."""
         for rec in read_recording(
-            self.path, topics=("/config", "/mission", "/odometry"), report=ScanReport(str(self.path), 0)
+            self.path,
+            topics=("/config", "/mission", "/snapshot/state", "/odometry"),
+            report=ScanReport(str(self.path), 0),
         ):
             if rec.topic == "/config" and self.config is None:
                 self.config = rec.value.config
             elif rec.topic == "/mission" and self.mission is None:
                 self.mission = rec.value
-            if rec.topic == "/odometry" or (self.config is not None and self.mission is not None):
+            elif rec.topic == "/snapshot/state" and self.snapshot is None:
+                self.snapshot = rec.value
+            if rec.topic == "/odometry" or self.snapshot is not None:
                 break
 
     def _ours(self) -> Iterator[tuple[float, VehicleOutput]]:
         first_cfg = first_mission = True
-        for rec in read_recording(self.path, report=self.report):
+        topics = (*_VEHICLE_TOPICS, "/config", "/mission", "/map/cloud")
+        for rec in read_recording(self.path, topics=topics, report=self.report):
             if rec.topic == "/map/cloud":
                 self.recorded_cloud = rec.value
                 continue
@@ -287,9 +320,11 @@ def run_replay(
     max_s: float | None = None,
     structures: bool = True,
 ) -> dict[str, Any]:
-    """Play ``path`` through a fresh Autonomy, headless; return what it rebuilt as a JSON-ready
-    dict: frames, points, the cloud's digest, whether it equals the recorded final map (bit for
-    bit), the vertical structures fitted to it, and any damage found in the file.
+    """Play ``path`` through a fresh Autonomy, headless (from its start snapshot, for a recording
+    begun in the middle of a session); return what it rebuilt as a JSON-ready dict: frames,
+    points, the cloud's digest, whether it equals the recorded final map (bit for bit) and how
+    far (:func:`cloud_agreement`), the vertical structures fitted to it, and any damage found in
+    the file.
 
     ``config`` overrides the recorded one (a ROS 2 bag has none: the defaults are used).
     """
@@ -301,6 +336,8 @@ def run_replay(
     cfg = config or vehicle.config or Config()
     m = vehicle.mission
     autonomy = Autonomy(cfg, mission=m)
+    if vehicle.snapshot is not None:  # a recording begun in the middle of a session
+        apply_snapshot(autonomy, vehicle.snapshot)
     dt = 1.0 / cfg.mpc.rate_hz
     t_start = vehicle.time_s
     events: dict[str, int] = {}
@@ -335,8 +372,17 @@ def run_replay(
         "rejected_messages": autonomy.rejected,
         "gated_odometry": autonomy.gated,
         "events": dict(sorted(events.items())),
+        "snapshot": None
+        if vehicle.snapshot is None
+        else {
+            "t_s": vehicle.snapshot.t_s,
+            "map_points": len(vehicle.snapshot.cloud),
+            "emergency_stop": vehicle.snapshot.emergency_stop,
+            "failsafes": sorted(vehicle.snapshot.failsafes),
+        },
         "recorded_cloud_points": None,
         "cloud_matches_recording": None,
+        "cloud_agreement": None,
         "file_complete": vehicle.report.complete if vehicle.finished else None,
         "file_error": vehicle.report.error,
         "file_error_offset": vehicle.report.error_offset,
@@ -352,6 +398,7 @@ def run_replay(
             and np.array_equal(rc.t_s, cloud.t_s)
             and np.array_equal(rc.intensity, cloud.intensity)
         )
+        result["cloud_agreement"] = cloud_agreement(rc, cloud)
     if structures:
         from core.perception.structures import measure_structures
 

@@ -34,7 +34,19 @@ topic                      schema                      content
 /autonomy/timings          tiltscan.StageTimings       per-stage wall times of one step
 /config                    tiltscan.Config             the whole configuration, on every change
 /mission                   tiltscan.Mission            waypoints or a hold point
+/snapshot/map              foxglove.PointCloud         start snapshot: the map as it is (kept points)
+/snapshot/map_rejected     foxglove.PointCloud         start snapshot: stored points the filters reject
+/snapshot/history          tiltscan.PerceptionHistory  start snapshot: the poses and head angles held
+/snapshot/state            tiltscan.SnapshotState      start snapshot: e-stop, failsafes, progress
 =========================  ==========================  =============================================
+
+A recording begins, at its first log time, with /config and /mission; one the console starts
+in the middle of a session then has the start snapshot (:mod:`core.io.snapshot`): the four
+/snapshot/* messages at the same log time, /snapshot/state last (a reader puts the snapshot
+together when it comes). /snapshot/state says how many points the two clouds hold, so a reader
+can tell a cloud that was lost. The pilot's emergency stop is an /autonomy/events message of kind
+``emergency_stop`` (``active`` true when engaged) each time it changes during a recording. A
+recording closed cleanly ends with the map as it was on /map/cloud.
 
 Point clouds are packed little-endian, 21 bytes a point: x, y, z float32 at offsets 0, 4, 8,
 the time seen float64 (field ``t_s``) at 12 and the intensity uint8 at 20.
@@ -55,6 +67,7 @@ __all__ = [
     "PROFILE",
     "SCENE_PRIMITIVES",
     "SCHEMAS",
+    "SNAPSHOT_TOPICS",
     "SONAR_FRAME",
     "TOPICS",
     "WORLD_FRAME",
@@ -68,7 +81,8 @@ COMPRESSIONS: tuple[Compression, ...] = get_args(Compression)
 
 PROFILE = "tiltscan"
 """The MCAP profile of a tiltscan recording (in its header record)."""
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+"""1: the first; 2: the start snapshot, and every Foxglove field written (all are required)."""
 
 WORLD_FRAME = "world"
 BASE_FRAME = "base_link"
@@ -309,6 +323,32 @@ SCHEMAS: dict[str, dict[str, Any]] = {
             "hold_yaw_rad": _NUM,
         }
     ),
+    "tiltscan.PerceptionHistory": _all(
+        {
+            "t_s": _NUM,
+            "pose_t_s": _NUMS,
+            "position_m": _arr({**_NUMS, "minItems": 3, "maxItems": 3}),
+            "quaternion_wxyz": _arr({**_NUMS, "minItems": 4, "maxItems": 4}),
+            "tilt_t_s": _NUMS,
+            "tilt_rad": _NUMS,
+        },
+        "tiltscan.PerceptionHistory",
+    ),
+    "tiltscan.SnapshotState": _all(
+        {
+            "t_s": _NUM,
+            "emergency_stop": _BOOL,
+            "failsafes": {"type": "object", "additionalProperties": _STR, "description": "name -> reason"},
+            "waypoint_index": {"type": ["integer", "null"], "minimum": 0},
+            "planner_mode": _STR,
+            "sensor_times": _all(
+                {key: {"type": ["number", "null"]} for key in ("first_s", "sonar_s", "odometry_s")}, "sensor_times"
+            ),
+            "map_points": {"type": "integer", "minimum": 0},
+            "map_rejected_points": {"type": "integer", "minimum": 0},
+        },
+        "tiltscan.SnapshotState",
+    ),
 }
 """Schema name -> JSON schema, for every schema a recording's channels use."""
 
@@ -332,5 +372,12 @@ TOPICS: dict[str, str] = {
     "/autonomy/timings": "tiltscan.StageTimings",
     "/config": "tiltscan.Config",
     "/mission": "tiltscan.Mission",
+    "/snapshot/map": "foxglove.PointCloud",
+    "/snapshot/map_rejected": "foxglove.PointCloud",
+    "/snapshot/history": "tiltscan.PerceptionHistory",
+    "/snapshot/state": "tiltscan.SnapshotState",
 }
 """Every topic a recording may hold, and its schema name."""
+
+SNAPSHOT_TOPICS: tuple[str, ...] = ("/snapshot/map", "/snapshot/map_rejected", "/snapshot/history", "/snapshot/state")
+"""The start snapshot's topics, in the order they are written (/snapshot/state completes it)."""

@@ -9,6 +9,7 @@ Writer API (stable; the console's record toggle uses it too)::
                                   # TiltCommand, Mission, ConfigChange, MpcPrediction, StageTimings
         rec.write_step(out)       # a core.types.StepOutput
         rec.write_cloud(cloud, t_s=t, snapshot=True)
+        rec.write_snapshot(take_snapshot(autonomy, t_s=t))  # a start in the middle of a session
 
 Durability: the recorder closes a chunk and hands it to the operating system at least every
 ``flush_interval_s`` of recorded time or ``chunk_bytes`` of messages, so a process killed at any
@@ -39,6 +40,7 @@ from mcap.writer import CompressionType, Writer
 
 from core.io.codec import MessageEncoder
 from core.io.schemas import COMPRESSIONS, FORMAT_VERSION, PROFILE, SCHEMAS, TOPICS, Compression, RecordingError
+from core.io.snapshot import StartSnapshot
 from core.types import (
     AutonomyEvent,
     Cloud,
@@ -199,6 +201,14 @@ class Recorder:
         if not isinstance(cloud, Cloud):
             raise RecordingError(f"cloud: expected a Cloud, got {type(cloud).__name__}")
         self._submit(("cloud" if snapshot else "cloud_delta", float(t_s), cloud))
+
+    def write_snapshot(self, snapshot: StartSnapshot) -> None:
+        """Record the state a recording begun in the middle of a session starts from (map,
+        e-stop, failsafes, mission progress, perception's history: :mod:`core.io.snapshot`),
+        right after the config and the mission."""
+        if not isinstance(snapshot, StartSnapshot):
+            raise RecordingError(f"snapshot: expected a StartSnapshot, got {type(snapshot).__name__}")
+        self._submit(snapshot)
 
     def flush(self) -> None:
         """Close the chunk in progress and hand it to the operating system now."""

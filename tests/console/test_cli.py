@@ -112,3 +112,11 @@ def test_run_record_fsync_reports_what_closing_a_chunk_cost(tmp_path, capsys):
     assert close["fsync"] is True and close["chunks"] == rec["chunks"] >= 1
     assert 0.0 <= close["min_ms"] <= close["median_ms"] <= close["max_ms"]
     assert close["fsync_ms"]["median_ms"] >= 0.0  # the disk's share of it
+
+
+@pytest.mark.slow  # replays the shared mid-session recording once more
+def test_replay_of_a_recording_begun_mid_session_says_so_and_how_far_the_maps_agree(live_recording, capsys):
+    assert main(["replay", str(live_recording.path)]) == 0
+    out = capsys.readouterr().out
+    assert f"started from the session's snapshot at {live_recording.start['t_s']:.1f} s" in out
+    assert "Jaccard index of the point sets 0.99" in out or "equal to the recorded map bit for bit" in out

@@ -153,3 +153,31 @@ def test_a_ros2_bag_plays_in_the_session(tmp_path, recording):
         assert len(s.autonomy.cloud()) > 0 and s.errors == []
     finally:
         s.close()
+
+
+def test_a_recording_begun_mid_session_replays_from_its_snapshot(live_recording):
+    """The console's replay of a recording started mid-session: the map, the stop and the failsafe
+    in force are there at the start (and again after a seek back), and the map it rebuilds is the
+    live one (the measure of tests/core/io/test_replay.py)."""
+    from core.io.replay import cloud_agreement
+
+    start, end = live_recording.start, live_recording.end
+    s = Session.from_recording(live_recording.path, speed=0.0)
+    try:
+        s.publish()
+        snap = s.snapshot
+        assert snap.emergency_stop is True and set(snap.failsafes) == set(start["failsafes"]) == {"sonar_timeout"}
+        assert snap.points == len(start["cloud"])  # the views draw the map the recording starts with
+        assert cloud_agreement(s.autonomy.cloud(), start["cloud"])["jaccard"] >= 0.99
+        while not s.vehicle.finished:
+            s.tick()
+        agreement = cloud_agreement(end["cloud"], s.autonomy.cloud())
+        assert agreement["jaccard"] >= 0.99, agreement
+        assert s.autonomy.emergency_stop is True  # the release is recorded as an event, not replayed
+        s.commands.seek(s.replay.t0_s, role="pilot")
+        s.start()
+        wait_until(lambda: s.seeks_completed == 1, 60, "the seek back to the start")
+        assert s.autonomy.emergency_stop is True and "sonar_timeout" in s.autonomy.active
+        assert len(s.autonomy.cloud()) < len(end["cloud"])
+    finally:
+        s.close()

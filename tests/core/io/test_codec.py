@@ -14,6 +14,7 @@ from hypothesis.extra.numpy import arrays
 from core.io.codec import decode_cloud, encode_cloud
 from core.io.reader import check_recording, read_recording
 from core.io.schemas import TOPICS
+from core.io.snapshot import StartSnapshot
 from core.io.writer import Recorder
 from core.types import (
     AutonomyEvent,
@@ -71,6 +72,8 @@ def test_every_message_type_round_trips_exactly(tmp_path, all_messages, compress
         )
         rec.write_step(StepOutput(t_s=1.3, trajectory=hold))
         rec.write_cloud(cloud, t_s=1.4, snapshot=True)
+        start = StartSnapshot(t_s=1.5, cloud=cloud, emergency_stop=True, waypoint_index=3)
+        rec.write_snapshot(start)
     got = list(read_recording(path, strict=True))
     values = [r.value for r in got]
     for original, back in zip(messages, values[: len(messages)], strict=True):
@@ -87,10 +90,12 @@ def test_every_message_type_round_trips_exactly(tmp_path, all_messages, compress
         "StageTimings",
         "Trajectory",
         "Cloud",
+        "StartSnapshot",
     ]
-    assert _same(rest[0], cloud) and _same(rest[-1], cloud)
+    assert _same(rest[0], cloud) and _same(rest[-2], cloud)
     assert _same(rest[1], traj) and _same(rest[7], hold) and rest[7].is_hold
-    assert got[-1].topic == "/map/cloud" and got[0].topic == "/config"
+    assert _same(rest[-1].cloud, cloud) and rest[-1].emergency_stop and rest[-1].waypoint_index == 3
+    assert got[-2].topic == "/map/cloud" and got[-1].topic == "/snapshot/state" and got[0].topic == "/config"
     report = check_recording(path)
     assert report["complete"] and report["error"] is None and report["compressions"] == {compression: report["chunks"]}
     assert set(report["messages_by_topic"]) == set(TOPICS)  # every topic was exercised

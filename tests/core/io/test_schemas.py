@@ -1,6 +1,7 @@
 """The recording format against Foxglove's published JSON schemas (vendored in
-tests/data/foxglove_schemas, see its README): the schemas we register require what Foxglove's
-require, and every schema a recording registers is itself valid JSON Schema."""
+tests/data/foxglove_schemas, see its README): every message of every foxglove.* channel of a real
+console recording validates, the schemas we register require what Foxglove's require, and every
+schema a recording registers is itself valid JSON Schema."""
 
 from __future__ import annotations
 
@@ -16,7 +17,7 @@ from jsonschema.exceptions import best_match
 from jsonschema.validators import validator_for
 
 from core.io.scan import ScanReport, scan
-from core.io.schemas import SCHEMAS
+from core.io.schemas import SCHEMAS, TOPICS
 
 FOXGLOVE_SCHEMAS = Path(__file__).resolve().parents[2] / "data" / "foxglove_schemas"
 FOXGLOVE_NAMES = sorted(name for name in SCHEMAS if name.startswith("foxglove."))
@@ -40,6 +41,49 @@ def _first_error(validator: Any, instance: Any) -> str | None:
         return None
     schema_path = "/".join(str(p) for p in error.absolute_schema_path)
     return f"at {error.json_path}: {error.message} (schema path {schema_path})"
+
+
+def test_every_foxglove_message_of_a_real_recording_validates_against_foxglove_schemas(live_recording):
+    published = {name: _validator(json.loads(_published_file(name).read_text())) for name in FOXGLOVE_NAMES}
+    counts: Counter[str] = Counter()
+    report = ScanReport(str(live_recording.path), 0)
+    for raw in scan(live_recording.path, report=report):
+        if not raw.schema_name.startswith("foxglove."):
+            continue
+        index = counts[raw.topic]
+        counts[raw.topic] += 1
+        assert raw.message_encoding == "json" and raw.schema_encoding == "jsonschema", raw.topic
+        error = _first_error(published[raw.schema_name], json.loads(raw.data))
+        if error is not None:
+            pytest.fail(
+                f"{raw.topic} message {index} ({raw.schema_name}) fails "
+                f"{_published_file(raw.schema_name).relative_to(FOXGLOVE_SCHEMAS.parents[2])} {error}"
+            )
+    assert report.complete and report.error is None
+    foxglove_topics = {topic for topic, schema in TOPICS.items() if schema.startswith("foxglove.")}
+    assert set(counts) == foxglove_topics, "every foxglove channel is in the recording, each checked"
+    assert counts["/viz/trajectory"] >= 1 and counts["/viz/prediction"] >= 10 and counts["/sonar/image"] >= 10
+
+
+def test_every_message_validates_against_the_schema_its_channel_registers(live_recording):
+    validators: dict[str, Any] = {}
+    counts: Counter[str] = Counter()
+    for raw in scan(live_recording.path, report=ScanReport(str(live_recording.path), 0)):
+        if raw.schema_name not in validators:
+            schema = json.loads(raw.schema_data)
+            assert schema == SCHEMAS[raw.schema_name], f"{raw.topic}: the registered schema is not SCHEMAS'"
+            validators[raw.schema_name] = _validator(schema)  # meta-schema checked here
+        index = counts[raw.topic]
+        counts[raw.topic] += 1
+        error = _first_error(validators[raw.schema_name], json.loads(raw.data))
+        if error is not None:
+            pytest.fail(f"{raw.topic} message {index} fails its channel's schema {raw.schema_name} {error}")
+    assert {name for name in validators if name.startswith("tiltscan.")} >= {
+        "tiltscan.Odometry",
+        "tiltscan.SonarFrame",
+        "tiltscan.Config",
+        "tiltscan.Mission",
+    }
 
 
 def test_every_foxglove_message_of_every_message_type_validates(tmp_path, all_messages):
