@@ -85,10 +85,12 @@ def _cmd_run(args) -> int:
         log = RunLog()
     estimator = None if args.estimator is None else args.estimator == "on"
     recorder = None
+    if args.fsync and not args.record:
+        raise ValueError("--fsync: syncs the chunks of a recording; give --record FILE.mcap too")
     if args.record:
         from core.io.writer import Recorder
 
-        recorder = Recorder(args.record, compression=args.record_compression)
+        recorder = Recorder(args.record, compression=args.record_compression, fsync=args.fsync)
     try:
         result = run_mission(
             scenario,
@@ -114,6 +116,7 @@ def _cmd_run(args) -> int:
             "messages": recorder.messages,
             "chunks": recorder.chunks_flushed,
             "close_s": round(close_s, 3),
+            "chunk_close": recorder.chunk_close_stats(),
         }
     if args.plots:
         from sim.plots import write_plots
@@ -207,12 +210,15 @@ def _run_console(args, signals: _StopSignals) -> int:
     workspace = Workspace(args.workspace)  # a file in the way fails here (WorkspaceError: exit 2)
     files = {"workspace": workspace, "allowed_scenarios": (args.scenario,)}
     logger.info("console: setting up %s (Ctrl-C or SIGTERM stops it)", args.replay or f"scenario {args.scenario}")
+    if args.replay and args.fsync:
+        raise ValueError("--fsync: a replay records nothing (it acts on recordings of a live session)")
     if args.replay:  # a file that cannot be played raises RecordingError (a ValueError: exit 2)
         session = Session.from_recording(args.replay, ros_topics=_ros_topics(args), speed=SPEEDS[args.speed], **files)
         scenario = session.scenario
     else:
         scenario = load_scenario(args.scenario, seed=args.seed)
         session = Session(scenario, seed=args.seed, speed=SPEEDS[args.speed], **files)
+        session.commands.set_recording_fsync(args.fsync, role="pilot")  # the operator's choice at start
     try:
         workspace.create()
         choices = console_scenario_choices(args.scenario, workspace)
@@ -296,6 +302,10 @@ def _cmd_replay(args) -> int:
     else:
         r = result
         match = {None: "", True: ", equal to the recorded map bit for bit", False: ", DIFFERENT from the recorded map"}
+        if r["cloud_matches_recording"] is False and r["cloud_agreement"] is not None:
+            match[False] += f" (Jaccard index of the point sets {r['cloud_agreement']['jaccard']:.4f})"
+        if r["snapshot"] is not None:
+            print(f"started from the session's snapshot at {r['snapshot']['t_s']:.1f} s")
         print(
             f"{r['source']} ({r['kind']}): {r['replayed_s']:.1f} s, {r['frames']} frames, {r['odometry']} odometry, "
             f"{r['tilt']} tilt; {r['cloud_points']} points{match[r['cloud_matches_recording']]}; "
@@ -534,6 +544,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--record-compression", choices=COMPRESSIONS, default="zstd", help="chunk compression (default zstd)"
     )
+    p.add_argument(
+        "--fsync",
+        action="store_true",
+        help="force each closed chunk of the recording to the disk (survives a power cut)",
+    )
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_run)
 
@@ -584,6 +599,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--stats-json", default=None, help="write loop tick times and view counts as JSON here on exit")
+    p.add_argument(
+        "--fsync",
+        action="store_true",
+        help="recordings started in the console force each closed chunk to the disk (a toggle in Recording too)",
+    )
     p.add_argument(
         "--replay",
         default=None,

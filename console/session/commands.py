@@ -382,13 +382,21 @@ class Commands:
         self._queue.put(Seek(self._replay.check_seek(t_s)))
 
     def start_recording(
-        self, path: Any = None, *, role: str, compression: str = "zstd", overwrite: bool = False
+        self,
+        path: Any = None,
+        *,
+        role: str,
+        compression: str = "zstd",
+        overwrite: bool = False,
+        fsync: bool | None = None,
     ) -> Path:
         """Record the live session to an MCAP file from now on: ``path``, a ``.mcap`` name in the
         workspace (default :func:`console.session.recording.default_recording_name`); an
         existing file is replaced only with ``overwrite=True``. The file is opened here (a bad
-        name fails here, naming it); the loop writes the config and the mission in force first,
-        then every message. Returns the file (absolute)."""
+        name fails here, naming it); the loop writes the config, the mission and a snapshot of the
+        session (map, e-stop, failsafes) first, then every message. ``fsync`` (None: the session's
+        setting, :meth:`set_recording_fsync`) forces each closed chunk to the disk. Returns the
+        file (absolute)."""
         require_pilot(role, "record")
         refuse_in_replay(self._replay is not None, "record")
         if self._recording.active:
@@ -397,12 +405,26 @@ class Commands:
 
         path = recording_file(path, self._settings.scenario.name, workspace=self.workspace, overwrite=overwrite)
         try:
-            recorder = Recorder(path, compression=compression)
+            recorder = Recorder(path, compression=compression, fsync=self._recording.fsync if fsync is None else fsync)
         except Exception:
             self.workspace.discard(path)
             raise
         self._queue.put(AttachRecorder(recorder, path))
         return path
+
+    @property
+    def recording_fsync(self) -> bool:
+        """Recordings force each closed chunk to the disk (:meth:`set_recording_fsync`)."""
+        return self._recording.fsync
+
+    def set_recording_fsync(self, on: bool, *, role: str) -> None:
+        """Force each closed chunk of a recording to the disk (``os.fsync``), so that a power cut
+        loses at most the chunk in progress: for the recordings started from now on and the one
+        in progress."""
+        require_pilot(role, "record fsync")
+        if not isinstance(on, bool):
+            raise ValueError(f"record fsync: must be True or False, got {on!r}")
+        self._recording.set_fsync(on)
 
     def stop_recording(self, *, role: str) -> None:
         """Stop recording: the loop closes the file after the last message it wrote."""

@@ -2,7 +2,7 @@
 
 One console and one browser serve every test of this module, in order: connect, the views
 update, the masked passcode field, observer vs pilot, the threshold slider, e-stop, the record
-toggle, measuring piers; screenshots are taken on the way
+and fsync toggles, measuring piers; screenshots are taken on the way
 (``TILTSCAN_UPDATE_SCREENSHOT=1`` writes them to the README's ``docs/images/console*.png``)."""
 
 import math
@@ -258,6 +258,19 @@ def test_save_config_stays_in_the_workspace_and_asks_before_replacing(console, w
     wait_until(lambda: not page.get_by_label("overwrite config", exact=True).is_checked(), 10, "the box unticked")
     assert sorted(p.name for p in workspace.parent.iterdir()) == ["ws"]
     page.get_by_text("Scenario", exact=True).first.click()  # fold it again
+
+
+def test_the_fsync_toggle_sets_whether_recordings_sync_each_chunk(console):
+    app, page = console
+    toggle = page.get_by_label("fsync each chunk", exact=True)
+    if not toggle.is_visible():
+        page.get_by_text("Recording", exact=True).first.click()  # open the folder
+    wait_until(toggle.is_visible, 10, "the fsync toggle")
+    assert app.session.commands.recording_fsync is False
+    toggle.check()
+    wait_until(lambda: app.session.commands.recording_fsync is True, 10, "fsync on in the session")
+    toggle.uncheck()
+    wait_until(lambda: app.session.commands.recording_fsync is False, 10, "fsync off again")
 
 
 def test_measure_piers_fits_and_draws_the_cylinders(console, tmp_path):

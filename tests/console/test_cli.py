@@ -305,3 +305,29 @@ def test_sigterm_closes_a_recording_in_progress(tmp_path):
     assert report["complete"], report["problems"]
     assert report["messages_by_topic"].get("/sonar/frame", 0) > 0
     assert json.loads(stats.read_text())["stopped_by"] == "SIGTERM"
+
+
+def test_fsync_needs_a_recording_and_a_live_session(tmp_path, capsys):
+    assert main(["run", "--scenario", "pool", "--fsync"]) == 2
+    assert "--fsync" in capsys.readouterr().err
+    assert main(["console", "--replay", str(tmp_path / "x.mcap"), "--fsync"]) == 2
+    assert "--fsync" in capsys.readouterr().err
+
+
+def test_run_record_fsync_reports_what_closing_a_chunk_cost(tmp_path, capsys):
+    path = tmp_path / "synced.mcap"
+    args = ["run", "--scenario", "pool", "--max-sim-s", "2", "--budgets", "work", "--json", "--record", str(path)]
+    assert main([*args, "--fsync"]) == 0
+    rec = json.loads(capsys.readouterr().out)["recording"]
+    close = rec["chunk_close"]
+    assert close["fsync"] is True and close["chunks"] == rec["chunks"] >= 1
+    assert 0.0 <= close["min_ms"] <= close["median_ms"] <= close["max_ms"]
+    assert close["fsync_ms"]["median_ms"] >= 0.0  # the disk's share of it
+
+
+@pytest.mark.slow  # replays the shared mid-session recording once more
+def test_replay_of_a_recording_begun_mid_session_says_so_and_how_far_the_maps_agree(live_recording, capsys):
+    assert main(["replay", str(live_recording.path)]) == 0
+    out = capsys.readouterr().out
+    assert f"started from the session's snapshot at {live_recording.start['t_s']:.1f} s" in out
+    assert "Jaccard index of the point sets 0.99" in out or "equal to the recorded map bit for bit" in out

@@ -13,7 +13,7 @@ def pool_scenario():
 
 
 @pytest.fixture
-def session(pool_scenario):
-    s = Session(pool_scenario, speed=0.0)
+def session(pool_scenario, tmp_path):
+    s = Session(pool_scenario, speed=0.0, workspace=tmp_path / "workspace")  # files a test makes stay in its tmp
     yield s
     s.close()
