@@ -63,6 +63,7 @@ logger = logging.getLogger(__name__)
 _LOOPBACK_NAMES = frozenset({"localhost", "127.0.0.1", "::1"})
 _WILDCARDS = frozenset({"", "0.0.0.0", "::"})
 _PATCH_LOCK = threading.Lock()  # one ViserServer is built through a gateway at a time
+_MAX_COUNTED = 1024  # (address, kind) pairs whose refusals are counted for the log
 _VISER_MODULE = "viser.infra._infra"  # where viser's websocket handler lives (viser 1.1)
 
 
@@ -320,21 +321,24 @@ class Gateway:
         peer_text = _netloc(str(peer[0]), peer[1]) if isinstance(peer, tuple) and len(peer) >= 2 else str(peer)
         upgrade = (request.headers.get("Upgrade") or "").lower() == "websocket"
         what = "websocket" if upgrade else "request for"
+        # the first refusal of each kind (Host, Origin, ...) from an address is a warning; the
+        # repeats (a page that retries) are logged at info level with their count, so the terminal
+        # is not flooded; the counts are kept for a bounded number of addresses
+        key = (peer_text.rpartition(":")[0], reason.split(" ", 1)[0])
         with self._lock:
             self.refusals += 1
-            key = (peer_text.rpartition(":")[0], reason)
+            if key not in self._refused_by and len(self._refused_by) >= _MAX_COUNTED:
+                self._refused_by.clear()
             self._refused_by[key] += 1
-            first = self._refused_by[key] == 1
-        # the first refusal of each kind from an address is a warning; the repeats (a page that
-        # retries) go to the log file at info level, with their count, so the terminal is not flooded
+            count = self._refused_by[key]
         logger.log(
-            logging.WARNING if first else logging.INFO,
-            "refused a %s %s from %s: %s%s",
+            logging.WARNING if count == 1 else logging.INFO,
+            "refused a %s %r from %s: %s%s",
             what,
             request.path,
             peer_text,
             reason,
-            "" if first else f" ({self._refused_by[key]} times from this address)",
+            "" if count == 1 else f" ({count} times of this kind from this address)",
         )
         return connection.respond(http.HTTPStatus.FORBIDDEN, "Forbidden: this console refuses the request.\n")
 

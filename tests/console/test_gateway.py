@@ -212,10 +212,14 @@ def test_a_forged_origin_is_refused_before_the_session_sees_anything(console, ca
     app = console
     version, refusals = app.session.config_version, app.gateway.refusals
     with caplog.at_level(logging.INFO, logger="console.gateway"):
-        status = _refused(lambda: connect(_ws_url(app), origin="http://evil.example", subprotocols=[SUBPROTOCOL]))
-    assert status == 403
-    assert app.gateway.refusals == refusals + 1
-    assert any("Origin 'http://evil.example'" in r.message and "127.0.0.1:" in r.message for r in caplog.records)
+        for origin in ("http://evil.example", "http://evil.example:8080"):  # a page that retries
+            status = _refused(lambda origin=origin: connect(_ws_url(app), origin=origin, subprotocols=[SUBPROTOCOL]))
+            assert status == 403
+    assert app.gateway.refusals == refusals + 2
+    first, again = [r for r in caplog.records if "refused a websocket" in r.message]
+    assert first.levelno == logging.WARNING and "Origin 'http://evil.example'" in first.message
+    assert "from 127.0.0.1:" in first.message  # the peer's address
+    assert again.levelno == logging.INFO and "2 times" in again.message  # a warning once, then counted
     assert app.panels() == [] and app.session.config_version == version
 
 
