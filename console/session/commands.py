@@ -45,6 +45,7 @@ __all__ = [
     "Step",
     "StopRecording",
     "SwitchScenario",
+    "check_field_value",
     "check_heading",
     "check_role",
     "check_waypoints",
@@ -142,6 +143,54 @@ def check_role(role: str) -> None:
         raise ValueError(f"role: must be one of {ROLES}, got {role!r}")
 
 
+def _is_integer(value: object) -> bool:
+    return isinstance(value, (int, np.integer)) and not isinstance(value, bool)
+
+
+def _is_real(value: object) -> bool:
+    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
+
+
+def _field_kind(config: Config, path: str) -> type:
+    """The type of the field (or list element) ``path`` names, as the validated ``config`` holds
+    it: bool, int, float, str or list; ConfigError naming an unknown field."""
+    section, _, key = str(path).partition(".")
+    element = key.endswith("]") and "[" in key
+    if element:
+        key = key.partition("[")[0]
+    Config.describe(f"{section}.{key}")  # unknown names fail here, by name
+    value = getattr(getattr(config, section), key)
+    if element:
+        return float  # list fields hold numbers
+    return type(value)
+
+
+def check_field_value(config: Config, path: str, value: Any) -> Any:
+    """``value`` as a plain Python value of the field's type, or ConfigError naming ``path``
+    unless it has that type before anything converts it: a bool for a bool, an integer (not a
+    bool) for an int, a finite number (not a bool) for a float, a string for a string
+    (:meth:`Config.set` then checks the choices and bounds), a list of finite numbers for a
+    list. A control's value reaches the session as its client sent it, so ``True`` is not an
+    integer threshold and ``"200"`` is not a number; numpy scalars count as numbers."""
+    kind = _field_kind(config, path)
+    if kind is bool:
+        ok, expected = isinstance(value, (bool, np.bool_)), "true or false"
+    elif kind is int:
+        ok, expected = _is_integer(value), "an integer"
+    elif kind is float:
+        ok, expected = _is_real(value) and math.isfinite(value), "a finite number"
+    elif kind is str:
+        ok, expected = isinstance(value, str), "a string"
+    else:
+        ok = isinstance(value, (list, tuple)) and all(_is_real(v) and math.isfinite(v) for v in value)
+        expected = "a list of finite numbers"
+    if not ok:
+        raise ConfigError(f"{path}: expected {expected}, got {value!r}")
+    if isinstance(value, (list, tuple)):
+        return [v.item() if isinstance(v, np.generic) else v for v in value]
+    return value.item() if isinstance(value, np.generic) else value
+
+
 def config_with_param(config: Config, path: str, value: Any) -> Config:
     """``config`` with one field changed (``"section.field"``, or ``"section.field[i]"`` for one
     element of a list field); ConfigError naming the field."""
@@ -162,7 +211,7 @@ def config_with_param(config: Config, path: str, value: Any) -> Config:
 def check_waypoints(waypoints_m: Any, scenario: Any) -> np.ndarray:
     """``waypoints_m`` as a (K, 3) array [m] in W, every point finite and in the scenario's
     water; ValueError naming the first that is not."""
-    wps = np.asarray(waypoints_m, dtype=float).reshape(-1, 3) if len(waypoints_m) else np.zeros((0, 3))
+    wps = _points_m("mission", waypoints_m)
     if not np.all(np.isfinite(wps)):
         raise ValueError("mission: waypoints must be finite numbers")
     sx, sy, _ = scenario.world_size_m
@@ -172,9 +221,30 @@ def check_waypoints(waypoints_m: Any, scenario: Any) -> np.ndarray:
     return wps
 
 
+def _points_m(what: str, points: Any) -> np.ndarray:
+    """``points`` as a (K, 3) float array, or ValueError naming ``what``: each coordinate must
+    be a number already (a string or a bool is refused, not converted)."""
+    if isinstance(points, np.ndarray):
+        if points.dtype.kind not in "iuf":
+            raise ValueError(f"{what}: points must be numbers, got an array of {points.dtype}")
+        arr = points.astype(float)
+    else:
+        if not isinstance(points, (list, tuple)):
+            raise ValueError(f"{what}: expected a list of (x, y, z) points [m], got {points!r}")
+        rows = [p.tolist() if isinstance(p, np.ndarray) else p for p in points]
+        if not all(isinstance(p, (list, tuple)) and len(p) == 3 and all(_is_real(v) for v in p) for p in rows):
+            raise ValueError(f"{what}: each point must be 3 numbers (x, y, z) [m], got {points!r}")
+        arr = np.asarray(rows, dtype=float)
+    if arr.size == 0:
+        return np.zeros((0, 3))
+    if arr.size % 3:
+        raise ValueError(f"{what}: each point must be 3 numbers (x, y, z) [m], got shape {arr.shape}")
+    return arr.reshape(-1, 3)
+
+
 def check_heading(heading_deg: object) -> float:
     """``heading_deg`` (yaw in W, degrees) in radians, or ValueError."""
-    if isinstance(heading_deg, bool) or not isinstance(heading_deg, (int, float)) or not math.isfinite(heading_deg):
+    if not _is_real(heading_deg) or not math.isfinite(heading_deg):
         raise ValueError(f"heading: must be a finite number of degrees, got {heading_deg!r}")
     return math.radians(float(heading_deg))
 
@@ -262,6 +332,7 @@ class Commands:
         """Change one config field (``"section.field"``, or ``"section.field[i]"`` for one element
         of a list field). Checked now (ConfigError naming the field), applied on the next step."""
         require_pilot(role, path)
+        value = check_field_value(self._settings.config, path, value)
         new = config_with_param(self._settings.config, path, value)
         self.set_config(new, role=role)
         return new
@@ -270,6 +341,8 @@ class Commands:
         """Use ``config`` from the next step on. In a replay only the fields a recording does not
         fix may differ (:data:`console.session.replay.REPLAY_FIXED`); they stay in force."""
         require_pilot(role, "config")
+        if not isinstance(config, Config):
+            raise ValueError(f"config: expected a Config, got {type(config).__name__}")
         config = config.copy()  # validated; the caller's object stays theirs
         command: Command
         if self._replay is not None:
@@ -301,14 +374,16 @@ class Commands:
 
     def add_waypoint(self, point_m: Any, *, role: str) -> None:
         wps = self._settings.waypoints_m
-        self.set_waypoints(np.vstack([wps, np.asarray(point_m, dtype=float).reshape(1, 3)]), role=role)
+        self.set_waypoints(np.vstack([wps, _points_m("mission", [point_m])]), role=role)
 
     def move_waypoint(self, index: int, point_m: Any, *, role: str) -> None:
         wps = self._settings.waypoints_m
+        if not _is_integer(index):
+            raise ValueError(f"mission: a waypoint's index must be an integer, got {index!r}")
         if not 0 <= int(index) < len(wps):
             raise ValueError(f"mission: no waypoint {index} (the mission has {len(wps)})")
         wps = wps.copy()
-        wps[int(index)] = np.asarray(point_m, dtype=float).reshape(3)
+        wps[int(index)] = _points_m("mission", [point_m])[0]
         self.set_waypoints(wps, role=role)
 
     def set_hold_heading(self, heading_deg: float, *, role: str) -> None:
@@ -322,6 +397,8 @@ class Commands:
         """Hold the vehicle where it is, at once (the loop applies it before its next step)."""
         require_pilot(role, "emergency stop")
         refuse_in_replay(self._replay is not None, "emergency stop")
+        if not isinstance(engaged, (bool, np.bool_)):
+            raise ValueError(f"emergency stop: engaged must be true or false, got {engaged!r}")
         self._queue.put(EmergencyStop(bool(engaged)))
 
     def reset(self, *, role: str) -> None:
@@ -333,6 +410,8 @@ class Commands:
         """Load another scenario (by name or file) and start it with its own config."""
         require_pilot(role, "scenario")
         refuse_in_replay(self._replay is not None, "scenario")
+        if not isinstance(name_or_path, str) or not name_or_path.strip():
+            raise ValueError(f"scenario: expected a scenario name or file, got {name_or_path!r}")
         if self._scenario_loader is None:
             from sim.scenario import load_scenario
 

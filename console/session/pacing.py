@@ -10,7 +10,7 @@ from __future__ import annotations
 import collections
 import math
 
-__all__ = ["DEFAULT_SPEED", "SPEEDS", "Pacer", "TickTimes", "check_speed"]
+__all__ = ["DEFAULT_SPEED", "SPEEDS", "Pacer", "TickTimes", "check_speed", "speed_of_choice"]
 
 # Speed choices shown in the console and offered by the command line: 0 = paused, inf = as fast
 # as the machine allows.
@@ -26,6 +26,13 @@ def check_speed(speed: object) -> float:
     if isinstance(speed, bool) or not isinstance(speed, (int, float)) or math.isnan(speed) or speed < 0.0:
         raise ValueError(f"speed: must be a number >= 0 (0 = paused, inf = as fast as possible), got {speed!r}")
     return float(speed)
+
+
+def speed_of_choice(name: object) -> float:
+    """The real-time factor of a speed choice's name (a key of :data:`SPEEDS`), or ValueError."""
+    if not isinstance(name, str) or name not in SPEEDS:
+        raise ValueError(f"speed: must be one of {list(SPEEDS)}, got {name!r}")
+    return SPEEDS[name]
 
 
 class Pacer:

@@ -94,3 +94,72 @@ def test_emergency_stop_reaches_the_autonomy_before_the_next_step(session):
     session.commands.emergency_stop(False, role="pilot")
     session.apply_commands()
     assert not session.autonomy.emergency_stop
+
+
+@pytest.mark.parametrize(
+    ("path", "value", "expected"),
+    [
+        ("frontier.threshold", True, "frontier.threshold: expected an integer, got True"),
+        ("frontier.threshold", "200", "frontier.threshold: expected an integer, got '200'"),
+        ("frontier.threshold", 200.0, "frontier.threshold: expected an integer, got 200.0"),
+        ("frontier.threshold", None, "frontier.threshold: expected an integer, got None"),
+        ("mapping.depth_filter", 1, "mapping.depth_filter: expected true or false, got 1"),
+        ("mapping.depth_filter", "true", "mapping.depth_filter: expected true or false"),
+        ("planner.inflation_m", "0.5", "planner.inflation_m: expected a finite number, got '0.5'"),
+        ("planner.inflation_m", False, "planner.inflation_m: expected a finite number, got False"),
+        ("planner.inflation_m", math.inf, "planner.inflation_m: expected a finite number, got inf"),
+        ("planner.inflation_m", [0.5], "planner.inflation_m: expected a finite number"),
+        ("frontier.method", 1, "frontier.method: expected a string, got 1"),
+        ("frontier.method", "bogus", "frontier.method: must be one of"),
+        ("mpc.q_diag[0]", True, r"mpc.q_diag\[0\]: expected a finite number, got True"),
+        ("mpc.q_diag[0]", "1", r"mpc.q_diag\[0\]: expected a finite number"),
+        ("mpc.q_diag", [1.0, "2", 3.0, 4.0, 5.0, 6.0], "mpc.q_diag: expected a list of finite numbers"),
+    ],
+)
+def test_a_parameter_must_have_the_fields_type_before_anything_converts_it(session, path, value, expected):
+    before = session.config.to_dict()
+    with pytest.raises(ConfigError, match=expected):
+        session.commands.set_param(path, value, role="pilot")
+    assert session.config.to_dict() == before and session.config_version == 0
+
+
+def test_well_typed_parameters_are_taken_as_their_fields_type(session):
+    c = session.commands
+    c.set_param("frontier.threshold", np.int64(190), role="pilot")
+    c.set_param("planner.inflation_m", 1, role="pilot")  # an integer is a number
+    c.set_param("mapping.depth_filter", np.bool_(False), role="pilot")
+    c.set_param("mpc.q_diag[1]", np.float32(12.5), role="pilot")
+    cfg = session.config
+    assert type(cfg.frontier.threshold) is int and cfg.frontier.threshold == 190
+    assert type(cfg.planner.inflation_m) is float and cfg.planner.inflation_m == 1.0
+    assert cfg.mapping.depth_filter is False and cfg.mpc.q_diag[1] == 12.5
+
+
+def test_the_other_commands_refuse_mistyped_values_by_name(session):
+    c = session.commands
+    for call, expected in (
+        (lambda: c.emergency_stop("yes", role="pilot"), "emergency stop: engaged must be true or false"),
+        (lambda: c.emergency_stop(1, role="pilot"), "emergency stop"),
+        (lambda: c.set_speed("2", role="pilot"), "speed"),
+        (lambda: c.set_speed(True, role="pilot"), "speed"),
+        (lambda: c.set_hold_heading("90", role="pilot"), "heading"),
+        (lambda: c.set_hold_heading(True, role="pilot"), "heading"),
+        (lambda: c.set_hold_heading(math.nan, role="pilot"), "heading"),
+        (lambda: c.add_waypoint(["1", 2.0, -3.0], role="pilot"), "mission: each point must be 3 numbers"),
+        (lambda: c.add_waypoint([True, 2.0, -3.0], role="pilot"), "mission: each point must be 3 numbers"),
+        (lambda: c.add_waypoint([1.0, 2.0], role="pilot"), "mission: each point must be 3 numbers"),
+        (lambda: c.set_waypoints("0,0,-2", role="pilot"), "mission: expected a list of"),
+        (lambda: c.set_waypoints(np.array([["a", "b", "c"]]), role="pilot"), "mission: points must be numbers"),
+        (lambda: c.set_waypoints([[0.0, 0.0, math.nan]], role="pilot"), "mission: waypoints must be finite"),
+        (
+            lambda: c.move_waypoint("0", [0.0, 0.0, -2.0], role="pilot"),
+            "mission: a waypoint's index must be an integer",
+        ),
+        (lambda: c.move_waypoint(True, [0.0, 0.0, -2.0], role="pilot"), "mission: a waypoint's index"),
+        (lambda: c.switch_scenario(3, role="pilot"), "scenario: expected a scenario name or file"),
+        (lambda: c.switch_scenario("  ", role="pilot"), "scenario: expected a scenario name or file"),
+        (lambda: c.set_config({"frontier": {}}, role="pilot"), "config: expected a Config, got dict"),
+    ):
+        with pytest.raises(ValueError, match=expected):
+            call()
+    assert session._commands.empty()

@@ -37,3 +37,12 @@ def test_the_pace_counts_from_an_anchor_and_restarts_when_far_behind():
     assert p.deadline(102.0, 7.0, 2.0) == pytest.approx(102.25)
     p.restart()
     assert p.restarted and p.deadline(200.0, 7.0, 1.0) == 200.0
+
+
+def test_a_speed_choice_is_one_of_the_table_by_name():
+    from console.session.pacing import speed_of_choice
+
+    assert speed_of_choice("2x") == 2.0 and speed_of_choice("max") == math.inf
+    for bad in ("bogus", "2", 2.0, None, True):
+        with pytest.raises(ValueError, match=r"speed: must be one of \['pause'"):
+            speed_of_choice(bad)
