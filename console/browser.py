@@ -8,7 +8,7 @@ import shutil
 import socket
 import time
 
-__all__ = ["CHROMIUM_ARGS", "free_port", "open_chromium", "wait_until"]
+__all__ = ["CHROMIUM_ARGS", "free_port", "open_chromium", "wait_for_text", "wait_until"]
 
 CHROMIUM_ARGS = [
     "--headless",
@@ -39,6 +39,18 @@ def wait_until(predicate, timeout_s: float, what: str, *, poll_s: float = 0.1):
             return value
         time.sleep(poll_s)
     raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+
+
+def wait_for_text(page, text: str, timeout_s: float = 120.0) -> None:
+    """Poll a Playwright ``page`` until it shows ``text``; AssertionError after ``timeout_s``.
+    Playwright's own waits poll on animation frames, which a software-rendered 3D page on a
+    loaded machine gives too rarely (they time out with the element found)."""
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if page.locator(f"text={text}").count():
+            return
+        page.wait_for_timeout(250)
+    raise AssertionError(f"timed out after {timeout_s} s waiting for {text!r} in the page")
 
 
 @contextlib.contextmanager
