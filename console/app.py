@@ -15,17 +15,23 @@ recording's span) and the ones that act on a live vehicle are disabled; on a liv
 
 from __future__ import annotations
 
+import collections
 import logging
 import math
 import sys
 import threading
 import time
+import warnings
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from console.access import Access, AccessError
+from console.edge import DEFAULT_MAX_CLIENTS, Edge
 from console.session import DEFAULT_SPEED, SPEEDS, Session
+from console.session.pacing import speed_of_choice
 from console.session.replay import replay_fixed
 from console.ui.controls import TUNABLES, config_value, control_spec
 from console.ui.panels import Plots, status_markdown, structures_markdown
@@ -33,13 +39,44 @@ from console.ui.scene import SceneView
 from console.ui.sonar import PALETTES, render_fan
 from core.config import ConfigError
 
-__all__ = ["ConsoleApp"]
+__all__ = ["VIEW_RANGES", "ConsoleApp", "check_view_setting"]
 
 logger = logging.getLogger(__name__)
 
 _PLOT_PERIOD_S = 0.5  # plots re-send their whole window: 2 Hz is plenty for a 30 s window
 _TIMELINE_PERIOD_S = 0.25  # the seek slider follows the replay's time at 4 Hz
 _SLIDER_HANDS_OFF_S = 1.5  # ... but not while (or just after) the client moves it
+TUNABLES_PATHS = tuple(t.path for t in TUNABLES)
+
+
+VIEW_RANGES: dict[str, tuple[float, float]] = {"gain": (0.2, 5.0), "contrast": (0.3, 3.0)}
+"""The display settings' ranges (their sliders' ends): the sonar's gain and its contrast (gamma)."""
+
+
+def check_view_setting(name: object, value: object):
+    """``value`` for the display setting ``name`` (palette, gain, contrast, truth), or ValueError
+    naming it: a palette of :data:`console.ui.sonar.PALETTES`, a gain and a contrast as finite
+    numbers in :data:`VIEW_RANGES`, the true obstacles' toggle as true or false."""
+    if name == "palette":
+        if not isinstance(value, str) or value not in PALETTES:
+            raise ValueError(f"sonar palette: must be one of {list(PALETTES)}, got {value!r}")
+        return value
+    if name in VIEW_RANGES:
+        lo, hi = VIEW_RANGES[name]
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            raise ValueError(f"display {name}: must be a finite number, got {value!r}")
+        if not lo <= value <= hi:
+            raise ValueError(f"display {name}: must be in {lo} .. {hi}, got {value}")
+        return float(value)
+    if name == "truth":
+        if not isinstance(value, bool):
+            raise ValueError(f"true obstacles: must be true or false, got {value!r}")
+        return value
+    raise ValueError(f"view: unknown setting {name!r} (known: palette, gain, contrast, truth)")
+
+
+class ClientGone(Exception):
+    """The client left while its panel was being built."""
 
 
 def _fixed_in_replay(path: str) -> bool:
@@ -127,8 +164,10 @@ class ClientPanel:
                 self.live_only.append(self.controls[t.path])
         with gui.add_folder("View", order=40):
             self.palette = gui.add_dropdown("sonar palette", PALETTES, initial_value=app.view["palette"])
-            self.gain = gui.add_slider("display gain", 0.2, 5.0, 0.1, app.view["gain"])
-            self.contrast = gui.add_slider("display contrast (gamma)", 0.3, 3.0, 0.05, app.view["contrast"])
+            self.gain = gui.add_slider("display gain", *VIEW_RANGES["gain"], 0.1, app.view["gain"])
+            self.contrast = gui.add_slider(
+                "display contrast (gamma)", *VIEW_RANGES["contrast"], 0.05, app.view["contrast"]
+            )
             self.truth = gui.add_checkbox("true obstacles", app.scene.show_truth)
             for name, h in (("palette", self.palette), ("gain", self.gain), ("contrast", self.contrast)):
                 h.on_update(lambda e, name=name, h=h: self._on_view(e, name, h.value))
@@ -183,6 +222,8 @@ class ClientPanel:
         self._apply_role()
 
     def _make_control(self, gui, spec):
+        if not self.app.connected(self.client):  # left meanwhile: stop building what nobody sees
+            raise ClientGone(self.client.client_id)
         kind, label, hint, value = spec["kind"], spec["label"], spec["hint"], spec["value"]
         if kind == "checkbox":
             h = gui.add_checkbox(label, value, hint=hint)
@@ -227,6 +268,9 @@ class ClientPanel:
             self.client.add_notification("Not allowed", str(exc), auto_close_seconds=4.0, color="red")
         except (ConfigError, ValueError, OSError) as exc:
             self.client.add_notification("Refused", str(exc), auto_close_seconds=6.0, color="red")
+        except Exception as exc:  # a bug, not a refusal: the log has the traceback, the pilot a message
+            logger.exception("a control's command failed")
+            self.client.add_notification("Failed", f"{type(exc).__name__}: {exc}", auto_close_seconds=8.0, color="red")
         return False
 
     def _saved(self, path: Path) -> None:
@@ -266,7 +310,7 @@ class ClientPanel:
     def _toggle_play(self, role: str) -> None:
         s = self.app.session
         if s.speed == 0.0:
-            chosen = SPEEDS.get(self.speed.value, 0.0)
+            chosen = speed_of_choice(self.speed.value)
             s.commands.set_speed(chosen if chosen > 0.0 else self._play_speed, role=role)
         else:
             self._play_speed = s.speed
@@ -295,13 +339,13 @@ class ClientPanel:
     def _on_heading(self, event) -> None:
         if event.client is None:
             return
-        self._do(lambda r: self.app.session.commands.set_hold_heading(float(self.heading.value), role=r))
+        self._do(lambda r: self.app.session.commands.set_hold_heading(self.heading.value, role=r))
 
     def _on_speed(self, event) -> None:
         if event.client is None:
             return
         s = self.app.session
-        self._do(lambda r: s.commands.set_speed(SPEEDS[self.speed.value], role=r))
+        self._do(lambda r: s.commands.set_speed(speed_of_choice(self.speed.value), role=r))
 
     def _on_view(self, event, name: str, value) -> None:
         if event.client is None:
@@ -311,13 +355,19 @@ class ClientPanel:
                 "Not allowed", "view settings: needs the pilot role", auto_close_seconds=4.0, color="red"
             )
             return
-        self.app.set_view(name, value)
+        if not self._do(lambda r: self.app.set_view(name, value)):
+            self.app.resync_view()  # show what is in force
 
     def on_click(self, event) -> None:
         mode = self.click_mode.value
         if mode == "off" or event.ray_origin is None:
             return
-        o, d = np.array(event.ray_origin), np.array(event.ray_direction)
+        if not all(_is_ray(v) for v in (event.ray_origin, event.ray_direction)):
+            self.client.add_notification(
+                "Refused", "click: the ray must be 3 finite numbers each way", auto_close_seconds=4.0, color="red"
+            )
+            return
+        o, d = np.array(event.ray_origin, dtype=float), np.array(event.ray_direction, dtype=float)
         z = float(self.click_depth.value)
         if abs(d[2]) < 1e-6 or (z - o[2]) / d[2] <= 0.0:
             self.client.add_notification(
@@ -339,20 +389,48 @@ class ClientPanel:
     def show_structures(self, structures: dict | None) -> None:
         self.structures_md.content = structures_markdown(structures)
 
-    def sync(self, config, view) -> None:
-        """Show the config in force (every client's controls follow any pilot's change)."""
+    def sync(self, values: dict, view: dict, speed: str | None, truth: bool) -> None:
+        """Show what is in force (every client's controls follow any pilot's change): ``values``
+        the tunables' values by path, ``view`` the display settings, ``speed`` the speed's
+        name (None: not one of the choices), ``truth`` the true obstacles' toggle. Computed once
+        for every panel; a control is written only where it differs."""
         for path, h in self.controls.items():
-            value = config_value(config, path)
+            value = values[path]
             if h.value != value:
                 h.value = value
         for name, h in (("palette", self.palette), ("gain", self.gain), ("contrast", self.contrast)):
             if h.value != view[name]:
                 h.value = view[name]
-        speed = next((k for k, v in SPEEDS.items() if v == self.app.session.speed), None)
         if speed is not None and self.speed.value != speed:
             self.speed.value = speed
-        if self.truth.value != self.app.scene.show_truth:
-            self.truth.value = self.app.scene.show_truth
+        if self.truth.value != truth:
+            self.truth.value = truth
+
+
+def _is_ray(v) -> bool:
+    return (
+        isinstance(v, (list, tuple))
+        and len(v) == 3
+        and all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in v)
+    )
+
+
+@dataclass
+class _Published:
+    """What the publisher has drawn so far (each view's cursor or version)."""
+
+    last_plot: float = -math.inf
+    last_frame: object = None
+    sonar_view_version: int = -1
+    sonar_generation: int = -1
+    scene_generation: int = -1
+    alert_cursor: int = 0
+    last_timeline: float = -math.inf
+    seeking: bool = False
+    structures_version: int = 0
+    sync_generation: int = -1
+    recording: bool | None = None
+    synced: tuple = ()
 
 
 GIL_SWITCH_INTERVAL_S = 0.001
@@ -369,12 +447,19 @@ class ConsoleApp:
         port: int = 8080,
         passcode: str | None = None,
         scenario_choices: tuple[str, ...] | None = None,
+        max_clients: int = DEFAULT_MAX_CLIENTS,
     ):
         import viser
+
+        from console.edge import check_max_clients
 
         if isinstance(port, bool) or not isinstance(port, int) or not 0 <= port <= 65535:
             raise ValueError(f"port: must be an integer in 0..65535, got {port!r}")
         self.access = Access(host=host, passcode=passcode)  # refuses a public host without a passcode
+        check_max_clients(max_clients)
+        # A client that leaves while its panel is built gets a few writes before the panel stops
+        # (ClientGone); viser warns of each kind once. Expected here, and nothing leaks.
+        warnings.filterwarnings("ignore", message=r"Queued a \w+ on a closed connection", module=r"viser\.")
         self.session = session
         if scenario_choices is None:
             from sim.scenario import list_scenarios
@@ -391,6 +476,7 @@ class ConsoleApp:
         self.server.gui.configure_theme(control_width="large", show_share_button=False, dark_mode=True)
         gui = self.server.gui
         self.status = gui.add_markdown("connecting to the session...", order=0)
+        self.view_errors = gui.add_markdown("", order=0.5, visible=False)  # a view that fails says so here
         self.sonar = gui.add_image(
             np.zeros((64, 64, 3), np.uint8), label="sonar", format="jpeg", jpeg_quality=70, order=1
         )
@@ -409,9 +495,26 @@ class ConsoleApp:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.pushes = 0
-        self.push_ms: list[float] = []
+        self.push_ms: collections.deque[float] = collections.deque(maxlen=100_000)
         self.points_sent = 0
-        self.errors: list[str] = []
+        self.errors: list[str] = []  # each view's failure, once per kind
+        self.failing: dict[str, str] = {}  # view -> its error, while it fails
+        generation = session.scenario_generation  # the world above is this scenario's
+        self._published = _Published(scene_generation=generation, sync_generation=generation)
+        self._panels_version = 0  # counts the panels stored: a new one is synced with the others
+        self.views: list[tuple[str, Callable]] = [
+            ("status", self._show_status),
+            ("sonar", self._show_sonar),
+            ("scene", self._show_scene),
+            ("plots", self._show_plots),
+            ("alerts", self._show_alerts),
+            ("timeline", self._show_timeline),
+            ("structures", self._show_structures),
+            ("sync", self._show_sync),
+        ]
+        """(name, draw(snapshot, now_s)) in drawing order; each behind its own error boundary."""
+        # last: the guards wrap every handler viser and the views above have registered
+        self.edge = Edge(self.server, max_clients=max_clients, on_refused=self._notify)
 
     @property
     def url(self) -> str:
@@ -419,14 +522,35 @@ class ConsoleApp:
 
     # -- clients ---------------------------------------------------------------------------------
 
+    def connected(self, client) -> bool:
+        """True while viser counts ``client`` as connected."""
+        return client.client_id in self.server.get_clients()
+
     def _on_connect(self, client) -> None:
-        panel = ClientPanel(self, client)
+        # viser's thread pool runs this and the disconnect callback: a client that leaves while
+        # its panel is being built may have its disconnect run first. viser takes it out of its
+        # clients before it runs the disconnect callbacks, so a panel is kept only if its client
+        # is still connected when it is stored (under the lock the disconnect takes).
+        if not self.edge.admitted(client.client_id):
+            return  # refused at the door (over the limit)
+        try:
+            panel = ClientPanel(self, client)
+        except ClientGone:
+            return
         with self._lock:
-            self._panels[client.client_id] = panel
+            if self.connected(client):
+                self._panels[client.client_id] = panel
+                self._panels_version += 1
 
     def _on_disconnect(self, client) -> None:
         with self._lock:
             self._panels.pop(client.client_id, None)
+
+    def _notify(self, client_id: int, title: str, body: str) -> None:
+        """A notification to one client, if still connected (any thread)."""
+        client = self.server.get_clients().get(client_id)
+        if client is not None:
+            client.add_notification(title, body, auto_close_seconds=6.0, color="red")
 
     def panels(self) -> list[ClientPanel]:
         with self._lock:
@@ -439,10 +563,17 @@ class ConsoleApp:
             panel.on_click(event)
 
     def set_view(self, name: str, value) -> None:
+        """Change a display setting for every client; ValueError naming it when the value is
+        refused (:func:`check_view_setting`), before any view sees it."""
+        value = check_view_setting(name, value)
         if name == "truth":
-            self.scene.set_truth_visible(bool(value))
+            self.scene.set_truth_visible(value)
         else:
             self.view[name] = value
+        self._view_version += 1
+
+    def resync_view(self) -> None:
+        """Show the display settings in force again on every client's controls (after a refusal)."""
         self._view_version += 1
 
     # -- publishing -----------------------------------------------------------------------------
@@ -466,79 +597,129 @@ class ConsoleApp:
 
     def _publish_loop(self) -> None:
         seq = 0
-        last_plot = -math.inf
-        last_frame = None
-        alert_cursor = 0
-        config_version = -1
-        view_version = -1
-        speed = None
-        last_timeline = -math.inf
-        recording = None
-        seeking = False
-        structures_version = 0
-        scenario_generation = self.session.scenario_generation
         while not self._stop.is_set():
             snap = self.session.wait_snapshot(seq, 0.25)
             if snap is None:
                 continue
             seq = snap.seq
             t0 = time.perf_counter()
-            try:
-                if snap.scenario_generation != scenario_generation:
-                    scenario_generation = snap.scenario_generation
-                    self.scene.build_world(self.session.scenario, snap.config)
-                    last_frame = None
-                    for p in self.panels():
-                        p.heading.value = self.session.scenario.start_yaw_deg
-                self.status.content = status_markdown(snap)
-                if snap.fan_image is not None and (
-                    snap.fan_image is not last_frame or self._view_version != view_version
-                ):
-                    last_frame = snap.fan_image
-                    self.sonar.image = render_fan(
-                        snap.fan_image,
-                        snap.sonar_spec,
-                        frontier_px=snap.frontier_px,
-                        palette=self.view["palette"],
-                        gain=self.view["gain"],
-                        contrast=self.view["contrast"],
-                    )
-                self.points_sent += self.scene.update(snap, self.session.chunks)
-                if t0 - last_plot >= _PLOT_PERIOD_S:
-                    last_plot = t0
-                    self.plots.update(snap)
-                alerts, alert_cursor = self.session.alerts_since(alert_cursor)
-                panels = self.panels()
-                for a in alerts[-5:]:
-                    color = {"error": "red", "warning": "yellow"}.get(a.level, "blue")
-                    for p in panels:
-                        p.client.add_notification(
-                            f"{a.title} ({a.t_s:.1f} s)", a.body, auto_close_seconds=6.0, color=color
-                        )
-                if snap.replay is not None and (
-                    t0 - last_timeline >= _TIMELINE_PERIOD_S or (snap.seek is None and seeking)
-                ):
-                    last_timeline = t0
-                    for p in panels:
-                        p.show_time(snap)
-                seeking = snap.seek is not None
-                if snap.structures_version != structures_version:
-                    structures_version = snap.structures_version
-                    self.scene.draw_structures(snap.structures)
-                    for p in panels:
-                        p.show_structures(snap.structures)
-                if (snap.recording is not None) != recording:
-                    recording = snap.recording is not None
-                    for p in panels:
-                        p.sync_recording(recording)
-                if (snap.config_version, self._view_version, snap.speed) != (config_version, view_version, speed):
-                    config_version, view_version, speed = snap.config_version, self._view_version, snap.speed
-                    for p in panels:
-                        p.sync(self.session.config, self.view)
-            except Exception as exc:  # a view that fails must not stop the others; say so once per kind
-                msg = f"{type(exc).__name__}: {exc}"
-                if msg not in self.errors:
-                    self.errors.append(msg)
-                    logger.exception("a view failed (later failures of this kind are counted, not logged)")
+            self.publish(snap, t0)
             self.pushes += 1
             self.push_ms.append(1e3 * (time.perf_counter() - t0))
+
+    def publish(self, snap, now_s: float) -> None:
+        """Draw every view from ``snap`` (``now_s``: ``time.perf_counter``), each behind its own
+        error boundary: a view that raises shows its error (the shared ``view_errors`` line, a
+        notification to each client once, the log once) and the others go on."""
+        changed = False
+        for name, draw in self.views:
+            try:
+                draw(snap, now_s)
+            except Exception as exc:
+                msg = f"{type(exc).__name__}: {exc}"
+                if self.failing.get(name) == msg:
+                    continue
+                self.failing[name] = msg
+                changed = True
+                if f"{name}: {msg}" not in self.errors:
+                    self.errors.append(f"{name}: {msg}")
+                    logger.exception("the %s view failed (the others go on; shown once)", name)
+                for p in self.panels():
+                    p.client.add_notification(
+                        f"The {name} view failed",
+                        f"{msg} (the other views keep updating)",
+                        auto_close_seconds=10.0,
+                        color="red",
+                    )
+            else:
+                if self.failing.pop(name, None) is not None:
+                    changed = True
+        if changed:
+            self.view_errors.content = "  \n".join(
+                f"**{name} view failed** · {msg}" for name, msg in self.failing.items()
+            )
+            self.view_errors.visible = bool(self.failing)
+
+    # -- the views (the publisher's thread) ------------------------------------------------------
+
+    def _show_status(self, snap, now_s: float) -> None:
+        self.status.content = status_markdown(snap)
+
+    def _show_sonar(self, snap, now_s: float) -> None:
+        pub = self._published
+        if snap.scenario_generation != pub.sonar_generation:
+            pub.sonar_generation, pub.last_frame = snap.scenario_generation, None
+        if snap.fan_image is not None and (
+            snap.fan_image is not pub.last_frame or self._view_version != pub.sonar_view_version
+        ):
+            pub.last_frame, pub.sonar_view_version = snap.fan_image, self._view_version
+            self.sonar.image = render_fan(
+                snap.fan_image,
+                snap.sonar_spec,
+                frontier_px=snap.frontier_px,
+                palette=self.view["palette"],
+                gain=self.view["gain"],
+                contrast=self.view["contrast"],
+            )
+
+    def _show_scene(self, snap, now_s: float) -> None:
+        pub = self._published
+        if snap.scenario_generation != pub.scene_generation:
+            pub.scene_generation = snap.scenario_generation
+            self.scene.build_world(self.session.scenario, snap.config)
+        self.points_sent += self.scene.update(snap, self.session.chunks)
+
+    def _show_plots(self, snap, now_s: float) -> None:
+        if now_s - self._published.last_plot >= _PLOT_PERIOD_S:
+            self._published.last_plot = now_s
+            self.plots.update(snap)
+
+    def _show_alerts(self, snap, now_s: float) -> None:
+        alerts, self._published.alert_cursor = self.session.alerts_since(self._published.alert_cursor)
+        if not alerts:
+            return
+        panels = self.panels()
+        for a in alerts[-5:]:
+            color = {"error": "red", "warning": "yellow"}.get(a.level, "blue")
+            for p in panels:
+                p.client.add_notification(f"{a.title} ({a.t_s:.1f} s)", a.body, auto_close_seconds=6.0, color=color)
+
+    def _show_timeline(self, snap, now_s: float) -> None:
+        pub = self._published
+        if snap.replay is not None and (
+            now_s - pub.last_timeline >= _TIMELINE_PERIOD_S or (snap.seek is None and pub.seeking)
+        ):
+            pub.last_timeline = now_s
+            for p in self.panels():
+                p.show_time(snap)
+        pub.seeking = snap.seek is not None
+
+    def _show_structures(self, snap, now_s: float) -> None:
+        if snap.structures_version != self._published.structures_version:
+            self.scene.draw_structures(snap.structures)
+            for p in self.panels():
+                p.show_structures(snap.structures)
+            self._published.structures_version = snap.structures_version  # drawn: not before
+
+    def _show_sync(self, snap, now_s: float) -> None:
+        """Every client's controls follow what is in force: the config, the display settings,
+        the speed, the recording toggle, and the hold heading after a scenario switch."""
+        pub = self._published
+        panels = self.panels()
+        if snap.scenario_generation != pub.sync_generation:
+            pub.sync_generation = snap.scenario_generation
+            for p in panels:
+                p.heading.value = self.session.scenario.start_yaw_deg
+        if (snap.recording is not None) != pub.recording:
+            pub.recording = snap.recording is not None
+            for p in panels:
+                p.sync_recording(pub.recording)
+        key = (snap.config_version, self._view_version, snap.speed, self._panels_version)
+        if key != pub.synced:
+            pub.synced = key
+            config = self.session.config
+            values = {path: config_value(config, path) for path in TUNABLES_PATHS}
+            speed = next((k for k, v in SPEEDS.items() if v == self.session.speed), None)
+            truth = self.scene.show_truth
+            for p in panels:
+                p.sync(values, self.view, speed, truth)

@@ -13,6 +13,7 @@ import sys
 import time
 from pathlib import Path
 
+from console.edge import DEFAULT_MAX_CLIENTS
 from console.frontier_cmd import MODES as FRONTIER_MODES
 from console.session import DEFAULT_SPEED, SPEEDS
 from core.config import BUDGETS, ODOMETRY_NOISES
@@ -150,7 +151,14 @@ def _cmd_console(args) -> int:
         session = Session(scenario, seed=args.seed, speed=SPEEDS[args.speed])
     try:
         choices = tuple(dict.fromkeys([args.scenario, *list_scenarios()]))
-        app = ConsoleApp(session, host=args.host, port=args.port, passcode=passcode, scenario_choices=choices)
+        app = ConsoleApp(
+            session,
+            host=args.host,
+            port=args.port,
+            passcode=passcode,
+            scenario_choices=choices,
+            max_clients=args.max_clients,
+        )
     except Exception:
         session.close()
         raise
@@ -290,6 +298,16 @@ def _add_ros_topic_options(p) -> None:
     )
 
 
+def _max_clients(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}")
+    return value
+
+
 def _floats(text: str) -> list[float]:
     try:
         values = [float(v) for v in text.split(",") if v.strip()]
@@ -363,10 +381,11 @@ def _cmd_experiment(args) -> int:
 def _cmd_bench(args) -> int:
     from sim.bench.table import PARTS, bench, table_text
 
-    if args.which == "console":  # not part of "all": it needs chromium and runs for about 40 s
+    if args.which == "console":  # not part of "all": it needs chromium and runs for about 2 minutes
         from console.bench import bench_console
 
-        print(json.dumps({"console": bench_console(alone_s=8.0 if args.quick else 15.0)}, indent=2))
+        quick = {"alone_s": 8.0, "tabs_s": 8.0, "churn_s": 8.0} if args.quick else {}
+        print(json.dumps({"console": bench_console(**quick)}, indent=2))
         return 0
     result = bench(parts=PARTS if args.which == "all" else (args.which,), quick=args.quick)
     print(json.dumps(result, indent=2) if args.json else table_text(result))
@@ -463,6 +482,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--port", type=int, default=8080, help="port (default 8080)")
     p.add_argument(
+        "--max-clients",
+        type=_max_clients,
+        default=DEFAULT_MAX_CLIENTS,
+        metavar="N",
+        help=f"serve at most N browser tabs or other connections at once; one more is told the console is "
+        f"full and retries (default {DEFAULT_MAX_CLIENTS})",
+    )
+    p.add_argument(
         "--passcode", default=None, help="unlocks the pilot role (default: the TILTSCAN_PASSCODE environment variable)"
     )
     p.add_argument(
@@ -545,7 +572,8 @@ def build_parser() -> argparse.ArgumentParser:
         choices=(*BENCH_PARTS, "console", "all"),
         default="all",
         help="one part (loop = the closed-loop realtime factor of the pool mission; console = the console "
-        "loop with browsers joining, not part of all), or all",
+        "loop with 1 and 5 browser tabs, under connection churn, and what 200 connect/drop cycles leave "
+        "behind; not part of all), or all",
     )
     p.add_argument("--quick", action="store_true", help="fewer repeats and sizes (a smoke run)")
     p.add_argument("--json", action="store_true")

@@ -46,3 +46,32 @@ def chromium_console():
             app.close()
 
     return serve
+
+
+@pytest.fixture(scope="session")
+def serve_console():
+    """``with serve_console(scenario, speed=1.0, start=True, **options) as app``: a ConsoleApp of
+    a fresh session on a free loopback port (no passcode: every client is a pilot), for raw
+    websocket clients (:class:`console.wsclient.RawClient`). ``start``: the loop and the
+    publisher run; else only viser serves it and the test drives the session. Closed after."""
+
+    @contextlib.contextmanager
+    def serve(scenario, *, speed: float = 1.0, start: bool = True, **options):
+        from console.app import ConsoleApp
+        from console.browser import free_port
+        from console.session import Session
+
+        session = Session(scenario, speed=speed)
+        try:
+            app = ConsoleApp(session, host="127.0.0.1", port=free_port(), **options)
+        except Exception:
+            session.close()
+            raise
+        if start:
+            app.start()
+        try:
+            yield app
+        finally:
+            app.close()
+
+    return serve

@@ -1,0 +1,276 @@
+"""The console app with real websocket clients (raw ones, speaking viser's protocol, and
+chromium): per-client state is freed on every disconnect, the client limit, each view behind
+its own error boundary, display values and mistyped control values refused with the control
+named."""
+
+import gc
+import math
+
+import pytest
+
+from console.app import ClientPanel, check_view_setting
+from console.browser import wait_for_text, wait_until
+from console.wsclient import RawClient
+from sim.scenario import load_scenario
+
+
+@pytest.fixture(scope="module")
+def pool():
+    return load_scenario("pool")
+
+
+def _held_by_viser(app):
+    ws = app.server._websock_server
+    return {
+        "clients": len(app.server.get_clients()),
+        "connections": len(ws._live_connections),
+        "connection_states": len(ws._client_state_from_id),
+        "broadcast_cursors": len(ws._broadcast_buffer.generator_cursors),
+        "slots": app.edge.connections,
+    }
+
+
+def _live_panels():
+    gc.collect()
+    return [o for o in gc.get_objects() if isinstance(o, ClientPanel)]
+
+
+def _connected(app, client_count=1):
+    wait_until(lambda: len(app.panels()) == client_count, 60.0, f"{client_count} panel(s)")
+    return app.panels()
+
+
+@pytest.mark.parametrize("cycles", [pytest.param(20, id="20"), pytest.param(200, id="200", marks=pytest.mark.slow)])
+def test_connect_drop_cycles_leave_no_panel_no_viser_state_and_no_publisher_work(serve_console, pool, cycles):
+    with serve_console(pool) as app:
+        for i in range(cycles):
+            client = RawClient(app.url)
+            if i % 4 != 3:  # most announce themselves (a panel is built); some never do
+                client.hello()
+            client.close(abrupt=i % 3 == 0)  # every third: a TCP reset while its panel is being built
+        wait_until(lambda: not any(_held_by_viser(app).values()), 60.0, "viser to drop every client and connection")
+        wait_until(lambda: not app.panels() and not _live_panels(), 60.0, "every panel to be freed")
+        # the publisher goes on, with no one to serve: a config change syncs no panel
+        pushes = app.pushes
+        app.session.commands.set_param("frontier.threshold", 201, role="pilot")
+        wait_until(lambda: app.pushes > pushes + 5, 30.0, "the publisher to go on")
+        assert app.errors == [] and app.session.errors == []
+        assert _live_panels() == []
+        # and a client that comes now is served as the first one was
+        with RawClient(app.url) as client:
+            client.hello()
+            _connected(app)
+            assert app.panels()[0].controls["frontier.threshold"].value == 201
+
+
+def test_a_client_over_the_limit_is_refused_with_the_reason_and_gets_in_once_a_slot_is_free(serve_console, pool):
+    with serve_console(pool, start=False, max_clients=2) as app:
+        first, second = RawClient(app.url), RawClient(app.url)
+        for c in (first, second):
+            c.hello()
+        _connected(app, 2)
+        third = RawClient(app.url, read=True)
+        assert third.closed.wait(20.0), "the connection over the limit must be closed"
+        assert (
+            third.close_code == 1002 and "full" in third.close_reason and "at most 2 connection" in third.close_reason
+        )
+        assert not [m for m in third.messages if m["type"] != "ReplayDoneMessage"]  # refused before the scene
+        assert len(app.panels()) == 2 and app.edge.refused_connections == 1
+        first.close()
+        wait_until(lambda: app.edge.connections == 1, 20.0, "the slot to be free")
+        with RawClient(app.url) as fourth:
+            fourth.hello()
+            _connected(app, 2)
+        second.close()
+
+
+@pytest.mark.slow
+def test_a_refused_browser_shows_that_the_console_is_full_then_joins_when_a_slot_frees(serve_console, pool):
+    from console.browser import open_chromium
+
+    with serve_console(pool, max_clients=1) as app:
+        holder = RawClient(app.url)
+        holder.hello()
+        _connected(app)
+        with open_chromium() as browser:
+            page = browser.new_page(viewport={"width": 1600, "height": 1000})
+            page.goto(app.url)
+            wait_for_text(page, "tiltscan console full")
+            assert page.locator("text=EMERGENCY STOP").count() == 0
+            assert app.edge.refused_connections >= 1 and len(app.panels()) == 1
+            held = app.panels()[0].client.client_id
+            holder.close()
+            wait_until(lambda: [p.client.client_id != held for p in app.panels()] == [True], 60.0, "the page's panel")
+            wait_for_text(page, "EMERGENCY STOP")
+
+
+def test_a_failing_view_shows_its_error_once_and_the_others_keep_updating(serve_console, pool):
+    def broken(snap, now_s):
+        raise RuntimeError("this view cannot draw")
+
+    with serve_console(pool) as app:
+        app.views.insert(0, ("broken", broken))  # first: the others come after it
+        with RawClient(app.url, read=True) as client:
+            client.hello()
+            _connected(app)
+            status_uuid = app.status._impl.uuid
+            sonar_uuid = app.sonar._impl.uuid
+
+            def updates_of(uuid):
+                return [m for m in client.of_type("GuiUpdateMessage") if m["uuid"] == uuid]
+
+            start = len(updates_of(status_uuid)), len(updates_of(sonar_uuid))
+            wait_until(
+                lambda: len(updates_of(status_uuid)) > start[0] + 10 and len(updates_of(sonar_uuid)) > start[1] + 5,
+                60.0,
+                "the status and the sonar to go on updating",
+            )
+            assert app.failing == {"broken": "RuntimeError: this view cannot draw"}
+            assert app.errors == ["broken: RuntimeError: this view cannot draw"]
+            assert "broken view failed" in app.view_errors.content and app.view_errors.visible
+            shown = [n for n in client.notifications() if "broken" in n[0]]
+            assert shown == [
+                ("The broken view failed", "RuntimeError: this view cannot draw (the other views keep updating)")
+            ]
+            assert app.session.vehicle.time_s > 0.5 and app.points_sent >= 0
+
+
+def test_a_view_that_recovers_clears_its_error_line(serve_console, pool):
+    calls = []
+
+    def flaky(snap, now_s):
+        calls.append(now_s)
+        if len(calls) < 5:
+            raise ValueError("not yet")
+
+    with serve_console(pool) as app:
+        app.views.append(("flaky", flaky))
+        wait_until(lambda: len(calls) > 10, 30.0, "the flaky view to be drawn again")
+        assert app.failing == {} and not app.view_errors.visible
+        assert app.errors == ["flaky: ValueError: not yet"]
+
+
+@pytest.mark.parametrize(
+    ("name", "value", "named"),
+    [
+        ("gain", 0.0, "display gain"),
+        ("gain", math.nan, "display gain"),
+        ("gain", True, "display gain"),
+        ("contrast", -1.0, "display contrast"),
+        ("contrast", math.inf, "display contrast"),
+        ("palette", "rainbow", "sonar palette"),
+        ("palette", 3, "sonar palette"),
+        ("truth", 1, "true obstacles"),
+        ("zoom", 2.0, "view"),
+    ],
+)
+def test_bad_display_values_are_refused_naming_the_setting(name, value, named):
+    with pytest.raises(ValueError, match=named):
+        check_view_setting(name, value)
+
+
+def test_display_values_in_range_are_taken():
+    assert check_view_setting("gain", 2) == 2.0
+    assert check_view_setting("contrast", 0.3) == 0.3
+    assert check_view_setting("palette", "viridis") == "viridis"
+    assert check_view_setting("truth", False) is False
+
+
+def _send_value(client, handle, value):
+    from viser import _messages
+
+    client.send(_messages.GuiUpdateMessage(handle._impl.uuid, {"value": value}))
+
+
+def test_a_bad_display_value_from_a_pilot_is_refused_and_the_views_keep_drawing(serve_console, pool):
+    with serve_console(pool) as app, RawClient(app.url, read=True) as client:
+        client.hello()
+        (panel,) = _connected(app)
+        for handle, value, named in (
+            (panel.gain, 0.0, "display gain"),
+            (panel.gain, 50.0, "display gain"),
+            (panel.contrast, 0.01, "display contrast"),
+            (panel.palette, "rainbow", "sonar palette"),
+        ):
+            before = dict(app.view)
+            _send_value(client, handle, value)
+            wait_until(
+                lambda named=named: any(named in title + body for title, body in client.notifications()),
+                20.0,
+                f"a refusal naming {named}",
+            )
+            assert app.view == before
+        frames = app.pushes
+        wait_until(lambda: app.pushes > frames + 10, 30.0, "the publisher to go on")
+        assert app.errors == [] and app.failing == {}
+        assert (panel.gain.value, panel.palette.value) == (1.0, "copper")  # shows what is in force
+
+
+def test_mistyped_control_values_are_refused_naming_the_control_and_nothing_changes(serve_console, pool):
+    with serve_console(pool, speed=0.0, start=False) as app:
+        s = app.session
+        with RawClient(app.url, read=True) as client:
+            client.hello()
+            (panel,) = _connected(app)
+            threshold = panel.controls["frontier.threshold"]
+            detector = panel.controls["frontier.method"]
+            depth_filter = panel.controls["mapping.depth_filter"]
+            before = s.config.to_dict()
+            cases = [
+                (threshold, {"value": True}, "threshold I_th [grey level]: expected an integer, got True"),
+                (threshold, {"value": "200"}, "threshold I_th [grey level]: expected an integer, got '200'"),
+                (threshold, {"value": 200.5}, "threshold I_th [grey level]: expected an integer, got 200.5"),
+                (panel.controls["planner.inflation_m"], {"value": math.nan}, "expected a finite number, got nan"),
+                (panel.controls["planner.inflation_m"], {"value": [1.0]}, "expected a finite number"),
+                (depth_filter, {"value": 1}, "depth filter: expected true or false, got 1"),
+                (detector, {"value": "bogus"}, "detector: must be one of"),
+                (panel.speed, {"value": "bogus"}, "speed: must be one of"),
+                (panel.speed, {"value": None}, "speed: expected a string, got None"),
+                (panel.estop, {"value": "yes"}, "a button takes a click (true)"),
+                (threshold, {"disabled": False}, "a client may only set the value, not 'disabled'"),
+                (threshold, {"update_cb": []}, "a client may only set the value, not 'update_cb'"),
+                (threshold, {}, "expected the control's new value"),
+                (panel.save_path, {"value": "x" * 5000}, "config file: expected at most 4096 characters"),
+            ]
+            from viser import _messages
+
+            for handle, updates, expected in cases:
+                client.send(_messages.GuiUpdateMessage(handle._impl.uuid, updates))
+                wait_until(
+                    lambda expected=expected: any(expected in body for _, body in client.notifications()),
+                    20.0,
+                    f"the refusal {expected!r}",
+                )
+            assert s.config.to_dict() == before and s._commands.empty()
+            assert threshold.value == before["frontier"]["threshold"] and isinstance(threshold.value, int)
+            assert panel.speed.value == "pause" and s.speed == 0.0
+            assert threshold._impl.update_cb  # its callback is still there
+            assert not threshold.disabled
+            # a well-typed value still goes through, and the session checks its range
+            _send_value(client, threshold, 300)
+            wait_until(
+                lambda: any("frontier.threshold: must be <= 255" in b for _, b in client.notifications()),
+                20.0,
+                "the session's range check",
+            )
+            _send_value(client, threshold, 201)
+            wait_until(lambda: s.config.frontier.threshold == 201, 20.0, "the threshold to be taken")
+            assert app.edge.refused_messages == len(cases) and app.edge.failed_messages == 0
+
+
+def test_a_frame_viser_cannot_decode_closes_its_connection_with_one_log_line(serve_console, pool, caplog):
+    import msgspec
+
+    with serve_console(pool, start=False) as app:
+        with RawClient(app.url) as other:
+            other.hello()
+            _connected(app)
+            for frame in ("text, not msgpack", b"\xc1\xff", msgspec.msgpack.encode({"type": "NoSuchMessage"})):
+                bad = RawClient(app.url)
+                bad.ws.send(frame)
+                assert bad.closed.wait(20.0)
+            wait_until(lambda: app.edge.connections == 1, 20.0, "the bad connections to be gone")
+            assert len(app.panels()) == 1  # the other client is still served
+        lines = [r for r in caplog.records if "cannot decode" in r.getMessage()]
+        assert len(lines) == 3 and all(r.exc_info is None and r.levelname == "WARNING" for r in lines)
+        assert not [r for r in caplog.records if r.exc_info is not None]
