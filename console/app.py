@@ -11,6 +11,11 @@ is unlocked with the passcode, and every command is checked again in the session
 On a replay session the controls add a timeline (the time, play/pause, a seek slider over the
 recording's span) and the ones that act on a live vehicle are disabled; on a live session a
 "Record" toggle records it to an MCAP file.
+
+Every message a client sends passes :mod:`console.edge` first (a value of its input's type, or a
+refusal naming the control), and at most ``max_clients`` connections are served. A client's
+panel is freed when it leaves, however it leaves. The publisher draws each of its views
+(:attr:`ConsoleApp.views`) behind its own error boundary.
 """
 
 from __future__ import annotations
