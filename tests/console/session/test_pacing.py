@@ -68,3 +68,12 @@ def test_tick_stats_read_from_another_thread_while_ticks_are_added():
     assert ticks.stats(budget_ms=50.0)["ticks"] == 20_000
     ms, wall_s = ticks.copy()
     assert len(ms) == len(wall_s) == 20_000 and wall_s[-1] == pytest.approx(added - 1 + 0.002)
+
+
+def test_a_speed_choice_is_one_of_the_table_by_name():
+    from console.session.pacing import speed_of_choice
+
+    assert speed_of_choice("2x") == 2.0 and speed_of_choice("max") == math.inf
+    for bad in ("bogus", "2", 2.0, None, True):
+        with pytest.raises(ValueError, match=r"speed: must be one of \['pause'"):
+            speed_of_choice(bad)
