@@ -15,8 +15,10 @@ the step's :class:`StepOutput` and reads nothing else of its stages.
 The object has no thread and no clock: callers feed messages in time order and read each step's
 :class:`StepOutput`. The console, the headless runner, the experiments and the benchmarks all
 drive this one object. It flies one :class:`core.types.Mission` (:attr:`Autonomy.mission`,
-changed with :meth:`Autonomy.set_mission`). Config changes given to :meth:`set_config` apply at
-the next step.
+changed with :meth:`Autonomy.set_mission`; a mission's ``reached`` waypoints count as reached, so
+an edit in flight keeps its progress, :attr:`Autonomy.mission_progress`). While it holds station
+(no planning), the planner's map still takes the cloud deltas at each control tick. Config
+changes given to :meth:`set_config` apply at the next step.
 
 Failsafes, each an event with its reason when it trips and again when it clears:
 ``sonar_timeout`` (no frame for ``autonomy.sonar_timeout_s``: hold the current position),
@@ -148,6 +150,18 @@ class Autonomy:
         self._mission = mission
         self._waypoints_sent = False
 
+    @property
+    def mission_progress(self) -> int:
+        """The index of the current waypoint of the mission in force (the ones before it are
+        reached): the planner's, or the mission's ``reached`` until the planner has taken it; 0
+        without waypoints."""
+        m = self._mission
+        if m.waypoints_m is None:
+            return 0
+        if not self._waypoints_sent or self.planner_output is None:
+            return m.reached
+        return self.planner_output.status.waypoint_index
+
     def stop(self, engaged: bool = True) -> None:
         """The pilot's emergency stop: hold the current position at once until released."""
         self.emergency_stop = bool(engaged)
@@ -251,7 +265,9 @@ class Autonomy:
             self._next_control_t = max(self._next_control_t + 1.0 / self.config.mpc.rate_hz, odom.t_s)
             self._control_tick(odom.t_s, out)
 
-    def _planner_step(self, t: float, s: np.ndarray, out: StepOutput) -> None:
+    def _map_delta(self, t: float) -> Cloud | None:
+        """What the planner's map has not yet taken: the cloud deltas since the last control tick,
+        or (every ``autonomy.map_rebuild_s``) none, the map being rebuilt from perception's."""
         cloud = None
         if self._cloud_parts:
             parts, self._cloud_parts = self._cloud_parts, []
@@ -264,6 +280,10 @@ class Autonomy:
             self._next_rebuild_t = t + self.config.autonomy.map_rebuild_s
             self.planner.reset_map(self.perception.cloud())
             cloud = None
+        return cloud
+
+    def _planner_step(self, t: float, s: np.ndarray, out: StepOutput) -> None:
+        cloud = self._map_delta(t)
         waypoints = None
         if not self._waypoints_sent:
             waypoints = self._mission.waypoints_m
@@ -276,6 +296,7 @@ class Autonomy:
             yaw_rad=float(s[5]),
             cloud=cloud,
             waypoints_m=waypoints,
+            reached=self._mission.reached,
         )
         out.timings_ms["planner"] = 1e3 * (time.perf_counter() - t0)
         self.planner_output = result
@@ -297,6 +318,10 @@ class Autonomy:
         mission = self._mission
         if mission.hold_m is None and mission.waypoints_m is not None:
             self._planner_step(t, s, out)
+        else:  # not planning: the planner's map still follows the cloud (the views read it)
+            cloud = self._map_delta(t)
+            if cloud is not None:
+                self.planner.add_cloud(cloud)
         holding = self.emergency_stop or "sonar_timeout" in self.active
         if holding:
             if self._hold_here is None:  # hold where the vehicle is when the hold begins

@@ -763,12 +763,18 @@ class StepOutput:
 @dataclass(frozen=True)
 class Mission:
     """The mission given to the autonomy from ``t_s`` on: ``waypoints_m`` (K, 3) in W taken in
-    order, or ``hold_m`` (3,) with ``hold_yaw_rad`` (station keeping), or neither (no mission)."""
+    order, or ``hold_m`` (3,) with ``hold_yaw_rad`` (station keeping), or neither (no mission).
+
+    ``reached`` (0 .. K, with waypoints only): how many of the waypoints count as reached already,
+    so that the mission is flown from waypoint ``reached`` on. 0 for a new mission; a mission
+    edited in flight (a waypoint added or moved) keeps the progress it had (see
+    :mod:`core.planning.replan`)."""
 
     t_s: float
     waypoints_m: np.ndarray | None = None
     hold_m: np.ndarray | None = None
     hold_yaw_rad: float = 0.0
+    reached: int = 0
 
     def __post_init__(self) -> None:
         _set(self, "t_s", _finite("Mission.t_s", self.t_s))
@@ -779,6 +785,11 @@ class Mission:
         if self.hold_m is not None:
             _set(self, "hold_m", as_array("Mission.hold_m", self.hold_m, (3,)))
         _set(self, "hold_yaw_rad", _finite("Mission.hold_yaw_rad", self.hold_yaw_rad))
+        count = 0 if self.waypoints_m is None else len(self.waypoints_m)
+        r = self.reached
+        if isinstance(r, bool) or not isinstance(r, (int, np.integer)) or not 0 <= r <= count:
+            raise ValueError(f"Mission.reached: must be an integer in 0..{count} (the waypoints), got {r!r}")
+        _set(self, "reached", int(r))
 
 
 @dataclass(frozen=True)

@@ -51,12 +51,18 @@ def set_mission(autonomy: Autonomy, mission: Mission) -> None:
     autonomy.set_mission(mission)
 
 
-def follow_or_hold(autonomy: Autonomy, waypoints_m: np.ndarray, start_m: Any) -> None:
+def follow_or_hold(autonomy: Autonomy, waypoints_m: np.ndarray, start_m: Any, *, keep_progress: bool = False) -> None:
     """The pilot's mission: follow ``waypoints_m``, or with none hold station where the vehicle
-    is (at ``start_m`` before it has a pose), facing where it faces."""
+    is (at ``start_m`` before it has a pose), facing where it faces. ``keep_progress``: the
+    waypoints are an edit of the mission in force, flown from the waypoint it had come to (the
+    ones before stay reached; a mission held at a station has none reached)."""
     t = autonomy.mission.t_s
     if len(waypoints_m):
-        set_mission(autonomy, Mission(t, waypoints_m=waypoints_m, hold_yaw_rad=autonomy.mission.hold_yaw_rad))
+        reached = min(autonomy.mission_progress, len(waypoints_m)) if keep_progress else 0
+        set_mission(
+            autonomy,
+            Mission(t, waypoints_m=waypoints_m, hold_yaw_rad=autonomy.mission.hold_yaw_rad, reached=reached),
+        )
     else:
         s = autonomy.state
         here = np.array(start_m, dtype=float) if s is None else s[0:3].copy()
@@ -73,9 +79,12 @@ def turn_in_place(autonomy: Autonomy, yaw_rad: float) -> bool:
 
 
 def current_mission(autonomy: Autonomy, t_s: float) -> Mission:
-    """The mission ``autonomy`` has at vehicle time ``t_s``, as the message a recording holds."""
+    """The mission ``autonomy`` has at vehicle time ``t_s``, with its progress, as the message a
+    recording holds."""
     m = autonomy.mission
-    return Mission(t_s, waypoints_m=m.waypoints_m, hold_m=m.hold_m, hold_yaw_rad=m.hold_yaw_rad)
+    return Mission(
+        t_s, waypoints_m=m.waypoints_m, hold_m=m.hold_m, hold_yaw_rad=m.hold_yaw_rad, reached=autonomy.mission_progress
+    )
 
 
 def perception_map(autonomy: Autonomy) -> Any:

@@ -85,9 +85,12 @@ class ApplyOverrides(Command):
 
 @dataclass(frozen=True)
 class SetMission(Command):
-    """Waypoints (K, 3) [m] in W; none: hold where the vehicle is."""
+    """Waypoints (K, 3) [m] in W; none: hold where the vehicle is. ``keep_progress``: an edit of
+    the mission in force (a waypoint added or moved): the waypoints it had reached stay reached
+    and its current target stays current; else a new mission, from the first waypoint."""
 
     waypoints_m: np.ndarray
+    keep_progress: bool = False
 
 
 @dataclass(frozen=True)
@@ -170,6 +173,15 @@ def check_waypoints(waypoints_m: Any, scenario: Any) -> np.ndarray:
         if abs(x) > sx / 2 or abs(y) > sy / 2 or not -scenario.floor_depth_m <= z <= 0.0:
             raise ValueError(f"mission: waypoint {i} ({x:.2f}, {y:.2f}, {z:.2f}) lies outside the water")
     return wps
+
+
+def _point(what: str, point_m: Any) -> np.ndarray:
+    """A point (3,) [m] from ``point_m``, or ValueError naming ``what``."""
+    try:
+        p = np.asarray(point_m, dtype=float).reshape(3)
+    except (TypeError, ValueError):
+        raise ValueError(f"{what}: expected x, y, z in metres, got {point_m!r}") from None
+    return p
 
 
 def check_heading(heading_deg: object) -> float:
@@ -290,26 +302,34 @@ class Commands:
         save_config(self._settings.config, path)
         return path
 
-    def set_waypoints(self, waypoints_m: Any, *, role: str) -> None:
-        """Replace the mission (K, 3) [m] in W; an empty list holds where the vehicle is."""
+    def set_waypoints(self, waypoints_m: Any, *, role: str, keep_progress: bool = False) -> None:
+        """Replace the mission (K, 3) [m] in W, flown from its first waypoint; an empty list holds
+        where the vehicle is. ``keep_progress``: the list is an edit of the mission in force (what
+        :meth:`add_waypoint` and :meth:`move_waypoint` give), which keeps its progress."""
         require_pilot(role, "mission")
         refuse_in_replay(self._replay is not None, "mission")
         wps = check_waypoints(waypoints_m, self._settings.scenario)
         self._settings.waypoints_m = wps
         self._settings.mission_version += 1
-        self._queue.put(SetMission(wps))
+        self._queue.put(SetMission(wps, keep_progress=bool(keep_progress)))
 
     def add_waypoint(self, point_m: Any, *, role: str) -> None:
+        """Add a waypoint [m] in W after the last one; the mission keeps its progress (the
+        waypoints reached stay reached, the current target stays current; a mission that was
+        complete goes on to the new waypoint)."""
         wps = self._settings.waypoints_m
-        self.set_waypoints(np.vstack([wps, np.asarray(point_m, dtype=float).reshape(1, 3)]), role=role)
+        point = _point("mission: the new waypoint", point_m)
+        self.set_waypoints(np.vstack([wps, point.reshape(1, 3)]), role=role, keep_progress=len(wps) > 0)
 
     def move_waypoint(self, index: int, point_m: Any, *, role: str) -> None:
+        """Move waypoint ``index`` to ``point_m`` [m] in W; the mission keeps its progress (a
+        reached waypoint stays reached; the current target, moved, is still the target)."""
         wps = self._settings.waypoints_m
-        if not 0 <= int(index) < len(wps):
-            raise ValueError(f"mission: no waypoint {index} (the mission has {len(wps)})")
+        if isinstance(index, bool) or not isinstance(index, (int, np.integer)) or not 0 <= index < len(wps):
+            raise ValueError(f"mission: no waypoint {index!r} (the mission has {len(wps)})")
         wps = wps.copy()
-        wps[int(index)] = np.asarray(point_m, dtype=float).reshape(3)
-        self.set_waypoints(wps, role=role)
+        wps[int(index)] = _point(f"mission: waypoint {index}", point_m)
+        self.set_waypoints(wps, role=role, keep_progress=True)
 
     def set_hold_heading(self, heading_deg: float, *, role: str) -> None:
         """Turn in place to ``heading_deg`` (yaw in W, degrees, counter-clockwise from +x) while

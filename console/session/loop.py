@@ -274,8 +274,8 @@ class Session:
             case ApplyOverrides(overrides=overrides) if self._replay is not None:
                 self._replay.add_overrides(overrides)
                 self._apply_config(self._replay.with_overrides(self.autonomy.config))
-            case SetMission(waypoints_m=wps):
-                follow_or_hold(self.autonomy, wps, self.scenario.start_m)
+            case SetMission(waypoints_m=wps, keep_progress=keep):
+                follow_or_hold(self.autonomy, wps, self.scenario.start_m, keep_progress=keep)
                 self._mission_changed()
             case SetHeading(yaw_rad=yaw_rad):
                 if turn_in_place(self.autonomy, yaw_rad):

@@ -291,6 +291,7 @@ class MessageEncoder:
                 "waypoints_m": None if m.waypoints_m is None else _list(m.waypoints_m),
                 "hold_m": None if m.hold_m is None else _list(m.hold_m),
                 "hold_yaw_rad": m.hold_yaw_rad,
+                "reached": m.reached,
             }
             out.append(("/mission", _ns(m.t_s), mission))
         elif isinstance(m, ConfigChange):
@@ -408,6 +409,7 @@ class MessageDecoder:
                 None if obj["waypoints_m"] is None else np.array(obj["waypoints_m"]).reshape(-1, 3),
                 None if obj["hold_m"] is None else np.array(obj["hold_m"]),
                 obj["hold_yaw_rad"],
+                obj.get("reached", 0),  # recordings made before missions kept their progress: 0
             )
         if topic == "/config":
             from core.config import Config

@@ -233,6 +233,11 @@ SCHEMAS: dict[str, dict[str, Any]] = {
             "waypoints_m": _NULLABLE_NUMS,
             "hold_m": {"type": ["array", "null"], "items": _NUM},
             "hold_yaw_rad": _NUM,
+            "reached": {
+                "type": "integer",
+                "minimum": 0,
+                "description": "waypoints already reached (0: from the first)",
+            },
         }
     ),
 }

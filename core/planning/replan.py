@@ -8,8 +8,16 @@ status and the events. The policy:
 
 - **Waypoints in order.** The current waypoint is reached when the vehicle is within
   ``goal_tolerance_m`` of it; then the next one becomes current (event ``waypoint_reached``), after
-  the last ``mission_complete`` (mode ``done``; the trajectory ends at rest on it). Passing
-  ``waypoints_m`` that differ from the current ones starts a new mission at the first.
+  the last ``mission_complete`` (mode ``done``; the trajectory ends at rest on it). The mission's
+  *progress* is the index of the current waypoint: the ones before it are reached.
+- **A mission given or edited.** Passing ``waypoints_m`` with ``reached`` (default 0) that
+  differ from the current waypoints or progress flies those waypoints from index ``reached``: the
+  ones before it count as reached, the one at it is the current target (event ``mission``). A new
+  mission passes 0; an edit in flight (a waypoint added, or one moved) passes the progress it had,
+  so reached waypoints stay reached and the current target stays current, at its new place if it
+  was the one moved. ``reached`` equal to the number of waypoints completes the mission at once.
+  The leg then starts at the waypoint before the current one (its place in the new list), or at
+  the vehicle for the first. The same waypoints with the same progress change nothing.
 - **Local goal.** The global path is the leg from the previous waypoint (the vehicle's position
   when the mission started, for the first) to the current one. The local goal is the point
   ``planning_horizon_m`` ahead of the start's projection onto the leg, but not beyond the
@@ -47,7 +55,8 @@ stationary); ``yaw_rad`` (from odometry) seeds it when there is no trajectory ye
 
     IDLE     --mission-->            TRACKING, or HOLDING while the trajectory is a hold
     TRACKING --replan failed, hold-->  HOLDING      --replanned-->        TRACKING
-    TRACKING, HOLDING --last waypoint reached-->    DONE
+    TRACKING, HOLDING --last waypoint reached-->    DONE (also at once, for a mission given with
+                                                     every waypoint reached)
     DONE     --new mission-->        TRACKING or HOLDING, as from IDLE
 
 A new mission also goes through the mission transition from TRACKING or HOLDING. Before any
@@ -164,6 +173,16 @@ class Planner:
             self.occupancy.sync(cloud.points_m)
         self._replan_requested = True
 
+    def add_cloud(self, cloud: Cloud) -> int:
+        """Add a cloud delta to the map between steps (while the vehicle holds station and
+        nothing is planned); returns how many cells became occupied. The next step replans."""
+        if not isinstance(cloud, Cloud):
+            raise ValueError(f"cloud: expected Cloud, got {type(cloud).__name__}")
+        added = self.occupancy.add(cloud.points_m) if len(cloud) else 0
+        if added:
+            self._replan_requested = True
+        return added
+
     # -- the step ------------------------------------------------------------------------------
 
     def step(
@@ -175,12 +194,14 @@ class Planner:
         yaw_rad: float | None = None,
         cloud: Cloud | None = None,
         waypoints_m: npt.ArrayLike | None = None,
+        reached: int = 0,
     ) -> PlannerOutput:
         """One planning step at ``t_s`` [s]: ``position_m`` (3,) and ``velocity_m_s`` (3,) in W
         (from odometry), optional ``yaw_rad``, the cloud *delta* since
         the last step (or None) and the mission's waypoints (K, 3) [m] when set or changed (None
-        keeps the current ones). Waypoints must be finite and inside the planner's map. The
-        output's ``guides_m`` are the A* guides of the latest EGO plan."""
+        keeps the current ones), flown from index ``reached`` (0 .. K: the waypoints before it
+        count as reached; see the module docstring). Waypoints must be finite and inside the
+        planner's map. The output's ``guides_m`` are the A* guides of the latest EGO plan."""
         t = float(t_s)
         if not math.isfinite(t):
             raise ValueError(f"t_s: must be finite, got {t_s}")
@@ -197,20 +218,28 @@ class Planner:
         new_cells = self.occupancy.add(cloud.points_m) if cloud is not None and len(cloud) else 0
         self.timings_ms["occupancy"] = 1e3 * (time.perf_counter() - t0)
 
+        completed_now = False
         if waypoints_m is not None:
             wps = self._check_waypoints(waypoints_m)
+            first = self._check_reached(reached, wps.shape[0])
             if (
                 self._waypoints is None
                 or wps.shape != self._waypoints.shape
                 or not np.array_equal(wps, self._waypoints)
+                or first != self._index
             ):
                 self._waypoints = wps
-                self._index = 0
-                self._leg_start = pos.copy()
+                self._index = first
+                self._leg_start = wps[first - 1].copy() if first > 0 else pos.copy()
                 cur = self._trajectory
                 self._enter(_HOLDING if cur is None or cur.is_hold else _TRACKING)
                 self._replan_requested = True
-                events.append(PlannerEvent(t, "mission", f"{wps.shape[0]} waypoints"))
+                progress = f", from waypoint {first}" if first else ""
+                events.append(PlannerEvent(t, "mission", f"{wps.shape[0]} waypoints{progress}"))
+                if first == wps.shape[0]:
+                    self._enter(_DONE)
+                    completed_now = True
+                    events.append(PlannerEvent(t, "mission_complete", f"{first} waypoints (all reached before)"))
 
         yaw_now = self._current_yaw(t, yaw_rad)
         if self._waypoints is None:
@@ -237,7 +266,7 @@ class Planner:
         self.timings_ms["check"] = 1e3 * (time.perf_counter() - t1)
 
         if self._mode is _DONE:
-            if collides or self._trajectory is None:
+            if collides or self._trajectory is None or completed_now:
                 self._set_hold(
                     t,
                     pos,
@@ -287,6 +316,12 @@ class Planner:
                 f"{self.occupancy.origin_m.tolist()} .. {self.occupancy.upper_m.tolist()}"
             )
         return wps
+
+    @staticmethod
+    def _check_reached(reached: object, count: int) -> int:
+        if isinstance(reached, bool) or not isinstance(reached, (int, np.integer)) or not 0 <= reached <= count:
+            raise ValueError(f"reached: must be an integer in 0..{count} (the waypoints given), got {reached!r}")
+        return int(reached)
 
     def _current_yaw(self, t: float, yaw_rad: float | None) -> float:
         if self._trajectory is not None:

@@ -267,3 +267,20 @@ def test_step_closed_loop_steps_in_order_and_commands_at_once(with_on_control):
     else:
         assert controls == []
     assert autonomy.mission.waypoints_m is not None  # the slipped-in Mission did not change the Autonomy
+
+
+def test_holding_station_the_planners_map_still_follows_the_cloud_and_progress_is_the_planners():
+    scenario, config = _setup()
+    with Simulator(scenario, config=config) as sim:
+        hold = Mission(0.0, hold_m=scenario.start_m, hold_yaw_rad=0.0)
+        autonomy = Autonomy(config, mission=hold)
+        _drive(sim, autonomy, 3.0)
+        assert autonomy.counts["sonar"] > 0 and len(autonomy.cloud()) > 0
+        # nothing was planned, yet the planner's map holds the cloud (the console draws its inflation)
+        assert autonomy.planner_output is None and autonomy.planner.occupancy.occupied_count > 0
+        assert autonomy.mission_progress == 0  # no waypoints
+        edited = Mission(sim.time_s, waypoints_m=scenario.waypoints_m, reached=2)
+        autonomy.set_mission(edited)
+        assert autonomy.mission_progress == 2  # the mission's until the planner takes it
+        _drive(sim, autonomy, 0.2)
+        assert autonomy.planner_output.status.waypoint_index == 2 == autonomy.mission_progress

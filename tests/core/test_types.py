@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from core.types import Odometry, Pose, SonarFrame, SonarSpec, ThrustCommand, TiltAngle, TiltCommand, Twist
+from core.types import Mission, Odometry, Pose, SonarFrame, SonarSpec, ThrustCommand, TiltAngle, TiltCommand, Twist
 
 
 def test_pose_checks_shape_and_norm():
@@ -52,3 +52,12 @@ def test_small_messages():
         TiltCommand(0.0, min_rad=0.5, max_rad=0.1)
     with pytest.raises(ValueError, match=r"Odometry.pose"):
         Odometry(0.0, "here", Twist([0, 0, 0], [0, 0, 0]))
+
+
+def test_a_mission_counts_its_reached_waypoints_within_its_waypoints():
+    wps = np.zeros((3, 3))
+    assert Mission(0.0, waypoints_m=wps).reached == 0
+    assert Mission(0.0, waypoints_m=wps, reached=3).reached == 3
+    for bad, waypoints in ((4, wps), (-1, wps), (1.0, wps), (True, wps), (1, None)):
+        with pytest.raises(ValueError, match=r"Mission\.reached"):
+            Mission(0.0, waypoints_m=waypoints, reached=bad)

@@ -8,6 +8,7 @@ import pytest
 
 from console.access import AccessError
 from core.config import Config, ConfigError, load_config
+from core.io.reader import read_recording
 
 
 def test_an_observer_cannot_change_anything(session):
@@ -94,3 +95,54 @@ def test_emergency_stop_reaches_the_autonomy_before_the_next_step(session):
     session.commands.emergency_stop(False, role="pilot")
     session.apply_commands()
     assert not session.autonomy.emergency_stop
+
+
+def _tick_until(session, done, what, max_ticks=2000):
+    for _ in range(max_ticks):
+        session.tick()
+        if done():
+            return
+    raise AssertionError(f"not within {max_ticks} ticks: {what}")
+
+
+def test_adding_or_moving_a_waypoint_keeps_the_missions_progress(session, tmp_path):
+    c = session.commands
+    start = np.array(session.scenario.start_m, dtype=float)
+    near, far = start + np.array([1.5, 0.0, 0.0]), start + np.array([6.0, 0.0, 0.0])
+    c.set_waypoints([near, far], role="pilot")  # a new mission, from its first waypoint
+    session.apply_commands()
+    a = session.autonomy
+
+    def position():
+        return session.vehicle.truth().state[0:3]
+
+    # waypoint 0 reached, and the vehicle well on its way to 1 (out of waypoint 0's tolerance)
+    _tick_until(session, lambda: a.mission_progress == 1 and np.linalg.norm(position() - near) > 1.0, "on leg 1")
+    c.add_waypoint(far + np.array([0.0, 2.0, 0.0]), role="pilot")
+    session.apply_commands()
+    session.tick()
+    assert a.mission_progress == 1 and len(a.mission.waypoints_m) == 3  # 0 stays reached, 1 stays the target
+    moved = far + np.array([0.0, 1.0, -0.5])
+    c.move_waypoint(1, moved, role="pilot")  # the target itself: still the target, at its new place
+    session.apply_commands()
+    session.tick()
+    assert a.mission_progress == 1 and a.planner_output.status.waypoint_index == 1
+    np.testing.assert_allclose(a.mission.waypoints_m[1], moved)
+    c.move_waypoint(0, start + np.array([0.0, 1.0, 0.0]), role="pilot")  # a reached one: stays reached
+    session.apply_commands()
+    session.tick()
+    assert a.mission_progress == 1
+    session.publish()
+    assert session.snapshot.waypoint_index == 1  # the scene draws waypoint 0 as reached
+    # a recording started now begins with the mission and its progress (a replay flies on from there)
+    c.start_recording(tmp_path / "mid.mcap", role="pilot")
+    session.apply_commands()
+    session.tick()
+    c.stop_recording(role="pilot")
+    session.apply_commands()
+    recorded = [r.value for r in read_recording(tmp_path / "mid.mcap") if r.topic == "/mission"]
+    assert [m.reached for m in recorded] == [1]
+    c.set_waypoints(session.waypoints_m, role="pilot")  # the same list as a new mission: from the first
+    session.apply_commands()
+    session.tick()
+    assert a.mission_progress == 0

@@ -53,7 +53,7 @@ def _all_messages(rng):
         spec,
         [
             ConfigChange(0.0, Config().set("frontier.threshold", 171)),
-            Mission(0.0, waypoints_m=rng.normal(size=(5, 3))),
+            Mission(0.0, waypoints_m=rng.normal(size=(5, 3)), reached=2),  # an edited mission keeps its progress
             _frame(0.1, rng, spec=spec, frame_id=1),
             _odom(1.0 / 3.0, rng),
             TiltAngle(0.4, -0.5235987755982988),

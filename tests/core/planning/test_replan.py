@@ -243,3 +243,62 @@ def test_a_failed_plan_from_just_outside_the_inflation_backs_off_first(build, mo
     monkeypatch.setattr(planner2.ego, "plan", lambda **kw: PlanResult(False, None, "simulated failure"))
     out = planner2.step(0.1, position_m=free, velocity_m_s=[0, 0, 0], waypoints_m=[[5.0, 0.0, -5.0]])
     assert "escape" not in _kinds(out.events) and out.trajectory.is_hold
+
+
+def _fly_until(planner, out, t, index, seconds=120.0, dt=0.1):
+    """Perfect tracking until the mission's progress reaches ``index``."""
+    end = t + seconds
+    while out.status.waypoint_index < index and t < end:
+        t += dt
+        pos, vel, _ = out.trajectory.sample(t)
+        out = planner.step(t, position_m=pos, velocity_m_s=vel)
+    assert out.status.waypoint_index == index, out.status
+    return out, t
+
+
+def test_an_edited_mission_keeps_its_progress(build):
+    planner = Planner(build.config())
+    wps = np.array([[-2.0, 0.0, -4.0], [-2.0, 3.0, -5.0], [2.0, 3.0, -5.0]])
+    out = planner.step(0.0, position_m=[-4.0, 0.0, -4.0], velocity_m_s=[0, 0, 0], waypoints_m=wps)
+    out, t = _fly_until(planner, out, 0.0, 1)  # waypoint 0 reached, heading for 1
+
+    def edit(new, reached):
+        nonlocal t
+        t += 0.1
+        pos, vel, _ = out.trajectory.sample(t)
+        return planner.step(t, position_m=pos, velocity_m_s=vel, waypoints_m=new, reached=reached)
+
+    # a waypoint added: 0 stays reached, 1 stays the target
+    added = np.vstack([wps, [[2.0, -3.0, -5.0]]])
+    out = edit(added, 1)
+    assert out.status.waypoint_index == 1 and out.status.waypoint_count == 4
+    assert [e.detail for e in out.events if e.kind == "mission"] == ["4 waypoints, from waypoint 1"]
+    # the current target moved: still the target, at its new place
+    moved = added.copy()
+    moved[1] = [-1.0, 4.0, -4.5]
+    out = edit(moved, 1)
+    assert out.status.waypoint_index == 1
+    np.testing.assert_allclose(out.trajectory.end_m, moved[1], atol=1e-9)  # the leg is short: the goal is on it
+    # a reached waypoint moved: it stays reached
+    moved[0] = [-3.0, -1.0, -4.0]
+    out = edit(moved, 1)
+    assert out.status.waypoint_index == 1
+    # the same waypoints with the same progress change nothing
+    out = edit(moved.copy(), 1)
+    assert "mission" not in _kinds(out.events)
+    out, t, events = _fly(planner, out, t, 120.0)
+    assert [e.detail.split()[1] for e in events if e.kind == "waypoint_reached"] == ["1", "2", "3"]
+    assert out.status.mode == "done" and out.status.waypoint_index == 4
+    # a waypoint added after the mission completed becomes the target
+    out = edit(np.vstack([moved, [[0.0, -3.0, -5.0]]]), 4)
+    assert out.status.mode == "tracking" and out.status.waypoint_index == 4
+    # a new mission (reached 0) starts at the first waypoint again
+    out = edit(moved, 0)
+    assert out.status.waypoint_index == 0 and out.status.mode == "tracking"
+    # every waypoint reached: the mission is complete at once, and the vehicle holds
+    out = edit(moved, 4)
+    assert out.status.mode == "done" and out.trajectory.is_hold
+    assert _kinds(out.events)[-2:] == ["mission_complete", "hold"]
+    for bad in (5, -1, 1.5, True):
+        with pytest.raises(ValueError, match="reached"):
+            edit(moved, bad)
