@@ -21,7 +21,9 @@ __all__ = [
     "AutonomyView",
     "autonomy_view",
     "current_mission",
+    "floor_below",
     "follow_or_hold",
+    "inflated_layer",
     "perception_map",
     "set_mission",
     "start_autonomy",
@@ -85,6 +87,22 @@ def current_mission(autonomy: Autonomy, t_s: float) -> Mission:
     return Mission(
         t_s, waypoints_m=m.waypoints_m, hold_m=m.hold_m, hold_yaw_rad=m.hold_yaw_rad, reached=autonomy.mission_progress
     )
+
+
+def floor_below(autonomy: Autonomy, position_m: Any, *, radius_m: float) -> float | None:
+    """The height [m] in W of what the map has seen below ``position_m`` (the median height of
+    the highest mapped cell under the point, over the planner's grid columns within ``radius_m``
+    of it: :meth:`core.planning.occupancy.Occupancy.surface_below`), or None when it has seen
+    nothing there."""
+    return autonomy.planner.occupancy.surface_below(position_m, radius_m=radius_m)
+
+
+def inflated_layer(autonomy: Autonomy, z_m: float) -> tuple[np.ndarray, float, float]:
+    """The planner's inflated cells in the layer of cells at height ``z_m`` [m]: their centres
+    ((N, 3) float32), the cell edge [m] and the inflation [m] the planner made them with
+    (``planner.inflation_m`` once the planner has applied it): where it keeps out of at that depth."""
+    occupancy = autonomy.planner.occupancy
+    return occupancy.inflated_layer(z_m).astype(np.float32), occupancy.resolution_m, occupancy.inflation_m
 
 
 def perception_map(autonomy: Autonomy) -> Any:

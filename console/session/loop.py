@@ -21,7 +21,9 @@ from console.session.alerts import Alert, AlertLog, Notice, event_notice
 from console.session.autonomy_api import (
     autonomy_view,
     current_mission,
+    floor_below,
     follow_or_hold,
+    inflated_layer,
     set_mission,
     start_autonomy,
     turn_in_place,
@@ -49,7 +51,7 @@ from console.session.pacing import Pacer, TickTimes, check_speed
 from console.session.recording import RecordingControl
 from console.session.replay import SEEK_SLICE_S, ReplayControl
 from console.session.series import PlotSeries
-from console.session.snapshot import RunView, Snapshot, build_snapshot
+from console.session.snapshot import FLOOR_RADIUS_M, InflatedLayer, RunView, Snapshot, build_snapshot
 from console.session.structures import StructureFit
 from core.config import Config
 from core.geometry import quat_from_euler
@@ -533,6 +535,11 @@ class Session:
         if truth is not None and world is not None:
             self._run_view.clearance_m = world.clearance_m(truth.state[0:3], quat_from_euler(*truth.state[3:6]))
         st, replay = self._settings, self._replay
+        shown = truth.state if truth is not None else self.autonomy.state
+        floor_z = inflated = None
+        if shown is not None:  # what the planner's map holds below and around the pose drawn
+            floor_z = floor_below(self.autonomy, shown[0:3], radius_m=FLOOR_RADIUS_M)
+            inflated = InflatedLayer(*inflated_layer(self.autonomy, float(shown[2])), z_m=float(shown[2]))
         return build_snapshot(
             seq=self._seq,
             wall_s=wall,
@@ -561,6 +568,8 @@ class Session:
             last_recording=self._rec.last,
             structures=self.structures,
             structures_version=self.structures_version,
+            floor_z_m=floor_z,
+            inflated=inflated,
         )
 
     def tick_stats(self, *, since_wall_s: float = -math.inf, until_wall_s: float = math.inf) -> dict:

@@ -14,9 +14,23 @@ from core.config import Config
 from core.geometry import quat_from_euler, sonar_pose
 from core.types import FrontierPoints, SonarFrame, StepOutput, TiltAngle, VehicleEvent
 
-__all__ = ["RunView", "Snapshot", "build_snapshot"]
+__all__ = ["FLOOR_RADIUS_M", "InflatedLayer", "RunView", "Snapshot", "build_snapshot"]
 
 _PATH_STEP_M = 0.1  # the travelled path keeps a point every this far
+FLOOR_RADIUS_M = 1.0
+"""The altitude readout looks for the floor in the map within this horizontal radius [m] of the vehicle."""
+
+
+@dataclass(frozen=True)
+class InflatedLayer:
+    """The planner's inflated cells at the vehicle's depth: ``points_m`` (N, 3) float32 cell
+    centres in W, cubes of ``cell_m``; ``inflation_m`` the inflation they were made with (the
+    ``planner.inflation_m`` the planner uses); ``z_m`` the height of the vehicle they were taken at."""
+
+    points_m: np.ndarray
+    cell_m: float
+    inflation_m: float
+    z_m: float
 
 
 @dataclass(frozen=True)
@@ -67,6 +81,15 @@ class Snapshot:
     last_recording: dict | None = None  # the same, of the last recording closed, and "complete"
     structures: dict | None = None  # the last structure measurement (see Session.measure_structures)
     structures_version: int = 0
+    floor_z_m: float | None = None  # height in W of the map's floor below the vehicle drawn (None: not seen)
+    inflated: InflatedLayer | None = None  # the planner's inflated cells at the vehicle's depth
+
+    @property
+    def altitude_m(self) -> float | None:
+        """Height [m] of the vehicle drawn above the floor the map has seen below it, or None."""
+        if self.floor_z_m is None or self.vehicle_state is None:
+            return None
+        return float(self.vehicle_state[2]) - self.floor_z_m
 
 
 @dataclass
@@ -150,10 +173,13 @@ def build_snapshot(
     last_recording: dict | None = None,
     structures: dict | None = None,
     structures_version: int = 0,
+    floor_z_m: float | None = None,
+    inflated: InflatedLayer | None = None,
 ) -> Snapshot:
     """The snapshot of one tick. ``truth``: the vehicle's truth (``state``, ``sonar_position_m``,
     ``sonar_quat_wxyz``, ``tilt_rad``) when it knows it, else None: the pose drawn is then the
-    estimate, with the sonar placed by the last tilt angle reported."""
+    estimate, with the sonar placed by the last tilt angle reported. ``floor_z_m`` and
+    ``inflated``: what the planner's map holds below and around the pose drawn."""
     shown = truth.state if truth is not None else autonomy.state
     if truth is not None:
         sonar_p, sonar_q = truth.sonar_position_m, truth.sonar_quat_wxyz
@@ -213,4 +239,6 @@ def build_snapshot(
         last_recording=last_recording,
         structures=structures,
         structures_version=structures_version,
+        floor_z_m=floor_z_m,
+        inflated=inflated,
     )

@@ -29,7 +29,9 @@ blocked once, so neither the scatter nor A* needs a bounds check). Cost per delt
 to the newly occupied cells, not to the map.
 
 Queries are vectorised: :meth:`inflated` / :meth:`occupied` of many points, :meth:`first_hit` (the
-nearest inflated point along many segments), :meth:`nearest_free`.
+nearest inflated point along many segments), :meth:`nearest_free`. For the views:
+:meth:`inflated_layer` (the inflated cells at one depth) and :meth:`surface_below` (the height of
+the mapped surface under a point, for an altitude readout).
 """
 
 from __future__ import annotations
@@ -124,6 +126,8 @@ class Occupancy:
         self._cls_pad = np.full(self.padded_shape, BLOCKED, dtype=np.uint8)
         self.version = 0
         self.dropped_points = 0
+        self._layer_cache: tuple[object, np.ndarray] = (None, np.zeros((0, 3)))
+        self._surface_cache: tuple[object, float | None] = (None, None)
         self.clear()
 
     # -- building ------------------------------------------------------------------------------
@@ -354,6 +358,66 @@ class Occupancy:
             return None
         out: np.ndarray = cand[int(np.argmax(free))]
         return out
+
+    def inflated_layer(self, z_m: float) -> np.ndarray:
+        """Centres (N, 3) of the inflated cells in the horizontal layer of cells that holds height
+        ``z_m`` [m]: where the planner keeps out of at that depth (the floor and ceiling bands
+        included; none when ``z_m`` lies outside the map's z span)."""
+        z = float(z_m)
+        if not math.isfinite(z):
+            raise ValueError(f"z_m: must be finite, got {z_m}")
+        k = math.floor((z - self.origin_m[2]) / self.resolution_m)
+        if not 0 <= k < self.shape[2]:
+            return np.zeros((0, 3))
+        key = (self.version, k)
+        if self._layer_cache[0] != key:  # the views ask at every snapshot; the grid changes less often
+            r = self.pad
+            ij = np.argwhere(self._cls_pad[r:-r, r:-r, k + r] == BLOCKED)
+            self._layer_cache = (key, self.cell_centre(np.column_stack([ij, np.full(len(ij), k)])))
+        out: np.ndarray = self._layer_cache[1].copy()
+        return out
+
+    def surface_below(self, point_m: npt.ArrayLike, *, radius_m: float, min_columns: int = 3) -> float | None:
+        """The height [m] in W of the mapped surface below ``point_m``: in each column of cells
+        whose centre lies within ``radius_m`` (horizontally) of the point, the centre of the
+        highest occupied cell below the point's cell; the median of those over the columns that
+        have one, or None when fewer than ``min_columns`` do (the map has not seen what lies
+        below, or the point is outside the map). Exact to half a cell (``resolution_m``)."""
+        p = _points("point_m", point_m)
+        if p.shape[0] != 1:
+            raise ValueError(f"point_m: expected one point, got {p.shape[0]}")
+        if not radius_m > 0.0 or not math.isfinite(radius_m):
+            raise ValueError(f"radius_m: must be a finite number > 0, got {radius_m}")
+        if isinstance(min_columns, bool) or not isinstance(min_columns, int) or min_columns < 1:
+            raise ValueError(f"min_columns: must be an integer >= 1, got {min_columns!r}")
+        i0, j0, k0 = (int(v) for v in self.cell_index(p)[0])
+        k0 = min(k0, self.shape[2])  # above the map: every cell of the column lies below
+        if k0 <= 0:
+            return None
+        key = (self.version, i0, j0, k0, float(radius_m), min_columns)
+        if self._surface_cache[0] == key:  # asked at every snapshot; the answer moves with the cell
+            return self._surface_cache[1]
+        surface = self._surface_below(p[0], i0, j0, k0, radius_m, min_columns)
+        self._surface_cache = (key, surface)
+        return surface
+
+    def _surface_below(
+        self, p: np.ndarray, i0: int, j0: int, k0: int, radius_m: float, min_columns: int
+    ) -> float | None:
+        n = math.ceil(radius_m / self.resolution_m)
+        rng = np.arange(-n, n + 1)
+        di, dj = (a.reshape(-1) for a in np.meshgrid(rng, rng, indexing="ij"))
+        i, j = i0 + di, j0 + dj
+        centres = self.cell_centre(np.column_stack([i, j, np.zeros_like(i)]))[:, 0:2]
+        near = np.linalg.norm(centres - p[0:2], axis=1) <= radius_m
+        inside = (i >= 0) & (i < self.shape[0]) & (j >= 0) & (j < self.shape[1])
+        i, j = i[near & inside], j[near & inside]
+        columns = self._occ[i, j, :k0]  # (C, k0): the cells below the point's cell
+        seen = columns.any(axis=1)
+        if int(np.count_nonzero(seen)) < min_columns:
+            return None
+        top = k0 - 1 - np.argmax(columns[seen, ::-1], axis=1)
+        return float(np.median(self.origin_m[2] + (top + 0.5) * self.resolution_m))
 
     def occupied_centres(self) -> np.ndarray:
         """Centres (K, 3) of the occupied cells."""

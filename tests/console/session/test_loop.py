@@ -5,6 +5,8 @@ import math
 
 import numpy as np
 
+from core.types import Cloud
+
 
 def test_the_session_cloud_follows_the_map(session):
     session.commands.reset(role="pilot")
@@ -35,3 +37,35 @@ def test_queued_commands_apply_in_order_and_one_the_loop_refuses_says_why(sessio
     assert [a.title for a in alerts][-1] == "Heading" and alerts[-1].level == "warning"
     session.apply_commands()  # the queue is empty now
     assert session.alerts_since(cursor) == ([], cursor)
+
+
+def test_the_inflated_layer_follows_the_planners_inflation(session):
+    for _ in range(40):  # 2 s: the pool's wall ahead and a pillar are mapped
+        session.tick()
+    layers = {}
+    for inflation in (1.0, 1.5):
+        session.commands.set_param("planner.inflation_m", inflation, role="pilot")
+        session.apply_commands()
+        session.tick()  # the planner applies it at the next step, and re-inflates its map
+        session.publish()
+        layer = session.snapshot.inflated
+        assert layer.inflation_m == inflation and layer.cell_m == session.config.planner.resolution_m
+        z = session.snapshot.vehicle_state[2]
+        assert len(layer.points_m) > 0 and np.all(np.abs(layer.points_m[:, 2] - z) <= layer.cell_m / 2 + 1e-6)
+        layers[inflation] = {tuple(p) for p in np.round(layer.points_m, 3)}
+    assert layers[1.0] < layers[1.5]  # more is kept out of at the vehicle's depth, and nothing less
+
+
+def test_the_altitude_is_the_height_above_the_floor_the_map_has_seen(session):
+    session.tick()
+    session.publish()
+    assert session.snapshot.floor_z_m is None and session.snapshot.altitude_m is None  # nothing seen below yet
+    x, y = session.snapshot.vehicle_state[0:2]
+    gx, gy = np.meshgrid(np.arange(x - 2.0, x + 2.0, 0.1), np.arange(y - 2.0, y + 2.0, 0.1))
+    floor = np.column_stack([gx.ravel(), gy.ravel(), np.full(gx.size, -7.5)])
+    session.autonomy.planner.add_cloud(Cloud(floor, np.zeros(len(floor)), np.zeros(len(floor), np.uint8)))
+    session.publish()
+    snap = session.snapshot
+    cell = session.config.planner.resolution_m
+    assert abs(snap.floor_z_m - (-7.5)) <= cell / 2 + 1e-9
+    assert abs(snap.altitude_m - (snap.vehicle_state[2] + 7.5)) <= cell / 2 + 1e-9

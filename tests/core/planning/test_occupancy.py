@@ -1,5 +1,7 @@
 """The occupancy / inflation grid: incremental updates, the inflation guarantee, queries."""
 
+import math
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -136,3 +138,42 @@ def test_bad_input_names_the_argument(build):
         occ.inflated([[0.0, np.nan, -5.0]])
     with pytest.raises(ValueError, match="ends_m"):
         occ.first_hit(np.zeros((2, 3)), np.zeros((3, 3)))
+
+
+def test_the_inflated_layer_at_a_depth_grows_with_the_inflation(build):
+    pillar = build.pillar(0.0, 0.0, 0.5)
+    layers = {}
+    for inflation in (1.0, 1.5):
+        occ = Occupancy(build.config(inflation_m=inflation))
+        occ.add(pillar)
+        layer = occ.inflated_layer(-5.0)
+        assert np.all(np.abs(layer[:, 2] - (-5.0)) <= occ.resolution_m / 2 + 1e-9)
+        assert occ.inflated(layer).all()  # every cell given is inflated ...
+        ring = np.linalg.norm(layer[:, 0:2], axis=1)
+        layers[inflation] = {tuple(c) for c in np.round(layer, 6)}
+        # ... and together they reach out to the inflation from the pillar's surface, not much further
+        assert inflation + 0.5 - occ.resolution_m <= ring.max() <= inflation + 0.5 + 2 * occ.resolution_m
+    assert layers[1.0] < layers[1.5]  # a wider inflation: strictly more cells at that depth
+    assert len(Occupancy(build.config()).inflated_layer(3.0)) == 0  # above the map
+    assert len(Occupancy(build.config()).inflated_layer(-9.95)) > 0  # the floor band
+
+
+def test_the_surface_below_a_point_is_the_highest_mapped_cell_under_it(build):
+    occ = Occupancy(build.config())
+    point = [1.0, 1.0, -3.0]
+    assert occ.surface_below(point, radius_m=1.0) is None  # nothing mapped yet
+    xs, ys = np.meshgrid(np.arange(-2.0, 4.0, 0.1), np.arange(-2.0, 4.0, 0.1))
+    floor = np.column_stack([xs.ravel(), ys.ravel(), np.full(xs.size, -8.05)])
+    occ.add(floor)
+    assert occ.surface_below(point, radius_m=1.0) == pytest.approx(-8.05, abs=occ.resolution_m / 2)
+    # a box top under part of the radius: the median follows what most of the columns see
+    occ.add(build.box_shell([0.9, 0.9, -6.0], [1.1, 1.1, -5.0]))
+    assert occ.surface_below(point, radius_m=1.0) == pytest.approx(-8.05, abs=occ.resolution_m / 2)
+    assert occ.surface_below(point, radius_m=0.15, min_columns=1) == pytest.approx(-5.0, abs=occ.resolution_m)
+    assert occ.surface_below([1.0, 1.0, -9.0], radius_m=1.0) is None  # the floor is above, not below
+    assert occ.surface_below([50.0, 1.0, -3.0], radius_m=1.0) is None  # off the map
+    for bad, name in (({"radius_m": 0.0}, "radius_m"), ({"radius_m": math.nan}, "radius_m")):
+        with pytest.raises(ValueError, match=name):
+            occ.surface_below(point, **bad)
+    with pytest.raises(ValueError, match="min_columns"):
+        occ.surface_below(point, radius_m=1.0, min_columns=0)
