@@ -8,8 +8,9 @@ from pathlib import Path
 import numpy as np
 
 from console.session import Snapshot
+from console.session.series import SERIES_WINDOW_S
 
-__all__ = ["Plots", "status_markdown", "structures_markdown"]
+__all__ = ["Plots", "status_markdown", "structures_markdown", "time_window"]
 
 
 def _fmt(v, unit: str = "", digits: int = 2) -> str:
@@ -75,16 +76,31 @@ def structures_markdown(structures: dict | None) -> str:
     return "\n".join(lines)
 
 
-_SCALES = {"x": {"time": False, "auto": True}}  # sim seconds, not dates
 _COLORS = ("#e6194b", "#3cb44b", "#4363d8", "#f58231", "#911eb4", "#42d4f4")
 
 
+def time_window(t_s: float) -> tuple[float, float]:
+    """The plots' x range at sim time ``t_s`` [s]: exactly the last ``SERIES_WINDOW_S`` of sim
+    time, ``(t - window, t)``, however much of it the series fill (after a reset, from the new
+    run's start)."""
+    return (float(t_s) - SERIES_WINDOW_S, float(t_s))
+
+
+def _scales(t_s: float) -> dict:
+    # A fixed x range: uplot then shows exactly this window (sim seconds, not dates). With
+    # ``auto`` the viser client keeps the x range at the proportions of the data it first
+    # showed, so the window drifted (and after a reset showed the old run's times, empty).
+    return {"x": {"time": False, "range": time_window(t_s)}}
+
+
 class Plots:
-    """Four uplot charts over the last 30 s: thrusts, u[4], position vs reference, tilt."""
+    """Four uplot charts over the last ``SERIES_WINDOW_S`` of sim time: thrusts, u[4], position
+    vs reference, tilt. Their x range is :func:`time_window` at the snapshot's sim time."""
 
     def __init__(self, gui):
         t = np.zeros(1)
         z = np.zeros(1)
+        self._shown: tuple[float, int] | None = None
 
         def series(labels, dashed=()):
             out = [{"label": "t [s]"}]
@@ -100,27 +116,42 @@ class Plots:
             series([f"T{i + 1} [N]" for i in range(6)]),
             title="thruster commands [N]",
             aspect=2.2,
-            scales=_SCALES,
+            scales=_scales(0.0),
         )
         self.u = gui.add_uplot(
             (t,) + (z,) * 4,
             series(["X [N]", "Y [N]", "Z [N]", "N [N m]"]),
             title="u (surge, sway, heave, yaw)",
             aspect=2.2,
-            scales=_SCALES,
+            scales=_scales(0.0),
         )
         self.pos = gui.add_uplot(
             (t,) + (z,) * 6,
             series(["x", "y", "z", "x ref", "y ref", "z ref"], dashed=(3, 4, 5)),
             title="position vs reference [m]",
             aspect=2.2,
-            scales=_SCALES,
+            scales=_scales(0.0),
         )
-        self.tilt = gui.add_uplot((t, z), series(["tilt [deg]"]), title="tilt angle [deg]", aspect=3.0, scales=_SCALES)
+        self.tilt = gui.add_uplot(
+            (t, z), series(["tilt [deg]"]), title="tilt angle [deg]", aspect=3.0, scales=_scales(0.0)
+        )
+        self.charts = (self.thrust, self.u, self.pos, self.tilt)
 
     def update(self, snap: Snapshot) -> None:
+        """Show the snapshot's series over :func:`time_window` of its sim time (nothing is sent
+        again while neither the time nor the series changed, e.g. paused)."""
         s = snap.series
-        if not s or len(s["t"]) < 2:
+        n = 0 if not s else len(s["t"])
+        if self._shown == (snap.t_s, n):
+            return
+        self._shown = (snap.t_s, n)
+        scales = _scales(snap.t_s)
+        for chart in self.charts:
+            chart.scales = scales
+        if n == 0:  # a new run (a reset) before its first sample: its window, empty
+            empty = np.zeros(0)
+            for chart in self.charts:
+                chart.data = (empty,) * len(chart.data)
             return
         t = s["t"]
         self.thrust.data = (t, *(s[f"thrust{i}"] for i in range(6)))

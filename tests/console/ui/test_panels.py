@@ -1,0 +1,32 @@
+"""The plots' time axis: exactly the last 30 s of sim time, after a reset from the new run's start
+(on a real viser server; the browser test reads the same range back from uPlot)."""
+
+import dataclasses
+
+import numpy as np
+
+from console.browser import free_port
+from console.session.series import SERIES_WINDOW_S
+from console.ui.panels import Plots, time_window
+
+
+def test_the_plots_show_the_last_window_of_sim_time_and_start_again_after_a_reset(snapshot):
+    import viser
+
+    assert time_window(40.0) == (40.0 - SERIES_WINDOW_S, 40.0) and SERIES_WINDOW_S == 30.0
+    server = viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False)
+    try:
+        plots = Plots(server.gui)
+        t = np.arange(100.0, 140.05, 0.1)
+        series = {k: np.zeros_like(t) for k in snapshot.series} | {"t": t}
+        plots.update(dataclasses.replace(snapshot, t_s=140.0, series=series))
+        for chart in plots.charts:
+            assert chart.scales["x"]["range"] == (110.0, 140.0) and chart.scales["x"]["time"] is False
+            assert "auto" not in chart.scales["x"]
+            assert np.array_equal(chart.data[0], t)
+        # a reset: the new run's window at its own time, empty until its first sample
+        plots.update(dataclasses.replace(snapshot, t_s=0.05, series={}))
+        for chart in plots.charts:
+            assert chart.scales["x"]["range"] == (0.05 - 30.0, 0.05) and all(len(d) == 0 for d in chart.data)
+    finally:
+        server.stop()
