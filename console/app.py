@@ -27,8 +27,12 @@ import numpy as np
 from console.access import Access, AccessError
 from console.session import DEFAULT_SPEED, SPEEDS, Session
 from console.session.replay import replay_fixed
+from console.ui.alerts import AlertHistory
 from console.ui.controls import TUNABLES, config_value, control_spec
+from console.ui.estop import STRIP_ORDER, EmergencyStop, add_sticky_style
+from console.ui.legend import legend_html
 from console.ui.panels import Plots, status_markdown, structures_markdown
+from console.ui.readouts import readouts_html
 from console.ui.scene import SceneView
 from console.ui.sonar import PALETTES, render_fan
 from core.config import ConfigError
@@ -38,6 +42,7 @@ __all__ = ["ConsoleApp"]
 logger = logging.getLogger(__name__)
 
 _PLOT_PERIOD_S = 0.5  # plots re-send their whole window: 2 Hz is plenty for a 30 s window
+_INFLATION_PERIOD_S = 1.0  # the inflated-cells layer follows the map and the depth at 1 Hz
 _TIMELINE_PERIOD_S = 0.25  # the seek slider follows the replay's time at 4 Hz
 _SLIDER_HANDS_OFF_S = 1.5  # ... but not while (or just after) the client moves it
 
@@ -60,18 +65,19 @@ class ClientPanel:
         self._play_speed = 1.0
         gui = client.gui
         s = app.session
-        self.role_md = gui.add_markdown(self._role_text(), order=10)
+        self.role_md = gui.add_markdown(self._role_text(), order=-36)
         if app.access.needs_passcode:
-            with gui.add_folder("Pilot", order=11):
+            with gui.add_folder("Pilot", order=-35):
                 self.passcode = gui.add_text("passcode", "", hint="the console's passcode unlocks the pilot role")
                 self.unlock = gui.add_button("Unlock pilot", icon=None)
                 self.unlock.on_click(lambda e: self._unlock())
-        self.estop = gui.add_button(
-            "EMERGENCY STOP", color="red", hint="hold the vehicle where it is, at once", order=12
+        self.stop = EmergencyStop(
+            gui,
+            on_stop=lambda: self._do(lambda r: s.commands.emergency_stop(True, role=r)),
+            on_release=lambda: self._do(lambda r: s.commands.emergency_stop(False, role=r)),
         )
-        self.estop.on_click(lambda e: self._do(lambda r: s.commands.emergency_stop(True, role=r)))
-        self.release = gui.add_button("Release stop", color="gray", order=13)
-        self.release.on_click(lambda e: self._do(lambda r: s.commands.emergency_stop(False, role=r)))
+        self.estop, self.release = self.stop.handles
+        self.stop.show(s.snapshot is not None and s.snapshot.emergency_stop)  # the publisher keeps it so
         current = next((k for k, v in SPEEDS.items() if v == s.speed), DEFAULT_SPEED)
         self.speed = gui.add_dropdown(
             "speed",
@@ -130,10 +136,17 @@ class ClientPanel:
             self.gain = gui.add_slider("display gain", 0.2, 5.0, 0.1, app.view["gain"])
             self.contrast = gui.add_slider("display contrast (gamma)", 0.3, 3.0, 0.05, app.view["contrast"])
             self.truth = gui.add_checkbox("true obstacles", app.scene.show_truth)
+            self.inflated = gui.add_checkbox(
+                "inflated occupancy",
+                app.scene.show_inflated,
+                hint="the planner's inflated cells at the vehicle's depth: where it keeps out of "
+                "(planner.inflation_m from the obstacles the map holds)",
+            )
             for name, h in (("palette", self.palette), ("gain", self.gain), ("contrast", self.contrast)):
                 h.on_update(lambda e, name=name, h=h: self._on_view(e, name, h.value))
             self.truth.on_update(lambda e: self._on_view(e, "truth", self.truth.value))
-            self.pilot_only += [self.palette, self.gain, self.contrast, self.truth]
+            self.inflated.on_update(lambda e: self._on_view(e, "inflated", self.inflated.value))
+            self.pilot_only += [self.palette, self.gain, self.contrast, self.truth, self.inflated]
         with gui.add_folder("Mission", order=41, expand_by_default=False):
             self.click_mode = gui.add_dropdown(
                 "click in 3D",
@@ -353,6 +366,8 @@ class ClientPanel:
             self.speed.value = speed
         if self.truth.value != self.app.scene.show_truth:
             self.truth.value = self.app.scene.show_truth
+        if self.inflated.value != self.app.scene.show_inflated:
+            self.inflated.value = self.app.scene.show_inflated
 
 
 GIL_SWITCH_INTERVAL_S = 0.001
@@ -390,12 +405,20 @@ class ConsoleApp:
         self.host, self.port = host, self.server.get_port()
         self.server.gui.configure_theme(control_width="large", show_share_button=False, dark_mode=True)
         gui = self.server.gui
+        # the top of the panel: the e-stop (each client's, kept in view) and the pilot's strip
+        # (its state and the readouts), then the status (console.ui.estop)
+        add_sticky_style(gui)
+        self.readouts = gui.add_html(readouts_html(None), order=STRIP_ORDER)
         self.status = gui.add_markdown("connecting to the session...", order=0)
+        with gui.add_folder("Alerts", order=0.5, expand_by_default=True):
+            self.alert_history = AlertHistory(gui)
         self.sonar = gui.add_image(
             np.zeros((64, 64, 3), np.uint8), label="sonar", format="jpeg", jpeg_quality=70, order=1
         )
         with gui.add_folder("Plots", order=2, expand_by_default=True):
             self.plots = Plots(gui)
+        with gui.add_folder("Legend", order=3, expand_by_default=True):
+            self.legend = gui.add_html(legend_html(session.scenario.floor_depth_m))
         sx, sy, _ = session.scenario.world_size_m
         self.server.initial_camera.position = (-0.55 * sx, -0.9 * sy, 0.6 * max(sx, sy))
         self.server.initial_camera.look_at = (0.0, 0.0, -session.scenario.floor_depth_m / 2)
@@ -441,6 +464,8 @@ class ConsoleApp:
     def set_view(self, name: str, value) -> None:
         if name == "truth":
             self.scene.set_truth_visible(bool(value))
+        elif name == "inflated":
+            self.scene.set_inflation_visible(bool(value))
         else:
             self.view[name] = value
         self._view_version += 1
@@ -466,7 +491,7 @@ class ConsoleApp:
 
     def _publish_loop(self) -> None:
         seq = 0
-        last_plot = -math.inf
+        last_plot = last_inflation = -math.inf
         last_frame = None
         alert_cursor = 0
         config_version = -1
@@ -490,7 +515,10 @@ class ConsoleApp:
                     last_frame = None
                     for p in self.panels():
                         p.heading.value = self.session.scenario.start_yaw_deg
+                    self.legend.content = legend_html(self.session.scenario.floor_depth_m)
+                    last_inflation = -math.inf
                 self.status.content = status_markdown(snap)
+                self.readouts.content = readouts_html(snap)
                 if snap.fan_image is not None and (
                     snap.fan_image is not last_frame or self._view_version != view_version
                 ):
@@ -507,8 +535,14 @@ class ConsoleApp:
                 if t0 - last_plot >= _PLOT_PERIOD_S:
                     last_plot = t0
                     self.plots.update(snap)
+                if t0 - last_inflation >= _INFLATION_PERIOD_S:
+                    last_inflation = t0
+                    self.scene.show_inflation(snap.inflated)
                 alerts, alert_cursor = self.session.alerts_since(alert_cursor)
+                self.alert_history.add(alerts)
                 panels = self.panels()
+                for p in panels:  # each client's buttons say the state (nothing is sent unless it changed)
+                    p.stop.show(snap.emergency_stop)
                 for a in alerts[-5:]:
                     color = {"error": "red", "warning": "yellow"}.get(a.level, "blue")
                     for p in panels:

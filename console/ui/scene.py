@@ -1,7 +1,9 @@
 """The 3D scene: the world (true obstacles can be hidden), the ROV with its sonar fan at the
 current tilt, the cloud coloured by depth (float32, drawn chunk by chunk), the planned B-spline,
-the A* guides, the MPC's predicted horizon, the travelled path, the mission's waypoints and the
-last structure measurement (fitted cylinders).
+the A* guides, the MPC's predicted horizon, the travelled path, the mission's waypoints, the
+last structure measurement (fitted cylinders) and the planner's inflated cells at the vehicle's
+depth (a layer that can be hidden). Every colour is one of :data:`COLOURS`, listed by
+:data:`LEGEND` for the legend.
 
 World frame W is z up (docs/architecture.md), so the scene's up direction is +z. Everything here is
 broadcast (``server.scene``): every client sees the same scene, and a client joining later gets
@@ -18,7 +20,41 @@ from console.chunks import ChunkBook
 from console.session import Snapshot
 from core.geometry import quat_from_euler
 
-__all__ = ["SceneView", "depth_colors"]
+__all__ = ["COLOURS", "DEPTH_STOPS", "LEGEND", "SceneView", "depth_colors"]
+
+COLOURS: dict[str, tuple[int, int, int]] = {
+    "path": (250, 250, 250),
+    "plan": (40, 220, 90),
+    "guides": (200, 80, 220),
+    "mpc": (255, 60, 200),
+    "mission": (30, 140, 255),
+    "reached": (120, 120, 120),
+    "inflated": (255, 220, 0),
+    "fan": (255, 90, 60),
+    "rov": (250, 190, 40),
+    "structures": (255, 140, 0),
+    "obstacles": (150, 150, 160),
+    "outline": (70, 110, 150),
+    "floor": (205, 200, 185),
+}
+"""The scene's colours by what they draw (RGB); the legend (:mod:`console.ui.legend`) reads them."""
+
+LEGEND: tuple[tuple[str, str, str], ...] = (  # key, what it draws, how (line, dots, solid)
+    ("path", "travelled path", "line"),
+    ("plan", "planned trajectory (B-spline)", "line"),
+    ("guides", "A* guide paths of the last plan", "line"),
+    ("mpc", "MPC predicted horizon", "line"),
+    ("mission", "mission legs and waypoints to go", "line"),
+    ("reached", "waypoints reached", "dot"),
+    ("inflated", "planner's inflated cells at the vehicle's depth (View: inflated occupancy)", "dot"),
+    ("fan", "sonar beam volume", "line"),
+    ("rov", "ROV hull", "solid"),
+    ("structures", "fitted piers (Measure piers)", "solid"),
+    ("obstacles", "true obstacles (simulation)", "solid"),
+    ("outline", "world box: floor and surface", "line"),
+    ("floor", "floor grid (1 m cells, 5 m sections)", "solid"),
+)
+"""What the legend lists, in this order."""
 
 _TURBO_STOPS = np.array(
     [  # a blue -> cyan -> green -> yellow -> red ramp, for depth
@@ -31,6 +67,8 @@ _TURBO_STOPS = np.array(
     ],
     dtype=float,
 )
+DEPTH_STOPS = _TURBO_STOPS
+"""(6, 3) RGB stops of the cloud's depth colours, from the surface (first) to the floor (last)."""
 
 
 def depth_colors(z_m: np.ndarray, *, floor_depth_m: float) -> np.ndarray:
@@ -88,8 +126,11 @@ class SceneView:
         self.points_drawn = 0
         # node name -> handle, by group, so that a group can be removed as a whole
         self._groups: dict[str, dict[str, object]] = {
-            g: {} for g in ("world", "obstacles", "rov", "plan", "guides", "path", "mission", "structures")
+            g: {} for g in ("world", "obstacles", "rov", "plan", "guides", "path", "mission", "structures", "inflated")
         }
+        self.show_inflated = True
+        self._inflated_drawn: np.ndarray | None = None  # the cells the layer shows (None: not drawn)
+        self._inflated_wanted = None  # the last layer given (drawn when shown)
         self.scene.set_up_direction("+z")
 
     def _put(self, group: str, handle):
@@ -128,6 +169,7 @@ class SceneView:
         self._chunk_generation, self._chunk_cursor = -1, 0
         self._trajectory_id = self._mission_version = None
         self._path_pieces, self._path_done = [], 0
+        self._inflated_drawn = self._inflated_wanted = None
         sx, sy, _ = scenario.world_size_m
         floor = -scenario.floor_depth_m
         self._floor_depth_m = scenario.floor_depth_m
@@ -141,7 +183,7 @@ class SceneView:
                 position=(0.0, 0.0, floor),
                 cell_size=1.0,
                 section_size=5.0,
-                plane_color=(205, 200, 185),
+                plane_color=COLOURS["floor"],
                 plane_opacity=0.35,
             ),
         )
@@ -164,7 +206,11 @@ class SceneView:
         self._put(
             "world",
             sc.add_line_segments(
-                "/world/outline", np.concatenate(segs), colors=(70, 110, 150), thickness=2.0, thickness_units="screen"
+                "/world/outline",
+                np.concatenate(segs),
+                colors=COLOURS["outline"],
+                thickness=2.0,
+                thickness_units="screen",
             ),
         )
         for i, o in enumerate(scenario.obstacles):
@@ -175,7 +221,7 @@ class SceneView:
                     "obstacles",
                     sc.add_box(
                         name,
-                        color=(150, 150, 160),
+                        color=COLOURS["obstacles"],
                         dimensions=tuple(o.size_m),
                         position=tuple(o.center_m),
                         wxyz=tuple(q),
@@ -187,7 +233,7 @@ class SceneView:
                 self._put(
                     "obstacles",
                     sc.add_mesh_simple(
-                        name, v, f, color=(150, 150, 160), position=tuple(o.center_m), wxyz=tuple(q), opacity=0.55
+                        name, v, f, color=COLOURS["obstacles"], position=tuple(o.center_m), wxyz=tuple(q), opacity=0.55
                     ),
                 )
             else:  # a mesh obstacle: its footprint as a marker (the sonar sees the real one)
@@ -195,20 +241,20 @@ class SceneView:
                 v, f = _cylinder_mesh(r, 0.2)
                 self._put(
                     "obstacles",
-                    sc.add_mesh_simple(name, v, f, color=(150, 150, 160), position=tuple(o.center_m), opacity=0.3),
+                    sc.add_mesh_simple(name, v, f, color=COLOURS["obstacles"], position=tuple(o.center_m), opacity=0.3),
                 )
         self.set_truth_visible(self.show_truth)
         r = config.rov
         self._rov = self._put("rov", sc.add_frame("/rov", show_axes=True, axes_length=0.5, axes_radius=0.02))
         self._put(
             "rov",
-            sc.add_box("/rov/hull", color=(250, 190, 40), dimensions=(r.length_m, r.width_m, r.height_m), opacity=0.9),
+            sc.add_box("/rov/hull", color=COLOURS["rov"], dimensions=(r.length_m, r.width_m, r.height_m), opacity=0.9),
         )
         self._sonar = self._put("rov", sc.add_frame("/sonar", show_axes=False))
         self._put(
             "rov",
             sc.add_line_segments(
-                "/sonar/fan", self._fan_segments(config), colors=(255, 90, 60), thickness=1.5, thickness_units="screen"
+                "/sonar/fan", self._fan_segments(config), colors=COLOURS["fan"], thickness=1.5, thickness_units="screen"
             ),
         )
 
@@ -242,7 +288,12 @@ class SceneView:
             self._put(
                 "structures",
                 self.scene.add_mesh_simple(
-                    f"/structures/{i}", v, f, color=(255, 140, 0), opacity=0.45, position=(x, y, 0.5 * (z0 + z1))
+                    f"/structures/{i}",
+                    v,
+                    f,
+                    color=COLOURS["structures"],
+                    opacity=0.45,
+                    position=(x, y, 0.5 * (z0 + z1)),
                 ),
             )
             self._put(
@@ -251,6 +302,49 @@ class SceneView:
                     f"/structures/{i}/label", f"{st['diameter_m']:.2f} m", position=(0.0, 0.0, 0.5 * height + 0.3)
                 ),
             )
+
+    def show_inflation(self, layer) -> bool:
+        """The planner's inflated cells at the vehicle's depth (a
+        :class:`console.session.snapshot.InflatedLayer`, or None), as small squares one cell
+        apart: what the planner keeps out of, which a change of ``planner.inflation_m`` visibly
+        grows or shrinks. Sent only while the layer is shown and when its cells changed; returns
+        True when it sent them."""
+        self._inflated_wanted = layer
+        if not self.show_inflated or layer is None:
+            return False
+        points = np.asarray(layer.points_m, dtype=np.float32).reshape(-1, 3)
+        drawn = self._inflated_drawn
+        if drawn is not None and drawn.shape == points.shape and np.array_equal(drawn, points):
+            return False
+        self._put(
+            "inflated",
+            self.scene.add_point_cloud(
+                "/planner/inflated",
+                points if len(points) else np.zeros((1, 3), np.float32),
+                colors=COLOURS["inflated"],
+                point_size=0.5 * float(layer.cell_m),
+                precision="float32",
+                point_shape="square",
+                point_shading="flat",
+                visible=bool(len(points)),
+            ),
+        )
+        self._inflated_drawn = points
+        return True
+
+    def set_inflation_visible(self, visible: bool) -> None:
+        """Show or hide the inflated-cells layer (shown, it is brought up to date at once)."""
+        self.show_inflated = bool(visible)
+        if not self.show_inflated:
+            self._clear("inflated")
+            self._inflated_drawn = None
+        else:
+            self.show_inflation(self._inflated_wanted)
+
+    @property
+    def inflated_cells(self) -> np.ndarray | None:
+        """The cells the inflated layer shows now ((N, 3) float32), or None when it is not drawn."""
+        return None if self._inflated_drawn is None else self._inflated_drawn.copy()
 
     def set_truth_visible(self, visible: bool) -> None:
         self.show_truth = bool(visible)
@@ -276,16 +370,20 @@ class SceneView:
                 self._put(
                     "plan",
                     sc.add_spline_catmull_rom(
-                        "/plan/bspline", snap.trajectory_m, color=(40, 220, 90), thickness=3.0, thickness_units="screen"
+                        "/plan/bspline",
+                        snap.trajectory_m,
+                        color=COLOURS["plan"],
+                        thickness=3.0,
+                        thickness_units="screen",
                     ),
                 )
             self._clear("guides")
             for i, g in enumerate(snap.guides_m[:8]):
                 if len(g) >= 2:
-                    self._put_polyline("guides", f"/plan/guide{i}", g, (200, 80, 220), 2.0)
+                    self._put_polyline("guides", f"/plan/guide{i}", g, COLOURS["guides"], 2.0)
         if snap.prediction_m is not None and len(snap.prediction_m) >= 2:
             shown = snap.prediction_m[::4] if len(snap.prediction_m) > 30 else snap.prediction_m
-            self._put_polyline("plan", "/plan/mpc", shown, (255, 60, 200), 4.0)
+            self._put_polyline("plan", "/plan/mpc", shown, COLOURS["mpc"], 4.0)
         self._update_path(snap.path_m)
         if snap.mission_version != self._mission_version or getattr(self, "_wp_index", None) != snap.waypoint_index:
             self._mission_version = snap.mission_version
@@ -332,11 +430,11 @@ class SceneView:
         piece = 50
         while self._path_done + piece < n:
             a = self._path_done
-            self._put_polyline("path", f"/path/p{a}", path[a : a + piece + 1], (250, 250, 250), 2.0)
+            self._put_polyline("path", f"/path/p{a}", path[a : a + piece + 1], COLOURS["path"], 2.0)
             self._path_done += piece
         tail = path[self._path_done :]
         if len(tail) >= 2:
-            self._put_polyline("path", "/path/tail", tail, (250, 250, 250), 2.0)
+            self._put_polyline("path", "/path/tail", tail, COLOURS["path"], 2.0)
 
     def _draw_mission(self, waypoints: np.ndarray, index: int) -> None:
         self._clear("mission")
@@ -347,7 +445,7 @@ class SceneView:
                 self.scene.add_icosphere(
                     f"/mission/wp{i}",
                     radius=0.2,
-                    color=(120, 120, 120) if done else (30, 140, 255),
+                    color=COLOURS["reached"] if done else COLOURS["mission"],
                     position=tuple(float(v) for v in w),
                 ),
             )
@@ -358,4 +456,4 @@ class SceneView:
                 ),
             )
         if len(waypoints) >= 2:
-            self._put_polyline("mission", "/mission/legs", waypoints, (30, 140, 255), 1.0)
+            self._put_polyline("mission", "/mission/legs", waypoints, COLOURS["mission"], 1.0)
