@@ -41,8 +41,12 @@ from console.gateway import Gateway, check_transport
 from console.session import DEFAULT_SPEED, SPEEDS, Session
 from console.session.pacing import speed_of_choice
 from console.session.replay import replay_fixed
+from console.ui.alerts import AlertHistory
 from console.ui.controls import TUNABLES, config_value, control_spec
+from console.ui.estop import STRIP_ORDER, EmergencyStop, add_sticky_style
+from console.ui.legend import legend_html
 from console.ui.panels import Plots, status_markdown, structures_markdown
+from console.ui.readouts import readouts_html
 from console.ui.scene import SceneView
 from console.ui.sonar import PALETTES, render_fan
 from console.workspace import WorkspaceFileExists
@@ -53,6 +57,7 @@ __all__ = ["VIEW_RANGES", "ConsoleApp", "check_view_setting"]
 logger = logging.getLogger(__name__)
 
 _PLOT_PERIOD_S = 0.5  # plots re-send their whole window: 2 Hz is plenty for a 30 s window
+_INFLATION_PERIOD_S = 1.0  # the inflated-cells layer follows the map and the depth at 1 Hz
 _TIMELINE_PERIOD_S = 0.25  # the seek slider follows the replay's time at 4 Hz
 _SLIDER_HANDS_OFF_S = 1.5  # ... but not while (or just after) the client moves it
 TUNABLES_PATHS = tuple(t.path for t in TUNABLES)
@@ -63,7 +68,7 @@ VIEW_RANGES: dict[str, tuple[float, float]] = {"gain": (0.2, 5.0), "contrast": (
 
 
 def check_view_setting(name: object, value: object):
-    """``value`` for the display setting ``name`` (palette, gain, contrast, truth), or ValueError
+    """``value`` for the display setting ``name`` (palette, gain, contrast, truth, inflated), or ValueError
     naming it: a palette of :data:`console.ui.sonar.PALETTES`, a gain and a contrast as finite
     numbers in :data:`VIEW_RANGES`, the true obstacles' toggle as true or false."""
     if name == "palette":
@@ -77,11 +82,12 @@ def check_view_setting(name: object, value: object):
         if not lo <= value <= hi:
             raise ValueError(f"display {name}: must be in {lo} .. {hi}, got {value}")
         return float(value)
-    if name == "truth":
+    if name in ("truth", "inflated"):
         if not isinstance(value, bool):
-            raise ValueError(f"true obstacles: must be true or false, got {value!r}")
+            label = "true obstacles" if name == "truth" else "inflated occupancy"
+            raise ValueError(f"{label}: must be true or false, got {value!r}")
         return value
-    raise ValueError(f"view: unknown setting {name!r} (known: palette, gain, contrast, truth)")
+    raise ValueError(f"view: unknown setting {name!r} (known: palette, gain, contrast, truth, inflated)")
 
 
 class ClientGone(Exception):
@@ -113,20 +119,21 @@ class ClientPanel:
         self._play_speed = 1.0
         gui = client.gui
         s = app.session
-        self.role_md = gui.add_markdown(self._role_text(), order=10)
+        self.role_md = gui.add_markdown(self._role_text(), order=-36)
         self.address = peer_address(app.server, client.client_id)
         if app.access.needs_passcode:
-            with gui.add_folder("Pilot", order=11):
+            with gui.add_folder("Pilot", order=-35):
                 self.passcode = gui.add_text("passcode", "", hint="the console's passcode unlocks the pilot role")
                 self.passcode_mask = gui.add_html(_masked_input_style(self.passcode))
                 self.unlock = gui.add_button("Unlock pilot", icon=None)
                 self.unlock.on_click(lambda e: self._unlock())
-        self.estop = gui.add_button(
-            "EMERGENCY STOP", color="red", hint="hold the vehicle where it is, at once", order=12
+        self.stop = EmergencyStop(
+            gui,
+            on_stop=lambda: self._do(lambda r: s.commands.emergency_stop(True, role=r)),
+            on_release=lambda: self._do(lambda r: s.commands.emergency_stop(False, role=r)),
         )
-        self.estop.on_click(lambda e: self._do(lambda r: s.commands.emergency_stop(True, role=r)))
-        self.release = gui.add_button("Release stop", color="gray", order=13)
-        self.release.on_click(lambda e: self._do(lambda r: s.commands.emergency_stop(False, role=r)))
+        self.estop, self.release = self.stop.handles
+        self.stop.show(s.snapshot is not None and s.snapshot.emergency_stop)  # the publisher keeps it so
         current = next((k for k, v in SPEEDS.items() if v == s.speed), DEFAULT_SPEED)
         self.speed = gui.add_dropdown(
             "speed",
@@ -200,10 +207,17 @@ class ClientPanel:
                 "display contrast (gamma)", *VIEW_RANGES["contrast"], 0.05, app.view["contrast"]
             )
             self.truth = gui.add_checkbox("true obstacles", app.scene.show_truth)
+            self.inflated = gui.add_checkbox(
+                "inflated occupancy",
+                app.scene.show_inflated,
+                hint="the planner's inflated cells at the vehicle's depth: where it keeps out of "
+                "(planner.inflation_m from the obstacles the map holds)",
+            )
             for name, h in (("palette", self.palette), ("gain", self.gain), ("contrast", self.contrast)):
                 h.on_update(lambda e, name=name, h=h: self._on_view(e, name, h.value))
             self.truth.on_update(lambda e: self._on_view(e, "truth", self.truth.value))
-            self.pilot_only += [self.palette, self.gain, self.contrast, self.truth]
+            self.inflated.on_update(lambda e: self._on_view(e, "inflated", self.inflated.value))
+            self.pilot_only += [self.palette, self.gain, self.contrast, self.truth, self.inflated]
         with gui.add_folder("Mission", order=41, expand_by_default=False):
             self.click_mode = gui.add_dropdown(
                 "click in 3D",
@@ -464,6 +478,8 @@ class ClientPanel:
             self.speed.value = speed
         if self.truth.value != truth:
             self.truth.value = truth
+        if self.inflated.value != self.app.scene.show_inflated:
+            self.inflated.value = self.app.scene.show_inflated
 
 
 def _is_ray(v) -> bool:
@@ -479,6 +495,7 @@ class _Published:
     """What the publisher has drawn so far (each view's cursor or version)."""
 
     last_plot: float = -math.inf
+    last_inflation: float = -math.inf
     last_frame: object = None
     sonar_view_version: int = -1
     sonar_generation: int = -1
@@ -569,13 +586,21 @@ class ConsoleApp:
         self.server._websock_server.register_handler(viser_messages.ShareUrlRequest, self._refuse_share)
         self.server.gui.configure_theme(control_width="large", show_share_button=False, dark_mode=True)
         gui = self.server.gui
+        # the top of the panel: the e-stop (each client's, kept in view) and the pilot's strip
+        # (its state and the readouts), then the status (console.ui.estop)
+        add_sticky_style(gui)
+        self.readouts = gui.add_html(readouts_html(None), order=STRIP_ORDER)
         self.status = gui.add_markdown("connecting to the session...", order=0)
         self.view_errors = gui.add_markdown("", order=0.5, visible=False)  # a view that fails says so here
+        with gui.add_folder("Alerts", order=0.5, expand_by_default=True):
+            self.alert_history = AlertHistory(gui)
         self.sonar = gui.add_image(
             np.zeros((64, 64, 3), np.uint8), label="sonar", format="jpeg", jpeg_quality=70, order=1
         )
         with gui.add_folder("Plots", order=2, expand_by_default=True):
             self.plots = Plots(gui)
+        with gui.add_folder("Legend", order=3, expand_by_default=True):
+            self.legend = gui.add_html(legend_html(session.scenario.floor_depth_m))
         sx, sy, _ = session.scenario.world_size_m
         self.server.initial_camera.position = (-0.55 * sx, -0.9 * sy, 0.6 * max(sx, sy))
         self.server.initial_camera.look_at = (0.0, 0.0, -session.scenario.floor_depth_m / 2)
@@ -598,9 +623,11 @@ class ConsoleApp:
         self._panels_version = 0  # counts the panels stored: a new one is synced with the others
         self.views: list[tuple[str, Callable]] = [
             ("status", self._show_status),
+            ("readouts", self._show_readouts),
             ("sonar", self._show_sonar),
             ("scene", self._show_scene),
             ("plots", self._show_plots),
+            ("inflation", self._show_inflation),
             ("alerts", self._show_alerts),
             ("timeline", self._show_timeline),
             ("structures", self._show_structures),
@@ -669,6 +696,8 @@ class ConsoleApp:
         value = check_view_setting(name, value)
         if name == "truth":
             self.scene.set_truth_visible(value)
+        elif name == "inflated":
+            self.scene.set_inflation_visible(value)
         else:
             self.view[name] = value
         self._view_version += 1
@@ -746,6 +775,13 @@ class ConsoleApp:
     def _show_status(self, snap, now_s: float) -> None:
         self.status.content = status_markdown(snap)
 
+    def _show_readouts(self, snap, now_s: float) -> None:
+        """The pilot's strip (depth, heading, speed, altitude) and each client's stop buttons,
+        which say the stop's state (nothing is sent unless it changed)."""
+        self.readouts.content = readouts_html(snap)
+        for p in self.panels():
+            p.stop.show(snap.emergency_stop)
+
     def _show_sonar(self, snap, now_s: float) -> None:
         pub = self._published
         if snap.scenario_generation != pub.sonar_generation:
@@ -768,6 +804,8 @@ class ConsoleApp:
         if snap.scenario_generation != pub.scene_generation:
             pub.scene_generation = snap.scenario_generation
             self.scene.build_world(self.session.scenario, snap.config)
+            self.legend.content = legend_html(self.session.scenario.floor_depth_m)
+            pub.last_inflation = -math.inf
         self.points_sent += self.scene.update(snap, self.session.chunks)
 
     def _show_plots(self, snap, now_s: float) -> None:
@@ -775,10 +813,16 @@ class ConsoleApp:
             self._published.last_plot = now_s
             self.plots.update(snap)
 
+    def _show_inflation(self, snap, now_s: float) -> None:
+        if now_s - self._published.last_inflation >= _INFLATION_PERIOD_S:
+            self._published.last_inflation = now_s
+            self.scene.show_inflation(snap.inflated)
+
     def _show_alerts(self, snap, now_s: float) -> None:
         alerts, self._published.alert_cursor = self.session.alerts_since(self._published.alert_cursor)
         if not alerts:
             return
+        self.alert_history.add(alerts)
         panels = self.panels()
         for a in alerts[-5:]:
             color = {"error": "red", "warning": "yellow"}.get(a.level, "blue")

@@ -22,7 +22,9 @@ __all__ = [
     "AutonomyView",
     "autonomy_view",
     "current_mission",
+    "floor_below",
     "follow_or_hold",
+    "inflated_layer",
     "perception_map",
     "recording_snapshot",
     "resume_from_snapshot",
@@ -54,12 +56,18 @@ def set_mission(autonomy: Autonomy, mission: Mission) -> None:
     autonomy.set_mission(mission)
 
 
-def follow_or_hold(autonomy: Autonomy, waypoints_m: np.ndarray, start_m: Any) -> None:
+def follow_or_hold(autonomy: Autonomy, waypoints_m: np.ndarray, start_m: Any, *, keep_progress: bool = False) -> None:
     """The pilot's mission: follow ``waypoints_m``, or with none hold station where the vehicle
-    is (at ``start_m`` before it has a pose), facing where it faces."""
+    is (at ``start_m`` before it has a pose), facing where it faces. ``keep_progress``: the
+    waypoints are an edit of the mission in force, flown from the waypoint it had come to (the
+    ones before stay reached; a mission held at a station has none reached)."""
     t = autonomy.mission.t_s
     if len(waypoints_m):
-        set_mission(autonomy, Mission(t, waypoints_m=waypoints_m, hold_yaw_rad=autonomy.mission.hold_yaw_rad))
+        reached = min(autonomy.mission_progress, len(waypoints_m)) if keep_progress else 0
+        set_mission(
+            autonomy,
+            Mission(t, waypoints_m=waypoints_m, hold_yaw_rad=autonomy.mission.hold_yaw_rad, reached=reached),
+        )
     else:
         s = autonomy.state
         here = np.array(start_m, dtype=float) if s is None else s[0:3].copy()
@@ -76,9 +84,28 @@ def turn_in_place(autonomy: Autonomy, yaw_rad: float) -> bool:
 
 
 def current_mission(autonomy: Autonomy, t_s: float) -> Mission:
-    """The mission ``autonomy`` has at vehicle time ``t_s``, as the message a recording holds."""
+    """The mission ``autonomy`` has at vehicle time ``t_s``, with its progress, as the message a
+    recording holds."""
     m = autonomy.mission
-    return Mission(t_s, waypoints_m=m.waypoints_m, hold_m=m.hold_m, hold_yaw_rad=m.hold_yaw_rad)
+    return Mission(
+        t_s, waypoints_m=m.waypoints_m, hold_m=m.hold_m, hold_yaw_rad=m.hold_yaw_rad, reached=autonomy.mission_progress
+    )
+
+
+def floor_below(autonomy: Autonomy, position_m: Any, *, radius_m: float) -> float | None:
+    """The height [m] in W of what the map has seen below ``position_m`` (the median height of
+    the highest mapped cell under the point, over the planner's grid columns within ``radius_m``
+    of it: :meth:`core.planning.occupancy.Occupancy.surface_below`), or None when it has seen
+    nothing there."""
+    return autonomy.planner.occupancy.surface_below(position_m, radius_m=radius_m)
+
+
+def inflated_layer(autonomy: Autonomy, z_m: float) -> tuple[np.ndarray, float, float]:
+    """The planner's inflated cells in the layer of cells at height ``z_m`` [m]: their centres
+    ((N, 3) float32), the cell edge [m] and the inflation [m] the planner made them with
+    (``planner.inflation_m`` once the planner has applied it): where it keeps out of at that depth."""
+    occupancy = autonomy.planner.occupancy
+    return occupancy.inflated_layer(z_m).astype(np.float32), occupancy.resolution_m, occupancy.inflation_m
 
 
 def recording_snapshot(autonomy: Autonomy, t_s: float) -> StartSnapshot:

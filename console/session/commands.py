@@ -92,9 +92,12 @@ class ApplyOverrides(Command):
 
 @dataclass(frozen=True)
 class SetMission(Command):
-    """Waypoints (K, 3) [m] in W; none: hold where the vehicle is."""
+    """Waypoints (K, 3) [m] in W; none: hold where the vehicle is. ``keep_progress``: an edit of
+    the mission in force (a waypoint added or moved): the waypoints it had reached stay reached
+    and its current target stays current; else a new mission, from the first waypoint."""
 
     waypoints_m: np.ndarray
+    keep_progress: bool = False
 
 
 @dataclass(frozen=True)
@@ -384,20 +387,27 @@ class Commands:
             ) from None
         return target
 
-    def set_waypoints(self, waypoints_m: Any, *, role: str) -> None:
-        """Replace the mission (K, 3) [m] in W; an empty list holds where the vehicle is."""
+    def set_waypoints(self, waypoints_m: Any, *, role: str, keep_progress: bool = False) -> None:
+        """Replace the mission (K, 3) [m] in W, flown from its first waypoint; an empty list holds
+        where the vehicle is. ``keep_progress``: the list is an edit of the mission in force (what
+        :meth:`add_waypoint` and :meth:`move_waypoint` give), which keeps its progress."""
         require_pilot(role, "mission")
         refuse_in_replay(self._replay is not None, "mission")
         wps = check_waypoints(waypoints_m, self._settings.scenario)
         self._settings.waypoints_m = wps
         self._settings.mission_version += 1
-        self._queue.put(SetMission(wps))
+        self._queue.put(SetMission(wps, keep_progress=bool(keep_progress)))
 
     def add_waypoint(self, point_m: Any, *, role: str) -> None:
+        """Add a waypoint [m] in W after the last one; the mission keeps its progress (the
+        waypoints reached stay reached, the current target stays current; a mission that was
+        complete goes on to the new waypoint)."""
         wps = self._settings.waypoints_m
-        self.set_waypoints(np.vstack([wps, _points_m("mission", [point_m])]), role=role)
+        self.set_waypoints(np.vstack([wps, _points_m("mission", [point_m])]), role=role, keep_progress=len(wps) > 0)
 
     def move_waypoint(self, index: int, point_m: Any, *, role: str) -> None:
+        """Move waypoint ``index`` to ``point_m`` [m] in W; the mission keeps its progress (a
+        reached waypoint stays reached; the current target, moved, is still the target)."""
         wps = self._settings.waypoints_m
         if not _is_integer(index):
             raise ValueError(f"mission: a waypoint's index must be an integer, got {index!r}")
@@ -405,7 +415,7 @@ class Commands:
             raise ValueError(f"mission: no waypoint {index} (the mission has {len(wps)})")
         wps = wps.copy()
         wps[int(index)] = _points_m("mission", [point_m])[0]
-        self.set_waypoints(wps, role=role)
+        self.set_waypoints(wps, role=role, keep_progress=True)
 
     def set_hold_heading(self, heading_deg: float, *, role: str) -> None:
         """Turn in place to ``heading_deg`` (yaw in W, degrees, counter-clockwise from +x) while
