@@ -363,12 +363,12 @@ def test_adding_or_moving_a_waypoint_keeps_the_missions_progress(session, tmp_pa
     session.publish()
     assert session.snapshot.waypoint_index == 1  # the scene draws waypoint 0 as reached
     # a recording started now begins with the mission and its progress (a replay flies on from there)
-    c.start_recording(tmp_path / "mid.mcap", role="pilot")
+    path = c.start_recording("mid.mcap", role="pilot")
     session.apply_commands()
     session.tick()
     c.stop_recording(role="pilot")
     session.apply_commands()
-    recorded = [r.value for r in read_recording(tmp_path / "mid.mcap") if r.topic == "/mission"]
+    recorded = [r.value for r in read_recording(path) if r.topic == "/mission"]
     assert [m.reached for m in recorded] == [1]
     c.set_waypoints(session.waypoints_m, role="pilot")  # the same list as a new mission: from the first
     session.apply_commands()
