@@ -13,6 +13,30 @@ from hypothesis import settings
 
 from core.types import SonarFrame
 
+
+@pytest.fixture(autouse=True)
+def _restore_logging():
+    """A test that runs a command (``console.cli.main``) sets the root logger up for it, with a
+    handler on the stderr that test captured: put the handlers and levels back afterwards, so no
+    later test logs into a closed stream."""
+    import logging
+
+    root = logging.getLogger()
+    handlers, level = list(root.handlers), root.level
+    noisy = {name: logging.getLogger(name).level for name in ("websockets", "asyncio", "matplotlib", "PIL")}
+    yield
+    for handler in list(root.handlers):
+        if handler not in handlers:
+            root.removeHandler(handler)
+            handler.close()
+    for handler in handlers:
+        if handler not in root.handlers:
+            root.addHandler(handler)
+    root.setLevel(level)
+    for name, lvl in noisy.items():
+        logging.getLogger(name).setLevel(lvl)
+
+
 settings.register_profile("tiltscan", deadline=None)
 settings.load_profile("tiltscan")
 
