@@ -190,7 +190,7 @@ class ClientPanel:
             )
             self.clear = gui.add_button("Clear waypoints (hold here)")
             self.clear.on_click(lambda e: self._do(lambda r: s.commands.set_waypoints([], role=r)))
-            start_heading = s.scenario.start_yaw_deg
+            start_heading = float(s.scenario.start_yaw_deg)  # a float control: it takes 45.5 as well as 45
             self.heading = gui.add_number(
                 "hold heading [deg]",
                 start_heading,
@@ -608,14 +608,18 @@ class ConsoleApp:
                 continue
             seq = snap.seq
             t0 = time.perf_counter()
-            self.publish(snap, t0)
+            try:
+                self.publish(snap, t0)
+            except Exception:  # publish() bounds each view; this is a bug in the bounds themselves
+                logger.exception("the publisher failed; it goes on with the next snapshot")
             self.pushes += 1
             self.push_ms.append(1e3 * (time.perf_counter() - t0))
 
     def publish(self, snap, now_s: float) -> None:
         """Draw every view from ``snap`` (``now_s``: ``time.perf_counter``), each behind its own
         error boundary: a view that raises shows its error (the shared ``view_errors`` line, a
-        notification to each client once, the log once) and the others go on."""
+        notification to each client when it starts failing, the log once per kind of error) and
+        the others go on; once it draws again, its line goes."""
         changed = False
         for name, draw in self.views:
             try:
@@ -624,18 +628,24 @@ class ConsoleApp:
                 msg = f"{type(exc).__name__}: {exc}"
                 if self.failing.get(name) == msg:
                     continue
+                newly = name not in self.failing
                 self.failing[name] = msg
                 changed = True
                 if f"{name}: {msg}" not in self.errors:
                     self.errors.append(f"{name}: {msg}")
                     logger.exception("the %s view failed (the others go on; shown once)", name)
+                if not newly:  # still failing, another way: the error line says so, no new notification
+                    continue
                 for p in self.panels():
-                    p.client.add_notification(
-                        f"The {name} view failed",
-                        f"{msg} (the other views keep updating)",
-                        auto_close_seconds=10.0,
-                        color="red",
-                    )
+                    try:
+                        p.client.add_notification(
+                            f"The {name} view failed",
+                            f"{msg} (the other views keep updating)",
+                            auto_close_seconds=10.0,
+                            color="red",
+                        )
+                    except Exception:  # a client leaving meanwhile: the others are still told
+                        logger.debug("could not tell client %s", p.client.client_id, exc_info=True)
             else:
                 if self.failing.pop(name, None) is not None:
                     changed = True
@@ -714,7 +724,7 @@ class ConsoleApp:
         if snap.scenario_generation != pub.sync_generation:
             pub.sync_generation = snap.scenario_generation
             for p in panels:
-                p.heading.value = self.session.scenario.start_yaw_deg
+                p.heading.value = float(self.session.scenario.start_yaw_deg)
         if (snap.recording is not None) != pub.recording:
             pub.recording = snap.recording is not None
             for p in panels:

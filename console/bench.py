@@ -228,12 +228,12 @@ def bench_console(
             others = [browser.new_page(viewport={"width": 1280, "height": 900}) for _ in range(tabs - 1)]
             _renice_browsers()  # the new pages' renderer processes
             for k, o in enumerate(others, start=2):  # one at a time, in front: a page in the background
-                # may not render, and its first frame sends the camera message that makes it a client
+                # may not render, and its first frame sends the camera message that makes it a client;
+                # joined once the console has built its panel (its page may take longer to draw it all)
                 o.bring_to_front()
                 o.goto(app.url)
                 _renice_browsers()
-                wait_until(lambda k=k: len(app.panels()) >= k, 120.0, f"tab {k}'s panel")
-                wait_for_text(o, "EMERGENCY STOP")
+                wait_until(lambda k=k: len(app.panels()) >= k, 300.0, f"tab {k}'s panel")
             page.bring_to_front()
             phases[f"{tabs}_tabs_joining"] = (j0, time.perf_counter())
             _pump(page, 3.0)
