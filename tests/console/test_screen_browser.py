@@ -22,12 +22,14 @@ from console.ui.scene import LEGEND
 from sim.scenario import load_scenario
 
 pytestmark = pytest.mark.slow
+PASSCODE = "reef-pilot-7"
 TIMEOUT_MS = 120_000  # two cores shared with other work: generous, and never a measured time
 
 
 @pytest.fixture(scope="module")
-def console(chromium_console):
-    with chromium_console(Session(load_scenario("pool")), passcode="reef") as (app, page):
+def console(chromium_console, tmp_path_factory):
+    session = Session(load_scenario("pool"), workspace=tmp_path_factory.mktemp("screen") / "ws")
+    with chromium_console(session, passcode=PASSCODE) as (app, page):
         page.set_default_timeout(TIMEOUT_MS)
         page.wait_for_selector("text=EMERGENCY STOP", timeout=TIMEOUT_MS)
         yield app, page
@@ -130,7 +132,7 @@ def _unlock_pilot(page) -> None:
         return
     page.locator("input.mantine-TextInput-input").filter(
         has=page.locator("xpath=self::*[not(@value)] | self::*[@value='']")
-    ).first.fill("reef")
+    ).first.fill(PASSCODE)
     page.get_by_text("Unlock pilot").click()
     wait_until(lambda: not _stop_button(page).is_disabled(), 60, "the stop enabled for the pilot")
 
