@@ -283,7 +283,7 @@ def test_measure_piers_fits_and_draws_the_cylinders(console, tmp_path):
     s.commands.set_speed(math.inf, role="pilot")
     wait_until(lambda: s.vehicle.time_s > 12.0, 60, "12 s of sim time (more than one sweep)")
     s.commands.set_speed(1.0, role="pilot")
-    page.get_by_text("Measure piers").click()
+    page.get_by_role("button", name="Measure piers").click()
     wait_until(lambda: s.structures is not None, 30, "the measurement")
     found = s.structures["structures"]
     assert found and any(st["error_m"] is not None and st["error_m"] < 0.1 for st in found), found
@@ -307,7 +307,7 @@ def test_measure_piers_fits_and_draws_the_cylinders(console, tmp_path):
     wait_until(lambda: s.vehicle.time_s > t0 + 15.0, 60, "15 s more of sim time")
     s.commands.set_speed(1.0, role="pilot")
     version = s.structures_version
-    page.get_by_text("Measure piers").click()
+    page.get_by_role("button", name="Measure piers").click()
     wait_until(lambda: s.structures_version > version, 30, "the second measurement")
     found = s.structures["structures"]
     assert len(found) == 2 and all(st["error_m"] < 0.1 for st in found), found
