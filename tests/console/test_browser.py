@@ -87,8 +87,7 @@ def test_the_sonar_image_and_the_cloud_appear_and_update(console, tmp_path):
     wait_until(lambda: _number(_status(page), "points") > points0, 20, "the cloud to grow")
     assert drawn0 > 0
     wait_until(lambda: app.scene.points_drawn > drawn0, 20, "new cloud chunks drawn in the scene")
-    for close in page.locator(".mantine-Notification-closeButton").all():  # chromium's software-WebGL notice
-        close.click()
+    _close_notifications(page)  # chromium's software-WebGL notice
     page.wait_for_timeout(500)
     shot = README_SCREENSHOT if UPDATE_SCREENSHOT else tmp_path / "console.png"
     page.screenshot(path=str(shot))
@@ -210,13 +209,23 @@ def test_the_record_toggle_records_the_session_to_a_file(console, workspace):
     assert report["complete"] and report["messages_by_topic"]["/sonar/frame"] > 0
 
 
+def _close_notifications(page) -> None:
+    """Close every notification on screen; one that closes itself meanwhile (auto-close) is skipped."""
+    from playwright.sync_api import Error as PlaywrightError
+
+    for close in page.locator(".mantine-Notification-closeButton").all():
+        try:
+            close.click(timeout=3_000)
+        except PlaywrightError:  # detached: it went by itself
+            pass
+
+
 def _notification(page, title: str) -> str:
     """The text of the newest notification titled ``title`` (waited for), which is then closed."""
     note = page.locator(".mantine-Notification-root", has_text=title).last
     note.wait_for(timeout=10_000)
     text = note.inner_text()
-    for close in page.locator(".mantine-Notification-closeButton").all():
-        close.click()
+    _close_notifications(page)
     wait_until(lambda: page.locator(".mantine-Notification-root", has_text=title).count() == 0, 10, f"{title!r} closed")
     return text
 
