@@ -27,6 +27,7 @@ from core.types import TILT_MODES, SonarSpec, TiltMode
 __all__ = [
     "BUDGETS",
     "ELEVATION_MODELS",
+    "ESTOP_ACTIONS",
     "FRONTIER_METHODS",
     "ODOMETRY_NOISES",
     "QP_SOLVERS",
@@ -37,8 +38,10 @@ __all__ = [
     "ConfigError",
     "ElevationModel",
     "EstimatorConfig",
+    "EstopAction",
     "FrontierConfig",
     "FrontierMethod",
+    "LiveConfig",
     "MappingConfig",
     "MpcConfig",
     "OdometryConfig",
@@ -487,6 +490,81 @@ class AutonomyConfig:
     )
 
 
+EstopAction = Literal["neutral_then_disarm", "neutral"]
+ESTOP_ACTIONS: tuple[EstopAction, ...] = get_args(EstopAction)
+
+
+@dataclass
+class LiveConfig:
+    """The link to a live vehicle: ArduSub over MAVLink and an Oculus sonar over its network
+    protocol (:mod:`core.io.live`). The MAVLink ids and the stick scaling are ArduSub's; the
+    full-stick forces are the vehicle's calibration (defaults: the simulated vehicle's six
+    thrusters at ``rov.thruster_max_n``, which is what ``tiltscan emulate`` delivers)."""
+
+    vehicle_system_id: int = _f(1, "the autopilot's MAVLink system id (SYSID_THISMAV)", lo=1, hi=255)
+    vehicle_component_id: int = _f(1, "the autopilot's MAVLink component id", lo=0, hi=255)
+    gcs_system_id: int = _f(
+        255,
+        "our MAVLink system id; ArduSub takes MANUAL_CONTROL only from SYSID_MYGCS / MAV_GCS_SYSID (default 255)",
+        lo=1,
+        hi=255,
+    )
+    gcs_component_id: int = _f(190, "our MAVLink component id (MAV_COMP_ID_MISSIONPLANNER)", lo=0, hi=255)
+    pilot_gain: float = _f(
+        0.5,
+        "the vehicle's pilot gain until it reports its own (NAMED_VALUE_FLOAT PilotGain; JS_GAIN_DEFAULT 0.5)",
+        lo=0.1,
+        hi=1.0,
+    )
+    full_stick_force: list[float] = _f(
+        [339.4, 339.4, 240.0, 141.1],
+        "generalised force at full stick and pilot gain 1: surge N, sway N, heave N, yaw N m (the vehicle's "
+        "calibration; defaults: the simulated vehicle's six thrusters at 120 N)",
+        lo=1.0,
+        hi=1e5,
+        length=4,
+    )
+    manual_control_hz: float = _f(
+        25.0, "MANUAL_CONTROL rate, sent all the time (neutral when autonomy is off)", unit="Hz", lo=20.0, hi=100.0
+    )
+    telemetry_hz: float = _f(
+        20.0,
+        "rate asked of ATTITUDE and LOCAL_POSITION_NED (MAV_CMD_SET_MESSAGE_INTERVAL)",
+        unit="Hz",
+        lo=1.0,
+        hi=100.0,
+    )
+    heartbeat_timeout_s: float = _f(
+        2.0, "no vehicle HEARTBEAT for this long: autonomy disengages", unit="s", lo=0.5, hi=60.0
+    )
+    sonar_timeout_s: float = _f(1.5, "no sonar ping for this long: autonomy disengages", unit="s", lo=0.2, hi=60.0)
+    tilt_command_hz: float = _f(
+        10.0,
+        "rate of the mount pitch setpoints (MAV_CMD_DO_MOUNT_CONTROL) that sweep the head",
+        unit="Hz",
+        lo=1.0,
+        hi=50.0,
+    )
+    estop: EstopAction = _f(
+        "neutral_then_disarm",
+        "the e-stop: neutral sticks at once, then disarm (or neutral only)",
+        choices=ESTOP_ACTIONS,
+    )
+    estop_disarm_after_s: float = _f(0.5, "neutral this long before the e-stop disarms", unit="s", lo=0.0, hi=10.0)
+    reconnect_min_s: float = _f(
+        0.2, "first wait before the sonar's TCP stream is dialled again", unit="s", lo=0.01, hi=10.0
+    )
+    reconnect_max_s: float = _f(
+        2.0, "longest wait between reconnection attempts (the wait doubles)", unit="s", lo=0.05, hi=60.0
+    )
+    oculus_master_mode: int = _f(1, "Oculus frequency mode: 1 = 750 kHz wide, 2 = 1.2 MHz narrow", lo=1, hi=2)
+    oculus_ping_rate: int = _f(
+        0, "Oculus pingRate code: 0 = 10 Hz, 1 = 15, 2 = 40, 3 = 5, 4 = 2, 5 = standby", lo=0, hi=5
+    )
+    oculus_gain_pct: float = _f(50.0, "Oculus receiver gain", unit="%", lo=0.0, hi=100.0)
+    oculus_gamma: int = _f(127, "Oculus gammaCorrection byte", lo=0, hi=255)
+
+
 @dataclass
 class SimConfig:
     """The simulator itself."""
@@ -511,6 +589,7 @@ SECTIONS: dict[str, type] = {
     "odometry": OdometryConfig,
     "rov": RovConfig,
     "autonomy": AutonomyConfig,
+    "live": LiveConfig,
     "sim": SimConfig,
 }
 
@@ -577,6 +656,7 @@ class Config:
     odometry: OdometryConfig = field(default_factory=OdometryConfig)
     rov: RovConfig = field(default_factory=RovConfig)
     autonomy: AutonomyConfig = field(default_factory=AutonomyConfig)
+    live: LiveConfig = field(default_factory=LiveConfig)
     sim: SimConfig = field(default_factory=SimConfig)
 
     def validate(self) -> Config:
