@@ -5,6 +5,7 @@ update, the masked passcode field, observer vs pilot, the threshold slider, e-st
 and fsync toggles, measuring piers; screenshots are taken on the way
 (``TILTSCAN_UPDATE_SCREENSHOT=1`` writes them to the README's ``docs/images/console*.png``)."""
 
+import contextlib
 import math
 import os
 import re
@@ -214,10 +215,8 @@ def _close_notifications(page) -> None:
     from playwright.sync_api import Error as PlaywrightError
 
     for close in page.locator(".mantine-Notification-closeButton").all():
-        try:
+        with contextlib.suppress(PlaywrightError):  # detached: it went by itself
             close.click(timeout=3_000)
-        except PlaywrightError:  # detached: it went by itself
-            pass
 
 
 def _notification(page, title: str) -> str:
