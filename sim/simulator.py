@@ -1,7 +1,7 @@
 """The simulator: a :class:`core.vehicle.Vehicle` built from a scenario.
 
 It composes the PyBullet world (:mod:`sim.world`), the sonar raycaster (:mod:`sim.sonar`), the
-pan-tilt head (:mod:`sim.pantilt`), the vehicle dynamics (:mod:`sim.dynamics`) and the odometry
+pan-tilt head (:mod:`core.pantilt`), the vehicle dynamics (:mod:`sim.dynamics`) and the odometry
 (:mod:`sim.odometry`) on one clock that advances in physics ticks of ``1 / sim.physics_hz``.
 Sensors fire on the first tick at or after their due time, so every message carries a tick time.
 
@@ -25,7 +25,7 @@ from core.types import SonarFrame, ThrustCommand, TiltAngle, TiltCommand, Vehicl
 from core.vehicle import Vehicle
 from sim.dynamics import VehicleDynamics
 from sim.odometry import OdometrySensor
-from sim.pantilt import PanTilt
+from core.pantilt import PanTilt
 from sim.scenario import Scenario
 from sim.sonar import SonarRaycaster
 from sim.world import World

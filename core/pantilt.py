@@ -1,4 +1,7 @@
-"""The pan-tilt head: one pitch motor that swings the sonar, with rate and range limits."""
+"""The pan-tilt head's motion: one pitch axis swung or held, with rate and range limits.
+
+The simulator's head is one of these; so is the setpoint a live vehicle's camera mount is sent
+(:mod:`core.io.live`), which the mount then follows."""
 
 from __future__ import annotations
 
