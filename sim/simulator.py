@@ -21,11 +21,11 @@ import numpy as np
 
 from core.config import Config, OdometryConfig
 from core.geometry import quat_from_euler, sonar_pose
+from core.pantilt import PanTilt
 from core.types import SonarFrame, ThrustCommand, TiltAngle, TiltCommand, VehicleEvent, VehicleOutput
 from core.vehicle import Vehicle
 from sim.dynamics import VehicleDynamics
 from sim.odometry import OdometrySensor
-from core.pantilt import PanTilt
 from sim.scenario import Scenario
 from sim.sonar import SonarRaycaster
 from sim.world import World
