@@ -45,6 +45,7 @@ from console.ui.alerts import AlertHistory
 from console.ui.controls import TUNABLES, config_value, control_spec
 from console.ui.estop import STRIP_ORDER, EmergencyStop, add_sticky_style
 from console.ui.legend import legend_html
+from console.ui.live import LIVE_ORDER, VehicleControls, live_markdown
 from console.ui.panels import Plots, status_markdown, structures_markdown
 from console.ui.readouts import readouts_html
 from console.ui.scene import SceneView
@@ -115,6 +116,7 @@ class ClientPanel:
         self.controls: dict[str, object] = {}
         self.pilot_only: list = []
         self.live_only: list = []  # disabled on a replay, whatever the role
+        self.sim_only: list = []  # disabled on a live vehicle (it runs in real time), whatever the role
         self._touched_slider = -math.inf
         self._play_speed = 1.0
         gui = client.gui
@@ -149,6 +151,11 @@ class ClientPanel:
         )
         self.pilot_only += [self.estop, self.release, self.speed, self.step]
         self.live_only += [self.estop, self.release]
+        self.sim_only += [self.speed, self.step]
+        self.vehicle = None
+        if s.live is not None:  # the pilot's actions on the live vehicle (console.ui.live)
+            self.vehicle = VehicleControls(gui, commands=s.commands, do=self._do)
+            self.pilot_only += self.vehicle.handles
         self.timeline = self.play = self.time_md = None
         if s.replay is not None:
             r = s.replay
@@ -265,6 +272,7 @@ class ClientPanel:
             )
             self.pilot_only += [self.scenario, self.switch, self.reset, self.save_path, self.save_overwrite, self.save]
             self.live_only += [self.scenario, self.switch]
+            self.sim_only += [self.scenario, self.switch]
         with gui.add_folder("Structures", order=43, expand_by_default=True):
             self.measure = gui.add_button(
                 "Measure piers",
@@ -300,8 +308,13 @@ class ClientPanel:
 
     def _apply_role(self) -> None:
         replay = self.app.session.replay is not None
+        live = self.app.session.live is not None
         for h in self.pilot_only:
-            h.disabled = self.role != "pilot" or (replay and any(h is x for x in self.live_only))
+            h.disabled = (
+                self.role != "pilot"
+                or (replay and any(h is x for x in self.live_only))
+                or (live and any(h is x for x in self.sim_only))
+            )
         self.role_md.content = self._role_text()
 
     def _unlock(self) -> None:
@@ -591,6 +604,10 @@ class ConsoleApp:
         add_sticky_style(gui)
         self.readouts = gui.add_html(readouts_html(None), order=STRIP_ORDER)
         self.status = gui.add_markdown("connecting to the session...", order=0)
+        self.live = None
+        if session.live is not None:  # the live link's panel (console.ui.live), only on a live vehicle
+            with gui.add_folder("Live link", order=LIVE_ORDER, expand_by_default=True):
+                self.live = gui.add_markdown(live_markdown(None))
         self.view_errors = gui.add_markdown("", order=0.5, visible=False)  # a view that fails says so here
         with gui.add_folder("Alerts", order=0.5, expand_by_default=True):
             self.alert_history = AlertHistory(gui)
@@ -633,6 +650,8 @@ class ConsoleApp:
             ("structures", self._show_structures),
             ("sync", self._show_sync),
         ]
+        if self.live is not None:
+            self.views.insert(2, ("live", self._show_live))
         """(name, draw(snapshot, now_s)) in drawing order; each behind its own error boundary."""
         # last: the guards wrap every handler viser and the views above have registered
         self.edge = Edge(self.server, max_clients=max_clients, on_refused=self._notify)
@@ -791,6 +810,15 @@ class ConsoleApp:
         self.readouts.content = readouts_html(snap)
         for p in self.panels():
             p.stop.show(snap.emergency_stop)
+
+    def _show_live(self, snap, now_s: float) -> None:
+        """The live link's panel, and each client's confirmations that have run out."""
+        content = live_markdown(snap.live)
+        if self.live.content != content:
+            self.live.content = content
+        for p in self.panels():
+            if p.vehicle is not None:
+                p.vehicle.refresh()
 
     def _show_sonar(self, snap, now_s: float) -> None:
         pub = self._published

@@ -213,7 +213,22 @@ def _run_console(args, signals: _StopSignals) -> int:
     logger.info("console: setting up %s (Ctrl-C or SIGTERM stops it)", args.replay or f"scenario {args.scenario}")
     if args.replay and args.fsync:
         raise ValueError("--fsync: a replay records nothing (it acts on recordings of a live session)")
-    if args.replay:  # a file that cannot be played raises RecordingError (a ValueError: exit 2)
+    if check_live_options(args):  # the scenario gives the mission and the world box; no simulator
+        from core.io.live_sources import open_live_vehicle
+
+        scenario = load_scenario(args.scenario, seed=args.seed)
+        try:
+            live = open_live_vehicle(args.vehicle, args.sonar, scenario.mission_config())
+        except OSError as exc:  # a port in use, an address not on this machine
+            raise ValueError(f"--vehicle: cannot open mavlink:{args.vehicle.url}: {exc}") from None
+        logger.info("console: live vehicle %s, sonar %s:%d", args.vehicle.url, args.sonar.host, args.sonar.port)
+        try:
+            session = Session(scenario, speed=1.0, live_vehicle=live, **files)
+        except BaseException:
+            live.close()
+            raise
+        session.commands.set_recording_fsync(args.fsync, role="pilot")
+    elif args.replay:  # a file that cannot be played raises RecordingError (a ValueError: exit 2)
         session = Session.from_recording(args.replay, ros_topics=_ros_topics(args), speed=SPEEDS[args.speed], **files)
         scenario = session.scenario
     else:
@@ -242,6 +257,12 @@ def _run_console(args, signals: _StopSignals) -> int:
     where = ""
     if args.host in ("", "0.0.0.0", "::"):
         where = f"; every interface: from another machine, {app.gateway.scheme}://<its address>:{app.port}"
+    if session.live is not None:
+        print(
+            f"tiltscan console: live vehicle mavlink:{args.vehicle.url}, sonar oculus:{args.sonar.host}:"
+            f"{args.sonar.port} (the scenario {scenario.name} gives the mission and the world box)",
+            flush=True,
+        )
     print(
         f"tiltscan console: {app.url}  (scenario {scenario.name}; "
         f"{'pilot role needs the passcode' if app.access.needs_passcode else 'every client is a pilot'}{where}; "
@@ -393,6 +414,42 @@ def _max_clients(text: str) -> int:
     if value < 1:
         raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}")
     return value
+
+
+def _vehicle_source(text: str):
+    from core.io.live_sources import parse_vehicle_source
+
+    try:
+        return parse_vehicle_source(text, option="vehicle")
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc).removeprefix("vehicle: ")) from None
+
+
+def _sonar_source(text: str):
+    from core.io.live_sources import parse_sonar_source
+
+    try:
+        return parse_sonar_source(text, option="sonar")
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc).removeprefix("sonar: ")) from None
+
+
+def check_live_options(args) -> bool:
+    """True when ``tiltscan console`` drives a live vehicle: ``--vehicle`` and ``--sonar``, both,
+    at speed 1x and without ``--replay``; ValueError naming the option otherwise."""
+    vehicle, sonar = getattr(args, "vehicle", None), getattr(args, "sonar", None)
+    if vehicle is None and sonar is None:
+        return False
+    if vehicle is None or sonar is None:
+        given, missing = ("--vehicle", "--sonar") if sonar is None else ("--sonar", "--vehicle")
+        raise ValueError(
+            f"{given}: a live vehicle needs {missing} too (--vehicle mavlink:URL --sonar oculus:HOST[:PORT])"
+        )
+    if getattr(args, "replay", None):
+        raise ValueError("--replay: plays a recording; it does not go with --vehicle and --sonar")
+    if SPEEDS[args.speed] != 1.0:
+        raise ValueError(f"--speed {args.speed}: a live vehicle runs in real time (1x only)")
+    return True
 
 
 def _floats(text: str) -> list[float]:
@@ -637,6 +694,22 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="DIR",
         help="the folder the pilot's files are read from and written to (configs, scenarios, recordings); "
         "names given in the console are relative to it and may not lead outside it (default out, made if missing)",
+    )
+    p.add_argument(
+        "--vehicle",
+        type=_vehicle_source,
+        default=None,
+        metavar="mavlink:URL",
+        help="drive a live ArduSub vehicle over MAVLink instead of the simulator: a pymavlink URL, "
+        "udpin:HOST:PORT (listen; BlueOS sends to the topside's 14550), udpout:HOST:PORT, tcp:HOST:PORT "
+        "or tcpin:HOST:PORT, e.g. mavlink:udpin:0.0.0.0:14550; needs --sonar",
+    )
+    p.add_argument(
+        "--sonar",
+        type=_sonar_source,
+        default=None,
+        metavar="oculus:HOST[:PORT]",
+        help="with --vehicle: the Oculus sonar's address and TCP data port (default 52100), e.g. oculus:192.168.2.10",
     )
     _add_ros_topic_options(p)
     p.set_defaults(func=_cmd_console)

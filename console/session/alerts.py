@@ -12,8 +12,17 @@ from dataclasses import dataclass
 from typing import Any
 
 from core.autonomy import FAILSAFES
+from core.types import VehicleEvent
 
-__all__ = ["Alert", "AlertLog", "Notice", "event_notice"]
+__all__ = [
+    "LIVE_EVENT_KINDS",
+    "STATUSTEXT_LEVELS",
+    "Alert",
+    "AlertLog",
+    "Notice",
+    "event_notice",
+    "vehicle_event_notice",
+]
 
 
 @dataclass(frozen=True)
@@ -55,9 +64,67 @@ class AlertLog:
             return self._alerts[cursor:], len(self._alerts)
 
 
+STATUSTEXT_LEVELS: dict[str, str] = {
+    "EMERGENCY": "error",
+    "ALERT": "error",
+    "CRITICAL": "error",
+    "ERROR": "error",
+    "WARNING": "warning",
+    "NOTICE": "info",
+    "INFO": "info",
+    "DEBUG": "info",
+}
+"""The alert level of each MAVLink STATUSTEXT severity (``MAV_SEVERITY_*``, 0 EMERGENCY .. 7 DEBUG
+in the common dialect): a STATUSTEXT event's detail is ``"SEVERITY: text"``."""
+
+LIVE_EVENT_KINDS: dict[str, str] = {
+    "statustext": "Vehicle",
+    "link": "Vehicle link",
+    "sonar": "Sonar",
+    "autonomy": "Autonomy",
+    "refused": "Vehicle refused",
+    "bad_input": "Bad input",
+    "no_position": "No position estimate",
+    "position": "Position estimate",
+}
+"""The live vehicle's event kinds (:class:`core.types.VehicleEvent`) the console shows, with the
+alert's title."""
+
+_BAD_WORDS = ("lost", "disconnected", "e-stop", "failsafe", "refused", "cannot", "failed")
+
+
+def vehicle_event_notice(event: VehicleEvent) -> Notice | None:
+    """The alert for a live vehicle's :class:`core.types.VehicleEvent` (kinds
+    :data:`LIVE_EVENT_KINDS`), else None. A STATUSTEXT line is shown with its severity's level
+    (:data:`STATUSTEXT_LEVELS`); a lost link, a disengagement that was not the pilot's and the
+    e-stop are errors; refusals, bad input and a missing position estimate are warnings."""
+    kind, detail = event.kind, str(event.detail)
+    title = LIVE_EVENT_KINDS.get(kind)
+    if title is None:
+        return None
+    if kind == "statustext":
+        severity, sep, text = detail.partition(":")
+        severity = severity.strip().upper().removeprefix("MAV_SEVERITY_")
+        if sep and severity in STATUSTEXT_LEVELS:
+            return Notice(STATUSTEXT_LEVELS[severity], f"{title} {severity}", text.strip())
+        return Notice("info", title, detail)
+    if kind in ("refused", "bad_input", "no_position"):
+        return Notice("warning", title, detail)
+    lowered = detail.lower()
+    if kind == "autonomy":
+        if lowered.startswith("engaged"):
+            return Notice("info", "Autonomy engaged", detail)
+        pilot = "by the pilot" in lowered and "e-stop" not in lowered
+        return Notice("info" if pilot else "error", "Autonomy off", detail)
+    return Notice("error" if any(w in lowered for w in _BAD_WORDS) else "info", title, detail)
+
+
 def event_notice(event: Any) -> Notice | None:
     """The alert for an :class:`core.types.AutonomyEvent` the console shows (a failsafe on or
-    cleared, a collision, a planner or MPC failure, a waypoint reached), else None."""
+    cleared, a collision, a planner or MPC failure, a waypoint reached), or for a live vehicle's
+    :class:`core.types.VehicleEvent` (:func:`vehicle_event_notice`), else None."""
+    if isinstance(event, VehicleEvent):
+        return vehicle_event_notice(event)
     e = event
     if e.kind in FAILSAFES:
         title = f"{e.kind.replace('_', ' ')} {'on' if e.active else 'cleared'}"

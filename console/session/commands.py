@@ -27,6 +27,7 @@ from typing import Any, ClassVar
 import numpy as np
 
 from console.access import ROLES, require_pilot
+from console.session.live import REAL_TIME
 from console.session.pacing import check_speed
 from console.session.recording import RecordingControl, check_recorder, recording_file
 from console.session.replay import ReplayControl
@@ -36,17 +37,20 @@ from core.config import Config, ConfigError, save_config
 __all__ = [
     "ApplyConfig",
     "ApplyOverrides",
+    "Arm",
     "AttachRecorder",
     "Command",
     "CommandQueue",
     "Commands",
     "EmergencyStop",
+    "Engage",
     "MeasureStructures",
     "Reset",
     "Seek",
     "SetHeading",
     "SetMission",
     "SetSpeed",
+    "SetVehicleMode",
     "Settings",
     "Step",
     "StopRecording",
@@ -57,6 +61,7 @@ __all__ = [
     "check_waypoints",
     "config_with_param",
     "refuse_in_replay",
+    "refuse_when_live",
 ]
 
 
@@ -129,6 +134,23 @@ class MeasureStructures(Command):
 @dataclass(frozen=True)
 class Seek(Command):
     t_s: float
+
+
+@dataclass(frozen=True)
+class Arm(Command):
+    """A live vehicle: ask it to arm (disarming acts at once, not through the queue)."""
+
+
+@dataclass(frozen=True)
+class SetVehicleMode(Command):
+    """A live vehicle: ask it for a flight mode (a name of :data:`core.io.ardusub.MODES`)."""
+
+    name: str
+
+
+@dataclass(frozen=True)
+class Engage(Command):
+    """A live vehicle: let the Autonomy's thrust reach it (refused with the reasons otherwise)."""
 
 
 @dataclass(frozen=True)
@@ -267,6 +289,19 @@ def refuse_in_replay(replaying: bool, what: str) -> None:
         )
 
 
+def refuse_when_live(live: bool, what: str) -> None:
+    """ValueError when ``what`` is asked of a live vehicle (it runs in real time)."""
+    if live:
+        raise ValueError(f"{what}: not available: {REAL_TIME} (1x; no pause, steps or scenario switch)")
+
+
+def _require_live(live: Any, replaying: bool, what: str) -> Any:
+    if live is None:
+        where = "a replay plays a recording" if replaying else "the simulated vehicle is driven by the console itself"
+        raise ValueError(f"{what}: only on a live vehicle (tiltscan console --vehicle ... --sonar ...); {where}")
+    return live
+
+
 # -- the queue, the settings, the commands ---------------------------------------------------
 
 
@@ -312,7 +347,10 @@ class Commands:
     over; ``scenario_loader(name_or_path)`` loads a scenario for :meth:`switch_scenario`
     (default :func:`sim.scenario.load_scenario`); ``workspace``: where the pilot's files are read
     and written; ``allowed_scenarios``: names or files the operator gave (the command line's
-    ``--scenario``), loaded as they are wherever they lie."""
+    ``--scenario``), loaded as they are wherever they lie. ``live``: the session's live vehicle
+    (:class:`core.io.live.LiveVehicle`), or None: its disarm, disengage and e-stop are called at
+    once from the caller's thread (they are thread-safe and must not wait for the loop); arming,
+    the mode and engaging are queued. See :mod:`console.session.live`."""
 
     def __init__(
         self,
@@ -324,6 +362,7 @@ class Commands:
         scenario_loader: Callable[[str], Any] | None = None,
         workspace: Workspace,
         allowed_scenarios: tuple[str, ...] = (),
+        live: Any = None,
     ):
         if not isinstance(workspace, Workspace):
             raise ValueError(f"workspace: must be a console.workspace.Workspace, got {workspace!r}")
@@ -334,15 +373,25 @@ class Commands:
         self._scenario_loader = scenario_loader
         self.workspace = workspace
         self._allowed_scenarios = tuple(str(s) for s in allowed_scenarios)
+        self._live = live
+
+    @property
+    def live(self) -> bool:
+        """The session drives a live vehicle."""
+        return self._live is not None
 
     def set_speed(self, speed: float, *, role: str) -> None:
         """0 pauses, ``math.inf`` runs as fast as possible, else a real-time factor."""
         require_pilot(role, "speed")
-        self._queue.put(SetSpeed(check_speed(speed)))
+        speed = check_speed(speed)
+        if self._live is not None and speed != 1.0:
+            raise ValueError(f"speed: {REAL_TIME}: only 1x, got {speed:g}x")
+        self._queue.put(SetSpeed(speed))
 
     def step_once(self, *, role: str) -> None:
         """While paused: advance one control tick."""
         require_pilot(role, "step")
+        refuse_when_live(self._live is not None, "step")
         self._queue.put(Step())
 
     def set_param(self, path: str, value: Any, *, role: str) -> Config:
@@ -430,7 +479,45 @@ class Commands:
         refuse_in_replay(self._replay is not None, "emergency stop")
         if not isinstance(engaged, (bool, np.bool_)):
             raise ValueError(f"emergency stop: engaged must be true or false, got {engaged!r}")
+        if engaged and self._live is not None:  # neutral at once (then disarm): never behind the queue
+            self._live.estop()
         self._queue.put(EmergencyStop(bool(engaged)))
+
+    # -- a live vehicle's pilot actions -----------------------------------------------------------
+
+    def arm(self, armed: bool, *, role: str) -> None:
+        """A live vehicle: arm (queued; the vehicle answers with a COMMAND_ACK, a refusal comes
+        as an alert) or disarm (at once: autonomy disengages, then the vehicle is told)."""
+        require_pilot(role, "arm" if armed is True else "disarm")
+        live = _require_live(self._live, self._replay is not None, "arm")
+        if not isinstance(armed, (bool, np.bool_)):
+            raise ValueError(f"arm: armed must be true or false, got {armed!r}")
+        if armed:
+            self._queue.put(Arm())
+        else:
+            live.arm(False)
+
+    def set_vehicle_mode(self, name: str, *, role: str) -> None:
+        """A live vehicle: ask it for the flight mode ``name`` (:data:`core.io.ardusub.MODES`)."""
+        from core.io.ardusub import MODES
+
+        require_pilot(role, "vehicle mode")
+        _require_live(self._live, self._replay is not None, "vehicle mode")
+        if not isinstance(name, str) or name not in MODES:
+            raise ValueError(f"vehicle mode: must be one of {', '.join(MODES)}, got {name!r}")
+        self._queue.put(SetVehicleMode(name))
+
+    def engage(self, *, role: str) -> None:
+        """A live vehicle: engage autonomy (the loop checks the vehicle and the e-stop, and says
+        why in an alert when it cannot)."""
+        require_pilot(role, "engage")
+        _require_live(self._live, self._replay is not None, "engage")
+        self._queue.put(Engage())
+
+    def disengage(self, *, role: str) -> None:
+        """A live vehicle: disengage autonomy at once (neutral sticks; engage again to resume)."""
+        require_pilot(role, "disengage")
+        _require_live(self._live, self._replay is not None, "disengage").disengage("disengaged by the pilot")
 
     def reset(self, *, role: str) -> None:
         """Start the scenario again (same config): vehicle at its start, map and mission anew."""
@@ -443,6 +530,7 @@ class Commands:
         the workspace (any other file is refused, in the same words whether it exists or not)."""
         require_pilot(role, "scenario")
         refuse_in_replay(self._replay is not None, "scenario")
+        refuse_when_live(self._live is not None, "scenario")
         if not isinstance(name_or_path, str) or not name_or_path.strip():
             raise ValueError(f"scenario: expected a scenario name or file, got {name_or_path!r}")
         from sim.scenario import list_scenarios, load_scenario

@@ -34,11 +34,13 @@ from console.session.autonomy_api import (
 from console.session.commands import (
     ApplyConfig,
     ApplyOverrides,
+    Arm,
     AttachRecorder,
     Command,
     CommandQueue,
     Commands,
     EmergencyStop,
+    Engage,
     MeasureStructures,
     Reset,
     Seek,
@@ -46,10 +48,12 @@ from console.session.commands import (
     SetMission,
     SetSpeed,
     Settings,
+    SetVehicleMode,
     Step,
     StopRecording,
     SwitchScenario,
 )
+from console.session.live import REAL_TIME, live_view
 from console.session.pacing import Pacer, TickTimes, check_speed
 from console.session.recording import RecordingControl
 from console.session.replay import SEEK_SLICE_S, ReplayControl
@@ -59,7 +63,7 @@ from console.session.structures import StructureFit
 from console.workspace import Workspace
 from core.config import Config
 from core.geometry import quat_from_euler
-from core.types import AutonomyEvent, ConfigChange, Mission, SonarFrame
+from core.types import AutonomyEvent, ConfigChange, Mission, SonarFrame, VehicleEvent
 from core.vehicle import Vehicle
 
 __all__ = ["Session"]
@@ -88,7 +92,10 @@ class Session:
     ``workspace``: the folder the pilot's files are read from and written to (a
     :class:`console.workspace.Workspace` or a folder name; default ``out``, made on the first
     write); ``allowed_scenarios``: scenario names or files the operator gave, which a switch may
-    load from wherever they are (any other file must be in the workspace).
+    load from wherever they are (any other file must be in the workspace);
+    ``live_vehicle``: a :class:`core.io.live.LiveVehicle` to drive instead of a simulator (opened
+    by the caller, closed by :meth:`close`, never rebuilt; the scenario gives the mission and the
+    world box; see :mod:`console.session.live` for the rules).
 
     The UIs give commands through :attr:`commands` (:class:`console.session.commands.Commands`).
     """
@@ -107,10 +114,17 @@ class Session:
         replay: Any = None,
         workspace: Workspace | str | os.PathLike[str] = "out",
         allowed_scenarios: tuple[str, ...] = (),
+        live_vehicle: Any = None,
     ):
         if not 0.0 < float(view_rate_hz) <= 60.0:
             raise ValueError(f"view_rate_hz: must be in (0, 60], got {view_rate_hz}")
         check_speed(speed)
+        if live_vehicle is not None:
+            if replay is not None or vehicle_factory is not None:
+                raise ValueError("live_vehicle: a live session takes no replay and no vehicle_factory")
+            if speed != 1.0:
+                raise ValueError(f"speed: {REAL_TIME}: only 1x, got {speed:g}x")
+        self._live = live_vehicle
         self.replay = replay
         if replay is not None:
             scenario = replay.scenario if scenario is None else scenario
@@ -139,6 +153,7 @@ class Session:
             scenario_loader=scenario_loader,
             workspace=self.workspace,
             allowed_scenarios=allowed_scenarios,
+            live=live_vehicle,
         )
         self._thread: threading.Thread | None = None
         self._snapshot: Snapshot | None = None
@@ -169,6 +184,11 @@ class Session:
     @property
     def scenario(self) -> Any:
         return self._settings.scenario
+
+    @property
+    def live(self) -> Any:
+        """The live vehicle this session drives (:class:`core.io.live.LiveVehicle`), or None."""
+        return self._live
 
     @property
     def config(self) -> Config:
@@ -237,17 +257,24 @@ class Session:
     # -- construction ----------------------------------------------------------------------
 
     def _build(self) -> None:
-        """A fresh vehicle and Autonomy on the current scenario and config (start or reset)."""
+        """A fresh vehicle and Autonomy on the current scenario and config (start or reset). A
+        live vehicle is kept (its links stay up) and disengaged: only the Autonomy is new."""
         old = getattr(self, "vehicle", None)
         if old is not None:
             if self._rec.active:  # the run it records ends here
                 self._alert(self._rec.close("the session was reset", final_map=self.autonomy.cloud))
-            old.close()
+            if self._live is None:
+                old.close()
+            else:  # a new Autonomy must be engaged again by the pilot
+                self._live.disengage("autonomy off: the session was reset by the pilot")
         st, replay = self._settings, self._replay
         if replay is not None:
             st.config = replay.start_config()
             st.config_version += 1
-        self.vehicle: Vehicle = self._vehicle_factory(st.scenario, st.config, self.seed)
+        if self._live is not None:
+            self.vehicle: Vehicle = self._live
+        else:
+            self.vehicle = self._vehicle_factory(st.scenario, st.config, self.seed)
         self.autonomy, st.waypoints_m = start_autonomy(
             st.config, st.scenario, replaying=replay is not None, recorded=None if replay is None else replay.mission
         )
@@ -307,6 +334,14 @@ class Session:
                     self._mission_changed()
                 else:
                     self._alert(Notice("warning", "Heading", "only while holding station: clear the waypoints first"))
+            case Arm():
+                self._live.arm(True)
+                self._alert(Notice("info", "Arming", "asked the vehicle to arm"))
+            case SetVehicleMode(name=name):
+                self._live.set_mode(name)
+                self._alert(Notice("info", "Vehicle mode", f"asked the vehicle for {name}"))
+            case Engage():
+                self._apply_engage()
             case EmergencyStop(engaged=engaged):
                 self.autonomy.stop(engaged)
                 detail = "engaged by the pilot" if engaged else "released by the pilot"
@@ -349,6 +384,17 @@ class Session:
             case _:
                 raise TypeError(f"session: cannot apply {command!r}")
 
+    def _apply_engage(self) -> None:
+        from core.io.live import LiveError
+
+        if self.autonomy.emergency_stop:
+            self._alert(Notice("warning", "Engage refused", "the emergency stop is engaged: release it first"))
+            return
+        try:
+            self._live.engage()
+        except LiveError as exc:
+            self._alert(Notice("warning", "Engage refused", str(exc)))
+
     def _apply_config(self, config: Config) -> None:
         old = self.autonomy.config
         self.autonomy.set_config(config)
@@ -364,7 +410,12 @@ class Session:
         if self._replay is not None:
             self._replay.cancel_seek()
         self._build()
-        what = "replay from the start" if self.replay is not None else "vehicle at its start"
+        if self.replay is not None:
+            what = "replay from the start"
+        elif self._live is not None:
+            what = "mission anew, autonomy off (engage it again)"
+        else:
+            what = "vehicle at its start"
         self._alert(Notice("info", "Reset", f"{self.scenario.name}: {what}, map cleared"))
 
     def _apply_measure(self) -> None:
@@ -456,7 +507,7 @@ class Session:
                 self._publish(force=True)
                 continue
             self._publish(force=False)
-            if math.isfinite(self.speed):
+            if math.isfinite(self.speed) and self._live is None:  # a live vehicle's step keeps real time itself
                 self._pace()
 
     def _pace(self) -> None:
@@ -507,6 +558,8 @@ class Session:
         run = self._run_view
         for message, out in step_closed_loop(self.vehicle, self.autonomy, dt, recorder=recording, on_control=controls):
             run.on_step(message, out)
+            if isinstance(message, VehicleEvent):  # a live vehicle's statustext, link, sonar, autonomy, ...
+                self._alert(event_notice(message))
             if isinstance(message, SonarFrame):
                 self.chunks.add(out.cloud_delta, t_s=message.t_s, removed=out.map_removed)
             if out.trajectory is not None:
@@ -603,6 +656,7 @@ class Session:
             structures_version=self.structures_version,
             floor_z_m=floor_z,
             inflated=inflated,
+            live=None if self._live is None else live_view(self._live, now_s=t),
         )
 
     def tick_stats(self, *, since_wall_s: float = -math.inf, until_wall_s: float = math.inf) -> dict:

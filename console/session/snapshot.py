@@ -83,6 +83,7 @@ class Snapshot:
     structures_version: int = 0
     floor_z_m: float | None = None  # height in W of the map's floor below the vehicle drawn (None: not seen)
     inflated: InflatedLayer | None = None  # the planner's inflated cells at the vehicle's depth
+    live: dict | None = None  # a live vehicle's links and engagement (console.session.live.live_view)
 
     @property
     def altitude_m(self) -> float | None:
@@ -175,6 +176,7 @@ def build_snapshot(
     structures_version: int = 0,
     floor_z_m: float | None = None,
     inflated: InflatedLayer | None = None,
+    live: dict | None = None,
 ) -> Snapshot:
     """The snapshot of one tick. ``truth``: the vehicle's truth (``state``, ``sonar_position_m``,
     ``sonar_quat_wxyz``, ``tilt_rad``) when it knows it, else None: the pose drawn is then the
@@ -241,4 +243,5 @@ def build_snapshot(
         structures_version=structures_version,
         floor_z_m=floor_z_m,
         inflated=inflated,
+        live=live,
     )

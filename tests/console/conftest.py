@@ -123,3 +123,141 @@ def serve_console():
             app.close()
 
     return serve
+
+
+# -- a live vehicle over stand-in links --------------------------------------------------------
+
+
+class StandInMavlink:
+    """What :class:`core.io.live.LiveVehicle` uses of :class:`core.io.mavlink_link.MavlinkLink`,
+    with no socket: it keeps the sticks and commands it is given, answers an arm or a mode as a
+    vehicle's heartbeat would, and gives the events a test queues (``events``). ``state`` holds
+    the status fields (those the console reads), changed by the test."""
+
+    def __init__(self):
+        import threading
+
+        self.lock = threading.Lock()
+        self.state = {
+            "connected": True,
+            "heartbeat_age_s": 0.2,
+            "armed": False,
+            "mode": "MANUAL",
+            "system_status": "STANDBY",
+            "rates_hz": {"HEARTBEAT": 1.0, "ATTITUDE": 20.0},
+            "received": 120,
+            "sent": 300,
+            "drops": 2,
+            "bad": {"foreign_system": 1},
+            "depth_m": 1.25,
+            "heading_deg": 90.0,
+            "battery_v": 15.8,
+            "battery_pct": 80.0,
+            "pilot_gain": 0.5,
+            "cam_tilt_deg": -10.0,
+            "last_ack": None,
+            "statustext": (),
+            "position_ok": True,
+            "position_estimate": True,
+        }
+        self.sticks: list = []  # every send_sticks, as given (None = neutral)
+        self.commands: list = []  # ("arm", bool) / ("mode", name) / ("mount", deg)
+        self.events: list = []  # VehicleEvents the next poll() gives
+        self.started = self.closed = False
+
+    @property
+    def pilot_gain(self) -> float:
+        return self.state["pilot_gain"]
+
+    def start(self):
+        self.started = True
+
+    def close(self):
+        self.closed = True
+
+    def poll(self):
+        with self.lock:
+            out, self.events = self.events, []
+        return out
+
+    def send_sticks(self, sticks):
+        with self.lock:
+            self.sticks.append(sticks)
+
+    def arm(self, armed):
+        with self.lock:
+            self.commands.append(("arm", armed))
+            self.state["armed"] = armed
+
+    def set_mode(self, name):
+        with self.lock:
+            self.commands.append(("mode", name))
+            self.state["mode"] = name
+
+    def mount_pitch(self, deg):
+        with self.lock:
+            self.commands.append(("mount", deg))
+
+    def status(self):
+        from types import SimpleNamespace
+
+        with self.lock:
+            return SimpleNamespace(**self.state)
+
+
+class StandInSonar:
+    """What LiveVehicle uses of :class:`core.io.oculus_link.OculusSonar`: pinging (its last ping
+    is always now) unless a test sets ``pinging`` False."""
+
+    def __init__(self, clock):
+        self.clock = clock
+        self.pinging = True
+        self.started = self.closed = False
+
+    def start(self):
+        self.started = True
+
+    def close(self):
+        self.closed = True
+
+    def poll(self):
+        return []
+
+    def status(self):
+        from types import SimpleNamespace
+
+        return SimpleNamespace(
+            connected=self.pinging,
+            pings=42,
+            last_ping_s=self.clock() if self.pinging else None,
+            rate_hz=10.0 if self.pinging else 0.0,
+            reconnects=1,
+            bad={"wrong_id": 3},
+            part_number=1032,
+            device_ip="192.168.2.10",
+        )
+
+
+@pytest.fixture
+def stand_in_live():
+    """``stand_in_live(config=None) -> LiveVehicle`` over :class:`StandInMavlink` and
+    :class:`StandInSonar` (``vehicle.mavlink``, ``vehicle.sonar``); closed after the test."""
+    import time
+
+    from core.config import Config
+    from core.io.live import LiveVehicle
+
+    made = []
+    epoch = time.monotonic()
+
+    def clock():
+        return time.monotonic() - epoch
+
+    def make(config=None):
+        v = LiveVehicle(mavlink=StandInMavlink(), sonar=StandInSonar(clock), config=config or Config(), clock=clock)
+        made.append(v)
+        return v
+
+    yield make
+    for v in made:
+        v.close()

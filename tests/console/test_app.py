@@ -11,7 +11,7 @@ import math
 import pytest
 
 from console.access import Access, AttemptLimits
-from console.app import ClientPanel, check_view_setting
+from console.app import ClientPanel, ConsoleApp, check_view_setting
 from console.browser import free_port, wait_for_text, wait_until
 from console.session import Session
 from console.wsclient import RawClient
@@ -371,3 +371,123 @@ def test_passcode_attempts_are_limited_per_client_and_per_address_through_the_se
         f"passcode attempts of client {b.client.client_id} locked out for 600 s after 3 wrong passcodes",
         "passcode attempts of address 127.0.0.2 locked out for 600 s after 4 wrong passcodes",
     ]
+
+
+# -- a live vehicle: the live panel and the pilot's actions, clicked over the real websocket ----------
+
+
+@pytest.fixture
+def live_console(pool, stand_in_live, tmp_path):
+    """``live_console(passcode=None) -> app``: a console of a live session (the real LiveVehicle
+    over stand-in links), its loop and publisher running; closed after the test."""
+    made = []
+
+    def make(passcode=None):
+        vehicle = stand_in_live(pool.mission_config())
+        session = Session(pool, live_vehicle=vehicle, workspace=tmp_path / f"ws{len(made)}")
+        app = ConsoleApp(session, host="127.0.0.1", port=free_port(), passcode=passcode)
+        made.append(app)
+        app.start()
+        return app
+
+    yield make
+    for app in made:
+        app.close()
+
+
+def _click(client, handle):
+    from viser import _messages
+
+    client.send(_messages.GuiUpdateMessage(handle._impl.uuid, {"value": True}))
+
+
+def test_the_live_panel_shows_the_links_and_arming_takes_a_second_click(live_console):
+    app = live_console()
+    s, link = app.session, app.session.vehicle.mavlink
+    assert app.live is not None and ("live", app._show_live) in app.views
+    wait_until(lambda: "**Vehicle** · link up" in app.live.content, 30.0, "the live panel")
+    assert (
+        "part 1032 at 192.168.2.10" in app.live.content
+        and "engage blocked by: the vehicle is disarmed" in app.live.content
+    )
+    with RawClient(app.url, read=True) as client:
+        client.hello()
+        (panel,) = _connected(app)
+        arm = panel.vehicle.arm
+        assert all(not h.disabled for h in panel.vehicle.handles)
+        assert panel.speed.disabled and panel.step.disabled and panel.switch.disabled  # real time only
+        _click(client, arm.handle)
+        wait_until(lambda: arm.handle.label == "Click again to confirm: Arm", 20.0, "the button to ask again")
+        assert ("arm", True) not in link.commands
+        _click(client, arm.handle)
+        wait_until(lambda: ("arm", True) in link.commands, 20.0, "the vehicle to be asked to arm")
+        assert arm.handle.label == "Arm"
+        wait_until(lambda: "**ARMED**" in app.live.content, 20.0, "the panel to show the vehicle armed")
+        # the mode: a select, then Set mode twice
+        from viser import _messages
+
+        client.send(_messages.GuiUpdateMessage(panel.vehicle.mode._impl.uuid, {"value": "ALT_HOLD"}))
+        wait_until(lambda: panel.vehicle.mode.value == "ALT_HOLD", 20.0, "the mode selected")
+        _click(client, panel.vehicle.set_mode.handle)
+        _click(client, panel.vehicle.set_mode.handle)
+        wait_until(lambda: ("mode", "ALT_HOLD") in link.commands, 20.0, "the mode asked")
+        # engage twice, disengage once
+        _click(client, panel.vehicle.engage.handle)
+        wait_until(lambda: panel.vehicle.engage.handle.label.startswith("Click again"), 20.0, "engage to ask again")
+        assert not s.vehicle.engaged
+        _click(client, panel.vehicle.engage.handle)
+        wait_until(lambda: s.vehicle.engaged, 20.0, "autonomy engaged")
+        wait_until(lambda: "**Autonomy ENGAGED**" in app.live.content, 20.0, "the panel to show it engaged")
+        _click(client, panel.vehicle.disengage)
+        wait_until(lambda: not s.vehicle.engaged, 20.0, "autonomy disengaged at one click")
+        # a first click that is not confirmed lapses: the button says its name again
+        _click(client, arm.handle)
+        wait_until(lambda: arm.handle.label.startswith("Click again"), 20.0, "arm to ask again")
+        wait_until(lambda: arm.handle.label == "Arm", 30.0, "the unconfirmed click to lapse")
+        # the e-stop acts at once: neutral, then the disarm
+        link.state["armed"] = True
+        _click(client, panel.vehicle.engage.handle)
+        _click(client, panel.vehicle.engage.handle)
+        wait_until(lambda: s.vehicle.engaged, 20.0, "autonomy engaged again")
+        n = len(link.commands)
+        _click(client, panel.estop)
+        wait_until(lambda: not s.vehicle.engaged, 20.0, "the e-stop to disengage")
+        wait_until(lambda: ("arm", False) in link.commands[n:], 20.0, "the e-stop to disarm")
+        wait_until(
+            lambda: any(t.startswith("Autonomy off") and "e-stop" in b for t, b in client.notifications()),
+            20.0,
+            "the e-stop's alert",
+        )
+
+
+def test_an_observer_cannot_arm_engage_disengage_or_change_the_mode_even_over_the_raw_channel(live_console):
+    app = live_console(passcode=PASSCODE)
+    s, link = app.session, app.session.vehicle.mavlink
+    link.state["armed"] = True
+    s.vehicle.engage()
+    with RawClient(app.url, read=True) as client:
+        client.hello()
+        (panel,) = _connected(app)
+        assert panel.role == "observer" and all(h.disabled for h in panel.vehicle.handles)
+        v = panel.vehicle
+        for handle, what in (
+            (v.arm.handle, "arm"),
+            (v.arm.handle, "arm"),
+            (v.set_mode.handle, "vehicle mode"),
+            (v.set_mode.handle, "vehicle mode"),
+            (v.engage.handle, "engage"),
+            (v.engage.handle, "engage"),
+            (v.disengage, "disengage"),
+            (v.disarm, "disarm"),
+        ):
+            seen = len(client.notifications())
+            _click(client, handle)
+            wait_until(
+                lambda what=what, seen=seen: any(
+                    f"{what}: needs the pilot role" in body for _, body in client.notifications()[seen:]
+                ),
+                20.0,
+                f"the refusal of {what}",
+            )
+        assert v.arm.handle.label == "Arm" and v.engage.handle.label == "Engage autonomy"  # no wait started
+        assert not [c for c in link.commands if c[0] != "mount"] and s.vehicle.engaged and s._commands.empty()

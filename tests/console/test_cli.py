@@ -331,3 +331,40 @@ def test_replay_of_a_recording_begun_mid_session_says_so_and_how_far_the_maps_ag
     out = capsys.readouterr().out
     assert f"started from the session's snapshot at {live_recording.start['t_s']:.1f} s" in out
     assert "Jaccard index of the point sets 0.99" in out or "equal to the recorded map bit for bit" in out
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--vehicle", "udpin:0.0.0.0:14550"], "argument --vehicle: 'udpin:0.0.0.0:14550' is not a vehicle"),
+        (["--vehicle", "mavlink:serial:/dev/ttyACM0"], "argument --vehicle: 'serial:/dev/ttyACM0' is not a MAVLink"),
+        (["--vehicle", "mavlink:udpin:0.0.0.0:99999"], "argument --vehicle: the port 99999"),
+        (["--sonar", "192.168.2.10"], "argument --sonar: '192.168.2.10' is not a sonar this console reads"),
+        (["--sonar", "oculus:192.168.2.10:0"], "argument --sonar: the port 0 in 'oculus:192.168.2.10:0'"),
+    ],
+)
+def test_console_refuses_a_bad_live_source_naming_the_option(args, message, capsys):
+    with pytest.raises(SystemExit) as err:
+        main(["console", "--port", "0", "--seconds", "1", *args])
+    assert err.value.code == 2
+    assert message in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--vehicle", "mavlink:udpin:127.0.0.1:0"], "--vehicle: a live vehicle needs --sonar too"),
+        (["--sonar", "oculus:127.0.0.1"], "--sonar: a live vehicle needs --vehicle too"),
+        (
+            ["--vehicle", "mavlink:udpin:127.0.0.1:0", "--sonar", "oculus:127.0.0.1", "--speed", "max"],
+            "--speed max: a live vehicle runs in real time (1x only)",
+        ),
+        (
+            ["--vehicle", "mavlink:udpin:127.0.0.1:0", "--sonar", "oculus:127.0.0.1", "--replay", "x.mcap"],
+            "--replay: plays a recording; it does not go with --vehicle and --sonar",
+        ),
+    ],
+)
+def test_console_live_options_go_together_and_in_real_time(args, message, capsys, tmp_path):
+    assert main(["console", "--port", "0", "--seconds", "1", "--workspace", str(tmp_path / "ws"), *args]) == 2
+    assert f"tiltscan console: {message}" in capsys.readouterr().err

@@ -1,0 +1,63 @@
+"""The alerts of a live vehicle's events: STATUSTEXT lines with their severity, the links, the
+autonomy's engagement, refusals and bad input."""
+
+import pytest
+
+from console.session.alerts import STATUSTEXT_LEVELS, event_notice, vehicle_event_notice
+from core.types import AutonomyEvent, VehicleEvent
+
+
+@pytest.mark.parametrize(
+    ("severity", "level"),
+    [
+        ("EMERGENCY", "error"),
+        ("ALERT", "error"),
+        ("CRITICAL", "error"),
+        ("ERROR", "error"),
+        ("WARNING", "warning"),
+        ("NOTICE", "info"),
+        ("INFO", "info"),
+        ("DEBUG", "info"),
+    ],
+)
+def test_statustext_lines_keep_their_severity(severity, level):
+    n = vehicle_event_notice(VehicleEvent(1.0, "statustext", f"{severity}: Depth sensor error"))
+    assert (n.level, n.title, n.body) == (level, f"Vehicle {severity}", "Depth sensor error")
+    assert STATUSTEXT_LEVELS[severity] == level
+
+
+def test_a_statustext_without_a_known_severity_is_still_shown():
+    n = vehicle_event_notice(VehicleEvent(1.0, "statustext", "no severity here"))
+    assert (n.level, n.title, n.body) == ("info", "Vehicle", "no severity here")
+    n = vehicle_event_notice(VehicleEvent(1.0, "statustext", "MAV_SEVERITY_ALERT: leak"))
+    assert (n.level, n.title, n.body) == ("error", "Vehicle ALERT", "leak")
+
+
+@pytest.mark.parametrize(
+    ("kind", "detail", "level", "title"),
+    [
+        ("link", "vehicle heartbeat lost (no HEARTBEAT for 2.1 s)", "error", "Vehicle link"),
+        ("link", "vehicle heartbeat back", "info", "Vehicle link"),
+        ("sonar", "disconnected: connection reset", "error", "Sonar"),
+        ("sonar", "sonar pings lost", "error", "Sonar"),
+        ("sonar", "connected to 127.0.0.1:52100", "info", "Sonar"),
+        ("autonomy", "engaged by the pilot", "info", "Autonomy engaged"),
+        ("autonomy", "disengaged by the pilot", "info", "Autonomy off"),
+        ("autonomy", "e-stop", "error", "Autonomy off"),
+        ("autonomy", "vehicle link lost (last heartbeat 2.1 s ago): autonomy off", "error", "Autonomy off"),
+        ("refused", "the vehicle refused MAV_CMD_DO_SET_MODE: MAV_RESULT_DENIED", "warning", "Vehicle refused"),
+        ("bad_input", "wrong_id: oculusId 0x1234 at byte 96", "warning", "Bad input"),
+        ("no_position", "no LOCAL_POSITION_NED: position control is off", "warning", "No position estimate"),
+        ("position", "LOCAL_POSITION_NED arrives again: position estimate back", "info", "Position estimate"),
+    ],
+)
+def test_the_live_events_become_alerts(kind, detail, level, title):
+    n = event_notice(VehicleEvent(1.0, kind, detail))
+    assert (n.level, n.title, n.body) == (level, title, detail)
+
+
+def test_other_vehicle_events_are_left_to_the_autonomys_events():
+    # the simulator's collision comes as the Autonomy's "vehicle" event (one alert, not two)
+    assert vehicle_event_notice(VehicleEvent(1.0, "collision", "hull hit pier_0 at 0.30 m/s")) is None
+    n = event_notice(AutonomyEvent(1.0, "vehicle", "collision: hull hit pier_0 at 0.30 m/s"))
+    assert n.title == "Collision"
