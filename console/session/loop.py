@@ -346,12 +346,12 @@ class Session:
                 self.autonomy.stop(engaged)
                 detail = "engaged by the pilot" if engaged else "released by the pilot"
                 self._rec.write(AutonomyEvent(self.vehicle.time_s, "emergency_stop", detail, active=engaged))
+                if engaged:
+                    body = "holding position" if self._live is None else "neutral sticks, autonomy off"
+                else:
+                    body = "the mission resumes" if self._live is None else "autonomy stays off: engage it again"
                 self._alert(
-                    Notice(
-                        "error" if engaged else "info",
-                        "Emergency stop" if engaged else "Stop released",
-                        "holding position" if engaged else "the mission resumes",
-                    )
+                    Notice("error" if engaged else "info", "Emergency stop" if engaged else "Stop released", body)
                 )
             case Reset():
                 self._apply_reset()

@@ -103,7 +103,7 @@ def test_disarm_disengage_and_the_estop_act_at_once_without_the_loop(live_sessio
         s.tick()  # the vehicle's watchdog disarms estop_disarm_after_s later
     assert link.commands[n:].count(("arm", False)) == 1
     titles = _titles(s)
-    assert ("error", "Emergency stop", "holding position") in titles
+    assert ("error", "Emergency stop", "neutral sticks, autonomy off") in titles
     assert ("error", "Autonomy off", "e-stop") in titles
 
 
@@ -131,6 +131,7 @@ def test_engaging_is_refused_with_every_reason_and_while_the_estop_holds(live_se
     s.commands.emergency_stop(False, role="pilot")
     s.commands.engage(role="pilot")
     s.apply_commands()
+    assert ("info", "Stop released", "autonomy stays off: engage it again") in _titles(s)
     assert v.engaged and live_view(v)["blockers"] == []
     s.tick()
     assert ("info", "Autonomy engaged", "engaged by the pilot") in _titles(s)
