@@ -479,9 +479,11 @@ class Commands:
         refuse_in_replay(self._replay is not None, "emergency stop")
         if not isinstance(engaged, (bool, np.bool_)):
             raise ValueError(f"emergency stop: engaged must be true or false, got {engaged!r}")
-        if engaged and self._live is not None:  # neutral at once (then disarm): never behind the queue
-            self._live.estop()
-        self._queue.put(EmergencyStop(bool(engaged)))
+        try:
+            if engaged and self._live is not None:  # neutral at once (then disarm): never behind the queue
+                self._live.estop()
+        finally:  # the Autonomy holds too, whatever the vehicle said
+            self._queue.put(EmergencyStop(bool(engaged)))
 
     # -- a live vehicle's pilot actions -----------------------------------------------------------
 

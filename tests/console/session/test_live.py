@@ -232,3 +232,16 @@ def test_a_status_that_cannot_be_read_is_shown_and_the_loop_goes_on(live_session
     link.status = broken
     s.publish()
     assert s.snapshot.live == {"error": "status: RuntimeError: link gone"}
+
+
+def test_the_autonomy_stops_even_when_the_vehicle_cannot_be_told(live_session):
+    s = live_session
+
+    def broken():
+        raise RuntimeError("MavlinkLink: closed")
+
+    s.vehicle.estop = broken
+    with pytest.raises(RuntimeError, match="closed"):
+        s.commands.emergency_stop(True, role="pilot")
+    s.apply_commands()
+    assert s.autonomy.emergency_stop
