@@ -51,7 +51,16 @@ if TYPE_CHECKING:
     from core.io.mavlink_link import MavlinkLink
     from core.io.oculus_link import OculusSonar
 
-__all__ = ["COMMAND_HOLD_S", "ENGAGE_MODES", "LiveError", "LiveStatus", "LiveVehicle"]
+__all__ = [
+    "COMMAND_HOLD_S",
+    "ENGAGE_MODES",
+    "LiveError",
+    "LiveStatus",
+    "LiveVehicle",
+    "open_live_vehicle",
+    "parse_sonar_address",
+    "parse_vehicle_address",
+]
 
 logger = logging.getLogger(__name__)
 
@@ -330,3 +339,62 @@ class LiveVehicle(Vehicle):
 def _monotonic_from_now() -> Callable[[], float]:
     epoch = time.monotonic()
     return lambda: time.monotonic() - epoch
+
+
+def parse_vehicle_address(text: str) -> str:
+    """The pymavlink connection string of ``--vehicle mavlink:URL`` (URL ``udpin:HOST:PORT``,
+    ``udpout:HOST:PORT``, ``tcp:HOST:PORT``); ValueError says what is wrong."""
+    kind, sep, url = str(text).partition(":")
+    if kind != "mavlink" or not sep:
+        raise ValueError(f"--vehicle: expected mavlink:URL (e.g. mavlink:udpin:0.0.0.0:14550), got {text!r}")
+    scheme, _, rest = url.partition(":")
+    host, _, port = rest.rpartition(":")
+    if (
+        scheme not in ("udpin", "udpout", "udp", "tcp", "tcpin")
+        or not host
+        or not port.isdigit()
+        or not 0 <= int(port) <= 65535
+    ):
+        raise ValueError(
+            f"--vehicle: expected mavlink:udpin|udpout|tcp:HOST:PORT (e.g. mavlink:udpin:0.0.0.0:14550), got {text!r}"
+        )
+    return url
+
+
+def parse_sonar_address(text: str) -> tuple[str, int]:
+    """``(host, port)`` of ``--sonar oculus:HOST[:PORT]`` (port 52100 by default)."""
+    kind, sep, rest = str(text).partition(":")
+    if kind != "oculus" or not sep or not rest:
+        raise ValueError(f"--sonar: expected oculus:HOST[:PORT] (e.g. oculus:192.168.2.10), got {text!r}")
+    host, sep, port = rest.rpartition(":")
+    if not sep:
+        host, port = rest, "52100"
+    if not host or not port.isdigit() or not 0 < int(port) <= 65535:
+        raise ValueError(f"--sonar: expected oculus:HOST[:PORT] with a port in 1..65535, got {text!r}")
+    return host, int(port)
+
+
+def open_live_vehicle(
+    vehicle: str, sonar: str, config: Config, *, clock: Callable[[], float] | None = None
+) -> LiveVehicle:
+    """A started :class:`LiveVehicle` from the command line's ``--vehicle mavlink:URL`` and
+    ``--sonar oculus:HOST[:PORT]``, configured by ``config`` (its ``[live]`` and ``[sonar]``)."""
+    from core.io.mavlink_link import MavlinkLink
+    from core.io.oculus import FireSettings
+    from core.io.oculus_link import OculusSonar
+
+    url = parse_vehicle_address(vehicle)
+    host, port = parse_sonar_address(sonar)
+    clock = clock or _monotonic_from_now()
+    live = config.live
+    link = MavlinkLink(url, config=live, clock=clock)
+    oculus = OculusSonar(
+        host=host,
+        port=port,
+        fire=FireSettings.from_config(config),
+        clock=clock,
+        vfov_rad=math.radians(config.sonar.vfov_deg),
+        reconnect_min_s=live.reconnect_min_s,
+        reconnect_max_s=live.reconnect_max_s,
+    )
+    return LiveVehicle(mavlink=link, sonar=oculus, config=config, clock=clock)
