@@ -10,6 +10,7 @@ import argparse
 import json
 import logging
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -78,6 +79,10 @@ def _cmd_run(args) -> int:
     from sim.runner import run_mission
     from sim.scenario import load_scenario
 
+    if args.vehicle or args.sonar:
+        return _cmd_run_live(args)
+    if args.truth_report:
+        raise ValueError("--truth-report: scores a live run; give --vehicle and --sonar too")
     scenario = load_scenario(args.scenario, seed=args.seed)
     log = None
     if args.plots:
@@ -135,6 +140,96 @@ def _cmd_run(args) -> int:
             f"min clearance {r['min_clearance_m']} m"
         )
     return 0
+
+
+def _cmd_emulate(args) -> int:
+    from sim.emulator.emulator import Emulator
+    from sim.emulator.process import READY_PREFIX
+    from sim.runner import mission_config
+    from sim.scenario import load_scenario
+
+    scenario = load_scenario(args.scenario, seed=args.seed)
+    config = mission_config(scenario, sigma_m=args.sigma, noise=args.noise)
+    emulator = Emulator(
+        scenario,
+        config=config,
+        seed=args.seed or 0,
+        mavlink_url=args.mavlink,
+        oculus_host=args.oculus_host,
+        oculus_port=args.oculus_port,
+        status_port=args.status_port or None,
+        position_estimate=not args.no_position,
+        report_path=args.report,
+    )
+    try:
+        host, port = emulator.oculus_address
+        print(
+            f"{READY_PREFIX} mavlink={args.mavlink} oculus={host}:{port} status={args.status_port or 'off'}",
+            file=sys.stderr,
+            flush=True,
+        )
+        with _StopSignals() as signals:
+            signals_stop = signals.stop
+            stopper = threading.Thread(target=lambda: (signals_stop.wait(), emulator.stop.set()), daemon=True)
+            stopper.start()
+            report = emulator.run(seconds=args.seconds)
+            signals_stop.set()
+    finally:
+        emulator.close()
+    if args.json:
+        print(json.dumps(report, indent=2))
+    else:
+        r = report
+        print(
+            f"{r['scenario']}: {r['waypoints_reached']}/{r['waypoints_total']} waypoints reached by the true pose, "
+            f"{r['collisions']} collisions, {r['path_length_m']:.1f} m travelled in {r['sim_time_s']:.0f} s, "
+            f"{r['manual_control']['received']} MANUAL_CONTROL at {r['manual_control']['rate_hz']} Hz"
+        )
+    return 0
+
+
+def _cmd_run_live(args) -> int:
+    from console.live_run import run_live_mission
+    from sim.runner import mission_config
+    from sim.scenario import load_scenario
+
+    if not (args.vehicle and args.sonar):
+        raise ValueError("a live run needs both --vehicle mavlink:URL and --sonar oculus:HOST[:PORT]")
+    for flag, value in (("--sigma", args.sigma), ("--noise", args.noise), ("--plots", args.plots)):
+        if value is not None:
+            raise ValueError(f"{flag}: does not apply to a live run (the vehicle's navigation is what it is)")
+    scenario = load_scenario(args.scenario, seed=args.seed)
+    estimator = None if args.estimator is None else args.estimator == "on"
+    config = mission_config(scenario, estimator=estimator, budgets=args.budgets)
+    recorder = None
+    if args.record:
+        from core.io.writer import Recorder
+
+        recorder = Recorder(args.record, compression=args.record_compression, fsync=args.fsync)
+    try:
+        result = run_live_mission(
+            scenario,
+            vehicle=args.vehicle,
+            sonar=args.sonar,
+            config=config,
+            max_s=args.max_sim_s,
+            truth_report=args.truth_report,
+            recorder=recorder,
+        )
+    finally:
+        if recorder is not None:
+            recorder.close()
+    if args.json:
+        print(json.dumps(result, indent=2))
+    else:
+        r = result
+        lat = r["ping_to_manual_control_ms"] or {}
+        print(
+            f"{r['scenario']} (live): {'success' if r['success'] else 'FAILED'} ({r['outcome']}), "
+            f"{r.get('waypoints_reached', r['waypoints_reached_by_estimate'])}/{r['waypoints_total']} waypoints, "
+            f"{r['flown_s']:.0f} s flown, ping to MANUAL_CONTROL median {lat.get('median')} ms"
+        )
+    return 0 if result["success"] else 1
 
 
 def console_scenario_choices(scenario: str, workspace) -> tuple[str, ...]:
@@ -550,6 +645,21 @@ def build_parser() -> argparse.ArgumentParser:
         help="planner budgets: wall time as live (default), or work only (the result depends on the seed alone)",
     )
     p.add_argument("--max-sim-s", type=float, default=300.0, help="time limit of the mission [s]")
+    p.add_argument(
+        "--vehicle",
+        default=None,
+        metavar="mavlink:URL",
+        help="fly a live vehicle (ArduSub) instead of the simulator, e.g. mavlink:udpin:0.0.0.0:14550",
+    )
+    p.add_argument(
+        "--sonar", default=None, metavar="oculus:HOST[:PORT]", help="the live vehicle's Oculus sonar (port 52100)"
+    )
+    p.add_argument(
+        "--truth-report",
+        default=None,
+        metavar="FILE.json",
+        help="a live run against tiltscan emulate: its --report file, which scores the run by the true pose",
+    )
     p.add_argument("--plots", default=None, help="write the paper's figures (PNG) into this folder")
     p.add_argument(
         "--record", default=None, metavar="FILE.mcap", help="record every message of the run to this MCAP file"
@@ -564,6 +674,31 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_run)
+
+    p = sub.add_parser(
+        "emulate",
+        help="the simulator as a live ROV: ArduSub's MAVLink and an Oculus sonar on real sockets, in real time",
+    )
+    p.add_argument("--scenario", default="pool", help="scenario name or TOML file (default pool)")
+    p.add_argument(
+        "--mavlink",
+        default="udpout:127.0.0.1:14550",
+        help="where the autopilot's MAVLink goes, as pymavlink writes it (default udpout:127.0.0.1:14550, as BlueOS "
+        "sends to its topside)",
+    )
+    p.add_argument("--oculus-host", default="127.0.0.1", help="the sonar's address to listen on (default 127.0.0.1)")
+    p.add_argument("--oculus-port", type=int, default=52100, help="the sonar's TCP port (default 52100; 0: any free)")
+    p.add_argument(
+        "--status-port", type=int, default=52102, help="the sonar's UDP status broadcast port (default 52102; 0: off)"
+    )
+    p.add_argument("--seed", type=int, default=None)
+    p.add_argument("--sigma", type=float, default=None, help="odometry noise std on x and y [m] (the DVL's error)")
+    p.add_argument("--noise", choices=ODOMETRY_NOISES, default=None)
+    p.add_argument("--no-position", action="store_true", help="no position estimate (no DVL): no LOCAL_POSITION_NED")
+    p.add_argument("--seconds", type=float, default=None, help="stop after this long (default: until Ctrl-C)")
+    p.add_argument("--report", default=None, help="rewrite the truth report (JSON) to this file every second")
+    p.add_argument("--json", action="store_true", help="print the truth report as JSON on exit")
+    p.set_defaults(func=_cmd_emulate)
 
     p = sub.add_parser(
         "console", help="the operator console in the browser: live sonar, 3D cloud, plans, thrusters, live tuning"

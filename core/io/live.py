@@ -30,6 +30,7 @@ The pan-tilt head is the camera mount: the Autonomy's :class:`core.types.TiltCom
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import logging
 import math
@@ -127,6 +128,7 @@ class LiveVehicle(Vehicle):
         self._sonar_ok = False
         self.saturated = 0
         self.commands = 0
+        self.command_clock: collections.deque[float] = collections.deque(maxlen=100_000)  # clock() of each command
         self.events: list[VehicleEvent] = []  # what this vehicle itself raised (engage, watchdogs)
         self._own_queue: list[VehicleEvent] = []  # ... and not yet given out by step()
         self._head_t = self._t
@@ -177,6 +179,7 @@ class LiveVehicle(Vehicle):
 
     def command_thrust(self, command: ThrustCommand) -> None:
         """Sticks for the command's force when engaged; neutral otherwise."""
+        self.command_clock.append(self._clock())
         with self._lock:
             if not self._engaged:
                 self.mavlink.send_sticks(None)
