@@ -569,6 +569,12 @@ def _cmd_bench(args) -> int:
         quick = {"alone_s": 8.0, "tabs_s": 8.0, "churn_s": 8.0} if args.quick else {}
         print(json.dumps({"console": bench_console(**quick)}, indent=2))
         return 0
+    if args.which == "live":  # not part of "all": real time, about 15 minutes (2 with --quick)
+        from console.live_bench import bench_live
+
+        quick = {"seeds": 1, "sigmas": (0.0,), "loss_trials": 1} if args.quick else {}
+        print(json.dumps({"live": bench_live(**quick)}, indent=2))
+        return 0
     result = bench(parts=PARTS if args.which == "all" else (args.which,), quick=args.quick)
     print(json.dumps(result, indent=2) if args.json else table_text(result))
     return 0
@@ -836,11 +842,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "which",
         nargs="?",
-        choices=(*BENCH_PARTS, "console", "all"),
+        choices=(*BENCH_PARTS, "console", "live", "all"),
         default="all",
         help="one part (loop = the closed-loop realtime factor of the pool mission; console = the console "
         "loop with 1 and 5 browser tabs, under connection churn, and what 200 connect/drop cycles leave "
-        "behind; not part of all), or all",
+        "behind; live = the pool mission through the live link against the emulator, in real time, with "
+        "latency, control rate, link loss and reconnection; neither is part of all), or all",
     )
     p.add_argument("--quick", action="store_true", help="fewer repeats and sizes (a smoke run)")
     p.add_argument("--json", action="store_true")

@@ -83,8 +83,10 @@ def run_live_mission(
     connect_timeout_s: float = 60.0,
     truth_report: str | Path | None = None,
     recorder: Any = None,
+    latencies_out: list[float] | None = None,
 ) -> dict[str, Any]:
-    """Fly ``scenario``'s mission through the live link; return the run JSON (see the module)."""
+    """Fly ``scenario``'s mission through the live link; return the run JSON (see the module).
+    ``latencies_out`` gets every ping's latency to the MANUAL_CONTROL that followed it [s]."""
     if scenario.hold or not scenario.waypoints_m:
         raise ValueError(f"{scenario.source}: a live run needs waypoints (this mission holds station)")
     if not (math.isfinite(max_s) and max_s > 0.0):
@@ -170,6 +172,8 @@ def run_live_mission(
             time.sleep(0.3)  # the disarm goes out before the link closes
         finally:
             live.close()
+    if latencies_out is not None:
+        latencies_out.extend(latency_s)
     result: dict[str, Any] = {
         "scenario": scenario.name,
         "vehicle": vehicle,
