@@ -1,0 +1,205 @@
+"""The live path end to end: ``tiltscan emulate`` in a child process, the topside here, real
+sockets on loopback (MAVLink over UDP, the Oculus protocol over TCP)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+
+import pytest
+
+from console.live_bench import free_udp_port
+from console.live_run import live_mpc_bounds, run_live_mission
+from core.io.live import open_live_vehicle, parse_sonar_address, parse_vehicle_address
+from sim.emulator.process import start_emulator
+from sim.runner import mission_config
+from sim.scenario import load_scenario
+
+pytestmark = pytest.mark.timeout(600)
+
+
+def _step_until(live, done, timeout_s, what, dt=0.05):
+    deadline = time.monotonic() + timeout_s
+    while not done():
+        assert time.monotonic() < deadline, f"waited {timeout_s} s for {what} ({live.engage_blockers()})"
+        live.step(dt)
+
+
+def _ready_to_engage(live):
+    s = live.status().link
+    if s.heartbeat_age_s is not None and s.position_ok:
+        if not s.armed:
+            live.arm(True)
+        elif s.mode != "MANUAL":
+            live.set_mode("MANUAL")
+    return not live.engage_blockers()
+
+
+@pytest.fixture
+def emulator(tmp_path):
+    port = free_udp_port()
+    emu = start_emulator(mavlink_url=f"udpout:127.0.0.1:{port}", report_path=tmp_path / "truth.json")
+    emu.topside_port = port
+    yield emu
+    if emu.alive():
+        emu.stop()
+
+
+def test_addresses_are_checked_with_the_form_they_need():
+    assert parse_vehicle_address("mavlink:udpin:0.0.0.0:14550") == "udpin:0.0.0.0:14550"
+    assert parse_sonar_address("oculus:192.168.2.10") == ("192.168.2.10", 52100)
+    assert parse_sonar_address("oculus:127.0.0.1:5000") == ("127.0.0.1", 5000)
+    with pytest.raises(ValueError, match="--vehicle: expected mavlink:URL"):
+        parse_vehicle_address("udpin:0.0.0.0:14550")
+    with pytest.raises(ValueError, match="--vehicle: expected mavlink:udpin"):
+        parse_vehicle_address("mavlink:serial:/dev/ttyACM0")
+    with pytest.raises(ValueError, match="--sonar: expected oculus:HOST"):
+        parse_sonar_address("oculus:host:99999")
+
+
+def test_the_nmpc_bounds_shrink_to_what_the_sticks_can_ask():
+    config = mission_config(load_scenario("pool"))
+    narrowed = live_mpc_bounds(config, [170.0, 50.0, 120.0, 70.0])
+    assert narrowed.mpc.u_max == [min(a, b) for a, b in zip(config.mpc.u_max, [170.0, 50.0, 120.0, 70.0], strict=True)]
+    assert narrowed.mpc.u_min == [max(a, -b) for a, b in zip(config.mpc.u_min, [170.0, 50.0, 120.0, 70.0], strict=True)]
+
+
+@pytest.mark.slow
+def test_the_pool_mission_flies_through_the_live_link(emulator, tmp_path):
+    scenario = load_scenario("pool")
+    latencies: list[float] = []
+    result = run_live_mission(
+        scenario,
+        vehicle=f"mavlink:udpin:127.0.0.1:{emulator.topside_port}",
+        sonar=emulator.sonar_address,
+        config=mission_config(scenario),
+        max_s=240.0,
+        truth_report=emulator.report_path,
+        latencies_out=latencies,
+    )
+    truth = emulator.stop()
+    assert result["outcome"] == "mission complete", result["events"]
+    assert result["success"] and result["collisions"] == 0
+    assert truth["mission_complete"] and truth["collisions"] == 0
+    assert result["pings"] > 100 and latencies and all(x > 0 for x in latencies)
+    # the vehicle got MANUAL_CONTROL all the time, and was disarmed at the end
+    assert truth["manual_control"]["rate_hz"] >= 20.0
+    assert not truth["armed"]
+    assert truth["counts"].get("foreign_sysid", 0) == 0
+
+
+@pytest.mark.slow
+def test_a_killed_vehicle_disengages_autonomy_and_reconnects_when_it_is_back(emulator, tmp_path):
+    config = mission_config(load_scenario("pool"))
+    live = open_live_vehicle(f"mavlink:udpin:127.0.0.1:{emulator.topside_port}", emulator.sonar_address, config)
+    try:
+        _step_until(live, lambda: _ready_to_engage(live), 60, "the vehicle ready to engage")
+        live.engage()
+        assert live.engaged
+        emulator.kill()
+        t_kill = live.time_s
+        _step_until(live, lambda: not live.engaged, 20, "autonomy to disengage")
+        off = [e for e in live.events if e.kind == "autonomy" and "lost" in e.detail]
+        assert off and off[-1].t_s > t_kill
+        # the same vehicle comes back on the same ports
+        again = start_emulator(
+            mavlink_url=emulator.mavlink_url, oculus_port=emulator.oculus[1], report_path=tmp_path / "again.json"
+        )
+        try:
+            _step_until(
+                live,
+                lambda: (
+                    live.status().link.heartbeat_age_s is not None
+                    and live.status().link.heartbeat_age_s < 1.0
+                    and live.status().sonar.connected
+                    and live.status().sonar.pings > 0
+                    and live.time_s - live.status().sonar.last_ping_s < 0.5
+                ),
+                30,
+                "both links back",
+            )
+            assert not live.engaged  # autonomy stays off until the pilot engages it again
+            kinds = [(e.kind, e.detail) for e in live.events]
+            assert ("link", "vehicle heartbeat back") in kinds
+        finally:
+            again.stop()
+    finally:
+        live.close()
+
+
+@pytest.mark.slow
+def test_a_topside_that_dies_mid_mission_leaves_the_vehicle_neutral_then_disarmed(emulator, tmp_path):
+    """``tiltscan run`` killed with SIGKILL while engaged: no goodbye. The emulated ArduSub's
+    pilot-input failsafe (FS_PILOT_TIMEOUT 3 s) puts the sticks neutral, then disarms."""
+    args = [
+        sys.executable,
+        "-m",
+        "console.cli",
+        "run",
+        "--scenario",
+        "pool",
+        "--vehicle",
+        f"mavlink:udpin:127.0.0.1:{emulator.topside_port}",
+        "--sonar",
+        emulator.sonar_address,
+        "--truth-report",
+        str(emulator.report_path),
+        "--json",
+    ]
+    topside = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 90
+        while True:  # flying: armed, and the sticks moving the vehicle
+            assert topside.poll() is None, topside.communicate()[1][-2000:]
+            assert time.monotonic() < deadline, "the topside did not start flying"
+            r = emulator.report()
+            if r.get("armed") and r["path_length_m"] > 0.5:
+                break
+            time.sleep(0.5)
+    finally:
+        topside.kill()
+        topside.wait()
+    t_kill = time.monotonic()
+    while True:
+        r = emulator.report()
+        if not r["armed"]:
+            break
+        assert time.monotonic() - t_kill < 30, "the vehicle stayed armed with no pilot"
+        time.sleep(0.5)
+    log = "\n".join(r["log"])
+    assert "pilot input" in log.lower(), log
+    assert r["counts"]["manual_control"] > 0
+
+
+@pytest.mark.slow
+def test_tiltscan_run_live_prints_the_run_json(emulator, tmp_path):
+    """The command a pilot types; a short time limit: the JSON is there, scored by the truth."""
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "console.cli",
+            "run",
+            "--scenario",
+            "pool",
+            "--vehicle",
+            f"mavlink:udpin:127.0.0.1:{emulator.topside_port}",
+            "--sonar",
+            emulator.sonar_address,
+            "--truth-report",
+            str(emulator.report_path),
+            "--max-sim-s",
+            "8",
+            "--json",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=180,
+    )
+    result = json.loads(out.stdout)
+    assert out.returncode == 1 and not result["success"]  # 8 s is not enough for the mission
+    assert result["outcome"] == "time limit" and result["flown_s"] >= 8.0
+    assert result["truth"]["collisions"] == 0 and result["thrust_commands"] > 50
+    assert result["link"]["heartbeat_age_s"] is not None and result["sonar_link"]["pings"] > 50
