@@ -60,11 +60,23 @@ def _overlay(image: np.ndarray, points, *, hfov_deg: float) -> np.ndarray:
 
 
 def _read_oculus(path: Path, ping: int):
-    """The fan image and geometry of ping number ``ping`` of an Oculus SimplePingResult file."""
-    from core.io.oculus import OculusError, ping_to_frame, read_pings
+    """The fan image and geometry of ping number ``ping`` of an Oculus file: the sonar's raw
+    stream of messages, or an Oculus log (``.oculus``, each message stamped)."""
+    from core.io.oculus import SIMPLE_PING_RESULT, OculusError, parse_ping, ping_to_frame, read_pings
+    from core.io.oculus_log import is_oculus_log, read_oculus_log
 
     try:
-        pings = read_pings(path)
+        if is_oculus_log(path):
+            pings = []
+            for record in read_oculus_log(path):
+                if record.payload[6:8] != SIMPLE_PING_RESULT.to_bytes(2, "little"):
+                    continue  # another of the sonar's messages (a status, a fire)
+                try:
+                    pings.append(parse_ping(record.payload))
+                except OculusError as exc:
+                    raise OculusError(f"{path}: item at offset {record.offset}: {exc}") from None
+        else:
+            pings = read_pings(path)
     except OculusError as exc:
         raise ValueError(str(exc)) from None
     if not pings:
@@ -109,8 +121,9 @@ def run_frontier_command(
     oculus = None
     if image_path.is_file():
         from core.io.oculus import is_oculus_file
+        from core.io.oculus_log import is_oculus_log
 
-        if is_oculus_file(image_path):
+        if is_oculus_file(image_path) or is_oculus_log(image_path):
             frame, count = _read_oculus(image_path, ping)
             oculus = {
                 "ping": ping,
