@@ -117,6 +117,9 @@ def run_live_mission(
             retry=lambda: live.set_mode("MANUAL"),
         )
         config = live_mpc_bounds(config, live.force_limits())
+        if recorder is not None:  # the raw streams beside the recording: BASE.oculus, BASE.tlog
+            base = Path(recorder.path)
+            live.start_raw_recording(base.with_suffix(""))
         waypoints = np.array(scenario.waypoints_m, dtype=float)
         autonomy = Autonomy(config, mission=Mission(live.time_s, waypoints_m=waypoints))
         if recorder is not None:
@@ -192,6 +195,7 @@ def run_live_mission(
         "link": _plain(status.link),
         "sonar_link": _plain(status.sonar),
         "events": events + [f"{e.t_s:.2f} {e.kind}: {e.detail}" for e in live.events],
+        "raw_recordings": dict(live.raw_paths),
         "mpc_failures": autonomy.counts["mpc_failures"],
         "rejected_messages": autonomy.rejected,
     }

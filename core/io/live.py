@@ -34,10 +34,12 @@ import collections
 import dataclasses
 import logging
 import math
+import os
 import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -132,6 +134,8 @@ class LiveVehicle(Vehicle):
         self.events: list[VehicleEvent] = []  # what this vehicle itself raised (engage, watchdogs)
         self._own_queue: list[VehicleEvent] = []  # ... and not yet given out by step()
         self._head_t = self._t
+        self._oculus_log: Any = None
+        self.raw_paths: dict[str, str] = {}
         if start:
             self.start()
 
@@ -205,6 +209,7 @@ class LiveVehicle(Vehicle):
         with self._lock:
             self._engaged = False
             self.mavlink.send_sticks(None)
+        self.stop_raw_recording()
         self.sonar.close()
         self.mavlink.close()
 
@@ -285,6 +290,28 @@ class LiveVehicle(Vehicle):
             commands=self.commands,
         )
 
+    def start_raw_recording(self, base: str | os.PathLike[str]) -> dict[str, str]:
+        """Record the raw streams beside a recording: the sonar's messages as an Oculus log
+        (``BASE.oculus``, each stamped with its arrival) and the MAVLink stream both ways as a
+        telemetry log (``BASE.tlog``). Returns the two paths."""
+        from core.io.oculus_log import OculusLogWriter
+
+        self.stop_raw_recording()
+        base = Path(base)
+        paths = {"oculus": str(base.with_name(base.name + ".oculus")), "tlog": str(base.with_name(base.name + ".tlog"))}
+        self._oculus_log = OculusLogWriter(paths["oculus"])
+        self.sonar.record_raw(_LogSink(self._oculus_log))
+        self.mavlink.record_tlog(paths["tlog"])
+        self.raw_paths = paths
+        return paths
+
+    def stop_raw_recording(self) -> None:
+        if self._oculus_log is not None:
+            self.sonar.record_raw(None)
+            self.mavlink.record_tlog(None)
+            self._oculus_log.close()
+            self._oculus_log = None
+
     def force_limits(self) -> np.ndarray:
         """The largest |force| (4,) the sticks can ask for at the vehicle's pilot gain."""
         return max_force(gain=self.mavlink.pilot_gain, full_stick_force=self.config.live.full_stick_force)
@@ -337,6 +364,17 @@ class LiveVehicle(Vehicle):
         if t >= self._next_tilt_s:
             self._next_tilt_s = t + 1.0 / self.config.live.tilt_command_hz
             self.mavlink.mount_pitch(math.degrees(self._head.angle_rad))
+
+
+class _LogSink:
+    """What the sonar's raw recording writes to: one whole message per call, stamped now."""
+
+    def __init__(self, log: Any):
+        self._log = log
+
+    def write(self, message: bytes) -> int:
+        self._log.write(bytes(message), time_s=time.time())
+        return len(message)
 
 
 def _monotonic_from_now() -> Callable[[], float]:

@@ -9,10 +9,13 @@ import sys
 import time
 
 import pytest
+from pymavlink import mavutil
 
+from console.frontier_cmd import run_frontier_command
 from console.live_bench import free_udp_port
 from console.live_run import live_mpc_bounds, run_live_mission
-from core.io.live import open_live_vehicle, parse_sonar_address, parse_vehicle_address
+from core.io.live import open_live_vehicle
+from core.io.reader import check_recording, parse_sonar_address, parse_vehicle_address
 from sim.emulator.process import start_emulator
 from sim.runner import mission_config
 from sim.scenario import load_scenario
@@ -192,6 +195,8 @@ def test_tiltscan_run_live_prints_the_run_json(emulator, tmp_path):
             str(emulator.report_path),
             "--max-sim-s",
             "8",
+            "--record",
+            str(tmp_path / "live.mcap"),
             "--json",
         ],
         capture_output=True,
@@ -203,3 +208,14 @@ def test_tiltscan_run_live_prints_the_run_json(emulator, tmp_path):
     assert result["outcome"] == "time limit" and result["flown_s"] >= 8.0
     assert result["truth"]["collisions"] == 0 and result["thrust_commands"] > 50
     assert result["link"]["heartbeat_age_s"] is not None and result["sonar_link"]["pings"] > 50
+    # the recording, and beside it the raw streams in the vehicle's own formats
+    report = check_recording(tmp_path / "live.mcap")
+    assert report["complete"] and report["messages_by_topic"]["/sonar/frame"] > 50
+    assert result["raw_recordings"] == {"oculus": str(tmp_path / "live.oculus"), "tlog": str(tmp_path / "live.tlog")}
+    frontier = run_frontier_command(tmp_path / "live.oculus", ping=10)
+    assert frontier["oculus"]["pings"] > 50 and frontier["count"] > 0
+    tlog = mavutil.mavlink_connection(str(tmp_path / "live.tlog"))
+    types = set()
+    while (m := tlog.recv_match()) is not None:
+        types.add(m.get_type())
+    assert {"HEARTBEAT", "ATTITUDE", "LOCAL_POSITION_NED", "MANUAL_CONTROL"} <= types
