@@ -341,7 +341,7 @@ class ClientPanel:
 
     def _saved(self, path: Path) -> None:
         self.save_overwrite.value = False  # a confirmation holds for one save
-        self.client.add_notification("Config saved", str(path), auto_close_seconds=4.0, color="green")
+        self.client.add_notification("Config saved", str(path), auto_close_seconds=6.0, color="green")
 
     def _on_param(self, event, path: str, handle) -> None:
         if event.client is None:  # our own sync from the session's config: nothing to apply

@@ -66,6 +66,9 @@ __all__ = ["Session"]
 
 logger = logging.getLogger(__name__)
 
+MAX_FAILED_TICKS = 5
+"""Steps that may fail in a row before the loop pauses itself (each is reported)."""
+
 
 def _default_vehicle(scenario: Any, config: Config, seed: int | None) -> Vehicle:
     from sim.simulator import Simulator
@@ -151,6 +154,7 @@ class Session:
         self.tick_ms = self._ticks.ms
         self.tick_wall_s = self._ticks.wall_s
         self.errors: list[str] = []
+        self._failed_ticks = 0
         self.scenario_generation = 0
         self.structures: dict | None = None  # the last structure measurement (the loop sets and clears it)
         self.structures_version = 0
@@ -451,13 +455,43 @@ class Session:
                 continue
             if paused:
                 self._step_requests -= 1
-            self.tick()
+            if not self._guarded_tick():
+                continue
             if paused:
                 self._publish(force=True)
                 continue
             self._publish(force=False)
             if math.isfinite(self.speed):
                 self._pace()
+
+    def _guarded_tick(self) -> bool:
+        """:meth:`tick`, with a failure reported instead of ending the loop thread (the console's
+        views, its e-stop and its recording must outlive a broken step). After
+        :data:`MAX_FAILED_TICKS` failures in a row the loop pauses, saying why. False: it failed."""
+        try:
+            self.tick()
+        except Exception as exc:
+            self._failed_ticks += 1
+            self.errors.append(f"tick: {type(exc).__name__}: {exc}")
+            logger.exception("the loop's tick failed (%d in a row)", self._failed_ticks)
+            if self._failed_ticks >= MAX_FAILED_TICKS:
+                self.speed = 0.0
+                self._alert(
+                    Notice(
+                        "error",
+                        "Loop paused",
+                        f"{self._failed_ticks} steps failed in a row, the last with {type(exc).__name__}: {exc}",
+                    )
+                )
+                self._failed_ticks = 0
+            else:
+                self._alert(Notice("error", "Step failed", f"{type(exc).__name__}: {exc}"))
+            self._publish(force=True)
+            self._wake.wait(0.2)
+            self._wake.clear()
+            return False
+        self._failed_ticks = 0
+        return True
 
     def _pace(self) -> None:
         target = self._pacer.deadline(time.perf_counter(), self.vehicle.time_s, self.speed)

@@ -91,3 +91,34 @@ def test_the_altitude_is_the_height_above_the_floor_the_map_has_seen(session):
     cell = session.config.planner.resolution_m
     assert abs(snap.floor_z_m - (-7.5)) <= cell / 2 + 1e-9
     assert abs(snap.altitude_m - (snap.vehicle_state[2] + 7.5)) <= cell / 2 + 1e-9
+
+
+def test_a_step_that_fails_is_reported_and_the_loop_thread_lives_on(pool_scenario):
+    """A vehicle whose step raises (a physics engine's error, a broken link): each failure is an
+    alert, five in a row pause the loop, and the thread still takes commands and publishes."""
+    from console.browser import wait_until
+    from console.session import Session
+    from console.session.loop import MAX_FAILED_TICKS
+    from sim.simulator import Simulator
+
+    class Failing(Simulator):
+        fail = True
+
+        def step(self, dt_s):
+            if Failing.fail:
+                raise SystemError("rayTestBatch returned a result with an exception set")
+            return super().step(dt_s)
+
+    s = Session(pool_scenario, speed=math.inf, vehicle_factory=lambda sc, cfg, seed: Failing(sc, config=cfg))
+    s.start()
+    try:
+        wait_until(lambda: s.speed == 0.0, 60, "the loop to pause itself")
+        alerts, _ = s.alerts_since(0)
+        titles = [a.title for a in alerts]
+        assert titles.count("Step failed") == MAX_FAILED_TICKS - 1 and titles[-1] == "Loop paused"
+        assert "rayTestBatch" in alerts[-1].body and len(s.errors) == MAX_FAILED_TICKS
+        Failing.fail = False
+        s.commands.set_speed(math.inf, role="pilot")  # the pilot resumes: it runs again
+        wait_until(lambda: s.vehicle.time_s > 1.0, 60, "the loop to run again")
+    finally:
+        s.close()
