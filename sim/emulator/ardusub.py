@@ -26,11 +26,15 @@ Each behaviour follows ArduSub's sources (file names in ArduPilot/ardupilot):
   SET_MODE is acknowledged with ``command`` = 11 (its message id), as ArduPilot does. The
   vehicle boots in MANUAL (``joystick.cpp`` ``init_joystick``).
 - Mode behaviour (``ArduSub/mode_manual.cpp``, ``mode_stabilize.cpp``, ``mode_althold.cpp``):
-  MANUAL passes the sticks through the mixer; STABILIZE does here too (the emulator does not run
-  ArduSub's attitude controller: the simulated hull is passively stable in roll and pitch);
-  ALT_HOLD holds the depth it had when z last sat at 500 (a PD loop on the true depth stands in
-  for ArduSub's position controller), and passes z through otherwise. The autonomous modes, when
-  allowed, hold neutral sticks (the emulator flies no missions).
+  the pilot's input lives in RC channels 1..6 (pitch, roll, throttle, yaw, forward, lateral),
+  written by MANUAL_CONTROL (``joystick.cpp``) or RC_CHANNELS_OVERRIDE (65535 = leave, 0 =
+  release, which reads neutral here as there is no RC receiver). MANUAL passes the channels
+  through the mixer; STABILIZE does here too (the emulator does not run ArduSub's attitude
+  controller: the simulated hull is passively stable in roll and pitch); ALT_HOLD turns the
+  throttle channel into a climb rate, zero within THR_DZ (100 us) of mid stick, and holds the
+  target depth with a PD loop on the true depth standing in for ArduSub's position controller.
+  The autonomous modes, when allowed, hold neutral (the emulator flies no missions). A mode
+  change shows in the HEARTBEAT sent at once; ArduSub sends no STATUSTEXT for it.
 - Arming (``libraries/GCS_MAVLink/GCS_Common.cpp`` ``handle_command_component_arm_disarm``,
   ``ArduSub/GCS_Mavlink.cpp`` ``base_mode``): MAV_CMD_COMPONENT_ARM_DISARM param1 1/0, ACCEPTED
   (also when already in that state); armed shows as MAV_MODE_FLAG_SAFETY_ARMED in HEARTBEAT
@@ -87,16 +91,26 @@ import numpy as np
 
 from core.config import Config
 from core.control.rov_model import thrusts_to_wrench
-from core.io.ardusub import MODES, NEUTRAL, Sticks, frd_to_flu_euler, frd_to_flu_vector, mode_name, world_to_ned
+from core.io.ardusub import (
+    MODES,
+    NEUTRAL,
+    RC_TRIM_US,
+    Sticks,
+    frd_to_flu_euler,
+    frd_to_flu_vector,
+    mode_name,
+    sticks_to_rc,
+    world_to_ned,
+)
 from core.types import Odometry, ThrustCommand
 from sim.emulator.mixing import (
     FV_CPLNG_K_DEFAULT,
     MotorInputs,
-    inputs_from_sticks,
     mix_vectored,
     motor_pwm,
     motors_to_thrusters,
     pwm_to_thrust,
+    rc_norm,
 )
 
 os.environ.setdefault("MAVLINK20", "1")  # pymavlink picks MAVLink 2 from this when it loads a dialect
@@ -182,7 +196,9 @@ _WATER_TEMPERATURE_C = 18.0
 _MAX_MESSAGES_PER_SERVICE = 2000
 _GCS_WARN_EVERY_S = 30.0
 _DEPTH_HOLD_KP = 1.5  # throttle (-1..1) per metre of depth error (ours, for ALT_HOLD)
-_DEPTH_HOLD_KD = 2.0  # throttle per m/s of vertical speed (ours)
+_DEPTH_HOLD_KD = 2.0  # throttle per m/s of vertical speed error (ours)
+_THROTTLE_DEADZONE_US = 100.0  # THR_DZ default (ArduSub/config.h THR_DZ_DEFAULT)
+_PILOT_CLIMB_M_S = 0.5  # climb rate at full throttle stick in ALT_HOLD (ours)
 
 
 def cam_tilt_value(pitch_deg: float, *, pitch_min_deg: float, pitch_max_deg: float) -> float:
@@ -286,6 +302,8 @@ class ArduSubEmulator:
         self.log: list[str] = []
         self._events: list[str] = []
         self._sticks = NEUTRAL
+        self._rc = np.full(6, float(RC_TRIM_US))  # RC overrides of channels 1..6 [us]
+        self._last_service_s: float | None = None
         self._last_pilot_input_s: float | None = None  # failsafe.last_pilot_input_ms (0 at boot)
         self._gcs_last_seen_s: float | None = None  # sysid_mygcs_last_seen_time_ms (0 = never)
         self._failsafe_pilot = False
@@ -449,6 +467,12 @@ class ArduSubEmulator:
                 self.counts["wrong_target"] += 1
                 return
             self.counts["rc_override"] += 1
+            for i in range(6):
+                value = int(getattr(msg, f"chan{i + 1}_raw"))
+                if value == 0xFFFF:  # "ignore this field" (MAVLink; GCS_Common.cpp)
+                    continue
+                # 0 releases the override: with no RC receiver the channel reads neutral here
+                self._rc[i] = RC_TRIM_US if value == 0 else min(max(value, 1100), 1900)
             self._pilot_input(now)
             return
         if kind == "COMMAND_LONG":
@@ -484,6 +508,8 @@ class ArduSubEmulator:
         self.counts["manual_control"] += 1
         self.manual_control_arrivals_s.append(now)
         self._sticks = sticks
+        rc = sticks_to_rc(sticks, gain=self.pilot_gain, throttle_gain=self.params["JS_THR_GAIN"])
+        self._rc[:] = [RC_TRIM_US, RC_TRIM_US, rc["throttle"], rc["yaw"], rc["forward"], rc["lateral"]]
         self._pilot_input(now)
 
     # ------------------------------------------------------------------ commands
@@ -552,8 +578,8 @@ class ArduSubEmulator:
         old = self.mode
         self.mode = mode
         self._hold_depth_m = None
+        # ArduSub announces a mode change by the HEARTBEAT it sends at once, not by a STATUSTEXT
         self._note(now, f"mode {mode_name(old)} -> {mode_name(mode)} ({why})")
-        self._statustext(MAV.MAV_SEVERITY_INFO, f"Mode {mode_name(mode)}")
         self._next_due_s["HEARTBEAT"] = now  # set_mode sends a HEARTBEAT at once
         return True
 
@@ -616,6 +642,7 @@ class ArduSubEmulator:
         self._note(now, "failsafe: lost manual control")
         self._statustext(MAV.MAV_SEVERITY_CRITICAL, "Lost manual control")
         self._sticks = NEUTRAL  # set_neutral_controls()
+        self._rc[:] = RC_TRIM_US
         if action == FS_PILOT_DISARM:
             self._disarm(now, "pilot input failsafe")
 
@@ -645,33 +672,52 @@ class ArduSubEmulator:
     # ------------------------------------------------------------------ motors
 
     def _run_motors(self, x: np.ndarray) -> np.ndarray:
+        dt = 0.0 if self._last_service_s is None else max(0.0, self._now_s - self._last_service_s)
+        self._last_service_s = self._now_s
         if not self.armed:
             self._pwm = np.full(6, 1500, dtype=int)
+            self._hold_depth_m = None
             return np.zeros(6)
-        inputs = self._mode_inputs(x)
+        inputs = self._mode_inputs(x, dt)
         outputs = mix_vectored(inputs, fv_coupling=self.params["MOT_FV_CPLNG_K"])
         self._pwm = motor_pwm(outputs, armed=True)
         return motors_to_thrusters(pwm_to_thrust(self._pwm, thruster_max_n=self.thruster_max_n))
 
-    def _mode_inputs(self, x: np.ndarray) -> MotorInputs:
-        sticks = self._sticks
+    def _mode_inputs(self, x: np.ndarray, dt: float) -> MotorInputs:
+        """The motor inputs of the current mode from the RC channels (1 pitch, 2 roll, 3 throttle,
+        4 yaw, 5 forward, 6 lateral; ``joystick.cpp``)."""
         if self.mode in POSITION_MODES or self.mode == MODES["SURFACE"]:
-            sticks = NEUTRAL  # the emulator flies no missions
-        inputs = inputs_from_sticks(sticks, gain=self.pilot_gain, throttle_gain=self.params["JS_THR_GAIN"])
+            return MotorInputs()  # the emulator flies no missions: it holds still
+        pitch, roll, throttle_us, yaw, forward, lateral = self._rc
+        throttle = rc_norm(throttle_us)
         if self.mode == MODES["ALT_HOLD"]:
-            depth_m = -float(x[2])
-            if sticks.z != 500 or self._hold_depth_m is None:
-                self._hold_depth_m = depth_m
-            if sticks.z == 500:
-                climb_m_s = self._world_velocity(x)[2]
-                throttle = _DEPTH_HOLD_KP * (depth_m - self._hold_depth_m) - _DEPTH_HOLD_KD * climb_m_s
-                inputs = MotorInputs(
-                    yaw=inputs.yaw,
-                    throttle=min(max(throttle, -1.0), 1.0),
-                    forward=inputs.forward,
-                    lateral=inputs.lateral,
-                )
-        return inputs
+            throttle = self._depth_hold(x, throttle_us, dt)
+        return MotorInputs(
+            roll=rc_norm(roll),
+            pitch=rc_norm(pitch),
+            yaw=rc_norm(yaw),
+            throttle=throttle,
+            forward=rc_norm(forward),
+            lateral=rc_norm(lateral),
+        )
+
+    def _depth_hold(self, x: np.ndarray, throttle_us: float, dt: float) -> float:
+        """ALT_HOLD's vertical control (``ArduSub/mode_althold.cpp`` ``control_depth``): the
+        throttle channel asks for a climb rate, zero within THR_DZ (100 us) of mid stick, so the
+        target depth stays put; the emulator's PD loop on the true depth stands in for ArduSub's
+        position controller (gains and the full-stick climb rate are ours)."""
+        depth_m = -float(x[2])
+        if self._hold_depth_m is None:
+            self._hold_depth_m = depth_m
+        offset_us = float(throttle_us) - RC_TRIM_US
+        climb_m_s = 0.0
+        if abs(offset_us) > _THROTTLE_DEADZONE_US:
+            excess = (abs(offset_us) - _THROTTLE_DEADZONE_US) / (400.0 - _THROTTLE_DEADZONE_US)
+            climb_m_s = math.copysign(min(excess, 1.0) * _PILOT_CLIMB_M_S, offset_us)
+        self._hold_depth_m = max(0.0, self._hold_depth_m - climb_m_s * dt)
+        climb_now_m_s = float(self._world_velocity(x)[2])
+        throttle = _DEPTH_HOLD_KP * (depth_m - self._hold_depth_m) + _DEPTH_HOLD_KD * (climb_m_s - climb_now_m_s)
+        return min(max(throttle, -1.0), 1.0)
 
     # ------------------------------------------------------------------ telemetry
 

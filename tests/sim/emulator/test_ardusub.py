@@ -287,7 +287,7 @@ def test_position_modes_are_allowed_with_a_position_estimate(rig):
     assert _heartbeat_after(rig).base_mode & MAV.MAV_MODE_FLAG_GUIDED_ENABLED
 
 
-def test_alt_hold_holds_the_depth_with_z_at_500_and_passes_z_otherwise(rig):
+def test_alt_hold_holds_the_depth_within_the_throttle_deadzone_and_climbs_outside_it(rig):
     rig.arm()
     rig.send_sticks(Sticks(z=500))
     flag = MAV.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
@@ -298,10 +298,13 @@ def test_alt_hold_holds_the_depth_with_z_at_500_and_passes_z_otherwise(rig):
     assert rig.service().thrust.u[2] > 10.0  # pushes up
     rig.state = _state(position=(0.0, 0.0, -1.6))
     assert rig.service().thrust.u[2] < -10.0
-    rig.send_sticks(Sticks(z=800))  # the pilot climbs: z passes through
-    out = rig.service()
-    expected = sticks_to_force(Sticks(z=800), gain=0.5, full_stick_force=CONFIG.live.full_stick_force)[2]
-    assert out.thrust.u[2] == pytest.approx(expected, abs=2.0)
+    rig.state = _state(position=(0.0, 0.0, -2.0))
+    rig.send_sticks(Sticks(z=600))  # 1540 us: inside THR_DZ, still holding 2 m
+    assert rig.run(1.0).thrust.u[2] == pytest.approx(0.0, abs=1e-9)
+    rig.send_sticks(Sticks(z=1000))  # 1700 us: climb; the target rises while the hull stays
+    first = rig.run(0.1).thrust.u[2]
+    later = rig.run(1.0).thrust.u[2]
+    assert 0.0 < first < later
 
 
 # ---------------------------------------------------------------- failsafes
@@ -545,3 +548,26 @@ def test_service_refuses_non_finite_state_and_close_is_final():
     emu.close()  # idempotent
     with pytest.raises(RuntimeError, match="after close"):
         emu.service(0.3, state=_state(), odometry=None, tilt_rad=0.0)
+
+
+def test_rc_channels_override_from_the_gcs_drives_the_thrusters_too(rig):
+    rig.arm()
+    ignore = 0xFFFF
+    n = rig.emu.counts["rc_override"]
+    rig.top.conn.mav.rc_channels_override_send(1, 1, ignore, ignore, ignore, ignore, 1700, ignore, 0, 0)
+    rig.wait(lambda: rig.emu.counts["rc_override"] > n, "the override")
+    out = rig.service()
+    assert out.thrust.u[0] == pytest.approx(0.5 * CONFIG.live.full_stick_force[0], abs=1.0)  # forward at half
+    assert out.thrust.u[[1, 2, 3]].tolist() == pytest.approx([0.0, 0.0, 0.0], abs=1e-9)
+    rig.run(2.9)
+    assert rig.emu.armed  # it counts as pilot input
+    emu_port = rig.emu.conn.port.getsockname()[1]
+    foreign = mavutil.mavlink_connection(
+        f"udpout:127.0.0.1:{emu_port}", source_system=7, source_component=1, dialect="ardupilotmega"
+    )
+    try:
+        foreign.mav.rc_channels_override_send(1, 1, ignore, ignore, ignore, ignore, 1100, ignore, 0, 0)
+        rig.wait(lambda: rig.emu.counts["foreign_sysid"] == 1, "the foreign override")
+        assert rig.service().thrust.u[0] > 0.0
+    finally:
+        foreign.close()
