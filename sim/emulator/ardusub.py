@@ -22,7 +22,8 @@ Each behaviour follows ArduSub's sources (file names in ArduPilot/ardupilot):
   mode number; GUIDED, AUTO, POSHOLD and CIRCLE ``requires_GPS`` and are refused without a
   position estimate (STATUSTEXT "Mode change failed: NAME requires position", COMMAND_ACK
   FAILED); an unknown number is refused too. MAV_CMD_DO_SET_MODE and SET_MODE need
-  MAV_MODE_FLAG_CUSTOM_MODE_ENABLED in the base mode (GCS_Common.cpp ``_set_mode_common``);
+  MAV_MODE_FLAG_CUSTOM_MODE_ENABLED in the base mode, else DENIED (GCS_Common.cpp
+  ``_set_mode_common``);
   SET_MODE is acknowledged with ``command`` = 11 (its message id), as ArduPilot does. The
   vehicle boots in MANUAL (``joystick.cpp`` ``init_joystick``).
 - Mode behaviour (``ArduSub/mode_manual.cpp``, ``mode_stabilize.cpp``, ``mode_althold.cpp``):
@@ -59,8 +60,9 @@ Each behaviour follows ArduSub's sources (file names in ArduPilot/ardupilot):
   latter only with a position estimate, e.g. a DVL); SYS_STATUS and the NAMED_VALUE_FLOATs of
   ``send_info`` (EXT_STAT); SERVO_OUTPUT_RAW (RC_CHAN); SCALED_PRESSURE2, the external depth
   sensor (RAW_SENS). MAV_CMD_SET_MESSAGE_INTERVAL (param1 message id, param2 interval us: > 0 sets,
-  0 default, -1 off) changes one message's rate; a message the vehicle does not send is DENIED
-  with STATUSTEXT "No ap_message for mavlink id (N)" (GCS_Common.cpp ``set_message_interval``).
+  0 default, -1 off; whole ms within 1 ms..60 s) changes one message's rate; a message the
+  emulator does not send is FAILED with STATUSTEXT "No ap_message for mavlink id (N)"
+  (GCS_Common.cpp ``set_message_interval``, ``set_mavlink_message_id_interval``).
 - GLOBAL_POSITION_INT (``ArduSub/GCS_Mavlink.cpp`` ``global_position_int_alt`` /
   ``_relative_alt``): ``alt`` and ``relative_alt`` are the altitude in mm, i.e. -depth; lat and
   lon are 0 here (no GPS under water; the emulator sets no EKF origin).
@@ -560,7 +562,7 @@ class ArduSubEmulator:
 
     def _set_mode_common(self, base_mode: int, custom_mode: int, now: float) -> int:
         if not base_mode & MAV.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
-            return int(MAV.MAV_RESULT_UNSUPPORTED)
+            return int(MAV.MAV_RESULT_DENIED)  # "supported but has invalid parameters"
         return int(
             MAV.MAV_RESULT_ACCEPTED if self._set_mode(custom_mode, now, "GCS command") else MAV.MAV_RESULT_FAILED
         )
@@ -584,21 +586,22 @@ class ArduSubEmulator:
         return True
 
     def _set_message_interval(self, message_id: float, interval_us: float, now: float) -> int:
+        """``GCS_MAVLINK::set_message_interval`` (GCS_Common.cpp): 0 = the default rate, -1 = off,
+        else the interval in whole milliseconds within 1 ms..60 s; a message id the vehicle does
+        not schedule is FAILED with "No ap_message for mavlink id (N)"."""
         names = {v: k for k, v in _MESSAGE_IDS.items()}
         mid = int(message_id) if math.isfinite(float(message_id)) else -1
-        if mid not in names:
-            self._statustext(MAV.MAV_SEVERITY_INFO, f"No ap_message for mavlink id ({mid})")
-            return int(MAV.MAV_RESULT_DENIED)
-        name = names[mid]
         interval = float(interval_us)
-        if not math.isfinite(interval):
-            return int(MAV.MAV_RESULT_DENIED)
-        if interval < 0:
-            self._intervals_s[name] = None
-        elif interval == 0:
+        if mid not in names or not math.isfinite(interval):
+            self._statustext(MAV.MAV_SEVERITY_INFO, f"No ap_message for mavlink id ({mid})")
+            return int(MAV.MAV_RESULT_FAILED)
+        name = names[mid]
+        if interval == 0:
             self._intervals_s[name] = self._default_interval_s(name)
+        elif interval == -1 or interval < 0:
+            self._intervals_s[name] = None
         else:
-            self._intervals_s[name] = interval * 1e-6
+            self._intervals_s[name] = min(max(int(interval) // 1000, 1), 60000) * 1e-3
         self._next_due_s[name] = now
         return int(MAV.MAV_RESULT_ACCEPTED)
 

@@ -258,7 +258,7 @@ def test_modes_change_by_command_and_by_set_mode_and_show_in_the_heartbeat(rig):
     rig.wait(lambda: rig.top.of("COMMAND_ACK", command=MAV.MAVLINK_MSG_ID_SET_MODE), "the SET_MODE ack")
     assert rig.top.of("COMMAND_ACK", command=MAV.MAVLINK_MSG_ID_SET_MODE)[-1].result == MAV.MAV_RESULT_ACCEPTED
     assert rig.emu.mode == MODES["STABILIZE"]
-    assert rig.command(MAV.MAV_CMD_DO_SET_MODE, 0, MODES["MANUAL"]).result == MAV.MAV_RESULT_UNSUPPORTED
+    assert rig.command(MAV.MAV_CMD_DO_SET_MODE, 0, MODES["MANUAL"]).result == MAV.MAV_RESULT_DENIED
     assert rig.command(MAV.MAV_CMD_DO_SET_MODE, flag, 42).result == MAV.MAV_RESULT_FAILED
     assert rig.emu.mode == MODES["STABILIZE"]
     assert any("STABILIZE" in line for line in rig.emu.log)
@@ -397,17 +397,18 @@ def test_gcs_failsafe_can_hold_depth_instead():
 
 
 def _count_over(rig, seconds):
-    start = {k: len(rig.top.of(k)) for k in ("HEARTBEAT", "ATTITUDE", "LOCAL_POSITION_NED", "GLOBAL_POSITION_INT")}
-    sent0 = rig.emu.counts["sent"]
+    """Run ``seconds`` of virtual time; wait until every message sent meanwhile has arrived."""
+    kinds = ("HEARTBEAT", "ATTITUDE", "LOCAL_POSITION_NED", "GLOBAL_POSITION_INT")
+    start = {k: len(rig.top.of(k)) for k in kinds}
+    received0, sent0 = len(rig.top.received), rig.emu.counts["sent"]
     rig.run(seconds)
     sent = rig.emu.counts["sent"] - sent0
-    rig.wait(lambda: len(rig.top.received) >= sent0 + sent - 5, "the telemetry")  # loopback: all of it
+    rig.wait(lambda: len(rig.top.received) >= received0 + sent, "the telemetry")  # loopback: all of it
     return {k: len(rig.top.of(k)) - v for k, v in start.items()}
 
 
 def test_telemetry_comes_at_ardusubs_default_stream_rates(rig):
     rig.top.received.clear()
-    rig.emu.counts["sent"] = 0
     n = _count_over(rig, 10.0)
     assert n["HEARTBEAT"] == pytest.approx(10, abs=1)  # 1 Hz
     assert n["ATTITUDE"] == pytest.approx(100, abs=1)  # SR_EXTRA1 10 Hz
@@ -426,19 +427,19 @@ def test_set_message_interval_changes_one_messages_rate(rig):
     ack = rig.command(MAV.MAV_CMD_SET_MESSAGE_INTERVAL, MAV.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 50000)
     assert ack.result == MAV.MAV_RESULT_ACCEPTED
     rig.top.received.clear()
-    rig.emu.counts["sent"] = 0
     n = _count_over(rig, 4.0)
     assert n["ATTITUDE"] == pytest.approx(200, abs=2)  # 50 Hz
     assert n["LOCAL_POSITION_NED"] == pytest.approx(80, abs=2)  # 20 Hz
     assert n["GLOBAL_POSITION_INT"] == pytest.approx(12, abs=1)  # its stream rate still
     assert rig.command(MAV.MAV_CMD_SET_MESSAGE_INTERVAL, MAV.MAVLINK_MSG_ID_ATTITUDE, -1).result == 0
     rig.top.received.clear()
-    rig.emu.counts["sent"] = 0
     assert _count_over(rig, 2.0)["ATTITUDE"] == 0
     assert rig.command(MAV.MAV_CMD_SET_MESSAGE_INTERVAL, MAV.MAVLINK_MSG_ID_ATTITUDE, 0).result == 0
     assert rig.emu.interval_s("ATTITUDE") == pytest.approx(0.1)  # back to the default
     ack = rig.command(MAV.MAV_CMD_SET_MESSAGE_INTERVAL, MAV.MAVLINK_MSG_ID_HIL_SENSOR, 10000)
-    assert ack.result == MAV.MAV_RESULT_DENIED
+    assert ack.result == MAV.MAV_RESULT_FAILED
+    assert rig.command(MAV.MAV_CMD_SET_MESSAGE_INTERVAL, MAV.MAVLINK_MSG_ID_VFR_HUD, 200).result == 0
+    assert rig.emu.interval_s("VFR_HUD") == pytest.approx(0.001)  # no finer than 1 ms
     rig.wait(
         lambda: rig.top.of("STATUSTEXT", text=f"No ap_message for mavlink id ({MAV.MAVLINK_MSG_ID_HIL_SENSOR})"),
         "denial",
