@@ -341,7 +341,7 @@ class ArduSubEmulator:
 
     @property
     def sticks(self) -> Sticks:
-        """The sticks in force (neutral after the pilot-input failsafe)."""
+        """The last accepted MANUAL_CONTROL's sticks (neutral after the pilot-input failsafe)."""
         return self._sticks
 
     @property
@@ -549,7 +549,6 @@ class ArduSubEmulator:
         if self.armed:
             return
         self.armed = True
-        self._failsafe_gcs = False
         self._note(now, "armed")
         self._statustext(MAV.MAV_SEVERITY_INFO, "Arming motors")
 
@@ -582,7 +581,7 @@ class ArduSubEmulator:
         self._hold_depth_m = None
         # ArduSub announces a mode change by the HEARTBEAT it sends at once, not by a STATUSTEXT
         self._note(now, f"mode {mode_name(old)} -> {mode_name(mode)} ({why})")
-        self._next_due_s["HEARTBEAT"] = now  # set_mode sends a HEARTBEAT at once
+        self._send_message("HEARTBEAT", now)  # set_mode sends one at once, besides the 1 Hz ones
         return True
 
     def _set_message_interval(self, message_id: float, interval_us: float, now: float) -> int:
