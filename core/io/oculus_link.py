@@ -8,10 +8,11 @@ the stream message by message and turns each good SimplePingResult into a
 The session loop drains frames and :class:`core.types.VehicleEvent` s with
 :meth:`OculusSonar.poll`.
 
-The stream is read as liboculus's DataRx.cpp reads it: find the 0x4f53 oculusId, read the
-16-byte header, read ``payloadSize`` more bytes. What is wrong is counted by reason in
-:attr:`SonarLinkStatus.bad` and reported as a ``bad_input`` event naming the field and its byte
-offset in the connection's stream, and reading goes on:
+The stream is read as liboculus's DataRx.cpp reads it (:class:`StreamReader`, which has no
+sockets): find the 0x4f53 oculusId, read the 16-byte header, read ``payloadSize`` more bytes.
+What is wrong is counted by reason in :attr:`SonarLinkStatus.bad` and reported as a
+``bad_input`` event naming the field and its byte offset in the connection's stream, and reading
+goes on:
 
 - ``oculus_id``: bytes where a header should start; skipped to the next 0x4f53;
 - ``payload_size``: a payloadSize over ``max_payload_bytes`` (skipped to the next 0x4f53), or too
@@ -41,7 +42,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import BinaryIO
+from typing import Any, BinaryIO
 
 from core.io.oculus import (
     _BEARINGS2_AT,
@@ -59,7 +60,7 @@ from core.io.oculus import (
 )
 from core.types import SonarFrame, VehicleEvent
 
-__all__ = ["BAD_REASONS", "OculusSonar", "SonarLinkStatus"]
+__all__ = ["BAD_REASONS", "Message", "OculusSonar", "Refusal", "SonarLinkStatus", "StreamReader"]
 
 logger = logging.getLogger(__name__)
 
@@ -95,6 +96,115 @@ class SonarLinkStatus:
     recording: bool = False
     last_error: str = ""
     retry_delay_s: float = 0.0
+
+
+@dataclass(frozen=True)
+class Message:
+    """One whole message of the stream: its msgId, its bytes (header included) and the byte
+    offset where it began."""
+
+    msg_id: int
+    offset: int
+    data: bytes
+
+
+@dataclass(frozen=True)
+class Refusal:
+    """Bytes of the stream refused: ``reason`` one of :data:`BAD_REASONS`, ``detail`` naming the
+    field and its byte offset."""
+
+    reason: str
+    detail: str
+
+
+class StreamReader:
+    """Cuts an Oculus TCP byte stream into whole messages, however it was split, as
+    liboculus's DataRx.cpp does: the 0x4f53 oculusId, the 16-byte header, ``payloadSize`` more
+    bytes. Where no oculusId starts a header, or the payloadSize is over ``max_payload_bytes``,
+    the bytes are refused once and skipped to the next 0x4f53 (resynchronisation). A
+    SimplePingResult whose payloadSize is too short for its version is refused whole. No
+    sockets, no threads: :class:`OculusSonar` feeds it what it receives."""
+
+    def __init__(self, *, max_payload_bytes: int = 16 << 20):
+        if not isinstance(max_payload_bytes, int) or max_payload_bytes < HEADER_SIZE:
+            raise ValueError(f"max_payload_bytes: must be an integer >= 16, got {max_payload_bytes!r}")
+        self._max = max_payload_bytes
+        self._buf = bytearray()
+        self._skipping = False
+        self.offset = 0  # the stream offset of the first byte not yet taken
+
+    def feed(self, data: bytes) -> list[Message | Refusal]:
+        """Add received bytes; every message and refusal they complete, in stream order."""
+        out: list[Message | Refusal] = []
+        buf = self._buf
+        buf.extend(data)
+        while buf:
+            if self._skipping:
+                i = buf.find(_MAGIC)
+                if i < 0:
+                    drop = len(buf) - (1 if buf[-1:] == _MAGIC[:1] else 0)
+                    del buf[:drop]
+                    self.offset += drop
+                    break
+                del buf[:i]
+                self.offset += i
+                self._skipping = False
+            if len(buf) < 2:
+                break
+            if buf[:2] != _MAGIC:
+                found = int.from_bytes(buf[:2], "little")
+                out.append(
+                    Refusal(
+                        "oculus_id",
+                        f"oculusId at stream offset {self.offset}: 0x{found:04x}, expected 0x{OCULUS_ID:04x}; "
+                        "resynchronising on the next 0x4f53",
+                    )
+                )
+                self._skipping = True
+                continue
+            if len(buf) < HEADER_SIZE:
+                break
+            _oid, _src, _dst, msg_id, version, payload, _spare = _HEADER.unpack_from(buf, 0)
+            if payload > self._max:
+                out.append(
+                    Refusal(
+                        "payload_size",
+                        f"payloadSize at stream offset {self.offset + 10}: {payload} bytes, more than the "
+                        f"{self._max} a message may have; resynchronising on the next 0x4f53",
+                    )
+                )
+                del buf[:2]
+                self.offset += 2
+                self._skipping = True
+                continue
+            size = HEADER_SIZE + payload
+            if len(buf) < size:
+                break
+            message = bytes(buf[:size])
+            del buf[:size]
+            offset = self.offset
+            self.offset += size
+            need = (_BEARINGS2_AT if version == 2 else _BEARINGS_AT) - HEADER_SIZE
+            if msg_id == SIMPLE_PING_RESULT and version in (0, 1, 2) and payload < need:
+                out.append(
+                    Refusal(
+                        "payload_size",
+                        f"payloadSize at stream offset {offset + 10}: {payload} bytes, too short for a "
+                        f"SimplePingResult version {version} ({need} at least); message skipped",
+                    )
+                )
+                continue
+            out.append(Message(msg_id, offset, message))
+        return out
+
+    def end(self) -> Refusal | None:
+        """The stream has ended: a refusal when it was cut in the middle of a message."""
+        cut = None
+        if self._buf and not self._skipping:
+            cut = Refusal("truncated", f"stream cut at offset {self.offset}: {len(self._buf)} bytes of a message")
+        self._buf.clear()
+        self._skipping = False
+        return cut
 
 
 def _positive(name: str, value: float) -> float:
@@ -199,10 +309,8 @@ class OculusSonar:
         self._wake_w.setblocking(False)
         self._thread: threading.Thread | None = None
         self._closed = False
-        # The reader's state, touched only by the thread.
-        self._buf = bytearray()
-        self._base = 0
-        self._skipping = False
+        # The stream's reader, touched only by the thread.
+        self._reader = StreamReader(max_payload_bytes=max_payload_bytes)
         self._bad_events = 0
 
     # ---- the session loop's side ----
@@ -416,14 +524,27 @@ class OculusSonar:
                 self._sleep(self._backoff())
 
     def _connect(self) -> socket.socket | None:
-        """One attempt to open the stream, interruptible by close(). None on failure."""
+        """One attempt to open the stream (each address of the host in turn, IPv4 first),
+        interruptible by close(). None on failure."""
         try:
             infos = socket.getaddrinfo(self.host, self.port, socket.AF_UNSPEC, socket.SOCK_STREAM)
-            family, kind, proto, _name, addr = infos[0]
-            sock = socket.socket(family, kind, proto)
         except OSError as exc:
             self._connect_failed(f"cannot resolve {self.address} ({exc})")
             return None
+        infos.sort(key=lambda info: info[0] != socket.AF_INET)
+        errors = []
+        for family, kind, proto, _name, addr in infos:
+            if self._stop.is_set():
+                return None
+            try:
+                return self._dial(family, kind, proto, addr)
+            except OSError as exc:
+                errors.append(str(exc))
+        self._connect_failed(f"cannot connect to {self.address} ({'; '.join(dict.fromkeys(errors))})")
+        return None
+
+    def _dial(self, family: int, kind: int, proto: int, addr: tuple[Any, ...]) -> socket.socket | None:
+        sock = socket.socket(family, kind, proto)
         try:
             sock.setblocking(False)
             err = sock.connect_ex(addr)
@@ -446,10 +567,9 @@ class OculusSonar:
             sock.settimeout(2.0)
             sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_KEEPALIVE, 1)
-        except OSError as exc:
+        except BaseException:
             sock.close()
-            self._connect_failed(f"cannot connect to {self.address} ({exc})")
-            return None
+            raise
         return sock
 
     def _connect_failed(self, detail: str) -> None:
@@ -480,9 +600,7 @@ class OculusSonar:
 
     def _session(self, sock: socket.socket) -> bool:
         """Read one connection until it drops or the link stops. True when it gave a ping."""
-        self._buf.clear()
-        self._base = 0
-        self._skipping = False
+        self._reader = StreamReader(max_payload_bytes=self._max_payload)
         self._bad_events = 0
         pings_before = self._pings
         with self._lock:
@@ -518,9 +636,9 @@ class OculusSonar:
             reason = f"{exc.__class__.__name__}: {exc}"
         finally:
             sock.close()
-            if self._buf and not self._skipping:
-                self._count("truncated", f"stream cut at offset {self._base}: {len(self._buf)} bytes of a message")
-            self._buf.clear()
+            cut = self._reader.end()
+            if cut is not None:
+                self._count(cut.reason, cut.detail)
             with self._lock:
                 self._connected = False
         if reason != "stopped":
@@ -530,65 +648,15 @@ class OculusSonar:
         return self._pings > pings_before
 
     def _feed(self, data: bytes, t_s: float) -> None:
-        """Add received bytes; take every whole message out of the buffer."""
-        buf = self._buf
-        buf.extend(data)
-        while buf:
-            if self._skipping:
-                i = buf.find(_MAGIC)
-                if i < 0:
-                    drop = len(buf) - (1 if buf[-1:] == _MAGIC[:1] else 0)
-                    del buf[:drop]
-                    self._base += drop
-                    return
-                del buf[:i]
-                self._base += i
-                self._skipping = False
-                logger.info("%s: resynchronised on 0x4f53 at stream offset %d", self.address, self._base)
-            if len(buf) < 2:
-                return
-            if buf[:2] != _MAGIC:
-                found = int.from_bytes(buf[:2], "little")
-                self._count(
-                    "oculus_id",
-                    f"oculusId at stream offset {self._base}: 0x{found:04x}, expected 0x{OCULUS_ID:04x}; "
-                    "resynchronising on the next 0x4f53",
-                )
-                self._skipping = True
-                continue
-            if len(buf) < HEADER_SIZE:
-                return
-            _oid, _src, _dst, msg_id, version, payload, _spare = _HEADER.unpack_from(buf, 0)
-            if payload > self._max_payload:
-                self._count(
-                    "payload_size",
-                    f"payloadSize at stream offset {self._base + 10}: {payload} bytes, more than the "
-                    f"{self._max_payload} a message may have; resynchronising on the next 0x4f53",
-                )
-                del buf[:2]
-                self._base += 2
-                self._skipping = True
-                continue
-            size = HEADER_SIZE + payload
-            if len(buf) < size:
-                return
-            message = bytes(buf[:size])
-            del buf[:size]
-            offset = self._base
-            self._base += size
-            if msg_id != SIMPLE_PING_RESULT:
+        """Add received bytes; handle every whole message and refusal they complete."""
+        for item in self._reader.feed(data):
+            if isinstance(item, Refusal):
+                self._count(item.reason, item.detail)
+            elif item.msg_id == SIMPLE_PING_RESULT:
+                self._on_ping(item.data, item.offset, t_s)
+            else:
                 with self._lock:
                     self._other += 1
-                continue
-            need = (_BEARINGS2_AT if version == 2 else _BEARINGS_AT) - HEADER_SIZE
-            if version in (0, 1, 2) and payload < need:
-                self._count(
-                    "payload_size",
-                    f"payloadSize at stream offset {offset + 10}: {payload} bytes, too short for a "
-                    f"SimplePingResult version {version} ({need} at least); message skipped",
-                )
-                continue
-            self._on_ping(message, offset, t_s)
 
     def _on_ping(self, message: bytes, offset: int, t_s: float) -> None:
         try:

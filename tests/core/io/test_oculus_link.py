@@ -16,6 +16,8 @@ import time
 
 import numpy as np
 import pytest
+from hypothesis import assume, given
+from hypothesis import strategies as st
 
 from core.io.oculus import (
     FLAG_16BIT,
@@ -26,7 +28,7 @@ from core.io.oculus import (
     parse_fire,
     read_pings,
 )
-from core.io.oculus_link import OculusSonar, SonarLinkStatus
+from core.io.oculus_link import Message, OculusSonar, Refusal, SonarLinkStatus, StreamReader
 from core.types import SonarFrame, VehicleEvent
 
 TIMEOUT_S = 20.0
@@ -265,6 +267,18 @@ def test_reconnects_with_a_doubling_wait_while_nothing_listens():
             sonar.close()
 
 
+def test_a_host_name_is_dialled_on_each_of_its_addresses(sonar):
+    """localhost may resolve to ::1 first; the sonar stand-in listens on 127.0.0.1 only."""
+    link = OculusSonar(host="localhost", port=sonar.port, fire=FireSettings(), clock=Clock(), vfov_rad=0.2)
+    link.start()
+    try:
+        got = Collector(link)
+        got.until("the connection", lambda: link.status().connected)
+        assert got.details("sonar") == [f"connected to localhost:{sonar.port}"]
+    finally:
+        link.close()
+
+
 def test_every_bad_input_is_counted_and_reported_with_its_offset(sonar):
     good = [_ping(i) for i in range(6)]
     garbage = bytes(range(100, 137))  # no 0x4f53 in it
@@ -388,3 +402,57 @@ def test_options_are_checked():
     link.close()  # never started: nothing to join
     with pytest.raises(RuntimeError, match="closed"):
         link.start()
+
+
+_PINGS = [_ping(i, version=1 + i % 2, n_ranges=2 + i) for i in range(8)]
+
+
+@given(
+    segments=st.lists(st.one_of(st.integers(0, 7), st.binary(min_size=1, max_size=60)), min_size=1, max_size=12),
+    cuts=st.lists(st.integers(1, 3000), max_size=30),
+)
+def test_stream_reader_finds_every_good_message_however_the_stream_is_split(segments, cuts):
+    """Good pings among runs of garbage (no 0x4f53 in them), the stream split anywhere: every
+    ping comes out whole at its offset, and each run of garbage is refused once."""
+    parts = [_PINGS[seg] if isinstance(seg, int) else seg for seg in segments]
+    expected, runs, at = [], [], 0
+    for seg, part in zip(segments, parts, strict=True):
+        if isinstance(seg, int):
+            expected.append((at, part))
+        elif runs and runs[-1][1] == at:  # garbage right after garbage: one run
+            runs[-1] = (runs[-1][0] + part, at + len(part))
+        else:
+            runs.append((part, at + len(part)))
+        at += len(part)
+    assume(all(b"SO" not in run for run, _ in runs))
+    stream = b"".join(parts)
+    # A last run of one byte is too short to be judged (a header starts with two): the stream's end tells.
+    judged = len(runs) - (1 if runs and runs[-1][1] == len(stream) and len(runs[-1][0]) == 1 else 0)
+    reader = StreamReader()
+    got: list[Message | Refusal] = []
+    pos = 0
+    for cut in [*sorted(set(cuts)), len(stream)]:
+        if pos < cut <= len(stream):
+            got.extend(reader.feed(stream[pos:cut]))
+            pos = cut
+    assert [(m.offset, m.data) for m in got if isinstance(m, Message)] == expected
+    refusals = [r for r in got if isinstance(r, Refusal)]
+    assert len(refusals) == judged and all(r.reason == "oculus_id" for r in refusals)
+    for refusal, (run, end_at) in zip(refusals, runs, strict=False):
+        assert f"oculusId at stream offset {end_at - len(run)}:" in refusal.detail
+    end = reader.end()
+    assert (end is not None) == (judged < len(runs))
+
+
+def test_stream_reader_refuses_an_oversized_payload_and_resynchronises():
+    reader = StreamReader(max_payload_bytes=1024)
+    header = struct.pack("<HHHHHIH", 0x4F53, 0, 0, 0x23, 1, 5000, 0)
+    out = reader.feed(header + _PINGS[0])
+    assert [type(x) for x in out] == [Refusal, Message]
+    assert out[0].reason == "payload_size" and "at stream offset 10: 5000 bytes" in out[0].detail
+    assert out[1].offset == 16 and out[1].data == _PINGS[0]
+    assert reader.feed(_PINGS[1][:50]) == [] and reader.end().detail == (
+        f"stream cut at offset {16 + len(_PINGS[0])}: 50 bytes of a message"
+    )
+    with pytest.raises(ValueError, match="max_payload_bytes"):
+        StreamReader(max_payload_bytes=3)
