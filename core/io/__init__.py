@@ -24,5 +24,7 @@ Other sources and sinks:
 - :mod:`core.io.rosbag`: ROS 2 bags (MCAP storage) decoded to ``core.types`` messages, and
   exported from them;
 - :mod:`core.io.oculus`: Blueprint Subsea Oculus SimplePingResult messages, from a file or a TCP
-  stream, as sonar frames.
+  stream, as sonar frames; SimpleFire and the status broadcast, encoded and parsed;
+- :mod:`core.io.oculus_link`: :class:`~core.io.oculus_link.OculusSonar`, the live link to an
+  Oculus (SimpleFire, the ping stream with reconnection, bad input counted, raw recording).
 """
