@@ -281,7 +281,7 @@ class OculusSonar:
         self._status_host = status_host
         self._status_sock: socket.socket | None = None
         self.status_address: tuple[str, int] | None = None
-        self.arrivals_s: collections.deque[float] = collections.deque(maxlen=10000)
+        self._arrivals: collections.deque[float] = collections.deque(maxlen=10000)
 
         self._lock = threading.Lock()
         self._fire = fire
@@ -289,6 +289,7 @@ class OculusSonar:
         self._queue: collections.deque[SonarFrame | VehicleEvent] = collections.deque()
         self._queued_frames = 0
         self._sink: BinaryIO | None = None
+        self._sink_lock = threading.Lock()  # held while the thread writes, so record_raw(None) waits for it
         self._connected = False
         self._connections = 0
         self._connect_failures = 0
@@ -320,8 +321,8 @@ class OculusSonar:
         if self._thread is not None or self._closed:
             raise RuntimeError("OculusSonar.start: already started (or closed)")
         if self._status_port is not None:
+            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
             try:
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
                 s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
                 s.bind((self._status_host, self._status_port))
                 s.setblocking(False)
@@ -348,7 +349,7 @@ class OculusSonar:
         for s in (self._status_sock, self._wake_r, self._wake_w):
             if s is not None:
                 s.close()
-        with self._lock:
+        with self._sink_lock:
             self._sink = None
 
     def __enter__(self) -> OculusSonar:
@@ -375,6 +376,13 @@ class OculusSonar:
         self._wake()
 
     @property
+    def arrivals_s(self) -> collections.deque[float]:
+        """The clock times of the last 10000 good pings' arrivals (a copy taken under the
+        link's lock: iterating the live deque while the thread appends would fail)."""
+        with self._lock:
+            return collections.deque(self._arrivals, maxlen=self._arrivals.maxlen)
+
+    @property
     def fire(self) -> FireSettings:
         """The SimpleFire the link sends."""
         with self._lock:
@@ -386,14 +394,14 @@ class OculusSonar:
         After this returns, the previous sink is written no more; closing it is the caller's."""
         if sink is not None and not callable(getattr(sink, "write", None)):
             raise ValueError(f"sink: expected a binary file or None, got {type(sink).__name__}")
-        with self._lock:
+        with self._sink_lock:
             self._sink = sink
 
     def status(self) -> SonarLinkStatus:
         """An immutable snapshot, safe from any thread."""
         now = self._clock()
         with self._lock:
-            recent = [t for t in self.arrivals_s if t >= now - _RATE_WINDOW_S]
+            recent = [t for t in self._arrivals if t >= now - _RATE_WINDOW_S]
             span = recent[-1] - recent[0] if len(recent) >= 2 else 0.0
             return SonarLinkStatus(
                 address=self.address,
@@ -668,22 +676,18 @@ class OculusSonar:
         except ValueError as exc:  # a geometry SonarSpec refuses (an aperture over 180 deg, ...)
             self._count("ping_fields", f"ping at stream offset {offset}: {exc}; ping skipped")
             return
-        with self._lock:
-            sink = self._sink
-            if sink is not None:
+        stopped = ""
+        with self._sink_lock:
+            if self._sink is not None:
                 try:
-                    sink.write(message)
+                    self._sink.write(message)
                 except (OSError, ValueError) as exc:
                     self._sink = None
-                    sink = None
                     stopped = f"raw recording stopped: {exc}"
-                else:
-                    stopped = ""
-            else:
-                stopped = ""
+        with self._lock:
             self._pings += 1
             self._last_ping_s = t_s
-            self.arrivals_s.append(t_s)
+            self._arrivals.append(t_s)
             self._queue.append(frame)
             self._queued_frames += 1
             if self._queued_frames > self._max_frames:

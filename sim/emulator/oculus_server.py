@@ -20,7 +20,9 @@ How a frame becomes a ping, as a real sonar would answer the fire:
   FLAG_GAIN_PER_ROW was fired;
 - frequency: 750 kHz in mode 1 and 1.2 MHz in mode 2 (the M750d's two modes);
 - speed of sound: the fired one, or the frame's when the fire leaves it to the sonar (0);
-- pingId: the frame's ``frame_id`` (so a topside frame names the simulated frame it shows).
+- pingId: the frame's ``frame_id`` (so a topside frame names the simulated frame it shows);
+- standby (pingRate 5): no pings, a messageDummy (msgId 0xff, no payload) once a second, as
+  oculus_driver's utils.h expects of the real sonar after a standby fire.
 
 A client that sends garbage (no 0x4f53 where a header should start, an implausible payloadSize,
 a SimpleFire :func:`core.io.oculus.parse_fire` refuses) is dropped with a log line; nothing
@@ -42,6 +44,7 @@ from core.io.oculus import (
     FLAG_512_BEAMS,
     FLAG_GAIN_PER_ROW,
     HEADER_SIZE,
+    MESSAGE_DUMMY,
     OCULUS_ID,
     PART_NUMBER_M750D,
     SIMPLE_FIRE,
@@ -61,6 +64,7 @@ FREQUENCY_HZ = {1: 750e3, 2: 1.2e6}  # the M750d's masterMode 1 and 2
 _REFERENCE_GAIN_PCT = 50.0
 _MAX_CLIENT_PAYLOAD = 4096  # the topside sends SimpleFire (37 or 73 bytes of payload) and little else
 _MAGIC = OCULUS_ID.to_bytes(2, "little")
+_DUMMY = _HEADER.pack(OCULUS_ID, 0, 0, MESSAGE_DUMMY, 0, 0, 0)
 
 
 @dataclass
@@ -73,6 +77,7 @@ class _Client:
     next_s: float = -math.inf
     received: int = 0
     pings_sent: int = 0
+    next_dummy_s: float = -math.inf
 
 
 class OculusServer:
@@ -203,6 +208,10 @@ class OculusServer:
                 if frame.t_s > self._last_frame_t:
                     self._last_frame_t = frame.t_s
                     self._serve_frame(frame, now_s)
+            for c in self._clients:
+                if c.fire is not None and c.fire.rate_hz == 0.0 and now_s >= c.next_dummy_s:
+                    c.out.extend(_DUMMY)  # standby: no pings, a messageDummy a second
+                    c.next_dummy_s = now_s + 1.0
             for c in list(self._clients):
                 self._flush(c)
             self._broadcast(now_s)
@@ -280,7 +289,7 @@ class OculusServer:
             if c.fire != fire:
                 logger.info("Oculus emulator: client %s fired %s", c.peer, fire)
             c.fire = fire
-            c.next_s = -math.inf  # a new fire pings at once
+            c.next_s = c.next_dummy_s = -math.inf  # a new fire answers at once
             self.fired = fire
 
     def _flush(self, c: _Client) -> None:

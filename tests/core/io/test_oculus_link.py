@@ -327,6 +327,14 @@ def test_raw_recording_holds_the_good_pings_as_received(sonar, tmp_path):
         sonar.send(_ping(4))
         got.until("ping 4", lambda: len(got.frames) == 4)
     data = path.read_bytes()
+    with _link(sonar.port) as (link, got):
+        broken = open(path, "ab")  # noqa: SIM115 (closed below, before the link writes to it)
+        link.record_raw(broken)
+        broken.close()
+        sonar.send(_ping(5) + _ping(6))
+        got.until("pings 5 and 6", lambda: len(got.frames) == 2)
+        assert "raw recording stopped: write to closed file" in got.details("sonar")
+        assert not link.status().recording
     assert data == _ping(2) + _ping(3, version=2)
     assert [p.ping_id for p in read_pings(path)] == [2, 3]
     buf = io.BytesIO()

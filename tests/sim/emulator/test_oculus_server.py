@@ -9,6 +9,7 @@ import contextlib
 import logging
 import math
 import socket
+import struct
 import threading
 import time
 
@@ -235,9 +236,12 @@ def test_no_more_pings_than_the_fired_rate():
         client.send(encode_fire(standby))
         _fired(server, standby, now_s=4.0)
         sent = server.pings_sent
-        for i in range(80, 100):
+        for i in range(80, 101):
             server.service(0.05 * i, [_frame(i + 1, 0.05 * i)])
-        assert server.pings_sent == sent  # standby: no pings
+        assert server.pings_sent == sent  # standby: no pings, a messageDummy a second
+        for _ in range(2):
+            head = client.file.read(16)
+            assert struct.unpack("<HHHHHIH", head) == (0x4F53, 0, 0, 0xFF, 0, 0, 0)
 
 
 def test_pings_follow_the_fired_version_samples_gains_and_beams():
