@@ -1,0 +1,489 @@
+"""The topside's MAVLink link (core.io.mavlink_link) against a pymavlink "vehicle" in the test,
+over real UDP on loopback (port 0 on both ends)."""
+
+from __future__ import annotations
+
+import math
+import os
+import select
+import threading
+import time
+from collections.abc import Callable
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+from core.config import Config, LiveConfig
+from core.geometry import quat_from_euler, quat_to_matrix
+from core.io.ardusub import NEUTRAL, Sticks
+from core.io.mavlink_link import MavlinkLink, cam_tilt_to_deg, odometry_from_ned
+from core.types import Odometry, TiltAngle, VehicleEvent
+
+WAIT_S = 10.0
+
+
+def live(**changes) -> LiveConfig:
+    config = Config()
+    for key, value in changes.items():
+        config = config.set(f"live.{key}", value)
+    return config.live
+
+
+def wait_for(condition: Callable[[], object], *, timeout_s: float = WAIT_S, what: str = "condition"):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        value = condition()
+        if value:
+            return value
+        time.sleep(0.01)
+    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+
+
+class Vehicle:
+    """A pymavlink peer playing the vehicle: udpout to the link, MAVLink 2, ardupilotmega. It
+    records every message it receives (with its arrival time.monotonic()) on its own thread."""
+
+    def __init__(self, port: int, *, system_id: int = 1, component_id: int = 1) -> None:
+        self.conn = mavutil.mavlink_connection(
+            f"udpout:127.0.0.1:{port}", source_system=system_id, source_component=component_id
+        )
+        self.mav = mavlink2.MAVLink(self.conn, srcSystem=system_id, srcComponent=component_id)
+        self.parser = mavlink2.MAVLink(None)
+        self.parser.robust_parsing = True
+        self.lock = threading.Lock()
+        self.received: list[tuple[float, object]] = []
+        self.heartbeat_hz = 0.0
+        self.base_mode = mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+        self.custom_mode = 19
+        self.ack_result: int | None = None  # answer each COMMAND_LONG with this result
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self.heartbeat()  # the link learns our address from the first datagram
+        self._thread.start()
+
+    def heartbeat(self) -> None:
+        self.mav.heartbeat_send(
+            mavlink2.MAV_TYPE_SUBMARINE,
+            mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA,
+            self.base_mode,
+            self.custom_mode,
+            mavlink2.MAV_STATE_STANDBY,
+        )
+
+    def _run(self) -> None:
+        next_heartbeat = time.monotonic()
+        while not self._stop.is_set():
+            if self.heartbeat_hz > 0 and time.monotonic() >= next_heartbeat:
+                self.heartbeat()
+                next_heartbeat = time.monotonic() + 1.0 / self.heartbeat_hz
+            readable, _, _ = select.select([self.conn.port], [], [], 0.01)
+            if not readable:
+                continue
+            data = self.conn.recv()
+            for msg in self.parser.parse_buffer(bytes(data)) or []:
+                with self.lock:
+                    self.received.append((time.monotonic(), msg))
+                if msg.get_type() == "COMMAND_LONG" and self.ack_result is not None:
+                    self.mav.command_ack_send(msg.command, self.ack_result, 0, 0, msg.get_srcSystem(), 0)
+
+    def messages(self, kind: str, *, since: float = 0.0) -> list:
+        with self.lock:
+            return [m for t, m in self.received if t >= since and m.get_type() == kind]
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5.0)
+        self.conn.close()
+
+
+@pytest.fixture
+def make_link():
+    made: list[MavlinkLink] = []
+
+    def make(config: LiveConfig | None = None, *, clock=time.monotonic, start: bool = True, **options) -> MavlinkLink:
+        link = MavlinkLink("udpin:127.0.0.1:0", config=config or LiveConfig(), clock=clock, **options)
+        made.append(link)
+        if start:
+            link.start()
+        return link
+
+    yield make
+    for link in made:
+        link.close()
+        assert link._thread is None or not link._thread.is_alive()
+
+
+@pytest.fixture
+def make_vehicle():
+    made: list[Vehicle] = []
+
+    def make(link: MavlinkLink, **options) -> Vehicle:
+        vehicle = Vehicle(link.address[1], **options)
+        made.append(vehicle)
+        return vehicle
+
+    yield make
+    for vehicle in made:
+        vehicle.close()
+
+
+class Collector:
+    """Everything the link's poll() returned so far."""
+
+    def __init__(self, link: MavlinkLink) -> None:
+        self.link = link
+        self.items: list = []
+
+    def __call__(self, kind: type | None = None, event: str | None = None) -> list:
+        self.items.extend(self.link.poll())
+        out = [m for m in self.items if kind is None or isinstance(m, kind)]
+        if event is not None:
+            out = [m for m in out if isinstance(m, VehicleEvent) and m.kind == event]
+        return out
+
+
+# ---------------------------------------------------------------------------------------- rates
+
+
+def test_heartbeat_and_neutral_manual_control_go_out_all_the_time_at_their_rates(make_link, make_vehicle):
+    config = live(manual_control_hz=25.0, telemetry_hz=20.0)
+    link = make_link(config)
+    vehicle = make_vehicle(link)
+    vehicle.heartbeat_hz = 2.0
+    wait_for(lambda: vehicle.messages("MANUAL_CONTROL"), what="the first MANUAL_CONTROL")
+    start = time.monotonic()
+    time.sleep(3.0)
+    window = time.monotonic() - start
+    manual = vehicle.messages("MANUAL_CONTROL", since=start)
+    heartbeats = vehicle.messages("HEARTBEAT", since=start)
+    # counted over the window, with generous bounds (the machine is shared)
+    assert 0.6 * 25.0 * window <= len(manual) <= 1.3 * 25.0 * window + 2
+    assert 0.5 * window <= len(heartbeats) <= 1.0 * window + 2
+    assert all((m.target, m.x, m.y, m.z, m.r) == (config.vehicle_system_id, 0, 0, 500, 0) for m in manual), (
+        "neutral unless sticks are given (z = 500)"
+    )
+    hb = heartbeats[0]
+    assert hb.type == mavlink2.MAV_TYPE_GCS and hb.get_srcSystem() == 255 and hb.get_srcComponent() == 190
+    assert manual[0].get_srcSystem() == config.gcs_system_id  # ArduSub's SYSID_MYGCS rule
+    # on the vehicle's first heartbeat the link asked for ATTITUDE and LOCAL_POSITION_NED at 20 Hz
+    asks = [m for m in vehicle.messages("COMMAND_LONG") if m.command == mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL]
+    assert sorted((int(m.param1), int(m.param2)) for m in asks) == [(30, 50_000), (32, 50_000)]
+    assert all((m.target_system, m.target_component) == (1, 1) for m in asks)
+    status = link.status()
+    assert status.connected and status.mode == "MANUAL" and not status.armed
+    assert 1.0 <= status.rates_hz["HEARTBEAT"] <= 3.0
+    assert status.heartbeat_age_s is not None and status.heartbeat_age_s < 2.0
+    sent = link.manual_control_sent_s
+    assert len(sent) >= len(manual) and all(s == NEUTRAL for _, s in sent)
+
+
+class FrozenClock:
+    def __init__(self) -> None:
+        self.t = 100.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def test_sticks_go_out_at_once_when_they_change_not_at_the_next_tick():
+    """With the link's clock frozen no timed MANUAL_CONTROL is ever due: the one that carries new
+    sticks can only have been sent because they changed."""
+    clock = FrozenClock()
+    link = MavlinkLink("udpin:127.0.0.1:0", config=LiveConfig(), clock=clock)
+    vehicle = None
+    try:
+        link.start()
+        vehicle = Vehicle(link.address[1])
+        wait_for(lambda: link.status().connected, what="the heartbeat")
+        time.sleep(0.3)
+        assert vehicle.messages("MANUAL_CONTROL") == []  # frozen: nothing due
+        link.send_sticks(Sticks(120, -340, 800, 55))
+        (m,) = wait_for(lambda: vehicle.messages("MANUAL_CONTROL"), what="the new sticks")
+        assert (m.x, m.y, m.z, m.r) == (120, -340, 800, 55)
+        link.send_sticks(Sticks(120, -340, 800, 55))  # the same again: nothing new to say
+        link.send_sticks(None)
+        wait_for(lambda: len(vehicle.messages("MANUAL_CONTROL")) == 2, what="neutral")
+        assert (vehicle.messages("MANUAL_CONTROL")[-1].z, link.status().sticks) == (500, NEUTRAL)
+        assert [s for _, s in link.manual_control_sent_s] == [Sticks(120, -340, 800, 55), NEUTRAL]
+        # time moves on: the cadence goes on with the current sticks
+        clock.t += 1.0 / 25.0
+        wait_for(lambda: len(vehicle.messages("MANUAL_CONTROL")) == 3, what="the timed MANUAL_CONTROL")
+        with pytest.raises(TypeError, match="sticks: expected Sticks or None"):
+            link.send_sticks((0, 0, 500, 0))  # type: ignore[arg-type]
+    finally:
+        link.close()
+        if vehicle is not None:
+            vehicle.close()
+
+
+# ---------------------------------------------------------------------------------------- odometry
+
+
+def test_a_known_ned_pose_and_attitude_give_the_expected_world_odometry(make_link, make_vehicle):
+    link = make_link()
+    vehicle = make_vehicle(link)
+    got = Collector(link)
+    wait_for(lambda: link.status().connected, what="the heartbeat")
+    # heading east (yaw 90 deg in NED), moving east at 1 m/s, 3 m deep, 1 m north and 2 m east
+    vehicle.mav.attitude_send(1000, 0.0, 0.0, math.pi / 2, 0.1, 0.2, 0.3)
+    wait_for(lambda: link.status().heading_deg is not None, what="the attitude")
+    vehicle.mav.local_position_ned_send(1010, 1.0, 2.0, 3.0, 0.0, 1.0, 0.0)
+    (odom,) = wait_for(lambda: got(Odometry), what="the odometry")
+    assert np.allclose(odom.pose.position_m, [1.0, -2.0, -3.0])
+    # facing east is yaw -90 deg in W (north-west-up)
+    q = odom.pose.quaternion_wxyz
+    # (MAVLink carries float32: pi / 2 is good to 1e-7)
+    assert np.allclose(quat_to_matrix(q) @ [1.0, 0.0, 0.0], [0.0, -1.0, 0.0], atol=1e-6)
+    assert np.allclose(odom.twist.linear_m_s, [1.0, 0.0, 0.0], atol=1e-6)  # forward
+    assert np.allclose(odom.twist.angular_rad_s, [0.1, -0.2, -0.3])  # FRD rates into FLU
+    status = link.status()
+    assert status.depth_m == pytest.approx(3.0) and status.heading_deg == pytest.approx(90.0)
+    assert status.position_estimate
+
+
+euler = st.tuples(st.floats(-3.1, 3.1), st.floats(-1.5, 1.5), st.floats(-3.1, 3.1))
+vec = st.lists(st.floats(-50.0, 50.0), min_size=3, max_size=3).map(np.array)
+
+
+@given(euler, vec, vec, vec)
+def test_odometry_from_ned_is_the_frame_change(angles, p_ned, v_ned, rates):
+    """W = T NED and B = T FRD with T = diag(1, -1, -1): the pose is T p and T R_NED_FRD T, and
+    the body velocity is T (R_NED_FRD^T v_ned) (the velocity in FRD, made FLU)."""
+    t = np.diag([1.0, -1.0, -1.0])
+    odom = odometry_from_ned(
+        2.5, position_ned_m=p_ned, velocity_ned_m_s=v_ned, euler_frd_rad=angles, rates_frd_rad_s=rates
+    )
+    r_ned_frd = quat_to_matrix(quat_from_euler(*angles))
+    assert odom.t_s == 2.5
+    assert np.allclose(odom.pose.position_m, t @ p_ned)
+    assert np.allclose(quat_to_matrix(odom.pose.quaternion_wxyz), t @ r_ned_frd @ t, atol=1e-9)
+    assert np.allclose(odom.twist.linear_m_s, t @ (r_ned_frd.T @ v_ned), atol=1e-9)
+    assert np.allclose(odom.twist.angular_rad_s, t @ rates)
+
+
+@given(st.floats(0.0, 1.0))
+def test_camtilt_is_the_servo_output_across_the_mounts_range(value):
+    deg = cam_tilt_to_deg(value, range_deg=(-45.0, 45.0))
+    assert deg == pytest.approx(45.0 - 90.0 * value)
+    assert cam_tilt_to_deg(0.5, range_deg=(-60.0, 30.0)) == pytest.approx(-15.0)
+
+
+# ---------------------------------------------------------------------------------------- telemetry
+
+
+def test_telemetry_fills_the_status_and_tilt_and_statustext_come_through_poll(make_link, make_vehicle):
+    link = make_link()
+    vehicle = make_vehicle(link)
+    got = Collector(link)
+    wait_for(lambda: link.status().connected, what="the heartbeat")
+    vehicle.base_mode |= mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
+    vehicle.custom_mode = 2
+    vehicle.heartbeat()
+    vehicle.mav.sys_status_send(0, 0, 0, 0, 15800, -1, 71, 0, 0, 0, 0, 0, 0)
+    vehicle.mav.global_position_int_send(0, 0, 0, -2500, -2500, 0, 0, 0, 27000)
+    vehicle.mav.named_value_float_send(0, b"PilotGain", 0.7)
+    vehicle.mav.named_value_float_send(0, b"CamTilt", 0.25)
+    vehicle.mav.mount_status_send(255, 190, -3000, 0, 0, 2)
+    vehicle.mav.statustext_send(mavlink2.MAV_SEVERITY_WARNING, b"Leak Detected")
+    wait_for(lambda: got(event="statustext"), what="the STATUSTEXT")
+    status = link.status()
+    assert status.armed and status.mode == "ALT_HOLD"
+    assert status.battery_v == pytest.approx(15.8) and status.battery_pct == 71.0
+    assert status.depth_m == pytest.approx(2.5) and status.heading_deg == pytest.approx(270.0)
+    assert status.pilot_gain == pytest.approx(0.7) and link.pilot_gain == pytest.approx(0.7)
+    assert status.statustext == ("WARNING: Leak Detected",)
+    assert [e.detail for e in got(event="statustext")] == ["WARNING: Leak Detected"]
+    tilts = got(TiltAngle)
+    assert [round(math.degrees(t.angle_rad), 6) for t in tilts] == [22.5, -30.0]
+    assert status.cam_tilt_deg == pytest.approx(-30.0)
+    assert status.drops == 0 and status.bad == {}
+
+
+def test_sequence_gaps_are_counted_as_drops(make_link, make_vehicle):
+    link = make_link()
+    vehicle = make_vehicle(link)
+    wait_for(lambda: link.status().connected, what="the heartbeat")
+    vehicle.mav.seq = (vehicle.mav.seq + 3) % 256  # three packets "lost" on the way
+    vehicle.heartbeat()
+    wait_for(lambda: link.status().drops == 3, what="three drops")
+
+
+def test_heartbeat_loss_is_reported_and_the_link_comes_back(make_link, make_vehicle):
+    link = make_link(live(heartbeat_timeout_s=0.5))
+    vehicle = make_vehicle(link)
+    got = Collector(link)
+    vehicle.heartbeat_hz = 10.0
+    wait_for(lambda: got(event="link"), what="the first heartbeat")
+    vehicle.heartbeat_hz = 0.0
+    lost = wait_for(lambda: [e for e in got(event="link") if "lost" in e.detail], what="the loss")
+    assert lost[0].detail.startswith("vehicle heartbeat lost (no HEARTBEAT for ")
+    assert not link.status().connected and link.status().heartbeat_age_s > 0.5
+    vehicle.heartbeat_hz = 10.0
+    wait_for(lambda: [e for e in got(event="link") if e.detail == "vehicle heartbeat back"], what="the way back")
+    assert link.status().connected
+    # the message intervals are asked again after the reconnection
+    wait_for(
+        lambda: len([m for m in vehicle.messages("COMMAND_LONG") if m.command == 511]) == 4,
+        what="the intervals asked again",
+    )
+
+
+def test_no_position_estimate_is_said_and_its_return_too(make_link, make_vehicle):
+    link = make_link(no_position_after_s=0.5)
+    vehicle = make_vehicle(link)
+    got = Collector(link)
+    deadline = time.monotonic() + WAIT_S
+    while not got(event="no_position") and time.monotonic() < deadline:
+        vehicle.mav.attitude_send(0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+        time.sleep(0.05)
+    (event,) = got(event="no_position")
+    assert "no LOCAL_POSITION_NED" in event.detail and "position control is off" in event.detail
+    assert not link.status().position_estimate and got(Odometry) == []
+    vehicle.mav.local_position_ned_send(0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0)
+    wait_for(lambda: got(event="position"), what="the position back")
+    assert link.status().position_estimate and len(got(Odometry)) == 1
+
+
+# ---------------------------------------------------------------------------------------- commands
+
+
+def test_arm_mode_and_mount_commands_are_command_longs_to_the_vehicle(make_link, make_vehicle):
+    link = make_link()
+    vehicle = make_vehicle(link)
+    vehicle.ack_result = mavlink2.MAV_RESULT_ACCEPTED
+    got = Collector(link)
+    wait_for(lambda: link.status().connected, what="the heartbeat")
+    link.arm(True)
+    link.set_mode("alt_hold")
+    link.mount_pitch(-30.0)
+    link.arm(False)
+
+    def commands():
+        return [m for m in vehicle.messages("COMMAND_LONG") if m.command != mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL]
+
+    sent = wait_for(lambda: len(commands()) == 4 and commands(), what="four commands")
+    arm, mode, mount, disarm = sent
+    assert (arm.command, arm.param1, arm.target_system, arm.target_component) == (400, 1.0, 1, 1)
+    assert (mode.command, mode.param1, mode.param2) == (176, mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 2.0)
+    assert (mount.command, mount.param1, mount.param7) == (205, -30.0, mavlink2.MAV_MOUNT_MODE_MAVLINK_TARGETING)
+    assert (disarm.command, disarm.param1) == (400, 0.0)
+    wait_for(lambda: link.status().last_ack == ("MAV_CMD_COMPONENT_ARM_DISARM", "MAV_RESULT_ACCEPTED"), what="acks")
+    assert got(event="refused") == [] and "refused" not in link.status().bad
+    with pytest.raises(ValueError, match="unknown ArduSub mode 'LOITER'"):
+        link.set_mode("LOITER")
+    with pytest.raises(TypeError, match="armed: expected bool"):
+        link.arm(1)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="deg: must be finite"):
+        link.mount_pitch(math.nan)
+
+
+# ---------------------------------------------------------------------------------------- bad input
+
+
+def test_each_bad_input_is_counted_and_reported_and_the_link_goes_on(make_link, make_vehicle):
+    link = make_link()
+    vehicle = make_vehicle(link)
+    got = Collector(link)
+    wait_for(lambda: link.status().connected, what="the heartbeat")
+
+    # non-finite telemetry: dropped, named
+    vehicle.mav.attitude_send(0, math.nan, 0.0, 0.0, 0.0, 0.0, 0.0)
+    wait_for(lambda: link.status().bad.get("non_finite") == 1, what="the NaN counted")
+    vehicle.mav.local_position_ned_send(0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0)
+    wait_for(lambda: link.status().position_estimate, what="the position")
+    assert got(Odometry) == []  # the NaN attitude never became a pose
+
+    # a message from another system id: ignored
+    stranger = make_vehicle(link, system_id=7)
+    stranger.custom_mode = 2
+    stranger.heartbeat()
+    wait_for(lambda: link.status().bad.get("foreign_system", 0) >= 1, what="the foreign system counted")
+    assert link.status().mode == "MANUAL"
+
+    # a refused command
+    vehicle.ack_result = mavlink2.MAV_RESULT_DENIED
+    link.arm(True)
+    (refused,) = wait_for(lambda: got(event="refused"), what="the refusal")
+    assert refused.detail == "the vehicle refused MAV_CMD_COMPONENT_ARM_DISARM: MAV_RESULT_DENIED"
+    assert link.status().last_ack == ("MAV_CMD_COMPONENT_ARM_DISARM", "MAV_RESULT_DENIED")
+
+    # bytes that are not MAVLink, and a CamTilt out of its 0..1
+    vehicle.conn.write(b"\x01\x02\x03 not mavlink")
+    vehicle.mav.named_value_float_send(0, b"CamTilt", -30.0)
+    wait_for(lambda: {"bad_data", "out_of_range"} <= set(link.status().bad), what="garbage and range counted")
+
+    bad = link.status().bad
+    assert bad["non_finite"] == 1 and bad["refused"] == 1 and bad["out_of_range"] == 1 and bad["bad_data"] >= 1
+    details = [e.detail for e in got(event="bad_input")]
+    assert any("ATTITUDE.roll is nan" in d for d in details)
+    assert any("HEARTBEAT from system id 7 (the vehicle is 1)" in d for d in details)
+    assert any("CamTilt: must be in 0..1" in d for d in details)
+    assert got(TiltAngle) == []
+    # and the link goes on
+    vehicle.heartbeat()
+    n = len(vehicle.messages("MANUAL_CONTROL"))
+    wait_for(lambda: len(vehicle.messages("MANUAL_CONTROL")) > n + 5, what="manual control going on")
+    assert link._thread is not None and link._thread.is_alive()
+
+
+def test_bad_arguments_are_refused_at_construction():
+    with pytest.raises(ValueError, match="url: expected"):
+        MavlinkLink("serial:/dev/ttyACM0", config=LiveConfig(), clock=time.monotonic)
+    with pytest.raises(ValueError, match="cam_tilt_range_deg"):
+        MavlinkLink("udpin:127.0.0.1:0", config=LiveConfig(), clock=time.monotonic, cam_tilt_range_deg=(10, -10))
+
+
+# ---------------------------------------------------------------------------------------- tlog
+
+
+def read_tlog(path) -> list:
+    """Every message of a .tlog, read by pymavlink's own log reader. That reader switches the whole
+    process to MAVLink 2 when it meets a MAVLink 2 packet (os.environ["MAVLINK20"] and mavutil's
+    module-wide dialect): put both back, so that no other test sees it."""
+    env = os.environ.get("MAVLINK20")
+    version = mavutil.mavlink.WIRE_PROTOCOL_VERSION
+    log = mavutil.mavlink_connection(str(path))
+    try:
+        out = []
+        while (msg := log.recv_match(blocking=False)) is not None:
+            out.append(msg)
+        return out
+    finally:
+        log.close()
+        if env is None:
+            os.environ.pop("MAVLINK20", None)
+        else:
+            os.environ["MAVLINK20"] = env
+        if version != mavutil.mavlink.WIRE_PROTOCOL_VERSION:
+            mavutil.set_dialect(mavutil.current_dialect)
+
+
+def test_the_tlog_holds_what_was_received_and_sent_and_pymavlink_reads_it(make_link, make_vehicle, tmp_path):
+    link = make_link()
+    path = tmp_path / "dive.tlog"
+    link.record_tlog(path)
+    vehicle = make_vehicle(link)
+    wait_for(lambda: link.status().connected, what="the heartbeat")
+    vehicle.mav.attitude_send(1234, 0.1, 0.2, 0.3, 0.0, 0.0, 0.0)
+    wait_for(lambda: link.status().rates_hz.get("ATTITUDE"), what="the attitude")
+    wait_for(lambda: len(link.manual_control_sent_s) >= 3, what="some manual control")
+    link.record_tlog(None)
+    before = time.time()
+    messages = read_tlog(path)
+    kinds: dict[tuple[str, int], int] = {}
+    stamps = []
+    for msg in messages:
+        if msg.get_type() == "BAD_DATA":
+            raise AssertionError(f"the tlog holds bad data: {msg}")
+        key = (msg.get_type(), msg.get_srcSystem())
+        kinds[key] = kinds.get(key, 0) + 1
+        stamps.append(msg._timestamp)
+        if msg.get_type() == "ATTITUDE":
+            assert msg.time_boot_ms == 1234 and msg.roll == pytest.approx(0.1)
+    assert kinds[("HEARTBEAT", 1)] >= 1 and kinds[("ATTITUDE", 1)] == 1
+    assert kinds[("MANUAL_CONTROL", 255)] >= 3 and kinds[("COMMAND_LONG", 255)] == 2
+    assert stamps == sorted(stamps) and before - 60.0 < stamps[0] <= stamps[-1] <= before
