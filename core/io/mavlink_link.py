@@ -100,6 +100,9 @@ RATE_WINDOW_S = 5.0
 STATUSTEXT_KEPT = 20
 MANUAL_CONTROL_KEPT = 20_000
 BAD_EVENT_EVERY_S = 1.0
+TCP_RETRY_MIN_S = 0.2
+TCP_RETRY_MAX_S = 2.0
+TCP_CONNECT_TIMEOUT_S = 0.5
 _UINT16_MAX = 65535
 
 
@@ -186,6 +189,76 @@ def _text(value: Any) -> str:
     return str(value).split("\x00", 1)[0]
 
 
+class _TcpClient:
+    """A TCP client transport with pymavlink's connection interface as this module uses it
+    (``port``, ``recv``, ``write``, ``close``), dialling again with a doubling wait (0.2 .. 2 s)
+    when the stream drops or cannot be opened. pymavlink's own ``mavtcp`` blocks and sleeps while
+    it reconnects and prints to stdout, which a link thread (and a ``--json`` run) cannot have."""
+
+    udp_server = False
+
+    def __init__(self, host: str, port: int) -> None:
+        self.destination = (host, int(port))
+        self.port: socket.socket | None = None
+        self._next_try_s = 0.0
+        self._wait_s = TCP_RETRY_MIN_S
+        self.news: list[str] = []  # connection changes for the link to report
+
+    def service(self, now_s: float) -> bool:
+        """Dial when disconnected and the wait is over; True when a new connection was opened."""
+        if self.port is not None or now_s < self._next_try_s:
+            return False
+        host, port = self.destination
+        try:
+            sock = socket.create_connection(self.destination, timeout=TCP_CONNECT_TIMEOUT_S)
+        except OSError as exc:
+            self._next_try_s = now_s + self._wait_s
+            self._wait_s = min(2.0 * self._wait_s, TCP_RETRY_MAX_S)
+            self.news.append(f"cannot connect to tcp:{host}:{port} ({exc}); next try in {self._wait_s:.1f} s")
+            return False
+        sock.setblocking(False)
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        self.port = sock
+        self._wait_s = TCP_RETRY_MIN_S
+        self.news.append(f"connected to tcp:{host}:{port}")
+        return True
+
+    def _drop(self, why: str) -> None:
+        if self.port is not None:
+            self.port.close()
+            self.port = None
+            self.news.append(f"tcp:{self.destination[0]}:{self.destination[1]} {why}")
+
+    def recv(self, n: int) -> bytes:
+        if self.port is None:
+            return b""
+        try:
+            data = self.port.recv(n)
+        except BlockingIOError:
+            return b""
+        except OSError as exc:
+            self._drop(f"dropped: {exc}")
+            return b""
+        if not data:
+            self._drop("closed by the vehicle's end")
+        return data
+
+    def write(self, buf: bytes) -> None:
+        if self.port is None:
+            return
+        try:
+            self.port.send(buf)
+        except BlockingIOError:
+            pass  # the stream is full: this packet is lost, as it would be on UDP
+        except OSError as exc:
+            self._drop(f"dropped: {exc}")
+
+    def close(self) -> None:
+        if self.port is not None:
+            self.port.close()
+            self.port = None
+
+
 class _Wire:
     """The file pymavlink's encoder writes to: the socket, and the .tlog when one is open."""
 
@@ -236,18 +309,22 @@ class MavlinkLink:
         self._mc_period_s = 1.0 / float(config.manual_control_hz)
         self._interval_us = round(1e6 / float(config.telemetry_hz))
 
-        options: dict[str, Any] = {}
+        self._conn: Any
         if url.startswith("tcp:"):
-            options = {"autoreconnect": True, "retries": 1, "reconnect_delay": 0.2}
-        self._conn: Any = mavutil.mavlink_connection(
-            url, source_system=config.gcs_system_id, source_component=config.gcs_component_id, **options
-        )
-        # our own MAVLink 2 codec (ardupilotmega): pymavlink's connection object picks its
-        # protocol version from a process-wide environment variable, this one does not
+            host, _, port = url[4:].rpartition(":")
+            if not host or not port.isdigit():
+                raise ValueError(f"url: expected tcp:HOST:PORT, got {url!r}")
+            self._conn = _TcpClient(host, int(port))
+        else:
+            self._conn = mavutil.mavlink_connection(
+                url, source_system=config.gcs_system_id, source_component=config.gcs_component_id
+            )
+        # our own MAVLink 2 codec (ardupilotmega), one to send and one to parse: pymavlink's
+        # connection object picks its protocol version from a process-wide environment variable
         self._mav: Any = mavlink2.MAVLink(
             _Wire(self), srcSystem=config.gcs_system_id, srcComponent=config.gcs_component_id
         )
-        self._mav.robust_parsing = True
+        self._parser: Any = self._new_parser()
         self._wake_r, self._wake_w = socket.socketpair()
         self._wake_r.setblocking(False)
         self._wake_w.setblocking(False)
@@ -277,6 +354,7 @@ class MavlinkLink:
         self._bad: dict[str, int] = {}
         self._bad_event_s: dict[str, float] = {}
         self._depth_m: float | None = None
+        self._depth_from_pressure = False
         self._heading_deg: float | None = None
         self._battery_v: float | None = None
         self._battery_pct: float | None = None
@@ -291,12 +369,22 @@ class MavlinkLink:
         self._no_position_reported = False
         self._started_s = float(clock())
 
+    @staticmethod
+    def _new_parser() -> Any:
+        parser = mavlink2.MAVLink(None)
+        parser.robust_parsing = True  # bad bytes become BAD_DATA messages, not exceptions
+        return parser
+
     # ------------------------------------------------------------------ public
 
     @property
     def address(self) -> tuple[str, int]:
-        """The local (host, port) the link's socket is bound to (for port 0 in tests)."""
-        host, port = self._conn.port.getsockname()[:2]
+        """The local (host, port) the link's socket is bound to (for port 0 in tests; ("", 0)
+        while a TCP link is not connected)."""
+        sock = self._conn.port
+        if sock is None:
+            return "", 0
+        host, port = sock.getsockname()[:2]
         return str(host), int(port)
 
     @property
@@ -450,6 +538,8 @@ class MavlinkLink:
         while not self._stop.is_set():
             try:
                 now = float(self._clock())
+                if isinstance(self._conn, _TcpClient):
+                    self._service_tcp(now)
                 timeout = max(0.0, min(next_heartbeat, next_manual) - now)
                 wake = self._wake_r.fileno()
                 fd = self._fileno()
@@ -480,6 +570,14 @@ class MavlinkLink:
                 log.exception("mavlink link: unexpected error")
                 self._bad_input("link_error", f"link thread: {type(exc).__name__}: {exc}", float(self._clock()))
                 time.sleep(0.05)
+
+    def _service_tcp(self, now: float) -> None:
+        conn: _TcpClient = self._conn
+        if conn.service(time.monotonic()):
+            self._parser = self._new_parser()  # a new stream: no half packet from the old one
+        news, conn.news = conn.news, []
+        for line in news:
+            self._emit(VehicleEvent(now, "link", line))
 
     def _fileno(self) -> int | None:
         port = getattr(self._conn, "port", None)
@@ -596,7 +694,7 @@ class MavlinkLink:
                 return
             now = float(self._clock())
             try:
-                messages = self._mav.parse_buffer(bytes(data)) or []
+                messages = self._parser.parse_buffer(bytes(data)) or []
             except Exception as exc:  # pymavlink raises for what robust parsing misses
                 self._bad_input("bad_data", f"undecodable bytes ({len(data)} B): {exc}", now)
                 continue
@@ -614,10 +712,14 @@ class MavlinkLink:
             if self._tlog is not None:
                 self._tlog_append(bytes(msg.get_msgbuf()))
         if sysid != self.config.vehicle_system_id:
+            hint = ""
+            if sysid == self.config.gcs_system_id:
+                hint = " (our own GCS id: another ground station is on the link, and ArduSub takes its sticks too)"
             self._bad_input(
                 "foreign_system",
-                f"{kind} from system id {sysid} (the vehicle is {self.config.vehicle_system_id}): ignored",
+                f"{kind} from system id {sysid} (the vehicle is {self.config.vehicle_system_id}): ignored{hint}",
                 now,
+                source=str(sysid),
             )
             return
         self._count_sequence(sysid, compid, int(msg.get_seq()))
@@ -654,13 +756,15 @@ class MavlinkLink:
                 self._drops += (seq - last - 1) % 256
             self._last_seq[(sysid, compid)] = seq
 
-    def _bad_input(self, reason: str, detail: str, now: float) -> None:
+    def _bad_input(self, reason: str, detail: str, now: float, *, source: str = "") -> None:
+        """Count ``reason`` and report it, at most once a second per reason and ``source``."""
         with self._lock:
             count = self._bad.get(reason, 0) + 1
             self._bad[reason] = count
-            last = self._bad_event_s.get(reason)
+            key = f"{reason}:{source}"
+            last = self._bad_event_s.get(key)
             if last is None or now - last >= BAD_EVENT_EVERY_S:
-                self._bad_event_s[reason] = now
+                self._bad_event_s[key] = now
                 suffix = f" ({count} so far)" if count > 1 else ""
                 self._out.append(VehicleEvent(now, "bad_input", f"{reason}: {detail}{suffix}"))
 
@@ -706,7 +810,8 @@ class MavlinkLink:
         with self._lock:
             attitude = self._attitude
             self._last_position_s = now
-            self._depth_m = float(msg.z)
+            if not self._depth_from_pressure:
+                self._depth_m = float(msg.z)
             regained = self._no_position_reported
             self._no_position_reported = False
             self._position_estimate = True
@@ -725,8 +830,9 @@ class MavlinkLink:
 
     def _on_global_position(self, msg: Any, now: float) -> None:
         with self._lock:
-            if not self._position_estimate:
-                self._depth_m = -float(msg.relative_alt) / 1000.0
+            # the depth sensor's, relative to home at the surface: preferred to the EKF's origin
+            self._depth_from_pressure = True
+            self._depth_m = -float(msg.relative_alt) / 1000.0
             if self._attitude is None and int(msg.hdg) != _UINT16_MAX:
                 self._heading_deg = float(msg.hdg) / 100.0
 

@@ -3,9 +3,11 @@ over real UDP on loopback (port 0 on both ends)."""
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import select
+import socket
 import threading
 import time
 from collections.abc import Callable
@@ -290,6 +292,9 @@ def test_telemetry_fills_the_status_and_tilt_and_statustext_come_through_poll(ma
     vehicle.mav.mount_status_send(255, 190, -3000, 0, 0, 2)
     vehicle.mav.statustext_send(mavlink2.MAV_SEVERITY_WARNING, b"Leak Detected")
     wait_for(lambda: got(event="statustext"), what="the STATUSTEXT")
+    # the depth sensor's depth (GLOBAL_POSITION_INT) wins over the EKF's LOCAL_POSITION_NED z
+    vehicle.mav.local_position_ned_send(0, 0.0, 0.0, 3.0, 0.0, 0.0, 0.0)
+    wait_for(lambda: link.status().position_estimate, what="the position")
     status = link.status()
     assert status.armed and status.mode == "ALT_HOLD"
     assert status.battery_v == pytest.approx(15.8) and status.battery_pct == 71.0
@@ -403,6 +408,9 @@ def test_each_bad_input_is_counted_and_reported_and_the_link_goes_on(make_link, 
     stranger.heartbeat()
     wait_for(lambda: link.status().bad.get("foreign_system", 0) >= 1, what="the foreign system counted")
     assert link.status().mode == "MANUAL"
+    other_gcs = make_vehicle(link, system_id=255, component_id=190)
+    wait_for(lambda: link.status().bad.get("foreign_system", 0) >= 2, what="the other station counted")
+    other_gcs.close()
 
     # a refused command
     vehicle.ack_result = mavlink2.MAV_RESULT_DENIED
@@ -420,7 +428,10 @@ def test_each_bad_input_is_counted_and_reported_and_the_link_goes_on(make_link, 
     assert bad["non_finite"] == 1 and bad["refused"] == 1 and bad["out_of_range"] == 1 and bad["bad_data"] >= 1
     details = [e.detail for e in got(event="bad_input")]
     assert any("ATTITUDE.roll is nan" in d for d in details)
-    assert any("HEARTBEAT from system id 7 (the vehicle is 1)" in d for d in details)
+    assert any("HEARTBEAT from system id 7 (the vehicle is 1): ignored" in d for d in details)
+    assert any(
+        "from system id 255 (the vehicle is 1): ignored (our own GCS id: another ground station" in d for d in details
+    )
     assert any("CamTilt: must be in 0..1" in d for d in details)
     assert got(TiltAngle) == []
     # and the link goes on
@@ -487,3 +498,54 @@ def test_the_tlog_holds_what_was_received_and_sent_and_pymavlink_reads_it(make_l
     assert kinds[("HEARTBEAT", 1)] >= 1 and kinds[("ATTITUDE", 1)] == 1
     assert kinds[("MANUAL_CONTROL", 255)] >= 3 and kinds[("COMMAND_LONG", 255)] == 2
     assert stamps == sorted(stamps) and before - 60.0 < stamps[0] <= stamps[-1] <= before
+
+
+# ---------------------------------------------------------------------------------------- tcp
+
+
+class _SocketFile:
+    def __init__(self, sock: socket.socket) -> None:
+        self.sock = sock
+
+    def write(self, buf: bytes) -> None:
+        self.sock.sendall(buf)
+
+
+def _tcp_vehicle_session(server: socket.socket) -> tuple[socket.socket, list]:
+    """Accept the link's connection, say HEARTBEAT, and read what the link sends for a while."""
+    server.settimeout(WAIT_S)
+    conn, _ = server.accept()
+    conn.settimeout(0.2)
+    mav = mavlink2.MAVLink(_SocketFile(conn), srcSystem=1, srcComponent=1)
+    parser = mavlink2.MAVLink(None)
+    parser.robust_parsing = True
+    got: list = []
+    deadline = time.monotonic() + WAIT_S
+    while time.monotonic() < deadline and len([m for m in got if m.get_type() == "MANUAL_CONTROL"]) < 3:
+        mav.heartbeat_send(mavlink2.MAV_TYPE_SUBMARINE, mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 19, 3)
+        with contextlib.suppress(TimeoutError):
+            got.extend(parser.parse_buffer(conn.recv(4096)) or [])
+    return conn, got
+
+
+def test_a_tcp_link_talks_and_dials_again_when_the_stream_drops():
+    server = socket.create_server(("127.0.0.1", 0))
+    port = server.getsockname()[1]
+    link = MavlinkLink(f"tcp:127.0.0.1:{port}", config=LiveConfig(), clock=time.monotonic)
+    try:
+        link.start()
+        got = Collector(link)
+        conn, received = _tcp_vehicle_session(server)
+        assert [m.get_type() for m in received].count("MANUAL_CONTROL") >= 3
+        wait_for(lambda: link.status().connected, what="the heartbeat over TCP")
+        assert any(e.detail == f"connected to tcp:127.0.0.1:{port}" for e in got(event="link"))
+        conn.close()  # the vehicle's end drops the stream
+        wait_for(lambda: [e for e in got(event="link") if "closed by the vehicle's end" in e.detail], what="the drop")
+        conn, received = _tcp_vehicle_session(server)  # and the link dials again
+        assert [m.get_type() for m in received].count("MANUAL_CONTROL") >= 3
+        conn.close()
+    finally:
+        link.close()
+        server.close()
+    with pytest.raises(ValueError, match="url: expected tcp:HOST:PORT"):
+        MavlinkLink("tcp:nowhere", config=LiveConfig(), clock=time.monotonic)
