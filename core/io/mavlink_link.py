@@ -28,12 +28,14 @@ The facts, from the sources:
   (BlueROV2: -45..45 degrees). MOUNT_STATUS ``pointing_a`` (pitch in centidegrees, the
   ardupilotmega dialect) is an angle and is used as it is. "PilotGain" is the pilot gain.
 - SYS_STATUS ``voltage_battery`` [mV] (UINT16_MAX: unknown) and ``battery_remaining`` [%] (-1:
-  unknown); GLOBAL_POSITION_INT ``relative_alt`` [mm above home, the surface]: depth =
-  -relative_alt; ``hdg`` [cdeg].
+  unknown); GLOBAL_POSITION_INT ``relative_alt`` [mm above home, the surface; 0 without a depth
+  sensor]: depth = -relative_alt, preferred to LOCAL_POSITION_NED's z (the EKF origin's); ``hdg``
+  [cdeg].
 - MAV_CMD_COMPONENT_ARM_DISARM (param1 1 arm, 0 disarm), MAV_CMD_DO_SET_MODE (param1
   MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, param2 the custom mode), MAV_CMD_DO_MOUNT_CONTROL (param1
   pitch in degrees, param7 MAV_MOUNT_MODE_MAVLINK_TARGETING): the ardupilotmega dialect's
-  ``common.xml``.
+  ``common.xml``; ``libraries/AP_Mount/AP_Mount_Backend.cpp`` takes param1 as degrees and
+  rejects a pitch beyond +-90 degrees as centidegrees sent by mistake.
 
 Frames (docs/architecture.md): W = (n, -e, -d) on the vehicle's NED origin, B = FLU; the
 conversions are :mod:`core.io.ardusub`'s. Every message is stamped ``clock()`` at arrival;
@@ -470,10 +472,10 @@ class MavlinkLink:
 
     def mount_pitch(self, deg: float) -> None:
         """Point the camera mount (the sonar's tilt head) at ``deg`` degrees of pitch (> 0 up):
-        MAV_CMD_DO_MOUNT_CONTROL. ValueError for a non-finite angle."""
+        MAV_CMD_DO_MOUNT_CONTROL. ValueError for an angle that is not finite or beyond +-90."""
         value = float(deg)
-        if not math.isfinite(value):
-            raise ValueError(f"deg: must be finite, got {deg}")
+        if not (math.isfinite(value) and -90.0 <= value <= 90.0):
+            raise ValueError(f"deg: must be finite and within -90..90 degrees, got {deg}")
         self._command("mount", (value,))
 
     def record_tlog(self, path: str | Path | None) -> None:

@@ -382,8 +382,9 @@ def test_arm_mode_and_mount_commands_are_command_longs_to_the_vehicle(make_link,
         link.set_mode("LOITER")
     with pytest.raises(TypeError, match="armed: expected bool"):
         link.arm(1)  # type: ignore[arg-type]
-    with pytest.raises(ValueError, match="deg: must be finite"):
-        link.mount_pitch(math.nan)
+    for bad in (math.nan, -3000.0):  # not a number; centidegrees by mistake
+        with pytest.raises(ValueError, match=r"deg: must be finite and within -90\.\.90 degrees"):
+            link.mount_pitch(bad)
 
 
 # ---------------------------------------------------------------------------------------- bad input
