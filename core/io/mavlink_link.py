@@ -204,11 +204,18 @@ class _TcpClient:
         self.port: socket.socket | None = None
         self._next_try_s = 0.0
         self._wait_s = TCP_RETRY_MIN_S
+        self._failing = False
+        self._pending = b""  # the unsent end of a packet the stream took only in part
+        self.dropped_packets = 0  # whole packets not sent because the stream was full
         self.news: list[str] = []  # connection changes for the link to report
 
     def service(self, now_s: float) -> bool:
-        """Dial when disconnected and the wait is over; True when a new connection was opened."""
-        if self.port is not None or now_s < self._next_try_s:
+        """Dial when disconnected and the wait is over (True when a new connection was opened);
+        send what a full stream left pending."""
+        if self.port is not None:
+            self._flush()
+            return False
+        if now_s < self._next_try_s:
             return False
         host, port = self.destination
         try:
@@ -216,12 +223,15 @@ class _TcpClient:
         except OSError as exc:
             self._next_try_s = now_s + self._wait_s
             self._wait_s = min(2.0 * self._wait_s, TCP_RETRY_MAX_S)
-            self.news.append(f"cannot connect to tcp:{host}:{port} ({exc}); next try in {self._wait_s:.1f} s")
+            if not self._failing:  # once an outage, not at every try
+                self.news.append(f"cannot connect to tcp:{host}:{port} ({exc}); trying again every <= 2 s")
+            self._failing = True
             return False
         sock.setblocking(False)
         sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         self.port = sock
         self._wait_s = TCP_RETRY_MIN_S
+        self._failing = False
         self.news.append(f"connected to tcp:{host}:{port}")
         return True
 
@@ -229,7 +239,20 @@ class _TcpClient:
         if self.port is not None:
             self.port.close()
             self.port = None
+            self._pending = b""
             self.news.append(f"tcp:{self.destination[0]}:{self.destination[1]} {why}")
+
+    def _flush(self) -> None:
+        if self.port is None or not self._pending:
+            return
+        try:
+            sent = self.port.send(self._pending)
+        except BlockingIOError:
+            return
+        except OSError as exc:
+            self._drop(f"dropped: {exc}")
+            return
+        self._pending = self._pending[sent:]
 
     def recv(self, n: int) -> bytes:
         if self.port is None:
@@ -246,14 +269,23 @@ class _TcpClient:
         return data
 
     def write(self, buf: bytes) -> None:
+        """Send one whole packet or none: a packet the stream takes in part is finished before
+        the next one goes; while it is pending, new packets are dropped whole (as UDP would)."""
         if self.port is None:
             return
+        self._flush()
+        if self._pending:
+            self.dropped_packets += 1
+            return
         try:
-            self.port.send(buf)
+            sent = self.port.send(buf)
         except BlockingIOError:
-            pass  # the stream is full: this packet is lost, as it would be on UDP
+            self.dropped_packets += 1
+            return
         except OSError as exc:
             self._drop(f"dropped: {exc}")
+            return
+        self._pending = bytes(buf[sent:])
 
     def close(self) -> None:
         if self.port is not None:

@@ -22,7 +22,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from core.config import Config, LiveConfig
 from core.geometry import quat_from_euler, quat_to_matrix
 from core.io.ardusub import NEUTRAL, Sticks
-from core.io.mavlink_link import MavlinkLink, cam_tilt_to_deg, odometry_from_ned
+from core.io.mavlink_link import MavlinkLink, _TcpClient, cam_tilt_to_deg, odometry_from_ned
 from core.types import Odometry, TiltAngle, VehicleEvent
 
 WAIT_S = 10.0
@@ -550,3 +550,40 @@ def test_a_tcp_link_talks_and_dials_again_when_the_stream_drops():
         server.close()
     with pytest.raises(ValueError, match="url: expected tcp:HOST:PORT"):
         MavlinkLink("tcp:nowhere", config=LiveConfig(), clock=time.monotonic)
+
+
+def test_a_full_tcp_stream_never_tears_a_packet():
+    """Packets written while the peer does not read: each is sent whole or not at all (a TCP
+    socket takes part of a packet when its buffer fills: the rest must follow before anything)."""
+    with socket.create_server(("127.0.0.1", 0)) as server:
+        ours = socket.create_connection(server.getsockname())
+        theirs, _ = server.accept()
+    ours.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 4096)
+    ours.setblocking(False)
+    client = _TcpClient("127.0.0.1", 9)
+    client.port = ours
+    mav = mavlink2.MAVLink(client, srcSystem=255, srcComponent=190)
+    try:
+        for i in range(5000):
+            mav.named_value_float_send(i, b"CamTilt", 0.5)
+        assert client.dropped_packets > 0  # the stream did fill up
+        theirs.setblocking(False)
+        parser = mavlink2.MAVLink(None)
+        parser.robust_parsing = True
+        got: list = []
+
+        def drain() -> None:
+            with contextlib.suppress(BlockingIOError):
+                while data := theirs.recv(65536):
+                    got.extend(parser.parse_buffer(data) or [])
+
+        drain()
+        while client._pending:
+            client.service(0.0)  # finishes the pending packet
+            drain()
+        drain()
+        assert [m.get_type() for m in got if m.get_type() != "NAMED_VALUE_FLOAT"] == []
+        assert len(got) == 5000 - client.dropped_packets
+    finally:
+        client.close()
+        theirs.close()
