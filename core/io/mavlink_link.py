@@ -23,9 +23,11 @@ The facts, from the sources:
   (``ArduSub`` ``send_attitude``: ``ahrs.roll, pitch, yaw`` and the gyro).
 - NAMED_VALUE_FLOAT "CamTilt" is *not* an angle: ArduSub sends
   ``1 - (get_output_norm(k_mount_tilt) / 2 + 0.5)`` (``ArduSub/GCS_Mavlink.cpp`` ``send_info``),
-  the tilt servo's output in 0..1, 0 at the top of the mount's range (``MNT_ANGMAX_TIL``) and 1
-  at the bottom (``MNT_ANGMIN_TIL``). The link maps it linearly onto ``cam_tilt_range_deg``
-  (BlueROV2: -45..45 degrees). MOUNT_STATUS ``pointing_a`` (pitch in centidegrees, the
+  the tilt servo's output in 0..1, 0 at the top of the mount's range (``MNT1_PITCH_MAX``, in
+  older firmware ``MNT_ANGMAX_TIL``) and 1 at the bottom (``MNT1_PITCH_MIN``). The link maps it
+  linearly onto ``cam_tilt_range_deg``, which must be the vehicle's mount range (default: the
+  project's head, ``[pantilt] mech_min_deg .. mech_max_deg``, which the emulator sets as its
+  MNT1_PITCH_MIN / MAX). MOUNT_STATUS ``pointing_a`` (pitch in centidegrees, the
   ardupilotmega dialect) is an angle and is used as it is. "PilotGain" is the pilot gain.
 - SYS_STATUS ``voltage_battery`` [mV] (UINT16_MAX: unknown) and ``battery_remaining`` [%] (-1:
   unknown); GLOBAL_POSITION_INT ``relative_alt`` [mm above home, the surface; 0 without a depth
@@ -70,7 +72,7 @@ import numpy as np
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-from core.config import LiveConfig
+from core.config import LiveConfig, PanTiltConfig
 from core.geometry import quat_from_euler, quat_to_matrix
 from core.io.ardusub import (
     NEUTRAL,
@@ -156,7 +158,9 @@ class LinkStatus:
     5 s). ``connected``: a vehicle HEARTBEAT came within ``[live] heartbeat_timeout_s``.
     ``drops``: MAVLink sequence gaps of the vehicle's messages. ``bad``: refused input by reason.
     ``last_ack``: (command, result) of the last COMMAND_ACK. ``statustext``: the last 20
-    STATUSTEXT lines as "SEVERITY: text". Unknown values are None."""
+    STATUSTEXT lines as "SEVERITY: text". ``position_ok``: LOCAL_POSITION_NED arrives (the vehicle
+    has a position estimate). ``sticks``: what MANUAL_CONTROL carries now. Unknown values are
+    None."""
 
     connected: bool = False
     heartbeat_age_s: float | None = None
@@ -176,7 +180,7 @@ class LinkStatus:
     cam_tilt_deg: float | None = None
     last_ack: tuple[str, str] | None = None
     statustext: tuple[str, ...] = ()
-    position_estimate: bool = False
+    position_ok: bool = False
     sticks: Sticks = NEUTRAL
 
 
@@ -308,9 +312,11 @@ class MavlinkLink:
 
     ``url`` is pymavlink's: ``"udpin:0.0.0.0:14550"`` (listen; BlueOS sends to the topside's
     14550), ``"udpout:HOST:PORT"`` or ``"tcp:HOST:PORT"``. ``clock`` stamps every message
-    (seconds, monotonic). ``cam_tilt_range_deg`` is the mount's (MNT_ANGMIN_TIL, MNT_ANGMAX_TIL)
-    in degrees, to read "CamTilt". ``no_position_after_s``: ATTITUDE arriving without any
-    LOCAL_POSITION_NED for this long is reported as "no_position".
+    (seconds, monotonic). ``cam_tilt_range_deg`` is the mount's (MNT1_PITCH_MIN, MNT1_PITCH_MAX)
+    in degrees, to read "CamTilt" (None: ``[pantilt]``'s default mechanical limits; pass the
+    session's ``(config.pantilt.mech_min_deg, config.pantilt.mech_max_deg)``).
+    ``no_position_after_s``: ATTITUDE arriving without any LOCAL_POSITION_NED for this long is
+    reported as "no_position".
 
     The socket is opened here (so that :attr:`address` is known at once); :meth:`start` starts
     the thread, :meth:`close` stops and joins it and closes the socket and the .tlog."""
@@ -321,7 +327,7 @@ class MavlinkLink:
         *,
         config: LiveConfig,
         clock: Callable[[], float],
-        cam_tilt_range_deg: tuple[float, float] = (-45.0, 45.0),
+        cam_tilt_range_deg: tuple[float, float] | None = None,
         no_position_after_s: float = 2.0,
     ) -> None:
         if not isinstance(url, str) or not url.startswith(URL_SCHEMES):
@@ -330,6 +336,9 @@ class MavlinkLink:
             raise ValueError(f"config: expected LiveConfig, got {type(config).__name__}")
         if not callable(clock):
             raise ValueError("clock: expected a callable returning seconds")
+        if cam_tilt_range_deg is None:
+            head = PanTiltConfig()
+            cam_tilt_range_deg = (head.mech_min_deg, head.mech_max_deg)
         lo, hi = (float(v) for v in cam_tilt_range_deg)
         if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
             raise ValueError(f"cam_tilt_range_deg: expected (min, max) with min < max, got {cam_tilt_range_deg}")
@@ -399,7 +408,7 @@ class MavlinkLink:
         self._attitude: tuple[float, float, float, float, float, float] | None = None
         self._last_attitude_s: float | None = None
         self._last_position_s: float | None = None
-        self._position_estimate = False
+        self._position_ok = False
         self._no_position_reported = False
         self._started_s = float(clock())
 
@@ -548,7 +557,7 @@ class MavlinkLink:
                 cam_tilt_deg=self._cam_tilt_deg,
                 last_ack=self._last_ack,
                 statustext=tuple(self._statustext),
-                position_estimate=self._position_estimate,
+                position_ok=self._position_ok,
                 sticks=self._sticks,
             )
 
@@ -704,7 +713,7 @@ class MavlinkLink:
                 since = self._last_position_s if self._last_position_s is not None else self._started_s
                 if now - since > self._no_position_after_s and not self._no_position_reported:
                     self._no_position_reported = True
-                    self._position_estimate = False
+                    self._position_ok = False
                     events.append(
                         VehicleEvent(
                             now,
@@ -848,7 +857,7 @@ class MavlinkLink:
                 self._depth_m = float(msg.z)
             regained = self._no_position_reported
             self._no_position_reported = False
-            self._position_estimate = True
+            self._position_ok = True
         if regained:
             self._emit(VehicleEvent(now, "position", "LOCAL_POSITION_NED arrives again: position estimate back"))
         if attitude is None:

@@ -244,7 +244,7 @@ def test_a_known_ned_pose_and_attitude_give_the_expected_world_odometry(make_lin
     assert np.allclose(odom.twist.angular_rad_s, [0.1, -0.2, -0.3])  # FRD rates into FLU
     status = link.status()
     assert status.depth_m == pytest.approx(3.0) and status.heading_deg == pytest.approx(90.0)
-    assert status.position_estimate
+    assert status.position_ok
 
 
 euler = st.tuples(st.floats(-3.1, 3.1), st.floats(-1.5, 1.5), st.floats(-3.1, 3.1))
@@ -278,7 +278,7 @@ def test_camtilt_is_the_servo_output_across_the_mounts_range(value):
 
 
 def test_telemetry_fills_the_status_and_tilt_and_statustext_come_through_poll(make_link, make_vehicle):
-    link = make_link()
+    link = make_link(cam_tilt_range_deg=(-45.0, 45.0))  # a BlueROV2's mount
     vehicle = make_vehicle(link)
     got = Collector(link)
     wait_for(lambda: link.status().connected, what="the heartbeat")
@@ -294,7 +294,7 @@ def test_telemetry_fills_the_status_and_tilt_and_statustext_come_through_poll(ma
     wait_for(lambda: got(event="statustext"), what="the STATUSTEXT")
     # the depth sensor's depth (GLOBAL_POSITION_INT) wins over the EKF's LOCAL_POSITION_NED z
     vehicle.mav.local_position_ned_send(0, 0.0, 0.0, 3.0, 0.0, 0.0, 0.0)
-    wait_for(lambda: link.status().position_estimate, what="the position")
+    wait_for(lambda: link.status().position_ok, what="the position")
     status = link.status()
     assert status.armed and status.mode == "ALT_HOLD"
     assert status.battery_v == pytest.approx(15.8) and status.battery_pct == 71.0
@@ -337,7 +337,7 @@ def test_heartbeat_loss_is_reported_and_the_link_comes_back(make_link, make_vehi
     )
 
 
-def test_no_position_estimate_is_said_and_its_return_too(make_link, make_vehicle):
+def test_no_position_ok_is_said_and_its_return_too(make_link, make_vehicle):
     link = make_link(no_position_after_s=0.5)
     vehicle = make_vehicle(link)
     got = Collector(link)
@@ -347,10 +347,10 @@ def test_no_position_estimate_is_said_and_its_return_too(make_link, make_vehicle
         time.sleep(0.05)
     (event,) = got(event="no_position")
     assert "no LOCAL_POSITION_NED" in event.detail and "position control is off" in event.detail
-    assert not link.status().position_estimate and got(Odometry) == []
+    assert not link.status().position_ok and got(Odometry) == []
     vehicle.mav.local_position_ned_send(0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0)
     wait_for(lambda: got(event="position"), what="the position back")
-    assert link.status().position_estimate and len(got(Odometry)) == 1
+    assert link.status().position_ok and len(got(Odometry)) == 1
 
 
 # ---------------------------------------------------------------------------------------- commands
@@ -400,7 +400,7 @@ def test_each_bad_input_is_counted_and_reported_and_the_link_goes_on(make_link, 
     vehicle.mav.attitude_send(0, math.nan, 0.0, 0.0, 0.0, 0.0, 0.0)
     wait_for(lambda: link.status().bad.get("non_finite") == 1, what="the NaN counted")
     vehicle.mav.local_position_ned_send(0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0)
-    wait_for(lambda: link.status().position_estimate, what="the position")
+    wait_for(lambda: link.status().position_ok, what="the position")
     assert got(Odometry) == []  # the NaN attitude never became a pose
 
     # a message from another system id: ignored
@@ -440,6 +440,17 @@ def test_each_bad_input_is_counted_and_reported_and_the_link_goes_on(make_link, 
     n = len(vehicle.messages("MANUAL_CONTROL"))
     wait_for(lambda: len(vehicle.messages("MANUAL_CONTROL")) > n + 5, what="manual control going on")
     assert link._thread is not None and link._thread.is_alive()
+
+
+def test_camtilt_reads_by_the_projects_head_unless_told_otherwise(make_link, make_vehicle):
+    head = Config().pantilt
+    link = make_link()
+    vehicle = make_vehicle(link)
+    got = Collector(link)
+    for value in (0.0, 1.0):
+        vehicle.mav.named_value_float_send(0, b"CamTilt", value)
+    tilts = wait_for(lambda: len(got(TiltAngle)) == 2 and got(TiltAngle), what="two tilts")
+    assert [math.degrees(t.angle_rad) for t in tilts] == pytest.approx([head.mech_max_deg, head.mech_min_deg])
 
 
 def test_bad_arguments_are_refused_at_construction():
