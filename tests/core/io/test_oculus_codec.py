@@ -361,3 +361,38 @@ def test_status_layout_and_round_trip():
 def test_status_round_trips(ip, part, device_id, status):
     got = parse_status(encode_status(device_ip=ip, part_number=part, device_id=device_id, status=status))
     assert (got.device_ip, got.part_number, got.device_id, got.status) == (ip, part, device_id, status)
+
+
+def _small_ping(version: int, gains: bool) -> bytes:
+    return encode_ping(
+        image_u8=np.arange(15, dtype=np.uint8).reshape(5, 3),
+        bearings_rad=np.radians([-10.0, 0.0, 10.0]),
+        range_resolution_m=0.1,
+        fire=FireSettings(),
+        ping_id=1,
+        ping_start_time_s=1.0,
+        frequency_hz=750e3,
+        sound_speed_m_s=1500.0,
+        version=version,
+        gain_per_row=gains,
+    )
+
+
+@given(
+    version=st.sampled_from([1, 2]),
+    gains=st.booleans(),
+    edits=st.lists(st.tuples(st.integers(0, 300), st.integers(0, 255)), min_size=1, max_size=8),
+    cut=st.one_of(st.none(), st.integers(0, 300)),
+)
+def test_a_damaged_message_is_an_oculus_error_or_a_ping_never_a_crash(version, gains, edits, cut):
+    message = bytearray(_small_ping(version, gains))
+    for at, value in edits:
+        if at < len(message):
+            message[at] = value
+    if cut is not None:
+        del message[cut:]
+    for parse in (parse_ping, parse_fire, parse_status):
+        try:
+            parse(bytes(message))
+        except OculusError as exc:
+            assert (exc.field and " at offset " in str(exc)) or "bytes" in str(exc)
