@@ -230,7 +230,9 @@ def test_configure_sends_the_fire_now_and_after_every_reconnection(sonar):
         got.until("the first fire", lambda: sonar.fires(0) == [first])
         link.configure(second)
         got.until("the second fire", lambda: sonar.fires(0) == [first, second])
-        assert len(encode_fire(second)) == 89  # sent as version 2: it has extFlags
+        with sonar._lock:
+            sent = bytes(sonar.received[0])
+        assert sent == encode_fire(first) + encode_fire(second) and len(sent) == 53 + 89  # v1, then v2 (extFlags)
         sonar.drop()
         got.until("the reconnection", lambda: sonar.connections == 2 and link.status().connected)
         got.until("the fire again", lambda: sonar.fires(1) == [second])
