@@ -30,13 +30,16 @@ The pan-tilt head is the camera mount: the Autonomy's :class:`core.types.TiltCom
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import logging
 import math
+import os
 import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -51,7 +54,16 @@ if TYPE_CHECKING:
     from core.io.mavlink_link import MavlinkLink
     from core.io.oculus_link import OculusSonar
 
-__all__ = ["COMMAND_HOLD_S", "ENGAGE_MODES", "LiveError", "LiveStatus", "LiveVehicle"]
+__all__ = [
+    "COMMAND_HOLD_S",
+    "ENGAGE_MODES",
+    "LiveError",
+    "LiveStatus",
+    "LiveVehicle",
+    "open_live_vehicle",
+    "parse_sonar_address",
+    "parse_vehicle_address",
+]
 
 logger = logging.getLogger(__name__)
 
@@ -118,9 +130,12 @@ class LiveVehicle(Vehicle):
         self._sonar_ok = False
         self.saturated = 0
         self.commands = 0
+        self.command_clock: collections.deque[float] = collections.deque(maxlen=100_000)  # clock() of each command
         self.events: list[VehicleEvent] = []  # what this vehicle itself raised (engage, watchdogs)
         self._own_queue: list[VehicleEvent] = []  # ... and not yet given out by step()
         self._head_t = self._t
+        self._oculus_log: Any = None
+        self.raw_paths: dict[str, str] = {}
         if start:
             self.start()
 
@@ -168,6 +183,7 @@ class LiveVehicle(Vehicle):
 
     def command_thrust(self, command: ThrustCommand) -> None:
         """Sticks for the command's force when engaged; neutral otherwise."""
+        self.command_clock.append(self._clock())
         with self._lock:
             if not self._engaged:
                 self.mavlink.send_sticks(None)
@@ -193,6 +209,7 @@ class LiveVehicle(Vehicle):
         with self._lock:
             self._engaged = False
             self.mavlink.send_sticks(None)
+        self.stop_raw_recording()
         self.sonar.close()
         self.mavlink.close()
 
@@ -273,6 +290,28 @@ class LiveVehicle(Vehicle):
             commands=self.commands,
         )
 
+    def start_raw_recording(self, base: str | os.PathLike[str]) -> dict[str, str]:
+        """Record the raw streams beside a recording: the sonar's messages as an Oculus log
+        (``BASE.oculus``, each stamped with its arrival) and the MAVLink stream both ways as a
+        telemetry log (``BASE.tlog``). Returns the two paths."""
+        from core.io.oculus_log import OculusLogWriter
+
+        self.stop_raw_recording()
+        base = Path(base)
+        paths = {"oculus": str(base.with_name(base.name + ".oculus")), "tlog": str(base.with_name(base.name + ".tlog"))}
+        self._oculus_log = OculusLogWriter(paths["oculus"])
+        self.sonar.record_raw(_LogSink(self._oculus_log))
+        self.mavlink.record_tlog(paths["tlog"])
+        self.raw_paths = paths
+        return paths
+
+    def stop_raw_recording(self) -> None:
+        if self._oculus_log is not None:
+            self.sonar.record_raw(None)
+            self.mavlink.record_tlog(None)
+            self._oculus_log.close()
+            self._oculus_log = None
+
     def force_limits(self) -> np.ndarray:
         """The largest |force| (4,) the sticks can ask for at the vehicle's pilot gain."""
         return max_force(gain=self.mavlink.pilot_gain, full_stick_force=self.config.live.full_stick_force)
@@ -327,6 +366,76 @@ class LiveVehicle(Vehicle):
             self.mavlink.mount_pitch(math.degrees(self._head.angle_rad))
 
 
+class _LogSink:
+    """What the sonar's raw recording writes to: one whole message per call, stamped now."""
+
+    def __init__(self, log: Any):
+        self._log = log
+
+    def write(self, message: bytes) -> int:
+        self._log.write(bytes(message), time_s=time.time())
+        return len(message)
+
+
 def _monotonic_from_now() -> Callable[[], float]:
     epoch = time.monotonic()
     return lambda: time.monotonic() - epoch
+
+
+def parse_vehicle_address(text: str) -> str:
+    """The pymavlink connection string of ``--vehicle mavlink:URL`` (URL ``udpin:HOST:PORT``,
+    ``udpout:HOST:PORT``, ``tcp:HOST:PORT``); ValueError says what is wrong."""
+    kind, sep, url = str(text).partition(":")
+    if kind != "mavlink" or not sep:
+        raise ValueError(f"--vehicle: expected mavlink:URL (e.g. mavlink:udpin:0.0.0.0:14550), got {text!r}")
+    scheme, _, rest = url.partition(":")
+    host, _, port = rest.rpartition(":")
+    if (
+        scheme not in ("udpin", "udpout", "udp", "tcp", "tcpin")
+        or not host
+        or not port.isdigit()
+        or not 0 <= int(port) <= 65535
+    ):
+        raise ValueError(
+            f"--vehicle: expected mavlink:udpin|udpout|tcp:HOST:PORT (e.g. mavlink:udpin:0.0.0.0:14550), got {text!r}"
+        )
+    return url
+
+
+def parse_sonar_address(text: str) -> tuple[str, int]:
+    """``(host, port)`` of ``--sonar oculus:HOST[:PORT]`` (port 52100 by default)."""
+    kind, sep, rest = str(text).partition(":")
+    if kind != "oculus" or not sep or not rest:
+        raise ValueError(f"--sonar: expected oculus:HOST[:PORT] (e.g. oculus:192.168.2.10), got {text!r}")
+    host, sep, port = rest.rpartition(":")
+    if not sep:
+        host, port = rest, "52100"
+    if not host or not port.isdigit() or not 0 < int(port) <= 65535:
+        raise ValueError(f"--sonar: expected oculus:HOST[:PORT] with a port in 1..65535, got {text!r}")
+    return host, int(port)
+
+
+def open_live_vehicle(
+    vehicle: str, sonar: str, config: Config, *, clock: Callable[[], float] | None = None
+) -> LiveVehicle:
+    """A started :class:`LiveVehicle` from the command line's ``--vehicle mavlink:URL`` and
+    ``--sonar oculus:HOST[:PORT]``, configured by ``config`` (its ``[live]`` and ``[sonar]``)."""
+    from core.io.mavlink_link import MavlinkLink
+    from core.io.oculus import FireSettings
+    from core.io.oculus_link import OculusSonar
+
+    url = parse_vehicle_address(vehicle)
+    host, port = parse_sonar_address(sonar)
+    clock = clock or _monotonic_from_now()
+    live = config.live
+    link = MavlinkLink(url, config=live, clock=clock)
+    oculus = OculusSonar(
+        host=host,
+        port=port,
+        fire=FireSettings.from_config(config),
+        clock=clock,
+        vfov_rad=math.radians(config.sonar.vfov_deg),
+        reconnect_min_s=live.reconnect_min_s,
+        reconnect_max_s=live.reconnect_max_s,
+    )
+    return LiveVehicle(mavlink=link, sonar=oculus, config=config, clock=clock)
