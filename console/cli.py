@@ -309,14 +309,14 @@ def _run_console(args, signals: _StopSignals) -> int:
     if args.replay and args.fsync:
         raise ValueError("--fsync: a replay records nothing (it acts on recordings of a live session)")
     if check_live_options(args):  # the scenario gives the mission and the world box; no simulator
-        from core.io.live_sources import open_live_vehicle
+        from core.io.live import open_live_vehicle
 
         scenario = load_scenario(args.scenario, seed=args.seed)
         try:
             live = open_live_vehicle(args.vehicle, args.sonar, scenario.mission_config())
         except OSError as exc:  # a port in use, an address not on this machine
-            raise ValueError(f"--vehicle: cannot open mavlink:{args.vehicle.url}: {exc}") from None
-        logger.info("console: live vehicle %s, sonar %s:%d", args.vehicle.url, args.sonar.host, args.sonar.port)
+            raise ValueError(f"--vehicle: cannot open {args.vehicle}: {exc}") from None
+        logger.info("console: live vehicle %s, sonar %s", args.vehicle, args.sonar)
         try:
             session = Session(scenario, speed=1.0, live_vehicle=live, **files)
         except BaseException:
@@ -354,8 +354,8 @@ def _run_console(args, signals: _StopSignals) -> int:
         where = f"; every interface: from another machine, {app.gateway.scheme}://<its address>:{app.port}"
     if session.live is not None:
         print(
-            f"tiltscan console: live vehicle mavlink:{args.vehicle.url}, sonar oculus:{args.sonar.host}:"
-            f"{args.sonar.port} (the scenario {scenario.name} gives the mission and the world box)",
+            f"tiltscan console: live vehicle {args.vehicle}, sonar {args.sonar} "
+            f"(the scenario {scenario.name} gives the mission and the world box)",
             flush=True,
         )
     print(
@@ -511,22 +511,26 @@ def _max_clients(text: str) -> int:
     return value
 
 
-def _vehicle_source(text: str):
-    from core.io.live_sources import parse_vehicle_source
+def _vehicle_source(text: str) -> str:
+    """``--vehicle``, checked as the command line reads it (the text itself is kept)."""
+    from core.io.live import parse_vehicle_address
 
     try:
-        return parse_vehicle_source(text, option="vehicle")
+        parse_vehicle_address(text)
     except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc).removeprefix("vehicle: ")) from None
+        raise argparse.ArgumentTypeError(str(exc).removeprefix("--vehicle: ")) from None
+    return text
 
 
-def _sonar_source(text: str):
-    from core.io.live_sources import parse_sonar_source
+def _sonar_source(text: str) -> str:
+    """``--sonar``, checked as the command line reads it (the text itself is kept)."""
+    from core.io.live import parse_sonar_address
 
     try:
-        return parse_sonar_source(text, option="sonar")
+        parse_sonar_address(text)
     except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc).removeprefix("sonar: ")) from None
+        raise argparse.ArgumentTypeError(str(exc).removeprefix("--sonar: ")) from None
+    return text
 
 
 def check_live_options(args) -> bool:

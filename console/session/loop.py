@@ -266,7 +266,7 @@ class Session:
         old = getattr(self, "vehicle", None)
         if old is not None:
             if self._rec.active:  # the run it records ends here
-                self._alert(self._rec.close("the session was reset", final_map=self.autonomy.cloud))
+                self._close_recording("the session was reset", final_map=self.autonomy.cloud)
             if self._live is None:
                 old.close()
             else:  # a new Autonomy must be engaged again by the pilot
@@ -383,17 +383,57 @@ class Session:
                             snapshot=recording_snapshot(self.autonomy, t),
                         )
                     )
+                    self._start_raw_recording(path)
             case StopRecording():
-                self._alert(self._rec.close(None, final_map=self.autonomy.cloud))
+                self._close_recording(None, final_map=self.autonomy.cloud)
             case _:
                 raise TypeError(f"session: cannot apply {command!r}")
 
+    def _close_recording(self, reason: str | None, **kw: Any) -> None:
+        """Close the recording (its alert), and a live vehicle's raw streams beside it."""
+        self._alert(self._rec.close(reason, **kw))
+        if self._live is not None:
+            try:
+                self._live.stop_raw_recording()
+            except Exception as exc:  # the MCAP is closed; say what happened to the raw files
+                logger.exception("the raw streams did not close")
+                self._alert(Notice("error", "Raw streams", f"did not close: {type(exc).__name__}: {exc}"))
+
+    def _start_raw_recording(self, path: Any) -> None:
+        """A live vehicle records its raw streams beside the recording: BASE.oculus (the sonar's
+        messages, Oculus log format) and BASE.tlog (MAVLink both ways)."""
+        if self._live is None or path is None or not self._rec.active:
+            return
+        try:
+            paths = self._live.start_raw_recording(os.fspath(path).removesuffix(".mcap"))
+        except Exception as exc:
+            logger.exception("the raw streams did not start")
+            self._alert(Notice("error", "Raw streams", f"not recorded: {type(exc).__name__}: {exc}"))
+            return
+        names = ", ".join(os.path.basename(p) for p in paths.values())
+        self._alert(Notice("info", "Raw streams", f"recording {names} beside the MCAP"))
+
     def _apply_engage(self) -> None:
+        from console.live_run import live_mpc_bounds
         from core.io.live import LiveError
 
         if self.autonomy.emergency_stop:
             self._alert(Notice("warning", "Engage refused", "the emergency stop is engaged: release it first"))
             return
+        blockers = self._live.engage_blockers()
+        if blockers:
+            self._alert(Notice("warning", "Engage refused", "cannot engage autonomy: " + "; ".join(blockers)))
+            return
+        # the NMPC plans with the force the sticks can ask at the vehicle's pilot gain (as a live run)
+        narrowed = live_mpc_bounds(self.autonomy.config, self._live.force_limits())
+        if narrowed.mpc != self.autonomy.config.mpc:
+            self._settings.config = narrowed
+            self._settings.config_version += 1
+            self._apply_config(narrowed)
+            gain = self._live.mavlink.pilot_gain
+            self._alert(
+                Notice("info", "NMPC bounds", f"force bounds narrowed to the sticks' reach at pilot gain {gain:.2f}")
+            )
         try:
             self._live.engage()
         except LiveError as exc:
@@ -482,7 +522,7 @@ class Session:
             self._thread = None
         self._apply_queued(closing=True)  # a recording started or stopped just before
         # the map ends the recording, unless a stuck tick may still be changing it
-        self._alert(self._rec.close("the console stopped", final_map=None if stuck else self.autonomy.cloud))
+        self._close_recording("the console stopped", final_map=None if stuck else self.autonomy.cloud)
         self.vehicle.close()
         self._fit.close()
         gc.unfreeze()  # the loop froze the setup's objects; a closed session's may be collected
@@ -525,12 +565,21 @@ class Session:
             self._failed_ticks += 1
             self.errors.append(f"tick: {type(exc).__name__}: {exc}")
             logger.exception("the loop's tick failed (%d in a row)", self._failed_ticks)
+            if self._live is not None:  # the Autonomy's thrust cannot be trusted: neutral at once
+                try:
+                    self._live.disengage(f"autonomy off: the loop's step failed ({type(exc).__name__})")
+                except Exception:
+                    logger.exception("the live vehicle could not be disengaged")
             if self._failed_ticks >= MAX_FAILED_TICKS:
-                self.speed = 0.0
+                if self._live is None:
+                    self.speed = 0.0
+                    title = "Loop paused"
+                else:  # a live vehicle is not paused: its watchdogs and the pilot's actions go on
+                    title = "Loop failing"
                 self._alert(
                     Notice(
                         "error",
-                        "Loop paused",
+                        title,
                         f"{self._failed_ticks} steps failed in a row, the last with {type(exc).__name__}: {exc}",
                     )
                 )
@@ -623,7 +672,7 @@ class Session:
             )
         self._ticks.add(t_wall0, time.perf_counter(), t)
         if self._rec.failed:
-            self._alert(self._rec.close(None))
+            self._close_recording(None)
 
     # -- snapshots -------------------------------------------------------------------------------
 

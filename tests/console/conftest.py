@@ -161,6 +161,7 @@ class StandInMavlink:
             "position_estimate": True,
         }
         self.sticks: list = []  # every send_sticks, as given (None = neutral)
+        self.tlog = None  # the path record_tlog was given last
         self.commands: list = []  # ("arm", bool) / ("mode", name) / ("mount", deg)
         self.events: list = []  # VehicleEvents the next poll() gives
         self.started = self.closed = False
@@ -198,6 +199,9 @@ class StandInMavlink:
         with self.lock:
             self.commands.append(("mount", deg))
 
+    def record_tlog(self, path):
+        self.tlog = path
+
     def status(self):
         from types import SimpleNamespace
 
@@ -212,7 +216,11 @@ class StandInSonar:
     def __init__(self, clock):
         self.clock = clock
         self.pinging = True
+        self.raw = None  # the sink record_raw was given last
         self.started = self.closed = False
+
+    def record_raw(self, sink):
+        self.raw = sink
 
     def start(self):
         self.started = True

@@ -336,11 +336,14 @@ def test_replay_of_a_recording_begun_mid_session_says_so_and_how_far_the_maps_ag
 @pytest.mark.parametrize(
     ("args", "message"),
     [
-        (["--vehicle", "udpin:0.0.0.0:14550"], "argument --vehicle: 'udpin:0.0.0.0:14550' is not a vehicle"),
-        (["--vehicle", "mavlink:serial:/dev/ttyACM0"], "argument --vehicle: 'serial:/dev/ttyACM0' is not a MAVLink"),
-        (["--vehicle", "mavlink:udpin:0.0.0.0:99999"], "argument --vehicle: the port 99999"),
-        (["--sonar", "192.168.2.10"], "argument --sonar: '192.168.2.10' is not a sonar this console reads"),
-        (["--sonar", "oculus:192.168.2.10:0"], "argument --sonar: the port 0 in 'oculus:192.168.2.10:0'"),
+        (["--vehicle", "udpin:0.0.0.0:14550"], "argument --vehicle: expected mavlink:URL"),
+        (
+            ["--vehicle", "mavlink:serial:/dev/ttyACM0"],
+            "argument --vehicle: expected mavlink:udpin|udpout|tcp:HOST:PORT",
+        ),
+        (["--vehicle", "mavlink:udpin:0.0.0.0:99999"], "got 'mavlink:udpin:0.0.0.0:99999'"),
+        (["--sonar", "192.168.2.10"], "argument --sonar: expected oculus:HOST[:PORT]"),
+        (["--sonar", "oculus:192.168.2.10:0"], "with a port in 1..65535, got 'oculus:192.168.2.10:0'"),
     ],
 )
 def test_console_refuses_a_bad_live_source_naming_the_option(args, message, capsys):

@@ -245,3 +245,53 @@ def test_the_autonomy_stops_even_when_the_vehicle_cannot_be_told(live_session):
         s.commands.emergency_stop(True, role="pilot")
     s.apply_commands()
     assert s.autonomy.emergency_stop
+
+
+def test_engaging_narrows_the_nmpc_bounds_to_what_the_sticks_can_ask(live_session):
+    s, v = live_session, live_session.vehicle
+    v.mavlink.state.update(armed=True, pilot_gain=0.3)
+    wide = s.autonomy.config.mpc
+    s.commands.engage(role="pilot")
+    s.apply_commands()
+    reach = v.force_limits()
+    s.tick()  # the Autonomy takes a new config at its next step
+    mpc = s.autonomy.config.mpc
+    assert v.engaged
+    assert mpc.u_max == [min(a, float(b)) for a, b in zip(wide.u_max, reach, strict=True)]
+    assert mpc.u_min == [max(a, -float(b)) for a, b in zip(wide.u_min, reach, strict=True)]
+    assert mpc.u_max != wide.u_max and s.config.mpc == mpc  # what the UIs show is what is in force
+    assert ("info", "NMPC bounds", "force bounds narrowed to the sticks' reach at pilot gain 0.30") in _titles(s)
+
+
+def test_a_live_recording_keeps_the_raw_streams_beside_it(live_session):
+    s, v = live_session, live_session.vehicle
+    path = s.commands.start_recording("recordings/dive.mcap", role="pilot")
+    s.apply_commands()
+    base = str(path).removesuffix(".mcap")
+    assert v.mavlink.tlog == base + ".tlog" and v.sonar.raw is not None
+    assert (path.parent / "dive.oculus").exists()
+    assert ("info", "Raw streams", "recording dive.oculus, dive.tlog beside the MCAP") in _titles(s)
+    s.tick()
+    s.commands.stop_recording(role="pilot")
+    s.apply_commands()
+    assert v.mavlink.tlog is None and v.sonar.raw is None and path.exists()
+
+
+def test_a_failing_step_disengages_the_live_vehicle_and_the_loop_goes_on(live_session):
+    s, v = live_session, live_session.vehicle
+    link = v.mavlink
+    link.state["armed"] = True
+    v.engage()
+
+    def broken():
+        raise RuntimeError("bad message")
+
+    link.poll = broken
+    assert not s._guarded_tick()
+    assert not v.engaged and link.sticks[-1] is None and s.speed == 1.0
+    for _ in range(5):
+        s._guarded_tick()
+    assert s.speed == 1.0  # not paused: a live vehicle runs in real time
+    titles = _titles(s)
+    assert ("error", "Step failed", "RuntimeError: bad message") in titles
+    assert any(t[1] == "Loop failing" for t in titles)
