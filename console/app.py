@@ -45,7 +45,7 @@ from console.ui.alerts import AlertHistory
 from console.ui.controls import TUNABLES, config_value, control_spec
 from console.ui.estop import STRIP_ORDER, EmergencyStop, add_sticky_style
 from console.ui.legend import legend_html
-from console.ui.live import LIVE_ORDER, VehicleControls, live_markdown
+from console.ui.live import CONFIRM_S, LIVE_ORDER, VehicleControls, live_markdown
 from console.ui.panels import Plots, status_markdown, structures_markdown
 from console.ui.readouts import readouts_html
 from console.ui.scene import SceneView
@@ -154,7 +154,7 @@ class ClientPanel:
         self.sim_only += [self.speed, self.step]
         self.vehicle = None
         if s.live is not None:  # the pilot's actions on the live vehicle (console.ui.live)
-            self.vehicle = VehicleControls(gui, commands=s.commands, do=self._do)
+            self.vehicle = VehicleControls(gui, commands=s.commands, do=self._do, window_s=app.confirm_s)
             self.pilot_only += self.vehicle.handles
         self.timeline = self.play = self.time_md = None
         if s.replay is not None:
@@ -532,7 +532,8 @@ class ConsoleApp:
     any free port, :attr:`port` the real one; a busy port raises GatewayError naming it), with
     TLS when ``tls_cert`` and ``tls_key`` are given, and behind its Host and Origin checks
     (``allow_origins``: other origins let in). A passcode on a host that is not loopback needs
-    TLS, or ``insecure=True``."""
+    TLS, or ``insecure=True``. ``confirm_s``: on a live vehicle, how long a first click on Arm,
+    Set mode or Engage waits for the second that confirms it (:data:`console.ui.live.CONFIRM_S`)."""
 
     def __init__(
         self,
@@ -547,6 +548,7 @@ class ConsoleApp:
         insecure: bool = False,
         allow_origins: tuple[str, ...] = (),
         max_clients: int = DEFAULT_MAX_CLIENTS,
+        confirm_s: float = CONFIRM_S,
     ):
         import viser
         import viser._messages as viser_messages
@@ -558,6 +560,9 @@ class ConsoleApp:
         if not isinstance(insecure, bool):
             raise ValueError(f"insecure: expected a bool, got {insecure!r}")
         check_max_clients(max_clients)
+        if isinstance(confirm_s, bool) or not isinstance(confirm_s, (int, float)) or not 0.0 < confirm_s < math.inf:
+            raise ValueError(f"confirm_s: must be a finite number of seconds > 0, got {confirm_s!r}")
+        self.confirm_s = float(confirm_s)
         self.access = Access(host=host, passcode=passcode)  # refuses a public host without a passcode
         check_transport(host=host, passcode=self.access.needs_passcode, tls=tls_cert is not None, insecure=insecure)
         # the socket (a busy port is an error here), TLS, and the Host / Origin checks before viser

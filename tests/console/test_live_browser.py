@@ -25,6 +25,7 @@ pytestmark = pytest.mark.slow
 ARMED_FLAG = 128  # MAV_MODE_FLAG_SAFETY_ARMED (common.xml)
 ARM_DISARM = 400  # MAV_CMD_COMPONENT_ARM_DISARM (common.xml)
 NEUTRAL_PWM = 1500
+CONFIRM_WAIT_S = 20.0
 
 
 @pytest.fixture
@@ -87,7 +88,9 @@ def test_arm_engage_and_disengage_in_live_mode_each_confirmed_by_a_second_click(
     from console.app import ConsoleApp
 
     try:
-        app = ConsoleApp(session, host="127.0.0.1", port=free_port())
+        # a click's round trip takes seconds on this loaded 2-core machine (the loop, the emulator and
+        # a software-rendered page share it): a longer wait for the confirming click than a pilot's
+        app = ConsoleApp(session, host="127.0.0.1", port=free_port(), confirm_s=CONFIRM_WAIT_S)
     except BaseException:
         session.close()
         raise
