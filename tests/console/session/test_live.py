@@ -1,5 +1,7 @@
-"""A session on a live vehicle: the real LiveVehicle (its engage, e-stop and watchdog rules) over
-stand-in links, driven by the session's commands and ticks without the loop thread."""
+"""A session on a live vehicle, driven by the session's commands and ticks without the loop thread:
+the real LiveVehicle (its engage, e-stop and watchdog rules) over stand-in links, for the rules;
+and the real links against the emulated vehicle (in a thread here, on loopback sockets), for what
+the vehicle does."""
 
 import math
 
@@ -295,3 +297,67 @@ def test_a_failing_step_disengages_the_live_vehicle_and_the_loop_goes_on(live_se
     titles = _titles(s)
     assert ("error", "Step failed", "RuntimeError: bad message") in titles
     assert any(t[1] == "Loop failing" for t in titles)
+
+
+# -- against the emulated vehicle: the real links over loopback ---------------------------------------
+
+
+@pytest.fixture
+def emulated(pool_scenario):
+    """The emulator (simulator, emulated ArduSub and Oculus) in a thread of this process, sending
+    MAVLink to a free loopback port: yields (emulator, that port); stopped after."""
+    import threading
+
+    from console.live_bench import free_udp_port
+    from sim.emulator.emulator import Emulator
+
+    port = free_udp_port()
+    emu = Emulator(pool_scenario, mavlink_url=f"udpout:127.0.0.1:{port}", oculus_port=0, status_port=None)
+    thread = threading.Thread(target=emu.run, name="emulator", daemon=True)
+    thread.start()
+    yield emu, port
+    emu.stop.set()
+    thread.join(timeout=20.0)
+    emu.close()
+    assert not thread.is_alive()
+
+
+def test_arming_a_reset_and_the_estop_on_the_emulated_vehicle(pool_scenario, emulated, tmp_path):
+    from console.browser import wait_until
+    from core.io.live import open_live_vehicle
+
+    emu, port = emulated
+    host, oport = emu.oculus_address
+    vehicle = open_live_vehicle(
+        f"mavlink:udpin:127.0.0.1:{port}", f"oculus:{host}:{oport}", pool_scenario.mission_config()
+    )
+    s = Session(pool_scenario, live_vehicle=vehicle, workspace=tmp_path / "ws")
+    try:
+
+        def ticking(predicate):
+            def go():
+                s.apply_commands()
+                s.tick()
+                return predicate()
+
+            return go
+
+        wait_until(ticking(lambda: vehicle.mavlink.status().connected), 30.0, "the vehicle's heartbeat")
+        link_thread = vehicle.mavlink._thread
+        s.commands.arm(True, role="pilot")
+        wait_until(ticking(lambda: emu.ardusub.armed), 20.0, "the emulated vehicle armed")
+        wait_until(ticking(lambda: ("info", "Vehicle INFO", "Arming motors") in _titles(s)), 10.0, "its STATUSTEXT")
+        autonomy = s.autonomy
+        s.commands.reset(role="pilot")
+        s.apply_commands()
+        assert s.autonomy is not autonomy and s.vehicle is vehicle and vehicle.mavlink._thread is link_thread
+        for _ in range(20):  # the link goes on: heartbeats keep coming, the vehicle stays armed
+            s.tick()
+        status = vehicle.mavlink.status()
+        assert status.connected and status.heartbeat_age_s < 2.0 and emu.ardusub.armed
+        s.commands.emergency_stop(True, role="pilot")
+        wait_until(ticking(lambda: not emu.ardusub.armed), 20.0, "the e-stop's disarm on the vehicle")
+        wait_until(ticking(lambda: ("info", "Vehicle INFO", "Disarming motors") in _titles(s)), 10.0, "its STATUSTEXT")
+    finally:
+        s.close()
+    assert not vehicle.mavlink._thread.is_alive()  # the session closed the vehicle and its links
