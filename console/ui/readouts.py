@@ -67,16 +67,25 @@ def _number(value: float | None, digits: int) -> str:
 
 
 def _banner(snap: Snapshot) -> str:
+    live = snap.live if isinstance(snap.live, dict) else None  # a live vehicle: autonomy may be off
+    engaged = live is not None and live.get("engaged") is True
     if snap.emergency_stop:
+        what = "holding position · release to resume" if live is None else "neutral sticks · release, then engage"
         state = (
             '<div data-estop="engaged" style="background:#e03131;color:#fff;font-weight:700;'
             'text-align:center;border-radius:4px;padding:4px 6px;margin-bottom:4px;letter-spacing:0.03em">'
-            "E-STOP ENGAGED · holding position · release to resume</div>"
+            f"E-STOP ENGAGED · {what}</div>"
+        )
+    elif live is None or engaged:
+        runs = "the mission runs" if live is None else "autonomy engaged: the mission runs"
+        state = (
+            '<div data-estop="released" style="color:#8ce99a;font-size:0.8em;text-align:center;'
+            f'margin-bottom:2px">e-stop released · {runs}</div>'
         )
     else:
         state = (
-            '<div data-estop="released" style="color:#8ce99a;font-size:0.8em;text-align:center;'
-            'margin-bottom:2px">e-stop released · the mission runs</div>'
+            '<div data-estop="released" data-autonomy="off" style="color:#ffd43b;font-size:0.8em;'
+            'text-align:center;margin-bottom:2px">e-stop released · autonomy off: neutral sticks</div>'
         )
     if snap.failsafes:
         names = ", ".join(html.escape(name.replace("_", " ")) for name in snap.failsafes)

@@ -54,3 +54,16 @@ def test_the_strip_says_whether_the_stop_is_engaged_and_names_the_failsafes(snap
     assert "FAILSAFE · sonar timeout" in engaged
     # how the altitude is found is said where the pilot reads it (the label's tooltip)
     assert "median height of the highest mapped cell" in released
+
+
+def test_on_a_live_vehicle_the_strip_says_whether_autonomy_drives_it(snapshot):
+    off = dataclasses.replace(snapshot, live={"engaged": False}, emergency_stop=False)
+    assert "e-stop released · autonomy off: neutral sticks" in readouts_html(off)
+    assert "the mission runs" not in readouts_html(off)
+    on = dataclasses.replace(snapshot, live={"engaged": True}, emergency_stop=False)
+    assert "e-stop released · autonomy engaged: the mission runs" in readouts_html(on)
+    stopped = dataclasses.replace(snapshot, live={"engaged": False}, emergency_stop=True)
+    assert "E-STOP ENGAGED · neutral sticks · release, then engage" in readouts_html(stopped)
+    unreadable = dataclasses.replace(snapshot, live={"error": "status: gone"}, emergency_stop=False)
+    assert "autonomy off: neutral sticks" in readouts_html(unreadable)
+    assert "e-stop released · the mission runs" in readouts_html(dataclasses.replace(snapshot, live=None))
