@@ -371,3 +371,42 @@ def test_console_refuses_a_bad_live_source_naming_the_option(args, message, caps
 def test_console_live_options_go_together_and_in_real_time(args, message, capsys, tmp_path):
     assert main(["console", "--port", "0", "--seconds", "1", "--workspace", str(tmp_path / "ws"), *args]) == 2
     assert f"tiltscan console: {message}" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_console_drives_the_emulated_vehicle_with_vehicle_and_sonar(tmp_path):
+    from console.live_bench import free_udp_port
+    from sim.emulator.process import start_emulator
+
+    port = free_udp_port()
+    emu = start_emulator(mavlink_url=f"udpout:127.0.0.1:{port}", report_path=tmp_path / "truth.json")
+    try:
+        stats = tmp_path / "stats.json"
+        result = subprocess.run(
+            _console_cmd(
+                "--vehicle",
+                f"mavlink:udpin:127.0.0.1:{port}",
+                "--sonar",
+                emu.sonar_address,
+                "--port",
+                "0",
+                "--seconds",
+                "6",
+                "--workspace",
+                str(tmp_path / "ws"),
+                "--stats-json",
+                str(stats),
+            ),
+            capture_output=True,
+            text=True,
+            timeout=180,
+        )
+    finally:
+        emu.stop()
+    assert result.returncode == 0, result.stderr
+    assert (
+        f"tiltscan console: live vehicle mavlink:udpin:127.0.0.1:{port}, sonar {emu.sonar_address} "
+        "(the scenario pool gives the mission and the world box)"
+    ) in result.stdout
+    summary = json.loads(stats.read_text())
+    assert summary["errors"] == [] and summary["ticks"]["ticks"] > 10 and summary["stopped_by"] == "time"
