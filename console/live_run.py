@@ -18,6 +18,7 @@ The NMPC's force bounds are narrowed to what the sticks can ask at the vehicle's
 
 from __future__ import annotations
 
+import bisect
 import json
 import logging
 import math
@@ -128,8 +129,8 @@ def run_live_mission(
         live.engage()
         t_engaged = live.time_s
         commands_seen = 0
-        sent = link.manual_control_sent_s
         waiting: list[float] = []
+        ping_command: list[tuple[float, float]] = []  # (ping arrival, clock of the command after it)
         next_truth_s = live.time_s
         while True:
             if live.time_s - t_engaged > max_s:
@@ -142,11 +143,9 @@ def run_live_mission(
                 if out.thrust is not None:
                     commanded = live.command_clock[commands_seen] if commands_seen < len(live.command_clock) else None
                     commands_seen += 1
-                    if commanded is not None and waiting:
-                        first = next((t for t, _ in list(sent) if t >= commanded), None)
-                        if first is not None:
-                            latency_s.extend(first - a for a in waiting)
-                            waiting = []
+                    if commanded is not None:
+                        ping_command.extend((a, commanded) for a in waiting)
+                        waiting = []
                 for e in out.events:
                     if e.kind == "vehicle" or e.active is not None:
                         events.append(f"{e.t_s - t_engaged:.2f}s {e.kind}: {e.detail}")
@@ -163,6 +162,12 @@ def run_live_mission(
                 outcome = f"autonomy off: {live.status().engage_reason}"
                 break
         flown_s = live.time_s - t_engaged
+        time.sleep(0.1)  # the link's thread sends the last command
+        sent = sorted(t for t, _ in link.manual_control_sent_s)
+        for arrival, commanded in ping_command:  # the first MANUAL_CONTROL out after the command
+            i = bisect.bisect_left(sent, commanded)
+            if i < len(sent):
+                latency_s.append(sent[i] - arrival)
         reached = autonomy.mission_progress
         status = live.status()
         cloud_points = len(autonomy.cloud())
@@ -194,7 +199,7 @@ def run_live_mission(
         "ping_to_manual_control_ms": _stats_ms(latency_s),
         "link": _plain(status.link),
         "sonar_link": _plain(status.sonar),
-        "events": events + [f"{e.t_s:.2f} {e.kind}: {e.detail}" for e in live.events],
+        "events": events,
         "raw_recordings": dict(live.raw_paths),
         "mpc_failures": autonomy.counts["mpc_failures"],
         "rejected_messages": autonomy.rejected,

@@ -19,7 +19,7 @@ Safety rules, in this order (the vehicle's own failsafes come on top, on board):
   disengages with a ``VehicleEvent("link", ...)``. Reconnection is the links' own; autonomy stays
   off until the pilot engages it again.
 - A thrust command older than :data:`COMMAND_HOLD_S` is not held: if the loop stops giving
-  commands (a stall), the sticks go neutral.
+  commands (a stall, a pause), the link's own thread puts the sticks back to neutral.
 - Every force goes through :func:`core.io.ardusub.force_to_sticks`, which refuses non-finite values
   and clamps to what the sticks can ask at the vehicle's pilot gain.
 
@@ -40,12 +40,12 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, BinaryIO, cast
 
 import numpy as np
 
 from core.config import Config
-from core.io.ardusub import NEUTRAL, force_to_sticks, max_force
+from core.io.ardusub import force_to_sticks, max_force
 from core.pantilt import PanTilt
 from core.types import SonarFrame, SonarSpec, ThrustCommand, TiltCommand, VehicleEvent, VehicleOutput
 from core.vehicle import Vehicle
@@ -200,7 +200,7 @@ class LiveVehicle(Vehicle):
             self.commands += 1
             self.saturated += int(saturated.any())
             self._last_command_s = self._clock()
-            self.mavlink.send_sticks(sticks)
+            self.mavlink.send_sticks(sticks, hold_s=COMMAND_HOLD_S)
 
     def command_tilt(self, command: TiltCommand) -> None:
         self._head.command(command)
@@ -300,7 +300,7 @@ class LiveVehicle(Vehicle):
         base = Path(base)
         paths = {"oculus": str(base.with_name(base.name + ".oculus")), "tlog": str(base.with_name(base.name + ".tlog"))}
         self._oculus_log = OculusLogWriter(paths["oculus"])
-        self.sonar.record_raw(_LogSink(self._oculus_log))
+        self.sonar.record_raw(cast(BinaryIO, _LogSink(self._oculus_log)))
         self.mavlink.record_tlog(paths["tlog"])
         self.raw_paths = paths
         return paths
@@ -349,8 +349,6 @@ class LiveVehicle(Vehicle):
             self._sonar_ok = sonar_ok
             self._event("sonar", "sonar pings back" if sonar_ok else "sonar pings lost")
         with self._lock:
-            if self._engaged and self._clock() - self._last_command_s > COMMAND_HOLD_S and self.commands:
-                self.mavlink.send_sticks(NEUTRAL)
             own, self._own_queue = self._own_queue, []
         out.extend(own)
         if self._disarm_at is not None and self._clock() >= self._disarm_at:
@@ -435,6 +433,7 @@ def open_live_vehicle(
         fire=FireSettings.from_config(config),
         clock=clock,
         vfov_rad=math.radians(config.sonar.vfov_deg),
+        fan_height_px=config.sonar.fan_height_px,
         reconnect_min_s=live.reconnect_min_s,
         reconnect_max_s=live.reconnect_max_s,
     )

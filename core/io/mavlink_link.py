@@ -377,6 +377,8 @@ class MavlinkLink:
         self._commands: deque[tuple[str, tuple[float, ...]]] = deque()
         self._sticks = NEUTRAL
         self._sticks_changed = False
+        self._sticks_until = math.inf  # clock time the sticks go back to neutral by themselves
+        self.stale_sticks = 0  # how often they did
         self._mc_sent: deque[tuple[float, Sticks]] = deque(maxlen=MANUAL_CONTROL_KEPT)
         self._tlog: IO[bytes] | None = None
         self._thread: threading.Thread | None = None
@@ -485,14 +487,20 @@ class MavlinkLink:
             self._out.clear()
         return out
 
-    def send_sticks(self, sticks: Sticks | None) -> None:
+    def send_sticks(self, sticks: Sticks | None, *, hold_s: float | None = None) -> None:
         """The sticks that MANUAL_CONTROL carries from now on (None: neutral); sent at once when
-        they change, then at the configured rate."""
+        they change, then at the configured rate. ``hold_s``: the link's thread puts them back to
+        neutral by itself if no new sticks come within this many seconds (a stalled caller must
+        not leave the vehicle pushing); None holds them until changed."""
         if sticks is None:
             sticks = NEUTRAL
         if not isinstance(sticks, Sticks):
             raise TypeError(f"sticks: expected Sticks or None, got {type(sticks).__name__}")
+        if hold_s is not None and not (math.isfinite(hold_s) and hold_s > 0.0):
+            raise ValueError(f"hold_s: must be finite and > 0, got {hold_s}")
+        until = math.inf if hold_s is None or sticks == NEUTRAL else float(self._clock()) + hold_s
         with self._lock:
+            self._sticks_until = until
             if sticks == self._sticks:
                 return
             self._sticks = sticks
@@ -596,9 +604,16 @@ class MavlinkLink:
                     break
                 now = float(self._clock())
                 self._send_commands()
+                stale = False
                 with self._lock:
+                    if now > self._sticks_until and self._sticks != NEUTRAL:  # the caller stalled
+                        self._sticks, self._sticks_changed, self._sticks_until = NEUTRAL, True, math.inf
+                        self.stale_sticks += 1
+                        stale = True
                     changed, self._sticks_changed = self._sticks_changed, False
                     sticks = self._sticks
+                if stale:
+                    self._emit(VehicleEvent(now, "link", "no new thrust command in time: sticks neutral"))
                 if changed or now >= next_manual:
                     self._send_manual_control(sticks, now)
                     # keep the cadence; after a stick change, or when late by a period, restart it

@@ -156,8 +156,8 @@ class Emulator:
             self.write_report()
 
     def _score(self) -> None:
-        truth = self.sim.truth()
-        pos = truth.state[0:3]
+        state = self.sim.dynamics.state  # the true state (the sonar's pose is not needed here)
+        pos = state[0:3]
         self.path_length_m += float(np.linalg.norm(pos - self._last_pos))
         self._last_pos = pos.copy()
         t = self.sim.time_s
@@ -168,7 +168,7 @@ class Emulator:
             self.reached_at_s.append(round(t, 3))
         if t >= self._next_clearance_s:
             self._next_clearance_s = t + 0.2
-            q = quat_from_euler(*truth.state[3:6])
+            q = quat_from_euler(*state[3:6])
             self.min_clearance_m = min(self.min_clearance_m, self.sim.world.clearance_m(pos, q))
         if t >= self._next_path_s:
             self._next_path_s = t + 0.5

@@ -222,6 +222,36 @@ def test_sticks_go_out_at_once_when_they_change_not_at_the_next_tick():
             vehicle.close()
 
 
+def test_held_sticks_go_neutral_by_themselves_when_no_new_ones_come():
+    """A caller that stalls (a loop that stops) must not leave the vehicle pushing: sticks given
+    with ``hold_s`` go back to neutral in the link's own thread, with an event."""
+    clock = FrozenClock()
+    link = MavlinkLink("udpin:127.0.0.1:0", config=LiveConfig(), clock=clock)
+    vehicle = None
+    try:
+        link.start()
+        vehicle = Vehicle(link.address[1])
+        wait_for(lambda: link.status().connected, what="the heartbeat")
+        link.send_sticks(Sticks(300, 0, 600, 0), hold_s=0.5)
+        wait_for(lambda: link.status().sticks == Sticks(300, 0, 600, 0), what="the sticks out")
+        clock.t += 0.4  # within the hold: still pushing
+        time.sleep(0.3)
+        assert link.status().sticks == Sticks(300, 0, 600, 0) and link.stale_sticks == 0
+        clock.t += 0.2  # past it, and nothing new came
+        wait_for(lambda: link.status().sticks == NEUTRAL, what="neutral by itself")
+        last = wait_for(lambda: vehicle.messages("MANUAL_CONTROL"), what="MANUAL_CONTROL")[-1]
+        wait_for(lambda: vehicle.messages("MANUAL_CONTROL")[-1].z == 500, what="neutral on the wire")
+        assert last is not None and link.stale_sticks == 1
+        events = [m for m in link.poll() if getattr(m, "kind", "") == "link"]
+        assert any("sticks neutral" in e.detail for e in events)
+        with pytest.raises(ValueError, match="hold_s: must be finite and > 0"):
+            link.send_sticks(Sticks(1, 0, 500, 0), hold_s=0.0)
+    finally:
+        link.close()
+        if vehicle is not None:
+            vehicle.close()
+
+
 # ---------------------------------------------------------------------------------------- odometry
 
 
