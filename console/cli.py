@@ -163,6 +163,7 @@ def _cmd_emulate(args) -> int:
     )
     try:
         host, port = emulator.oculus_address
+        emulator.write_report()  # a report exists from the moment it is ready
         print(
             f"{READY_PREFIX} mavlink={args.mavlink} oculus={host}:{port} status={args.status_port or 'off'}",
             file=sys.stderr,

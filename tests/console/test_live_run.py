@@ -14,8 +14,8 @@ from pymavlink import mavutil
 from console.frontier_cmd import run_frontier_command
 from console.live_bench import free_udp_port
 from console.live_run import live_mpc_bounds, run_live_mission
-from core.io.live import open_live_vehicle
-from core.io.reader import check_recording, parse_sonar_address, parse_vehicle_address
+from core.io.live import open_live_vehicle, parse_sonar_address, parse_vehicle_address
+from core.io.reader import check_recording
 from sim.emulator.process import start_emulator
 from sim.runner import mission_config
 from sim.scenario import load_scenario
