@@ -15,8 +15,9 @@ Safety rules, in this order (the vehicle's own failsafes come on top, on board):
   vehicle armed, a position estimate and the sonar; it is refused with the reason otherwise.
 - Disengaging, the e-stop and a lost link always win: the sticks go neutral at once. The e-stop
   then disarms after ``live.estop_disarm_after_s`` (``live.estop = "neutral_then_disarm"``).
-- No vehicle heartbeat for ``live.heartbeat_timeout_s``, or no ping for ``live.sonar_timeout_s``,
-  disengages with a ``VehicleEvent("link", ...)``. Reconnection is the links' own; autonomy stays
+- No vehicle heartbeat for ``live.heartbeat_timeout_s``, no ping for ``live.sonar_timeout_s``, or
+  no position estimate any more (the vehicle's LOCAL_POSITION_NED stops: no DVL lock) disengages
+  with a ``VehicleEvent("autonomy", ...)`` that says why. Reconnection is the links' own; autonomy stays
   off until the pilot engages it again.
 - A thrust command older than :data:`COMMAND_HOLD_S` is not held: if the loop stops giving
   commands (a stall, a pause), the link's own thread puts the sticks back to neutral.
@@ -339,6 +340,8 @@ class LiveVehicle(Vehicle):
         if self._engaged and not link_ok:
             age = "never" if link.heartbeat_age_s is None else f"{link.heartbeat_age_s:.1f} s"
             self.disengage(f"vehicle link lost (last heartbeat {age} ago): autonomy off")
+        if self._engaged and link_ok and not link.position_ok:
+            self.disengage("no position estimate (LOCAL_POSITION_NED stopped): autonomy off")
         if self._engaged and not sonar_ok:
             age = "never" if sonar_age is None else f"{sonar_age:.1f} s"
             self.disengage(f"sonar lost (last ping {age} ago): autonomy off")

@@ -219,3 +219,40 @@ def test_tiltscan_run_live_prints_the_run_json(emulator, tmp_path):
     while (m := tlog.recv_match()) is not None:
         types.add(m.get_type())
     assert {"HEARTBEAT", "ATTITUDE", "LOCAL_POSITION_NED", "MANUAL_CONTROL"} <= types
+
+
+@pytest.mark.slow
+def test_without_a_position_estimate_autonomy_is_refused_and_says_why(tmp_path):
+    """A vehicle with no DVL: attitude and depth come, LOCAL_POSITION_NED does not. The link says
+    so, and engaging is refused with that reason (the vehicle's position modes are refused too)."""
+    from core.io.live import LiveError
+
+    port = free_udp_port()
+    emu = start_emulator(
+        mavlink_url=f"udpout:127.0.0.1:{port}", report_path=tmp_path / "truth.json", extra_args=["--no-position"]
+    )
+    config = mission_config(load_scenario("pool"))
+    live = open_live_vehicle(f"mavlink:udpin:127.0.0.1:{port}", emu.sonar_address, config)
+    try:
+        seen = []
+
+        def said_no_position():
+            seen.extend(live.step(0.05))
+            return any(getattr(m, "kind", "") == "no_position" for m in seen)
+
+        deadline = time.monotonic() + 60
+        while not said_no_position():
+            assert time.monotonic() < deadline, "no no_position event"
+        s = live.status().link
+        assert s.depth_m is not None and s.heading_deg is not None and not s.position_ok
+        assert not any(type(m).__name__ == "Odometry" for m in seen)
+        with pytest.raises(LiveError, match="no position estimate"):
+            live.engage()
+        live.set_mode("POSHOLD")  # a position mode: the vehicle refuses it
+        deadline = time.monotonic() + 20
+        while not any(getattr(m, "kind", "") == "refused" for m in seen):
+            assert time.monotonic() < deadline, "no refusal of POSHOLD"
+            seen.extend(live.step(0.05))
+    finally:
+        live.close()
+        emu.stop()
