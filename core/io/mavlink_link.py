@@ -377,7 +377,10 @@ class MavlinkLink:
         self._commands: deque[tuple[str, tuple[float, ...]]] = deque()
         self._sticks = NEUTRAL
         self._sticks_changed = False
-        self._mc_sent: deque[tuple[float, Sticks]] = deque(maxlen=MANUAL_CONTROL_KEPT)
+        self.manual_control_sent_s: deque[tuple[float, Sticks]] = deque(maxlen=MANUAL_CONTROL_KEPT)
+        """(clock time, sticks) of each MANUAL_CONTROL sent, the last 20000, appended by the link's
+        thread as it sends: read it whole with ``list(...)`` or :meth:`manual_control_sent`, never
+        with a Python loop over the live deque (it may grow meanwhile)."""
         self._tlog: IO[bytes] | None = None
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
@@ -436,11 +439,10 @@ class MavlinkLink:
         with self._lock:
             return self._pilot_gain
 
-    @property
-    def manual_control_sent_s(self) -> deque[tuple[float, Sticks]]:
-        """A copy of the (clock time, sticks) of each MANUAL_CONTROL sent (the last 20000)."""
+    def manual_control_sent(self) -> list[tuple[float, Sticks]]:
+        """A copy of :attr:`manual_control_sent_s`, taken under the link's lock."""
         with self._lock:
-            return deque(self._mc_sent)
+            return list(self.manual_control_sent_s)
 
     def start(self) -> None:
         """Start the link's thread (once)."""
@@ -667,7 +669,7 @@ class MavlinkLink:
             return
         self._mav.manual_control_send(self.config.vehicle_system_id, sticks.x, sticks.y, sticks.z, sticks.r, 0)
         with self._lock:
-            self._mc_sent.append((now, sticks))
+            self.manual_control_sent_s.append((now, sticks))
 
     def _send_command_long(self, command: int, *params: float) -> None:
         p = list(params) + [0.0] * (7 - len(params))

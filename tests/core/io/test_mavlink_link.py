@@ -179,7 +179,7 @@ def test_heartbeat_and_neutral_manual_control_go_out_all_the_time_at_their_rates
     assert status.connected and status.mode == "MANUAL" and not status.armed
     assert 1.0 <= status.rates_hz["HEARTBEAT"] <= 3.0
     assert status.heartbeat_age_s is not None and status.heartbeat_age_s < 2.0
-    sent = link.manual_control_sent_s
+    sent = link.manual_control_sent()
     assert len(sent) >= len(manual) and all(s == NEUTRAL for _, s in sent)
 
 
@@ -210,10 +210,12 @@ def test_sticks_go_out_at_once_when_they_change_not_at_the_next_tick():
         link.send_sticks(None)
         wait_for(lambda: len(vehicle.messages("MANUAL_CONTROL")) == 2, what="neutral")
         assert (vehicle.messages("MANUAL_CONTROL")[-1].z, link.status().sticks) == (500, NEUTRAL)
-        assert [s for _, s in link.manual_control_sent_s] == [Sticks(120, -340, 800, 55), NEUTRAL]
+        sent = link.manual_control_sent_s  # the live record: it grows as the link sends
+        assert [s for _, s in link.manual_control_sent()] == [Sticks(120, -340, 800, 55), NEUTRAL]
         # time moves on: the cadence goes on with the current sticks
         clock.t += 1.0 / 25.0
         wait_for(lambda: len(vehicle.messages("MANUAL_CONTROL")) == 3, what="the timed MANUAL_CONTROL")
+        assert len(sent) == 3 and list(sent)[-1] == (clock.t, NEUTRAL)
         with pytest.raises(TypeError, match="sticks: expected Sticks or None"):
             link.send_sticks((0, 0, 500, 0))  # type: ignore[arg-type]
     finally:
@@ -598,3 +600,53 @@ def test_a_full_tcp_stream_never_tears_a_packet():
     finally:
         client.close()
         theirs.close()
+
+
+# ---------------------------------------------------------------------------------------- emulator
+
+
+def test_against_the_emulated_ardusub(make_link):
+    """The link and the emulated vehicle (sim.emulator.ardusub) on loopback: telemetry becomes
+    odometry and tilt, the GCS keeps the failsafes quiet, arming and sticks move the thrusters,
+    and a position mode without a position estimate comes back refused."""
+    emulator_module = pytest.importorskip("sim.emulator.ardusub")
+    config = Config()
+    head = config.pantilt
+    link = make_link(config.live, cam_tilt_range_deg=(head.mech_min_deg, head.mech_max_deg))
+    got = Collector(link)
+    emulator = emulator_module.ArduSubEmulator(
+        url=f"udpout:127.0.0.1:{link.address[1]}", config=config, position_estimate=False
+    )
+    # the vehicle 2 m deep, heading 30 deg to the west of north (yaw +30 deg in W), the head at -20 deg
+    state = np.zeros(12)
+    state[2], state[5] = -2.0, math.radians(30.0)
+    outputs = []
+
+    def run(seconds: float, until: Callable[[], object] | None = None) -> None:
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            outputs.append(emulator.service(time.monotonic(), state=state, odometry=None, tilt_rad=math.radians(-20.0)))
+            if until is not None and until():
+                return
+            time.sleep(0.01)
+
+    try:
+        run(WAIT_S, until=lambda: got(TiltAngle) and link.status().connected and link.status().heading_deg)
+        status = link.status()
+        assert status.mode == "MANUAL" and not status.armed and not status.position_ok
+        assert status.heading_deg == pytest.approx(330.0, abs=0.01)  # NED heading: 30 deg west of north
+        assert math.degrees(got(TiltAngle)[-1].angle_rad) == pytest.approx(-20.0, abs=0.1)
+        run(3.0, until=lambda: got(event="no_position"))
+        assert got(event="no_position") and got(Odometry) == []  # no DVL: no LOCAL_POSITION_NED
+        link.set_mode("POSHOLD")
+        run(WAIT_S, until=lambda: got(event="refused"))
+        assert got(event="refused")[0].detail.startswith("the vehicle refused MAV_CMD_DO_SET_MODE")
+        link.arm(True)
+        run(WAIT_S, until=lambda: link.status().armed)
+        link.send_sticks(Sticks(500, 0, 500, 0))  # half forward
+        run(WAIT_S, until=lambda: outputs[-1].thrust.u[0] > 10.0)
+        assert outputs[-1].thrust.u[0] > 10.0 and emulator.counts["foreign_sysid"] == 0
+        assert emulator.counts["manual_control"] > 0 and emulator.counts["gcs_heartbeat"] > 0
+        assert link.status().bad == {"refused": 1}
+    finally:
+        emulator.close()
