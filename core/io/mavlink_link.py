@@ -577,9 +577,7 @@ class MavlinkLink:
         self._wake()
 
     def _run(self) -> None:
-        now = float(self._clock())
-        next_heartbeat = now
-        next_manual = now
+        now = next_heartbeat = next_manual = -math.inf  # both due at once
         while not self._stop.is_set():
             try:
                 now = float(self._clock())
@@ -613,7 +611,8 @@ class MavlinkLink:
                 self._check_timeouts(now)
             except Exception as exc:  # never let the thread die: say what happened and go on
                 log.exception("mavlink link: unexpected error")
-                self._bad_input("link_error", f"link thread: {type(exc).__name__}: {exc}", float(self._clock()))
+                stamp = now if math.isfinite(now) else 0.0  # the last good clock reading
+                self._bad_input("link_error", f"link thread: {type(exc).__name__}: {exc}", stamp)
                 time.sleep(0.05)
 
     def _service_tcp(self, now: float) -> None:

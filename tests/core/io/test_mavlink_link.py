@@ -339,7 +339,7 @@ def test_heartbeat_loss_is_reported_and_the_link_comes_back(make_link, make_vehi
     )
 
 
-def test_no_position_ok_is_said_and_its_return_too(make_link, make_vehicle):
+def test_no_position_estimate_is_said_and_its_return_too(make_link, make_vehicle):
     link = make_link(no_position_after_s=0.5)
     vehicle = make_vehicle(link)
     got = Collector(link)
@@ -453,6 +453,29 @@ def test_camtilt_reads_by_the_projects_head_unless_told_otherwise(make_link, mak
         vehicle.mav.named_value_float_send(0, b"CamTilt", value)
     tilts = wait_for(lambda: len(got(TiltAngle)) == 2 and got(TiltAngle), what="two tilts")
     assert [math.degrees(t.angle_rad) for t in tilts] == pytest.approx([head.mech_max_deg, head.mech_min_deg])
+
+
+def test_an_unexpected_error_in_the_thread_is_counted_and_the_link_goes_on(make_link, make_vehicle):
+    """Whatever goes wrong inside the link's thread (here its clock fails once), the thread goes
+    on: the sticks keep going out."""
+    failures = []
+
+    def clock() -> float:
+        if threading.current_thread().name.startswith("mavlink") and not failures and link_ready.is_set():
+            failures.append(1)
+            raise RuntimeError("the clock failed")
+        return time.monotonic()
+
+    link_ready = threading.Event()
+    link = make_link(clock=clock)
+    vehicle = make_vehicle(link)
+    got = Collector(link)
+    wait_for(lambda: vehicle.messages("MANUAL_CONTROL"), what="manual control")
+    link_ready.set()
+    wait_for(lambda: link.status().bad.get("link_error") == 1, what="the error counted")
+    assert any("RuntimeError: the clock failed" in e.detail for e in got(event="bad_input"))
+    n = len(vehicle.messages("MANUAL_CONTROL"))
+    wait_for(lambda: len(vehicle.messages("MANUAL_CONTROL")) > n + 5, what="manual control going on")
 
 
 def test_bad_arguments_are_refused_at_construction():
