@@ -43,6 +43,10 @@ Frames (docs/architecture.md): W = (n, -e, -d) on the vehicle's NED origin, B = 
 conversions are :mod:`core.io.ardusub`'s. Every message is stamped ``clock()`` at arrival;
 ``time_boot_ms`` is not used as a stamp.
 
+Commands (arm, mode, mount) go out at once or not at all: with no vehicle on the link yet they
+are refused (a ``refused`` event), never kept for later; one that gets no COMMAND_ACK within 2 s
+is reported (``no_ack``).
+
 Bad input never raises out of the thread: a message from another system id, non-finite
 telemetry, a value out of its range, bytes that are not MAVLink, and a COMMAND_ACK that refuses
 a command are each counted in ``LinkStatus.bad`` by reason and reported as a ``VehicleEvent``
@@ -104,6 +108,7 @@ RATE_WINDOW_S = 5.0
 STATUSTEXT_KEPT = 20
 MANUAL_CONTROL_KEPT = 20_000
 BAD_EVENT_EVERY_S = 1.0
+ACK_TIMEOUT_S = 2.0
 TCP_RETRY_MIN_S = 0.2
 TCP_RETRY_MAX_S = 2.0
 TCP_CONNECT_TIMEOUT_S = 0.5
@@ -374,7 +379,7 @@ class MavlinkLink:
 
         self._lock = threading.Lock()  # everything below that two threads touch
         self._out: deque[LinkMessage] = deque()
-        self._commands: deque[tuple[str, tuple[float, ...]]] = deque()
+        self._commands: deque[tuple[int, tuple[float, ...]]] = deque()  # COMMAND_LONGs to send
         self._sticks = NEUTRAL
         self._sticks_changed = False
         self.manual_control_sent_s: deque[tuple[float, Sticks]] = deque(maxlen=MANUAL_CONTROL_KEPT)
@@ -407,6 +412,7 @@ class MavlinkLink:
         self._pilot_gain = float(config.pilot_gain)
         self._cam_tilt_deg: float | None = None
         self._last_ack: tuple[str, str] | None = None
+        self._awaiting_ack: dict[int, float] = {}  # command id -> clock time of the oldest unanswered
         self._statustext: deque[str] = deque(maxlen=STATUSTEXT_KEPT)
         self._attitude: tuple[float, float, float, float, float, float] | None = None
         self._last_attitude_s: float | None = None
@@ -506,12 +512,13 @@ class MavlinkLink:
         COMMAND_ACK comes back through :meth:`poll` (a refusal) and :meth:`status`."""
         if not isinstance(armed, bool):
             raise TypeError(f"armed: expected bool, got {type(armed).__name__}")
-        self._command("arm", (1.0 if armed else 0.0,))
+        self._command(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, (1.0 if armed else 0.0,))
 
     def set_mode(self, name: str) -> None:
         """Ask the vehicle for a flight mode by name (``core.io.ardusub.MODES``; ValueError for
         another): MAV_CMD_DO_SET_MODE with MAV_MODE_FLAG_CUSTOM_MODE_ENABLED."""
-        self._command("mode", (float(mode_number(name)),))
+        number = float(mode_number(name))
+        self._command(mavlink2.MAV_CMD_DO_SET_MODE, (float(mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), number))
 
     def mount_pitch(self, deg: float) -> None:
         """Point the camera mount (the sonar's tilt head) at ``deg`` degrees of pitch (> 0 up):
@@ -519,7 +526,8 @@ class MavlinkLink:
         value = float(deg)
         if not (math.isfinite(value) and -90.0 <= value <= 90.0):
             raise ValueError(f"deg: must be finite and within -90..90 degrees, got {deg}")
-        self._command("mount", (value,))
+        targeting = float(mavlink2.MAV_MOUNT_MODE_MAVLINK_TARGETING)
+        self._command(mavlink2.MAV_CMD_DO_MOUNT_CONTROL, (value, 0.0, 0.0, 0.0, 0.0, 0.0, targeting))
 
     def record_tlog(self, path: str | Path | None) -> None:
         """From now on append every MAVLink message received and sent to ``path`` as a .tlog
@@ -569,11 +577,11 @@ class MavlinkLink:
         with contextlib.suppress(OSError):  # full (the thread is waking anyway) or closed
             self._wake_w.send(b"\x00")
 
-    def _command(self, kind: str, args: tuple[float, ...]) -> None:
+    def _command(self, command: int, params: tuple[float, ...]) -> None:
         if self._closed:
             raise RuntimeError("MavlinkLink: closed")
         with self._lock:
-            self._commands.append((kind, args))
+            self._commands.append((command, params))
         self._wake()
 
     def _run(self) -> None:
@@ -655,6 +663,8 @@ class MavlinkLink:
 
     def _can_send(self) -> bool:
         # a udpin socket knows where to send only once a peer has sent to it
+        if isinstance(self._conn, _TcpClient):
+            return self._conn.port is not None
         return not (getattr(self._conn, "udp_server", False) and not self._conn.clients)
 
     def _send_heartbeat(self) -> None:
@@ -673,30 +683,22 @@ class MavlinkLink:
     def _send_command_long(self, command: int, *params: float) -> None:
         p = list(params) + [0.0] * (7 - len(params))
         self._mav.command_long_send(self.config.vehicle_system_id, self.config.vehicle_component_id, command, 0, *p)
+        with self._lock:
+            self._awaiting_ack.setdefault(command, float(self._clock()))
 
     def _send_commands(self) -> None:
         while True:
             with self._lock:
                 if not self._commands:
                     return
-                kind, args = self._commands.popleft()
-            if kind == "arm":
-                self._send_command_long(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, args[0])
-            elif kind == "mode":
-                self._send_command_long(
-                    mavlink2.MAV_CMD_DO_SET_MODE, float(mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), args[0]
+                command, params = self._commands.popleft()
+            if not self._can_send():  # never kept for later: a late arm would surprise the pilot
+                name = _enum_name("MAV_CMD", command)
+                self._emit(
+                    VehicleEvent(float(self._clock()), "refused", f"{name} not sent: no vehicle on {self.url} yet")
                 )
-            elif kind == "mount":
-                self._send_command_long(
-                    mavlink2.MAV_CMD_DO_MOUNT_CONTROL,
-                    args[0],
-                    0.0,
-                    0.0,
-                    0.0,
-                    0.0,
-                    0.0,
-                    float(mavlink2.MAV_MOUNT_MODE_MAVLINK_TARGETING),
-                )
+                continue
+            self._send_command_long(command, *params)
 
     def _ask_intervals(self) -> None:
         for msg_id in (mavlink2.MAVLINK_MSG_ID_ATTITUDE, mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED):
@@ -722,6 +724,13 @@ class MavlinkLink:
                             f"no LOCAL_POSITION_NED for {now - since:.1f} s while ATTITUDE arrives: the vehicle "
                             "has no position estimate (no DVL or positioning system?); position control is off",
                         )
+                    )
+            for command, sent_s in list(self._awaiting_ack.items()):
+                if now - sent_s > ACK_TIMEOUT_S:
+                    del self._awaiting_ack[command]
+                    name = _enum_name("MAV_CMD", command)
+                    events.append(
+                        VehicleEvent(now, "no_ack", f"no COMMAND_ACK for {name} within {ACK_TIMEOUT_S:.1f} s")
                     )
             self._out.extend(events)
 
@@ -928,6 +937,8 @@ class MavlinkLink:
         result = _enum_name("MAV_RESULT", int(msg.result))
         with self._lock:
             self._last_ack = (command, result)
+            if int(msg.result) != mavlink2.MAV_RESULT_IN_PROGRESS:
+                self._awaiting_ack.pop(int(msg.command), None)
         if int(msg.result) not in (mavlink2.MAV_RESULT_ACCEPTED, mavlink2.MAV_RESULT_IN_PROGRESS):
             with self._lock:
                 self._bad["refused"] = self._bad.get("refused", 0) + 1

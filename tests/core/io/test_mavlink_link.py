@@ -389,6 +389,27 @@ def test_arm_mode_and_mount_commands_are_command_longs_to_the_vehicle(make_link,
             link.mount_pitch(bad)
 
 
+def test_a_command_with_no_vehicle_to_hear_it_is_not_kept_for_later(make_link):
+    link = make_link()
+    got = Collector(link)
+    link.arm(True)
+    (event,) = wait_for(lambda: got(event="refused"), what="the command refused")
+    assert event.detail == "MAV_CMD_COMPONENT_ARM_DISARM not sent: no vehicle on udpin:127.0.0.1:0 yet"
+
+
+def test_a_command_the_vehicle_does_not_answer_is_said(make_link, make_vehicle):
+    link = make_link()
+    vehicle = make_vehicle(link)  # it answers no COMMAND_LONG
+    got = Collector(link)
+    wait_for(lambda: link.status().connected, what="the heartbeat")
+    link.set_mode("ALT_HOLD")
+    details = wait_for(
+        lambda: [e.detail for e in got(event="no_ack") if "DO_SET_MODE" in e.detail], what="the missing ack"
+    )
+    assert details == ["no COMMAND_ACK for MAV_CMD_DO_SET_MODE within 2.0 s"]
+    assert vehicle.messages("COMMAND_LONG")
+
+
 # ---------------------------------------------------------------------------------------- bad input
 
 
