@@ -107,6 +107,7 @@ HEARTBEAT_PERIOD_S = 1.0
 RATE_WINDOW_S = 5.0
 STATUSTEXT_KEPT = 20
 MANUAL_CONTROL_KEPT = 20_000
+POLL_KEPT = 10_000  # messages poll() keeps when nobody polls (about 3 minutes of telemetry)
 BAD_EVENT_EVERY_S = 1.0
 ACK_TIMEOUT_S = 2.0
 TCP_RETRY_MIN_S = 0.2
@@ -378,7 +379,7 @@ class MavlinkLink:
         self._wake_w.setblocking(False)
 
         self._lock = threading.Lock()  # everything below that two threads touch
-        self._out: deque[LinkMessage] = deque()
+        self._out: deque[LinkMessage] = deque(maxlen=POLL_KEPT)  # what poll() hands on
         self._commands: deque[tuple[int, tuple[float, ...]]] = deque()  # COMMAND_LONGs to send
         self._sticks = NEUTRAL
         self._sticks_changed = False
@@ -732,7 +733,8 @@ class MavlinkLink:
                     events.append(
                         VehicleEvent(now, "no_ack", f"no COMMAND_ACK for {name} within {ACK_TIMEOUT_S:.1f} s")
                     )
-            self._out.extend(events)
+            for event in events:
+                self._push(event)
 
     # ------------------------------------------------------------------ receiving
 
@@ -819,11 +821,17 @@ class MavlinkLink:
             if last is None or now - last >= BAD_EVENT_EVERY_S:
                 self._bad_event_s[key] = now
                 suffix = f" ({count} so far)" if count > 1 else ""
-                self._out.append(VehicleEvent(now, "bad_input", f"{reason}: {detail}{suffix}"))
+                self._push(VehicleEvent(now, "bad_input", f"{reason}: {detail}{suffix}"))
+
+    def _push(self, message: LinkMessage) -> None:
+        """Queue one message for poll() (the lock held): when nobody polls, the oldest go first."""
+        if len(self._out) == self._out.maxlen:
+            self._bad["not_polled"] = self._bad.get("not_polled", 0) + 1
+        self._out.append(message)
 
     def _emit(self, message: LinkMessage) -> None:
         with self._lock:
-            self._out.append(message)
+            self._push(message)
 
     def _on_heartbeat(self, msg: Any, now: float) -> None:
         if int(msg.type) == mavlink2.MAV_TYPE_GCS:
@@ -921,13 +929,13 @@ class MavlinkLink:
     def _tilt(self, deg: float, now: float) -> None:
         with self._lock:
             self._cam_tilt_deg = deg
-            self._out.append(TiltAngle(now, math.radians(deg)))
+            self._push(TiltAngle(now, math.radians(deg)))
 
     def _on_statustext(self, msg: Any, now: float) -> None:
         line = f"{_enum_name('MAV_SEVERITY', int(msg.severity)).removeprefix('MAV_SEVERITY_')}: {_text(msg.text)}"
         with self._lock:
             self._statustext.append(line)
-            self._out.append(VehicleEvent(now, "statustext", line))
+            self._push(VehicleEvent(now, "statustext", line))
 
     def _on_command_ack(self, msg: Any, now: float) -> None:
         target = int(getattr(msg, "target_system", 0) or 0)

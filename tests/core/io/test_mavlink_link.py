@@ -21,6 +21,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from core.config import Config, LiveConfig
 from core.geometry import quat_from_euler, quat_to_matrix
+from core.io import mavlink_link
 from core.io.ardusub import NEUTRAL, Sticks
 from core.io.mavlink_link import MavlinkLink, _TcpClient, cam_tilt_to_deg, odometry_from_ned
 from core.types import Odometry, TiltAngle, VehicleEvent
@@ -497,6 +498,18 @@ def test_an_unexpected_error_in_the_thread_is_counted_and_the_link_goes_on(make_
     assert any("RuntimeError: the clock failed" in e.detail for e in got(event="bad_input"))
     n = len(vehicle.messages("MANUAL_CONTROL"))
     wait_for(lambda: len(vehicle.messages("MANUAL_CONTROL")) > n + 5, what="manual control going on")
+
+
+def test_a_link_nobody_polls_keeps_the_newest_and_counts_the_rest(make_link, make_vehicle, monkeypatch):
+    monkeypatch.setattr(mavlink_link, "POLL_KEPT", 5)
+    link = make_link()
+    vehicle = make_vehicle(link)
+    for i in range(20):
+        vehicle.mav.statustext_send(mavlink2.MAV_SEVERITY_INFO, f"line {i}".encode())
+    wait_for(lambda: link.status().statustext[-1:] == ("INFO: line 19",), what="the last line")
+    kept = link.poll()
+    assert len(kept) == 5 and kept[-1].detail == "INFO: line 19"
+    assert link.status().bad["not_polled"] >= 16  # 20 lines and the heartbeat event, 5 kept
 
 
 def test_bad_arguments_are_refused_at_construction():
