@@ -164,9 +164,9 @@ class LinkStatus:
     5 s). ``connected``: a vehicle HEARTBEAT came within ``[live] heartbeat_timeout_s``.
     ``drops``: MAVLink sequence gaps of the vehicle's messages. ``bad``: refused input by reason.
     ``last_ack``: (command, result) of the last COMMAND_ACK. ``statustext``: the last 20
-    STATUSTEXT lines as "SEVERITY: text". ``position_ok``: LOCAL_POSITION_NED arrives (the vehicle
-    has a position estimate). ``sticks``: what MANUAL_CONTROL carries now. Unknown values are
-    None."""
+    STATUSTEXT lines as "SEVERITY: text". ``position_ok``: LOCAL_POSITION_NED came within
+    ``no_position_after_s`` (the vehicle has a position estimate). ``sticks``: what
+    MANUAL_CONTROL carries now. Unknown values are None."""
 
     connected: bool = False
     heartbeat_age_s: float | None = None
@@ -568,7 +568,9 @@ class MavlinkLink:
                 cam_tilt_deg=self._cam_tilt_deg,
                 last_ack=self._last_ack,
                 statustext=tuple(self._statustext),
-                position_ok=self._position_ok,
+                position_ok=self._position_ok
+                and self._last_position_s is not None
+                and now - self._last_position_s <= self._no_position_after_s,
                 sticks=self._sticks,
             )
 

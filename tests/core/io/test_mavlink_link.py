@@ -354,6 +354,8 @@ def test_no_position_estimate_is_said_and_its_return_too(make_link, make_vehicle
     vehicle.mav.local_position_ned_send(0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0)
     wait_for(lambda: got(event="position"), what="the position back")
     assert link.status().position_ok and len(got(Odometry)) == 1
+    # and a position that stops coming is not ok any more, even with nothing else arriving
+    wait_for(lambda: not link.status().position_ok, what="the position getting old")
 
 
 # ---------------------------------------------------------------------------------------- commands
