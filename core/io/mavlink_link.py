@@ -166,7 +166,8 @@ class LinkStatus:
     ``last_ack``: (command, result) of the last COMMAND_ACK. ``statustext``: the last 20
     STATUSTEXT lines as "SEVERITY: text". ``position_ok``: LOCAL_POSITION_NED came within
     ``no_position_after_s`` (the vehicle has a position estimate). ``sticks``: what
-    MANUAL_CONTROL carries now. Unknown values are None."""
+    MANUAL_CONTROL carries now. ``attitude_wxyz``: the latest ATTITUDE as q_W_B (known without
+    a position estimate too). Unknown values are None."""
 
     connected: bool = False
     heartbeat_age_s: float | None = None
@@ -188,6 +189,7 @@ class LinkStatus:
     statustext: tuple[str, ...] = ()
     position_ok: bool = False
     sticks: Sticks = NEUTRAL
+    attitude_wxyz: tuple[float, float, float, float] | None = None
 
 
 def _enum_name(enum: str, value: int) -> str:
@@ -543,6 +545,12 @@ class MavlinkLink:
         """A snapshot of the link, safe from any thread."""
         now = float(self._clock())
         with self._lock:
+            euler = self._attitude
+        attitude = None
+        if euler is not None:
+            w, x, y, z = (float(v) for v in attitude_to_world(*euler[:3]))
+            attitude = (w, x, y, z)
+        with self._lock:
             span = max(1e-3, min(RATE_WINDOW_S, now - self._started_s))
             rates = {}
             for name, times in self._arrivals.items():
@@ -572,6 +580,7 @@ class MavlinkLink:
                 and self._last_position_s is not None
                 and now - self._last_position_s <= self._no_position_after_s,
                 sticks=self._sticks,
+                attitude_wxyz=attitude,
             )
 
     # ------------------------------------------------------------------ the thread

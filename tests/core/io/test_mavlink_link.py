@@ -203,20 +203,27 @@ def test_sticks_go_out_at_once_when_they_change_not_at_the_next_tick():
         vehicle = Vehicle(link.address[1])
         wait_for(lambda: link.status().connected, what="the heartbeat")
         time.sleep(0.3)
-        assert vehicle.messages("MANUAL_CONTROL") == []  # frozen: nothing due
+        # the first one was due at the start: it went out if the vehicle had spoken by then
+        n0 = len(vehicle.messages("MANUAL_CONTROL"))
+        time.sleep(0.3)
+        assert n0 <= 1 and len(vehicle.messages("MANUAL_CONTROL")) == n0  # frozen: nothing due
+
+        def sent_after_start() -> list:
+            return vehicle.messages("MANUAL_CONTROL")[n0:]
+
         link.send_sticks(Sticks(120, -340, 800, 55))
-        (m,) = wait_for(lambda: vehicle.messages("MANUAL_CONTROL"), what="the new sticks")
+        (m,) = wait_for(sent_after_start, what="the new sticks")
         assert (m.x, m.y, m.z, m.r) == (120, -340, 800, 55)
         link.send_sticks(Sticks(120, -340, 800, 55))  # the same again: nothing new to say
         link.send_sticks(None)
-        wait_for(lambda: len(vehicle.messages("MANUAL_CONTROL")) == 2, what="neutral")
-        assert (vehicle.messages("MANUAL_CONTROL")[-1].z, link.status().sticks) == (500, NEUTRAL)
+        wait_for(lambda: len(sent_after_start()) == 2, what="neutral")
+        assert (sent_after_start()[-1].z, link.status().sticks) == (500, NEUTRAL)
         sent = link.manual_control_sent_s  # the live record: it grows as the link sends
-        assert [s for _, s in link.manual_control_sent()] == [Sticks(120, -340, 800, 55), NEUTRAL]
+        assert [s for _, s in link.manual_control_sent()][n0:] == [Sticks(120, -340, 800, 55), NEUTRAL]
         # time moves on: the cadence goes on with the current sticks
         clock.t += 1.0 / 25.0
-        wait_for(lambda: len(vehicle.messages("MANUAL_CONTROL")) == 3, what="the timed MANUAL_CONTROL")
-        assert len(sent) == 3 and list(sent)[-1] == (clock.t, NEUTRAL)
+        wait_for(lambda: len(sent_after_start()) == 3, what="the timed MANUAL_CONTROL")
+        assert len(sent) == n0 + 3 and list(sent)[-1] == (clock.t, NEUTRAL)
         with pytest.raises(TypeError, match="sticks: expected Sticks or None"):
             link.send_sticks((0, 0, 500, 0))  # type: ignore[arg-type]
     finally:
@@ -247,6 +254,7 @@ def test_a_known_ned_pose_and_attitude_give_the_expected_world_odometry(make_lin
     assert np.allclose(odom.twist.angular_rad_s, [0.1, -0.2, -0.3])  # FRD rates into FLU
     status = link.status()
     assert status.depth_m == pytest.approx(3.0) and status.heading_deg == pytest.approx(90.0)
+    assert np.allclose(status.attitude_wxyz, q)
     assert status.position_ok
 
 
@@ -653,7 +661,10 @@ def test_a_full_tcp_stream_never_tears_a_packet():
         while client._pending:
             client.service(0.0)  # finishes the pending packet
             drain()
-        drain()
+        ours.shutdown(socket.SHUT_WR)  # then read to the end of the stream: every byte sent
+        theirs.settimeout(WAIT_S)
+        while data := theirs.recv(65536):
+            got.extend(parser.parse_buffer(data) or [])
         assert [m.get_type() for m in got if m.get_type() != "NAMED_VALUE_FLOAT"] == []
         assert len(got) == 5000 - client.dropped_packets
     finally:
