@@ -765,7 +765,11 @@ class MavlinkLink:
                 self._bad_input("bad_data", f"undecodable bytes ({len(data)} B): {exc}", now)
                 continue
             for msg in messages:
-                self._handle(msg, now)
+                try:
+                    self._handle(msg, now)
+                except Exception as exc:  # a message its handler cannot digest: the others go on
+                    log.debug("mavlink link: %s not handled", msg, exc_info=True)
+                    self._bad_input("bad_message", f"{msg.get_type()} not handled: {type(exc).__name__}: {exc}", now)
 
     def _handle(self, msg: Any, now: float) -> None:
         kind = str(msg.get_type())

@@ -522,6 +522,21 @@ def test_a_link_nobody_polls_keeps_the_newest_and_counts_the_rest(make_link, mak
     assert link.status().bad["not_polled"] >= 16  # 20 lines and the heartbeat event, 5 kept
 
 
+def test_a_message_its_handler_cannot_digest_is_counted_and_the_next_goes_on(make_link, make_vehicle, monkeypatch):
+    def choke(link, msg, now):
+        raise ValueError("cannot digest this")
+
+    monkeypatch.setitem(MavlinkLink._HANDLERS, "MOUNT_STATUS", choke)
+    link = make_link()
+    vehicle = make_vehicle(link)
+    got = Collector(link)
+    vehicle.mav.mount_status_send(255, 190, -3000, 0, 0, 2)
+    vehicle.mav.statustext_send(mavlink2.MAV_SEVERITY_INFO, b"still here")
+    wait_for(lambda: got(event="statustext"), what="the next message")
+    assert link.status().bad == {"bad_message": 1}
+    assert any("MOUNT_STATUS not handled: ValueError: cannot digest this" in e.detail for e in got(event="bad_input"))
+
+
 def test_bad_arguments_are_refused_at_construction():
     with pytest.raises(ValueError, match="url: expected"):
         MavlinkLink("serial:/dev/ttyACM0", config=LiveConfig(), clock=time.monotonic)
