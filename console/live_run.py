@@ -163,7 +163,7 @@ def run_live_mission(
                 break
         flown_s = live.time_s - t_engaged
         time.sleep(0.1)  # the link's thread sends the last command
-        sent = sorted(t for t, _ in link.manual_control_sent_s)
+        sent = sorted(t for t, _ in link.manual_control_sent())
         for arrival, commanded in ping_command:  # the first MANUAL_CONTROL out after the command
             i = bisect.bisect_left(sent, commanded)
             if i < len(sent):

@@ -429,7 +429,12 @@ def open_live_vehicle(
     host, port = parse_sonar_address(sonar)
     clock = clock or _monotonic_from_now()
     live = config.live
-    link = MavlinkLink(url, config=live, clock=clock)
+    link = MavlinkLink(
+        url,
+        config=live,
+        clock=clock,
+        cam_tilt_range_deg=(config.pantilt.mech_min_deg, config.pantilt.mech_max_deg),  # MNT1_PITCH_MIN..MAX
+    )
     oculus = OculusSonar(
         host=host,
         port=port,

@@ -21,6 +21,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from core.config import Config, LiveConfig
 from core.geometry import quat_from_euler, quat_to_matrix
+from core.io import mavlink_link
 from core.io.ardusub import NEUTRAL, Sticks
 from core.io.mavlink_link import MavlinkLink, _TcpClient, cam_tilt_to_deg, odometry_from_ned
 from core.types import Odometry, TiltAngle, VehicleEvent
@@ -179,7 +180,7 @@ def test_heartbeat_and_neutral_manual_control_go_out_all_the_time_at_their_rates
     assert status.connected and status.mode == "MANUAL" and not status.armed
     assert 1.0 <= status.rates_hz["HEARTBEAT"] <= 3.0
     assert status.heartbeat_age_s is not None and status.heartbeat_age_s < 2.0
-    sent = link.manual_control_sent_s
+    sent = link.manual_control_sent()
     assert len(sent) >= len(manual) and all(s == NEUTRAL for _, s in sent)
 
 
@@ -202,18 +203,27 @@ def test_sticks_go_out_at_once_when_they_change_not_at_the_next_tick():
         vehicle = Vehicle(link.address[1])
         wait_for(lambda: link.status().connected, what="the heartbeat")
         time.sleep(0.3)
-        assert vehicle.messages("MANUAL_CONTROL") == []  # frozen: nothing due
+        # the first one was due at the start: it went out if the vehicle had spoken by then
+        n0 = len(vehicle.messages("MANUAL_CONTROL"))
+        time.sleep(0.3)
+        assert n0 <= 1 and len(vehicle.messages("MANUAL_CONTROL")) == n0  # frozen: nothing due
+
+        def sent_after_start() -> list:
+            return vehicle.messages("MANUAL_CONTROL")[n0:]
+
         link.send_sticks(Sticks(120, -340, 800, 55))
-        (m,) = wait_for(lambda: vehicle.messages("MANUAL_CONTROL"), what="the new sticks")
+        (m,) = wait_for(sent_after_start, what="the new sticks")
         assert (m.x, m.y, m.z, m.r) == (120, -340, 800, 55)
         link.send_sticks(Sticks(120, -340, 800, 55))  # the same again: nothing new to say
         link.send_sticks(None)
-        wait_for(lambda: len(vehicle.messages("MANUAL_CONTROL")) == 2, what="neutral")
-        assert (vehicle.messages("MANUAL_CONTROL")[-1].z, link.status().sticks) == (500, NEUTRAL)
-        assert [s for _, s in link.manual_control_sent_s] == [Sticks(120, -340, 800, 55), NEUTRAL]
+        wait_for(lambda: len(sent_after_start()) == 2, what="neutral")
+        assert (sent_after_start()[-1].z, link.status().sticks) == (500, NEUTRAL)
+        sent = link.manual_control_sent_s  # the live record: it grows as the link sends
+        assert [s for _, s in link.manual_control_sent()][n0:] == [Sticks(120, -340, 800, 55), NEUTRAL]
         # time moves on: the cadence goes on with the current sticks
         clock.t += 1.0 / 25.0
-        wait_for(lambda: len(vehicle.messages("MANUAL_CONTROL")) == 3, what="the timed MANUAL_CONTROL")
+        wait_for(lambda: len(sent_after_start()) == 3, what="the timed MANUAL_CONTROL")
+        assert len(sent) == n0 + 3 and list(sent)[-1] == (clock.t, NEUTRAL)
         with pytest.raises(TypeError, match="sticks: expected Sticks or None"):
             link.send_sticks((0, 0, 500, 0))  # type: ignore[arg-type]
     finally:
@@ -274,6 +284,7 @@ def test_a_known_ned_pose_and_attitude_give_the_expected_world_odometry(make_lin
     assert np.allclose(odom.twist.angular_rad_s, [0.1, -0.2, -0.3])  # FRD rates into FLU
     status = link.status()
     assert status.depth_m == pytest.approx(3.0) and status.heading_deg == pytest.approx(90.0)
+    assert np.allclose(status.attitude_wxyz, q)
     assert status.position_ok
 
 
@@ -367,7 +378,7 @@ def test_heartbeat_loss_is_reported_and_the_link_comes_back(make_link, make_vehi
     )
 
 
-def test_no_position_ok_is_said_and_its_return_too(make_link, make_vehicle):
+def test_no_position_estimate_is_said_and_its_return_too(make_link, make_vehicle):
     link = make_link(no_position_after_s=0.5)
     vehicle = make_vehicle(link)
     got = Collector(link)
@@ -381,6 +392,8 @@ def test_no_position_ok_is_said_and_its_return_too(make_link, make_vehicle):
     vehicle.mav.local_position_ned_send(0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0)
     wait_for(lambda: got(event="position"), what="the position back")
     assert link.status().position_ok and len(got(Odometry)) == 1
+    # and a position that stops coming is not ok any more, even with nothing else arriving
+    wait_for(lambda: not link.status().position_ok, what="the position getting old")
 
 
 # ---------------------------------------------------------------------------------------- commands
@@ -415,6 +428,27 @@ def test_arm_mode_and_mount_commands_are_command_longs_to_the_vehicle(make_link,
     for bad in (math.nan, -3000.0):  # not a number; centidegrees by mistake
         with pytest.raises(ValueError, match=r"deg: must be finite and within -90\.\.90 degrees"):
             link.mount_pitch(bad)
+
+
+def test_a_command_with_no_vehicle_to_hear_it_is_not_kept_for_later(make_link):
+    link = make_link()
+    got = Collector(link)
+    link.arm(True)
+    (event,) = wait_for(lambda: got(event="refused"), what="the command refused")
+    assert event.detail == "MAV_CMD_COMPONENT_ARM_DISARM not sent: no vehicle on udpin:127.0.0.1:0 yet"
+
+
+def test_a_command_the_vehicle_does_not_answer_is_said(make_link, make_vehicle):
+    link = make_link()
+    vehicle = make_vehicle(link)  # it answers no COMMAND_LONG
+    got = Collector(link)
+    wait_for(lambda: link.status().connected, what="the heartbeat")
+    link.set_mode("ALT_HOLD")
+    details = wait_for(
+        lambda: [e.detail for e in got(event="no_ack") if "DO_SET_MODE" in e.detail], what="the missing ack"
+    )
+    assert details == ["no COMMAND_ACK for MAV_CMD_DO_SET_MODE within 2.0 s"]
+    assert vehicle.messages("COMMAND_LONG")
 
 
 # ---------------------------------------------------------------------------------------- bad input
@@ -481,6 +515,56 @@ def test_camtilt_reads_by_the_projects_head_unless_told_otherwise(make_link, mak
         vehicle.mav.named_value_float_send(0, b"CamTilt", value)
     tilts = wait_for(lambda: len(got(TiltAngle)) == 2 and got(TiltAngle), what="two tilts")
     assert [math.degrees(t.angle_rad) for t in tilts] == pytest.approx([head.mech_max_deg, head.mech_min_deg])
+
+
+def test_an_unexpected_error_in_the_thread_is_counted_and_the_link_goes_on(make_link, make_vehicle):
+    """Whatever goes wrong inside the link's thread (here its clock fails once), the thread goes
+    on: the sticks keep going out."""
+    failures = []
+
+    def clock() -> float:
+        if threading.current_thread().name.startswith("mavlink") and not failures and link_ready.is_set():
+            failures.append(1)
+            raise RuntimeError("the clock failed")
+        return time.monotonic()
+
+    link_ready = threading.Event()
+    link = make_link(clock=clock)
+    vehicle = make_vehicle(link)
+    got = Collector(link)
+    wait_for(lambda: vehicle.messages("MANUAL_CONTROL"), what="manual control")
+    link_ready.set()
+    wait_for(lambda: link.status().bad.get("link_error") == 1, what="the error counted")
+    assert any("RuntimeError: the clock failed" in e.detail for e in got(event="bad_input"))
+    n = len(vehicle.messages("MANUAL_CONTROL"))
+    wait_for(lambda: len(vehicle.messages("MANUAL_CONTROL")) > n + 5, what="manual control going on")
+
+
+def test_a_link_nobody_polls_keeps_the_newest_and_counts_the_rest(make_link, make_vehicle, monkeypatch):
+    monkeypatch.setattr(mavlink_link, "POLL_KEPT", 5)
+    link = make_link()
+    vehicle = make_vehicle(link)
+    for i in range(20):
+        vehicle.mav.statustext_send(mavlink2.MAV_SEVERITY_INFO, f"line {i}".encode())
+    wait_for(lambda: link.status().statustext[-1:] == ("INFO: line 19",), what="the last line")
+    kept = link.poll()
+    assert len(kept) == 5 and kept[-1].detail == "INFO: line 19"
+    assert link.status().bad["not_polled"] >= 16  # 20 lines and the heartbeat event, 5 kept
+
+
+def test_a_message_its_handler_cannot_digest_is_counted_and_the_next_goes_on(make_link, make_vehicle, monkeypatch):
+    def choke(link, msg, now):
+        raise ValueError("cannot digest this")
+
+    monkeypatch.setitem(MavlinkLink._HANDLERS, "MOUNT_STATUS", choke)
+    link = make_link()
+    vehicle = make_vehicle(link)
+    got = Collector(link)
+    vehicle.mav.mount_status_send(255, 190, -3000, 0, 0, 2)
+    vehicle.mav.statustext_send(mavlink2.MAV_SEVERITY_INFO, b"still here")
+    wait_for(lambda: got(event="statustext"), what="the next message")
+    assert link.status().bad == {"bad_message": 1}
+    assert any("MOUNT_STATUS not handled: ValueError: cannot digest this" in e.detail for e in got(event="bad_input"))
 
 
 def test_bad_arguments_are_refused_at_construction():
@@ -622,9 +706,62 @@ def test_a_full_tcp_stream_never_tears_a_packet():
         while client._pending:
             client.service(0.0)  # finishes the pending packet
             drain()
-        drain()
+        ours.shutdown(socket.SHUT_WR)  # then read to the end of the stream: every byte sent
+        theirs.settimeout(WAIT_S)
+        while data := theirs.recv(65536):
+            got.extend(parser.parse_buffer(data) or [])
         assert [m.get_type() for m in got if m.get_type() != "NAMED_VALUE_FLOAT"] == []
         assert len(got) == 5000 - client.dropped_packets
     finally:
         client.close()
         theirs.close()
+
+
+# ---------------------------------------------------------------------------------------- emulator
+
+
+def test_against_the_emulated_ardusub(make_link):
+    """The link and the emulated vehicle (sim.emulator.ardusub) on loopback: telemetry becomes
+    odometry and tilt, the GCS keeps the failsafes quiet, arming and sticks move the thrusters,
+    and a position mode without a position estimate comes back refused."""
+    emulator_module = pytest.importorskip("sim.emulator.ardusub")
+    config = Config()
+    head = config.pantilt
+    link = make_link(config.live, cam_tilt_range_deg=(head.mech_min_deg, head.mech_max_deg))
+    got = Collector(link)
+    emulator = emulator_module.ArduSubEmulator(
+        url=f"udpout:127.0.0.1:{link.address[1]}", config=config, position_estimate=False
+    )
+    # the vehicle 2 m deep, heading 30 deg to the west of north (yaw +30 deg in W), the head at -20 deg
+    state = np.zeros(12)
+    state[2], state[5] = -2.0, math.radians(30.0)
+    outputs = []
+
+    def run(seconds: float, until: Callable[[], object] | None = None) -> None:
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            outputs.append(emulator.service(time.monotonic(), state=state, odometry=None, tilt_rad=math.radians(-20.0)))
+            if until is not None and until():
+                return
+            time.sleep(0.01)
+
+    try:
+        run(WAIT_S, until=lambda: got(TiltAngle) and link.status().connected and link.status().heading_deg)
+        status = link.status()
+        assert status.mode == "MANUAL" and not status.armed and not status.position_ok
+        assert status.heading_deg == pytest.approx(330.0, abs=0.01)  # NED heading: 30 deg west of north
+        assert math.degrees(got(TiltAngle)[-1].angle_rad) == pytest.approx(-20.0, abs=0.1)
+        run(3.0, until=lambda: got(event="no_position"))
+        assert got(event="no_position") and got(Odometry) == []  # no DVL: no LOCAL_POSITION_NED
+        link.set_mode("POSHOLD")
+        run(WAIT_S, until=lambda: got(event="refused"))
+        assert got(event="refused")[0].detail.startswith("the vehicle refused MAV_CMD_DO_SET_MODE")
+        link.arm(True)
+        run(WAIT_S, until=lambda: link.status().armed)
+        link.send_sticks(Sticks(500, 0, 500, 0))  # half forward
+        run(WAIT_S, until=lambda: outputs[-1].thrust.u[0] > 10.0)
+        assert outputs[-1].thrust.u[0] > 10.0 and emulator.counts["foreign_sysid"] == 0
+        assert emulator.counts["manual_control"] > 0 and emulator.counts["gcs_heartbeat"] > 0
+        assert link.status().bad == {"refused": 1}
+    finally:
+        emulator.close()
