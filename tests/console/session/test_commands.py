@@ -12,7 +12,11 @@ import sim.scenario
 from console.access import AccessError
 from console.session import Session
 from console.session.recording import recording_file
-from console.workspace import WorkspaceError, WorkspaceFileExists
+from console.workspace import (
+    WorkspaceError,
+    WorkspaceFileExists,
+    _shown,  # how a long name is shown in a message (cut, its length said)
+)
 from core.config import Config, ConfigError, load_config
 from core.io.reader import read_recording
 
@@ -111,7 +115,7 @@ def test_save_config_outside_the_workspace_is_refused(in_workspace, tmp_path):
     ):
         with pytest.raises(WorkspaceError, match=words) as err:
             s.commands.save_config(name, role="pilot", overwrite=True)  # even confirmed
-        assert repr(name) in str(err.value) and str(tmp_path / "ws") in str(err.value)
+        assert _shown(name) in str(err.value) and str(tmp_path / "ws") in str(err.value)
     assert (tmp_path / "outside" / "kept.toml").read_text() == "kept = true\n"
     assert _files(tmp_path / "outside") == ["kept.toml"] and _files(tmp_path / "ws") == []
 
@@ -133,7 +137,7 @@ def test_a_recording_goes_in_the_workspace(in_workspace, tmp_path):
     absolute = tmp_path / "outside" / "rec.mcap"
     with pytest.raises(WorkspaceError, match="absolute path") as err:
         s.commands.start_recording(absolute, role="pilot")
-    assert str(absolute) in str(err.value) and str(tmp_path / "ws") in str(err.value)
+    assert _shown(str(absolute)) in str(err.value) and str(tmp_path / "ws") in str(err.value)
     with pytest.raises(WorkspaceError, match="outside the workspace"):
         s.commands.start_recording("../outside/rec.mcap", role="pilot")
     s.apply_commands()
