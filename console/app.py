@@ -29,9 +29,11 @@ import sys
 import threading
 import time
 import warnings
+import weakref
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
 
@@ -108,7 +110,16 @@ def _masked_input_style(handle) -> str:
 class ClientPanel:
     """One client's controls and role."""
 
+    _alive: ClassVar[weakref.WeakSet[ClientPanel]] = weakref.WeakSet()
+
+    @classmethod
+    def alive(cls) -> list[ClientPanel]:
+        """Every panel not yet freed (a leak check; cheaper and safer than scanning the heap with
+        ``gc.get_objects()``, whose strong references can break C code running in another thread)."""
+        return list(cls._alive)
+
     def __init__(self, app: ConsoleApp, client):
+        ClientPanel._alive.add(self)
         self.app = app
         self.client = client
         self.role = app.access.initial_role()

@@ -36,7 +36,7 @@ def _held_by_viser(app):
 
 def _live_panels():
     gc.collect()
-    return [o for o in gc.get_objects() if isinstance(o, ClientPanel)]
+    return ClientPanel.alive()
 
 
 def _connected(app, client_count=1):
