@@ -83,6 +83,7 @@ LIVE_EVENT_KINDS: dict[str, str] = {
     "sonar": "Sonar",
     "autonomy": "Autonomy",
     "refused": "Vehicle refused",
+    "no_ack": "No answer from the vehicle",
     "bad_input": "Bad input",
     "no_position": "No position estimate",
     "position": "Position estimate",
@@ -108,7 +109,7 @@ def vehicle_event_notice(event: VehicleEvent) -> Notice | None:
         if sep and severity in STATUSTEXT_LEVELS:
             return Notice(STATUSTEXT_LEVELS[severity], f"{title} {severity}", text.strip())
         return Notice("info", title, detail)
-    if kind in ("refused", "bad_input", "no_position"):
+    if kind in ("refused", "no_ack", "bad_input", "no_position"):
         return Notice("warning", title, detail)
     lowered = detail.lower()
     if kind == "autonomy":

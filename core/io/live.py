@@ -15,11 +15,12 @@ Safety rules, in this order (the vehicle's own failsafes come on top, on board):
   vehicle armed, a position estimate and the sonar; it is refused with the reason otherwise.
 - Disengaging, the e-stop and a lost link always win: the sticks go neutral at once. The e-stop
   then disarms after ``live.estop_disarm_after_s`` (``live.estop = "neutral_then_disarm"``).
-- No vehicle heartbeat for ``live.heartbeat_timeout_s``, or no ping for ``live.sonar_timeout_s``,
-  disengages with a ``VehicleEvent("link", ...)``. Reconnection is the links' own; autonomy stays
+- No vehicle heartbeat for ``live.heartbeat_timeout_s``, no ping for ``live.sonar_timeout_s``, or
+  no position estimate any more (the vehicle's LOCAL_POSITION_NED stops: no DVL lock) disengages
+  with a ``VehicleEvent("autonomy", ...)`` that says why. Reconnection is the links' own; autonomy stays
   off until the pilot engages it again.
 - A thrust command older than :data:`COMMAND_HOLD_S` is not held: if the loop stops giving
-  commands (a stall), the sticks go neutral.
+  commands (a stall, a pause), the link's own thread puts the sticks back to neutral.
 - Every force goes through :func:`core.io.ardusub.force_to_sticks`, which refuses non-finite values
   and clamps to what the sticks can ask at the vehicle's pilot gain.
 
@@ -40,12 +41,12 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, BinaryIO, cast
 
 import numpy as np
 
 from core.config import Config
-from core.io.ardusub import NEUTRAL, force_to_sticks, max_force
+from core.io.ardusub import force_to_sticks, max_force
 from core.pantilt import PanTilt
 from core.types import SonarFrame, SonarSpec, ThrustCommand, TiltCommand, VehicleEvent, VehicleOutput
 from core.vehicle import Vehicle
@@ -200,7 +201,7 @@ class LiveVehicle(Vehicle):
             self.commands += 1
             self.saturated += int(saturated.any())
             self._last_command_s = self._clock()
-            self.mavlink.send_sticks(sticks)
+            self.mavlink.send_sticks(sticks, hold_s=COMMAND_HOLD_S)
 
     def command_tilt(self, command: TiltCommand) -> None:
         self._head.command(command)
@@ -300,7 +301,7 @@ class LiveVehicle(Vehicle):
         base = Path(base)
         paths = {"oculus": str(base.with_name(base.name + ".oculus")), "tlog": str(base.with_name(base.name + ".tlog"))}
         self._oculus_log = OculusLogWriter(paths["oculus"])
-        self.sonar.record_raw(_LogSink(self._oculus_log))
+        self.sonar.record_raw(cast(BinaryIO, _LogSink(self._oculus_log)))
         self.mavlink.record_tlog(paths["tlog"])
         self.raw_paths = paths
         return paths
@@ -339,6 +340,8 @@ class LiveVehicle(Vehicle):
         if self._engaged and not link_ok:
             age = "never" if link.heartbeat_age_s is None else f"{link.heartbeat_age_s:.1f} s"
             self.disengage(f"vehicle link lost (last heartbeat {age} ago): autonomy off")
+        if self._engaged and link_ok and not link.position_ok:
+            self.disengage("no position estimate (LOCAL_POSITION_NED stopped): autonomy off")
         if self._engaged and not sonar_ok:
             age = "never" if sonar_age is None else f"{sonar_age:.1f} s"
             self.disengage(f"sonar lost (last ping {age} ago): autonomy off")
@@ -349,8 +352,6 @@ class LiveVehicle(Vehicle):
             self._sonar_ok = sonar_ok
             self._event("sonar", "sonar pings back" if sonar_ok else "sonar pings lost")
         with self._lock:
-            if self._engaged and self._clock() - self._last_command_s > COMMAND_HOLD_S and self.commands:
-                self.mavlink.send_sticks(NEUTRAL)
             own, self._own_queue = self._own_queue, []
         out.extend(own)
         if self._disarm_at is not None and self._clock() >= self._disarm_at:
@@ -428,13 +429,19 @@ def open_live_vehicle(
     host, port = parse_sonar_address(sonar)
     clock = clock or _monotonic_from_now()
     live = config.live
-    link = MavlinkLink(url, config=live, clock=clock)
+    link = MavlinkLink(
+        url,
+        config=live,
+        clock=clock,
+        cam_tilt_range_deg=(config.pantilt.mech_min_deg, config.pantilt.mech_max_deg),  # MNT1_PITCH_MIN..MAX
+    )
     oculus = OculusSonar(
         host=host,
         port=port,
         fire=FireSettings.from_config(config),
         clock=clock,
         vfov_rad=math.radians(config.sonar.vfov_deg),
+        fan_height_px=config.sonar.fan_height_px,
         reconnect_min_s=live.reconnect_min_s,
         reconnect_max_s=live.reconnect_max_s,
     )

@@ -43,6 +43,10 @@ Frames (docs/architecture.md): W = (n, -e, -d) on the vehicle's NED origin, B = 
 conversions are :mod:`core.io.ardusub`'s. Every message is stamped ``clock()`` at arrival;
 ``time_boot_ms`` is not used as a stamp.
 
+Commands (arm, mode, mount) go out at once or not at all: with no vehicle on the link yet they
+are refused (a ``refused`` event), never kept for later; one that gets no COMMAND_ACK within 2 s
+is reported (``no_ack``).
+
 Bad input never raises out of the thread: a message from another system id, non-finite
 telemetry, a value out of its range, bytes that are not MAVLink, and a COMMAND_ACK that refuses
 a command are each counted in ``LinkStatus.bad`` by reason and reported as a ``VehicleEvent``
@@ -103,7 +107,9 @@ HEARTBEAT_PERIOD_S = 1.0
 RATE_WINDOW_S = 5.0
 STATUSTEXT_KEPT = 20
 MANUAL_CONTROL_KEPT = 20_000
+POLL_KEPT = 10_000  # messages poll() keeps when nobody polls (about 3 minutes of telemetry)
 BAD_EVENT_EVERY_S = 1.0
+ACK_TIMEOUT_S = 2.0
 TCP_RETRY_MIN_S = 0.2
 TCP_RETRY_MAX_S = 2.0
 TCP_CONNECT_TIMEOUT_S = 0.5
@@ -158,9 +164,10 @@ class LinkStatus:
     5 s). ``connected``: a vehicle HEARTBEAT came within ``[live] heartbeat_timeout_s``.
     ``drops``: MAVLink sequence gaps of the vehicle's messages. ``bad``: refused input by reason.
     ``last_ack``: (command, result) of the last COMMAND_ACK. ``statustext``: the last 20
-    STATUSTEXT lines as "SEVERITY: text". ``position_ok``: LOCAL_POSITION_NED arrives (the vehicle
-    has a position estimate). ``sticks``: what MANUAL_CONTROL carries now. Unknown values are
-    None."""
+    STATUSTEXT lines as "SEVERITY: text". ``position_ok``: LOCAL_POSITION_NED came within
+    ``no_position_after_s`` (the vehicle has a position estimate). ``sticks``: what
+    MANUAL_CONTROL carries now. ``attitude_wxyz``: the latest ATTITUDE as q_W_B (known without
+    a position estimate too). Unknown values are None."""
 
     connected: bool = False
     heartbeat_age_s: float | None = None
@@ -182,6 +189,7 @@ class LinkStatus:
     statustext: tuple[str, ...] = ()
     position_ok: bool = False
     sticks: Sticks = NEUTRAL
+    attitude_wxyz: tuple[float, float, float, float] | None = None
 
 
 def _enum_name(enum: str, value: int) -> str:
@@ -373,11 +381,16 @@ class MavlinkLink:
         self._wake_w.setblocking(False)
 
         self._lock = threading.Lock()  # everything below that two threads touch
-        self._out: deque[LinkMessage] = deque()
-        self._commands: deque[tuple[str, tuple[float, ...]]] = deque()
+        self._out: deque[LinkMessage] = deque(maxlen=POLL_KEPT)  # what poll() hands on
+        self._commands: deque[tuple[int, tuple[float, ...]]] = deque()  # COMMAND_LONGs to send
         self._sticks = NEUTRAL
         self._sticks_changed = False
-        self._mc_sent: deque[tuple[float, Sticks]] = deque(maxlen=MANUAL_CONTROL_KEPT)
+        self._sticks_until = math.inf  # clock time the sticks go back to neutral by themselves
+        self.stale_sticks = 0  # how often they did
+        self.manual_control_sent_s: deque[tuple[float, Sticks]] = deque(maxlen=MANUAL_CONTROL_KEPT)
+        """(clock time, sticks) of each MANUAL_CONTROL sent, the last 20000, appended by the link's
+        thread as it sends: read it whole with ``list(...)`` or :meth:`manual_control_sent`, never
+        with a Python loop over the live deque (it may grow meanwhile)."""
         self._tlog: IO[bytes] | None = None
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
@@ -404,6 +417,7 @@ class MavlinkLink:
         self._pilot_gain = float(config.pilot_gain)
         self._cam_tilt_deg: float | None = None
         self._last_ack: tuple[str, str] | None = None
+        self._awaiting_ack: dict[int, float] = {}  # command id -> clock time of the oldest unanswered
         self._statustext: deque[str] = deque(maxlen=STATUSTEXT_KEPT)
         self._attitude: tuple[float, float, float, float, float, float] | None = None
         self._last_attitude_s: float | None = None
@@ -436,11 +450,10 @@ class MavlinkLink:
         with self._lock:
             return self._pilot_gain
 
-    @property
-    def manual_control_sent_s(self) -> deque[tuple[float, Sticks]]:
-        """A copy of the (clock time, sticks) of each MANUAL_CONTROL sent (the last 20000)."""
+    def manual_control_sent(self) -> list[tuple[float, Sticks]]:
+        """A copy of :attr:`manual_control_sent_s`, taken under the link's lock."""
         with self._lock:
-            return deque(self._mc_sent)
+            return list(self.manual_control_sent_s)
 
     def start(self) -> None:
         """Start the link's thread (once)."""
@@ -485,14 +498,20 @@ class MavlinkLink:
             self._out.clear()
         return out
 
-    def send_sticks(self, sticks: Sticks | None) -> None:
+    def send_sticks(self, sticks: Sticks | None, *, hold_s: float | None = None) -> None:
         """The sticks that MANUAL_CONTROL carries from now on (None: neutral); sent at once when
-        they change, then at the configured rate."""
+        they change, then at the configured rate. ``hold_s``: the link's thread puts them back to
+        neutral by itself if no new sticks come within this many seconds (a stalled caller must
+        not leave the vehicle pushing); None holds them until changed."""
         if sticks is None:
             sticks = NEUTRAL
         if not isinstance(sticks, Sticks):
             raise TypeError(f"sticks: expected Sticks or None, got {type(sticks).__name__}")
+        if hold_s is not None and not (math.isfinite(hold_s) and hold_s > 0.0):
+            raise ValueError(f"hold_s: must be finite and > 0, got {hold_s}")
+        until = math.inf if hold_s is None or sticks == NEUTRAL else float(self._clock()) + hold_s
         with self._lock:
+            self._sticks_until = until
             if sticks == self._sticks:
                 return
             self._sticks = sticks
@@ -504,12 +523,13 @@ class MavlinkLink:
         COMMAND_ACK comes back through :meth:`poll` (a refusal) and :meth:`status`."""
         if not isinstance(armed, bool):
             raise TypeError(f"armed: expected bool, got {type(armed).__name__}")
-        self._command("arm", (1.0 if armed else 0.0,))
+        self._command(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, (1.0 if armed else 0.0,))
 
     def set_mode(self, name: str) -> None:
         """Ask the vehicle for a flight mode by name (``core.io.ardusub.MODES``; ValueError for
         another): MAV_CMD_DO_SET_MODE with MAV_MODE_FLAG_CUSTOM_MODE_ENABLED."""
-        self._command("mode", (float(mode_number(name)),))
+        number = float(mode_number(name))
+        self._command(mavlink2.MAV_CMD_DO_SET_MODE, (float(mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), number))
 
     def mount_pitch(self, deg: float) -> None:
         """Point the camera mount (the sonar's tilt head) at ``deg`` degrees of pitch (> 0 up):
@@ -517,7 +537,8 @@ class MavlinkLink:
         value = float(deg)
         if not (math.isfinite(value) and -90.0 <= value <= 90.0):
             raise ValueError(f"deg: must be finite and within -90..90 degrees, got {deg}")
-        self._command("mount", (value,))
+        targeting = float(mavlink2.MAV_MOUNT_MODE_MAVLINK_TARGETING)
+        self._command(mavlink2.MAV_CMD_DO_MOUNT_CONTROL, (value, 0.0, 0.0, 0.0, 0.0, 0.0, targeting))
 
     def record_tlog(self, path: str | Path | None) -> None:
         """From now on append every MAVLink message received and sent to ``path`` as a .tlog
@@ -531,6 +552,12 @@ class MavlinkLink:
     def status(self) -> LinkStatus:
         """A snapshot of the link, safe from any thread."""
         now = float(self._clock())
+        with self._lock:
+            euler = self._attitude
+        attitude = None
+        if euler is not None:
+            w, x, y, z = (float(v) for v in attitude_to_world(*euler[:3]))
+            attitude = (w, x, y, z)
         with self._lock:
             span = max(1e-3, min(RATE_WINDOW_S, now - self._started_s))
             rates = {}
@@ -557,8 +584,11 @@ class MavlinkLink:
                 cam_tilt_deg=self._cam_tilt_deg,
                 last_ack=self._last_ack,
                 statustext=tuple(self._statustext),
-                position_ok=self._position_ok,
+                position_ok=self._position_ok
+                and self._last_position_s is not None
+                and now - self._last_position_s <= self._no_position_after_s,
                 sticks=self._sticks,
+                attitude_wxyz=attitude,
             )
 
     # ------------------------------------------------------------------ the thread
@@ -567,17 +597,15 @@ class MavlinkLink:
         with contextlib.suppress(OSError):  # full (the thread is waking anyway) or closed
             self._wake_w.send(b"\x00")
 
-    def _command(self, kind: str, args: tuple[float, ...]) -> None:
+    def _command(self, command: int, params: tuple[float, ...]) -> None:
         if self._closed:
             raise RuntimeError("MavlinkLink: closed")
         with self._lock:
-            self._commands.append((kind, args))
+            self._commands.append((command, params))
         self._wake()
 
     def _run(self) -> None:
-        now = float(self._clock())
-        next_heartbeat = now
-        next_manual = now
+        now = next_heartbeat = next_manual = -math.inf  # both due at once
         while not self._stop.is_set():
             try:
                 now = float(self._clock())
@@ -596,9 +624,16 @@ class MavlinkLink:
                     break
                 now = float(self._clock())
                 self._send_commands()
+                stale = False
                 with self._lock:
+                    if now > self._sticks_until and self._sticks != NEUTRAL:  # the caller stalled
+                        self._sticks, self._sticks_changed, self._sticks_until = NEUTRAL, True, math.inf
+                        self.stale_sticks += 1
+                        stale = True
                     changed, self._sticks_changed = self._sticks_changed, False
                     sticks = self._sticks
+                if stale:
+                    self._emit(VehicleEvent(now, "link", "no new thrust command in time: sticks neutral"))
                 if changed or now >= next_manual:
                     self._send_manual_control(sticks, now)
                     # keep the cadence; after a stick change, or when late by a period, restart it
@@ -611,7 +646,8 @@ class MavlinkLink:
                 self._check_timeouts(now)
             except Exception as exc:  # never let the thread die: say what happened and go on
                 log.exception("mavlink link: unexpected error")
-                self._bad_input("link_error", f"link thread: {type(exc).__name__}: {exc}", float(self._clock()))
+                stamp = now if math.isfinite(now) else 0.0  # the last good clock reading
+                self._bad_input("link_error", f"link thread: {type(exc).__name__}: {exc}", stamp)
                 time.sleep(0.05)
 
     def _service_tcp(self, now: float) -> None:
@@ -654,6 +690,8 @@ class MavlinkLink:
 
     def _can_send(self) -> bool:
         # a udpin socket knows where to send only once a peer has sent to it
+        if isinstance(self._conn, _TcpClient):
+            return self._conn.port is not None
         return not (getattr(self._conn, "udp_server", False) and not self._conn.clients)
 
     def _send_heartbeat(self) -> None:
@@ -667,35 +705,27 @@ class MavlinkLink:
             return
         self._mav.manual_control_send(self.config.vehicle_system_id, sticks.x, sticks.y, sticks.z, sticks.r, 0)
         with self._lock:
-            self._mc_sent.append((now, sticks))
+            self.manual_control_sent_s.append((now, sticks))
 
     def _send_command_long(self, command: int, *params: float) -> None:
         p = list(params) + [0.0] * (7 - len(params))
         self._mav.command_long_send(self.config.vehicle_system_id, self.config.vehicle_component_id, command, 0, *p)
+        with self._lock:
+            self._awaiting_ack.setdefault(command, float(self._clock()))
 
     def _send_commands(self) -> None:
         while True:
             with self._lock:
                 if not self._commands:
                     return
-                kind, args = self._commands.popleft()
-            if kind == "arm":
-                self._send_command_long(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, args[0])
-            elif kind == "mode":
-                self._send_command_long(
-                    mavlink2.MAV_CMD_DO_SET_MODE, float(mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), args[0]
+                command, params = self._commands.popleft()
+            if not self._can_send():  # never kept for later: a late arm would surprise the pilot
+                name = _enum_name("MAV_CMD", command)
+                self._emit(
+                    VehicleEvent(float(self._clock()), "refused", f"{name} not sent: no vehicle on {self.url} yet")
                 )
-            elif kind == "mount":
-                self._send_command_long(
-                    mavlink2.MAV_CMD_DO_MOUNT_CONTROL,
-                    args[0],
-                    0.0,
-                    0.0,
-                    0.0,
-                    0.0,
-                    0.0,
-                    float(mavlink2.MAV_MOUNT_MODE_MAVLINK_TARGETING),
-                )
+                continue
+            self._send_command_long(command, *params)
 
     def _ask_intervals(self) -> None:
         for msg_id in (mavlink2.MAVLINK_MSG_ID_ATTITUDE, mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED):
@@ -722,7 +752,15 @@ class MavlinkLink:
                             "has no position estimate (no DVL or positioning system?); position control is off",
                         )
                     )
-            self._out.extend(events)
+            for command, sent_s in list(self._awaiting_ack.items()):
+                if now - sent_s > ACK_TIMEOUT_S:
+                    del self._awaiting_ack[command]
+                    name = _enum_name("MAV_CMD", command)
+                    events.append(
+                        VehicleEvent(now, "no_ack", f"no COMMAND_ACK for {name} within {ACK_TIMEOUT_S:.1f} s")
+                    )
+            for event in events:
+                self._push(event)
 
     # ------------------------------------------------------------------ receiving
 
@@ -742,7 +780,11 @@ class MavlinkLink:
                 self._bad_input("bad_data", f"undecodable bytes ({len(data)} B): {exc}", now)
                 continue
             for msg in messages:
-                self._handle(msg, now)
+                try:
+                    self._handle(msg, now)
+                except Exception as exc:  # a message its handler cannot digest: the others go on
+                    log.debug("mavlink link: %s not handled", msg, exc_info=True)
+                    self._bad_input("bad_message", f"{msg.get_type()} not handled: {type(exc).__name__}: {exc}", now)
 
     def _handle(self, msg: Any, now: float) -> None:
         kind = str(msg.get_type())
@@ -809,11 +851,17 @@ class MavlinkLink:
             if last is None or now - last >= BAD_EVENT_EVERY_S:
                 self._bad_event_s[key] = now
                 suffix = f" ({count} so far)" if count > 1 else ""
-                self._out.append(VehicleEvent(now, "bad_input", f"{reason}: {detail}{suffix}"))
+                self._push(VehicleEvent(now, "bad_input", f"{reason}: {detail}{suffix}"))
+
+    def _push(self, message: LinkMessage) -> None:
+        """Queue one message for poll() (the lock held): when nobody polls, the oldest go first."""
+        if len(self._out) == self._out.maxlen:
+            self._bad["not_polled"] = self._bad.get("not_polled", 0) + 1
+        self._out.append(message)
 
     def _emit(self, message: LinkMessage) -> None:
         with self._lock:
-            self._out.append(message)
+            self._push(message)
 
     def _on_heartbeat(self, msg: Any, now: float) -> None:
         if int(msg.type) == mavlink2.MAV_TYPE_GCS:
@@ -911,13 +959,13 @@ class MavlinkLink:
     def _tilt(self, deg: float, now: float) -> None:
         with self._lock:
             self._cam_tilt_deg = deg
-            self._out.append(TiltAngle(now, math.radians(deg)))
+            self._push(TiltAngle(now, math.radians(deg)))
 
     def _on_statustext(self, msg: Any, now: float) -> None:
         line = f"{_enum_name('MAV_SEVERITY', int(msg.severity)).removeprefix('MAV_SEVERITY_')}: {_text(msg.text)}"
         with self._lock:
             self._statustext.append(line)
-            self._out.append(VehicleEvent(now, "statustext", line))
+            self._push(VehicleEvent(now, "statustext", line))
 
     def _on_command_ack(self, msg: Any, now: float) -> None:
         target = int(getattr(msg, "target_system", 0) or 0)
@@ -927,6 +975,8 @@ class MavlinkLink:
         result = _enum_name("MAV_RESULT", int(msg.result))
         with self._lock:
             self._last_ack = (command, result)
+            if int(msg.result) != mavlink2.MAV_RESULT_IN_PROGRESS:
+                self._awaiting_ack.pop(int(msg.command), None)
         if int(msg.result) not in (mavlink2.MAV_RESULT_ACCEPTED, mavlink2.MAV_RESULT_IN_PROGRESS):
             with self._lock:
                 self._bad["refused"] = self._bad.get("refused", 0) + 1

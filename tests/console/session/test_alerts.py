@@ -46,6 +46,7 @@ def test_a_statustext_without_a_known_severity_is_still_shown():
         ("autonomy", "e-stop", "error", "Autonomy off"),
         ("autonomy", "vehicle link lost (last heartbeat 2.1 s ago): autonomy off", "error", "Autonomy off"),
         ("refused", "the vehicle refused MAV_CMD_DO_SET_MODE: MAV_RESULT_DENIED", "warning", "Vehicle refused"),
+        ("no_ack", "no COMMAND_ACK for MAV_CMD_DO_SET_MODE within 2.0 s", "warning", "No answer from the vehicle"),
         ("bad_input", "wrong_id: oculusId 0x1234 at byte 96", "warning", "Bad input"),
         ("no_position", "no LOCAL_POSITION_NED: position control is off", "warning", "No position estimate"),
         ("position", "LOCAL_POSITION_NED arrives again: position estimate back", "info", "Position estimate"),
