@@ -181,7 +181,7 @@ class StandInMavlink:
             out, self.events = self.events, []
         return out
 
-    def send_sticks(self, sticks):
+    def send_sticks(self, sticks, *, hold_s=None):
         with self.lock:
             self.sticks.append(sticks)
 
