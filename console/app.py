@@ -144,6 +144,7 @@ class ClientPanel:
             gui,
             on_stop=lambda: self._do(lambda r: s.commands.emergency_stop(True, role=r)),
             on_release=lambda: self._do(lambda r: s.commands.emergency_stop(False, role=r)),
+            live=s.live is not None,
         )
         self.estop, self.release = self.stop.handles
         self.stop.show(s.snapshot is not None and s.snapshot.emergency_stop)  # the publisher keeps it so

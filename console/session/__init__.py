@@ -1,6 +1,6 @@
 """The console's session: one loop, in one thread, drives a vehicle and the Autonomy.
 
-The session owns a :class:`core.vehicle.Vehicle` (the simulator, or later a recording or a live
+The session owns a :class:`core.vehicle.Vehicle` (the simulator, a recording or a live
 vehicle) and one :class:`core.autonomy.Autonomy`, and exchanges messages between them with
 :func:`core.autonomy.step_closed_loop`, the same call the headless runner makes. It runs at real time times
 a speed factor (paused, single step, 1x, 2x, 5x, or as fast as possible: :data:`SPEEDS`,
@@ -46,6 +46,9 @@ as a return value:
 - ``structures``: the structure fit (bridge piers), in a spawned child process.
 - ``series``, ``snapshot``, ``alerts``: what the views draw and the alerts they show.
 - ``autonomy_api``: what the session reads of the Autonomy beyond its step outputs, in one place.
+- ``live``: with ``live_vehicle`` (a :class:`core.io.live.LiveVehicle`) the session drives a real
+  ROV: kept over resets, in real time only, the pilot's arm / mode / engage / disengage and the
+  e-stop on the vehicle, its events as alerts, its links' status in ``Snapshot.live``.
 
 Every file a command names (a config saved, a recording, a scenario loaded) is in the session's
 workspace (:class:`console.workspace.Workspace`, ``Session(workspace=...)``) or refused.

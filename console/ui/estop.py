@@ -65,18 +65,28 @@ def add_sticky_style(gui):
 
 class EmergencyStop:
     """One client's stop and release buttons (``gui`` is the client's). ``on_stop`` and
-    ``on_release`` are called from viser's threads on a click; :meth:`show` gives the state."""
+    ``on_release`` are called from viser's threads on a click; :meth:`show` gives the state.
+    ``live``: the stop acts on a live vehicle (neutral sticks, then disarm; releasing it does not
+    engage autonomy again)."""
 
-    def __init__(self, gui, *, on_stop: Callable[[], None], on_release: Callable[[], None]):
+    def __init__(self, gui, *, on_stop: Callable[[], None], on_release: Callable[[], None], live: bool = False):
         self.stop = gui.add_button(
             "EMERGENCY STOP",
             color="red",
-            hint="hold the vehicle where it is, at once (it stays at the top of this panel)",
+            hint="neutral sticks at once, then disarm (it stays at the top of this panel)"
+            if live
+            else "hold the vehicle where it is, at once (it stays at the top of this panel)",
             order=STOP_ORDER,
         )
         self.stop.on_click(lambda _event: on_stop())
+        self.live = bool(live)
         self.release = gui.add_button(
-            "Release stop", color="gray", hint="release the stop: the mission resumes", order=RELEASE_ORDER
+            "Release stop",
+            color="gray",
+            hint="release the stop: autonomy stays off until engaged again"
+            if live
+            else "release the stop: the mission resumes",
+            order=RELEASE_ORDER,
         )
         self.release.on_click(lambda _event: on_release())
         self.engaged: bool | None = None
@@ -91,5 +101,6 @@ class EmergencyStop:
         if engaged == self.engaged:
             return
         self.engaged = engaged
-        self.release.label = "Release stop · resume the mission" if engaged else "Release stop"
+        action = "then engage to resume" if self.live else "resume the mission"
+        self.release.label = f"Release stop · {action}" if engaged else "Release stop"
         self.release.color = "green" if engaged else "gray"

@@ -458,6 +458,14 @@ def test_the_live_panel_shows_the_links_and_arming_takes_a_second_click(live_con
             20.0,
             "the e-stop's alert",
         )
+        wait_until(
+            lambda: panel.release.label == "Release stop · then engage to resume",
+            20.0,
+            "the release saying what it does",
+        )
+        _click(client, panel.release)
+        wait_until(lambda: not s.autonomy.emergency_stop, 20.0, "the stop released")
+        assert not s.vehicle.engaged  # releasing does not engage
 
 
 def test_an_observer_cannot_arm_engage_disengage_or_change_the_mode_even_over_the_raw_channel(live_console):
