@@ -667,9 +667,9 @@ class ConsoleApp:
             ("structures", self._show_structures),
             ("sync", self._show_sync),
         ]
+        """(name, draw(snapshot, now_s)) in drawing order; each behind its own error boundary."""
         if self.live is not None:
             self.views.insert(2, ("live", self._show_live))
-        """(name, draw(snapshot, now_s)) in drawing order; each behind its own error boundary."""
         # last: the guards wrap every handler viser and the views above have registered
         self.edge = Edge(self.server, max_clients=max_clients, on_refused=self._notify)
 

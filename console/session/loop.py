@@ -425,8 +425,9 @@ class Session:
             self._alert(Notice("warning", "Engage refused", "cannot engage autonomy: " + "; ".join(blockers)))
             return
         # the NMPC plans with the force the sticks can ask at the vehicle's pilot gain (as a live run)
-        narrowed = live_mpc_bounds(self.autonomy.config, self._live.force_limits())
-        if narrowed.mpc != self.autonomy.config.mpc:
+        in_force = self._settings.config  # the UIs' config: the last applied, or still to be
+        narrowed = live_mpc_bounds(in_force, self._live.force_limits())
+        if narrowed.mpc != in_force.mpc:
             self._settings.config = narrowed
             self._settings.config_version += 1
             self._apply_config(narrowed)
