@@ -10,6 +10,7 @@ import time
 from pathlib import Path
 
 import pytest
+from pymavlink.dialects.v20 import ardupilotmega as mav
 
 pytest.importorskip("playwright.sync_api")
 
@@ -22,8 +23,8 @@ from sim.scenario import load_scenario
 
 pytestmark = pytest.mark.slow
 
-ARMED_FLAG = 128  # MAV_MODE_FLAG_SAFETY_ARMED (common.xml)
-ARM_DISARM = 400  # MAV_CMD_COMPONENT_ARM_DISARM (common.xml)
+ARMED_FLAG = mav.MAV_MODE_FLAG_SAFETY_ARMED
+ARM_DISARM = mav.MAV_CMD_COMPONENT_ARM_DISARM
 NEUTRAL_PWM = 1500
 CONFIRM_WAIT_S = 20.0
 
