@@ -31,6 +31,7 @@ __all__ = [
     "FRONTIER_METHODS",
     "ODOMETRY_NOISES",
     "QP_SOLVERS",
+    "RAYCAST_BACKENDS",
     "SMOOTHINGS",
     "AutonomyConfig",
     "Budgets",
@@ -49,6 +50,7 @@ __all__ = [
     "PanTiltConfig",
     "PlannerConfig",
     "QpSolver",
+    "RaycastBackend",
     "RaycastConfig",
     "RovConfig",
     "SimConfig",
@@ -72,6 +74,8 @@ QpSolver = Literal["hpipm", "osqp", "qrqp", "qpoases", "daqp", "highs", "proxqp"
 QP_SOLVERS: tuple[QpSolver, ...] = get_args(QpSolver)
 OdometryNoise = Literal["white", "drift"]
 ODOMETRY_NOISES: tuple[OdometryNoise, ...] = get_args(OdometryNoise)
+RaycastBackend = Literal["pybullet", "embree"]
+RAYCAST_BACKENDS: tuple[RaycastBackend, ...] = get_args(RaycastBackend)
 Budgets = Literal["wall", "work"]
 """Which planner budgets act in a run: "wall" the wall-time ones too (as live,
 ``planner.wall_budgets`` on), "work" only the work budgets (expansions, rounds, iterations), so
@@ -162,6 +166,12 @@ class RaycastConfig:
     """The simulator's acoustic model: how ray hits become echo intensities (ours)."""
 
     elevation_rays: int = _f(16, "rays per beam across the vertical aperture", lo=1, hi=64)
+    backend: RaycastBackend = _f(
+        "pybullet",
+        "who casts the sonar's rays: pybullet (Bullet's rayTestBatch on the world's ray client, the reference) or "
+        "embree (open3d's RaycastingScene, Intel Embree, on the same triangles; same hits to float32, faster)",
+        choices=RAYCAST_BACKENDS,
+    )
     incidence_exponent: float = _f(2.0, "backscatter ~ cos(incidence)^n (Lambert: 2)", lo=0.0, hi=20.0)
     spreading_exponent: float = _f(1.0, "residual spreading loss ~ r^-n after the sonar's TVG", lo=0.0, hi=4.0)
     absorption_db_per_m: float = _f(0.1, "two-way absorption", unit="dB/m", lo=0.0, hi=5.0)

@@ -68,6 +68,7 @@ class Simulator(Vehicle):
             default_reflectivity=c.raycast.reflectivity,
             fan_height_px=c.sonar.fan_height_px,
             seed=_seed(self.seed, 1),
+            meshes=self.world.meshes,
         )
         self.pantilt = PanTilt(c.pantilt)
         self.dynamics = VehicleDynamics(

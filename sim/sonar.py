@@ -38,33 +38,33 @@ at a random offset: windows of a stationary field have the same marginal statist
 a ping saves ~1.7 ms (three 512 x 512 draws and two blurs). The same seed and world therefore still
 give bit-identical images.
 
-Rays: ``pybullet.rayTestBatch`` costs ~1.6 us per ray that hits a GEOM_BOX here and ~0.7 us per
-ray that hits a GEOM_MESH (Bullet's convex cast vs an analytic triangle test): static worlds built
-from triangle meshes ping about twice as fast.
+Rays (:mod:`sim.raycast`), by ``config.backend``: "pybullet" casts with ``pybullet.rayTestBatch``
+on the client (the reference; ~1.6 us per ray that hits a GEOM_BOX here and ~0.7 us per ray that
+hits a GEOM_MESH, Bullet's convex cast vs an analytic triangle test: static worlds built from
+triangle meshes ping about twice as fast); "embree" casts with open3d's ``RaycastingScene`` on the
+world's triangles (``meshes``, a :class:`sim.raycast.MeshSet`: ``World.meshes``), the same hits
+(body, distance to float32, normal) much faster. Either way a hit on ``ignore_body_ids`` blocks
+the ray and gives no echo.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import itertools
 import math
 import time
 from collections.abc import Collection, Mapping
-from operator import itemgetter
 
 import cv2
 import numpy as np
 import pybullet
 
-from core.config import RaycastConfig
+from core.config import RAYCAST_BACKENDS, RaycastConfig
 from core.geometry import quat_to_matrix
 from core.perception.fan import FanRenderer
 from core.types import QUATERNION_NORM_TOLERANCE, SonarSpec, as_array
+from sim.raycast import MAX_RAYS_PER_BATCH, MeshSet, RayHits, cast_pybullet
 
 __all__ = ["DISPLAY_FLOOR_DB", "DISPLAY_TOP_DB", "MAX_RAYS_PER_BATCH", "SonarRaycaster", "display_grey"]
-
-MAX_RAYS_PER_BATCH = 16383
-"""rayTestBatch's limit per call: exactly 16384 rays given as numpy silently return nothing."""
 
 DISPLAY_TOP_DB = 5.0
 """Level ``10 log10(u)`` of the pre-compression value ``u = 255 * gain * echo`` that maps to grey 255."""
@@ -116,7 +116,9 @@ class SonarRaycaster:
     ray blocked by the hull returns nothing. The RNG is created from ``seed``: the same seed and
     world give bit-identical images. ``ray_threads`` is rayTestBatch's ``numThreads``: on one core
     1 and 0 (Bullet decides) measured the same; 0 is ~1.6x faster with two free cores, at the
-    cost of competing with the rest of the pipeline.
+    cost of competing with the rest of the pipeline. With ``config.backend = "embree"`` the rays
+    are cast against ``meshes`` (the world's triangles in W by body id of this client, required
+    then) with ``ray_threads`` Embree threads (0: all cores).
 
     Counters: ``pings``, ``rays_per_ping``, ``last_hits``, ``last_ping_ms`` (wall time of the last
     :meth:`ping`) and ``last_timing_ms`` (its raycast / model / render split).
@@ -134,6 +136,7 @@ class SonarRaycaster:
         seed: int,
         ignore_body_ids: Collection[int] = (),
         ray_threads: int = 1,
+        meshes: MeshSet | None = None,
     ) -> None:
         _check_int("client_id", client_id, 0)
         if not pybullet.isConnected(physicsClientId=int(client_id)):
@@ -147,6 +150,9 @@ class SonarRaycaster:
             raise ValueError(f"default_reflectivity: must be finite and >= 0, got {default_reflectivity}")
         _check_int("fan_height_px", fan_height_px, 2)
         _check_int("ray_threads", ray_threads, 0)
+        if meshes is not None and not isinstance(meshes, MeshSet):
+            raise ValueError(f"meshes: expected sim.raycast.MeshSet, got {type(meshes).__name__}")
+        self._meshes = meshes
         self._client = int(client_id)
         self._ray_threads = int(ray_threads)
         self._spec = spec
@@ -182,6 +188,12 @@ class SonarRaycaster:
         if not isinstance(config, RaycastConfig):
             raise ValueError(f"config: expected RaycastConfig, got {type(config).__name__}")
         cfg = dataclasses.replace(config)
+        if cfg.backend not in RAYCAST_BACKENDS:
+            raise ValueError(f"config.backend: must be one of {', '.join(RAYCAST_BACKENDS)}, got {cfg.backend!r}")
+        if cfg.backend == "embree" and self._meshes is None:
+            raise ValueError(
+                "config.backend: 'embree' casts against the world's triangles: give meshes= (World.meshes)"
+            )
         spec = self._spec
         n_elev = int(cfg.elevation_rays)
         if n_elev < 1:
@@ -200,7 +212,6 @@ class SonarRaycaster:
         n_rays = self._dirs_s.shape[0]
         self._from = np.empty((n_rays, 3))
         self._to = np.empty((n_rays, 3))
-        self._chunks = [(i, min(i + MAX_RAYS_PER_BATCH, n_rays)) for i in range(0, n_rays, MAX_RAYS_PER_BATCH)]
 
         # Pulse (range) and beam-pattern (azimuth) blur kernels; [1] = no blur on that axis.
         self._k_range = _gaussian_kernel(cfg.range_blur_bins)
@@ -265,37 +276,12 @@ class SonarRaycaster:
         ``spec.bearings_rad`` order; fan (H, W) uint8 as :class:`FanRenderer` draws it.
         """
         t0 = time.perf_counter()
-        pos = as_array("position_m", position_m, (3,))
-        q = as_array("quaternion_wxyz", quaternion_wxyz, (4,))
-        norm = float(np.linalg.norm(q))
-        if abs(norm - 1.0) > QUATERNION_NORM_TOLERANCE:
-            raise ValueError(f"quaternion_wxyz: must have unit norm, got norm {norm:.9f}")
-        rot = quat_to_matrix(q / norm)
-        spec, cfg = self._spec, self._config
-        r_max = spec.range_max_m
-
-        dirs = self._dirs_s @ rot.T
-        np.multiply(dirs, r_max, out=self._to)
-        self._to += pos
-        self._from[:] = pos
-        n_rays = dirs.shape[0]
-        body = np.empty(n_rays, dtype=np.int64)
-        frac = np.empty(n_rays, dtype=np.float64)
-        normal = np.empty(n_rays * 3, dtype=np.float64)
-        for lo, hi in self._chunks:
-            hits = pybullet.rayTestBatch(
-                self._from[lo:hi], self._to[lo:hi], numThreads=self._ray_threads, physicsClientId=self._client
-            )
-            if len(hits) != hi - lo:
-                raise RuntimeError(f"rayTestBatch returned {len(hits)} results for {hi - lo} rays")
-            body[lo:hi] = np.fromiter(map(_BODY, hits), dtype=np.int64, count=hi - lo)
-            frac[lo:hi] = np.fromiter(map(_FRACTION, hits), dtype=np.float64, count=hi - lo)
-            normal[3 * lo : 3 * hi] = np.fromiter(
-                itertools.chain.from_iterable(map(_NORMAL, hits)), dtype=np.float64, count=3 * (hi - lo)
-            )
+        pos, rot = self._pose(position_m, quaternion_wxyz)
+        cfg = self._config
+        dirs, (body, frac, normal) = self._cast(pos, rot)
         t1 = time.perf_counter()
 
-        echo = self._echo(pos, rot, dirs, body, frac, normal.reshape(-1, 3))
+        echo = self._echo(pos, rot, dirs, body, frac, normal)
         grey = display_grey(echo, gain=cfg.gain, out=echo)
         if cfg.background_std > 0.0 or cfg.background_level > 0.0:
             grey += self._background()
@@ -309,6 +295,34 @@ class SonarRaycaster:
         self.last_ping_ms = 1e3 * (t3 - t0)
         self.last_timing_ms = {"raycast": 1e3 * (t1 - t0), "model": 1e3 * (t2 - t1), "render": 1e3 * (t3 - t2)}
         return polar, fan
+
+    def cast_rays(self, position_m, quaternion_wxyz) -> RayHits:
+        """The first hit of each ray of a ping from this pose (as :meth:`ping` takes it), by the
+        configured backend: ray ``beam * elevation_rays + k`` is beam ``beam``'s ``k``-th elevation
+        slab from the bottom; the fraction is of ``spec.range_max_m``. Hits on ``ignore_body_ids``
+        are kept here (:meth:`ping` drops them)."""
+        pos, rot = self._pose(position_m, quaternion_wxyz)
+        return self._cast(pos, rot)[1]
+
+    def _pose(self, position_m, quaternion_wxyz) -> tuple[np.ndarray, np.ndarray]:
+        pos = as_array("position_m", position_m, (3,))
+        q = as_array("quaternion_wxyz", quaternion_wxyz, (4,))
+        norm = float(np.linalg.norm(q))
+        if abs(norm - 1.0) > QUATERNION_NORM_TOLERANCE:
+            raise ValueError(f"quaternion_wxyz: must have unit norm, got norm {norm:.9f}")
+        return pos, quat_to_matrix(q / norm)
+
+    def _cast(self, pos: np.ndarray, rot: np.ndarray) -> tuple[np.ndarray, RayHits]:
+        """The rays' directions in W and their hits."""
+        r_max = self._spec.range_max_m
+        dirs = self._dirs_s @ rot.T
+        if self._config.backend == "embree":
+            assert self._meshes is not None  # set_config checked it
+            return dirs, self._meshes.scene().cast(pos, dirs, r_max, threads=self._ray_threads)
+        np.multiply(dirs, r_max, out=self._to)
+        self._to += pos
+        self._from[:] = pos
+        return dirs, cast_pybullet(self._client, self._from, self._to, threads=self._ray_threads)
 
     def _echo(self, pos, rot, dirs, body, frac, normal) -> np.ndarray:
         """Echo intensity (n_bins, n_beams) float32 before the display mapping and noise."""
@@ -432,9 +446,6 @@ class SonarRaycaster:
         ghost = cv2.remap(echo, self._beam_cols, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
         ghost *= np.float32(gain)
         return ghost
-
-
-_BODY, _FRACTION, _NORMAL = itemgetter(0), itemgetter(2), itemgetter(4)  # fields of a rayTestBatch hit
 
 
 def _check_int(name: str, value, lo: int) -> None:

@@ -10,6 +10,11 @@ triangle mesh, which PyBullet ray-casts about twice as fast as its box primitive
 (boxes, cylinders) with the hull, because closest-point queries against a hollow triangle mesh
 miss a hull that lies wholly inside it. Cylinders are meshed with 96 facets (radial error < 0.6 mm
 at 1 m radius).
+
+The ray client's triangles are kept, in W, by body id in ``meshes`` (:class:`sim.raycast.MeshSet`),
+the Embree backend's one scene of this world. A mesh obstacle's file is read once (open3d's reader)
+and both the ray client and ``meshes`` are built from those vertices and triangles, so the two
+ray-cast backends see the same triangles; the collision client loads the file itself.
 """
 
 from __future__ import annotations
@@ -22,6 +27,7 @@ import numpy as np
 import pybullet as pb
 
 from core.config import Config
+from sim.raycast import MeshSet, mesh_in_world
 from sim.scenario import Obstacle, Scenario
 
 __all__ = ["Contact", "World"]
@@ -59,6 +65,18 @@ def _cylinder_mesh(radius: float, height: float, facets: int = _CYLINDER_FACETS)
     return vertices, indices
 
 
+def _read_mesh(path: str, scale: float) -> tuple[np.ndarray, np.ndarray]:
+    """Vertices (scaled by ``scale``) and triangles of an OBJ or STL file, read by open3d."""
+    import open3d as o3d  # ~0.5 s to import: only for mesh obstacles
+
+    mesh = o3d.io.read_triangle_mesh(str(path))
+    vertices = np.asarray(mesh.vertices, dtype=np.float64) * float(scale)
+    triangles = np.asarray(mesh.triangles, dtype=np.int64)
+    if vertices.shape[0] < 3 or triangles.shape[0] < 1:
+        raise ValueError(f"{path}: no triangles read from the mesh file")
+    return vertices, triangles
+
+
 def _xyzw(q_wxyz) -> list[float]:
     w, x, y, z = (float(v) for v in q_wxyz)
     return [x, y, z, w]
@@ -81,8 +99,9 @@ class World:
     """Builds and owns one PyBullet DIRECT client holding the scenario's static geometry.
 
     Attributes: ``client`` (the ray-cast client), ``reflectivity`` and ``names`` (its body id ->
-    sonar reflectivity / readable name), ``collision_client`` with ``hull_id`` (the ROV's box,
-    which the sonar therefore never sees) and ``obstacle_ids``.
+    sonar reflectivity / readable name), ``meshes`` (its body id -> triangles in W, and their
+    Embree scene), ``collision_client`` with ``hull_id`` (the ROV's box, which the sonar therefore
+    never sees) and ``obstacle_ids``.
     """
 
     def __init__(self, scenario: Scenario, config: Config):
@@ -92,6 +111,7 @@ class World:
         self.reflectivity: dict[int, float] = {}
         self.names: dict[int, str] = {}
         self._collision_names: dict[int, str] = {}
+        self.meshes = MeshSet()
         rc = config.raycast
         sx, sy, _ = scenario.world_size_m
         floor_z = -scenario.floor_depth_m
@@ -134,48 +154,64 @@ class World:
         )
 
     def _add(
-        self, name: str, ray_shape: int, collision_shape: int, center, yaw_deg: float, reflectivity: float
-    ) -> None:
+        self, name: str, ray_mesh: tuple, collision_shape: int, center, yaw_deg: float, reflectivity: float
+    ) -> int:
+        vertices, indices = ray_mesh
+        ray_shape = pb.createCollisionShape(
+            pb.GEOM_MESH,
+            vertices=np.asarray(vertices, dtype=np.float64).reshape(-1, 3).tolist(),
+            indices=[int(i) for i in np.asarray(indices).ravel()],
+            physicsClientId=self.client,
+        )
         if ray_shape < 0 or collision_shape < 0:
             raise ValueError(f"{self.scenario.source}: obstacle {name!r}: PyBullet could not build its shape")
         body = self._body(self.client, ray_shape, center, yaw_deg)
+        self.meshes.add(body, mesh_in_world(self.client, body, vertices, indices))
         self.reflectivity[body] = float(reflectivity)
         self.names[body] = name
         self._collision_names[self._body(self.collision_client, collision_shape, center, yaw_deg)] = name
+        return body
 
-    def _add_box(self, name: str, center, size, yaw_deg: float, reflectivity: float) -> None:
-        vertices, indices = _box_mesh(size)
-        ray = pb.createCollisionShape(pb.GEOM_MESH, vertices=vertices, indices=indices, physicsClientId=self.client)
+    def _add_box(self, name: str, center, size, yaw_deg: float, reflectivity: float) -> int:
         col = pb.createCollisionShape(
             pb.GEOM_BOX, halfExtents=[float(v) / 2.0 for v in size], physicsClientId=self.collision_client
         )
-        self._add(name, ray, col, center, yaw_deg, reflectivity)
+        return self._add(name, _box_mesh(size), col, center, yaw_deg, reflectivity)
 
-    def _add_obstacle(self, o: Obstacle, name: str, default_reflectivity: float) -> None:
+    def _add_obstacle(self, o: Obstacle, name: str, default_reflectivity: float) -> int:
         refl = default_reflectivity if o.reflectivity is None else o.reflectivity
         if o.kind == "box":
-            self._add_box(name, o.center_m, o.size_m, o.yaw_deg, refl)
-        elif o.kind == "cylinder":
-            vertices, indices = _cylinder_mesh(o.radius_m, o.height_m)
-            ray = pb.createCollisionShape(pb.GEOM_MESH, vertices=vertices, indices=indices, physicsClientId=self.client)
+            return self._add_box(name, o.center_m, o.size_m, o.yaw_deg, refl)
+        if o.kind == "cylinder":
             col = pb.createCollisionShape(
                 pb.GEOM_CYLINDER, radius=o.radius_m, height=o.height_m, physicsClientId=self.collision_client
             )
-            self._add(name, ray, col, o.center_m, o.yaw_deg, refl)
-        else:
-            shapes = [
-                pb.createCollisionShape(
-                    pb.GEOM_MESH,
-                    fileName=o.file,
-                    meshScale=[o.scale] * 3,
-                    flags=pb.GEOM_FORCE_CONCAVE_TRIMESH,
-                    physicsClientId=client,
-                )
-                for client in (self.client, self.collision_client)
-            ]
-            if min(shapes) < 0:
-                raise ValueError(f"{self.scenario.source}: obstacle {name!r}: PyBullet could not load mesh {o.file!r}")
-            self._add(name, shapes[0], shapes[1], o.center_m, o.yaw_deg, refl)
+            return self._add(name, _cylinder_mesh(o.radius_m, o.height_m), col, o.center_m, o.yaw_deg, refl)
+        try:
+            ray_mesh = _read_mesh(o.file, o.scale)
+        except ValueError as exc:
+            raise ValueError(f"{self.scenario.source}: obstacle {name!r}: {exc}") from None
+        col = pb.createCollisionShape(
+            pb.GEOM_MESH,
+            fileName=o.file,
+            meshScale=[o.scale] * 3,
+            flags=pb.GEOM_FORCE_CONCAVE_TRIMESH,
+            physicsClientId=self.collision_client,
+        )
+        if col < 0:
+            raise ValueError(f"{self.scenario.source}: obstacle {name!r}: PyBullet could not load mesh {o.file!r}")
+        return self._add(name, ray_mesh, col, o.center_m, o.yaw_deg, refl)
+
+    def add_obstacle(self, obstacle: Obstacle, *, reflectivity: float) -> int:
+        """Add ``obstacle`` to the built world (both clients and ``meshes``, whose Embree scene is
+        then rebuilt at its next cast); ``reflectivity`` unless the obstacle has its own. Returns
+        its body id in ``client`` (the key of ``reflectivity``, ``names`` and ``meshes``)."""
+        if not isinstance(obstacle, Obstacle):
+            raise ValueError(f"obstacle: expected Obstacle, got {type(obstacle).__name__}")
+        name = obstacle.name or f"obstacle {len(self.obstacle_ids)}"
+        body = self._add_obstacle(obstacle, name, reflectivity)
+        self.obstacle_ids = tuple(self._collision_names)
+        return body
 
     # -- queries -----------------------------------------------------------------------------
 
