@@ -262,6 +262,12 @@ class SonarRaycaster:
         return self._renderer
 
     @property
+    def ray_directions_s(self) -> np.ndarray:
+        """(rays_per_ping, 3) unit directions of the rays in the sonar frame S (a copy), in
+        :meth:`cast_rays` order."""
+        return self._dirs_s.copy()
+
+    @property
     def rays_per_ping(self) -> int:
         """n_beams * elevation_rays."""
         return int(self._dirs_s.shape[0])

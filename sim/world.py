@@ -66,12 +66,20 @@ def _cylinder_mesh(radius: float, height: float, facets: int = _CYLINDER_FACETS)
 
 
 def _read_mesh(path: str, scale: float) -> tuple[np.ndarray, np.ndarray]:
-    """Vertices (scaled by ``scale``) and triangles of an OBJ or STL file, read by open3d."""
+    """Vertices (scaled by ``scale``) and triangles of an OBJ or STL file, read by open3d; polygons
+    are split into triangles."""
     import open3d as o3d  # ~0.5 s to import: only for mesh obstacles
 
-    mesh = o3d.io.read_triangle_mesh(str(path))
-    vertices = np.asarray(mesh.vertices, dtype=np.float64) * float(scale)
-    triangles = np.asarray(mesh.triangles, dtype=np.int64)
+    # The tensor reader: the legacy o3d.io one drops an OBJ's polygons ("Skipping non-triangle
+    # primitive"); this one triangulates them, as PyBullet's loader does (a test compares them).
+    try:
+        mesh = o3d.t.io.read_triangle_mesh(str(path))
+    except (RuntimeError, IndexError) as exc:  # open3d's reader raises IndexError on an empty OBJ
+        raise ValueError(f"{path}: no triangles read from the mesh file ({exc})") from None
+    if "positions" not in mesh.vertex or "indices" not in mesh.triangle:
+        raise ValueError(f"{path}: no triangles read from the mesh file")
+    vertices = mesh.vertex.positions.numpy().astype(np.float64) * float(scale)
+    triangles = mesh.triangle.indices.numpy().astype(np.int64)
     if vertices.shape[0] < 3 or triangles.shape[0] < 1:
         raise ValueError(f"{path}: no triangles read from the mesh file")
     return vertices, triangles
@@ -191,13 +199,16 @@ class World:
             ray_mesh = _read_mesh(o.file, o.scale)
         except ValueError as exc:
             raise ValueError(f"{self.scenario.source}: obstacle {name!r}: {exc}") from None
-        col = pb.createCollisionShape(
-            pb.GEOM_MESH,
-            fileName=o.file,
-            meshScale=[o.scale] * 3,
-            flags=pb.GEOM_FORCE_CONCAVE_TRIMESH,
-            physicsClientId=self.collision_client,
-        )
+        try:
+            col = pb.createCollisionShape(
+                pb.GEOM_MESH,
+                fileName=o.file,
+                meshScale=[o.scale] * 3,
+                flags=pb.GEOM_FORCE_CONCAVE_TRIMESH,
+                physicsClientId=self.collision_client,
+            )
+        except pb.error:
+            col = -1
         if col < 0:
             raise ValueError(f"{self.scenario.source}: obstacle {name!r}: PyBullet could not load mesh {o.file!r}")
         return self._add(name, ray_mesh, col, o.center_m, o.yaw_deg, refl)

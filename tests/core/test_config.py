@@ -80,7 +80,16 @@ def test_metadata_describes_fields():
 def test_each_choice_list_has_one_source():
     from typing import get_args
 
-    from core.config import ELEVATION_MODELS, FRONTIER_METHODS, ODOMETRY_NOISES, QP_SOLVERS, SMOOTHINGS, QpSolver
+    from core.config import (
+        ELEVATION_MODELS,
+        FRONTIER_METHODS,
+        ODOMETRY_NOISES,
+        QP_SOLVERS,
+        RAYCAST_BACKENDS,
+        SMOOTHINGS,
+        QpSolver,
+        RaycastBackend,
+    )
     from core.perception.frontier import METHODS
     from core.types import TILT_MODES, TiltMode
 
@@ -93,8 +102,13 @@ def test_each_choice_list_has_one_source():
         ("frontier.smoothing", SMOOTHINGS),
         ("sync.elevation_model", ELEVATION_MODELS),
         ("odometry.noise", ODOMETRY_NOISES),
+        ("raycast.backend", RAYCAST_BACKENDS),
     ):
         assert Config.describe(path)["choices"] is choices, path
     assert METHODS is FRONTIER_METHODS
     with pytest.raises(ConfigError, match=r"mpc.qp_solver"):
         Config().set("mpc.qp_solver", "cplex")
+    assert get_args(RaycastBackend) == RAYCAST_BACKENDS == ("pybullet", "embree")
+    assert Config().raycast.backend == "pybullet"  # the reference stays the default
+    with pytest.raises(ConfigError, match=r"raycast.backend"):
+        Config().set("raycast.backend", "optix")
