@@ -2,7 +2,8 @@
 
 - :func:`bench_sim`: the pool scenario stepped with no autonomy; each sonar frame's raycast time,
   beside the same pings cast against the world built from PyBullet primitives instead of triangle
-  meshes (the alternative the simulator chose against), and the physics step's mean time;
+  meshes (the alternative the simulator chose against), and the physics step's mean time; then the
+  same pings again with each ray-cast backend (``raycast.backend``), alternately, on one world;
 - :func:`bench_closed_loop`: the pool mission headless (:func:`sim.runner.run_mission`): its
   realtime factor.
 """
@@ -19,8 +20,11 @@ __all__ = ["bench_closed_loop", "bench_sim"]
 def bench_sim(*, quick: bool = False) -> dict:
     """Sonar frame and physics step times on the pool scenario (5 s of simulated time when ``quick``,
     else 20 s): ``{"sonar_frame", "rays_per_frame", "frames", "primitive_world_frame",
-    "physics_step_ms", "physics_hz", "physics_realtime_factor"}``, the frame times as
-    :func:`core.timing.timing_stats` dicts and ``physics_step_ms`` the mean over the run."""
+    "physics_step_ms", "physics_hz", "physics_realtime_factor", "backends"}``, the frame times as
+    :func:`core.timing.timing_stats` dicts and ``physics_step_ms`` the mean over the run.
+    ``backends``: per backend the whole ping and its raycast part (``ping``, ``raycast``), pinged
+    alternately from the run's poses with the same seed, and ``embree_speedup`` (pybullet's median
+    ping / embree's, and the same of the raycast part)."""
     from sim.scenario import load_scenario
     from sim.simulator import Simulator
     from sim.sonar import SonarRaycaster
@@ -59,6 +63,7 @@ def bench_sim(*, quick: bool = False) -> dict:
             t0 = time.perf_counter()
             primitives.ping(position, quat)
             ref_ms.append(1e3 * (time.perf_counter() - t0))
+        backends = _bench_backends(world, config, poses)
     finally:
         sim.close()
     return {
@@ -69,7 +74,45 @@ def bench_sim(*, quick: bool = False) -> dict:
         "physics_step_ms": round(physics_ms, 4),
         "physics_hz": config.sim.physics_hz,
         "physics_realtime_factor": round(sim.time_s / max(sim.physics_wall_s, 1e-9), 1),
+        "backends": backends,
     }
+
+
+def _bench_backends(world, config, poses) -> dict:
+    """The same pings with each ray-cast backend on one world, alternately (a shared machine's
+    load falls on both alike); each raycaster's first ping (noise banks, Embree's scene) untimed."""
+    import dataclasses
+
+    from sim.sonar import SonarRaycaster
+
+    sonars = {
+        backend: SonarRaycaster(
+            world.client,
+            spec=config.sonar.spec(),
+            config=dataclasses.replace(config.raycast, backend=backend),
+            reflectivity=world.reflectivity,
+            default_reflectivity=config.raycast.reflectivity,
+            fan_height_px=config.sonar.fan_height_px,
+            seed=0,
+            meshes=world.meshes,
+        )
+        for backend in ("pybullet", "embree")
+    }
+    times: dict[str, dict[str, list[float]]] = {b: {"ping": [], "raycast": []} for b in sonars}
+    for sonar in sonars.values():
+        sonar.ping(*poses[0])
+    for position, quat in poses:
+        for backend, sonar in sonars.items():
+            sonar.ping(position, quat)
+            times[backend]["ping"].append(sonar.last_ping_ms)
+            times[backend]["raycast"].append(sonar.last_timing_ms["raycast"])
+    out: dict = {b: {k: timing_stats(v) for k, v in t.items()} for b, t in times.items()}
+    out["embree_speedup"] = {
+        k: round(out["pybullet"][k]["median_ms"] / max(out["embree"][k]["median_ms"], 1e-9), 1)
+        for k in ("ping", "raycast")
+    }
+    out["pings"] = len(poses)
+    return out
 
 
 def bench_closed_loop(*, quick: bool = False) -> dict:

@@ -13,7 +13,8 @@ budget, how many times the stage fits in it). The references:
 - replan: the planner's budget, one replan period (1 / ``planner.replan_rate_hz``);
 - NMPC step: CasADi's textbook RTI (``sqpmethod`` + OSQP, one SQP iteration) on the same problem;
 - sonar frame: the same pings cast against the world built from PyBullet primitives instead of
-  triangle meshes (the alternative the simulator chose against);
+  triangle meshes (the alternative the simulator chose against); beside it (``backends``) the
+  same pings with each ray-cast backend, pybullet and embree, and embree's speed-up;
 - physics step: real time (one physics period); the ratio is the physics' realtime factor;
 - closed loop: real time; the ratio is the pool mission's headless realtime factor (target 5).
 
@@ -123,6 +124,13 @@ def _sim(quick: bool, stages: dict, details: dict) -> None:
         reference="the same pings on a world of PyBullet primitives",
         reference_stats=s["primitive_world_frame"],
     )
+    b = s["backends"]
+    stages["sonar_frame"]["backends"] = {
+        "pybullet_median_ms": b["pybullet"]["ping"]["median_ms"],
+        "embree_median_ms": b["embree"]["ping"]["median_ms"],
+        "embree_speedup": b["embree_speedup"]["ping"],
+        "raycast_embree_speedup": b["embree_speedup"]["raycast"],
+    }
     physics_ms = s["physics_step_ms"]
     physics = {"min_ms": physics_ms, "median_ms": physics_ms, "max_ms": physics_ms}
     stages["physics_step"] = stage_row(
@@ -216,4 +224,12 @@ def table_text(result: dict) -> str:
             f"{name:<18}{f(row['min_ms'], 9)}{f(row['median_ms'], 11)}{f(row['max_ms'], 9)}   "
             f"{ref:<27}{f(row['ratio'], 7, 1)}  {row['reference']}"
         )
+        if "backends" in row:
+            b = row["backends"]
+            pybullet_ms, embree_ms = f(b["pybullet_median_ms"], 0), f(b["embree_median_ms"], 0)
+            speedup, raycast = f(b["embree_speedup"], 0, 1), f(b["raycast_embree_speedup"], 0, 1)
+            lines.append(
+                f"{'':<18}median ping: pybullet {pybullet_ms} ms, embree {embree_ms} ms "
+                f"(embree {speedup}x faster; the raycast alone {raycast}x)"
+            )
     return "\n".join(lines)

@@ -34,9 +34,12 @@ def test_quick_sim_and_loop_parts_fill_the_table():
         row = stages[name]
         assert 0 < row["min_ms"] <= row["median_ms"] <= row["max_ms"]
         assert row["reference_median_ms"] > 0 and math.isfinite(row["ratio"])
+    backends = stages["sonar_frame"]["backends"]
+    assert backends["pybullet_median_ms"] > 0 and backends["embree_median_ms"] > 0
+    assert backends["embree_speedup"] > 0 and backends["raycast_embree_speedup"] > 0
     loop = stages["closed_loop"]
     assert loop["sim_time_s"] > 30.0 and loop["realtime_factor"] == loop["ratio"] > 0
     text = table_text(result)
-    assert "sonar_frame" in text and "realtime factor" in text
+    assert "sonar_frame" in text and "realtime factor" in text and "embree" in text
     json.dumps(result)  # JSON-serialisable as printed
     assert set(PARTS) >= {"perception", "planner", "control", "sim", "loop"}
