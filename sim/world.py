@@ -216,7 +216,9 @@ class World:
     def add_obstacle(self, obstacle: Obstacle, *, reflectivity: float) -> int:
         """Add ``obstacle`` to the built world (both clients and ``meshes``, whose Embree scene is
         then rebuilt at its next cast); ``reflectivity`` unless the obstacle has its own. Returns
-        its body id in ``client`` (the key of ``reflectivity``, ``names`` and ``meshes``)."""
+        its body id in ``client`` (the key of ``reflectivity``, ``names`` and ``meshes``). A
+        :class:`sim.sonar.SonarRaycaster` made before keeps the reflectivity table it was given:
+        to it the new body has its ``default_reflectivity``."""
         if not isinstance(obstacle, Obstacle):
             raise ValueError(f"obstacle: expected Obstacle, got {type(obstacle).__name__}")
         name = obstacle.name or f"obstacle {len(self.obstacle_ids)}"

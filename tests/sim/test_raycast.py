@@ -14,7 +14,7 @@ import pytest
 
 from core.config import RaycastConfig
 from core.geometry import quat_from_euler, quat_to_matrix, sonar_pose
-from core.types import SonarSpec
+from core.types import SonarFrame, SonarSpec
 from sim.raycast import BodyMesh, MeshSet, cast_pybullet, mesh_in_world
 from sim.scenario import Obstacle, list_scenarios, load_scenario
 from sim.sonar import SonarRaycaster
@@ -539,3 +539,23 @@ def test_mesh_set_refuses_bad_meshes_naming_the_body():
         meshes.remove(3)
     with pytest.raises(ValueError, match=r"range_m: must be finite and > 0"):
         scene.cast(np.zeros(3), np.array([[1.0, 0.0, 0.0]]), 0.0)
+
+
+def test_a_simulator_configured_for_embree_pings_as_the_pybullet_one():
+    """``[raycast] backend = "embree"`` end to end: the Simulator hands the world's meshes to its
+    sonar; one simulated second of frames (the head sweeping) with either backend, the same seed."""
+    from sim.simulator import Simulator
+
+    scenario = load_scenario("pool")
+    frames = {}
+    for backend in ("pybullet", "embree"):
+        config = scenario.config()
+        config.set("raycast.backend", backend)
+        sim = Simulator(scenario, config=config, seed=3)
+        try:
+            frames[backend] = [m.polar for m in sim.step(1.0) if isinstance(m, SonarFrame)]
+        finally:
+            sim.close()
+    assert len(frames["pybullet"]) == len(frames["embree"]) >= 9
+    for a, b in zip(frames["pybullet"], frames["embree"], strict=True):
+        assert np.mean(np.abs(a.astype(np.int16) - b.astype(np.int16)) <= 1) >= 0.9999
