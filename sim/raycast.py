@@ -224,6 +224,11 @@ class MeshSet:
         del self._bodies[int(body_id)]
         self._version += 1
 
+    def release_scene(self) -> None:
+        """Drop the Embree scene (and its Embree device); the next :meth:`scene` builds it again."""
+        self._scene = None
+        self._scene_version = -1
+
     def scene(self) -> EmbreeScene:
         """The Embree scene of the bodies as they are now (built again after each change)."""
         if self._scene is None or self._scene_version != self._version:

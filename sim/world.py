@@ -267,6 +267,7 @@ class World:
         return out
 
     def close(self) -> None:
+        self.meshes.release_scene()
         for client in (self.client, self.collision_client):
             if client is not None and pb.isConnected(client):
                 pb.disconnect(client)

@@ -537,6 +537,9 @@ def test_mesh_set_refuses_bad_meshes_naming_the_body():
     assert miss.body.tolist() == [-1] and miss.fraction.tolist() == [1.0]
     with pytest.raises(KeyError):
         meshes.remove(3)
+    empty = meshes.scene()
+    meshes.release_scene()
+    assert meshes.scene() is not empty
     with pytest.raises(ValueError, match=r"range_m: must be finite and > 0"):
         scene.cast(np.zeros(3), np.array([[1.0, 0.0, 0.0]]), 0.0)
 
