@@ -17,7 +17,7 @@ from pathlib import Path
 from console.edge import DEFAULT_MAX_CLIENTS
 from console.frontier_cmd import MODES as FRONTIER_MODES
 from console.session import DEFAULT_SPEED, SPEEDS
-from core.config import BUDGETS, ODOMETRY_NOISES
+from core.config import BUDGETS, ODOMETRY_NOISES, RAYCAST_BACKENDS
 from core.io.rosbag import EXPORT_SONAR_AS, SONAR_LAYOUTS
 from core.io.schemas import COMPRESSIONS
 from sim.bench.table import PARTS as BENCH_PARTS
@@ -150,6 +150,7 @@ def _cmd_emulate(args) -> int:
 
     scenario = load_scenario(args.scenario, seed=args.seed)
     config = mission_config(scenario, sigma_m=args.sigma, noise=args.noise)
+    config = config.set("raycast.backend", args.raycast)
     emulator = Emulator(
         scenario,
         config=config,
@@ -703,6 +704,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--noise", choices=ODOMETRY_NOISES, default=None)
     p.add_argument("--no-position", action="store_true", help="no position estimate (no DVL): no LOCAL_POSITION_NED")
     p.add_argument("--seconds", type=float, default=None, help="stop after this long (default: until Ctrl-C)")
+    p.add_argument(
+        "--raycast",
+        choices=RAYCAST_BACKENDS,
+        default="embree",
+        help="the sonar's ray-cast backend (default embree: the same hits as pybullet, fast enough for real time)",
+    )
     p.add_argument("--report", default=None, help="rewrite the truth report (JSON) to this file every second")
     p.add_argument("--json", action="store_true", help="print the truth report as JSON on exit")
     p.set_defaults(func=_cmd_emulate)
