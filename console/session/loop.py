@@ -445,6 +445,8 @@ class Session:
         self.autonomy.set_config(config)
         if config.odometry != old.odometry and hasattr(self.vehicle, "set_odometry"):
             self.vehicle.set_odometry(config.odometry)
+        if self._live is not None:  # the sonar's fire settings, the link's timeouts and calibration
+            self._live.set_config(config)
         self._rec.write_config(config, t_s=self.vehicle.time_s)
 
     def _mission_changed(self) -> None:

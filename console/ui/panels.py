@@ -44,8 +44,13 @@ def status_markdown(snap: Snapshot) -> str:
             f"last recording: {rec['path']} ({'closed' if rec['complete'] else 'FAILED'}, {rec['seconds']:.1f} s)  \n"
         )
     return lines + (
-        f"**{snap.scenario_name}** · sim **{snap.t_s:.1f} s** · {speed} · realtime **{snap.realtime_factor:.2f}x** "
-        f"· tick {snap.tick_ms:.1f} ms  \n"
+        (
+            f"**{snap.scenario_name}** · live **{snap.t_s:.1f} s** since the vehicle was opened "
+            if snap.live is not None
+            else f"**{snap.scenario_name}** · sim **{snap.t_s:.1f} s** · {speed} · "
+            f"realtime **{snap.realtime_factor:.2f}x** "
+        )
+        + f"· tick {snap.tick_ms:.1f} ms  \n"
         f"ms per stage: {stages or '-'}  \n"
         f"points **{snap.points}** · frontier **{snap.frontier_count}** · tilt {math.degrees(snap.tilt_rad):+.1f} "
         "deg  \n"

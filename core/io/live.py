@@ -127,8 +127,8 @@ class LiveVehicle(Vehicle):
         self._spec = config.sonar.spec()
         self._head = PanTilt(config.pantilt)
         self._next_tilt_s = -math.inf
-        self._link_ok = False
-        self._sonar_ok = False
+        self._link_ok: bool | None = None  # None: not yet heard from
+        self._sonar_ok: bool | None = None
         self.saturated = 0
         self.commands = 0
         self.command_clock: collections.deque[float] = collections.deque(maxlen=100_000)  # clock() of each command
@@ -271,6 +271,18 @@ class LiveVehicle(Vehicle):
             if self.config.live.estop_disarm_after_s <= 0.0:
                 self._disarm_now()
 
+    def set_config(self, config: Config) -> None:
+        """Take a changed config (the console's tuning): the ``[live]`` timeouts and calibration
+        from now on, and, when the sonar's settings changed (``sonar.range_m``, ``live.oculus_*``),
+        a new SimpleFire to the sonar at once."""
+        from core.io.oculus import FireSettings
+
+        fire = FireSettings.from_config(config)
+        changed = fire != FireSettings.from_config(self.config)
+        self.config = config.copy()
+        if changed:
+            self.sonar.configure(fire)
+
     def arm(self, armed: bool) -> None:
         """Arm or disarm (the vehicle answers with a COMMAND_ACK; a refusal comes as an event).
         Disarming disengages first."""
@@ -345,12 +357,21 @@ class LiveVehicle(Vehicle):
         if self._engaged and not sonar_ok:
             age = "never" if sonar_age is None else f"{sonar_age:.1f} s"
             self.disengage(f"sonar lost (last ping {age} ago): autonomy off")
-        if link_ok != self._link_ok:
+        if link_ok != bool(self._link_ok) or (self._link_ok is None and link_ok):
+            first = self._link_ok is None
             self._link_ok = link_ok
-            self._event("link", "vehicle heartbeat back" if link_ok else "vehicle heartbeat lost")
-        if sonar_ok != self._sonar_ok:
+            self._event(
+                "link",
+                ("vehicle heartbeat: link up" if first else "vehicle heartbeat back")
+                if link_ok
+                else "vehicle heartbeat lost",
+            )
+        if sonar_ok != bool(self._sonar_ok) or (self._sonar_ok is None and sonar_ok):
+            first = self._sonar_ok is None
             self._sonar_ok = sonar_ok
-            self._event("sonar", "sonar pings back" if sonar_ok else "sonar pings lost")
+            self._event(
+                "sonar", ("sonar pings: link up" if first else "sonar pings back") if sonar_ok else "sonar pings lost"
+            )
         with self._lock:
             own, self._own_queue = self._own_queue, []
         out.extend(own)
@@ -385,32 +406,42 @@ def _monotonic_from_now() -> Callable[[], float]:
 
 def parse_vehicle_address(text: str) -> str:
     """The pymavlink connection string of ``--vehicle mavlink:URL`` (URL ``udpin:HOST:PORT``,
-    ``udpout:HOST:PORT``, ``tcp:HOST:PORT``); ValueError says what is wrong."""
+    ``udpout:HOST:PORT``, ``tcp:HOST:PORT``; IPv4 or a name, as pymavlink opens them; port 0 only to
+    listen on any free port); ValueError says what is wrong."""
     kind, sep, url = str(text).partition(":")
+    example = "e.g. mavlink:udpin:0.0.0.0:14550"
     if kind != "mavlink" or not sep:
-        raise ValueError(f"--vehicle: expected mavlink:URL (e.g. mavlink:udpin:0.0.0.0:14550), got {text!r}")
+        raise ValueError(f"--vehicle: expected mavlink:URL ({example}), got {text!r}")
     scheme, _, rest = url.partition(":")
     host, _, port = rest.rpartition(":")
-    if (
-        scheme not in ("udpin", "udpout", "udp", "tcp", "tcpin")
-        or not host
-        or not port.isdigit()
-        or not 0 <= int(port) <= 65535
-    ):
-        raise ValueError(
-            f"--vehicle: expected mavlink:udpin|udpout|tcp:HOST:PORT (e.g. mavlink:udpin:0.0.0.0:14550), got {text!r}"
-        )
+    if scheme not in ("udpin", "udpout", "udp", "tcp", "tcpin") or not host or not port.isdigit():
+        raise ValueError(f"--vehicle: expected mavlink:udpin|udpout|tcp:HOST:PORT ({example}), got {text!r}")
+    if ":" in host or host.startswith("["):
+        raise ValueError(f"--vehicle: {host!r}: pymavlink opens IPv4 addresses and names only, got {text!r}")
+    lo = 0 if scheme in ("udpin", "tcpin") else 1
+    if not lo <= int(port) <= 65535:
+        raise ValueError(f"--vehicle: port must be in {lo}..65535 for {scheme}, got {text!r}")
     return url
 
 
 def parse_sonar_address(text: str) -> tuple[str, int]:
-    """``(host, port)`` of ``--sonar oculus:HOST[:PORT]`` (port 52100 by default)."""
+    """``(host, port)`` of ``--sonar oculus:HOST[:PORT]`` (port 52100 by default; an IPv6 address
+    in brackets: ``oculus:[fe80::1]:52100``)."""
     kind, sep, rest = str(text).partition(":")
+    example = "e.g. oculus:192.168.2.10"
     if kind != "oculus" or not sep or not rest:
-        raise ValueError(f"--sonar: expected oculus:HOST[:PORT] (e.g. oculus:192.168.2.10), got {text!r}")
-    host, sep, port = rest.rpartition(":")
-    if not sep:
-        host, port = rest, "52100"
+        raise ValueError(f"--sonar: expected oculus:HOST[:PORT] ({example}), got {text!r}")
+    if rest.startswith("["):
+        host, close, tail = rest[1:].partition("]")
+        if not close or not host or (tail and not tail.startswith(":")):
+            raise ValueError(f"--sonar: expected oculus:[IPv6]:PORT, got {text!r}")
+        port = tail[1:] if tail else "52100"
+    elif rest.count(":") > 1:
+        raise ValueError(f"--sonar: an IPv6 address goes in brackets (oculus:[fe80::1]:52100), got {text!r}")
+    else:
+        host, sep, port = rest.rpartition(":")
+        if not sep:
+            host, port = rest, "52100"
     if not host or not port.isdigit() or not 0 < int(port) <= 65535:
         raise ValueError(f"--sonar: expected oculus:HOST[:PORT] with a port in 1..65535, got {text!r}")
     return host, int(port)

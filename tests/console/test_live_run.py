@@ -256,3 +256,40 @@ def test_without_a_position_estimate_autonomy_is_refused_and_says_why(tmp_path):
     finally:
         live.close()
         emu.stop()
+
+
+def test_addresses_name_what_pymavlink_and_the_sonar_can_open():
+    assert parse_sonar_address("oculus:[fe80::1]:5000") == ("fe80::1", 5000)
+    assert parse_sonar_address("oculus:[fe80::1]") == ("fe80::1", 52100)
+    with pytest.raises(ValueError, match="an IPv6 address goes in brackets"):
+        parse_sonar_address("oculus:fe80::1")
+    with pytest.raises(ValueError, match=r"port must be in 1\.\.65535 for udpout"):
+        parse_vehicle_address("mavlink:udpout:127.0.0.1:0")
+    with pytest.raises(ValueError, match="IPv4 addresses and names only"):
+        parse_vehicle_address("mavlink:udpin:[::1]:14550")
+    assert parse_vehicle_address("mavlink:udpin:0.0.0.0:0") == "udpin:0.0.0.0:0"  # listen on any free port
+
+
+@pytest.mark.slow
+def test_a_change_of_the_sonars_range_and_gain_fires_the_sonar_again(emulator):
+    """The console's tuning reaches the sonar: a new range goes out as a SimpleFire, and the pings
+    that come back span it."""
+    config = mission_config(load_scenario("pool"))
+    live = open_live_vehicle(f"mavlink:udpin:127.0.0.1:{emulator.topside_port}", emulator.sonar_address, config)
+    try:
+        frames = []
+
+        def ranges():
+            frames.extend(m for m in live.step(0.05) if type(m).__name__ == "SonarFrame")
+            return {round(f.spec.range_max_m, 2) for f in frames}
+
+        deadline = time.monotonic() + 60
+        while config.sonar.range_m not in ranges():
+            assert time.monotonic() < deadline, "no ping at the configured range"
+        live.set_config(config.set("sonar.range_m", 6.0).set("live.oculus_gain_pct", 80.0))
+        assert live.status().sonar.fire.range_m == 6.0 and live.status().sonar.fire.gain_pct == 80.0
+        deadline = time.monotonic() + 30
+        while 6.0 not in ranges():
+            assert time.monotonic() < deadline, "no ping at the new range"
+    finally:
+        live.close()
