@@ -4,8 +4,8 @@ What it measures, each beside its reference from the same run:
 
 - **missions**: the pool mission flown through the live link (``tiltscan emulate`` in a child
   process, :func:`console.live_run.run_live_mission` here) at each odometry noise and seed:
-  success by the true pose, collisions, time flown. Reference: the same mission and seed flown
-  headless on the simulator in this process (:func:`sim.runner.run_mission`).
+  success by the true pose, collisions, time flown. Reference: the same mission, seed and
+  ray-cast backend flown headless on the simulator in this process (:func:`sim.runner.run_mission`).
 - **latency**: from a ping's arrival on the socket to the first MANUAL_CONTROL sent with a command
   computed after the Autonomy took it; min / median / p99 / max over every ping of every mission.
   Reference: the control period (``1 / mpc.rate_hz``), the budget the loop works in.
@@ -188,7 +188,8 @@ def bench_live(
             for seed in range(seeds):
                 r = fly_live(seed=seed, sigma_m=sigma, max_s=max_s, workdir=workdir, latencies_out=latency)
                 sc = load_scenario("pool", seed=seed)
-                ref = run_mission(sc, sigma_m=sigma, seed=seed)
+                ref_config = mission_config(sc, sigma_m=sigma).set("raycast.backend", "embree")  # as the emulator
+                ref = run_mission(sc, seed=seed, config=ref_config)
                 lat = r["ping_to_manual_control_ms"] or {}
                 mc = r["emulator"]["manual_control"] or {}
                 rates.append(mc.get("rate_hz", 0.0))
