@@ -44,7 +44,7 @@ from console.session import DEFAULT_SPEED, SPEEDS, Session
 from console.session.pacing import speed_of_choice
 from console.session.replay import replay_fixed
 from console.ui.alerts import AlertHistory
-from console.ui.controls import TUNABLES, config_value, control_spec
+from console.ui.controls import LIVE_TUNABLES, TUNABLES, config_value, control_spec
 from console.ui.estop import STRIP_ORDER, EmergencyStop, add_sticky_style
 from console.ui.legend import legend_html
 from console.ui.live import CONFIRM_S, LIVE_ORDER, VehicleControls, live_markdown
@@ -63,7 +63,7 @@ _PLOT_PERIOD_S = 0.5  # plots re-send their whole window: 2 Hz is plenty for a 3
 _INFLATION_PERIOD_S = 1.0  # the inflated-cells layer follows the map and the depth at 1 Hz
 _TIMELINE_PERIOD_S = 0.25  # the seek slider follows the replay's time at 4 Hz
 _SLIDER_HANDS_OFF_S = 1.5  # ... but not while (or just after) the client moves it
-TUNABLES_PATHS = tuple(t.path for t in TUNABLES)
+TUNABLES_PATHS = tuple(t.path for t in TUNABLES + LIVE_TUNABLES)
 
 
 VIEW_RANGES: dict[str, tuple[float, float]] = {"gain": (0.2, 5.0), "contrast": (0.3, 3.0)}
@@ -209,7 +209,7 @@ class ClientPanel:
                 )
             self.pilot_only += [self.record_path, self.record_overwrite, self.record, self.record_fsync]
         folders = {}
-        for t in TUNABLES:
+        for t in TUNABLES + (LIVE_TUNABLES if s.live is not None else ()):
             spec = control_spec(s.config, t)
             if spec["folder"] not in folders:
                 folders[spec["folder"]] = gui.add_folder(

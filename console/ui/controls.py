@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 from core.config import Config
 
-__all__ = ["TUNABLES", "Tunable", "config_value", "control_spec"]
+__all__ = ["LIVE_TUNABLES", "TUNABLES", "Tunable", "config_value", "control_spec"]
 
 
 @dataclass(frozen=True)
@@ -50,6 +50,16 @@ TUNABLES = (
     Tunable("mpc.r_diag[2]", "MPC weights", "R Z", step=0.001),
     Tunable("mpc.r_diag[3]", "MPC weights", "R N", step=0.001),
 )
+
+
+LIVE_TUNABLES = (
+    Tunable("sonar.range_m", "Sonar (live)", "range", step=0.5, lo=1.0, hi=120.0),
+    Tunable("live.oculus_gain_pct", "Sonar (live)", "gain", step=1),
+    Tunable("live.oculus_master_mode", "Sonar (live)", "frequency (1: 750 kHz wide, 2: 1.2 MHz narrow)", step=1),
+    Tunable("live.oculus_ping_rate", "Sonar (live)", "ping rate (0: 10 Hz ... 5: standby)", step=1),
+)
+"""The sonar's fire settings, shown only on a live vehicle: a change goes to the sonar as a new
+SimpleFire (the simulator's sonar is fixed by its scenario)."""
 
 
 def _split(path: str) -> tuple[str, int | None]:
