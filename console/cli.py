@@ -476,6 +476,30 @@ def _cmd_recording(args) -> int:
             else f"{args.ros2}: " + ", ".join(f"{n} on {t}" for t, n in counts.items())
         )
         return 0
+    if args.action == "import":
+        from core.config import Config, load_config
+        from core.io.raw_dive import import_raw_dive
+
+        source = Path(args.file)
+        if source.suffix != ".oculus":
+            raise ValueError(f"recording import: {source}: expected the Oculus log of a live dive (NAME.oculus)")
+        tlog = Path(args.tlog) if args.tlog else source.with_suffix(".tlog")
+        if args.tlog and not tlog.is_file():
+            raise ValueError(f"--tlog: {tlog}: no such file")
+        out = Path(args.out) if args.out else source.with_suffix(".imported.mcap")
+        config = load_config(args.config) if args.config else Config()
+        result = import_raw_dive(
+            oculus_path=source, tlog_path=tlog if tlog.is_file() else None, out_path=out, config=config
+        )
+        result["tlog"] = str(tlog) if tlog.is_file() else None
+        print(
+            json.dumps(result, indent=2)
+            if args.json
+            else f"{out}: "
+            + ", ".join(f"{n} {k}" for k, n in result["messages"].items())
+            + f" over {result['seconds']} s"
+        )
+        return 0
     raise ValueError(f"recording: unknown action {args.action!r}")
 
 
@@ -878,10 +902,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_replay)
 
     p = sub.add_parser(
-        "recording", help="check a recording (content, completeness, damage), or export it as a ROS 2 bag"
+        "recording",
+        help="check a recording (content, completeness, damage), export it as a ROS 2 bag, or import a live "
+        "dive's raw streams (NAME.oculus and NAME.tlog) as a recording",
     )
-    p.add_argument("action", choices=("check", "export"))
-    p.add_argument("file", help="an MCAP file")
+    p.add_argument("action", choices=("check", "export", "import"))
+    p.add_argument("file", help="an MCAP file (import: the dive's Oculus log, NAME.oculus)")
+    p.add_argument("--tlog", default=None, help="import: the dive's MAVLink log (default NAME.tlog beside it)")
+    p.add_argument("--out", default=None, help="import: the recording to write (default NAME.imported.mcap)")
+    p.add_argument(
+        "--config", default=None, help="import: the dive's config TOML (the mount's range, the sonar's aperture)"
+    )
     p.add_argument("--ros2", default=None, metavar="DIR", help="export: the new ROS 2 bag directory")
     p.add_argument(
         "--sonar-as",

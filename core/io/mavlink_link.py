@@ -730,6 +730,12 @@ class MavlinkLink:
     def _ask_intervals(self) -> None:
         for msg_id in (mavlink2.MAVLINK_MSG_ID_ATTITUDE, mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED):
             self._send_command_long(mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, float(msg_id), float(self._interval_us))
+        # CamTilt comes in ArduSub's NAMED_VALUE_FLOAT burst (send_info, 2 Hz by default): the head's
+        # angle is needed as often as its setpoints go out, for the sonar's pose between reports
+        tilt_us = round(1e6 / self.config.tilt_command_hz)
+        self._send_command_long(
+            mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, float(mavlink2.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT), float(tilt_us)
+        )
 
     def _check_timeouts(self, now: float) -> None:
         events: list[VehicleEvent] = []

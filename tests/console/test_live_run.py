@@ -16,6 +16,7 @@ from console.live_bench import free_udp_port
 from console.live_run import live_mpc_bounds, run_live_mission
 from core.io.live import open_live_vehicle, parse_sonar_address, parse_vehicle_address
 from core.io.reader import check_recording
+from core.io.replay import run_replay
 from sim.emulator.process import start_emulator
 from sim.runner import mission_config
 from sim.scenario import load_scenario
@@ -219,6 +220,18 @@ def test_tiltscan_run_live_prints_the_run_json(emulator, tmp_path):
     while (m := tlog.recv_match()) is not None:
         types.add(m.get_type())
     assert {"HEARTBEAT", "ATTITUDE", "LOCAL_POSITION_NED", "MANUAL_CONTROL"} <= types
+    # the raw streams alone make a recording again, which replays through the pipeline
+    imported = tmp_path / "from_raw.mcap"
+    command = ["recording", "import", str(tmp_path / "live.oculus"), "--out", str(imported), "--json"]
+    done = subprocess.run([sys.executable, "-m", "console.cli", *command], capture_output=True, text=True, timeout=120)
+    counts = json.loads(done.stdout)["messages"]
+    assert counts["sonar"] == frontier["oculus"]["pings"] and counts["odometry"] > 100 and counts["tilt"] > 50
+    # every ping received while recording; the MCAP has those the Autonomy took (not the last
+    # one or two, still in flight when the run ended)
+    assert 0 <= counts["sonar"] - report["messages_by_topic"]["/sonar/frame"] <= 10
+    replayed = run_replay(imported, structures=False)
+    assert replayed["frames"] == counts["sonar"] and replayed["odometry"] == counts["odometry"]
+    assert replayed["cloud_points"] > 0 and replayed["rejected_messages"] == 0
 
 
 @pytest.mark.slow

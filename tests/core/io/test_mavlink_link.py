@@ -172,9 +172,10 @@ def test_heartbeat_and_neutral_manual_control_go_out_all_the_time_at_their_rates
     hb = heartbeats[0]
     assert hb.type == mavlink2.MAV_TYPE_GCS and hb.get_srcSystem() == 255 and hb.get_srcComponent() == 190
     assert manual[0].get_srcSystem() == config.gcs_system_id  # ArduSub's SYSID_MYGCS rule
-    # on the vehicle's first heartbeat the link asked for ATTITUDE and LOCAL_POSITION_NED at 20 Hz
+    # on the vehicle's first heartbeat the link asked for ATTITUDE and LOCAL_POSITION_NED at 20 Hz,
+    # and the NAMED_VALUE_FLOATs (CamTilt) at the tilt setpoints' 10 Hz
     asks = [m for m in vehicle.messages("COMMAND_LONG") if m.command == mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL]
-    assert sorted((int(m.param1), int(m.param2)) for m in asks) == [(30, 50_000), (32, 50_000)]
+    assert sorted((int(m.param1), int(m.param2)) for m in asks) == [(30, 50_000), (32, 50_000), (251, 100_000)]
     assert all((m.target_system, m.target_component) == (1, 1) for m in asks)
     status = link.status()
     assert status.connected and status.mode == "MANUAL" and not status.armed
@@ -373,7 +374,7 @@ def test_heartbeat_loss_is_reported_and_the_link_comes_back(make_link, make_vehi
     assert link.status().connected
     # the message intervals are asked again after the reconnection
     wait_for(
-        lambda: len([m for m in vehicle.messages("COMMAND_LONG") if m.command == 511]) == 4,
+        lambda: len([m for m in vehicle.messages("COMMAND_LONG") if m.command == 511]) == 6,
         what="the intervals asked again",
     )
 
@@ -622,7 +623,7 @@ def test_the_tlog_holds_what_was_received_and_sent_and_pymavlink_reads_it(make_l
         if msg.get_type() == "ATTITUDE":
             assert msg.time_boot_ms == 1234 and msg.roll == pytest.approx(0.1)
     assert kinds[("HEARTBEAT", 1)] >= 1 and kinds[("ATTITUDE", 1)] == 1
-    assert kinds[("MANUAL_CONTROL", 255)] >= 3 and kinds[("COMMAND_LONG", 255)] == 2
+    assert kinds[("MANUAL_CONTROL", 255)] >= 3 and kinds[("COMMAND_LONG", 255)] == 3  # the three message intervals
     assert stamps == sorted(stamps) and before - 60.0 < stamps[0] <= stamps[-1] <= before
 
 
