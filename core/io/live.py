@@ -417,10 +417,21 @@ def parse_sonar_address(text: str) -> tuple[str, int]:
 
 
 def open_live_vehicle(
-    vehicle: str, sonar: str, config: Config, *, clock: Callable[[], float] | None = None
+    vehicle: str,
+    sonar: str,
+    config: Config,
+    *,
+    clock: Callable[[], float] | None = None,
+    sonar_status_port: int | None = None,
+    sonar_status_host: str = "0.0.0.0",
+    start: bool = True,
 ) -> LiveVehicle:
     """A started :class:`LiveVehicle` from the command line's ``--vehicle mavlink:URL`` and
-    ``--sonar oculus:HOST[:PORT]``, configured by ``config`` (its ``[live]`` and ``[sonar]``)."""
+    ``--sonar oculus:HOST[:PORT]``, configured by ``config`` (its ``[live]`` and ``[sonar]``).
+    ``sonar_status_port``: the UDP port to hear the sonar's status broadcast on (52102 on a
+    vehicle network; the part number and address it carries; None: not heard), bound on
+    ``sonar_status_host``. ``start`` False: built, sockets open, threads not started (call
+    :meth:`LiveVehicle.start`)."""
     from core.io.mavlink_link import MavlinkLink
     from core.io.oculus import FireSettings
     from core.io.oculus_link import OculusSonar
@@ -444,5 +455,7 @@ def open_live_vehicle(
         fan_height_px=config.sonar.fan_height_px,
         reconnect_min_s=live.reconnect_min_s,
         reconnect_max_s=live.reconnect_max_s,
+        status_port=sonar_status_port,
+        status_host=sonar_status_host,
     )
-    return LiveVehicle(mavlink=link, sonar=oculus, config=config, clock=clock)
+    return LiveVehicle(mavlink=link, sonar=oculus, config=config, clock=clock, start=start)

@@ -649,6 +649,12 @@ class MavlinkLink:
                 stamp = now if math.isfinite(now) else 0.0  # the last good clock reading
                 self._bad_input("link_error", f"link thread: {type(exc).__name__}: {exc}", stamp)
                 time.sleep(0.05)
+        # the last word is neutral: the sticks last sent would otherwise hold on board until the
+        # vehicle's pilot-input failsafe (FS_PILOT_TIMEOUT, 3 s)
+        try:
+            self._send_manual_control(NEUTRAL, float(self._clock()))
+        except Exception:
+            log.exception("mavlink link: the last neutral MANUAL_CONTROL could not be sent")
 
     def _service_tcp(self, now: float) -> None:
         conn: _TcpClient = self._conn

@@ -125,147 +125,156 @@ def serve_console():
     return serve
 
 
-# -- a live vehicle over stand-in links --------------------------------------------------------
+# -- a live vehicle: the real links against the emulator, in a thread of this process ------------
 
 
-class StandInMavlink:
-    """What :class:`core.io.live.LiveVehicle` uses of :class:`core.io.mavlink_link.MavlinkLink`,
-    with no socket: it keeps the sticks and commands it is given, answers an arm or a mode as a
-    vehicle's heartbeat would, and gives the events a test queues (``events``). ``state`` holds
-    the status fields (those the console reads), changed by the test."""
+class EmulatedLive:
+    """The emulator (the simulator behind the emulated ArduSub and Oculus, embree casting) running
+    in a thread here, and the real :func:`core.io.live.open_live_vehicle` links to it over
+    loopback sockets (MAVLink to a free UDP port, the sonar's TCP server and its status broadcast
+    on free ports). ``emulator``, ``vehicle`` (a :class:`core.io.live.LiveVehicle`)."""
 
-    def __init__(self):
+    def __init__(self, scenario, config, *, position_estimate, serve_sonar, start, tmp_path):
         import threading
 
-        self.lock = threading.Lock()
-        self.state = {
-            "connected": True,
-            "heartbeat_age_s": 0.2,
-            "armed": False,
-            "mode": "MANUAL",
-            "system_status": "STANDBY",
-            "rates_hz": {"HEARTBEAT": 1.0, "ATTITUDE": 20.0},
-            "received": 120,
-            "sent": 300,
-            "drops": 2,
-            "bad": {"foreign_system": 1},
-            "depth_m": 1.25,
-            "heading_deg": 90.0,
-            "battery_v": 15.8,
-            "battery_pct": 80.0,
-            "pilot_gain": 0.5,
-            "cam_tilt_deg": -10.0,
-            "last_ack": None,
-            "statustext": (),
-            "position_ok": True,
-            "position_estimate": True,
-        }
-        self.sticks: list = []  # every send_sticks, as given (None = neutral)
-        self.tlog = None  # the path record_tlog was given last
-        self.commands: list = []  # ("arm", bool) / ("mode", name) / ("mount", deg)
-        self.events: list = []  # VehicleEvents the next poll() gives
-        self.started = self.closed = False
+        from console.live_bench import free_udp_port
+        from core.io.live import open_live_vehicle
+        from sim.emulator.emulator import Emulator
+
+        config = (config or scenario.mission_config()).set("raycast.backend", "embree")
+        mavlink_port, status_port = free_udp_port(), free_udp_port()
+        self.emulator = Emulator(
+            scenario,
+            config=config,
+            mavlink_url=f"udpout:127.0.0.1:{mavlink_port}",
+            oculus_port=0,
+            status_port=status_port,
+            position_estimate=position_estimate,
+        )
+        self.sonar_address = self.emulator.oculus_address
+        if not serve_sonar:  # a sonar that is not there: its port refuses every connection
+            self.emulator.oculus.close()
+        self._thread = threading.Thread(target=self.emulator.run, name="emulator", daemon=True)
+        self._thread.start()
+        host, port = self.sonar_address
+        try:
+            self.vehicle = open_live_vehicle(
+                f"mavlink:udpin:127.0.0.1:{mavlink_port}",
+                f"oculus:{host}:{port}",
+                config,
+                sonar_status_port=status_port,
+                sonar_status_host="127.0.0.1",
+                start=start,
+            )
+        except Exception:
+            self.stop_emulator()
+            raise
+        self._tlog = tmp_path / f"commands-{mavlink_port}.tlog"
+        self._watching = False
 
     @property
-    def pilot_gain(self) -> float:
-        return self.state["pilot_gain"]
+    def link(self):
+        return self.vehicle.mavlink
 
-    def start(self):
-        self.started = True
+    def stop_emulator(self) -> None:
+        """Stop the emulator's thread and close its sockets: the vehicle is gone."""
+        self.emulator.stop.set()
+        self._thread.join(timeout=20.0)
+        self.emulator.close()
+        assert not self._thread.is_alive(), "the emulator's thread did not stop"
 
-    def close(self):
-        self.closed = True
+    def wait(self, predicate, what: str, *, session=None, timeout_s: float = 30.0) -> None:
+        """Wait for ``predicate()``; with ``session``, its loop's work goes on meanwhile
+        (``apply_commands`` and ``tick``, as the loop thread would)."""
+        from console.browser import wait_until
 
-    def poll(self):
-        with self.lock:
-            out, self.events = self.events, []
+        def check():
+            if session is not None:
+                session.apply_commands()
+                session.tick()
+            return predicate()
+
+        wait_until(check, timeout_s, what)
+
+    def wait_heartbeat(self, what: str, predicate, **kw) -> None:
+        """Wait for the vehicle's HEARTBEAT, as the link reads it, to satisfy ``predicate(status)``."""
+        self.wait(lambda: self.link.status().connected and predicate(self.link.status()), what, **kw)
+
+    def arm(self, **kw) -> None:
+        """Arm by the real command (once the vehicle is on the link) and wait for the vehicle's
+        HEARTBEAT to say armed."""
+        self.wait_heartbeat("the vehicle's HEARTBEAT", lambda st: True, **kw)
+        self.vehicle.arm(True)
+        self.wait_heartbeat("the vehicle's HEARTBEAT armed", lambda st: st.armed, **kw)
+
+    def ready(self, **kw) -> None:
+        """Arm and wait until autonomy can be engaged (heartbeat, armed, position, pings)."""
+        self.arm(**kw)
+        self.wait(lambda: self.vehicle.engage_blockers() == [], "nothing to block engaging", **kw)
+
+    def watch_commands(self) -> None:
+        """From now on record what the link sends (its .tlog), for :meth:`commands`."""
+        self._watching = True
+        self.link.record_tlog(self._tlog)
+
+    def commands(self) -> list:
+        """The pilot's commands the link sent on the wire since :meth:`watch_commands`, read from
+        its .tlog: ``("arm", bool)``, ``("mode", name)``, ``("mount", deg)``."""
+        from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+        from core.io.ardusub import mode_name
+
+        assert self._watching, "watch_commands() first"
+        self.link.record_tlog(None)  # flushed and closed; the next one appends
+        data = self._tlog.read_bytes()
+        self.link.record_tlog(self._tlog)
+        parser = mavlink2.MAVLink(None)
+        parser.robust_parsing = True
+        out = []
+        offset = 0
+        while offset < len(data):  # each entry: 8 bytes of time, then one MAVLink 2 packet
+            magic, payload = data[offset + 8], data[offset + 9]
+            # MAVLink 2: header 10, payload, checksum 2, a signature of 13 if flagged; MAVLink 1: header 6
+            signed = magic == 0xFD and data[offset + 10] & 1
+            packet_len = (10 if magic == 0xFD else 6) + payload + 2 + (13 if signed else 0)
+            for msg in parser.parse_buffer(data[offset + 8 : offset + 8 + packet_len]) or []:
+                if msg.get_type() != "COMMAND_LONG" or msg.get_srcSystem() != self.vehicle.config.live.gcs_system_id:
+                    continue
+                if msg.command == mavlink2.MAV_CMD_COMPONENT_ARM_DISARM:
+                    out.append(("arm", msg.param1 == 1.0))
+                elif msg.command == mavlink2.MAV_CMD_DO_SET_MODE:
+                    out.append(("mode", mode_name(int(msg.param2))))
+                elif msg.command == mavlink2.MAV_CMD_DO_MOUNT_CONTROL:
+                    out.append(("mount", msg.param1))
+            offset += 8 + packet_len
         return out
 
-    def send_sticks(self, sticks, *, hold_s=None):
-        with self.lock:
-            self.sticks.append(sticks)
-
-    def arm(self, armed):
-        with self.lock:
-            self.commands.append(("arm", armed))
-            self.state["armed"] = armed
-
-    def set_mode(self, name):
-        with self.lock:
-            self.commands.append(("mode", name))
-            self.state["mode"] = name
-
-    def mount_pitch(self, deg):
-        with self.lock:
-            self.commands.append(("mount", deg))
-
-    def record_tlog(self, path):
-        self.tlog = path
-
-    def status(self):
-        from types import SimpleNamespace
-
-        with self.lock:
-            return SimpleNamespace(**self.state)
-
-
-class StandInSonar:
-    """What LiveVehicle uses of :class:`core.io.oculus_link.OculusSonar`: pinging (its last ping
-    is always now) unless a test sets ``pinging`` False."""
-
-    def __init__(self, clock):
-        self.clock = clock
-        self.pinging = True
-        self.raw = None  # the sink record_raw was given last
-        self.started = self.closed = False
-
-    def record_raw(self, sink):
-        self.raw = sink
-
-    def start(self):
-        self.started = True
-
-    def close(self):
-        self.closed = True
-
-    def poll(self):
-        return []
-
-    def status(self):
-        from types import SimpleNamespace
-
-        return SimpleNamespace(
-            connected=self.pinging,
-            pings=42,
-            last_ping_s=self.clock() if self.pinging else None,
-            rate_hz=10.0 if self.pinging else 0.0,
-            reconnects=1,
-            bad={"wrong_id": 3},
-            part_number=1032,
-            device_ip="192.168.2.10",
-        )
+    def close(self) -> None:
+        try:
+            self.vehicle.close()
+        finally:
+            self.stop_emulator()
 
 
 @pytest.fixture
-def stand_in_live():
-    """``stand_in_live(config=None) -> LiveVehicle`` over :class:`StandInMavlink` and
-    :class:`StandInSonar` (``vehicle.mavlink``, ``vehicle.sonar``); closed after the test."""
-    import time
-
-    from core.config import Config
-    from core.io.live import LiveVehicle
-
+def emulated_live(tmp_path):
+    """``emulated_live(scenario, config=None, *, position_estimate=True, serve_sonar=True,
+    start=True) -> EmulatedLive``: the emulator in a thread and a live vehicle on it over the
+    real links (``start`` False: the vehicle's links not started yet); closed after the test."""
     made = []
-    epoch = time.monotonic()
 
-    def clock():
-        return time.monotonic() - epoch
-
-    def make(config=None):
-        v = LiveVehicle(mavlink=StandInMavlink(), sonar=StandInSonar(clock), config=config or Config(), clock=clock)
-        made.append(v)
-        return v
+    def make(scenario, config=None, *, position_estimate=True, serve_sonar=True, start=True):
+        live = EmulatedLive(
+            scenario,
+            config,
+            position_estimate=position_estimate,
+            serve_sonar=serve_sonar,
+            start=start,
+            tmp_path=tmp_path,
+        )
+        made.append(live)
+        return live
 
     yield make
-    for v in made:
-        v.close()
+    for live in made:
+        live.close()

@@ -377,18 +377,19 @@ def test_passcode_attempts_are_limited_per_client_and_per_address_through_the_se
 
 
 @pytest.fixture
-def live_console(pool, stand_in_live, tmp_path):
-    """``live_console(passcode=None) -> app``: a console of a live session (the real LiveVehicle
-    over stand-in links), its loop and publisher running; closed after the test."""
+def live_console(pool, emulated_live, tmp_path):
+    """``live_console(passcode=None) -> (app, live)``: a console of a live session (the real
+    LiveVehicle and links on the emulated vehicle, :class:`tests.console.conftest.EmulatedLive`),
+    its loop and publisher running; closed after the test."""
     made = []
 
     def make(passcode=None):
-        vehicle = stand_in_live(pool.mission_config())
-        session = Session(pool, live_vehicle=vehicle, workspace=tmp_path / f"ws{len(made)}")
+        live = emulated_live(pool, pool.mission_config())
+        session = Session(pool, live_vehicle=live.vehicle, workspace=tmp_path / f"ws{len(made)}")
         app = ConsoleApp(session, host="127.0.0.1", port=free_port(), passcode=passcode)
         made.append(app)
         app.start()
-        return app
+        return app, live
 
     yield make
     for app in made:
@@ -402,14 +403,19 @@ def _click(client, handle):
 
 
 def test_the_live_panel_shows_the_links_and_arming_takes_a_second_click(live_console):
-    app = live_console()
-    s, link = app.session, app.session.vehicle.mavlink
+    app, live = live_console()
+    s, ardusub = app.session, live.emulator.ardusub
     assert app.live is not None and ("live", app._show_live) in app.views
     wait_until(lambda: "**Vehicle** · link up" in app.live.content, 30.0, "the live panel")
-    assert (
-        "part 1032 at 192.168.2.10" in app.live.content
-        and "engage blocked by: the vehicle is disarmed" in app.live.content
+    wait_until(
+        lambda: (
+            "part 1032 at 127.0.0.1" in app.live.content
+            and "engage blocked by: the vehicle is disarmed" in app.live.content
+        ),
+        30.0,
+        "the sonar's status and the position estimate on the panel",
     )
+    live.watch_commands()
     with RawClient(app.url, read=True) as client:
         client.hello()
         (panel,) = _connected(app)
@@ -418,9 +424,10 @@ def test_the_live_panel_shows_the_links_and_arming_takes_a_second_click(live_con
         assert panel.speed.disabled and panel.step.disabled and panel.switch.disabled  # real time only
         _click(client, arm.handle)
         wait_until(lambda: arm.handle.label == "Click again to confirm: Arm", 20.0, "the button to ask again")
-        assert ("arm", True) not in link.commands
+        assert ("arm", True) not in live.commands() and not ardusub.armed
         _click(client, arm.handle)
-        wait_until(lambda: ("arm", True) in link.commands, 20.0, "the vehicle to be asked to arm")
+        wait_until(lambda: ardusub.armed, 20.0, "the vehicle to arm")
+        assert ("arm", True) in live.commands()
         assert arm.handle.label == "Arm"
         wait_until(lambda: "**ARMED**" in app.live.content, 20.0, "the panel to show the vehicle armed")
         # the mode: a select, then Set mode twice
@@ -430,7 +437,8 @@ def test_the_live_panel_shows_the_links_and_arming_takes_a_second_click(live_con
         wait_until(lambda: panel.vehicle.mode.value == "ALT_HOLD", 20.0, "the mode selected")
         _click(client, panel.vehicle.set_mode.handle)
         _click(client, panel.vehicle.set_mode.handle)
-        wait_until(lambda: ("mode", "ALT_HOLD") in link.commands, 20.0, "the mode asked")
+        wait_until(lambda: live.link.status().mode == "ALT_HOLD", 20.0, "the vehicle's HEARTBEAT in ALT_HOLD")
+        assert ("mode", "ALT_HOLD") in live.commands()
         # engage twice, disengage once
         _click(client, panel.vehicle.engage.handle)
         wait_until(lambda: panel.vehicle.engage.handle.label.startswith("Click again"), 20.0, "engage to ask again")
@@ -445,14 +453,15 @@ def test_the_live_panel_shows_the_links_and_arming_takes_a_second_click(live_con
         wait_until(lambda: arm.handle.label.startswith("Click again"), 20.0, "arm to ask again")
         wait_until(lambda: arm.handle.label == "Arm", 30.0, "the unconfirmed click to lapse")
         # the e-stop acts at once: neutral, then the disarm
-        link.state["armed"] = True
+        assert live.link.status().armed  # still armed: disengaging does not disarm
         _click(client, panel.vehicle.engage.handle)
         _click(client, panel.vehicle.engage.handle)
         wait_until(lambda: s.vehicle.engaged, 20.0, "autonomy engaged again")
-        n = len(link.commands)
+        n = len(live.commands())
         _click(client, panel.estop)
         wait_until(lambda: not s.vehicle.engaged, 20.0, "the e-stop to disengage")
-        wait_until(lambda: ("arm", False) in link.commands[n:], 20.0, "the e-stop to disarm")
+        wait_until(lambda: not ardusub.armed, 20.0, "the e-stop to disarm the vehicle")
+        assert ("arm", False) in live.commands()[n:]
         wait_until(
             lambda: any(t.startswith("Autonomy off") and "e-stop" in b for t, b in client.notifications()),
             20.0,
@@ -469,10 +478,11 @@ def test_the_live_panel_shows_the_links_and_arming_takes_a_second_click(live_con
 
 
 def test_an_observer_cannot_arm_engage_disengage_or_change_the_mode_even_over_the_raw_channel(live_console):
-    app = live_console(passcode=PASSCODE)
-    s, link = app.session, app.session.vehicle.mavlink
-    link.state["armed"] = True
+    app, live = live_console(passcode=PASSCODE)
+    s = app.session
+    live.ready()
     s.vehicle.engage()
+    live.watch_commands()
     with RawClient(app.url, read=True) as client:
         client.hello()
         (panel,) = _connected(app)
@@ -498,4 +508,4 @@ def test_an_observer_cannot_arm_engage_disengage_or_change_the_mode_even_over_th
                 f"the refusal of {what}",
             )
         assert v.arm.handle.label == "Arm" and v.engage.handle.label == "Engage autonomy"  # no wait started
-        assert not [c for c in link.commands if c[0] != "mount"] and s.vehicle.engaged and s._commands.empty()
+        assert not [c for c in live.commands() if c[0] != "mount"] and s.vehicle.engaged and s._commands.empty()
