@@ -127,8 +127,8 @@ def test_arming_and_the_mode_are_queued_for_the_loop(live_session):
     live.watch_commands()
     s.commands.arm(True, role="pilot")
     s.commands.set_vehicle_mode("STABILIZE", role="pilot")
-    heartbeats = live.link.status().rates_hz.get("HEARTBEAT", 0.0)
-    assert heartbeats > 0.0
+    sent = live.link.status().sent
+    live.wait(lambda: live.link.status().sent > sent + 5, "the link's thread sending meanwhile")
     assert live.commands() == []  # nothing before the loop applies them
     s.apply_commands()
     live.wait_heartbeat("the vehicle armed in STABILIZE", lambda st: st.armed and st.mode == "STABILIZE")
@@ -234,7 +234,8 @@ def test_an_observer_can_do_none_of_the_pilot_actions(live_session):
     ):
         with pytest.raises(AccessError, match="needs the pilot role"):
             act()
-    s.apply_commands()
+    sent = live.link.status().sent
+    live.wait(lambda: live.link.status().sent > sent + 5, "the link's thread sending meanwhile")
     assert s._commands.empty() and live.commands() == [] and s.vehicle.engaged
     with pytest.raises(ValueError, match="role: must be one of"):
         c.engage(role="admin")
