@@ -232,6 +232,30 @@ def test_sticks_go_out_at_once_when_they_change_not_at_the_next_tick():
             vehicle.close()
 
 
+def test_a_link_that_closes_sends_neutral_sticks_last():
+    """Sticks held without a timeout, then the link closed: without a neutral last word the
+    vehicle would keep them until its pilot-input failsafe."""
+    link = MavlinkLink("udpin:127.0.0.1:0", config=LiveConfig(), clock=time.monotonic)
+    vehicle = None
+    try:
+        link.start()
+        vehicle = Vehicle(link.address[1])
+        wait_for(lambda: link.status().connected, what="the heartbeat")
+        link.send_sticks(Sticks(400, 0, 500, 0))
+        wait_for(lambda: len([m for m in vehicle.messages("MANUAL_CONTROL") if m.x == 400]) >= 3, what="the sticks")
+        link.close()
+
+        def last_sticks() -> tuple:
+            m = vehicle.messages("MANUAL_CONTROL")[-1]
+            return (m.x, m.y, m.z, m.r)
+
+        wait_for(lambda: last_sticks() == (0, 0, 500, 0), what="neutral sticks last")
+    finally:
+        link.close()
+        if vehicle is not None:
+            vehicle.close()
+
+
 def test_held_sticks_go_neutral_by_themselves_when_no_new_ones_come():
     """A caller that stalls (a loop that stops) must not leave the vehicle pushing: sticks given
     with ``hold_s`` go back to neutral in the link's own thread, with an event."""
