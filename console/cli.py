@@ -315,7 +315,10 @@ def _run_console(args, signals: _StopSignals) -> int:
 
         scenario = load_scenario(args.scenario, seed=args.seed)
         try:
-            live = open_live_vehicle(args.vehicle, args.sonar, scenario.mission_config())
+            config = scenario.mission_config()
+            live = open_live_vehicle(
+                args.vehicle, args.sonar, config, sonar_status_port=config.live.oculus_status_port or None
+            )
         except OSError as exc:  # a port in use, an address not on this machine
             raise ValueError(f"--vehicle: cannot open {args.vehicle}: {exc}") from None
         logger.info("console: live vehicle %s, sonar %s", args.vehicle, args.sonar)

@@ -93,7 +93,7 @@ def run_live_mission(
     if not (math.isfinite(max_s) and max_s > 0.0):
         raise ValueError(f"max_s: must be finite and > 0, got {max_s}")
     dt = 1.0 / config.mpc.rate_hz
-    live = open_live_vehicle(vehicle, sonar, config)
+    live = open_live_vehicle(vehicle, sonar, config, sonar_status_port=config.live.oculus_status_port or None)
     events: list[str] = []
     outcome = "time limit"
     wall0 = time.monotonic()

@@ -573,6 +573,12 @@ class LiveConfig:
     )
     oculus_gain_pct: float = _f(50.0, "Oculus receiver gain", unit="%", lo=0.0, hi=100.0)
     oculus_gamma: int = _f(127, "Oculus gammaCorrection byte", lo=0, hi=255)
+    oculus_status_port: int = _f(
+        52102,
+        "UDP port of the sonar's status broadcast to listen on (its part number and address; 0: off)",
+        lo=0,
+        hi=65535,
+    )
 
 
 @dataclass
