@@ -164,13 +164,16 @@ class LiveVehicle(Vehicle):
             now = self._clock()
         if now - target > self.max_lag_s:  # far behind real time: catch up at once
             target = now
+        # the watchdogs and the head first: if either raises, nothing received is lost (it stays in
+        # the links' queues, and this vehicle's own events in its queue, for the next step)
+        self._watch(target)
+        self._drive_head(target)
         arrived = self._pending + self.mavlink.poll() + self.sonar.poll()
         due = [m for m in arrived if m.t_s <= target]
         self._pending = [m for m in arrived if m.t_s > target]
-        own: list[VehicleOutput] = []
-        self._watch(target, own)
-        self._drive_head(target)
-        out = sorted(due + own, key=lambda m: m.t_s)  # stable: each link's order is kept
+        with self._lock:
+            own, self._own_queue = self._own_queue, []
+        out = sorted([*due, *own], key=lambda m: m.t_s)  # stable: each link's order is kept
         floor = self._t
         for i, m in enumerate(out):  # stamped just before the last step ended but polled after it
             if m.t_s <= floor:
@@ -341,7 +344,7 @@ class LiveVehicle(Vehicle):
         self._disarm_at = None
         self.mavlink.arm(False)
 
-    def _watch(self, t: float, out: list[VehicleOutput]) -> None:
+    def _watch(self, t: float) -> None:
         """The watchdogs: heartbeat, sonar, a stale command, the e-stop's disarm."""
         live = self.config.live
         link = self.mavlink.status()
@@ -372,9 +375,6 @@ class LiveVehicle(Vehicle):
             self._event(
                 "sonar", ("sonar pings: link up" if first else "sonar pings back") if sonar_ok else "sonar pings lost"
             )
-        with self._lock:
-            own, self._own_queue = self._own_queue, []
-        out.extend(own)
         if self._disarm_at is not None and self._clock() >= self._disarm_at:
             self._disarm_now()
 

@@ -414,10 +414,9 @@ def test_a_live_recording_keeps_the_raw_streams_beside_it(live_session):
     assert len(list(read_oculus_log(oculus))) >= 3
 
 
-def test_a_failing_step_disengages_the_live_vehicle_and_the_loop_goes_on(live_session, monkeypatch):
-    """The first failure is real: the link closed under the vehicle, whose next mount command
-    then fails. A real step fails so only once in a while (the mount is commanded at 10 Hz), so
-    for failures in a row the one method (the link's poll) is made to fail with monkeypatch."""
+def test_a_failing_step_disengages_the_live_vehicle_and_the_loop_goes_on(live_session):
+    """A real fault: the link closed under the vehicle, whose mount commands then fail. The first
+    failure disengages at once; the failures in a row do not pause a live vehicle's loop."""
     s, v, live = live_session, live_session.vehicle, live_session.emulated
     link = v.mavlink
     live.ready()
@@ -427,17 +426,10 @@ def test_a_failing_step_disengages_the_live_vehicle_and_the_loop_goes_on(live_se
     assert not s._guarded_tick()
     assert not v.engaged and link.status().sticks == NEUTRAL and s.speed == 1.0
     assert ("error", "Step failed", "RuntimeError: MavlinkLink: closed") in _titles(s)
-
-    def broken():
-        raise RuntimeError("bad message")
-
-    monkeypatch.setattr(link, "poll", broken)
-    for _ in range(5):
+    for _ in range(8):
         s._guarded_tick()
     assert s.speed == 1.0  # not paused: a live vehicle runs in real time
-    titles = _titles(s)
-    assert ("error", "Step failed", "RuntimeError: bad message") in titles
-    assert any(t[1] == "Loop failing" for t in titles)
+    assert any(t[1] == "Loop failing" and "MavlinkLink: closed" in t[2] for t in _titles(s))
 
 
 # -- against the emulated vehicle: the real links over loopback ---------------------------------------
