@@ -33,7 +33,10 @@ from core.config import Config
 from core.io.live import ENGAGE_MODES, LiveVehicle, open_live_vehicle
 from core.types import Mission, SonarFrame
 
-__all__ = ["live_mpc_bounds", "run_live_mission"]
+__all__ = ["POLL_S", "live_mpc_bounds", "run_live_mission"]
+
+POLL_S = 0.01
+"""[s] how often a live run takes what the links received."""
 
 logger = logging.getLogger(__name__)
 
@@ -92,7 +95,9 @@ def run_live_mission(
         raise ValueError(f"{scenario.source}: a live run needs waypoints (this mission holds station)")
     if not (math.isfinite(max_s) and max_s > 0.0):
         raise ValueError(f"max_s: must be finite and > 0, got {max_s}")
-    dt = 1.0 / config.mpc.rate_hz
+    # the loop takes what arrived every POLL_S, not every control period: a ping waits at most
+    # this long to be taken (the control ticks still come with the odometry, at mpc.rate_hz)
+    dt = min(POLL_S, 1.0 / config.mpc.rate_hz)
     live = open_live_vehicle(vehicle, sonar, config, sonar_status_port=config.live.oculus_status_port or None)
     events: list[str] = []
     outcome = "time limit"
