@@ -1,7 +1,7 @@
 # tiltscan: two commands set everything up on a fresh Debian machine.
 #   make run    the operator console on the simulator (pool scenario), at http://127.0.0.1:8080
-#   make test   lint (ruff), types (mypy on core/), then the whole test suite (fast tests, then the
-#               slow closed-loop and browser ones)
+#   make test   lint (ruff), types (mypy on core/), then the whole test suite (the slow closed-loop,
+#               live and browser tests too) on WORKERS=2 processes
 SHELL := /bin/bash
 PYTHON ?= python3
 VENV := .venv
@@ -54,11 +54,15 @@ format: $(STAMP)
 	$(VENV)/bin/ruff check --fix .
 	$(VENV)/bin/ruff format .
 
+# Two workers (pytest-xdist), each taking whole test files: the suite is mostly single-threaded
+# Python, and the live tests spend most of their time waiting on real time.
+WORKERS ?= 2
+
 test: sysdeps $(STAMP) lint
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n $(WORKERS) --dist loadfile
 
 test-fast: sysdeps $(STAMP) lint
-	$(PY) -m pytest -q -m "not slow"
+	$(PY) -m pytest -q -n $(WORKERS) --dist loadfile -m "not slow"
 
 clean:
 	rm -rf $(VENV) out .pytest_cache .hypothesis .mypy_cache .ruff_cache
