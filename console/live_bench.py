@@ -11,13 +11,16 @@ What it measures, each beside its reference from the same run:
   Reference: the control period (``1 / mpc.rate_hz``), the budget the loop works in.
 - **control rate**: the MANUAL_CONTROL rate the emulated vehicle received (its own count) and the
   largest gap. Reference: 20 Hz, the issue's floor.
-- **link loss and reconnection**: the emulator killed (SIGKILL) while autonomy is engaged, then
-  started again on the same ports. Loss: from the kill to autonomy off. Reconnection: from the
-  new emulator being ready to both links back. References: the targets, 2.5 s and 5 s.
+- **link loss and reconnection**: the emulator frozen (SIGSTOP: nothing closed, nothing more
+  sent, as a cut tether) and killed (SIGKILL, then started again on the same ports) while
+  autonomy is engaged. Loss: from the signal to autonomy off (``link_loss_s`` is the frozen one,
+  which only the watchdogs can tell). Reconnection: from the emulator ready or continued to both
+  links back. References: the targets, 2.5 s and 5 s.
 """
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import platform
@@ -107,7 +110,15 @@ def fly_live(
 
 
 def link_loss_trials(*, trials: int = 3, workdir: Path) -> dict[str, Any]:
-    """Kill the emulator while engaged, start it again on the same ports; the two delays [s]."""
+    """The vehicle lost while engaged, two ways, ``trials`` times each; the delays [s].
+
+    ``killed``: SIGKILL, then a new emulator on the same ports (its system closes the sockets, so
+    the sonar's TCP stream ends at once). ``frozen``: SIGSTOP, then SIGCONT: nothing is closed and
+    nothing more arrives, as when a tether is cut; only the watchdogs can tell (the sonar's
+    timeout, the heartbeat's). Loss: from the signal to autonomy off; back: from the emulator
+    ready (or continued) to both links back."""
+    import signal
+
     port = free_udp_port()
     url = f"udpout:127.0.0.1:{port}"
     sc = load_scenario("pool")
@@ -115,38 +126,47 @@ def link_loss_trials(*, trials: int = 3, workdir: Path) -> dict[str, Any]:
     emu: EmulatorProcess = start_emulator(mavlink_url=url, report_path=workdir / "loss.json")
     oculus_port = emu.oculus[1]
     live = open_live_vehicle(f"mavlink:udpin:127.0.0.1:{port}", emu.sonar_address, config)
-    loss: list[float] = []
-    back: list[float] = []
-    dt = 1.0 / config.mpc.rate_hz
+    out: dict[str, list[float]] = {"killed_loss_s": [], "killed_back_s": [], "frozen_loss_s": [], "frozen_back_s": []}
+    dt = 0.01
+
+    def links_back() -> bool:
+        s = live.status()
+        age = s.link.heartbeat_age_s
+        return (
+            age is not None
+            and age < 1.0
+            and s.sonar.connected
+            and s.sonar.last_ping_s is not None
+            and live.time_s - s.sonar.last_ping_s < 0.5
+        )
+
     try:
         for _ in range(trials):
-            _step_until(live, lambda: not live.engage_blockers() or _arm_and_mode(live), 60.0, dt)
-            live.engage()
-            t_kill = time.monotonic()
-            emu.kill()
-            _step_until(live, lambda: not live.engaged, 30.0, dt)
-            loss.append(time.monotonic() - t_kill)
-            emu = start_emulator(mavlink_url=url, oculus_port=oculus_port, report_path=workdir / "loss.json")
-            t_ready = time.monotonic()
-
-            def links_back() -> bool:
-                s = live.status()
-                age = s.link.heartbeat_age_s
-                return (
-                    age is not None
-                    and age < 1.0
-                    and s.sonar.connected
-                    and s.sonar.last_ping_s is not None
-                    and live.time_s - s.sonar.last_ping_s < 0.5
-                )
-
-            _step_until(live, links_back, 30.0, dt)
-            back.append(time.monotonic() - t_ready)
-            assert not live.engaged  # autonomy stays off until engaged again
+            for way in ("killed", "frozen"):
+                _step_until(live, lambda: not live.engage_blockers() or _arm_and_mode(live), 60.0, dt)
+                live.engage()
+                t_lost = time.monotonic()
+                if way == "killed":
+                    emu.kill()
+                else:
+                    emu.proc.send_signal(signal.SIGSTOP)
+                _step_until(live, lambda: not live.engaged, 30.0, dt)
+                out[f"{way}_loss_s"].append(time.monotonic() - t_lost)
+                if way == "killed":
+                    emu = start_emulator(mavlink_url=url, oculus_port=oculus_port, report_path=workdir / "loss.json")
+                else:
+                    emu.proc.send_signal(signal.SIGCONT)
+                t_ready = time.monotonic()
+                _step_until(live, links_back, 30.0, dt)
+                out[f"{way}_back_s"].append(time.monotonic() - t_ready)
+                if live.engaged:
+                    raise AssertionError("autonomy came back by itself after a lost vehicle")
     finally:
         live.close()
+        with contextlib.suppress(OSError):
+            emu.proc.send_signal(signal.SIGCONT)
         emu.stop()
-    return {"loss_s": loss, "reconnect_s": back}
+    return out
 
 
 def _arm_and_mode(live) -> bool:
@@ -224,8 +244,8 @@ def bench_live(
     medians = [m["latency_ms"].get("median") for m in missions if m["latency_ms"]]
     budget_ms = 1e3 / mission_config(load_scenario("pool")).mpc.rate_hz
     lat_med = float(np.median(medians)) if medians else math.nan
-    loss_stats = _stats(loss["loss_s"], digits=3)
-    back_stats = _stats(loss["reconnect_s"], digits=3)
+    loss_stats = _stats(loss["frozen_loss_s"], digits=3)
+    back_stats = _stats(loss["frozen_back_s"] + loss["killed_back_s"], digits=3)
     return {
         "cpu": cpu,
         "cores": os.cpu_count(),
@@ -240,6 +260,9 @@ def bench_live(
         "control_rate_ratio": round(min(rates) / RATE_FLOOR_HZ, 2) if rates else None,
         "control_gap_max_ms": _stats(gaps),
         "link_loss_s": loss_stats,
+        "link_loss_killed_s": _stats(loss["killed_loss_s"], digits=3),
+        "reconnect_killed_s": _stats(loss["killed_back_s"], digits=3),
+        "reconnect_frozen_s": _stats(loss["frozen_back_s"], digits=3),
         "link_loss_reference_s": LOSS_TARGET_S,
         "link_loss_ratio": round(LOSS_TARGET_S / loss_stats["median"], 2) if loss_stats else None,
         "reconnect_s": back_stats,
