@@ -40,7 +40,9 @@ def _timeline(page):
 def test_the_timeline_shows_and_live_controls_are_disabled(console):
     _app, page = console
     page.wait_for_selector("text=time [s]", timeout=60_000)
-    page.wait_for_selector("text=Play / pause", timeout=10_000)
+    page.wait_for_selector(
+        "text=Play / pause", timeout=30_000
+    )  # the same page as "time [s]": it may render seconds later on a loaded machine
     wait_until(lambda: _replay_time(page) is not None, 30, "the replay time in the status")
     assert "of 15.0 s" in _status(page)
     assert page.get_by_role("button", name="EMERGENCY STOP").is_disabled()
