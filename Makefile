@@ -55,11 +55,13 @@ format: $(STAMP)
 	$(VENV)/bin/ruff format .
 
 # Two workers (pytest-xdist), each taking whole test files: the suite is mostly single-threaded
-# Python, and the live tests spend most of their time waiting on real time.
+# Python. The tests that fly the emulator in real time run after, on their own: a live mission's
+# control loop must not share the two cores with the rest of the suite.
 WORKERS ?= 2
 
 test: sysdeps $(STAMP) lint
-	$(PY) -m pytest -q -n $(WORKERS) --dist loadfile
+	$(PY) -m pytest -q -n $(WORKERS) --dist loadfile -m "not realtime"
+	$(PY) -m pytest -q -m realtime
 
 test-fast: sysdeps $(STAMP) lint
 	$(PY) -m pytest -q -n $(WORKERS) --dist loadfile -m "not slow"
