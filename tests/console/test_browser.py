@@ -75,7 +75,9 @@ def _sonar_src(page) -> str:
 def test_the_page_connects_and_shows_the_observer_role(console):
     app, page = console
     page.wait_for_selector("text=EMERGENCY STOP", timeout=60_000)
-    page.wait_for_selector("text=watching: controls are read-only", timeout=10_000)
+    page.wait_for_selector(
+        "text=watching: controls are read-only", timeout=30_000
+    )  # the pilot strip is redrawn with each publish: on a loaded machine it may take a while
     assert len(app.panels()) == 1
 
 

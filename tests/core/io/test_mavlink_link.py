@@ -224,7 +224,9 @@ def test_sticks_go_out_at_once_when_they_change_not_at_the_next_tick():
         # time moves on: the cadence goes on with the current sticks
         clock.t += 1.0 / 25.0
         wait_for(lambda: len(sent_after_start()) == 3, what="the timed MANUAL_CONTROL")
-        assert len(sent) == n0 + 3 and list(sent)[-1] == (clock.t, NEUTRAL)
+        # the link records a send after the socket took it: the vehicle may have it a moment before
+        wait_for(lambda: len(sent) == n0 + 3, what="the timed MANUAL_CONTROL in the link's record")
+        assert list(sent)[-1] == (clock.t, NEUTRAL)
         with pytest.raises(TypeError, match="sticks: expected Sticks or None"):
             link.send_sticks((0, 0, 500, 0))  # type: ignore[arg-type]
     finally:
