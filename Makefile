@@ -55,13 +55,14 @@ format: $(STAMP)
 	$(VENV)/bin/ruff format .
 
 # Two workers (pytest-xdist), each taking whole test files: the suite is mostly single-threaded
-# Python. The tests that fly the emulator in real time run after, on their own: a live mission's
-# control loop must not share the two cores with the rest of the suite.
+# Python. The tests marked serial (they fly the emulator in real time, or drive chromium) run
+# after, one at a time: a live mission's loop and a browser's clicks must not share the two cores
+# with the rest of the suite.
 WORKERS ?= 2
 
 test: sysdeps $(STAMP) lint
-	$(PY) -m pytest -q -n $(WORKERS) --dist loadfile -m "not realtime"
-	$(PY) -m pytest -q -m realtime
+	$(PY) -m pytest -q -n $(WORKERS) --dist loadfile -m "not serial"
+	$(PY) -m pytest -q -m serial
 
 test-fast: sysdeps $(STAMP) lint
 	$(PY) -m pytest -q -n $(WORKERS) --dist loadfile -m "not slow"

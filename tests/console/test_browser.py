@@ -22,7 +22,7 @@ from console.browser import wait_until
 from console.session import Session
 from sim.scenario import load_scenario
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.serial]
 # The README's screenshot is refreshed only on request, so a test run leaves the tree as it was.
 UPDATE_SCREENSHOT = os.environ.get("TILTSCAN_UPDATE_SCREENSHOT") == "1"
 README_SCREENSHOT = Path(__file__).resolve().parents[2] / "docs" / "images" / "console.png"

@@ -426,6 +426,7 @@ def test_a_page_of_another_origin_is_refused_and_the_consoles_own_page_connects(
 
 
 @pytest.mark.slow
+@pytest.mark.serial
 def test_chromium_loads_the_https_console_and_its_websocket_connects(pool, tls_files):
     pytest.importorskip("playwright.sync_api")
     from console.browser import open_chromium

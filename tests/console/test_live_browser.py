@@ -21,7 +21,7 @@ from core.io.live import open_live_vehicle
 from sim.emulator.process import start_emulator
 from sim.scenario import load_scenario
 
-pytestmark = [pytest.mark.slow, pytest.mark.realtime]
+pytestmark = [pytest.mark.slow, pytest.mark.serial]
 
 ARMED_FLAG = mav.MAV_MODE_FLAG_SAFETY_ARMED
 ARM_DISARM = mav.MAV_CMD_COMPONENT_ARM_DISARM

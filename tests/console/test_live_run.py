@@ -21,7 +21,7 @@ from sim.emulator.process import start_emulator
 from sim.runner import mission_config
 from sim.scenario import load_scenario
 
-pytestmark = [pytest.mark.timeout(600), pytest.mark.realtime]
+pytestmark = [pytest.mark.timeout(600), pytest.mark.serial]
 
 
 def _step_until(live, done, timeout_s, what, dt=0.05):

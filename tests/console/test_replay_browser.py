@@ -12,7 +12,7 @@ pytest.importorskip("playwright.sync_api")
 from console.browser import wait_until
 from console.session import Session
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.serial]
 
 
 @pytest.fixture(scope="module")

@@ -21,7 +21,7 @@ from console.ui.readouts import NO_VALUE
 from console.ui.scene import LEGEND
 from sim.scenario import load_scenario
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.serial]
 PASSCODE = "reef-pilot-7"
 TIMEOUT_MS = 120_000  # two cores shared with other work: generous, and never a measured time
 
