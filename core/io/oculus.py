@@ -233,11 +233,9 @@ def _bad(what: str, field: str, at: int, offset: int) -> OculusError:
     return OculusError(f"{field} at offset {offset + at}: {what}", offset=offset + at, field=field)
 
 
-def parse_ping(message: bytes, *, offset: int = 0) -> OculusPing:
-    """Parse one whole Oculus SimplePingResult message (header included), version 0, 1 or 2.
-
-    Raises :class:`OculusError` naming the field and the byte offset (``offset`` + the field's
-    place in the message) of the first inconsistency."""
+def _check_header(message: bytes, offset: int, msg_id: int, name: str) -> tuple[int, int]:
+    """``(msgVersion, payloadSize)`` of a message that must be ``name`` (id ``msg_id``), versions
+    0 to 2; :class:`OculusError` naming the header's field and its byte offset otherwise."""
     n = len(message)
     if n < HEADER_SIZE:
         raise OculusError(
@@ -245,13 +243,23 @@ def parse_ping(message: bytes, *, offset: int = 0) -> OculusPing:
             offset=offset,
             field="payloadSize",
         )
-    oid, _src, _dst, msg_id, version, payload, _spare = _HEADER.unpack_from(message, 0)
+    oid, _src, _dst, got_id, version, payload, _spare = _HEADER.unpack_from(message, 0)
     if oid != OCULUS_ID:
         raise _bad(f"0x{oid:04x}, expected 0x{OCULUS_ID:04x}", "oculusId", 0, offset)
-    if msg_id != SIMPLE_PING_RESULT:
-        raise _bad(f"0x{msg_id:02x} is not SimplePingResult (0x23)", "msgId", 6, offset)
+    if got_id != msg_id:
+        raise _bad(f"0x{got_id:02x} is not {name} (0x{msg_id:02x})", "msgId", 6, offset)
     if version not in (0, 1, 2):
-        raise _bad(f"{version} (SimplePingResult versions 0, 1 and 2 are read)", "msgVersion", 8, offset)
+        raise _bad(f"{version} ({name} versions 0, 1 and 2 are read)", "msgVersion", 8, offset)
+    return int(version), int(payload)
+
+
+def parse_ping(message: bytes, *, offset: int = 0) -> OculusPing:
+    """Parse one whole Oculus SimplePingResult message (header included), version 0, 1 or 2.
+
+    Raises :class:`OculusError` naming the field and the byte offset (``offset`` + the field's
+    place in the message) of the first inconsistency."""
+    n = len(message)
+    version, payload = _check_header(message, offset, SIMPLE_PING_RESULT, "SimplePingResult")
     layout = 2 if version == 2 else 1
     bearings_at = _BEARINGS2_AT if layout == 2 else _BEARINGS_AT
     if n < bearings_at:
@@ -513,19 +521,7 @@ def parse_fire(message: bytes, *, offset: int = 0) -> FireSettings:
     """The settings of one whole SimpleFire message (version 0 or 1: 53 bytes; 2: 89 bytes).
     Raises :class:`OculusError` naming the field and its byte offset."""
     n = len(message)
-    if n < HEADER_SIZE:
-        raise OculusError(
-            f"message at offset {offset}: {n} bytes, shorter than the {HEADER_SIZE}-byte header",
-            offset=offset,
-            field="payloadSize",
-        )
-    oid, _src, _dst, msg_id, version, payload, _spare = _HEADER.unpack_from(message, 0)
-    if oid != OCULUS_ID:
-        raise _bad(f"0x{oid:04x}, expected 0x{OCULUS_ID:04x}", "oculusId", 0, offset)
-    if msg_id != SIMPLE_FIRE:
-        raise _bad(f"0x{msg_id:02x} is not SimpleFire (0x15)", "msgId", 6, offset)
-    if version not in (0, 1, 2):
-        raise _bad(f"{version} (SimpleFire versions 0, 1 and 2 are read)", "msgVersion", 8, offset)
+    version, payload = _check_header(message, offset, SIMPLE_FIRE, "SimpleFire")
     size = _FIRE2_SIZE if version == 2 else _FIRE_SIZE
     if payload != size - HEADER_SIZE or n != size:
         raise _bad(
