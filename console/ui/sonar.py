@@ -50,7 +50,8 @@ def ring_spacing_m(range_max_m: float) -> float:
 @lru_cache(maxsize=16)
 def _grid(h: int, w: int, range_max_m: float, half_rad: float) -> tuple[np.ndarray, np.ndarray]:
     """The range rings, bearing lines and their labels for an h x w picture, drawn once:
-    ``(mask (h, w) bool, colour (3,) uint8)``; the pixels under ``mask`` take the line colour."""
+    ``(mask (h, w) uint8, paint (h, w, 3) uint8)``; the pixels under ``mask`` (non-zero) take
+    ``paint``'s line colour (``cv2.copyTo``)."""
     canvas = np.zeros((h, w), dtype=np.uint8)
     cx, cy = w / 2.0, h - 1.0
     px_per_m = h / range_max_m
@@ -87,9 +88,12 @@ def _grid(h: int, w: int, range_max_m: float, half_rad: float) -> tuple[np.ndarr
             1,
             cv2.LINE_AA,
         )
-    mask = canvas > 96
+    mask = (canvas > 96).astype(np.uint8)
+    paint = np.empty((h, w, 3), dtype=np.uint8)
+    paint[:] = _LINE
     mask.setflags(write=False)
-    return mask, np.array(_LINE, dtype=np.uint8)
+    paint.setflags(write=False)
+    return mask, paint
 
 
 _LINE = (90, 200, 255)
@@ -119,14 +123,56 @@ def render_fan(
     scale = min(1.0, max_height_px / h)
     if scale < 1.0:  # scale the grey image, then colour it: a third of the work of scaling RGB
         image = cv2.resize(image, (round(w * scale), round(h * scale)), interpolation=cv2.INTER_AREA)
-    rgb = palette_lut(palette, float(gain), float(contrast))[image]
+    # Every per-frame step is one OpenCV call (SIMD, and it lets the loop thread run meanwhile):
+    # numpy's fancy-indexed table look-up and boolean-mask writes took ~6 ms of a 420-row frame.
+    rgb = cv2.LUT(cv2.merge((image, image, image)), _lut3(palette, float(gain), float(contrast)))
     hs, ws = image.shape
     if rings:
         half = max(abs(float(spec.bearings_rad[0])), abs(float(spec.bearings_rad[-1])))
-        mask, colour = _grid(hs, ws, float(spec.range_max_m) * (hs / (scale * h)), half)
-        rgb[mask] = colour
+        mask, paint = _grid(hs, ws, float(spec.range_max_m) * (hs / (scale * h)), half)
+        cv2.copyTo(paint, mask, rgb)
     if frontier and frontier_px is not None and len(frontier_px):
-        pts = np.rint(np.asarray(frontier_px, dtype=float) * scale).astype(int)
-        for x, y in pts:
-            cv2.circle(rgb, (int(x), int(y)), 2, (60, 255, 60), -1, cv2.LINE_AA)
+        _draw_dots(rgb, np.asarray(frontier_px, dtype=float) * scale)
     return rgb
+
+
+@lru_cache(maxsize=64)
+def _lut3(name: str, gain: float, contrast: float) -> np.ndarray:
+    """:func:`palette_lut` as the (256, 1, 3) table ``cv2.LUT`` takes for a 3-channel image."""
+    return np.ascontiguousarray(palette_lut(name, gain, contrast).reshape(256, 1, 3))
+
+
+_DOT = (60, 255, 60)
+_DOT_RADIUS_PX = 2
+
+
+@lru_cache(maxsize=1)
+def _dot_kernel() -> np.ndarray:
+    """The coverage (0..1, float32) of one anti-aliased dot of :data:`_DOT_RADIUS_PX` around a
+    pixel, turned by 180 degrees: ``cv2.filter2D`` correlates, so this spreads a centre as the dot."""
+    size = 2 * _DOT_RADIUS_PX + 3
+    stamp = np.zeros((size, size), dtype=np.uint8)
+    c = size // 2
+    cv2.circle(stamp, (c, c), _DOT_RADIUS_PX, 255, -1, cv2.LINE_AA)
+    return np.ascontiguousarray((stamp[::-1, ::-1] / 255.0).astype(np.float32))
+
+
+def _draw_dots(rgb: np.ndarray, points_xy: np.ndarray) -> None:
+    """Frontier dots at pixel ``points_xy`` (N, 2) on ``rgb`` (in place), the look of one
+    anti-aliased ``cv2.circle`` per point without a Python call per point: the centres go into one
+    coverage image at once, one filter spreads them by the dot's disc (coverage summed where dots
+    overlap, capped at 1), and only the covered pixels are blended towards the dot colour."""
+    hs, ws = rgb.shape[:2]
+    pad = _DOT_RADIUS_PX + 1  # a dot centred just outside the picture still shows its edge
+    pts = np.rint(points_xy).astype(np.int64) + pad
+    inside = (pts[:, 0] >= 0) & (pts[:, 0] < ws + 2 * pad) & (pts[:, 1] >= 0) & (pts[:, 1] < hs + 2 * pad)
+    if not inside.any():
+        return
+    centres = np.zeros((hs + 2 * pad, ws + 2 * pad), dtype=np.float32)
+    centres[pts[inside, 1], pts[inside, 0]] = 1.0
+    cover = cv2.filter2D(centres, -1, _dot_kernel(), borderType=cv2.BORDER_CONSTANT)[pad:-pad, pad:-pad]
+    covered = np.flatnonzero(cover > 1e-3)
+    alpha = np.minimum(cover.reshape(-1)[covered], 1.0)[:, None]
+    flat = rgb.reshape(-1, 3)
+    old = flat[covered].astype(np.float32)
+    flat[covered] = np.rint(old + alpha * (np.array(_DOT, dtype=np.float32) - old)).astype(np.uint8)
