@@ -198,7 +198,7 @@ def run_frontier_eval_command(
                 encoded.tofile(str(overlay_path))
             except OSError as exc:
                 raise ValueError(f"{overlay_path}: cannot write the overlay ({exc})") from None
-        scored.append({key: result[key] for key in (*COUNT_KEYS, "errors_m")})
+        scored.append({key: result[key] for key in (*COUNT_KEYS, "errors_m", "by_class")})
         rows.append(
             {
                 "name": image_path.name,

@@ -20,7 +20,9 @@ of rays with truth are classed ``no_point`` (no detection), ``too_early`` (the d
 than the truth by more than the tolerance) and ``too_late`` (further); a detection on a ray
 without truth is ``spurious``. ``near_points`` counts detections within :data:`NEAR_BAND_FRACTION`
 of R_max beyond the fan's near range (``range_min_m``, 0 if unknown): the bright band behind a cut
-near range.
+near range. ``by_class`` splits the rays with truth by the class id of their truth pixel (a grey
+mask's value there; a colour mask has no class ids and gives none): per class the counts of
+:data:`CLASS_KEYS` and its recall, so that, say, walls and objects are scored apart.
 
 Geometry: ``IMAGES_DIR/fan.json`` (``range_max_m``, ``hfov_deg``, optional ``range_min_m``) if it
 exists, else ``range_m`` / ``hfov_deg`` (both needed); an explicit value overrides the file's.
@@ -48,6 +50,7 @@ from core.perception.frontier import FrontierExtractor
 from core.types import FrontierPoints
 
 __all__ = [
+    "CLASS_KEYS",
     "COUNT_KEYS",
     "IMAGE_SUFFIXES",
     "NEAR_BAND_FRACTION",
@@ -68,6 +71,9 @@ NEAR_BAND_FRACTION = 0.05
 
 COUNT_KEYS = ("rays", "truth", "detections", "tp", "no_point", "too_early", "too_late", "spurious", "near_points")
 """The counts of :func:`evaluate_image`, summed over a set."""
+
+CLASS_KEYS = ("truth", "tp", "no_point", "too_early", "too_late")
+"""The counts of each class in ``by_class`` (rays whose truth pixel has that class id)."""
 
 
 def resolve_geometry(
@@ -183,16 +189,34 @@ def score_counts(tp: int, detections: int, truth: int) -> dict[str, float | None
     }
 
 
+def _class_counts(counts: dict[str, dict[str, int]]) -> dict[str, dict[str, Any]]:
+    """``by_class`` of summed counts: each class's :data:`CLASS_KEYS` and its ``recall``, by class id."""
+    return {
+        name: {**{key: c[key] for key in CLASS_KEYS}, "recall": c["tp"] / c["truth"] if c["truth"] else None}
+        for name, c in sorted(counts.items(), key=lambda item: int(item[0]))
+    }
+
+
 def summarise(results: list[dict[str, Any]], *, keys: tuple[str, ...] = COUNT_KEYS) -> dict[str, Any]:
     """The overall figures of several :func:`evaluate_image` results: the sums of ``keys``, their
-    scores (:func:`score_counts`) and ``median_error_m``, the median over every match."""
+    scores (:func:`score_counts`) and ``median_error_m``, the median over every match; and, when
+    every result has one, ``by_class`` summed over the results."""
     totals = {key: sum(int(r[key]) for r in results) for key in keys}
     errors = [e for r in results for e in r["errors_m"].tolist()]
-    return {
+    overall: dict[str, Any] = {
         **totals,
         **score_counts(totals["tp"], totals["detections"], totals["truth"]),
         "median_error_m": statistics.median(errors) if errors else None,
     }
+    if results and all("by_class" in r for r in results):
+        summed: dict[str, dict[str, int]] = {}
+        for r in results:
+            for name, c in r["by_class"].items():
+                into = summed.setdefault(name, dict.fromkeys(CLASS_KEYS, 0))
+                for key in CLASS_KEYS:
+                    into[key] += int(c[key])
+        overall["by_class"] = _class_counts(summed)
+    return overall
 
 
 def evaluate_image(
@@ -207,7 +231,7 @@ def evaluate_image(
     """Score one image against its mask (both H x W; the mask's non-zero pixels are labelled);
     ``truth`` is :func:`truth_extractor` of the extractor's config.
 
-    Returns the counts of :data:`COUNT_KEYS`, the scores, ``median_error_m`` and, not JSON,
+    Returns the counts of :data:`COUNT_KEYS`, the scores, ``median_error_m``, ``by_class`` and, not JSON,
     ``"errors_m"`` (the matches' |range errors| [m]), ``"rays_data"`` (per-ray arrays: detected,
     det_xy, truth, truth_xy, match) and ``"labelled"`` (the boolean mask)."""
     if image.shape != mask.shape[:2]:
@@ -233,10 +257,23 @@ def evaluate_image(
         "near_points": int((d_has & (np.where(d_has, d_range, np.inf) <= near_limit)).sum()),
     }
     errors = np.abs(diff[match])
+    by_class: dict[str, dict[str, int]] = {}
+    if mask.ndim == 2:  # the class id of each ray's truth pixel
+        truth_class = mask[t_xy[:, 1], t_xy[:, 0]]
+        for class_id in np.unique(truth_class[t_has]).tolist():
+            rays = t_has & (truth_class == class_id)
+            by_class[str(class_id)] = {
+                "truth": int(rays.sum()),
+                "tp": int((rays & match).sum()),
+                "no_point": int((rays & ~d_has).sum()),
+                "too_early": int((rays & both & ~match & (diff < 0)).sum()),
+                "too_late": int((rays & both & ~match & (diff > 0)).sum()),
+            }
     return {
         **counts,
         **score_counts(counts["tp"], counts["detections"], counts["truth"]),
         "median_error_m": float(np.median(errors)) if errors.size else None,
+        "by_class": _class_counts(by_class),
         "errors_m": errors,
         "rays_data": {"detected": d_has, "det_xy": d_xy, "truth": t_has, "truth_xy": t_xy, "match": match},
         "labelled": labelled,

@@ -74,6 +74,10 @@ def test_counts_and_scores_are_the_constructed_ones(labelled, tmp_path):
     overall = result["overall"]
     assert (overall["images"], overall["truth"], overall["tp"], overall["detections"]) == (2, 50, 20, 50)
     assert overall["f1"] == pytest.approx(0.4) and overall["median_error_m"] == pytest.approx(0.125)
+    # each image's rays with truth are of one class (1 in a, 7 in b): split by class, and summed apart
+    per_class = {"truth": 25, "tp": 10, "no_point": 5, "too_early": 5, "too_late": 5, "recall": 0.4}
+    assert [row["by_class"] for row in result["images"]] == [{"1": per_class}, {"7": per_class}]
+    assert overall["by_class"] == {"1": per_class, "7": per_class}
 
     overlay = cv2.imread(str(out / "a.png"), cv2.IMREAD_COLOR)
     assert overlay.shape == (H, W, 3)
