@@ -6,12 +6,14 @@ The pool scenario runs at 1x with its map preloaded to ``points`` points (synthe
 pool's walls and floor, put through the real map and its filters, and drawn as chunks). A real
 browser (Debian's chromium) is client 1; its websocket frames are counted to give the bytes per
 second the console sends one client. Phases: the console serving no tab (the loop's own ticks);
-one tab alone; more tabs join (``tabs`` in all); back at one tab while a raw client
+``tabs`` raw websocket clients in a child process, which take every frame and draw nothing (the
+console's cost of its clients without their rendering on this machine); one tab alone; more
+tabs join (``tabs`` in all); back at one tab while a raw client
 (:class:`console.wsclient.RawClient`) connects and drops in a loop (churn). For each phase: loop
-tick time min / median / p99 / max, ticks over the real-time
-budget, realtime factor, and (steady phases) the CPU seconds per second of the loop thread, the
-publisher, the rest of the console and the browsers, which the machine's other load does not
-change. With ``reference``, the tabs phase is measured again with the cloud at
+tick time min / median / p99 / max, ticks over the real-time budget, realtime factor, and
+(steady phases) the CPU seconds per second of the loop thread, the publisher, the rest of the
+console and the browsers, which the machine's other load does not change. With ``reference``,
+the tabs phase is measured again with the cloud at
 full detail everywhere (the view before its level of detail), in the same run. Then
 ``newcomers`` new tabs, one at a time, each timed from ``page.goto`` to the page showing the
 complete cloud (the Legend's cloud line, :func:`console.ui.legend.cloud_html`, at the scene's
@@ -176,6 +178,39 @@ class _Churn:
     def __exit__(self, *exc) -> None:
         self._stop.set()
         self._thread.join(timeout=30.0)
+
+
+class _RawClients:
+    """``count`` raw viser clients (:class:`console.wsclient.RawClient`: frames taken and dropped,
+    each counted as a client once it has sent its camera message) held open by a child process
+    for the duration of the block: clients whose decoding and drawing cost this process nothing,
+    as browsers on other machines."""
+
+    def __init__(self, url: str, count: int):
+        self._code = (
+            "import sys\n"
+            "from console.wsclient import RawClient\n"
+            f"clients = [RawClient({url!r}) for _ in range({int(count)})]\n"
+            "for c in clients:\n    c.hello()\n"
+            "sys.stdin.read()\n"  # until the parent closes the pipe
+        )
+        self._proc = None
+
+    def __enter__(self) -> _RawClients:
+        import subprocess
+        import sys
+
+        self._proc = subprocess.Popen([sys.executable, "-c", self._code], stdin=subprocess.PIPE)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        assert self._proc is not None
+        self._proc.stdin.close()
+        try:
+            self._proc.wait(timeout=30.0)
+        except Exception:
+            self._proc.kill()
+            self._proc.wait()
 
 
 def _left_behind(app: ConsoleApp) -> dict:
@@ -360,6 +395,16 @@ def bench_console(
         time.sleep(alone_s)  # the console serving no one: the loop's own ticks, as a reference
         phases["no_tab"] = (n0, time.perf_counter())
         cpu["no_tab"] = (c, _cpu_s())
+        # The same number of clients without their rendering: raw websocket clients in another
+        # process, which take every frame and draw nothing (browsers on other machines, as at sea)
+        with _RawClients(app.url, tabs):
+            wait_until(lambda: len(app.panels()) >= tabs, 120.0, f"{tabs} raw clients' panels")
+            time.sleep(3.0)  # their backlogs
+            r0, c = time.perf_counter(), _cpu_s()
+            time.sleep(tabs_s)
+            phases[f"{tabs}_raw_clients"] = (r0, time.perf_counter())
+            cpu[f"{tabs}_raw_clients"] = (c, _cpu_s())
+        _settle(app, 0)
         with open_chromium() as browser:
             page = browser.new_page(viewport={"width": 1280, "height": 900})
 
@@ -516,6 +561,9 @@ def bench_console(
         "budget_ms": result["budget_ms"],
         "no_tab_p99_ms": result["phases"].get("no_tab", {}).get("p99_ms"),
     }
+    raw = result["phases"].get(f"{tabs}_raw_clients")
+    if raw is not None:
+        row["raw_clients_p99_ms"] = raw["p99_ms"]
     full = result["phases"].get(f"{tabs}_tabs_full_detail")
     if full is not None and full.get("p99_ms") and tabs_phase.get("p99_ms"):
         row["full_detail_p99_ms"] = full["p99_ms"]
