@@ -87,10 +87,14 @@ the ray and gives no echo.
 
 from __future__ import annotations
 
+import ctypes
 import dataclasses
+import logging
 import math
+import threading
 import time
 from collections.abc import Collection, Mapping
+from typing import Any, NamedTuple
 
 import cv2
 import numpy as np
@@ -98,6 +102,7 @@ import pybullet
 
 from core.config import RAYCAST_BACKENDS, RaycastConfig
 from core.geometry import quat_to_matrix
+from core.native import load_c_function, load_once
 from core.perception.fan import FanRenderer
 from core.types import QUATERNION_NORM_TOLERANCE, SonarSpec, as_array
 from sim.raycast import MAX_RAYS_PER_BATCH, MeshSet, RayHits, cast_pybullet
@@ -111,6 +116,8 @@ __all__ = [
     "UNIT_GAIN_DB_PER_PCT",
     "SonarRaycaster",
     "display_grey",
+    "native_error",
+    "prepare_native",
 ]
 
 DISPLAY_TOP_DB = 5.0
@@ -131,6 +138,72 @@ LABEL_MIN_GREY = 40.0
 _TEXTURE_STREAM = 0x7E47  # the rough floor's random stream, beside the ping RNG's seed
 _EXACT_MARGIN = 1e-3  # grey levels: pixels this near a rounding boundary are mapped with log10 (SonarRaycaster._levels)
 _MAX_FOOTPRINT_SLOPE = 20.0  # cap of |n.t_e| / |n.d| (tan of the incidence, ~3 deg from grazing)
+
+# ------------------------------------------------------------------ the compiled acoustic model
+
+_log = logging.getLogger(__name__)
+_native_lock = threading.Lock()
+_native_state: dict[str, Any] = {}
+_ACC_BLOCK_BEAMS = 16  # acoustic.c's ACC_BLOCK: beams per block of its difference array
+_I = ctypes.c_longlong
+_D = ctypes.c_double
+_F = ctypes.c_float
+_P = ctypes.c_void_p
+
+
+class _Kernels(NamedTuple):
+    """The functions of ``acoustic.c``, one per step of a ping's model."""
+
+    select: Any
+    footprints: Any
+    accumulate: Any
+    levels: Any
+
+
+def native_error() -> str | None:
+    """Why the compiled acoustic model is not in use (None while it is, or before it was first needed)."""
+    return _native_state.get("error")
+
+
+def prepare_native() -> str | None:
+    """Build (or load from the cache) the compiled acoustic model now; returns :func:`native_error`.
+    Once per process; :class:`SonarRaycaster` calls it when it is made with ``native=True``."""
+    _native_kernels()
+    return native_error()
+
+
+def _native_kernels() -> _Kernels | None:
+    """The functions of ``sim/acoustic.c`` (built at first use, cached per user by
+    :mod:`core.native`), or None when they cannot be built: then the numpy path runs, a warning is
+    logged once, and :func:`native_error` says why."""
+    return load_once(
+        _native_state,
+        "kernels",
+        _load_native,
+        lock=_native_lock,
+        on_error=lambda why: _log.warning("sonar: the acoustic model runs its numpy path (slower): %s", why),
+    )
+
+
+def _load_native() -> _Kernels:
+    def load(symbol: str, restype: Any, argtypes: list[Any]) -> Any:
+        return load_c_function(
+            package="sim",
+            source="acoustic.c",
+            library="tiltscan_acoustic",
+            symbol=symbol,
+            restype=restype,
+            argtypes=argtypes,
+        )
+
+    footprint_args: list[Any] = [_I, _P, _P, _P, _P, _P, _P, _P, _P, _I, _P, _P, _P, _P, _I, _D]
+    footprint_args += [_D, _D, _D, _D, _D, _D, _D, _D, _I, _P, _P, _P, _P, _P]
+    return _Kernels(
+        select=load("ts_sonar_select", _I, [_I, _P, _P, _D, _D, _P, _I, _P]),
+        footprints=load("ts_sonar_footprints", None, footprint_args),
+        accumulate=load("ts_sonar_accumulate", _I, [_I, _P, _P, _P, _P, _I, _I, _P, _P]),
+        levels=load("ts_sonar_levels", _I, [_I, _I, _P, _F, _F, _P, _I, _F, _P, _P]),
+    )
 
 
 def display_grey(echo: np.ndarray, *, gain: float, out: np.ndarray | None = None) -> np.ndarray:
@@ -181,6 +254,11 @@ class SonarRaycaster:
     ``textured_body_ids`` are the bodies the rough-floor texture modulates (``floor_texture_db``);
     ``classes`` maps body ids to label class ids for :meth:`last_labels` (see the module docstring).
 
+    ``native`` (default) runs the acoustic model compiled (``sim/acoustic.c``, built at first use
+    by :mod:`core.native`): the same images bit for bit as its numpy path, which runs when no C
+    compiler is there (:func:`native_error` says why, and a warning is logged once) or with
+    ``native=False``. :attr:`native` says which runs.
+
     Counters: ``pings``, ``rays_per_ping``, ``last_hits``, ``last_ping_ms`` (wall time of the last
     :meth:`ping`) and ``last_timing_ms`` (its raycast / model / render split).
     """
@@ -200,8 +278,11 @@ class SonarRaycaster:
         meshes: MeshSet | None = None,
         textured_body_ids: Collection[int] = (),
         classes: Mapping[int, int] | None = None,
+        native: bool = True,
     ) -> None:
         _check_int("client_id", client_id, 0)
+        if not isinstance(native, bool):
+            raise ValueError(f"native: expected a bool, got {native!r}")
         if not pybullet.isConnected(physicsClientId=int(client_id)):
             raise ValueError(f"client_id: PyBullet client {client_id} is not connected")
         if not isinstance(spec, SonarSpec):
@@ -216,6 +297,8 @@ class SonarRaycaster:
         if meshes is not None and not isinstance(meshes, MeshSet):
             raise ValueError(f"meshes: expected sim.raycast.MeshSet, got {type(meshes).__name__}")
         self._meshes = meshes
+        # The compiled acoustic model (acoustic.c), built or loaded now rather than at the first ping.
+        self._kernels = _native_kernels() if native else None
         self._client = int(client_id)
         self._ray_threads = int(ray_threads)
         self._spec = spec
@@ -322,6 +405,8 @@ class SonarRaycaster:
         self._grey_buf = np.empty(shape, dtype=np.float32)
         self._echo_buf = np.empty(shape, dtype=np.float32)
         self._round_buf = np.empty(shape, dtype=np.float32)
+        self._acc_buf = np.empty((spec.n_bins + 1) * _ACC_BLOCK_BEAMS)  # the compiled model's work space
+        self._near_buf = np.empty(spec.n_bins * spec.n_beams, dtype=np.int64)
         span_db = DISPLAY_TOP_DB - DISPLAY_FLOOR_DB
         self._ln_scale = np.float32(2550.0 / span_db / math.log(10.0))  # grey levels per neper of echo
         self._ln_offset = np.float32(
@@ -371,6 +456,11 @@ class SonarRaycaster:
     def config(self) -> RaycastConfig:
         """A copy of the acoustic model in use (change it with :meth:`set_config`)."""
         return dataclasses.replace(self._config)
+
+    @property
+    def native(self) -> bool:
+        """True when the compiled acoustic model runs (False: its numpy path)."""
+        return self._kernels is not None
 
     @property
     def renderer(self) -> FanRenderer:
@@ -454,7 +544,10 @@ class SonarRaycaster:
         is mapped with ``cv2.log``, and the few pixels whose grey level lands within
         ``_EXACT_MARGIN`` of a rounding boundary (about 0.2 %) are mapped again by
         :func:`display_grey` itself: the mapping is monotone, so every other pixel rounds the
-        same either way."""
+        same either way. The compiled model maps the image after ``cv2.log`` in one pass
+        (``ts_sonar_levels``) and lists the pixels for the same exact pass."""
+        if self._kernels is not None:
+            return self._levels_native(echo, background)
         grey, rounded = self._grey_buf, self._round_buf
         np.maximum(echo, np.float32(1e-30), out=grey)
         cv2.log(grey, grey)
@@ -475,11 +568,47 @@ class SonarRaycaster:
             rounded.reshape(-1)[near] = np.rint(exact, out=exact)
         return rounded.astype(np.uint8)
 
+    def _levels_native(self, echo: np.ndarray, background: np.ndarray | None) -> np.ndarray:
+        """:meth:`_levels` by ``ts_sonar_levels`` after numpy's floor and ``cv2.log``."""
+        assert self._kernels is not None
+        n_bins, n_beams = self._spec.n_bins, self._spec.n_beams
+        grey = self._grey_buf
+        np.maximum(echo, np.float32(1e-30), out=grey)
+        cv2.log(grey, grey)
+        out = np.empty((n_bins, n_beams), dtype=np.uint8)
+        bg_ptr, bg_stride = None, 0
+        if background is not None:
+            if background.dtype != np.float32 or background.strides[1] != 4 or background.shape != out.shape:
+                background = np.ascontiguousarray(background, dtype=np.float32).reshape(out.shape)
+            bg_ptr, bg_stride = background.ctypes.data, background.strides[0] // 4
+        count = self._kernels.levels(
+            n_bins,
+            n_beams,
+            grey.ctypes.data,
+            float(self._ln_scale),
+            float(self._ln_offset),
+            bg_ptr,
+            bg_stride,
+            float(np.float32(0.5 - _EXACT_MARGIN)),
+            out.ctypes.data,
+            self._near_buf.ctypes.data,
+        )
+        if count:
+            near = self._near_buf[:count]
+            exact = display_grey(np.ascontiguousarray(echo).reshape(-1)[near], gain=self._config.gain)
+            if background is not None:
+                exact += background[near // n_beams, near % n_beams]
+            np.clip(exact, 0.0, 255.0, out=exact)
+            out.reshape(-1)[near] = np.rint(exact, out=exact)
+        return out
+
     def _footprints(self, pos, rot, dirs, body, frac, normal):
         """The kept first hits of a cast: ``(sel, body_idx, density, first, stop, beam)``, the
         selected rays, their table index (body id, or the last entry for bodies not listed), the
         echo density per bin of each, and the bin interval ``[first, stop)`` it is spread over in
         beam ``beam``; None when no ray hits."""
+        if self._kernels is not None:
+            return self._footprints_native(pos, rot, dirs, body, frac, normal)
         spec, cfg = self._spec, self._config
         n_bins = spec.n_bins
         res = spec.range_resolution_m
@@ -520,6 +649,78 @@ class SonarRaycaster:
         np.clip(stop, 0, n_bins, out=stop)
         return sel, (body_idx, density, first, stop, beam)
 
+    def _footprints_native(self, pos, rot, dirs, body, frac, normal):
+        """:meth:`_footprints` by ``ts_sonar_select`` and ``ts_sonar_footprints``; the selected
+        rays' elevation tangents in W are numpy's (the same matmul as the numpy path: BLAS may
+        fuse its products)."""
+        assert self._kernels is not None
+        spec, cfg = self._spec, self._config
+        body = np.ascontiguousarray(body, dtype=np.int64)
+        frac = np.ascontiguousarray(frac, dtype=np.float64)
+        normal = np.ascontiguousarray(normal, dtype=np.float64)
+        dirs = np.ascontiguousarray(dirs, dtype=np.float64)
+        pos = np.ascontiguousarray(pos, dtype=np.float64)
+        n_rays = body.shape[0]
+        if frac.shape != (n_rays,) or normal.shape != (n_rays, 3) or dirs.shape != (n_rays, 3):
+            raise ValueError("cast: body, fraction, normal and directions must describe the same rays")
+        if n_rays != self._weights.shape[0]:
+            raise ValueError(f"cast: expected {self._weights.shape[0]} rays (this config's), got {n_rays}")
+        sel = np.empty(n_rays, dtype=np.int64)
+        lut_last = self._keep_lut.size - 1
+        k = self._kernels.select(
+            n_rays,
+            body.ctypes.data,
+            frac.ctypes.data,
+            spec.range_max_m,
+            spec.range_min_m,
+            self._keep_lut.ctypes.data,
+            lut_last,
+            sel.ctypes.data,
+        )
+        sel = sel[:k]
+        if not k:
+            return sel, None
+        tangent = np.take(self._tangent_s, sel, axis=0) @ rot.T
+        texture = self._texture_field() if cfg.floor_texture_db > 0.0 else None
+        body_idx = np.empty(k, dtype=np.int64)
+        density = np.empty(k)
+        first = np.empty(k, dtype=np.int64)
+        stop = np.empty(k, dtype=np.int64)
+        beam = np.empty(k, dtype=np.int64)
+        self._kernels.footprints(
+            k,
+            sel.ctypes.data,
+            body.ctypes.data,
+            frac.ctypes.data,
+            normal.ctypes.data,
+            dirs.ctypes.data,
+            tangent.ctypes.data,
+            pos.ctypes.data,
+            self._refl_lut.ctypes.data,
+            lut_last,
+            self._weights.ctypes.data,
+            self._ray_beam.ctypes.data,
+            self._tex_lut.ctypes.data,
+            None if texture is None else texture.ctypes.data,
+            FLOOR_TEXTURE_CELLS,
+            0.5 * cfg.floor_texture_m,
+            cfg.incidence_exponent,
+            cfg.spreading_exponent,
+            cfg.absorption_db_per_m,
+            spec.range_max_m,
+            spec.range_min_m,
+            spec.range_resolution_m,
+            self._d_elev,
+            _MAX_FOOTPRINT_SLOPE,
+            spec.n_bins,
+            body_idx.ctypes.data,
+            density.ctypes.data,
+            first.ctypes.data,
+            stop.ctypes.data,
+            beam.ctypes.data,
+        )
+        return sel, (body_idx, density, first, stop, beam)
+
     def _echo(self, pos, rot, dirs, body, frac, normal) -> np.ndarray:
         """Echo intensity (n_bins, n_beams) float32 before the display mapping and noise."""
         spec, cfg = self._spec, self._config
@@ -528,7 +729,23 @@ class SonarRaycaster:
         self.last_hits = int(sel.size)
 
         cells = (n_bins + 1) * n_beams
-        if rays is not None:
+        if rays is not None and self._kernels is not None:
+            _body_idx, density, first, stop, beam = rays
+            echo = self._echo_buf
+            rc = self._kernels.accumulate(
+                density.size,
+                density.ctypes.data,
+                first.ctypes.data,
+                stop.ctypes.data,
+                beam.ctypes.data,
+                n_bins,
+                n_beams,
+                self._acc_buf.ctypes.data,
+                echo.ctypes.data,
+            )
+            if rc != 0:
+                raise RuntimeError("sonar: the compiled accumulation refused the footprints (beams out of order)")
+        elif rays is not None:
             _body_idx, density, first, stop, beam = rays
             flat = np.concatenate([first * n_beams + beam, stop * n_beams + beam])
             acc = np.bincount(flat, weights=np.concatenate([density, -density]), minlength=cells)
@@ -566,16 +783,7 @@ class SonarRaycaster:
         the periodic texture grid, drawn from the seed's own stream at the first use)."""
         cfg = self._config
         n = FLOOR_TEXTURE_CELLS
-        if self._texture is None:
-            rng = np.random.default_rng([self._seed, _TEXTURE_STREAM])
-            white = rng.standard_normal((n, n))
-            # sigma = floor_texture_m = 2 cells; blurred on a periodic copy so the field is seamless.
-            pad = 8
-            field = cv2.GaussianBlur(np.pad(white, pad, mode="wrap"), (0, 0), 2.0)[pad:-pad, pad:-pad].copy()
-            field -= field.mean()
-            field /= field.std()
-            self._texture = 10.0 ** (0.1 * cfg.floor_texture_db * field)
-        tex = self._texture
+        tex = self._texture_field()
         u = points_xy / (0.5 * cfg.floor_texture_m)
         i0 = np.floor(u).astype(np.int64)
         f = u - i0
@@ -588,6 +796,21 @@ class SonarRaycaster:
             + tex[i0[:, 0], i1[:, 1]] * (1 - fx) * fy
             + tex[i1[:, 0], i1[:, 1]] * fx * fy
         )
+
+    def _texture_field(self) -> np.ndarray:
+        """The rough floor's reflectivity factors on the periodic grid (FLOOR_TEXTURE_CELLS per side,
+        float64, C order), drawn from the seed's own stream at the first use after a reset."""
+        if self._texture is None:
+            n = FLOOR_TEXTURE_CELLS
+            rng = np.random.default_rng([self._seed, _TEXTURE_STREAM])
+            white = rng.standard_normal((n, n))
+            # sigma = floor_texture_m = 2 cells; blurred on a periodic copy so the field is seamless.
+            pad = 8
+            field = cv2.GaussianBlur(np.pad(white, pad, mode="wrap"), (0, 0), 2.0)[pad:-pad, pad:-pad].copy()
+            field -= field.mean()
+            field /= field.std()
+            self._texture = np.ascontiguousarray(10.0 ** (0.1 * self._config.floor_texture_db * field))
+        return self._texture
 
     # ------------------------------------------------------------------ labels
 

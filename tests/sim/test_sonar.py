@@ -12,7 +12,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from core.config import RaycastConfig
-from core.geometry import quat_from_axis_angle, tilt_quaternion
+from core.geometry import quat_from_axis_angle, quat_to_matrix, tilt_quaternion
 from core.perception.fan import FanRenderer
 from core.types import SonarSpec
 from sim.sonar import (
@@ -23,6 +23,8 @@ from sim.sonar import (
     UNIT_GAIN_DB_PER_PCT,
     SonarRaycaster,
     display_grey,
+    native_error,
+    prepare_native,
 )
 
 SPEC = SonarSpec(n_beams=128, n_bins=256, range_max_m=10.0)
@@ -292,13 +294,16 @@ def test_speckle_and_background_statistics(client, bank):
     gain=st.sampled_from([0.0, 1e-3, 0.37, 1.0, 3.0, 100.0]),
     zeros=st.floats(0.0, 0.9),
     background=st.booleans(),
+    native=st.booleans(),
 )
-def test_fast_display_mapping_is_the_reference_bit_for_bit(seed, gain, zeros, background):
+def test_fast_display_mapping_is_the_reference_bit_for_bit(seed, gain, zeros, background, native):
     # The ping maps echoes with cv2.log and takes display_grey (log10) only near rounding edges:
-    # the polar image must be rint(clip(display_grey(echo) + background)) exactly.
+    # the polar image must be rint(clip(display_grey(echo) + background)) exactly, by the numpy
+    # path and by the compiled one.
     cid = pybullet.connect(pybullet.DIRECT)
     try:
-        sonar = make(cid, config=dataclasses.replace(RaycastConfig(), gain=gain))
+        sonar = make(cid, config=dataclasses.replace(RaycastConfig(), gain=gain), native=native)
+        assert sonar.native is native or native_error() is not None
         rng = np.random.default_rng(seed)
         shape = (SPEC.n_bins, SPEC.n_beams)
         echo = (10.0 ** rng.uniform(-12.0, 2.0, shape)).astype(np.float32)
@@ -334,12 +339,13 @@ GOLDEN_DEFAULT = {
 }
 
 
+@pytest.mark.parametrize("native", [True, False])
 @pytest.mark.parametrize("bank", sorted(GOLDEN_DEFAULT))
-def test_default_images_are_bit_for_bit_those_before_the_hard_cases(client, bank):
+def test_default_images_are_bit_for_bit_those_before_the_hard_cases(client, bank, native):
     import hashlib
 
     _golden_world(client)
-    sonar = make(client, config=dataclasses.replace(RaycastConfig(), noise_bank=bank), seed=3)
+    sonar = make(client, config=dataclasses.replace(RaycastConfig(), noise_bank=bank), seed=3, native=native)
     digests = []
     for q in (IDENTITY, tilt_quaternion(math.radians(-15.0))):
         polar, fan = sonar.ping((0.0, 0.0, -5.0), q)
@@ -543,3 +549,235 @@ def test_label_errors_name_the_argument(client):
         make(client, textured_body_ids=(-1,))
     with pytest.raises(ValueError, match="classes"):
         make(client, classes=[1, 2])
+
+
+# ---------------------------------------------------------------------------- the compiled model
+
+
+def _require_compiled() -> None:
+    from core import native
+
+    if native.find_compiler() is None:
+        pytest.skip("no C compiler here: the compiled acoustic model cannot be built")
+    assert prepare_native() is None, native_error()
+
+
+def _bits(a: np.ndarray) -> np.ndarray:
+    """The raw bits of a float array (so that -0.0 != 0.0 and NaNs compare by payload)."""
+    return np.ascontiguousarray(a).view(np.uint32 if a.dtype == np.float32 else np.uint64)
+
+
+_CONFIGS = st.fixed_dictionaries(
+    {
+        "elevation_rays": st.sampled_from([1, 3, 8, 32]),
+        "incidence_exponent": st.sampled_from([0.0, 0.5, 1.0, 1.3, 2.0, 3.0]),
+        "spreading_exponent": st.sampled_from([0.0, 0.7, 1.0, 2.0]),
+        "absorption_db_per_m": st.sampled_from([0.0, 0.1, 1.7]),
+        "vertical_beam_sigma": st.sampled_from([0.2, 0.5, 3.0]),
+        "gain": st.sampled_from([0.0, 0.01, 1.0, 7.0]),
+        "speckle": st.booleans(),
+        "background_level": st.sampled_from([0.0, 14.0]),
+        "background_std": st.sampled_from([0.0, 7.0]),
+        "noise_bank": st.sampled_from([0, 2]),
+        "azimuth_blur": st.booleans(),
+        "range_blur_bins": st.sampled_from([0.0, 0.7, 2.5]),
+        "multipath_gain": st.sampled_from([0.0, 0.4]),
+        "near_band_echo": st.sampled_from([0.0, 0.02]),
+        "tvg_db_per_decade": st.sampled_from([0.0, -12.0, 20.0]),
+        "unit_gain_pct": st.sampled_from([50.0, 13.0, 90.0]),
+        "floor_texture_db": st.sampled_from([0.0, 5.0]),
+        "floor_texture_m": st.sampled_from([0.05, 0.4]),
+    }
+)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    fields=_CONFIGS,
+    seed=st.integers(0, 2**32 - 1),
+    range_min_m=st.sampled_from([0.0, 0.7]),
+    unknown=st.booleans(),
+)
+def test_compiled_model_gives_the_numpy_images_bit_for_bit_on_any_hits(fields, seed, range_min_m, unknown):
+    """Random first hits (no hit, hits beyond the range or inside the near range, an ignored body,
+    bodies past the reflectivity table, grazing and head-on normals, the textured floor) through
+    the compiled and the numpy model of raycasters alike: the same echo bits, images and labels."""
+    _require_compiled()
+    spec = SonarSpec(n_beams=48, n_bins=96, range_max_m=10.0, range_min_m=range_min_m)
+    config = dataclasses.replace(RaycastConfig(), **fields)
+    rng = np.random.default_rng(seed)
+    cid = pybullet.connect(pybullet.DIRECT)
+    try:
+        kw = {
+            "spec": spec,
+            "config": config,
+            "seed": seed % 1000,
+            "reflectivity": {1: 0.7, 2: 0.35, 4: 0.0},
+            "ignore_body_ids": (3,),
+            "textured_body_ids": (2,),
+            "classes": {1: 1, 2: 3, 5: 2} if not unknown else {1: 4},
+        }
+        compiled, reference = make(cid, native=True, **kw), make(cid, native=False, **kw)
+        assert compiled.native and not reference.native
+        n = compiled.rays_per_ping
+        pos = np.array([rng.uniform(-5, 5), rng.uniform(-5, 5), rng.uniform(-9.0, 0.5)])
+        q = rng.normal(size=4)
+        rot = quat_to_matrix(q / np.linalg.norm(q))
+        dirs = compiled.ray_directions_s @ rot.T
+        body = rng.choice(np.array([-1, 0, 1, 2, 3, 4, 5, 9, 60]), size=n)
+        frac = rng.uniform(0.0, 1.0, n)
+        frac[rng.random(n) < 0.1] = 1.0
+        near = rng.random(n) < 0.05  # within or just past the near range (range_min_m / range_max_m = 0.07)
+        frac[near] = rng.uniform(0.0, 0.08, int(near.sum()))
+        normal = rng.normal(size=(n, 3))
+        normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+        head_on = rng.random(n) < 0.1
+        normal[head_on] = -dirs[head_on]
+        grazing = rng.random(n) < 0.1  # the normal perpendicular to the ray: the footprint's slope cap
+        side = np.cross(dirs[grazing], rng.normal(size=(int(grazing.sum()), 3)))
+        normal[grazing] = side / np.linalg.norm(side, axis=1, keepdims=True)
+        normal[body < 0] = 0.0
+        frac[body < 0] = 1.0
+        cast = (pos, rot, dirs, body, frac, normal)
+        for sonar in (compiled, reference):
+            sonar.reset(seed % 1000)
+        echoes = [sonar._echo(*cast) for sonar in (compiled, reference)]
+        assert compiled.last_hits == reference.last_hits
+        assert echoes[0].dtype == echoes[1].dtype == np.float32
+        assert np.array_equal(_bits(echoes[0]), _bits(echoes[1]))
+        bgs = [sonar._background() for sonar in (compiled, reference)]
+        levels = [sonar._levels(e, b) for sonar, e, b in zip((compiled, reference), echoes, bgs, strict=True)]
+        assert np.array_equal(levels[0], levels[1])
+        assert np.array_equal(compiled.labels_of(cast), reference.labels_of(cast))
+        a, b = compiled._footprints(*cast), reference._footprints(*cast)
+        assert np.array_equal(a[0], b[0])
+        if b[1] is not None:
+            for x, y in zip(a[1], b[1], strict=True):
+                assert x.dtype == y.dtype
+                assert np.array_equal(_bits(x), _bits(y)) if x.dtype.kind == "f" else np.array_equal(x, y)
+        else:
+            assert a[1] is None
+    finally:
+        pybullet.disconnect(cid)
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    fields=_CONFIGS,
+    seed=st.integers(0, 2**16),
+    x=st.floats(-4.0, 2.0),
+    y=st.floats(-2.0, 2.0),
+    depth_m=st.floats(2.0, 7.5),
+    yaw_deg=st.floats(-180.0, 180.0),
+    tilt_deg=st.floats(-50.0, 10.0),
+)
+def test_compiled_model_gives_the_numpy_pings_bit_for_bit(fields, seed, x, y, depth_m, yaw_deg, tilt_deg):
+    """Whole pings from random poses in a world of walls, a pillar and a textured floor, with
+    random acoustic models: the compiled and the numpy model give the same polar and fan images
+    and labels, ping after ping."""
+    _require_compiled()
+    from core.geometry import quat_from_euler, quat_multiply
+
+    cid = pybullet.connect(pybullet.DIRECT)
+    try:
+        _golden_world(cid)
+        floor = add_box(cid, [30.0, 30.0, 0.1], [0.0, 0.0, -8.3])
+        wall = add_box(cid, [0.1, 30.0, 30.0], [-6.0, 0.0, -5.0], yaw_rad=0.3)
+        config = dataclasses.replace(RaycastConfig(), **fields)
+        kw = {"config": config, "seed": seed, "textured_body_ids": (floor,), "classes": {wall: 1, 1: 2}}
+        compiled, reference = make(cid, native=True, **kw), make(cid, native=False, **kw)
+        q = quat_multiply(quat_from_euler(0.0, 0.0, math.radians(yaw_deg)), tilt_quaternion(math.radians(tilt_deg)))
+        for step in range(2):
+            at = (x + 0.3 * step, y, -depth_m)
+            (pa, fa), (pb, fb) = compiled.ping(at, q), reference.ping(at, q)
+            assert np.array_equal(pa, pb) and np.array_equal(fa, fb)
+            assert np.array_equal(compiled.last_labels(), reference.last_labels())
+    finally:
+        pybullet.disconnect(cid)
+
+
+def test_compiled_model_on_the_pool_with_embree_rays():
+    """Real pings of the pool scenario's world cast by Embree, the default model and its hard cases:
+    the compiled model's images are the numpy path's."""
+    _require_compiled()
+    from core.geometry import quat_from_euler, quat_multiply
+    from sim.scenario import load_scenario
+    from sim.world import World
+
+    scenario = load_scenario("pool")
+    config = scenario.config()
+    world = World(scenario, config)
+    try:
+        hard = dataclasses.replace(
+            config.raycast, near_band_echo=0.01, tvg_db_per_decade=15.0, unit_gain_pct=70.0, floor_texture_db=4.0
+        )
+        for raycast in (config.raycast, hard):
+            kw = {
+                "spec": config.sonar.spec(),
+                "config": raycast,
+                "reflectivity": world.reflectivity,
+                "default_reflectivity": raycast.reflectivity,
+                "fan_height_px": config.sonar.fan_height_px,
+                "seed": 5,
+                "meshes": world.meshes,
+                "textured_body_ids": (world.floor_id,),
+                "classes": world.classes,
+            }
+            compiled = SonarRaycaster(world.client, native=True, **kw)
+            reference = SonarRaycaster(world.client, native=False, **kw)
+            for i, (px, yaw_deg) in enumerate([(-8.0, 0.0), (-3.0, 20.0), (4.0, -160.0), (7.0, 90.0)]):
+                q = quat_multiply(quat_from_euler(0.0, 0.0, math.radians(yaw_deg)), tilt_quaternion(-0.2 * i))
+                (pa, fa), (pb, fb) = compiled.ping((px, -2.0, -3.0 - i), q), reference.ping((px, -2.0, -3.0 - i), q)
+                assert compiled.last_hits > 1000
+                assert np.array_equal(pa, pb) and np.array_equal(fa, fb)
+                assert np.array_equal(compiled.last_labels(), reference.last_labels())
+    finally:
+        world.close()
+
+
+def test_without_a_compiler_the_numpy_model_runs_and_says_so(client, tmp_path, monkeypatch, caplog):
+    """CC naming a missing compiler: the numpy path runs (the same images), native_error() says
+    why, and a warning is logged once; native=False asks for nothing."""
+    from sim import sonar as sonar_module
+
+    monkeypatch.setenv("CC", str(tmp_path / "no-such-compiler"))
+    monkeypatch.setattr(sonar_module, "_native_state", {})
+    add_wall_ahead(client, 5.0)
+    assert make(client, native=False).native is False
+    assert native_error() is None and sonar_module._native_state == {}
+    with caplog.at_level("WARNING", logger="sim.sonar"):
+        fallback = make(client, config=RaycastConfig(), seed=2)
+        make(client, config=RaycastConfig(), seed=2)
+    assert fallback.native is False
+    assert "no C compiler" in (native_error() or "")
+    warnings = [r for r in caplog.records if "numpy path" in r.getMessage()]
+    assert len(warnings) == 1 and "no C compiler" in warnings[0].getMessage()
+    got = fallback.ping(SONAR_AT, IDENTITY)
+    monkeypatch.setattr(sonar_module, "_native_state", {})
+    monkeypatch.delenv("CC")
+    if prepare_native() is None:
+        expected = make(client, config=RaycastConfig(), seed=2).ping(SONAR_AT, IDENTITY)
+        assert np.array_equal(got[0], expected[0]) and np.array_equal(got[1], expected[1])
+
+
+def test_native_must_be_a_bool(client):
+    with pytest.raises(ValueError, match="native"):
+        make(client, native="yes")
+
+
+def test_compiled_accumulation_refuses_rays_out_of_beam_order(client):
+    """The compiled difference array is built beam block by beam block: footprints not in beam
+    order (never made by the raycaster) are refused, not summed wrongly."""
+    _require_compiled()
+    from sim import sonar as sonar_module
+
+    kernels = sonar_module._native_kernels()
+    assert kernels is not None
+    density = np.array([1.0, 2.0])
+    first, stop = np.array([3, 4], dtype=np.int64), np.array([5, 6], dtype=np.int64)
+    acc, echo = np.zeros(17 * 16), np.zeros((16, 40), dtype=np.float32)
+    args = (density.ctypes.data, first.ctypes.data, stop.ctypes.data)
+    for beam, rc in (([30, 2], -1), ([2, 30], 0), ([2, 40], -1)):
+        beam = np.array(beam, dtype=np.int64)
+        assert kernels.accumulate(2, *args, beam.ctypes.data, 16, 40, acc.ctypes.data, echo.ctypes.data) == rc
+    assert echo[3:5, 2].tolist() == [1.0, 1.0] and echo[5, 2] == 0.0 and echo[4:6, 30].tolist() == [2.0, 2.0]
