@@ -27,17 +27,32 @@ against as it is now.
 
 from __future__ import annotations
 
+import ctypes
 import itertools
+import logging
 import math
+import threading
 from collections.abc import Mapping
 from operator import itemgetter
 from types import MappingProxyType
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 import pybullet
 
-__all__ = ["MAX_RAYS_PER_BATCH", "BodyMesh", "EmbreeScene", "MeshSet", "RayHits", "cast_pybullet", "mesh_in_world"]
+from core.native import load_c_function, load_once
+
+__all__ = [
+    "MAX_RAYS_PER_BATCH",
+    "BodyMesh",
+    "EmbreeScene",
+    "MeshSet",
+    "RayHits",
+    "cast_pybullet",
+    "mesh_in_world",
+    "native_error",
+    "prepare_native",
+]
 
 MAX_RAYS_PER_BATCH = 16383
 """rayTestBatch's limit per call: exactly 16384 rays given as numpy silently return nothing."""
@@ -98,14 +113,75 @@ def mesh_in_world(client_id: int, body_id: int, vertices, triangles) -> BodyMesh
     return BodyMesh(local @ rot.T + np.asarray(position, dtype=np.float64), np.asarray(triangles).reshape(-1, 3))
 
 
+# ------------------------------------------------------------------ the compiled rays and hits (raycast.c)
+
+_log = logging.getLogger(__name__)
+_native_lock = threading.Lock()
+_native_state: dict[str, Any] = {}
+_I = ctypes.c_longlong
+_D = ctypes.c_double
+_P = ctypes.c_void_p
+
+
+class _Kernels(NamedTuple):
+    rays: Any
+    hits: Any
+
+
+def native_error() -> str | None:
+    """Why the compiled rays and hits of :class:`EmbreeScene` are not in use (None while they
+    are, or before they were first needed)."""
+    return _native_state.get("error")
+
+
+def prepare_native() -> str | None:
+    """Build (or load from the cache) the compiled rays and hits now; returns :func:`native_error`."""
+    _native_kernels()
+    return native_error()
+
+
+def _native_kernels() -> _Kernels | None:
+    return load_once(
+        _native_state,
+        "kernels",
+        _load_native,
+        lock=_native_lock,
+        on_error=lambda why: _log.warning("raycast: the Embree scene's hits run their numpy path (slower): %s", why),
+    )
+
+
+def _load_native() -> _Kernels:
+    def load(symbol: str, restype: Any, argtypes: list[Any]) -> Any:
+        return load_c_function(
+            package="sim",
+            source="raycast.c",
+            library="tiltscan_raycast",
+            symbol=symbol,
+            restype=restype,
+            argtypes=argtypes,
+        )
+
+    return _Kernels(
+        rays=load("ts_embree_rays", None, [_I, _P, _P, _P]),
+        hits=load("ts_embree_hits", _I, [_I, _P, _P, _P, _D, _I, _P, _P, _P, _P, _P, _P, _P]),
+    )
+
+
 class EmbreeScene:
     """One Embree scene (open3d ``RaycastingScene``) of a set of bodies' triangles in W.
 
     ``bodies`` maps PyBullet body id -> :class:`BodyMesh`. The scene is built here, at once.
+    ``native`` (default) fills the rays and reads open3d's answer compiled (``sim/raycast.c``,
+    built at first use by :mod:`core.native`): the same :class:`RayHits` bit for bit as the numpy
+    path, which runs without a C compiler (:func:`native_error` says why) or with ``native=False``.
     """
 
-    def __init__(self, bodies: Mapping[int, BodyMesh]) -> None:
+    def __init__(self, bodies: Mapping[int, BodyMesh], *, native: bool = True) -> None:
+        if not isinstance(native, bool):
+            raise ValueError(f"native: expected a bool, got {native!r}")
         import open3d as o3d  # ~0.5 s to import: only when an Embree scene is wanted
+
+        self._kernels = _native_kernels() if native else None
 
         self._o3c = o3d.core
         self._scene = o3d.t.geometry.RaycastingScene()
@@ -141,33 +217,93 @@ class EmbreeScene:
         """The body ids in the scene, in geometry id order."""
         return tuple(int(b) for b in self._body_of_geometry[:-1])
 
+    @property
+    def native(self) -> bool:
+        """True when the compiled rays and hits run (False: the numpy path)."""
+        return self._kernels is not None
+
     def cast(self, origin_m, directions: np.ndarray, range_m: float, *, threads: int = 1) -> RayHits:
         """First hits of the rays from ``origin_m`` ((3,), W [m]) along the unit ``directions``
-        ((n, 3), W) within ``range_m`` [m]; ``threads`` for Embree (0: all cores)."""
+        ((n, 3), W) within ``range_m`` [m]; ``threads`` for Embree (0: all cores). Embree's float32
+        distance is compared with the range in float32."""
+        range_m = float(range_m)
         if not math.isfinite(range_m) or range_m <= 0.0:
             raise ValueError(f"range_m: must be finite and > 0, got {range_m}")
+        directions = np.asarray(directions)
+        if directions.ndim != 2 or directions.shape[1] != 3 or np.shape(origin_m) != (3,):
+            raise ValueError(
+                f"directions: expected (n, 3) and origin_m (3,), got {directions.shape}, {np.shape(origin_m)}"
+            )
         n_rays = int(directions.shape[0])
         if self._rays.shape[0] != n_rays:
             self._rays = np.empty((n_rays, 6), dtype=np.float32)
         rays = self._rays
-        rays[:, :3] = origin_m
-        rays[:, 3:] = directions
+        if self._kernels is not None:
+            directions = np.ascontiguousarray(directions, dtype=np.float64)
+            origin = np.ascontiguousarray(origin_m, dtype=np.float64)
+            self._kernels.rays(n_rays, origin.ctypes.data, directions.ctypes.data, rays.ctypes.data)
+        else:
+            rays[:, :3] = origin_m
+            rays[:, 3:] = directions
         answer = self._scene.cast_rays(self._o3c.Tensor.from_numpy(rays), nthreads=int(threads))
-        t_hit = answer["t_hit"].numpy()
+        hits = self._hits_native if self._kernels is not None else self._hits
+        return hits(
+            answer["t_hit"].numpy(),
+            answer["geometry_ids"].numpy(),
+            answer["primitive_ids"].numpy(),
+            directions,
+            range_m,
+        )
+
+    def _hits(self, t_hit, geometry_ids, primitive_ids, directions: np.ndarray, range_m: float) -> RayHits:
+        """The numpy path from open3d's answer (float32 ``t_hit``, uint32 geometry and primitive
+        ids) to the :class:`RayHits` of rays along ``directions``."""
         miss = ~(t_hit <= range_m)  # inf (no hit) and hits beyond the range
-        geometry = answer["geometry_ids"].numpy().astype(np.int64)
+        geometry = geometry_ids.astype(np.int64)
         geometry[miss] = -1
         triangle = self._first_triangle[geometry]
-        triangle += answer["primitive_ids"].numpy()
+        triangle += primitive_ids
         triangle[miss] = -1
         normal = np.take(self._normals, triangle, axis=0)
         # Bullet's convention: the normal faces the ray's origin (n . d < 0), whatever the winding.
         flip = np.einsum("ij,ij->i", normal, directions) > 0.0
         np.negative(normal, out=normal, where=flip[:, None])
         fraction = t_hit.astype(np.float64)
-        fraction /= float(range_m)
+        fraction /= range_m
         fraction[miss] = 1.0
         return RayHits(self._body_of_geometry[geometry], fraction, normal)
+
+    def _hits_native(self, t_hit, geometry_ids, primitive_ids, directions: np.ndarray, range_m: float) -> RayHits:
+        """:meth:`_hits` by ``ts_embree_hits``."""
+        assert self._kernels is not None
+        t_hit = np.ascontiguousarray(t_hit, dtype=np.float32)
+        geometry = np.ascontiguousarray(geometry_ids, dtype=np.uint32)
+        primitive = np.ascontiguousarray(primitive_ids, dtype=np.uint32)
+        directions = np.ascontiguousarray(directions, dtype=np.float64)
+        n_rays = int(t_hit.shape[0])
+        if geometry.shape != (n_rays,) or primitive.shape != (n_rays,) or directions.shape != (n_rays, 3):
+            raise ValueError("the answer's t_hit, geometry_ids, primitive_ids and the directions must be of one length")
+        body = np.empty(n_rays, dtype=np.int64)
+        fraction = np.empty(n_rays)
+        normal = np.empty((n_rays, 3))
+        rc = self._kernels.hits(
+            n_rays,
+            t_hit.ctypes.data,
+            geometry.ctypes.data,
+            primitive.ctypes.data,
+            range_m,
+            self._body_of_geometry.size - 1,
+            self._first_triangle.ctypes.data,
+            self._normals.ctypes.data,
+            self._body_of_geometry.ctypes.data,
+            directions.ctypes.data,
+            body.ctypes.data,
+            fraction.ctypes.data,
+            normal.ctypes.data,
+        )
+        if rc != 0:
+            raise RuntimeError("open3d's cast_rays named a geometry or triangle that is not in the scene")
+        return RayHits(body, fraction, normal)
 
 
 class MeshSet:

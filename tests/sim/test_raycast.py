@@ -11,6 +11,8 @@ import struct
 import numpy as np
 import pybullet
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from core.config import RaycastConfig
 from core.geometry import quat_from_euler, quat_to_matrix, sonar_pose
@@ -564,3 +566,105 @@ def test_a_simulator_configured_for_embree_pings_as_the_pybullet_one():
     assert len(frames["pybullet"]) == len(frames["embree"]) >= 9
     for a, b in zip(frames["pybullet"], frames["embree"], strict=True):
         assert np.mean(np.abs(a.astype(np.int16) - b.astype(np.int16)) <= 1) >= 0.9999
+
+
+# ---------------------------------------------------------------------------- the compiled rays and hits
+
+
+def _require_compiled_hits() -> None:
+    from core import native
+    from sim.raycast import native_error, prepare_native
+
+    if native.find_compiler() is None:
+        pytest.skip("no C compiler here: the compiled rays and hits cannot be built")
+    assert prepare_native() is None, native_error()
+
+
+def _assert_identical(a, b) -> None:
+    for x, y in zip(a, b, strict=True):
+        assert x.dtype == y.dtype and x.shape == y.shape
+        assert np.array_equal(x.view(np.uint64), y.view(np.uint64)) if x.dtype.kind == "f" else np.array_equal(x, y)
+
+
+@pytest.mark.parametrize("name", ["pool", "piers", "random"])
+def test_compiled_hits_are_the_numpy_paths_bit_for_bit(name):
+    """The same RayHits, to the bit (sign of zero included), from the compiled rays and hits as from
+    the numpy path: every ping of the scenario's poses, from inside the bodies too, at ranges that
+    cut bodies off (7.3 m is no float32: open3d's t_hit is compared with it as numpy does), and
+    rays of random directions."""
+    _require_compiled_hits()
+    from sim.raycast import EmbreeScene
+
+    scenario = load_scenario(name, seed=3) if name == "random" else load_scenario(name)
+    config = scenario.config()
+    world = World(scenario, config)
+    try:
+        bodies = world.meshes.bodies
+        compiled, reference = EmbreeScene(bodies), EmbreeScene(bodies, native=False)
+        assert compiled.native and not reference.native
+        spec = config.sonar.spec()
+        sonar = raycaster(world, config.raycast, "embree", spec=spec)
+        rng = np.random.default_rng(11)
+        poses = list(scenario_poses(scenario, world, random_positions=2))
+        inside = next(iter(bodies.values())).vertices_m.mean(axis=0)
+        for position, quat in [*poses, (inside, (1.0, 0.0, 0.0, 0.0))]:
+            dirs = sonar.ray_directions_s @ quat_to_matrix(np.asarray(quat, dtype=float)).T
+            random = rng.normal(size=(2000, 3))
+            random /= np.linalg.norm(random, axis=1, keepdims=True)
+            for directions in (dirs, random):
+                for range_m in (spec.range_max_m, 7.3, 2.0):
+                    origin = np.asarray(position, dtype=float)
+                    a = compiled.cast(origin, directions, range_m)
+                    b = reference.cast(origin, directions, range_m)
+                    _assert_identical(a, b)
+        assert np.any(a.body >= 0) and np.any(a.body < 0)
+    finally:
+        world.close()
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), range_m=st.sampled_from([10.0, 7.3, 0.1 + 0.2, 1e-3]))
+def test_compiled_reading_of_open3ds_answer_is_the_numpy_paths(seed, range_m):
+    """Synthetic answers of cast_rays against random triangles: misses (inf, NaN, open3d's invalid
+    ids), hits beyond the range and within a float32 step of it, and rays that graze their
+    triangle, whose normal's turn depends on the order of einsum's sum: the compiled reading gives
+    the numpy path's RayHits to the bit."""
+    _require_compiled_hits()
+    from sim.raycast import EmbreeScene
+
+    rng = np.random.default_rng(seed)
+    bodies = {}
+    for body in rng.choice(40, size=3, replace=False):
+        vertices = rng.normal(size=(9, 3)) * 3.0
+        bodies[int(body)] = BodyMesh(vertices, rng.integers(0, 9, size=(int(rng.integers(1, 12)), 3)))
+    compiled, reference = EmbreeScene(bodies), EmbreeScene(bodies, native=False)
+    n = 3000
+    counts = np.array([m.triangles.shape[0] for m in bodies.values()])
+    geometry = rng.integers(0, len(bodies), n).astype(np.uint32)
+    primitive = (rng.random(n) * counts[geometry]).astype(np.uint32)
+    r32 = np.float32(range_m)
+    t_hit = rng.uniform(0.0, 2.0 * range_m, n).astype(np.float32)
+    t_hit[rng.random(n) < 0.1] = r32
+    t_hit[rng.random(n) < 0.1] = np.nextafter(r32, np.float32(np.inf))
+    t_hit[rng.random(n) < 0.1] = np.nextafter(r32, np.float32(0.0))
+    missed = rng.random(n) < 0.15
+    t_hit[missed] = np.where(rng.random(int(missed.sum())) < 0.8, np.inf, np.nan).astype(np.float32)
+    geometry[missed] = np.uint32(0xFFFFFFFF)  # open3d's INVALID_ID
+    primitive[missed] = np.uint32(0xFFFFFFFF)
+    directions = rng.normal(size=(n, 3))
+    first = np.cumsum([0, *counts[:-1]])
+    grazing = (rng.random(n) < 0.5) & ~missed  # in the triangle's plane: n . d is a rounding error of either sign
+    normals = reference._normals[first[geometry[grazing]] + primitive[grazing]]
+    directions[grazing] -= np.sum(directions[grazing] * normals, axis=1, keepdims=True) * normals
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    a = compiled._hits_native(t_hit, geometry, primitive, directions, range_m)
+    b = reference._hits(t_hit, geometry, primitive, directions, range_m)
+    _assert_identical(a, b)
+    assert np.any(a.body >= 0) and np.any(a.body == -1)
+
+
+def test_compiled_hits_refuse_a_bad_native_flag():
+    from sim.raycast import EmbreeScene
+
+    with pytest.raises(ValueError, match="native"):
+        EmbreeScene({}, native=1)
