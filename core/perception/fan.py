@@ -24,20 +24,66 @@ geometry draws that image (a resized, cut fan), and the frontier extractor reads
 
 from __future__ import annotations
 
+import ctypes
 import dataclasses
+import logging
 import math
+import threading
+from typing import Any
 
 import cv2
 import numpy as np
 import numpy.typing as npt
 
+from core.native import load_c_function, load_once
 from core.types import SonarSpec
 
-__all__ = ["FanGeometry", "FanRenderer"]
+__all__ = ["FanGeometry", "FanRenderer", "native_error", "prepare_native"]
 
 # Source coordinate for fan pixels outside the polar image: far enough outside that bilinear
 # interpolation against the constant-0 border gives exactly 0.
 _OUTSIDE = -16.0
+
+# The compiled render of uint8 polar images (fan.c), built at first use by core.native.
+_log = logging.getLogger(__name__)
+_native_lock = threading.Lock()
+_native_state: dict[str, Any] = {}
+_I = ctypes.c_longlong
+_P = ctypes.c_void_p
+_TAB_BITS = 5  # cv2's INTER_BITS: map2 holds fy * 32 + fx
+
+
+def native_error() -> str | None:
+    """Why the compiled fan render is not in use (None while it is, or before it was first needed)."""
+    return _native_state.get("error")
+
+
+def prepare_native() -> str | None:
+    """Build (or load from the cache) the compiled fan render now; returns :func:`native_error`."""
+    _native_kernel()
+    return native_error()
+
+
+def _native_kernel() -> Any:
+    """``ts_fan_render`` of ``fan.c``, or None when it cannot be built (a warning is logged once)."""
+    return load_once(
+        _native_state,
+        "kernel",
+        _load_native,
+        lock=_native_lock,
+        on_error=lambda why: _log.warning("fan: uint8 images are drawn by cv2.remap (slower): %s", why),
+    )
+
+
+def _load_native() -> Any:
+    return load_c_function(
+        package="core.perception",
+        source="fan.c",
+        library="tiltscan_fan",
+        symbol="ts_fan_render",
+        restype=None,
+        argtypes=[_P, _I, _I, _I, _I, _I, _P, _P, _P, _P, _P],
+    )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -221,10 +267,23 @@ class FanRenderer:
     aperture): pixels outside the geometry's fan or outside the spec's bearing and range span are 0.
     This draws resized fans with a cut near range and the apex below the image.
 
-    The ``cv2.remap`` maps are built once, in the constructor; :meth:`render` only remaps.
+    The ``cv2.remap`` maps are built once, in the constructor; :meth:`render` only remaps. With
+    ``native`` (default) a uint8 polar image is drawn by the compiled render (``fan.c``, built at
+    first use by :mod:`core.native`) from tables of the same maps: the image ``cv2.remap`` draws,
+    bit for bit, in about a third of its time; float32 images, and every image when no C compiler
+    is there (:func:`native_error` says why) or with ``native=False``, go through ``cv2.remap``.
     """
 
-    def __init__(self, spec: SonarSpec, *, height_px: int | None = None, geometry: FanGeometry | None = None) -> None:
+    def __init__(
+        self,
+        spec: SonarSpec,
+        *,
+        height_px: int | None = None,
+        geometry: FanGeometry | None = None,
+        native: bool = True,
+    ) -> None:
+        if not isinstance(native, bool):
+            raise ValueError(f"native: expected a bool, got {native!r}")
         if not isinstance(spec, SonarSpec):
             raise ValueError(f"spec: expected SonarSpec, got {type(spec).__name__}")
         if geometry is not None and not isinstance(geometry, FanGeometry):
@@ -274,6 +333,11 @@ class FanRenderer:
         self._maps = cv2.convertMaps(map_x, map_y, cv2.CV_16SC2)
         self._valid: np.ndarray = valid
         self._valid.setflags(write=False)
+        self._kernel: Any = _native_kernel() if native else None
+        self._tables = self._native_tables() if self._kernel is not None else None
+        if self._tables is None:
+            self._kernel = None
+        self._padded = np.empty((spec.n_bins + 1) * (spec.n_beams + 1), dtype=np.uint8)  # fan.c's work space
 
     @property
     def geometry(self) -> FanGeometry:
@@ -310,6 +374,35 @@ class FanRenderer:
         """The fixed-point ``cv2.remap`` maps, built once per renderer."""
         return self._maps
 
+    @property
+    def native(self) -> bool:
+        """True when uint8 images are drawn by the compiled render (False: by ``cv2.remap``)."""
+        return self._kernel is not None
+
+    def _native_tables(self) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """fan.c's tables of the maps: the runs (row, first column, end) of in-fan pixels, and
+        per such pixel its sample's flat index in the polar image padded by a column and a row
+        and its fraction (map2); None (cv2.remap draws) if a map points where fan.c does not
+        read: outside the image, or past the last sample with a weight on the padding."""
+        n_bins, n_beams = self._spec.n_bins, self._spec.n_beams
+        ys, xs = np.nonzero(self._valid)
+        m1, m2 = self._maps
+        sx = m1[ys, xs, 0].astype(np.int64)
+        sy = m1[ys, xs, 1].astype(np.int64)
+        frac = m2[ys, xs].astype(np.int64)
+        fx, fy = frac & ((1 << _TAB_BITS) - 1), frac >> _TAB_BITS
+        inside = (sx >= 0) & (sy >= 0) & (sx <= n_beams - 1) & (sy <= n_bins - 1)
+        if not (np.all(inside) and np.all(fx[sx == n_beams - 1] == 0) and np.all(fy[sy == n_bins - 1] == 0)):
+            return None
+        offset = np.ascontiguousarray(sy * (n_beams + 1) + sx, dtype=np.int32)
+        fraction = np.ascontiguousarray(frac, dtype=np.uint16)
+        if ys.size == 0:
+            return np.zeros((0, 3), dtype=np.int32), offset, fraction
+        starts = np.flatnonzero(np.concatenate([[True], (np.diff(ys) != 0) | (np.diff(xs) != 1)]))
+        ends = np.concatenate([starts[1:], [ys.size]])
+        runs = np.column_stack([ys[starts], xs[starts], xs[ends - 1] + 1])
+        return np.ascontiguousarray(runs, dtype=np.int32), offset, fraction
+
     def render(self, polar: np.ndarray) -> np.ndarray:
         """Fan image (H, W) uint8 of a polar image (n_bins, n_beams), uint8 or float32 grey levels.
 
@@ -322,6 +415,24 @@ class FanRenderer:
         if polar.dtype not in (np.uint8, np.float32):
             raise ValueError(f"polar: expected dtype uint8 or float32, got {polar.dtype}")
         src = np.ascontiguousarray(polar)
+        if self._kernel is not None and self._tables is not None and src.dtype == np.uint8:
+            runs, offset, fraction = self._tables
+            h, w = self._shape
+            out = np.empty((h, w), dtype=np.uint8)
+            self._kernel(
+                src.ctypes.data,
+                self._spec.n_bins,
+                self._spec.n_beams,
+                h,
+                w,
+                runs.shape[0],
+                runs.ctypes.data,
+                offset.ctypes.data,
+                fraction.ctypes.data,
+                self._padded.ctypes.data,
+                out.ctypes.data,
+            )
+            return out
         fan = cv2.remap(
             src, self._maps[0], self._maps[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0
         )

@@ -316,3 +316,130 @@ def test_renderer_with_a_geometry_blanks_outside_its_fan(cut_geometry):
         FanRenderer(spec, geometry="wide")  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="height_px"):
         FanRenderer(spec)
+
+
+# --------------------------------------------------------------------------------------------
+# The compiled render of uint8 images (fan.c): cv2.remap's image, bit for bit
+# --------------------------------------------------------------------------------------------
+
+
+def _require_compiled_render() -> None:
+    from core import native
+    from core.perception.fan import native_error, prepare_native
+
+    if native.find_compiler() is None:
+        pytest.skip("no C compiler here: the compiled fan render cannot be built")
+    assert prepare_native() is None, native_error()
+
+
+def _images(spec: SonarSpec, seed: int) -> list[np.ndarray]:
+    """Random, saturated, alternating and smooth polar images."""
+    rng = np.random.default_rng(seed)
+    shape = (spec.n_bins, spec.n_beams)
+    checker = (np.indices(shape).sum(axis=0) % 2 * 255).astype(np.uint8)
+    ramp = np.broadcast_to(np.linspace(0, 255, spec.n_beams).astype(np.uint8), shape)
+    return [rng.integers(0, 256, shape, dtype=np.uint8), np.full(shape, 255, np.uint8), checker, ramp.copy()]
+
+
+@settings(max_examples=30, deadline=None)
+@given(
+    n_beams=st.integers(2, 300),
+    n_bins=st.integers(16, 400),
+    range_min_m=st.sampled_from([0.0, 0.3, 4.0]),
+    hfov_deg=st.floats(5.0, 170.0),
+    height_px=st.integers(16, 420),
+    uneven=st.booleans(),
+    seed=st.integers(0, 2**16),
+)
+def test_compiled_render_is_cv2_remaps_image_bit_for_bit(
+    n_beams, n_bins, range_min_m, hfov_deg, height_px, uneven, seed
+):
+    _require_compiled_render()
+    if uneven:
+        spec = uneven_spec(n_beams=max(n_beams, 3), range_min_m=range_min_m)
+    else:
+        spec = SonarSpec(
+            n_beams=n_beams, n_bins=n_bins, range_max_m=10.0, range_min_m=range_min_m, hfov_rad=math.radians(hfov_deg)
+        )
+    compiled, reference = FanRenderer(spec, height_px=height_px), FanRenderer(spec, height_px=height_px, native=False)
+    assert compiled.native and not reference.native
+    for image in _images(spec, seed):
+        assert np.array_equal(compiled.render(image), reference.render(image))
+
+
+@settings(max_examples=30, deadline=None)
+@given(
+    geometry=st.builds(
+        FanGeometry,
+        width_px=st.integers(2, 500),
+        height_px=st.integers(2, 500),
+        apex_x_px=st.floats(-100.0, 600.0),
+        apex_y_px=st.floats(-100.0, 800.0),
+        metres_per_px_x=st.floats(0.01, 0.2),
+        metres_per_px_y=st.floats(0.01, 0.2),
+        range_min_m=st.floats(0.0, 5.0),
+        range_max_m=st.floats(5.5, 30.0),
+        hfov_rad=st.floats(0.1, 3.1),
+    ),
+    seed=st.integers(0, 2**16),
+)
+def test_compiled_render_through_any_geometry_is_cv2_remaps_image(geometry, seed):
+    """Resized fans, cut near ranges, apexes outside the image."""
+    _require_compiled_render()
+    spec = uneven_spec(range_min_m=1.0)
+    compiled = FanRenderer(spec, geometry=geometry)
+    reference = FanRenderer(spec, geometry=geometry, native=False)
+    assert compiled.native
+    for image in _images(spec, seed):
+        assert np.array_equal(compiled.render(image), reference.render(image))
+
+
+def test_compiled_render_on_simulated_pings():
+    """Real sonar images (the pool's default sonar and model, embree rays) drawn both ways."""
+    _require_compiled_render()
+    from sim.scenario import load_scenario
+    from sim.sonar import SonarRaycaster
+    from sim.world import World
+
+    scenario = load_scenario("pool")
+    config = scenario.config()
+    world = World(scenario, config)
+    try:
+        sonar = SonarRaycaster(
+            world.client,
+            spec=config.sonar.spec(),
+            config=config.raycast,
+            reflectivity=world.reflectivity,
+            default_reflectivity=config.raycast.reflectivity,
+            fan_height_px=config.sonar.fan_height_px,
+            seed=1,
+            meshes=world.meshes,
+        )
+        assert sonar.renderer.native
+        reference = FanRenderer(config.sonar.spec(), height_px=config.sonar.fan_height_px, native=False)
+        for x_m in (-8.0, -2.0, 5.0):
+            polar, fan = sonar.ping((x_m, -3.0, -4.0), (1.0, 0.0, 0.0, 0.0))
+            assert np.array_equal(fan, reference.render(polar)) and fan.max() > 200
+    finally:
+        world.close()
+
+
+def test_float_images_and_the_numpy_flag_go_through_cv2(renderer):
+    polar = np.random.default_rng(1).uniform(-20.0, 300.0, (SPEC.n_bins, SPEC.n_beams)).astype(np.float32)
+    reference = FanRenderer(SPEC, height_px=HEIGHT, native=False)
+    assert np.array_equal(renderer.render(polar), reference.render(polar))
+    with pytest.raises(ValueError, match="native"):
+        FanRenderer(SPEC, height_px=HEIGHT, native=None)
+
+
+def test_without_a_compiler_cv2_draws_and_says_so(tmp_path, monkeypatch, caplog):
+    from core.perception import fan as fan_module
+
+    monkeypatch.setenv("CC", str(tmp_path / "no-such-compiler"))
+    monkeypatch.setattr(fan_module, "_native_state", {})
+    with caplog.at_level("WARNING", logger="core.perception.fan"):
+        fallback = FanRenderer(SPEC, height_px=HEIGHT)
+    assert not fallback.native and "no C compiler" in (fan_module.native_error() or "")
+    assert any("cv2.remap" in r.getMessage() for r in caplog.records)
+    image = _images(SPEC, 0)[0]
+    assert np.array_equal(fallback.render(image), FanRenderer(SPEC, height_px=HEIGHT, native=False).render(image))
