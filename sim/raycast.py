@@ -14,7 +14,11 @@ fraction (distance / range, 1.0 for no hit) and unit surface normal in W (zeros 
   PyBullet body id, so everything keyed by body (reflectivity) is unchanged. The normal is the hit
   triangle's, computed once in float64 from the vertices (``(v1 - v0) x (v2 - v0)``, as Bullet
   does) and turned to face the ray's origin as Bullet turns it. Distances are Embree's float32
-  ``t_hit``: within ~1e-6 of the range of Bullet's, far below one range bin.
+  ``t_hit``: within ~1e-6 of the range of Bullet's, far below one range bin. open3d's
+  ``cast_rays`` takes only the rays and a thread count (no far limit, no choice of outputs: it
+  always fills the distance, both ids, the barycentric coordinates and its own normal); the rays
+  are filled and its answer read by ``sim/raycast.c`` in one pass each (``native=True``, the
+  default), the same :class:`RayHits` bit for bit as the numpy path (about 0.5 ms less a ping).
 
 A ray that meets an edge shared by two triangles may be given either triangle by either backend
 (same distance, the other facet's normal), and where two bodies touch (a pillar standing on the
@@ -210,6 +214,12 @@ class EmbreeScene:
         self._first_triangle = np.array([*first_triangle, count], dtype=np.int64)
         self._normals = np.concatenate([*normals, np.zeros((1, 3))]) if normals else np.zeros((1, 3))
         self._rays = np.empty((0, 6), dtype=np.float32)
+        self._rays_address: tuple[np.ndarray | None, int] = (None, 0)
+        self._tables_at = (
+            self._first_triangle.ctypes.data,
+            self._normals.ctypes.data,
+            self._body_of_geometry.ctypes.data,
+        )
         self.triangles = count
 
     @property
@@ -241,7 +251,7 @@ class EmbreeScene:
         if self._kernels is not None:
             directions = np.ascontiguousarray(directions, dtype=np.float64)
             origin = np.ascontiguousarray(origin_m, dtype=np.float64)
-            self._kernels.rays(n_rays, origin.ctypes.data, directions.ctypes.data, rays.ctypes.data)
+            self._kernels.rays(n_rays, origin.ctypes.data, directions.ctypes.data, self._rays_at())
         else:
             rays[:, :3] = origin_m
             rays[:, 3:] = directions
@@ -254,6 +264,12 @@ class EmbreeScene:
             directions,
             range_m,
         )
+
+    def _rays_at(self) -> int:
+        """The address of the rays' buffer (``ndarray.ctypes.data`` costs microseconds)."""
+        if self._rays_address[0] is not self._rays:
+            self._rays_address = (self._rays, self._rays.ctypes.data)
+        return self._rays_address[1]
 
     def _hits(self, t_hit, geometry_ids, primitive_ids, directions: np.ndarray, range_m: float) -> RayHits:
         """The numpy path from open3d's answer (float32 ``t_hit``, uint32 geometry and primitive
@@ -286,6 +302,7 @@ class EmbreeScene:
         body = np.empty(n_rays, dtype=np.int64)
         fraction = np.empty(n_rays)
         normal = np.empty((n_rays, 3))
+        tables = self._tables_at
         rc = self._kernels.hits(
             n_rays,
             t_hit.ctypes.data,
@@ -293,9 +310,7 @@ class EmbreeScene:
             primitive.ctypes.data,
             range_m,
             self._body_of_geometry.size - 1,
-            self._first_triangle.ctypes.data,
-            self._normals.ctypes.data,
-            self._body_of_geometry.ctypes.data,
+            *tables,
             directions.ctypes.data,
             body.ctypes.data,
             fraction.ctypes.data,

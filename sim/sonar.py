@@ -83,6 +83,17 @@ triangle meshes ping about twice as fast); "embree" casts with open3d's ``Raycas
 world's triangles (``meshes``, a :class:`sim.raycast.MeshSet`: ``World.meshes``), the same hits
 (body, distance to float32, normal) much faster. Either way a hit on ``ignore_body_ids`` blocks
 the ray and gives no echo.
+
+The compiled model (``native=True``, the default; ``sim/acoustic.c``, built at first use by
+:mod:`core.native`) does the ray selection, the footprints, the difference array with its running
+sum, clip and float32 cast, and the display mapping after ``cv2.log`` (scale, offset, clips,
+background, rint, and the list of pixels near a rounding edge for the exact pass) in four C
+functions; numpy keeps the elevation tangents' matmul (BLAS may fuse its products), the texture
+grid's draw, the blurs, ghost, band, gains and speckle (float32 elementwise, or OpenCV), ``cv2.log``
+and the exact pass. Every float64 step is numpy's in numpy's order (einsum's row sum, the power
+fast paths, bincount's input order), so the images are the numpy path's bit for bit
+(``tests/sim/test_sonar.py`` checks random hits and configs, whole pings and the golden digests);
+that path stays the reference, and the fallback without a C compiler (a warning, once).
 """
 
 from __future__ import annotations
@@ -138,6 +149,7 @@ LABEL_MIN_GREY = 40.0
 _TEXTURE_STREAM = 0x7E47  # the rough floor's random stream, beside the ping RNG's seed
 _EXACT_MARGIN = 1e-3  # grey levels: pixels this near a rounding boundary are mapped with log10 (SonarRaycaster._levels)
 _MAX_FOOTPRINT_SLOPE = 20.0  # cap of |n.t_e| / |n.d| (tan of the incidence, ~3 deg from grazing)
+_EDGE_F = float(np.float32(0.5 - _EXACT_MARGIN))  # the compiled levels' threshold (_levels' float32 one)
 
 # ------------------------------------------------------------------ the compiled acoustic model
 
@@ -149,6 +161,20 @@ _I = ctypes.c_longlong
 _D = ctypes.c_double
 _F = ctypes.c_float
 _P = ctypes.c_void_p
+
+
+class _Addresses(NamedTuple):
+    """The addresses of a raycaster's tables and buffers (``ndarray.ctypes.data`` costs microseconds)."""
+
+    keep_lut: int
+    refl_lut: int
+    tex_lut: int
+    weights: int
+    ray_beam: int
+    acc: int
+    echo: int
+    grey: int
+    near: int
 
 
 class _Kernels(NamedTuple):
@@ -353,6 +379,7 @@ class SonarRaycaster:
         self._class_lut = np.zeros(size, dtype=np.uint8)
         for body, c in cls.items():
             self._class_lut[body] = int(c)
+        self._addresses: _Addresses | None = None  # of the tables, for the compiled model
 
     def set_config(self, config: RaycastConfig) -> None:
         """Adopt a new acoustic model (a copy of ``config``); rebuilds rays and kernels."""
@@ -412,6 +439,7 @@ class SonarRaycaster:
         self._ln_offset = np.float32(
             255.0 * (10.0 * math.log10(max(255.0 * cfg.gain, 1e-30)) - DISPLAY_FLOOR_DB) / span_db
         )
+        self._ln_scale_f, self._ln_offset_f = float(self._ln_scale), float(self._ln_offset)  # exact: float32 values
         # The hard cases (module docstring): the near band (n_bins,) and the per-bin gain (n_bins,)
         # of the TVG and the unit's gain, or None when off (the default: then no extra pass at all).
         r_bins = np.maximum(self._bin_centres_m, spec.range_resolution_m)
@@ -429,6 +457,7 @@ class SonarRaycaster:
         if cfg.tvg_db_per_decade != 0.0 or cfg.unit_gain_pct != 50.0:
             self._row_gain = (10.0 ** (0.1 * row_db)).astype(np.float32)[:, None]
         self._config = cfg
+        self._addresses = None
         self._bank = None  # (speckle, background) field banks, drawn at the next ping
         self._texture = None  # the rough floor's field, drawn at the next ping that needs it
 
@@ -573,6 +602,7 @@ class SonarRaycaster:
         assert self._kernels is not None
         n_bins, n_beams = self._spec.n_bins, self._spec.n_beams
         grey = self._grey_buf
+        at = self._native_addresses()
         np.maximum(echo, np.float32(1e-30), out=grey)
         cv2.log(grey, grey)
         out = np.empty((n_bins, n_beams), dtype=np.uint8)
@@ -584,14 +614,14 @@ class SonarRaycaster:
         count = self._kernels.levels(
             n_bins,
             n_beams,
-            grey.ctypes.data,
-            float(self._ln_scale),
-            float(self._ln_offset),
+            at.grey,
+            self._ln_scale_f,
+            self._ln_offset_f,
             bg_ptr,
             bg_stride,
-            float(np.float32(0.5 - _EXACT_MARGIN)),
+            _EDGE_F,
             out.ctypes.data,
-            self._near_buf.ctypes.data,
+            at.near,
         )
         if count:
             near = self._near_buf[:count]
@@ -649,6 +679,23 @@ class SonarRaycaster:
         np.clip(stop, 0, n_bins, out=stop)
         return sel, (body_idx, density, first, stop, beam)
 
+    def _native_addresses(self) -> _Addresses:
+        """The addresses of the tables and buffers the compiled model reads (taken again after
+        :meth:`set_config` and :meth:`set_classes`, which replace them)."""
+        if self._addresses is None:
+            self._addresses = _Addresses(
+                keep_lut=self._keep_lut.ctypes.data,
+                refl_lut=self._refl_lut.ctypes.data,
+                tex_lut=self._tex_lut.ctypes.data,
+                weights=self._weights.ctypes.data,
+                ray_beam=self._ray_beam.ctypes.data,
+                acc=self._acc_buf.ctypes.data,
+                echo=self._echo_buf.ctypes.data,
+                grey=self._grey_buf.ctypes.data,
+                near=self._near_buf.ctypes.data,
+            )
+        return self._addresses
+
     def _footprints_native(self, pos, rot, dirs, body, frac, normal):
         """:meth:`_footprints` by ``ts_sonar_select`` and ``ts_sonar_footprints``; the selected
         rays' elevation tangents in W are numpy's (the same matmul as the numpy path: BLAS may
@@ -665,42 +712,35 @@ class SonarRaycaster:
             raise ValueError("cast: body, fraction, normal and directions must describe the same rays")
         if n_rays != self._weights.shape[0]:
             raise ValueError(f"cast: expected {self._weights.shape[0]} rays (this config's), got {n_rays}")
+        at = self._native_addresses()
         sel = np.empty(n_rays, dtype=np.int64)
         lut_last = self._keep_lut.size - 1
+        body_at, frac_at = body.ctypes.data, frac.ctypes.data
         k = self._kernels.select(
-            n_rays,
-            body.ctypes.data,
-            frac.ctypes.data,
-            spec.range_max_m,
-            spec.range_min_m,
-            self._keep_lut.ctypes.data,
-            lut_last,
-            sel.ctypes.data,
+            n_rays, body_at, frac_at, spec.range_max_m, spec.range_min_m, at.keep_lut, lut_last, sel.ctypes.data
         )
         sel = sel[:k]
         if not k:
             return sel, None
         tangent = np.take(self._tangent_s, sel, axis=0) @ rot.T
         texture = self._texture_field() if cfg.floor_texture_db > 0.0 else None
-        body_idx = np.empty(k, dtype=np.int64)
+        ints = np.empty((4, k), dtype=np.int64)  # body_idx, first, stop, beam: one buffer, rows of k
         density = np.empty(k)
-        first = np.empty(k, dtype=np.int64)
-        stop = np.empty(k, dtype=np.int64)
-        beam = np.empty(k, dtype=np.int64)
+        ints_at = ints.ctypes.data
         self._kernels.footprints(
             k,
             sel.ctypes.data,
-            body.ctypes.data,
-            frac.ctypes.data,
+            body_at,
+            frac_at,
             normal.ctypes.data,
             dirs.ctypes.data,
             tangent.ctypes.data,
             pos.ctypes.data,
-            self._refl_lut.ctypes.data,
+            at.refl_lut,
             lut_last,
-            self._weights.ctypes.data,
-            self._ray_beam.ctypes.data,
-            self._tex_lut.ctypes.data,
+            at.weights,
+            at.ray_beam,
+            at.tex_lut,
             None if texture is None else texture.ctypes.data,
             FLOOR_TEXTURE_CELLS,
             0.5 * cfg.floor_texture_m,
@@ -713,12 +753,13 @@ class SonarRaycaster:
             self._d_elev,
             _MAX_FOOTPRINT_SLOPE,
             spec.n_bins,
-            body_idx.ctypes.data,
+            ints_at,
             density.ctypes.data,
-            first.ctypes.data,
-            stop.ctypes.data,
-            beam.ctypes.data,
+            ints_at + 8 * k,
+            ints_at + 16 * k,
+            ints_at + 24 * k,
         )
+        body_idx, first, stop, beam = ints
         return sel, (body_idx, density, first, stop, beam)
 
     def _echo(self, pos, rot, dirs, body, frac, normal) -> np.ndarray:
@@ -732,16 +773,12 @@ class SonarRaycaster:
         if rays is not None and self._kernels is not None:
             _body_idx, density, first, stop, beam = rays
             echo = self._echo_buf
+            at = self._native_addresses()
+            assert first.base is not None and first.base is stop.base is beam.base
+            first_at = first.ctypes.data  # first, stop, beam: rows of one buffer (_footprints_native)
+            k = density.size
             rc = self._kernels.accumulate(
-                density.size,
-                density.ctypes.data,
-                first.ctypes.data,
-                stop.ctypes.data,
-                beam.ctypes.data,
-                n_bins,
-                n_beams,
-                self._acc_buf.ctypes.data,
-                echo.ctypes.data,
+                k, density.ctypes.data, first_at, first_at + 8 * k, first_at + 16 * k, n_bins, n_beams, at.acc, at.echo
             )
             if rc != 0:
                 raise RuntimeError("sonar: the compiled accumulation refused the footprints (beams out of order)")

@@ -338,6 +338,14 @@ class FanRenderer:
         if self._tables is None:
             self._kernel = None
         self._padded = np.empty((spec.n_bins + 1) * (spec.n_beams + 1), dtype=np.uint8)  # fan.c's work space
+        # the tables' addresses, taken once (ndarray.ctypes.data costs microseconds)
+        self._tables_at: tuple[int, ...] = ()
+        if self._tables is not None:
+            self._tables_at = (
+                self._tables[0].shape[0],
+                *(t.ctypes.data for t in self._tables),
+                self._padded.ctypes.data,
+            )
 
     @property
     def geometry(self) -> FanGeometry:
@@ -415,22 +423,11 @@ class FanRenderer:
         if polar.dtype not in (np.uint8, np.float32):
             raise ValueError(f"polar: expected dtype uint8 or float32, got {polar.dtype}")
         src = np.ascontiguousarray(polar)
-        if self._kernel is not None and self._tables is not None and src.dtype == np.uint8:
-            runs, offset, fraction = self._tables
+        if self._kernel is not None and src.dtype == np.uint8:
             h, w = self._shape
             out = np.empty((h, w), dtype=np.uint8)
             self._kernel(
-                src.ctypes.data,
-                self._spec.n_bins,
-                self._spec.n_beams,
-                h,
-                w,
-                runs.shape[0],
-                runs.ctypes.data,
-                offset.ctypes.data,
-                fraction.ctypes.data,
-                self._padded.ctypes.data,
-                out.ctypes.data,
+                src.ctypes.data, self._spec.n_bins, self._spec.n_beams, h, w, *self._tables_at, out.ctypes.data
             )
             return out
         fan = cv2.remap(
