@@ -12,11 +12,12 @@
  * - np.bincount adds its weights in input order: every +density, then every -density;
  * - np.maximum / np.minimum return the first operand when it is NaN or wins a tie.
  *
- * Four steps of one ping (each its own function, called in turn by sonar.py):
+ * The steps of one ping (each its own function, called in turn by sonar.py):
  *   ts_sonar_select       the rays whose first hit gives an echo (sel);
  *   ts_sonar_footprints   per selected ray its echo density and range-bin interval [first, stop)
  *                         (the tangent of each ray in W is numpy's matmul, given: BLAS rounds it);
  *   ts_sonar_accumulate   the difference array, its running sum along range, clip and float32;
+ *   ts_sonar_speckle      the speckle's product and the floor before cv2.log, in one pass;
  *   ts_sonar_levels       the display mapping after cv2.log: scale, offset, clip, background,
  *                         clip, rint, and the pixels near a rounding edge for the exact pass.
  */
@@ -275,6 +276,33 @@ int64_t ts_sonar_accumulate(int64_t k, const double *density, const int64_t *fir
         j0 = j1;
     }
     return 0;
+}
+
+/* SonarRaycaster._echo's speckle and _levels' floor in one pass: echo *= speckle (float32 rows of
+ * sp_stride elements), then grey = np.maximum(echo, 1e-30) (a NaN kept; maxps(floor, x) is
+ * floor > x ? floor : x). */
+void ts_sonar_speckle(int64_t n_bins, int64_t n_beams, float *echo, const float *speckle, int64_t sp_stride, float *grey)
+{
+    const float floor_value = 1e-30f;
+    for (int64_t i = 0; i < n_bins; i++) {
+        float *e = echo + i * n_beams;
+        const float *sp = speckle + i * sp_stride;
+        float *g = grey + i * n_beams;
+        int64_t c = 0;
+#if defined(__SSE2__)
+        const __m128 vfloor = _mm_set1_ps(floor_value);
+        for (; c + 4 <= n_beams; c += 4) {
+            const __m128 x = _mm_mul_ps(_mm_loadu_ps(e + c), _mm_loadu_ps(sp + c));
+            _mm_storeu_ps(e + c, x);
+            _mm_storeu_ps(g + c, _mm_max_ps(vfloor, x));
+        }
+#endif
+        for (; c < n_beams; c++) {
+            const float x = e[c] * sp[c];
+            e[c] = x;
+            g[c] = (x >= floor_value || isnan(x)) ? x : floor_value;
+        }
+    }
 }
 
 /* rint of a float32 in 0..255: adding 2^23 rounds it to an integer, half to even (the spacing of

@@ -183,6 +183,7 @@ class _Kernels(NamedTuple):
     select: Any
     footprints: Any
     accumulate: Any
+    speckle: Any
     levels: Any
 
 
@@ -228,6 +229,7 @@ def _load_native() -> _Kernels:
         select=load("ts_sonar_select", _I, [_I, _P, _P, _D, _D, _P, _I, _P]),
         footprints=load("ts_sonar_footprints", None, footprint_args),
         accumulate=load("ts_sonar_accumulate", _I, [_I, _P, _P, _P, _P, _I, _I, _P, _P]),
+        speckle=load("ts_sonar_speckle", None, [_I, _I, _P, _P, _I, _P]),
         levels=load("ts_sonar_levels", _I, [_I, _I, _P, _F, _F, _P, _I, _F, _P, _P]),
     )
 
@@ -458,6 +460,7 @@ class SonarRaycaster:
             self._row_gain = (10.0 ** (0.1 * row_db)).astype(np.float32)[:, None]
         self._config = cfg
         self._addresses = None
+        self._floored: np.ndarray | None = None  # the echo whose floor _echo left in the grey buffer
         self._bank = None  # (speckle, background) field banks, drawn at the next ping
         self._texture = None  # the rough floor's field, drawn at the next ping that needs it
 
@@ -603,7 +606,9 @@ class SonarRaycaster:
         n_bins, n_beams = self._spec.n_bins, self._spec.n_beams
         grey = self._grey_buf
         at = self._native_addresses()
-        np.maximum(echo, np.float32(1e-30), out=grey)
+        if self._floored is not echo:  # else _echo left max(echo, 1e-30) in grey
+            np.maximum(echo, np.float32(1e-30), out=grey)
+        self._floored = None
         cv2.log(grey, grey)
         out = np.empty((n_bins, n_beams), dtype=np.uint8)
         bg_ptr, bg_stride = None, 0
@@ -812,7 +817,16 @@ class SonarRaycaster:
         if self._row_gain is not None:
             echo *= self._row_gain
         if cfg.speckle and (sel.size or self._band is not None):
-            echo *= self._speckle_field()
+            speckle = self._speckle_field()
+            if self._kernels is not None and echo.flags.c_contiguous and speckle.strides[1] == 4:
+                # echo *= speckle, and _levels' floor of it into the grey buffer, in one pass
+                at = self._native_addresses()
+                self._kernels.speckle(
+                    n_bins, n_beams, echo.ctypes.data, speckle.ctypes.data, speckle.strides[0] // 4, at.grey
+                )
+                self._floored = echo
+            else:
+                echo *= speckle
         return echo
 
     def _texture_gain(self, points_xy: np.ndarray) -> np.ndarray:
