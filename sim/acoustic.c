@@ -10,7 +10,8 @@
  * - array ** scalar takes numpy's fast paths (-1: 1 / x, 0.5: sqrt, 1: x, 2: x * x), else pow();
  *   numpy calls the same libm pow, as it does for 10.0 ** array;
  * - np.bincount adds its weights in input order: every +density, then every -density;
- * - np.maximum / np.minimum return the first operand when it is NaN or wins a tie.
+ * - np.maximum / np.minimum return the first operand when it is NaN or wins a tie;
+ * - numpy's float32 log10 is libm's log10f.
  *
  * The steps of one ping (each its own function, called in turn by sonar.py):
  *   ts_sonar_select       the rays whose first hit gives an echo (sel);
@@ -19,7 +20,7 @@
  *   ts_sonar_accumulate   the difference array, its running sum along range, clip and float32;
  *   ts_sonar_speckle      the speckle's product and the floor before cv2.log, in one pass;
  *   ts_sonar_levels       the display mapping after cv2.log: scale, offset, clip, background,
- *                         clip, rint, and the pixels near a rounding edge for the exact pass.
+ *                         clip, rint, and the exact pass (log10f) of the pixels near a rounding edge.
  */
 #include <math.h>
 #include <stdint.h>
@@ -346,18 +347,41 @@ static __m128i levels4(const float *ln, const float *bg, __m128 scale, __m128 of
 }
 #endif
 
+/* display_grey of one pixel as numpy computes it (np.maximum(echo, 1e-30), float32 log10, which
+ * is libm's log10f, times scale10, plus offset, clipped), plus its background and clipped again,
+ * rounded: the exact pass of SonarRaycaster._levels. */
+static uint8_t exact_level(float echo, float scale10, float offset, const float *bg)
+{
+    const float x = (echo >= 1e-30f || isnan(echo)) ? echo : 1e-30f;
+    float g = log10f(x);
+    g = g * scale10;
+    g = g + offset;
+    g = g > 0.0f ? g : 0.0f;
+    g = g < 255.0f ? g : 255.0f;
+    if (bg != NULL) {
+        g = g + *bg;
+        g = g > 0.0f ? g : 0.0f;
+        g = g < 255.0f ? g : 255.0f;
+    }
+    float r = g + RINT_MAGIC;
+    r = r - RINT_MAGIC;
+    return (uint8_t)r;
+}
+
 /* SonarRaycaster._levels after cv2.log: grey = clip(ln * scale + offset, 0, 255), plus background
  * (float32 rows of bg_stride elements; NULL: none) and clipped again, rounded half to even into
- * out (uint8). The pixels whose grey level lies more than threshold from its rounded value (near
- * a rounding edge) are listed, ascending, in near (flat indices; room for every pixel); returns
- * how many. */
+ * out (uint8). cv2.log is within ~6e-5 grey levels of log10: a pixel whose grey level lies more
+ * than threshold from its rounded value (near a rounding edge) is mapped again from its echo
+ * (n_bins x n_beams float32) by exact_level, as _levels' exact pass does. Returns how many were. */
 int64_t ts_sonar_levels(int64_t n_bins, int64_t n_beams, const float *ln, float scale, float offset,
-                        const float *background, int64_t bg_stride, float threshold, uint8_t *out, int64_t *near)
+                        const float *background, int64_t bg_stride, float threshold, const float *echo,
+                        float scale10, uint8_t *out)
 {
     int64_t m = 0;
     for (int64_t i = 0; i < n_bins; i++) {
         const float *src = ln + i * n_beams;
         const float *bg = background != NULL ? background + i * bg_stride : NULL;
+        const float *e = echo + i * n_beams;
         uint8_t *dst = out + i * n_beams;
         int64_t c = 0;
 #if defined(__SSE2__)
@@ -374,7 +398,8 @@ int64_t ts_sonar_levels(int64_t n_bins, int64_t n_beams, const float *ln, float 
             if (edge[0] | edge[1] | edge[2] | edge[3]) {
                 for (int l = 0; l < 16; l++) {
                     if (edge[l >> 2] & (1 << (l & 3))) {
-                        near[m++] = i * n_beams + c + l;
+                        dst[c + l] = exact_level(e[c + l], scale10, offset, bg != NULL ? bg + c + l : NULL);
+                        m++;
                     }
                 }
             }
@@ -383,10 +408,11 @@ int64_t ts_sonar_levels(int64_t n_bins, int64_t n_beams, const float *ln, float 
         for (; c < n_beams; c++) {
             float diff;
             const float r = level_of(src[c], scale, offset, bg != NULL ? bg + c : NULL, &diff);
-            if (diff > threshold) {
-                near[m++] = i * n_beams + c;
-            }
             dst[c] = (uint8_t)r;
+            if (diff > threshold) {
+                dst[c] = exact_level(e[c], scale10, offset, bg != NULL ? bg + c : NULL);
+                m++;
+            }
         }
     }
     return m;

@@ -150,6 +150,7 @@ _TEXTURE_STREAM = 0x7E47  # the rough floor's random stream, beside the ping RNG
 _EXACT_MARGIN = 1e-3  # grey levels: pixels this near a rounding boundary are mapped with log10 (SonarRaycaster._levels)
 _MAX_FOOTPRINT_SLOPE = 20.0  # cap of |n.t_e| / |n.d| (tan of the incidence, ~3 deg from grazing)
 _EDGE_F = float(np.float32(0.5 - _EXACT_MARGIN))  # the compiled levels' threshold (_levels' float32 one)
+_SCALE10_F = float(np.float32(2550.0 / (DISPLAY_TOP_DB - DISPLAY_FLOOR_DB)))  # display_grey's float32 scale
 
 # ------------------------------------------------------------------ the compiled acoustic model
 
@@ -174,7 +175,6 @@ class _Addresses(NamedTuple):
     acc: int
     echo: int
     grey: int
-    near: int
 
 
 class _Kernels(NamedTuple):
@@ -230,7 +230,7 @@ def _load_native() -> _Kernels:
         footprints=load("ts_sonar_footprints", None, footprint_args),
         accumulate=load("ts_sonar_accumulate", _I, [_I, _P, _P, _P, _P, _I, _I, _P, _P]),
         speckle=load("ts_sonar_speckle", None, [_I, _I, _P, _P, _I, _P]),
-        levels=load("ts_sonar_levels", _I, [_I, _I, _P, _F, _F, _P, _I, _F, _P, _P]),
+        levels=load("ts_sonar_levels", _I, [_I, _I, _P, _F, _F, _P, _I, _F, _P, _F, _P]),
     )
 
 
@@ -435,7 +435,6 @@ class SonarRaycaster:
         self._echo_buf = np.empty(shape, dtype=np.float32)
         self._round_buf = np.empty(shape, dtype=np.float32)
         self._acc_buf = np.empty((spec.n_bins + 1) * _ACC_BLOCK_BEAMS)  # the compiled model's work space
-        self._near_buf = np.empty(spec.n_bins * spec.n_beams, dtype=np.int64)
         span_db = DISPLAY_TOP_DB - DISPLAY_FLOOR_DB
         self._ln_scale = np.float32(2550.0 / span_db / math.log(10.0))  # grey levels per neper of echo
         self._ln_offset = np.float32(
@@ -577,7 +576,7 @@ class SonarRaycaster:
         ``_EXACT_MARGIN`` of a rounding boundary (about 0.2 %) are mapped again by
         :func:`display_grey` itself: the mapping is monotone, so every other pixel rounds the
         same either way. The compiled model maps the image after ``cv2.log`` in one pass
-        (``ts_sonar_levels``) and lists the pixels for the same exact pass."""
+        (``ts_sonar_levels``), the exact pass included (numpy's float32 log10 is libm's log10f)."""
         if self._kernels is not None:
             return self._levels_native(echo, background)
         grey, rounded = self._grey_buf, self._round_buf
@@ -616,7 +615,8 @@ class SonarRaycaster:
             if background.dtype != np.float32 or background.strides[1] != 4 or background.shape != out.shape:
                 background = np.ascontiguousarray(background, dtype=np.float32).reshape(out.shape)
             bg_ptr, bg_stride = background.ctypes.data, background.strides[0] // 4
-        count = self._kernels.levels(
+        echo = np.ascontiguousarray(echo, dtype=np.float32)
+        self._kernels.levels(
             n_bins,
             n_beams,
             at.grey,
@@ -625,16 +625,10 @@ class SonarRaycaster:
             bg_ptr,
             bg_stride,
             _EDGE_F,
+            echo.ctypes.data,
+            _SCALE10_F,
             out.ctypes.data,
-            at.near,
         )
-        if count:
-            near = self._near_buf[:count]
-            exact = display_grey(np.ascontiguousarray(echo).reshape(-1)[near], gain=self._config.gain)
-            if background is not None:
-                exact += background[near // n_beams, near % n_beams]
-            np.clip(exact, 0.0, 255.0, out=exact)
-            out.reshape(-1)[near] = np.rint(exact, out=exact)
         return out
 
     def _footprints(self, pos, rot, dirs, body, frac, normal):
@@ -697,7 +691,6 @@ class SonarRaycaster:
                 acc=self._acc_buf.ctypes.data,
                 echo=self._echo_buf.ctypes.data,
                 grey=self._grey_buf.ctypes.data,
-                near=self._near_buf.ctypes.data,
             )
         return self._addresses
 
