@@ -283,9 +283,10 @@ class SonarRaycaster:
     ``classes`` maps body ids to label class ids for :meth:`last_labels` (see the module docstring).
 
     ``native`` (default) runs the acoustic model compiled (``sim/acoustic.c``, built at first use
-    by :mod:`core.native`): the same images bit for bit as its numpy path, which runs when no C
+    by :mod:`core.native`) and draws the fan with the compiled render (:class:`FanRenderer`'s):
+    the same images bit for bit as the numpy and ``cv2.remap`` paths, which run when no C
     compiler is there (:func:`native_error` says why, and a warning is logged once) or with
-    ``native=False``. :attr:`native` says which runs.
+    ``native=False`` (the reference). :attr:`native` says which model runs.
 
     Counters: ``pings``, ``rays_per_ping``, ``last_hits``, ``last_ping_ms`` (wall time of the last
     :meth:`ping`) and ``last_timing_ms`` (its raycast / model / render split).
@@ -330,7 +331,7 @@ class SonarRaycaster:
         self._client = int(client_id)
         self._ray_threads = int(ray_threads)
         self._spec = spec
-        self._renderer = FanRenderer(spec, height_px=fan_height_px)
+        self._renderer = FanRenderer(spec, height_px=fan_height_px, native=native)
         self._set_reflectivity(reflectivity, default_reflectivity, ignore_body_ids)
         self._set_bodies(textured_body_ids, classes)
         self._last_cast: tuple | None = None

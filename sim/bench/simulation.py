@@ -29,8 +29,9 @@ def bench_sim(*, quick: bool = False) -> dict:
     "physics_step_ms", "physics_hz", "physics_realtime_factor", "backends"}``, the frame times as
     :func:`core.timing.timing_stats` dicts and ``physics_step_ms`` the mean over the run.
     ``backends``: per backend the whole ping and its raycast part (``ping``, ``raycast``), pinged
-    alternately from the run's poses with the same seed, and ``embree_speedup`` (pybullet's median
-    ping / embree's, and the same of the raycast part)."""
+    alternately from the run's poses with the same seed, ``embree_speedup`` (pybullet's median
+    ping / embree's, and the same of the raycast part), and ``compiled`` (the embree pings' model
+    and render against the numpy model's and ``cv2.remap``'s, alternated too)."""
     from sim.scenario import load_scenario
     from sim.simulator import Simulator
     from sim.sonar import SonarRaycaster
@@ -86,12 +87,15 @@ def bench_sim(*, quick: bool = False) -> dict:
 
 def _bench_backends(world, config, poses) -> dict:
     """The same pings with each ray-cast backend on one world, alternately (a shared machine's
-    load falls on both alike); each raycaster's first ping (noise banks, Embree's scene) untimed."""
+    load falls on both alike); each raycaster's first ping (noise banks, Embree's scene) untimed.
+    Beside them, alternated too, the embree pings with the numpy model and ``cv2.remap``'s render
+    (``SonarRaycaster(native=False)``, the reference of the compiled ones): ``compiled`` holds
+    both runs' model and render times and their ratio (numpy's median over the compiled one's)."""
 
     from sim.sonar import SonarRaycaster
 
-    sonars = {
-        backend: SonarRaycaster(
+    def sonar(backend: str, *, native: bool = True) -> SonarRaycaster:
+        return SonarRaycaster(
             world.client,
             spec=config.sonar.spec(),
             config=dataclasses.replace(config.raycast, backend=backend),
@@ -100,21 +104,33 @@ def _bench_backends(world, config, poses) -> dict:
             fan_height_px=config.sonar.fan_height_px,
             seed=0,
             meshes=world.meshes,
+            native=native,
         )
-        for backend in ("pybullet", "embree")
-    }
-    times: dict[str, dict[str, list[float]]] = {b: {"ping": [], "raycast": []} for b in sonars}
-    for sonar in sonars.values():
-        sonar.ping(*poses[0])
+
+    sonars = {"pybullet": sonar("pybullet"), "embree": sonar("embree"), "numpy": sonar("embree", native=False)}
+    parts = ("ping", "raycast", "model", "render")
+    times: dict[str, dict[str, list[float]]] = {b: {k: [] for k in parts} for b in sonars}
+    for s in sonars.values():
+        s.ping(*poses[0])
     for position, quat in poses:
-        for backend, sonar in sonars.items():
-            sonar.ping(position, quat)
-            times[backend]["ping"].append(sonar.last_ping_ms)
-            times[backend]["raycast"].append(sonar.last_timing_ms["raycast"])
-    out: dict = {b: {k: timing_stats(v) for k, v in t.items()} for b, t in times.items()}
+        for backend, s in sonars.items():
+            s.ping(position, quat)
+            times[backend]["ping"].append(s.last_ping_ms)
+            for k in parts[1:]:
+                times[backend][k].append(s.last_timing_ms[k])
+    stats = {b: {k: timing_stats(v) for k, v in t.items()} for b, t in times.items()}
+    out: dict = {b: {k: stats[b][k] for k in ("ping", "raycast")} for b in ("pybullet", "embree")}
     out["embree_speedup"] = {
         k: round(out["pybullet"][k]["median_ms"] / max(out["embree"][k]["median_ms"], 1e-9), 1)
         for k in ("ping", "raycast")
+    }
+    out["compiled"] = {
+        k: {
+            "compiled": stats["embree"][k],
+            "numpy": stats["numpy"][k],
+            "speedup": round(stats["numpy"][k]["median_ms"] / max(stats["embree"][k]["median_ms"], 1e-9), 2),
+        }
+        for k in ("model", "render", "ping")
     }
     out["pings"] = len(poses)
     return out

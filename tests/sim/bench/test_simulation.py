@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from sim.bench.simulation import LOOP_STAGES, bench_closed_loop, elevation_rays_study
+from sim.bench.simulation import LOOP_STAGES, bench_closed_loop, bench_sim, elevation_rays_study
 
 
 @pytest.mark.slow
@@ -33,6 +33,28 @@ def test_loop_rows_per_stage_for_both_backends():
         # The total is the run's wall time less set-up: within the runner's own measure.
         assert 3.0 * rows["total"]["mean_ms"] <= 1e3 * run["wall_time_s"] + 1.0
     assert result["backend"] in result["backends"]
+    json.dumps(result)
+
+
+@pytest.mark.slow
+def test_sim_bench_times_both_backends_and_the_compiled_model_beside_its_numpy_path():
+    result = bench_sim(quick=True)
+    b = result["backends"]
+    assert b["pings"] > 10 and result["frames"] >= b["pings"] and result["rays_per_frame"] == 512 * 32
+    for stats in (
+        b["pybullet"]["ping"],
+        b["embree"]["raycast"],
+        result["sonar_frame"],
+        result["primitive_world_frame"],
+    ):
+        assert 0.0 < stats["min_ms"] <= stats["median_ms"] <= stats["max_ms"]
+    assert set(b["embree_speedup"]) == {"ping", "raycast"} and min(b["embree_speedup"].values()) > 0.0
+    assert set(b["compiled"]) == {"model", "render", "ping"}
+    for part, row in b["compiled"].items():
+        assert row["speedup"] > 0.0, part
+        for side in ("compiled", "numpy"):
+            assert 0.0 < row[side]["min_ms"] <= row[side]["median_ms"] <= row[side]["max_ms"], (part, side)
+    assert b["compiled"]["ping"]["compiled"] == b["embree"]["ping"]
     json.dumps(result)
 
 
