@@ -83,14 +83,29 @@ triangle meshes ping about twice as fast); "embree" casts with open3d's ``Raycas
 world's triangles (``meshes``, a :class:`sim.raycast.MeshSet`: ``World.meshes``), the same hits
 (body, distance to float32, normal) much faster. Either way a hit on ``ignore_body_ids`` blocks
 the ray and gives no echo.
+
+The compiled model (``native=True``, the default; ``sim/acoustic.c``, built at first use by
+:mod:`core.native`) does the ray selection, the footprints, the difference array with its running
+sum, clip and float32 cast, and the display mapping after ``cv2.log`` (scale, offset, clips,
+background, rint, and the list of pixels near a rounding edge for the exact pass) in four C
+functions; numpy keeps the elevation tangents' matmul (BLAS may fuse its products), the texture
+grid's draw, the blurs, ghost, band, gains and speckle (float32 elementwise, or OpenCV), ``cv2.log``
+and the exact pass. Every float64 step is numpy's in numpy's order (einsum's row sum, the power
+fast paths, bincount's input order), so the images are the numpy path's bit for bit
+(``tests/sim/test_sonar.py`` checks random hits and configs, whole pings and the golden digests);
+that path stays the reference, and the fallback without a C compiler (a warning, once).
 """
 
 from __future__ import annotations
 
+import ctypes
 import dataclasses
+import logging
 import math
+import threading
 import time
 from collections.abc import Collection, Mapping
+from typing import Any, NamedTuple
 
 import cv2
 import numpy as np
@@ -98,6 +113,7 @@ import pybullet
 
 from core.config import RAYCAST_BACKENDS, RaycastConfig
 from core.geometry import quat_to_matrix
+from core.native import load_c_function, load_once
 from core.perception.fan import FanRenderer
 from core.types import QUATERNION_NORM_TOLERANCE, SonarSpec, as_array
 from sim.raycast import MAX_RAYS_PER_BATCH, MeshSet, RayHits, cast_pybullet
@@ -111,6 +127,8 @@ __all__ = [
     "UNIT_GAIN_DB_PER_PCT",
     "SonarRaycaster",
     "display_grey",
+    "native_error",
+    "prepare_native",
 ]
 
 DISPLAY_TOP_DB = 5.0
@@ -131,6 +149,89 @@ LABEL_MIN_GREY = 40.0
 _TEXTURE_STREAM = 0x7E47  # the rough floor's random stream, beside the ping RNG's seed
 _EXACT_MARGIN = 1e-3  # grey levels: pixels this near a rounding boundary are mapped with log10 (SonarRaycaster._levels)
 _MAX_FOOTPRINT_SLOPE = 20.0  # cap of |n.t_e| / |n.d| (tan of the incidence, ~3 deg from grazing)
+_EDGE_F = float(np.float32(0.5 - _EXACT_MARGIN))  # the compiled levels' threshold (_levels' float32 one)
+_SCALE10_F = float(np.float32(2550.0 / (DISPLAY_TOP_DB - DISPLAY_FLOOR_DB)))  # display_grey's float32 scale
+
+# ------------------------------------------------------------------ the compiled acoustic model
+
+_log = logging.getLogger(__name__)
+_native_lock = threading.Lock()
+_native_state: dict[str, Any] = {}
+_ACC_BLOCK_BEAMS = 16  # acoustic.c's ACC_BLOCK: beams per block of its difference array
+_I = ctypes.c_longlong
+_D = ctypes.c_double
+_F = ctypes.c_float
+_P = ctypes.c_void_p
+
+
+class _Addresses(NamedTuple):
+    """The addresses of a raycaster's tables and buffers (``ndarray.ctypes.data`` costs microseconds)."""
+
+    keep_lut: int
+    refl_lut: int
+    tex_lut: int
+    weights: int
+    ray_beam: int
+    acc: int
+    echo: int
+    grey: int
+
+
+class _Kernels(NamedTuple):
+    """The functions of ``acoustic.c``, one per step of a ping's model."""
+
+    select: Any
+    footprints: Any
+    accumulate: Any
+    speckle: Any
+    levels: Any
+
+
+def native_error() -> str | None:
+    """Why the compiled acoustic model is not in use (None while it is, or before it was first needed)."""
+    return _native_state.get("error")
+
+
+def prepare_native() -> str | None:
+    """Build (or load from the cache) the compiled acoustic model now; returns :func:`native_error`.
+    Once per process; :class:`SonarRaycaster` calls it when it is made with ``native=True``."""
+    _native_kernels()
+    return native_error()
+
+
+def _native_kernels() -> _Kernels | None:
+    """The functions of ``sim/acoustic.c`` (built at first use, cached per user by
+    :mod:`core.native`), or None when they cannot be built: then the numpy path runs, a warning is
+    logged once, and :func:`native_error` says why."""
+    return load_once(
+        _native_state,
+        "kernels",
+        _load_native,
+        lock=_native_lock,
+        on_error=lambda why: _log.warning("sonar: the acoustic model runs its numpy path (slower): %s", why),
+    )
+
+
+def _load_native() -> _Kernels:
+    def load(symbol: str, restype: Any, argtypes: list[Any]) -> Any:
+        return load_c_function(
+            package="sim",
+            source="acoustic.c",
+            library="tiltscan_acoustic",
+            symbol=symbol,
+            restype=restype,
+            argtypes=argtypes,
+        )
+
+    footprint_args: list[Any] = [_I, _P, _P, _P, _P, _P, _P, _P, _P, _I, _P, _P, _P, _P, _I, _D]
+    footprint_args += [_D, _D, _D, _D, _D, _D, _D, _D, _I, _P, _P, _P, _P, _P]
+    return _Kernels(
+        select=load("ts_sonar_select", _I, [_I, _P, _P, _D, _D, _P, _I, _P]),
+        footprints=load("ts_sonar_footprints", None, footprint_args),
+        accumulate=load("ts_sonar_accumulate", _I, [_I, _P, _P, _P, _P, _I, _I, _P, _P]),
+        speckle=load("ts_sonar_speckle", None, [_I, _I, _P, _P, _I, _P]),
+        levels=load("ts_sonar_levels", _I, [_I, _I, _P, _F, _F, _P, _I, _F, _P, _F, _P]),
+    )
 
 
 def display_grey(echo: np.ndarray, *, gain: float, out: np.ndarray | None = None) -> np.ndarray:
@@ -181,6 +282,12 @@ class SonarRaycaster:
     ``textured_body_ids`` are the bodies the rough-floor texture modulates (``floor_texture_db``);
     ``classes`` maps body ids to label class ids for :meth:`last_labels` (see the module docstring).
 
+    ``native`` (default) runs the acoustic model compiled (``sim/acoustic.c``, built at first use
+    by :mod:`core.native`) and draws the fan with the compiled render (:class:`FanRenderer`'s):
+    the same images bit for bit as the numpy and ``cv2.remap`` paths, which run when no C
+    compiler is there (:func:`native_error` says why, and a warning is logged once) or with
+    ``native=False`` (the reference). :attr:`native` says which model runs.
+
     Counters: ``pings``, ``rays_per_ping``, ``last_hits``, ``last_ping_ms`` (wall time of the last
     :meth:`ping`) and ``last_timing_ms`` (its raycast / model / render split).
     """
@@ -200,8 +307,11 @@ class SonarRaycaster:
         meshes: MeshSet | None = None,
         textured_body_ids: Collection[int] = (),
         classes: Mapping[int, int] | None = None,
+        native: bool = True,
     ) -> None:
         _check_int("client_id", client_id, 0)
+        if not isinstance(native, bool):
+            raise ValueError(f"native: expected a bool, got {native!r}")
         if not pybullet.isConnected(physicsClientId=int(client_id)):
             raise ValueError(f"client_id: PyBullet client {client_id} is not connected")
         if not isinstance(spec, SonarSpec):
@@ -216,10 +326,12 @@ class SonarRaycaster:
         if meshes is not None and not isinstance(meshes, MeshSet):
             raise ValueError(f"meshes: expected sim.raycast.MeshSet, got {type(meshes).__name__}")
         self._meshes = meshes
+        # The compiled acoustic model (acoustic.c), built or loaded now rather than at the first ping.
+        self._kernels = _native_kernels() if native else None
         self._client = int(client_id)
         self._ray_threads = int(ray_threads)
         self._spec = spec
-        self._renderer = FanRenderer(spec, height_px=fan_height_px)
+        self._renderer = FanRenderer(spec, height_px=fan_height_px, native=native)
         self._set_reflectivity(reflectivity, default_reflectivity, ignore_body_ids)
         self._set_bodies(textured_body_ids, classes)
         self._last_cast: tuple | None = None
@@ -270,6 +382,7 @@ class SonarRaycaster:
         self._class_lut = np.zeros(size, dtype=np.uint8)
         for body, c in cls.items():
             self._class_lut[body] = int(c)
+        self._addresses: _Addresses | None = None  # of the tables, for the compiled model
 
     def set_config(self, config: RaycastConfig) -> None:
         """Adopt a new acoustic model (a copy of ``config``); rebuilds rays and kernels."""
@@ -322,11 +435,13 @@ class SonarRaycaster:
         self._grey_buf = np.empty(shape, dtype=np.float32)
         self._echo_buf = np.empty(shape, dtype=np.float32)
         self._round_buf = np.empty(shape, dtype=np.float32)
+        self._acc_buf = np.empty((spec.n_bins + 1) * _ACC_BLOCK_BEAMS)  # the compiled model's work space
         span_db = DISPLAY_TOP_DB - DISPLAY_FLOOR_DB
         self._ln_scale = np.float32(2550.0 / span_db / math.log(10.0))  # grey levels per neper of echo
         self._ln_offset = np.float32(
             255.0 * (10.0 * math.log10(max(255.0 * cfg.gain, 1e-30)) - DISPLAY_FLOOR_DB) / span_db
         )
+        self._ln_scale_f, self._ln_offset_f = float(self._ln_scale), float(self._ln_offset)  # exact: float32 values
         # The hard cases (module docstring): the near band (n_bins,) and the per-bin gain (n_bins,)
         # of the TVG and the unit's gain, or None when off (the default: then no extra pass at all).
         r_bins = np.maximum(self._bin_centres_m, spec.range_resolution_m)
@@ -344,6 +459,8 @@ class SonarRaycaster:
         if cfg.tvg_db_per_decade != 0.0 or cfg.unit_gain_pct != 50.0:
             self._row_gain = (10.0 ** (0.1 * row_db)).astype(np.float32)[:, None]
         self._config = cfg
+        self._addresses = None
+        self._floored: np.ndarray | None = None  # the echo whose floor _echo left in the grey buffer
         self._bank = None  # (speckle, background) field banks, drawn at the next ping
         self._texture = None  # the rough floor's field, drawn at the next ping that needs it
 
@@ -371,6 +488,11 @@ class SonarRaycaster:
     def config(self) -> RaycastConfig:
         """A copy of the acoustic model in use (change it with :meth:`set_config`)."""
         return dataclasses.replace(self._config)
+
+    @property
+    def native(self) -> bool:
+        """True when the compiled acoustic model runs (False: its numpy path)."""
+        return self._kernels is not None
 
     @property
     def renderer(self) -> FanRenderer:
@@ -454,7 +576,10 @@ class SonarRaycaster:
         is mapped with ``cv2.log``, and the few pixels whose grey level lands within
         ``_EXACT_MARGIN`` of a rounding boundary (about 0.2 %) are mapped again by
         :func:`display_grey` itself: the mapping is monotone, so every other pixel rounds the
-        same either way."""
+        same either way. The compiled model maps the image after ``cv2.log`` in one pass
+        (``ts_sonar_levels``), the exact pass included (numpy's float32 log10 is libm's log10f)."""
+        if self._kernels is not None:
+            return self._levels_native(echo, background)
         grey, rounded = self._grey_buf, self._round_buf
         np.maximum(echo, np.float32(1e-30), out=grey)
         cv2.log(grey, grey)
@@ -475,11 +600,45 @@ class SonarRaycaster:
             rounded.reshape(-1)[near] = np.rint(exact, out=exact)
         return rounded.astype(np.uint8)
 
+    def _levels_native(self, echo: np.ndarray, background: np.ndarray | None) -> np.ndarray:
+        """:meth:`_levels` by ``ts_sonar_levels`` after numpy's floor and ``cv2.log``."""
+        assert self._kernels is not None
+        n_bins, n_beams = self._spec.n_bins, self._spec.n_beams
+        grey = self._grey_buf
+        at = self._native_addresses()
+        if self._floored is not echo:  # else _echo left max(echo, 1e-30) in grey
+            np.maximum(echo, np.float32(1e-30), out=grey)
+        self._floored = None
+        cv2.log(grey, grey)
+        out = np.empty((n_bins, n_beams), dtype=np.uint8)
+        bg_ptr, bg_stride = None, 0
+        if background is not None:
+            if background.dtype != np.float32 or background.strides[1] != 4 or background.shape != out.shape:
+                background = np.ascontiguousarray(background, dtype=np.float32).reshape(out.shape)
+            bg_ptr, bg_stride = background.ctypes.data, background.strides[0] // 4
+        echo = np.ascontiguousarray(echo, dtype=np.float32)
+        self._kernels.levels(
+            n_bins,
+            n_beams,
+            at.grey,
+            self._ln_scale_f,
+            self._ln_offset_f,
+            bg_ptr,
+            bg_stride,
+            _EDGE_F,
+            echo.ctypes.data,
+            _SCALE10_F,
+            out.ctypes.data,
+        )
+        return out
+
     def _footprints(self, pos, rot, dirs, body, frac, normal):
         """The kept first hits of a cast: ``(sel, body_idx, density, first, stop, beam)``, the
         selected rays, their table index (body id, or the last entry for bodies not listed), the
         echo density per bin of each, and the bin interval ``[first, stop)`` it is spread over in
         beam ``beam``; None when no ray hits."""
+        if self._kernels is not None:
+            return self._footprints_native(pos, rot, dirs, body, frac, normal)
         spec, cfg = self._spec, self._config
         n_bins = spec.n_bins
         res = spec.range_resolution_m
@@ -520,6 +679,88 @@ class SonarRaycaster:
         np.clip(stop, 0, n_bins, out=stop)
         return sel, (body_idx, density, first, stop, beam)
 
+    def _native_addresses(self) -> _Addresses:
+        """The addresses of the tables and buffers the compiled model reads (taken again after
+        :meth:`set_config` and :meth:`set_classes`, which replace them)."""
+        if self._addresses is None:
+            self._addresses = _Addresses(
+                keep_lut=self._keep_lut.ctypes.data,
+                refl_lut=self._refl_lut.ctypes.data,
+                tex_lut=self._tex_lut.ctypes.data,
+                weights=self._weights.ctypes.data,
+                ray_beam=self._ray_beam.ctypes.data,
+                acc=self._acc_buf.ctypes.data,
+                echo=self._echo_buf.ctypes.data,
+                grey=self._grey_buf.ctypes.data,
+            )
+        return self._addresses
+
+    def _footprints_native(self, pos, rot, dirs, body, frac, normal):
+        """:meth:`_footprints` by ``ts_sonar_select`` and ``ts_sonar_footprints``; the selected
+        rays' elevation tangents in W are numpy's (the same matmul as the numpy path: BLAS may
+        fuse its products)."""
+        assert self._kernels is not None
+        spec, cfg = self._spec, self._config
+        body = np.ascontiguousarray(body, dtype=np.int64)
+        frac = np.ascontiguousarray(frac, dtype=np.float64)
+        normal = np.ascontiguousarray(normal, dtype=np.float64)
+        dirs = np.ascontiguousarray(dirs, dtype=np.float64)
+        pos = np.ascontiguousarray(pos, dtype=np.float64)
+        n_rays = body.shape[0]
+        if frac.shape != (n_rays,) or normal.shape != (n_rays, 3) or dirs.shape != (n_rays, 3):
+            raise ValueError("cast: body, fraction, normal and directions must describe the same rays")
+        if n_rays != self._weights.shape[0]:
+            raise ValueError(f"cast: expected {self._weights.shape[0]} rays (this config's), got {n_rays}")
+        at = self._native_addresses()
+        sel = np.empty(n_rays, dtype=np.int64)
+        lut_last = self._keep_lut.size - 1
+        body_at, frac_at = body.ctypes.data, frac.ctypes.data
+        k = self._kernels.select(
+            n_rays, body_at, frac_at, spec.range_max_m, spec.range_min_m, at.keep_lut, lut_last, sel.ctypes.data
+        )
+        sel = sel[:k]
+        if not k:
+            return sel, None
+        tangent = np.take(self._tangent_s, sel, axis=0) @ rot.T
+        texture = self._texture_field() if cfg.floor_texture_db > 0.0 else None
+        ints = np.empty((4, k), dtype=np.int64)  # body_idx, first, stop, beam: one buffer, rows of k
+        density = np.empty(k)
+        ints_at = ints.ctypes.data
+        self._kernels.footprints(
+            k,
+            sel.ctypes.data,
+            body_at,
+            frac_at,
+            normal.ctypes.data,
+            dirs.ctypes.data,
+            tangent.ctypes.data,
+            pos.ctypes.data,
+            at.refl_lut,
+            lut_last,
+            at.weights,
+            at.ray_beam,
+            at.tex_lut,
+            None if texture is None else texture.ctypes.data,
+            FLOOR_TEXTURE_CELLS,
+            0.5 * cfg.floor_texture_m,
+            cfg.incidence_exponent,
+            cfg.spreading_exponent,
+            cfg.absorption_db_per_m,
+            spec.range_max_m,
+            spec.range_min_m,
+            spec.range_resolution_m,
+            self._d_elev,
+            _MAX_FOOTPRINT_SLOPE,
+            spec.n_bins,
+            ints_at,
+            density.ctypes.data,
+            ints_at + 8 * k,
+            ints_at + 16 * k,
+            ints_at + 24 * k,
+        )
+        body_idx, first, stop, beam = ints
+        return sel, (body_idx, density, first, stop, beam)
+
     def _echo(self, pos, rot, dirs, body, frac, normal) -> np.ndarray:
         """Echo intensity (n_bins, n_beams) float32 before the display mapping and noise."""
         spec, cfg = self._spec, self._config
@@ -528,7 +769,19 @@ class SonarRaycaster:
         self.last_hits = int(sel.size)
 
         cells = (n_bins + 1) * n_beams
-        if rays is not None:
+        if rays is not None and self._kernels is not None:
+            _body_idx, density, first, stop, beam = rays
+            echo = self._echo_buf
+            at = self._native_addresses()
+            assert first.base is not None and first.base is stop.base is beam.base
+            first_at = first.ctypes.data  # first, stop, beam: rows of one buffer (_footprints_native)
+            k = density.size
+            rc = self._kernels.accumulate(
+                k, density.ctypes.data, first_at, first_at + 8 * k, first_at + 16 * k, n_bins, n_beams, at.acc, at.echo
+            )
+            if rc != 0:
+                raise RuntimeError("sonar: the compiled accumulation refused the footprints (beams out of order)")
+        elif rays is not None:
             _body_idx, density, first, stop, beam = rays
             flat = np.concatenate([first * n_beams + beam, stop * n_beams + beam])
             acc = np.bincount(flat, weights=np.concatenate([density, -density]), minlength=cells)
@@ -558,7 +811,16 @@ class SonarRaycaster:
         if self._row_gain is not None:
             echo *= self._row_gain
         if cfg.speckle and (sel.size or self._band is not None):
-            echo *= self._speckle_field()
+            speckle = self._speckle_field()
+            if self._kernels is not None and echo.flags.c_contiguous and speckle.strides[1] == 4:
+                # echo *= speckle, and _levels' floor of it into the grey buffer, in one pass
+                at = self._native_addresses()
+                self._kernels.speckle(
+                    n_bins, n_beams, echo.ctypes.data, speckle.ctypes.data, speckle.strides[0] // 4, at.grey
+                )
+                self._floored = echo
+            else:
+                echo *= speckle
         return echo
 
     def _texture_gain(self, points_xy: np.ndarray) -> np.ndarray:
@@ -566,16 +828,7 @@ class SonarRaycaster:
         the periodic texture grid, drawn from the seed's own stream at the first use)."""
         cfg = self._config
         n = FLOOR_TEXTURE_CELLS
-        if self._texture is None:
-            rng = np.random.default_rng([self._seed, _TEXTURE_STREAM])
-            white = rng.standard_normal((n, n))
-            # sigma = floor_texture_m = 2 cells; blurred on a periodic copy so the field is seamless.
-            pad = 8
-            field = cv2.GaussianBlur(np.pad(white, pad, mode="wrap"), (0, 0), 2.0)[pad:-pad, pad:-pad].copy()
-            field -= field.mean()
-            field /= field.std()
-            self._texture = 10.0 ** (0.1 * cfg.floor_texture_db * field)
-        tex = self._texture
+        tex = self._texture_field()
         u = points_xy / (0.5 * cfg.floor_texture_m)
         i0 = np.floor(u).astype(np.int64)
         f = u - i0
@@ -588,6 +841,21 @@ class SonarRaycaster:
             + tex[i0[:, 0], i1[:, 1]] * (1 - fx) * fy
             + tex[i1[:, 0], i1[:, 1]] * fx * fy
         )
+
+    def _texture_field(self) -> np.ndarray:
+        """The rough floor's reflectivity factors on the periodic grid (FLOOR_TEXTURE_CELLS per side,
+        float64, C order), drawn from the seed's own stream at the first use after a reset."""
+        if self._texture is None:
+            n = FLOOR_TEXTURE_CELLS
+            rng = np.random.default_rng([self._seed, _TEXTURE_STREAM])
+            white = rng.standard_normal((n, n))
+            # sigma = floor_texture_m = 2 cells; blurred on a periodic copy so the field is seamless.
+            pad = 8
+            field = cv2.GaussianBlur(np.pad(white, pad, mode="wrap"), (0, 0), 2.0)[pad:-pad, pad:-pad].copy()
+            field -= field.mean()
+            field /= field.std()
+            self._texture = np.ascontiguousarray(10.0 ** (0.1 * self._config.floor_texture_db * field))
+        return self._texture
 
     # ------------------------------------------------------------------ labels
 
