@@ -58,7 +58,9 @@ class Map:
     ``relabel_slots`` store slots re-labelled per step by the relabel sweep;
     ``stale_sigma`` how far (in units of ``max(sigma, |d_i - mu|)``) a point's estimated drift of
     ``d_i`` may go before it is recomputed; ``support_radius_m`` the initial exact k-NN radius [m]
-    (adapted at each full pass).
+    (adapted at each full pass); ``native`` (default) runs the filter's k-NN searches compiled, the
+    same map bit for bit (:attr:`native` says whether they do; without a C compiler they run in
+    scipy's and open3d's trees).
     """
 
     def __init__(
@@ -69,6 +71,7 @@ class Map:
         relabel_slots: int = 8192,
         stale_sigma: float = 0.25,
         support_radius_m: float = 0.3,
+        native: bool = True,
     ) -> None:
         self._config = _check_mapping_config(MappingConfig() if config is None else config)
         for name, value in (("refresh_points", refresh_points), ("relabel_slots", relabel_slots)):
@@ -82,6 +85,9 @@ class Map:
         self._refresh_points = int(refresh_points)
         self._relabel_slots = int(relabel_slots)
         self._support_radius_m = float(support_radius_m)
+        if not isinstance(native, bool):
+            raise ValueError(f"native: expected a bool, got {native!r}")
+        self._native = native
         self._pending: MappingConfig | None = None
         self._last_ms = 0.0
         self._last_removed = 0
@@ -94,6 +100,11 @@ class Map:
     def config(self) -> MappingConfig:
         """The configuration in force (a copy); a pending :meth:`set_config` applies at the next step."""
         return dataclasses.replace(self._config)
+
+    @property
+    def native(self) -> bool:
+        """The filter's k-NN searches run compiled (see the class docstring)."""
+        return self._filter.native
 
     @property
     def last_ms(self) -> float:
@@ -220,6 +231,7 @@ class Map:
             refresh_points=self._refresh_points,
             relabel_slots=self._relabel_slots,
             stale_sigma=self._stale_sigma,
+            native=self._native,
         )
         self._raw = 0
 

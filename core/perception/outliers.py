@@ -52,8 +52,12 @@ The incremental filter (cost per step independent of the map's size):
 
 from __future__ import annotations
 
+import ctypes
+import logging
 import math
+import threading
 import time
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -63,34 +67,61 @@ import open3d.core as o3c
 from scipy.spatial import cKDTree
 
 from core.config import MappingConfig
+from core.native import CodegenError, load_c_function, load_once
 from core.perception.voxels import VoxelStore, cube_offsets, pack_keys
 
-__all__ = ["OutlierFilter", "filter_full"]
+__all__ = ["OutlierFilter", "filter_full", "native_error", "prepare_native"]
 
 _FULL_FRACTION = 0.25  # a step querying more than this fraction of the map runs a full pass
 _FAR_RING = 4  # sparse points: exact k-NN within 2 blocks, block summaries out to this ring
 _BLOCK_QUANTILE, _BLOCK_FACTOR = 0.9, 1.0  # exact support radius = factor x this quantile of the k-th distances
 _BRUTE_PAIRS = 400_000  # up to this many query x point pairs, a float64 cKDTree instead of open3d's tree
 _REVERSE_FACTOR = 1  # the reverse k-NN of a change is looked for among its k + 1 nearest points
+_CELL_M = 0.2  # the compiled k-NN search's grid cell [m] (its speed only)
 
 
 class _Index:
-    """k-NN search over a fixed set of points: open3d's ``core.nns`` KD-tree (float32), built on
-    the first query. Up to ``_BRUTE_PAIRS`` query x point pairs (most incremental steps, and the
-    sparse-point fallback) are answered by scipy's ``cKDTree`` in float64 instead: exact
-    distances, as the brute-force numpy search it replaced gave (to 1e-12), at a fraction of
-    its cost (docs/architecture.md, under "The data flow")."""
+    """k-NN search over a fixed set of points, by one of two metrics chosen as the searches it
+    stands in for choose them: up to ``_BRUTE_PAIRS`` query x point pairs (most incremental steps,
+    and the sparse-point fallback) scipy's ``cKDTree`` in float64 (exact distances, as the
+    brute-force numpy search it replaced gave, to 1e-12, at a fraction of its cost); beyond,
+    and for every later query once a query went that way, open3d's ``core.nns`` KD-tree in
+    float32 (docs/architecture.md, under "The data flow").
 
-    def __init__(self, points: np.ndarray) -> None:
+    ``native`` (default) runs both metrics in the compiled grid search of ``outliers.c`` (built
+    at first use by :mod:`core.native`): the same sorted distances bit for bit, and the same
+    neighbours wherever the k-th distance is not tied with a point left out; a query that needs
+    the indices (:meth:`query` with ``indices=True``) asks the tree for its tied rows. The trees
+    run when no C compiler is there (:func:`native_error` says why) or with ``native=False``.
+    ``cell_m`` the compiled search's grid cell [m] (its speed only, not its result)."""
+
+    def __init__(self, points: np.ndarray, *, native: bool = True, cell_m: float = _CELL_M) -> None:
         self.points = np.ascontiguousarray(points, dtype=np.float32)
+        self._float32 = False  # once a query took open3d's float32 tree, every later one does
         self._nns: o3c.nns.NearestNeighborSearch | None = None
         self._tree: cKDTree | None = None
+        self._search = _native_knn() if native else None
+        self._cell_m = float(cell_m)
 
-    def query(self, queries: np.ndarray, knn: int) -> tuple[np.ndarray, np.ndarray]:
-        """Indices (m, knn') into the points and sorted distances [m] (float64), knn' = min(knn, n)."""
+    def query(self, queries: np.ndarray, knn: int, *, indices: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """Indices (m, knn') into the points and sorted distances [m] (float64), knn' = min(knn, n).
+        The distances are the reference's; the indices too where ``indices`` (else a tied k-th
+        neighbour may be another point at the same distance)."""
         queries = np.ascontiguousarray(queries, dtype=np.float32)
         knn = int(min(knn, len(self.points)))
-        if self._nns is None and len(queries) * len(self.points) <= _BRUTE_PAIRS:
+        if not self._float32 and len(queries) * len(self.points) > _BRUTE_PAIRS:
+            self._float32 = True
+        if self._search is None or knn < 1 or not len(queries):
+            return self._reference(queries, knn)
+        idx, dist, tie = self._search(self.points, queries, knn, 1 if self._float32 else 0, self._cell_m)
+        if indices and tie.any():
+            rows = np.flatnonzero(tie)
+            idx[rows], dist[rows] = self._reference(queries[rows], knn)
+        return idx, dist
+
+    def _reference(self, queries: np.ndarray, knn: int) -> tuple[np.ndarray, np.ndarray]:
+        """The trees: scipy's cKDTree in float64, or open3d's in float32 (see the class docstring)."""
+        if not self._float32:
             if self._tree is None:
                 self._tree = cKDTree(self.points.astype(np.float64))
             dist, idx = self._tree.query(queries.astype(np.float64), k=knn)
@@ -104,9 +135,93 @@ class _Index:
         return idx.numpy().astype(np.int64), np.sqrt(d2.numpy().astype(np.float64))
 
 
-def _knn_distances(support: np.ndarray, queries: np.ndarray, knn: int) -> np.ndarray:
+def _knn_distances(support: np.ndarray, queries: np.ndarray, knn: int, *, native: bool = True) -> np.ndarray:
     """Sorted distances (m, knn) from each query to its ``knn`` nearest support points."""
-    return _Index(support).query(queries, knn)[1]
+    return _Index(support, native=native).query(queries, knn)[1]
+
+
+# ------------------------------------------------------------------ the compiled search (outliers.c)
+
+_log = logging.getLogger(__name__)
+_native_lock = threading.Lock()
+_native_state: dict[str, Any] = {}
+_P = ctypes.c_void_p
+_I = ctypes.c_longlong
+
+
+def native_error() -> str | None:
+    """Why the compiled k-NN search is not in use (None while it is, or before it was first needed)."""
+    return _native_state.get("error")
+
+
+def prepare_native() -> str | None:
+    """Build (or load from the cache) the compiled k-NN search now; returns :func:`native_error`.
+    Once per process; :class:`OutlierFilter` calls it when it is made."""
+    _native_knn()
+    return native_error()
+
+
+def _native_knn() -> Callable[..., tuple[np.ndarray, np.ndarray, np.ndarray]] | None:
+    """The compiled search (``ts_knn`` of ``outliers.c``, built at first use, cached per user by
+    :mod:`core.native`) behind a numpy call, or None when it cannot be built or disagrees with
+    the trees on a check set: then the trees run, a warning is logged once, and
+    :func:`native_error` says why."""
+    return load_once(
+        _native_state,
+        "knn",
+        _load_native,
+        lock=_native_lock,
+        on_error=lambda why: _log.warning("map: the k-NN search runs its trees (slower): %s", why),
+    )
+
+
+def _load_native() -> Callable[..., tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    fn = load_c_function(
+        package="core.perception",
+        source="outliers.c",
+        library="tiltscan_outliers",
+        symbol="ts_knn",
+        restype=ctypes.c_int,
+        argtypes=[_P, _I, _P, _I, _I, ctypes.c_int, ctypes.c_double, _P, _P, _P],
+    )
+
+    def search(
+        points: np.ndarray, queries: np.ndarray, knn: int, metric: int, cell_m: float
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        m = len(queries)
+        dist = np.empty((m, knn), np.float64)
+        idx = np.empty((m, knn), np.int64)
+        tie = np.empty(m, bool)
+        rc = fn(
+            points.ctypes.data, len(points), queries.ctypes.data, m, knn, metric, cell_m,
+            dist.ctypes.data, idx.ctypes.data, tie.ctypes.data,
+        )  # fmt: skip
+        if rc == -1:
+            raise MemoryError("map: the compiled k-NN search ran out of memory")
+        if rc != 0:
+            raise ValueError(f"map: the compiled k-NN search refused its arguments (code {rc})")
+        return idx, dist, tie
+
+    _check_native(search)
+    return search
+
+
+def _check_native(search: Callable[..., tuple[np.ndarray, np.ndarray, np.ndarray]]) -> None:
+    """The compiled search against both trees on a fixed random set (with repeated points, whose
+    ties it must flag): raises :class:`CodegenError` on any difference of distance or untied
+    neighbour, so a compiler or a platform that rounds otherwise falls back to the trees."""
+    rng = np.random.default_rng(12345)
+    pts = rng.normal(size=(600, 3)).astype(np.float32)
+    pts[500:] = pts[:100]  # duplicates: ties
+    queries = np.concatenate([pts[::7], rng.normal(scale=1.5, size=(50, 3)).astype(np.float32)])
+    for metric in (0, 1):
+        ref = _Index(pts, native=False)
+        ref._float32 = bool(metric)
+        r_idx, r_dist = ref._reference(queries, 21)
+        idx, dist, tie = search(pts, queries, 21, metric, 0.25)
+        same_set = [set(a.tolist()) == set(b.tolist()) for a, b in zip(idx, r_idx, strict=True)]
+        if not np.array_equal(dist, r_dist) or not all(s or t for s, t in zip(same_set, tie, strict=True)):
+            raise CodegenError(f"the compiled k-NN search disagrees with the {'open3d' if metric else 'scipy'} tree")
 
 
 def filter_full(points_m: npt.ArrayLike, *, k: int, alpha: float, depth_min_z_m: float | None = None) -> np.ndarray:
@@ -145,7 +260,8 @@ class OutlierFilter:
     ``refresh_points`` points re-searched per step by the round-robin refresh window;
     ``relabel_slots`` store slots re-labelled per step by the relabel sweep; ``stale_sigma`` how
     far (in units of ``max(sigma, |d_i - mu|)``) a point's estimated drift of ``d_i`` may go before
-    it is recomputed.
+    it is recomputed; ``native`` (default) runs the k-NN searches compiled (the same results; see
+    :class:`_Index`), :attr:`native` says whether they do.
 
     Per slot of the store: ``d_m`` the cached ``d_i`` of eq. 10 (NaN until computed), ``inlier``
     (eq. 11) and ``kept`` (eq. 11 and 12); ``n_inlier`` and ``n_kept`` count them. Every change of
@@ -153,8 +269,18 @@ class OutlierFilter:
     """
 
     def __init__(
-        self, store: VoxelStore, config: MappingConfig, *, refresh_points: int, relabel_slots: int, stale_sigma: float
+        self,
+        store: VoxelStore,
+        config: MappingConfig,
+        *,
+        refresh_points: int,
+        relabel_slots: int,
+        stale_sigma: float,
+        native: bool = True,
     ) -> None:
+        if not isinstance(native, bool):
+            raise ValueError(f"native: expected a bool, got {native!r}")
+        self._native = native and _native_knn() is not None
         self._store = store
         self.config = config
         self._refresh_points = int(refresh_points)
@@ -173,6 +299,11 @@ class OutlierFilter:
         self.n_kept = 0
         self._refresh_cursor = 0
         self._relabel_cursor = 0
+
+    @property
+    def native(self) -> bool:
+        """The k-NN searches run compiled (else scipy's and open3d's trees)."""
+        return self._native
 
     def _fit_store(self) -> None:
         """Grow the per-slot arrays to the store's slot capacity (new slots zero: not inlier, not kept)."""
@@ -294,7 +425,7 @@ class OutlierFilter:
         pts = self._store.points[slots]
         knn = min(k + 1, n)
         if knn >= 2:
-            dist = _knn_distances(pts, pts, knn)
+            dist = _knn_distances(pts, pts, knn, native=self._native)
             d = dist[:, 1:].sum(axis=1) / (knn - 1)
             rk = dist[:, -1].astype(np.float32)
         else:
@@ -336,7 +467,7 @@ class OutlierFilter:
         q_vox = np.union1d(touched, window)
         q_blocks = np.unique(self._store.voxel_block[q_vox])
         support = self._store.support(q_blocks, 1)
-        index = _Index(self._store.points[support])
+        index = _Index(self._store.points[support], native=self._native)
         parts = [written, self._store.slots_of_voxels(window)]
         n_new = len(written)  # changed = new positions, then the replaced ones
         n_stale = 0
@@ -346,7 +477,7 @@ class OutlierFilter:
             # Reverse k-NN of the changes: p is affected when a change lies within its cached k-th
             # neighbour distance; inserting (or removing) a point at distance delta moves d_i by
             # about (rk - delta) / k. Accumulate that estimate; recompute once it matters.
-            idx, dist = index.query(changed, _REVERSE_FACTOR * k + 1)
+            idx, dist = index.query(changed, _REVERSE_FACTOR * k + 1, indices=True)
             cand = support[idx]
             rkc = self._rk[cand]
             with np.errstate(invalid="ignore"):
@@ -382,7 +513,7 @@ class OutlierFilter:
         if len(fallback):  # sparse points: exact within two blocks, block summaries beyond
             fq = q[fallback]
             support = self._store.support(self._store.voxel_block[fq // K], 2)
-            dist = _knn_distances(self._store.points[support], self._store.points[fq], k + 1)
+            dist = _knn_distances(self._store.points[support], self._store.points[fq], k + 1, native=self._native)
             d2, rk2, ok2 = self._distances_to_d(dist, k, 2.0 * radius)
             far = np.flatnonzero(~ok2)
             if len(far):

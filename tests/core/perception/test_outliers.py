@@ -124,3 +124,107 @@ def test_small_search_is_the_exact_knn(n_points, n_queries, knn, seed):
     np.testing.assert_allclose(dist, want, rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(np.take_along_axis(full, idx, axis=1), want, rtol=1e-12, atol=1e-12)
     assert all(len(set(row)) == m for row in idx.tolist())
+
+
+def _reference_query(pts, queries, knn, *, float32):
+    index = outlier_module._Index(pts, native=False)
+    index._float32 = float32
+    return index._reference(np.ascontiguousarray(queries, dtype=np.float32), min(knn, len(pts)))
+
+
+@settings(max_examples=80, deadline=None)
+@given(
+    st.integers(1, 400),
+    st.integers(1, 60),
+    st.integers(1, 25),
+    st.sampled_from([0.01, 0.05, 0.2, 1.0, 50.0]),
+    st.booleans(),
+    st.integers(0, 2**31 - 1),
+)
+def test_compiled_search_gives_the_trees_distances_bit_for_bit(n_points, n_queries, knn, cell_m, float32, seed):
+    # the compiled grid search against scipy's float64 tree and open3d's float32 one: the same
+    # sorted distances to the last bit, and the same neighbours wherever the k-th is not tied;
+    # with indices=True the tied rows are the tree's own (points repeated, on a lattice: ties)
+    if outlier_module.prepare_native() is not None:
+        pytest.skip(f"no compiled search: {outlier_module.native_error()}")
+    rng = np.random.default_rng(seed)
+    pts = rng.normal(size=(n_points, 3)).astype(np.float32)
+    repeat = rng.integers(0, n_points, n_points // 3)
+    pts[rng.integers(0, n_points, len(repeat))] = pts[repeat]
+    if seed % 3 == 0:  # a lattice: many equal distances
+        pts = (np.round(pts * 2.0) / 2.0).astype(np.float32)
+    queries = np.concatenate(
+        [pts[rng.integers(0, n_points, (n_queries + 1) // 2)], rng.normal(scale=3.0, size=(n_queries // 2, 3))]
+    ).astype(np.float32)
+    search = outlier_module._native_knn()
+    m = min(knn, n_points)
+    idx, dist, tie = search(pts, queries, m, 1 if float32 else 0, cell_m)
+    r_idx, r_dist = _reference_query(pts, queries, knn, float32=float32)
+    assert dist.tobytes() == r_dist.tobytes()
+    for row, (a, b) in enumerate(zip(idx.tolist(), r_idx.tolist(), strict=True)):
+        assert len(set(a)) == m
+        assert set(a) == set(b) or tie[row], row
+    index = outlier_module._Index(pts, cell_m=cell_m)
+    index._float32 = float32
+    got_idx, got_dist = index.query(queries, knn, indices=True)
+    assert got_dist.tobytes() == r_dist.tobytes()
+    assert [set(a) for a in got_idx.tolist()] == [set(b) for b in r_idx.tolist()]
+
+
+def test_the_compiled_search_takes_the_trees_metric_as_they_would():
+    # float64 while queries x points stay within _BRUTE_PAIRS, float32 from the first larger
+    # query on (then every later query too): the choice the trees made
+    rng = np.random.default_rng(4)
+    pts = rng.normal(size=(2000, 3)).astype(np.float32)
+    small, large = pts[:10], pts[:400]
+    for native in (True, False):
+        index = outlier_module._Index(pts, native=native)
+        assert index.query(small, 21)[1].tobytes() == _reference_query(pts, small, 21, float32=False)[1].tobytes()
+        assert not index._float32
+        assert index.query(large, 21)[1].tobytes() == _reference_query(pts, large, 21, float32=True)[1].tobytes()
+        assert index.query(small, 21)[1].tobytes() == _reference_query(pts, small, 21, float32=True)[1].tobytes()
+        assert index._float32
+
+
+def test_a_compiled_search_that_rounds_otherwise_is_refused():
+    if outlier_module.prepare_native() is not None:
+        pytest.skip(f"no compiled search: {outlier_module.native_error()}")
+    search = outlier_module._native_knn()
+
+    def off_by_one_ulp(points, queries, knn, metric, cell_m):
+        idx, dist, tie = search(points, queries, knn, metric, cell_m)
+        dist[3, 5] = np.nextafter(dist[3, 5], np.inf)
+        return idx, dist, tie
+
+    outlier_module._check_native(search)
+    with pytest.raises(outlier_module.CodegenError, match="disagrees"):
+        outlier_module._check_native(off_by_one_ulp)
+
+
+def _untimed(info):
+    return {k: v for k, v in info.items() if not k.endswith("_ms")}
+
+
+def test_the_compiled_map_is_the_trees_map_bit_for_bit(sweep_frames):
+    # every delta, removal count, label and cached d_i of a survey with full passes, incremental
+    # steps and sparse-point fallbacks, compiled against the trees
+    compiled, trees = Map(MappingConfig()), Map(MappingConfig(), native=False)
+    assert trees.native is False
+    if outlier_module.prepare_native() is None:
+        assert compiled.native is True
+    kinds = set()
+    for i, frame in enumerate(sweep_frames(n_frames=120)):
+        a = compiled.add(frame, t_s=0.1 * i)
+        b = trees.add(frame, t_s=0.1 * i)
+        assert a.points_m.tobytes() == b.points_m.tobytes() and a.t_s.tobytes() == b.t_s.tobytes()
+        assert compiled.last_removed == trees.last_removed and compiled.counts == trees.counts
+        info = compiled.last_info
+        assert _untimed(info) == _untimed(trees.last_info)
+        kinds.add("full" if info["full_pass"] else "incremental")
+        if info.get("fallback"):
+            kinds.add("fallback")
+    assert kinds == {"full", "incremental", "fallback"}
+    la, lb = compiled.labels(), trees.labels()
+    assert all(la[k].tobytes() == lb[k].tobytes() for k in la)
+    with pytest.raises(ValueError, match="native"):
+        Map(MappingConfig(), native=1)  # type: ignore[arg-type]
