@@ -36,7 +36,7 @@ import numpy.typing as npt
 
 from core.config import Config, MappingConfig
 from core.perception.outliers import OutlierFilter
-from core.perception.voxels import VoxelStore
+from core.perception.voxels import VoxelStore, sorted_unique
 from core.types import Cloud
 
 __all__ = ["Map"]
@@ -211,7 +211,7 @@ class Map:
         thr, mu, sigma = self._filter.threshold()
         info.update(mu_m=mu, sigma_m=sigma, threshold_m=thr)
 
-        idx = np.unique(np.concatenate(delta)) if delta else np.empty(0, np.int64)
+        idx = sorted_unique(np.concatenate(delta)) if delta else np.empty(0, np.int64)
         idx = idx[self._filter.kept[idx]]
         self._last_removed = int(kept_before + len(idx) - self._filter.n_kept)
         self._last_info = info

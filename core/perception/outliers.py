@@ -68,7 +68,7 @@ from scipy.spatial import cKDTree
 
 from core.config import MappingConfig
 from core.native import CodegenError, load_c_function, load_once
-from core.perception.voxels import VoxelStore, cube_offsets, pack_keys
+from core.perception.voxels import VoxelStore, cube_offsets, pack_keys, sorted_unique
 
 __all__ = ["OutlierFilter", "filter_full", "native_error", "prepare_native"]
 
@@ -133,6 +133,14 @@ class _Index:
             self._nns.knn_index()
         idx, d2 = self._nns.knn_search(o3c.Tensor.from_numpy(queries), knn)
         return idx.numpy().astype(np.int64), np.sqrt(d2.numpy().astype(np.float64))
+
+
+def _window_ranges(start: int, count: int, total: int) -> list[tuple[int, int]]:
+    """The slots ``(start + arange(count)) % total`` (``0 <= start < total``, ``count <= total``)
+    as ascending half-open ranges: one, or two when the window wraps around."""
+    if start + count <= total:
+        return [(start, start + count)]
+    return [(0, start + count - total), (start, total)]
 
 
 def _knn_distances(support: np.ndarray, queries: np.ndarray, knn: int, *, native: bool = True) -> np.ndarray:
@@ -412,9 +420,10 @@ class OutlierFilter:
         if not self._relabel_slots or not total:
             return
         w = min(self._relabel_slots, total)
-        s = (self._relabel_cursor + np.arange(w)) % total
+        c = self._relabel_cursor % total
         self._relabel_cursor = int((self._relabel_cursor + w) % total)
-        s = np.unique(s[self._store.alive[s]])
+        alive = self._store.alive
+        s = np.concatenate([np.flatnonzero(alive[a:b]) + a for a, b in _window_ranges(c, w, total)])
         self._relabel(s, self.threshold()[0], delta)
 
     def _full_pass(self, delta: list[np.ndarray], info: dict[str, Any]) -> None:
@@ -464,8 +473,8 @@ class OutlierFilter:
         k, K = self.config.outlier_k, self._store.cap
         t0 = time.perf_counter()
         radius = self._store.block * self._store.voxel_m  # exact k-NN radius inside a 3^3-block support
-        q_vox = np.union1d(touched, window)
-        q_blocks = np.unique(self._store.voxel_block[q_vox])
+        q_vox = sorted_unique(np.concatenate([touched, window]))
+        q_blocks = sorted_unique(self._store.voxel_block[q_vox])
         support = self._store.support(q_blocks, 1)
         index = _Index(self._store.points[support], native=self._native)
         parts = [written, self._store.slots_of_voxels(window)]
@@ -500,9 +509,11 @@ class OutlierFilter:
                     parts.append(u)
                 n_stale = len(parts[-1])
                 moved = u
-        q = np.unique(np.concatenate(parts))
+        q = sorted_unique(np.concatenate(parts))
         d, rk, ok = self._distances_to_d(index.query(self._store.points[q], k + 1)[1], k, radius)
-        inside = np.isin(self._store.voxel_block[q // K], q_blocks, assume_unique=False)
+        in_query = np.zeros(len(self._store.block_ijk), bool)  # per block id: one of q_blocks
+        in_query[q_blocks] = True
+        inside = in_query[self._store.voxel_block[q // K]]
         outer = np.flatnonzero(~inside & ~ok)
         if len(outer):  # outside the query blocks the exact radius is the distance to the support's edge
             ok[outer] = (rk[outer] <= self._support_bound(q[outer], q_blocks)) & np.isfinite(d[outer])
@@ -525,7 +536,7 @@ class OutlierFilter:
         q = q[ok]  # outer points that cannot be checked exactly keep their drift for later
         self._set_d(q, d[ok], rk[ok])
         self._drift[q] = 0.0
-        self._relabel(np.union1d(q, moved), self.threshold()[0], delta)
+        self._relabel(sorted_unique(np.concatenate([q, moved])), self.threshold()[0], delta)
         t3 = time.perf_counter()
         info.update(gather_ms=(t1 - t0) * 1e3, search_ms=(t2 - t1) * 1e3, fallback_ms=(t3 - t2) * 1e3)
 

@@ -33,7 +33,7 @@ import numpy as np
 
 from core.types import Cloud
 
-__all__ = ["MAX_BLOCK_VOXELS", "VoxelStore", "cube_offsets", "pack_keys"]
+__all__ = ["MAX_BLOCK_VOXELS", "VoxelStore", "cube_offsets", "pack_keys", "sorted_unique"]
 
 _BITS = 21
 _BIAS = 1 << (_BITS - 1)  # voxel coordinates must lie in [-_BIAS, _BIAS)
@@ -46,6 +46,19 @@ def pack_keys(ijk: np.ndarray) -> np.ndarray:
     u = ijk + _BIAS
     keys: np.ndarray = (u[:, 0] << (2 * _BITS)) | (u[:, 1] << _BITS) | u[:, 2]
     return keys
+
+
+def sorted_unique(a: np.ndarray) -> np.ndarray:
+    """``np.unique(a)`` of an integer array (the sorted distinct values), by a sort: numpy 2's
+    hash-table path of ``np.unique`` costs several times more on the map's arrays (hundreds to
+    thousands of slot or key numbers)."""
+    out = np.sort(a, axis=None)
+    if len(out) > 1:
+        keep = np.empty(len(out), bool)
+        keep[0] = True
+        np.not_equal(out[1:], out[:-1], out=keep[1:])
+        out = out[keep]
+    return out
 
 
 @lru_cache(maxsize=16)
@@ -298,8 +311,8 @@ class VoxelStore:
 
     def support(self, block_ids: np.ndarray, ring: int) -> np.ndarray:
         """Alive slots of every block within ``ring`` blocks (Chebyshev) of ``block_ids``."""
-        ijk = self.block_ijk[np.unique(block_ids)]
-        keys = np.unique(pack_keys((ijk[:, None, :] + cube_offsets(ring)[None, :, :]).reshape(-1, 3)))
+        ijk = self.block_ijk[sorted_unique(block_ids)]
+        keys = sorted_unique(pack_keys((ijk[:, None, :] + cube_offsets(ring)[None, :, :]).reshape(-1, 3)))
         bids = self.block_ids(keys)
         cur = self._b_head[bids[bids >= 0]]
         cur = cur[cur >= 0]

@@ -228,3 +228,14 @@ def test_the_compiled_map_is_the_trees_map_bit_for_bit(sweep_frames):
     assert all(la[k].tobytes() == lb[k].tobytes() for k in la)
     with pytest.raises(ValueError, match="native"):
         Map(MappingConfig(), native=1)  # type: ignore[arg-type]
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.integers(1, 5000), st.data())
+def test_the_relabel_window_is_the_round_robin_slots_sorted(total, data):
+    start = data.draw(st.integers(0, total - 1))
+    count = data.draw(st.integers(0, total))
+    ranges = outlier_module._window_ranges(start, count, total)
+    got = np.concatenate([np.arange(a, b) for a, b in ranges])
+    want = np.unique((start + np.arange(count)) % total)
+    assert got.dtype == want.dtype and np.array_equal(got, want)
