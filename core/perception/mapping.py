@@ -58,9 +58,10 @@ class Map:
     ``relabel_slots`` store slots re-labelled per step by the relabel sweep;
     ``stale_sigma`` how far (in units of ``max(sigma, |d_i - mu|)``) a point's estimated drift of
     ``d_i`` may go before it is recomputed; ``support_radius_m`` the initial exact k-NN radius [m]
-    (adapted at each full pass); ``native`` (default) runs the filter's k-NN searches compiled, the
-    same map bit for bit (:attr:`native` says whether they do; without a C compiler they run in
-    scipy's and open3d's trees).
+    (adapted at each full pass); ``native`` (default) runs the filter's k-NN searches and the
+    store's neighbourhood gather compiled, the same map bit for bit (:attr:`native` says whether
+    they do; without a C compiler the searches run in scipy's and open3d's trees, the gather in
+    numpy).
     """
 
     def __init__(
@@ -103,8 +104,8 @@ class Map:
 
     @property
     def native(self) -> bool:
-        """The filter's k-NN searches run compiled (see the class docstring)."""
-        return self._filter.native
+        """The filter's k-NN searches and the store's gather run compiled (see the class docstring)."""
+        return self._filter.native and self._store.native
 
     @property
     def last_ms(self) -> float:
@@ -224,7 +225,9 @@ class Map:
     def _reset(self) -> None:
         """An empty store and filter for the configuration in force; ``raw`` back to 0."""
         cfg = self._config
-        self._store = VoxelStore(cfg.voxel_m, cfg.max_points_per_voxel, support_radius_m=self._support_radius_m)
+        self._store = VoxelStore(
+            cfg.voxel_m, cfg.max_points_per_voxel, support_radius_m=self._support_radius_m, native=self._native
+        )
         self._filter = OutlierFilter(
             self._store,
             cfg,

@@ -22,18 +22,29 @@ point into the same slot and leave with it, so they stay attached to it through 
 replacement and a rebuild (:attr:`core.types.Cloud.origins_m`): 16 bytes a slot beside the
 point's 12, its time's 8 and its intensity's 1. They are
 reallocated when the store grows (:attr:`VoxelStore.slot_capacity`), so read them through the store.
+
+The neighbourhood gather (:meth:`VoxelStore.support`, a walk of the blocks' voxel lists) runs
+compiled (``voxels.c``, built at first use by :mod:`core.native`), the same slots in the same
+order as its numpy walk, which runs without a C compiler (:func:`native_error` says why) or with
+``VoxelStore(native=False)``.
 """
 
 from __future__ import annotations
 
+import ctypes
+import logging
 import math
+import threading
+from collections.abc import Callable
 from functools import lru_cache
+from typing import Any
 
 import numpy as np
 
+from core.native import load_c_function, load_once
 from core.types import Cloud
 
-__all__ = ["MAX_BLOCK_VOXELS", "VoxelStore", "cube_offsets", "pack_keys", "sorted_unique"]
+__all__ = ["MAX_BLOCK_VOXELS", "VoxelStore", "cube_offsets", "native_error", "pack_keys", "sorted_unique"]
 
 _BITS = 21
 _BIAS = 1 << (_BITS - 1)  # voxel coordinates must lie in [-_BIAS, _BIAS)
@@ -76,10 +87,15 @@ class VoxelStore:
 
     The blocks start ``block_for_radius(support_radius_m)`` voxels a side; :meth:`reindex_blocks`
     changes that. ``n_voxels`` voxels are occupied, ``n_alive`` slots hold a point, ``seq_next`` is
-    the insertion number the next point gets.
+    the insertion number the next point gets. ``native`` (default) gathers neighbourhoods compiled
+    (see the module docstring).
     """
 
-    def __init__(self, voxel_m: float, cap: int, *, support_radius_m: float) -> None:
+    def __init__(self, voxel_m: float, cap: int, *, support_radius_m: float, native: bool = True) -> None:
+        if not isinstance(native, bool):
+            raise ValueError(f"native: expected a bool, got {native!r}")
+        self._walk = _native_walk() if native else None
+        self._walk_out = np.empty(0, np.int64)
         self.cap = int(cap)
         self.voxel_m = float(voxel_m)
         self.block = self.block_for_radius(support_radius_m)
@@ -109,6 +125,11 @@ class VoxelStore:
         self._grow_blocks(256)
         self.n_alive = 0
         self.seq_next = 0
+
+    @property
+    def native(self) -> bool:
+        """The neighbourhood gather runs compiled (else its numpy walk)."""
+        return self._walk is not None
 
     @property
     def slot_capacity(self) -> int:
@@ -316,6 +337,15 @@ class VoxelStore:
         bids = self.block_ids(keys)
         cur = self._b_head[bids[bids >= 0]]
         cur = cur[cur >= 0]
+        if self._walk is not None:
+            if len(self._walk_out) < self.n_alive:
+                self._walk_out = np.empty(self.slot_capacity, np.int64)
+            heads = np.ascontiguousarray(cur, dtype=np.int64)
+            n = self._walk(
+                heads.ctypes.data, len(heads), self._v_next.ctypes.data, self.alive.ctypes.data, self.cap,
+                self._walk_out.ctypes.data,
+            )  # fmt: skip
+            return self._walk_out[:n].copy()
         parts = []
         while len(cur):
             parts.append(cur)
@@ -333,3 +363,47 @@ class VoxelStore:
             origins_m=self.origins[idx],
             bearing_rad=self.bearing[idx],
         )
+
+
+# ------------------------------------------------------------------ the compiled gather (voxels.c)
+
+_log = logging.getLogger(__name__)
+_native_lock = threading.Lock()
+_native_state: dict[str, Any] = {}
+
+
+def native_error() -> str | None:
+    """Why the compiled neighbourhood gather is not in use (None while it is, or before it was first needed)."""
+    return _native_state.get("error")
+
+
+def _native_walk() -> Callable[..., int] | None:
+    """``ts_support`` of ``voxels.c`` (built at first use, cached per user by :mod:`core.native`), or
+    None when it cannot be built: then the numpy walk runs, a warning is logged once, and
+    :func:`native_error` says why."""
+    return load_once(
+        _native_state,
+        "walk",
+        _load_native,
+        lock=_native_lock,
+        on_error=lambda why: _log.warning("map: the neighbourhood gather runs its numpy walk (slower): %s", why),
+    )
+
+
+def _load_native() -> Callable[..., int]:
+    fn: Callable[..., int] = load_c_function(
+        package="core.perception",
+        source="voxels.c",
+        library="tiltscan_voxels",
+        symbol="ts_support",
+        restype=ctypes.c_longlong,
+        argtypes=[
+            ctypes.c_void_p,
+            ctypes.c_longlong,
+            ctypes.c_void_p,
+            ctypes.c_void_p,
+            ctypes.c_longlong,
+            ctypes.c_void_p,
+        ],
+    )
+    return fn

@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
+from core.perception import voxels as voxel_module
 from core.perception.voxels import MAX_BLOCK_VOXELS, VoxelStore, sorted_unique
 
 
@@ -88,3 +90,29 @@ def test_sorted_unique_is_numpys_unique(values, narrow):
     want = np.unique(values)
     assert got.dtype == want.dtype and np.array_equal(got, want)
     assert np.array_equal(sorted_unique(values.reshape(-1, 1)), want)  # flattened, as np.unique does
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.integers(1, 6), st.sampled_from([1, 2, 3]), st.integers(1, 2))
+def test_the_compiled_gather_gives_the_numpy_walks_slots_in_its_order(seed, cap, block, ring):
+    # batches of clustered points (voxels linked into their blocks batch by batch, some slots
+    # replaced by the cap), then neighbourhoods of random blocks gathered both ways
+    rng = np.random.default_rng(seed)
+    compiled = VoxelStore(0.1, cap, support_radius_m=0.1 * block)
+    walk = VoxelStore(0.1, cap, support_radius_m=0.1 * block, native=False)
+    assert not walk.native
+    if not compiled.native:
+        pytest.skip(f"no compiled gather: {voxel_module.native_error()}")
+    for batch in range(6):
+        centre = rng.uniform(-1.0, 1.0, 3)
+        pts = centre + rng.normal(0.0, 0.15, (int(rng.integers(1, 400)), 3))
+        for store in (compiled, walk):
+            _insert(store, pts, t_s=float(batch))
+    nb = compiled._nb
+    for _ in range(5):
+        ids = rng.integers(0, nb, int(rng.integers(1, 8)))
+        got, want = compiled.support(ids, ring), walk.support(ids, ring)
+        assert got.dtype == want.dtype == np.int64 and np.array_equal(got, want)
+        assert len(want) and np.all(compiled.alive[got])
+    with pytest.raises(ValueError, match="native"):
+        VoxelStore(0.1, 2, support_radius_m=0.1, native="yes")  # type: ignore[arg-type]
