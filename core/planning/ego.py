@@ -66,7 +66,10 @@ trajectory, always a reason.
 
 from __future__ import annotations
 
+import ctypes
+import logging
 import math
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -76,12 +79,13 @@ import numpy as np
 import numpy.typing as npt
 
 from core.config import PlannerConfig
+from core.native import CodegenError, load_c_function, load_once
 from core.planning import bspline
 from core.planning.astar import AStarResult, astar
 from core.planning.occupancy import Occupancy
 from core.types import Trajectory, as_array
 
-__all__ = ["EgoPlanner", "PlanResult", "lbfgs", "trapezoid_profile"]
+__all__ = ["EgoPlanner", "PlanResult", "lbfgs", "native_error", "prepare_native", "trapezoid_profile"]
 
 PROFILE_FRACTION = 0.9  # of max_vel / max_acc for the initial timing
 MIN_SEGMENTS = 6
@@ -93,6 +97,11 @@ FEASIBILITY_TARGET = 0.97  # the refinement aims a little below the limits
 PRECONDITION_SHIFT = 10.0  # the preconditioner's diagonal shift, times the collision curvature scale kc / c^2
 COLLISION_ESCALATION = 2.0  # the collision weight doubles with every rebound round of one loop
 MAX_ESCALATION = 64.0  # ... up to this factor (stiffer only kinks the curve)
+
+_CORNER_SIGNS = np.array([[i, j, k] for i in (-1.0, 1.0) for j in (-1.0, 1.0) for k in (-1.0, 1.0)])
+_CORNER_SIGNS.setflags(write=False)
+_END_WEIGHTS = bspline.segment_weights([1.0])  # (1, 4): a segment's weights at its end, u = 1
+_END_WEIGHTS.setflags(write=False)
 
 _Pairs: TypeAlias = tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray]]
 """The rebound pairs, one array per round: (control point indices, surface points p, directions v)."""
@@ -246,6 +255,213 @@ def lbfgs(
     return x, iterations, evaluations
 
 
+_Cost: TypeAlias = Callable[[np.ndarray], tuple[float, np.ndarray]]
+
+
+def _numpy_cost(
+    base: np.ndarray,
+    idx: np.ndarray,
+    pp: np.ndarray,
+    pv: np.ndarray,
+    *,
+    sf: float,
+    ks: float,
+    kc: float,
+    kd: float,
+    dt: float,
+    vm2: float,
+    am2: float,
+) -> _Cost:
+    """The optimiser's cost and gradient over the free control points (see the module docstring,
+    step 3): ``base`` (m, 3) the control points (the first and last three fixed), the pairs'
+    control point indices ``idx``, surface points ``pp`` and directions ``pv``; ``sf`` the
+    clearance [m], ``ks``, ``kc``, ``kd`` the weights, ``dt`` the knot interval [s], ``vm2`` and
+    ``am2`` the squared limits. The numpy reference of the compiled cost (``ego.c``)."""
+    m = base.shape[0]
+    idx3 = (3 * idx[:, None] + np.arange(3)).ravel()
+    free = slice(3, m - 3)
+    counts_shape = (m, 3)
+
+    def cost(x: np.ndarray) -> tuple[float, np.ndarray]:
+        qq = base.copy()
+        qq[free] = x.reshape(-1, 3)
+        g = np.zeros(counts_shape)
+        jerk = qq[3:] - 3.0 * qq[2:-1] + 3.0 * qq[1:-2] - qq[:-3]
+        f = ks * float(np.sum(jerk * jerk))
+        gj = 2.0 * ks * jerk
+        g[3:] += gj
+        g[2:-1] -= 3.0 * gj
+        g[1:-2] += 3.0 * gj
+        g[:-3] -= gj
+        if idx.size:
+            d = np.einsum("pd,pd->p", qq[idx] - pp, pv)
+            xx = (sf - d) / sf
+            pos = xx > 0.0
+            inner = xx <= 1.0
+            fval = np.where(pos, np.where(inner, xx**3, 3.0 * xx * xx - 3.0 * xx + 1.0), 0.0)
+            dval = np.where(pos, np.where(inner, 3.0 * xx * xx, 6.0 * xx - 3.0), 0.0)
+            f += kc * float(fval.sum())
+            gc = (-kc / sf) * dval[:, None] * pv
+            # one bincount over (point, axis) bins: per bin the same sums in the same order
+            g += np.bincount(idx3, weights=gc.ravel(), minlength=3 * m).reshape(m, 3)
+        vel = np.diff(qq, axis=0) / dt
+        ev = np.einsum("id,id->i", vel, vel) / vm2 - 1.0
+        ev = np.maximum(ev, 0.0)
+        f += kd * float(np.sum(ev * ev))
+        gv = (kd * 4.0 / vm2 / dt) * ev[:, None] * vel
+        g[1:] += gv
+        g[:-1] -= gv
+        acc = (qq[2:] - 2.0 * qq[1:-1] + qq[:-2]) / dt**2
+        ea = np.einsum("id,id->i", acc, acc) / am2 - 1.0
+        ea = np.maximum(ea, 0.0)
+        f += kd * float(np.sum(ea * ea))
+        ga = (kd * 4.0 / am2 / dt**2) * ea[:, None] * acc
+        g[2:] += ga
+        g[1:-1] -= 2.0 * ga
+        g[:-2] += ga
+        return f, g[free].ravel()
+
+    return cost
+
+
+def _compiled_cost(
+    fn: Callable[..., None],
+    base: np.ndarray,
+    idx: np.ndarray,
+    pp: np.ndarray,
+    pv: np.ndarray,
+    *,
+    sf: float,
+    ks: float,
+    kc: float,
+    kd: float,
+    dt: float,
+    vm2: float,
+    am2: float,
+) -> _Cost:
+    """:func:`_numpy_cost` compiled (``ts_ego_cost`` of ``ego.c``): the same cost and gradient bit
+    for bit. The element-wise work runs in C; the four sums of squares stay numpy's ``np.sum``
+    over the arrays it writes (numpy's pairwise summation), added up as the reference does."""
+    m = base.shape[0]
+    base = np.ascontiguousarray(base, dtype=np.float64)
+    idx = np.ascontiguousarray(idx, dtype=np.int64)
+    pp = np.ascontiguousarray(pp, dtype=np.float64)
+    pv = np.ascontiguousarray(pv, dtype=np.float64)
+    n_pairs = len(idx)
+    qq, vel, acc, bins = np.empty((m, 3)), np.empty((m - 1, 3)), np.empty((m - 2, 3)), np.empty(3 * m)
+    jerk2, fval, ev2, ea2 = np.empty((m - 3, 3)), np.empty(n_pairs), np.empty(m - 1), np.empty(m - 2)
+    # the reference's scalars, in its order of operations
+    scalars = (sf, 2.0 * ks, -kc / sf, dt, vm2, kd * 4.0 / vm2 / dt, dt**2, am2, kd * 4.0 / am2 / dt**2)
+    fixed = (base.ctypes.data, m, idx.ctypes.data, pp.ctypes.data, pv.ctypes.data, n_pairs, *scalars)
+    work = (qq.ctypes.data, vel.ctypes.data, acc.ctypes.data, bins.ctypes.data)
+    terms = (jerk2.ctypes.data, fval.ctypes.data, ev2.ctypes.data, ea2.ctypes.data)
+
+    keep = (base, idx, pp, pv, qq, vel, acc, bins)
+
+    def cost(x: np.ndarray, _buffers: tuple[np.ndarray, ...] = keep) -> tuple[float, np.ndarray]:
+        # _buffers: the arrays behind the addresses in fixed and work live as long as cost does
+        x = np.ascontiguousarray(x, dtype=np.float64)
+        g = np.empty((m, 3))
+        fn(x.ctypes.data, *fixed, *work, g.ctypes.data, *terms)
+        f = ks * float(np.sum(jerk2))
+        if n_pairs:
+            f += kc * float(fval.sum())
+        f += kd * float(np.sum(ev2))
+        f += kd * float(np.sum(ea2))
+        return f, g[3 : m - 3].ravel()
+
+    return cost
+
+
+_native_lock = threading.Lock()
+_native_state: dict[str, Any] = {}
+_log = logging.getLogger(__name__)
+
+
+def native_error() -> str | None:
+    """Why the compiled optimiser cost is not in use (None while it is, or before it was first needed)."""
+    return _native_state.get("error")
+
+
+def prepare_native() -> str | None:
+    """Build (or load from the cache) the compiled optimiser cost now; returns :func:`native_error`.
+    Once per process; :class:`EgoPlanner` calls it when it is made."""
+    _native_cost()
+    return native_error()
+
+
+def _native_cost() -> Callable[..., None] | None:
+    """``ts_ego_cost`` of ``ego.c`` (built at first use, cached per user by :mod:`core.native`), or
+    None when it cannot be built or disagrees with :func:`_numpy_cost` on a check set: then the
+    numpy cost runs, a warning is logged once, and :func:`native_error` says why."""
+    return load_once(
+        _native_state,
+        "cost",
+        _load_native,
+        lock=_native_lock,
+        on_error=lambda why: _log.warning("planner: the optimiser runs its numpy cost (slower): %s", why),
+    )
+
+
+def _load_native() -> Callable[..., None]:
+    d, p = ctypes.c_double, ctypes.c_void_p
+    fn: Callable[..., None] = load_c_function(
+        package="core.planning",
+        source="ego.c",
+        library="tiltscan_ego",
+        symbol="ts_ego_cost",
+        restype=None,
+        argtypes=[
+            p,
+            p,
+            ctypes.c_longlong,
+            p,
+            p,
+            p,
+            ctypes.c_longlong,
+            d,
+            d,
+            d,
+            d,
+            d,
+            d,
+            d,
+            d,
+            d,
+            p,
+            p,
+            p,
+            p,
+            p,
+            p,
+            p,
+            p,
+            p,
+        ],
+    )
+    _check_native(fn)
+    return fn
+
+
+def _check_native(fn: Callable[..., None]) -> None:
+    """The compiled cost against :func:`_numpy_cost` on fixed random curves and pairs, inside and
+    beyond the penalty's knee and the limits: raises :class:`CodegenError` on any difference of a
+    bit (a compiler, a libm or a numpy build that rounds otherwise), so the numpy cost runs."""
+    rng = np.random.default_rng(2024)
+    for m, n_pairs in ((7, 0), (12, 5), (40, 60), (90, 200)):
+        base = np.cumsum(rng.normal(scale=0.3, size=(m, 3)), axis=0)
+        idx = rng.integers(3, m - 3, n_pairs)
+        pp = base[idx] + rng.normal(scale=0.2, size=(n_pairs, 3))
+        pv = rng.normal(size=(n_pairs, 3))
+        pv /= np.linalg.norm(pv, axis=1, keepdims=True)
+        options = {"sf": 0.3, "ks": 6.25, "kc": 2.0, "kd": 0.5, "dt": 0.6, "vm2": 0.04, "am2": 0.01}
+        x = (base[3 : m - 3] + rng.normal(scale=0.1, size=(m - 6, 3))).ravel()
+        f_ref, g_ref = _numpy_cost(base, idx, pp, pv, **options)(x)
+        f, g = _compiled_cost(fn, base, idx, pp, pv, **options)(x)
+        if f != f_ref or g.tobytes() != g_ref.tobytes():
+            raise CodegenError(f"the compiled optimiser cost disagrees with the numpy one (m = {m}, {n_pairs} pairs)")
+
+
 def _along_polyline(path: np.ndarray, s: np.ndarray) -> np.ndarray:
     seg = np.linalg.norm(np.diff(path, axis=0), axis=1)
     cum = np.concatenate([[0.0], np.cumsum(seg)])
@@ -263,15 +479,27 @@ def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
 
 
 class EgoPlanner:
-    """EGO-style B-spline planning on an :class:`Occupancy` (see the module docstring)."""
+    """EGO-style B-spline planning on an :class:`Occupancy` (see the module docstring).
+    ``native`` (default) runs the optimiser's cost and gradient compiled (``ego.c``, built at
+    first use by :mod:`core.native`): the same numbers bit for bit as its numpy cost, which runs
+    without a C compiler (:func:`native_error` says why) or with ``native=False``; :attr:`native`
+    says which runs."""
 
-    def __init__(self, config: PlannerConfig, occupancy: Occupancy):
+    def __init__(self, config: PlannerConfig, occupancy: Occupancy, *, native: bool = True):
+        if not isinstance(native, bool):
+            raise ValueError(f"native: expected a bool, got {native!r}")
+        self._native = native and _native_cost() is not None
         self.config = config
         self.occupancy = occupancy
         self._weights_cache: dict[int, np.ndarray] = {}
         self._precond_cache: dict[tuple[int, float, float], np.ndarray] = {}
         self._deadline = math.inf
         self._guides: list[np.ndarray] = []  # the A* guide paths of the plan in progress
+
+    @property
+    def native(self) -> bool:
+        """The optimiser's cost runs compiled (else its numpy reference)."""
+        return self._native
 
     def set_config(self, config: PlannerConfig, occupancy: Occupancy | None = None) -> None:
         self.config = config
@@ -586,8 +814,7 @@ class EgoPlanner:
         touches an inflated cell (or leaves the map). A margin of at most half a cell makes its 8
         corners enough: such a cube meets only the cells its corners lie in."""
         h = np.broadcast_to(np.asarray(margin_m, dtype=np.float64), (pts.shape[0],))
-        signs = np.array([[i, j, k] for i in (-1.0, 1.0) for j in (-1.0, 1.0) for k in (-1.0, 1.0)])
-        corners = pts[:, None, :] + h[:, None, None] * signs[None]
+        corners = pts[:, None, :] + h[:, None, None] * _CORNER_SIGNS[None]
         blocked = self.occupancy.inflated(corners.reshape(-1, 3)).reshape(-1, 8).any(axis=1)
         assert isinstance(blocked, np.ndarray)  # a 2-D array reduced along one axis
         return blocked
@@ -622,7 +849,8 @@ class EgoPlanner:
         w = self._weights(n)
         window = q[np.arange(n_seg)[:, None] + np.arange(4)]  # (S, 4, 3)
         pts = np.einsum("uk,skd->sud", w, window).reshape(-1, 3)
-        end = bspline.evaluate(q, 1.0, [float(n_seg)])
+        # the curve's end, as bspline.evaluate(q, 1.0, [n_seg]) makes it (q is finite: n is)
+        end = np.einsum("nk,nkd->nd", _END_WEIGHTS, np.array(q[n_seg - 1 : n_seg + 3])[None])
         pts = np.concatenate([pts, end])
         seg = np.concatenate([np.repeat(np.arange(n_seg), n), [n_seg - 1]])
         u_knots = np.concatenate([(np.arange(n_seg)[:, None] + np.arange(n)[None, :] / n).reshape(-1), [float(n_seg)]])
@@ -705,48 +933,13 @@ class EgoPlanner:
         vm2 = (target * cfg.max_vel_m_s) ** 2
         am2 = (target * cfg.max_acc_m_s2) ** 2
         base = q.copy()
-        idx3 = (3 * idx[:, None] + np.arange(3)).ravel()
         free = slice(3, m - 3)
-        counts_shape = (m, 3)
-
-        def cost(x: np.ndarray) -> tuple[float, np.ndarray]:
-            qq = base.copy()
-            qq[free] = x.reshape(-1, 3)
-            g = np.zeros(counts_shape)
-            jerk = qq[3:] - 3.0 * qq[2:-1] + 3.0 * qq[1:-2] - qq[:-3]
-            f = ks * float(np.sum(jerk * jerk))
-            gj = 2.0 * ks * jerk
-            g[3:] += gj
-            g[2:-1] -= 3.0 * gj
-            g[1:-2] += 3.0 * gj
-            g[:-3] -= gj
-            if idx.size:
-                d = np.einsum("pd,pd->p", qq[idx] - pp, pv)
-                xx = (sf - d) / sf
-                pos = xx > 0.0
-                inner = xx <= 1.0
-                fval = np.where(pos, np.where(inner, xx**3, 3.0 * xx * xx - 3.0 * xx + 1.0), 0.0)
-                dval = np.where(pos, np.where(inner, 3.0 * xx * xx, 6.0 * xx - 3.0), 0.0)
-                f += kc * float(fval.sum())
-                gc = (-kc / sf) * dval[:, None] * pv
-                # one bincount over (point, axis) bins: per bin the same sums in the same order
-                g += np.bincount(idx3, weights=gc.ravel(), minlength=3 * m).reshape(m, 3)
-            vel = np.diff(qq, axis=0) / dt
-            ev = np.einsum("id,id->i", vel, vel) / vm2 - 1.0
-            ev = np.maximum(ev, 0.0)
-            f += kd * float(np.sum(ev * ev))
-            gv = (kd * 4.0 / vm2 / dt) * ev[:, None] * vel
-            g[1:] += gv
-            g[:-1] -= gv
-            acc = (qq[2:] - 2.0 * qq[1:-1] + qq[:-2]) / dt**2
-            ea = np.einsum("id,id->i", acc, acc) / am2 - 1.0
-            ea = np.maximum(ea, 0.0)
-            f += kd * float(np.sum(ea * ea))
-            ga = (kd * 4.0 / am2 / dt**2) * ea[:, None] * acc
-            g[2:] += ga
-            g[1:-1] -= 2.0 * ga
-            g[:-2] += ga
-            return f, g[free].ravel()
+        options = {"sf": sf, "ks": ks, "kc": kc, "kd": kd, "dt": dt, "vm2": vm2, "am2": am2}
+        compiled = _native_cost() if self._native else None
+        if compiled is not None:
+            cost = _compiled_cost(compiled, base, idx, pp, pv, **options)
+        else:
+            cost = _numpy_cost(base, idx, pp, pv, **options)
 
         x0 = q[free].ravel()
         if x0.size == 0:

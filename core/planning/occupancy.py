@@ -69,6 +69,18 @@ def _upsample(blocks: np.ndarray, b: int, shape: tuple[int, ...]) -> np.ndarray:
     return full[: shape[0], : shape[1], : shape[2]]
 
 
+def _sorted_unique(a: np.ndarray) -> np.ndarray:
+    """``np.unique`` of a 1-D integer array by a sort (numpy 2's hash-table path of ``np.unique``
+    costs several times more on the planner's cell lists)."""
+    out = np.sort(a)
+    if len(out) > 1:
+        keep = np.empty(len(out), bool)
+        keep[0] = True
+        np.not_equal(out[1:], out[:-1], out=keep[1:])
+        out = out[keep]
+    return out
+
+
 def _points(name: str, points: npt.ArrayLike) -> np.ndarray:
     p = np.asarray(points, dtype=np.float64)
     if p.ndim == 1 and p.shape == (3,):
@@ -218,7 +230,7 @@ class Occupancy:
         idx = idx[inside]
         if idx.shape[0] == 0:
             return np.zeros(0, dtype=np.int64)
-        return np.unique(np.ravel_multi_index(idx.T, self.shape))
+        return _sorted_unique(np.ravel_multi_index(idx.T, self.shape))
 
     def _dilate(self, flat: np.ndarray) -> None:
         """Raise the classes around occupied cells ``flat`` (unpadded flat indices): the near
@@ -251,6 +263,22 @@ class Occupancy:
     def occupied_count(self) -> int:
         return int(np.count_nonzero(self._occ))
 
+    def _inside(self, idx: np.ndarray) -> np.ndarray:
+        """(N,) bool: cell indices (N, 3) int64 within ``[0, shape)`` on every axis (one unsigned
+        comparison per axis: a negative index wraps around to a huge one)."""
+        u = idx.view(np.uint64)
+        nx, ny, nz = self.shape
+        out: np.ndarray = (u[:, 0] < nx) & (u[:, 1] < ny) & (u[:, 2] < nz)
+        return out
+
+    def _padded_flat(self, idx: np.ndarray) -> np.ndarray:
+        """Flat indices into the padded grid of cell indices (N, 3) inside the map (exact integer
+        arithmetic, as ``(idx + pad) @ strides``)."""
+        r = self.pad
+        s0, s1, _ = self.strides
+        out: np.ndarray = (idx[:, 0] + r) * s0 + (idx[:, 1] + r) * s1 + (idx[:, 2] + r)
+        return out
+
     def cell_index(self, points_m: npt.ArrayLike) -> np.ndarray:
         """Cell indices (N, 3) int64 of points (N, 3); outside the map they fall outside
         ``[0, shape)``."""
@@ -272,22 +300,20 @@ class Occupancy:
         """(N,) bool: the points lie in an inflated cell (or outside the map): places the planned
         trajectory must not go."""
         idx = self.cell_index(points_m)
-        inside = np.all((idx >= 0) & (idx < np.asarray(self.shape)), axis=1)
+        inside = self._inside(idx)
         out = np.ones(idx.shape[0], dtype=bool)
-        if np.any(inside):
-            flat = (idx[inside] + self.pad) @ np.asarray(self.strides)
-            out[inside] = self._cls_pad.reshape(-1)[flat] == BLOCKED
+        if inside.any():
+            out[inside] = self._cls_pad.reshape(-1)[self._padded_flat(idx[inside])] == BLOCKED
         return out
 
     def classes(self, points_m: npt.ArrayLike) -> np.ndarray:
         """(N,) uint8: each point's cell class, ``FREE``, ``NEAR`` or ``BLOCKED`` (outside the map
         is blocked)."""
         idx = self.cell_index(points_m)
-        inside = np.all((idx >= 0) & (idx < np.asarray(self.shape)), axis=1)
+        inside = self._inside(idx)
         out = np.full(idx.shape[0], BLOCKED, dtype=np.uint8)
-        if np.any(inside):
-            flat = (idx[inside] + self.pad) @ np.asarray(self.strides)
-            out[inside] = self._cls_pad.reshape(-1)[flat]
+        if inside.any():
+            out[inside] = self._cls_pad.reshape(-1)[self._padded_flat(idx[inside])]
         return out
 
     def occupied(self, points_m: npt.ArrayLike) -> np.ndarray:

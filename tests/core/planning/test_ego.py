@@ -1,5 +1,6 @@
 """The EGO planner: straight when free, around obstacles with clearance, within the limits."""
 
+import ctypes
 import math
 
 import numpy as np
@@ -8,7 +9,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial import cKDTree
 
+from core.config import PlannerConfig
 from core.planning import bspline
+from core.planning import ego as ego_module
 from core.planning.ego import EgoPlanner, lbfgs, trapezoid_profile
 from core.planning.occupancy import Occupancy
 
@@ -171,3 +174,97 @@ def test_own_lbfgs_minimises_the_rosenbrock_function():
     np.testing.assert_allclose(x, np.ones(6), atol=1e-4)
     assert iterations < 500 and evaluations >= iterations
     assert math.isfinite(rosen(x)[0])
+
+
+@settings(max_examples=80, deadline=None)
+@given(
+    st.integers(6, 80),
+    st.integers(0, 120),
+    st.floats(0.05, 1.0),
+    st.floats(0.1, 2.0),
+    st.booleans(),
+    st.integers(0, 2**31 - 1),
+)
+def test_the_compiled_optimiser_cost_is_the_numpy_cost_bit_for_bit(m, n_pairs, sf, dt, fast, seed):
+    # random curves (fast ones beyond the speed and acceleration limits), pairs inside the
+    # surface, in the penalty's cubic part and beyond its knee, and the refinement's weights
+    if ego_module.prepare_native() is not None:
+        pytest.skip(f"no compiled cost: {ego_module.native_error()}")
+    rng = np.random.default_rng(seed)
+    base = np.cumsum(rng.normal(scale=1.0 if fast else 0.1, size=(m, 3)), axis=0)
+    idx = rng.integers(3, max(m - 3, 4), n_pairs) if m > 6 else np.zeros(0, np.int64)
+    pp = base[np.minimum(idx, m - 1)] + rng.normal(scale=sf, size=(len(idx), 3))
+    pv = rng.normal(size=(len(idx), 3))
+    pv /= np.linalg.norm(pv, axis=1, keepdims=True)
+    options = {"sf": sf, "ks": 6.25, "kc": 2.0 * (1 + seed % 7), "kd": 50.0 if seed % 2 else 0.5, "dt": dt}
+    options |= {"vm2": 0.45**2, "am2": 0.2**2}
+    numpy_cost = ego_module._numpy_cost(base, idx, pp, pv, **options)
+    compiled = ego_module._compiled_cost(ego_module._native_cost(), base, idx, pp, pv, **options)
+    for _ in range(3):
+        x = (base[3 : m - 3] + rng.normal(scale=0.2, size=(m - 6, 3))).ravel()
+        f_ref, g_ref = numpy_cost(x)
+        f, g = compiled(x)
+        assert f == f_ref and g.dtype == g_ref.dtype and g.shape == g_ref.shape
+        assert g.tobytes() == g_ref.tobytes()
+
+
+def test_a_compiled_cost_that_rounds_otherwise_is_refused():
+    if ego_module.prepare_native() is not None:
+        pytest.skip(f"no compiled cost: {ego_module.native_error()}")
+    fn = ego_module._native_cost()
+
+    def off_by_one_ulp(*args):
+        fn(*args)
+        g = np.ctypeslib.as_array(ctypes.cast(args[20], ctypes.POINTER(ctypes.c_double)), shape=(12,))
+        g[9] = np.nextafter(g[9], np.inf)  # the first free control point's x
+
+    ego_module._check_native(fn)
+    with pytest.raises(ego_module.CodegenError, match="disagrees"):
+        ego_module._check_native(off_by_one_ulp)
+
+
+def test_compiled_and_numpy_costs_plan_the_same_trajectories(build):
+    # around a pillar and a box (rebounds, A* guides, time reallocation from a moving start):
+    # the compiled cost gives the numpy cost's plans to the last bit
+    cfg = build.config()
+    occ = Occupancy(cfg)
+    occ.add(build.pillar(0.0, 0.0, 0.5))
+    occ.add(build.box_shell([2.5, -3.0, -7.0], [3.5, 1.0, -3.0]))
+    compiled, reference = EgoPlanner(cfg, occ), EgoPlanner(cfg, occ, native=False)
+    assert not reference.native
+    if ego_module.prepare_native() is None:
+        assert compiled.native
+    cases = [
+        ((-4.0, 0.2, -5.0), (5.5, -0.3, -5.0), (0.0, 0.0, 0.0)),
+        ((-4.0, -1.0, -5.0), (6.0, 0.5, -4.0), (0.3, 0.1, 0.0)),
+        ((5.5, 2.0, -5.0), (-4.0, -0.5, -6.0), (-0.2, -0.2, 0.05)),
+    ]
+    rounds = 0
+    for start, goal, v0 in cases:
+        a = compiled.plan(start_m=start, goal_m=goal, start_velocity_m_s=v0, t0_s=1.0)
+        b = reference.plan(start_m=start, goal_m=goal, start_velocity_m_s=v0, t0_s=1.0)
+        assert a.ok == b.ok and a.reason == b.reason
+        assert {k: v for k, v in a.stats.items() if not k.endswith("_ms")} == {
+            k: v for k, v in b.stats.items() if not k.endswith("_ms")
+        }
+        if a.ok:
+            assert a.trajectory.control_points_m.tobytes() == b.trajectory.control_points_m.tobytes()
+            assert a.trajectory.dt_s == b.trajectory.dt_s
+        rounds += a.stats["rounds"]
+    assert rounds > 0
+    with pytest.raises(ValueError, match="native"):
+        EgoPlanner(cfg, occ, native=0)  # type: ignore[arg-type]
+
+
+def test_the_dense_samples_end_on_the_curves_end():
+    # the last sample is bspline.evaluate's end point to the bit; a non-finite curve raises
+    cfg = PlannerConfig()
+    planner = EgoPlanner(cfg, Occupancy(cfg))
+    rng = np.random.default_rng(3)
+    for m in (4, 7, 30):
+        q = np.cumsum(rng.normal(size=(m, 3)), axis=0)
+        pts = planner._dense(q)[0]
+        assert pts[-1].tobytes() == bspline.evaluate(q, 1.0, [float(m - 3)])[0].tobytes()
+    q[5, 1] = np.nan
+    with pytest.raises(ValueError):
+        planner._dense(q)

@@ -177,3 +177,22 @@ def test_the_surface_below_a_point_is_the_highest_mapped_cell_under_it(build):
             occ.surface_below(point, **bad)
     with pytest.raises(ValueError, match="min_columns"):
         occ.surface_below(point, radius_m=1.0, min_columns=0)
+
+
+@settings(max_examples=100, deadline=None)
+@given(arrays(np.int64, st.tuples(st.integers(0, 60), st.just(3)), elements=st.integers(-40, 260)))
+def test_the_inside_mask_and_padded_indices_are_the_reference_formulas(build, idx):
+    occ = Occupancy(build.config())
+    want = np.all((idx >= 0) & (idx < np.asarray(occ.shape)), axis=1)
+    assert np.array_equal(occ._inside(idx), want)
+    inside = idx[want]
+    assert np.array_equal(occ._padded_flat(inside), (inside + occ.pad) @ np.asarray(occ.strides))
+
+
+@settings(max_examples=100, deadline=None)
+@given(arrays(np.int64, st.integers(0, 300), elements=st.integers(0, 10**7)))
+def test_sorted_unique_is_numpys_unique(values):
+    from core.planning.occupancy import _sorted_unique
+
+    got = _sorted_unique(values)
+    assert got.dtype == values.dtype and np.array_equal(got, np.unique(values))
