@@ -288,6 +288,11 @@ class Map:
         if origins_m is None or bearing_rad is None:
             missing = "origins_m" if origins_m is None else "bearing_rad"
             raise ValueError(f"{missing}: needed with {'bearing_rad' if origins_m is None else 'origins_m'}")
+        o, b = np.asarray(origins_m), np.asarray(bearing_rad)
+        if o.dtype.kind == "f" and b.dtype.kind == "f" and o.shape == (n, 3) and b.shape == (n,):
+            o, b = o.astype(np.float32), b.astype(np.float32)  # the Cloud check's conversion
+            if np.isfinite(o).all() and np.isfinite(b).all():  # every view known, as the projector gives them
+                return o, b
         empty = np.zeros((n, 3), np.float32)
         try:
             views = Cloud(

@@ -102,6 +102,7 @@ _CORNER_SIGNS = np.array([[i, j, k] for i in (-1.0, 1.0) for j in (-1.0, 1.0) fo
 _CORNER_SIGNS.setflags(write=False)
 _END_WEIGHTS = bspline.segment_weights([1.0])  # (1, 4): a segment's weights at its end, u = 1
 _END_WEIGHTS.setflags(write=False)
+_add_reduce = np.add.reduce
 
 _Pairs: TypeAlias = tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray]]
 """The rebound pairs, one array per round: (control point indices, surface points p, directions v)."""
@@ -363,11 +364,12 @@ def _compiled_cost(
         x = np.ascontiguousarray(x, dtype=np.float64)
         g = np.empty((m, 3))
         fn(x.ctypes.data, *fixed, *work, g.ctypes.data, *terms)
-        f = ks * float(np.sum(jerk2))
+        # np.sum(a) is np.add.reduce(a, axis=None): the same reduction without np.sum's dispatch
+        f = ks * float(_add_reduce(jerk2, axis=None))
         if n_pairs:
-            f += kc * float(fval.sum())
-        f += kd * float(np.sum(ev2))
-        f += kd * float(np.sum(ea2))
+            f += kc * float(_add_reduce(fval, axis=None))
+        f += kd * float(_add_reduce(ev2, axis=None))
+        f += kd * float(_add_reduce(ea2, axis=None))
         return f, g[3 : m - 3].ravel()
 
     return cost

@@ -7,6 +7,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from core.config import ConfigError, MappingConfig
 from core.perception.mapping import Map
@@ -202,3 +204,20 @@ def test_bad_origins_or_bearings_name_the_argument_and_change_nothing(kwargs, ma
     with pytest.raises(ValueError, match=match):
         m.add(rng.normal(size=(3, 3)), t_s=1.0, **kwargs)
     assert _same(before, _snapshot(m))
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 40), st.sampled_from([np.float32, np.float64]), st.booleans(), st.integers(0, 2**31 - 1))
+def test_known_views_are_taken_as_the_cloud_check_takes_them(n, dtype, broadcast, seed):
+    # the quick path for views that are all known gives what the Cloud check gives
+    rng = np.random.default_rng(seed)
+    origin = rng.normal(scale=50.0, size=3)
+    origins = np.broadcast_to(origin, (n, 3)) if broadcast else rng.normal(scale=50.0, size=(n, 3))
+    origins, bearing = origins.astype(dtype), rng.uniform(-1.0, 1.0, n).astype(dtype)
+    m = Map(MappingConfig())
+    got = m._validate_views(n, origins, bearing)
+    want = Cloud(
+        np.zeros((n, 3), np.float32), np.zeros(n), np.zeros(n, np.uint8), origins_m=origins, bearing_rad=bearing
+    )
+    assert got[0].dtype == got[1].dtype == np.float32
+    assert got[0].tobytes() == want.origins_m.tobytes() and got[1].tobytes() == want.bearing_rad.tobytes()
