@@ -360,7 +360,12 @@ class _Survey:
 
 
 def bench_map(
-    *, sizes=(10000, 100000, 300000), frames: int = 50, config: MappingConfig | None = None, seed: int = 0
+    *,
+    sizes=(10000, 100000, 300000),
+    frames: int = 50,
+    config: MappingConfig | None = None,
+    seed: int = 0,
+    trees: bool = True,
 ) -> dict:
     """Time :meth:`Map.add` (store update plus filtering) per frame once the map holds each size.
 
@@ -371,13 +376,18 @@ def bench_map(
     starts, ``full_filter_ms`` is one open3d
     ``remove_statistical_outlier`` run over the whole stored map in the same run, ``ratio`` is
     ``full_filter_ms / median_ms`` and ``agreement`` the fraction of stored points whose eq. 11
-    label equals that of the full reference at the end.
+    label equals that of the full reference at the end. With ``trees`` (default) a second map runs
+    its k-NN searches in scipy's and open3d's trees and its gather in numpy (``Map(native=False)``,
+    the compiled parts' reference), fed the same points and timed frame by frame in turn with the
+    compiled one: ``trees_min_ms``, ``trees_median_ms``, ``trees_max_ms``, ``native_ratio``
+    (``trees_median_ms / median_ms``) and ``identical`` (every delta and removal count the same).
     """
     cfg = MappingConfig() if config is None else config
     if isinstance(frames, bool) or int(frames) != frames or frames < 1:
         raise ValueError(f"frames: must be an integer >= 1, got {frames!r}")
     survey = _Survey(seed=seed)
     m = Map(cfg)
+    ref_map = Map(cfg, native=False) if trees else None
     out = {}
     for size in sorted(int(s) for s in sizes):
         while m.counts["stored"] < size:
@@ -386,14 +396,22 @@ def bench_map(
             while sum(len(c) for c in chunk) < batch:
                 chunk.append(survey.frame())
             m.add(np.concatenate(chunk), t_s=float(survey.i) * 0.1)
+            if ref_map is not None:
+                ref_map.add(np.concatenate(chunk), t_s=float(survey.i) * 0.1)
         stored_start = m.counts["stored"]
-        ms, npts = [], []
+        ms, npts, tree_ms, identical = [], [], [], True
         for _ in range(int(frames)):
             f = survey.frame()
             t0 = time.perf_counter()
-            m.add(f, t_s=float(survey.i) * 0.1)
+            delta = m.add(f, t_s=float(survey.i) * 0.1)
             ms.append((time.perf_counter() - t0) * 1e3)
             npts.append(len(f))
+            if ref_map is not None:
+                t0 = time.perf_counter()
+                ref_delta = ref_map.add(f, t_s=float(survey.i) * 0.1)
+                tree_ms.append((time.perf_counter() - t0) * 1e3)
+                identical &= delta.points_m.tobytes() == ref_delta.points_m.tobytes()
+                identical &= m.last_removed == ref_map.last_removed
         stored = m.stored()
         t0 = time.perf_counter()
         ref = filter_full(stored.points_m, k=cfg.outlier_k, alpha=cfg.outlier_alpha)
@@ -410,6 +428,15 @@ def bench_map(
             "ratio": full_ms / med if med > 0 else math.inf,
             "agreement": agree,
         }
+        if ref_map is not None:
+            tree_med = float(np.median(tree_ms))
+            out[str(size)].update(
+                trees_min_ms=float(np.min(tree_ms)),
+                trees_median_ms=tree_med,
+                trees_max_ms=float(np.max(tree_ms)),
+                native_ratio=tree_med / med if med > 0 else math.inf,
+                identical=bool(identical),
+            )
     return out
 
 
@@ -426,5 +453,7 @@ elif __name__ == "__main__":  # python -m sim.bench.perception
         print(
             f"{size:>7} pts: add+filter min {r['min_ms']:.2f} / median {r['median_ms']:.2f} / max {r['max_ms']:.2f} ms"
             f" ({r['points_per_frame']:.0f} pts/frame); open3d full filter {r['full_filter_ms']:.0f} ms"
-            f" (x{r['ratio']:.0f}); label agreement {100 * r['agreement']:.2f} %"
+            f" (x{r['ratio']:.0f}); label agreement {100 * r['agreement']:.2f} %; the trees' map min"
+            f" {r['trees_min_ms']:.2f} / median {r['trees_median_ms']:.2f} / max {r['trees_max_ms']:.2f} ms"
+            f" (x{r['native_ratio']:.2f} the compiled map's median), identical: {r['identical']}"
         )

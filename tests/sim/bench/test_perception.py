@@ -83,3 +83,6 @@ def test_bench_map_reports_the_documented_keys():
         assert key in row and math.isfinite(row[key])
     assert row["min_ms"] <= row["median_ms"] <= row["max_ms"]
     assert row["stored"] >= 3000
+    # the compiled map beside its reference, the trees' map, fed the same points: the same deltas
+    assert row["identical"] is True and row["trees_min_ms"] <= row["trees_median_ms"] <= row["trees_max_ms"]
+    assert row["native_ratio"] == row["trees_median_ms"] / row["median_ms"]
