@@ -55,6 +55,13 @@ static double ts_d2_f32(const float *q, const float *p)
     return (double)s;
 }
 
+/* floor(t) for a finite t well inside the int64 range, without the libm call */
+static ts_i ts_floor(double t)
+{
+    ts_i c = (ts_i)t;
+    return (t < (double)c) ? c - 1 : c;
+}
+
 /* Gap [m] from coordinate x to the interval [lo, lo + h], less the absolute margin (<= 0: none). */
 static double ts_gap(double x, double lo, double h)
 {
@@ -100,7 +107,7 @@ int ts_knn(const float *P, ts_i n, const float *Q, ts_i m, ts_i k, int metric, d
     for (;;) {
         double total = 1.0;
         for (int a = 0; a < 3; a++) {
-            dim[a] = (ts_i)floor((hi[a] - lo[a]) / h) + 1;
+            dim[a] = ts_floor((hi[a] - lo[a]) / h) + 1;
             total *= (double)dim[a];
         }
         if (total <= 4.0 * (double)n + 4096.0) break;
@@ -118,7 +125,7 @@ int ts_knn(const float *P, ts_i n, const float *Q, ts_i m, ts_i k, int metric, d
     for (ts_i j = 0; j < n; j++) { /* the cell of each point, clamped against rounding */
         ts_i c[3];
         for (int a = 0; a < 3; a++) {
-            c[a] = (ts_i)floor(((double)P[3 * j + a] - lo[a]) / h);
+            c[a] = ts_floor(((double)P[3 * j + a] - lo[a]) / h);
             if (c[a] < 0) c[a] = 0;
             if (c[a] >= dim[a]) c[a] = dim[a] - 1;
         }
@@ -136,7 +143,7 @@ int ts_knn(const float *P, ts_i n, const float *Q, ts_i m, ts_i k, int metric, d
         for (int a = 0; a < 3; a++) {
             ts_i below, above;
             qd[a] = (double)q[a];
-            c[a] = (ts_i)floor((qd[a] - lo[a]) / h);
+            c[a] = ts_floor((qd[a] - lo[a]) / h);
             below = c[a] < 0 ? -c[a] : (c[a] >= dim[a] ? c[a] - (dim[a] - 1) : 0);
             if (below > r0) r0 = below; /* the first ring that meets the grid */
             below = c[a] < 0 ? -c[a] : c[a];
