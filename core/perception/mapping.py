@@ -36,7 +36,7 @@ import numpy.typing as npt
 
 from core.config import Config, MappingConfig
 from core.perception.outliers import OutlierFilter
-from core.perception.voxels import VoxelStore
+from core.perception.voxels import VoxelStore, sorted_unique
 from core.types import Cloud
 
 __all__ = ["Map"]
@@ -58,7 +58,10 @@ class Map:
     ``relabel_slots`` store slots re-labelled per step by the relabel sweep;
     ``stale_sigma`` how far (in units of ``max(sigma, |d_i - mu|)``) a point's estimated drift of
     ``d_i`` may go before it is recomputed; ``support_radius_m`` the initial exact k-NN radius [m]
-    (adapted at each full pass).
+    (adapted at each full pass); ``native`` (default) runs the filter's k-NN searches and the
+    store's neighbourhood gather compiled, the same map bit for bit (:attr:`native` says whether
+    they do; without a C compiler the searches run in scipy's and open3d's trees, the gather in
+    numpy).
     """
 
     def __init__(
@@ -69,6 +72,7 @@ class Map:
         relabel_slots: int = 8192,
         stale_sigma: float = 0.25,
         support_radius_m: float = 0.3,
+        native: bool = True,
     ) -> None:
         self._config = _check_mapping_config(MappingConfig() if config is None else config)
         for name, value in (("refresh_points", refresh_points), ("relabel_slots", relabel_slots)):
@@ -82,6 +86,9 @@ class Map:
         self._refresh_points = int(refresh_points)
         self._relabel_slots = int(relabel_slots)
         self._support_radius_m = float(support_radius_m)
+        if not isinstance(native, bool):
+            raise ValueError(f"native: expected a bool, got {native!r}")
+        self._native = native
         self._pending: MappingConfig | None = None
         self._last_ms = 0.0
         self._last_removed = 0
@@ -94,6 +101,11 @@ class Map:
     def config(self) -> MappingConfig:
         """The configuration in force (a copy); a pending :meth:`set_config` applies at the next step."""
         return dataclasses.replace(self._config)
+
+    @property
+    def native(self) -> bool:
+        """The filter's k-NN searches and the store's gather run compiled (see the class docstring)."""
+        return self._filter.native and self._store.native
 
     @property
     def last_ms(self) -> float:
@@ -200,7 +212,7 @@ class Map:
         thr, mu, sigma = self._filter.threshold()
         info.update(mu_m=mu, sigma_m=sigma, threshold_m=thr)
 
-        idx = np.unique(np.concatenate(delta)) if delta else np.empty(0, np.int64)
+        idx = sorted_unique(np.concatenate(delta)) if delta else np.empty(0, np.int64)
         idx = idx[self._filter.kept[idx]]
         self._last_removed = int(kept_before + len(idx) - self._filter.n_kept)
         self._last_info = info
@@ -213,13 +225,16 @@ class Map:
     def _reset(self) -> None:
         """An empty store and filter for the configuration in force; ``raw`` back to 0."""
         cfg = self._config
-        self._store = VoxelStore(cfg.voxel_m, cfg.max_points_per_voxel, support_radius_m=self._support_radius_m)
+        self._store = VoxelStore(
+            cfg.voxel_m, cfg.max_points_per_voxel, support_radius_m=self._support_radius_m, native=self._native
+        )
         self._filter = OutlierFilter(
             self._store,
             cfg,
             refresh_points=self._refresh_points,
             relabel_slots=self._relabel_slots,
             stale_sigma=self._stale_sigma,
+            native=self._native,
         )
         self._raw = 0
 
@@ -273,6 +288,11 @@ class Map:
         if origins_m is None or bearing_rad is None:
             missing = "origins_m" if origins_m is None else "bearing_rad"
             raise ValueError(f"{missing}: needed with {'bearing_rad' if origins_m is None else 'origins_m'}")
+        o, b = np.asarray(origins_m), np.asarray(bearing_rad)
+        if o.dtype.kind == "f" and b.dtype.kind == "f" and o.shape == (n, 3) and b.shape == (n,):
+            o, b = o.astype(np.float32), b.astype(np.float32)  # the Cloud check's conversion
+            if np.isfinite(o).all() and np.isfinite(b).all():  # every view known, as the projector gives them
+                return o, b
         empty = np.zeros((n, 3), np.float32)
         try:
             views = Cloud(
