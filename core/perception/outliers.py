@@ -422,9 +422,24 @@ class OutlierFilter:
         w = min(self._relabel_slots, total)
         c = self._relabel_cursor % total
         self._relabel_cursor = int((self._relabel_cursor + w) % total)
-        alive = self._store.alive
-        s = np.concatenate([np.flatnonzero(alive[a:b]) + a for a, b in _window_ranges(c, w, total)])
-        self._relabel(s, self.threshold()[0], delta)
+        thr = self.threshold()[0]
+        for a, b in _window_ranges(c, w, total):
+            self._relabel_range(a, b, thr, delta)
+
+    def _relabel_range(self, a: int, b: int, thr: float, delta: list[np.ndarray]) -> None:
+        """:meth:`_relabel` of the alive slots among ``a .. b - 1``, on slices: a slot that holds no
+        point was never written, so its labels are False and stay so (``alive`` masks it)."""
+        inl = self._store.alive[a:b] & (self.d_m[a:b] < thr)  # NaN (no neighbours) compares False
+        kept = inl
+        if self.config.depth_filter:
+            kept = inl & (self._store.points[a:b, 2] >= self.config.depth_min_z_m)
+        old_kept = self.kept[a:b]
+        self.n_inlier += int(np.count_nonzero(inl)) - int(np.count_nonzero(self.inlier[a:b]))
+        self.n_kept += int(np.count_nonzero(kept)) - int(np.count_nonzero(old_kept))
+        entered = np.flatnonzero(kept & ~old_kept) + a
+        self.inlier[a:b] = inl
+        self.kept[a:b] = kept
+        delta.append(entered)
 
     def _full_pass(self, delta: list[np.ndarray], info: dict[str, Any]) -> None:
         """eq. 10-11 for every stored point (k-NN over the whole store); statistics from scratch."""

@@ -239,3 +239,40 @@ def test_the_relabel_window_is_the_round_robin_slots_sorted(total, data):
     got = np.concatenate([np.arange(a, b) for a, b in ranges])
     want = np.unique((start + np.arange(count)) % total)
     assert got.dtype == want.dtype and np.array_equal(got, want)
+
+
+@pytest.mark.parametrize("depth_filter", [False, True])
+def test_the_sweeps_relabel_on_slices_is_the_relabel_of_its_alive_slots(sweep_frames, depth_filter):
+    # a map part-way through a survey, relabelled at another threshold over windows that cover
+    # empty slots too: the slice path changes what the slot path changes, and nothing else
+    m = Map(MappingConfig(depth_filter=depth_filter, depth_min_z_m=-7.9))
+    for i, frame in enumerate(sweep_frames(n_frames=60)):
+        m.add(frame, t_s=0.1 * i)
+    filt, total = m._filter, m._store.n_slots
+    assert not m._store.alive[:total].all()  # some slots hold no point
+    thr = 0.8 * filt.threshold()[0]
+    saved = (filt.inlier.copy(), filt.kept.copy(), filt.n_inlier, filt.n_kept)
+
+    def state():
+        return filt.inlier.copy(), filt.kept.copy(), filt.n_inlier, filt.n_kept
+
+    def restore():
+        filt.inlier[:], filt.kept[:] = saved[0], saved[1]
+        filt.n_inlier, filt.n_kept = saved[2], saved[3]
+
+    moved = 0
+    for a, b in [(0, total), (total // 3, total // 3 + 700), (total - 5, total)]:
+        d1, d2 = [], []
+        filt._relabel(np.flatnonzero(m._store.alive[a:b]) + a, thr, d1)
+        by_slots = state()
+        restore()
+        filt._relabel_range(a, b, thr, d2)
+        by_range = state()
+        restore()
+        assert np.array_equal(by_slots[0], by_range[0]) and np.array_equal(by_slots[1], by_range[1])
+        assert by_slots[2:] == by_range[2:]
+        assert np.array_equal(
+            np.concatenate([*d1, np.empty(0, np.int64)]), np.concatenate([*d2, np.empty(0, np.int64)])
+        )
+        moved += int(np.count_nonzero(by_slots[1] != saved[1]))
+    assert moved > 0  # the threshold moved labels
