@@ -153,14 +153,18 @@ int ts_knn(const float *P, ts_i n, const float *Q, ts_i m, ts_i k, int metric, d
             if (above > r1) r1 = above;
         }
         for (ts_i r = r0; r <= r1; r++) {
-            for (ts_i i = c[0] - r; i <= c[0] + r; i++) {
+            /* the ring's cells that lie in the grid (a query beyond it costs no empty cells) */
+            ts_i i0 = c[0] - r < 0 ? 0 : c[0] - r, i1 = c[0] + r >= dim[0] ? dim[0] - 1 : c[0] + r;
+            ts_i j0 = c[1] - r < 0 ? 0 : c[1] - r, j1 = c[1] + r >= dim[1] ? dim[1] - 1 : c[1] + r;
+            ts_i l0 = c[2] - r < 0 ? 0 : c[2] - r, l1 = c[2] + r >= dim[2] ? dim[2] - 1 : c[2] + r;
+            for (ts_i i = i0; i <= i1; i++) {
                 ts_i di = i < c[0] ? c[0] - i : i - c[0];
-                if (i < 0 || i >= dim[0]) continue;
-                for (ts_i j = c[1] - r; j <= c[1] + r; j++) {
+                for (ts_i j = j0; j <= j1; j++) {
                     ts_i dj = j < c[1] ? c[1] - j : j - c[1];
-                    ts_i step = (di < r && dj < r) ? 2 * r : 1; /* inside the ring's shell: its two z faces */
-                    if (j < 0 || j >= dim[1]) continue;
-                    for (ts_i l = c[2] - r; l <= c[2] + r; l += step) {
+                    int shell = di < r && dj < r; /* inside the ring's shell in x and y: its two z faces */
+                    ts_i first = shell ? c[2] - r : l0, last = shell ? c[2] + r : l1;
+                    ts_i step = shell ? 2 * r : 1;
+                    for (ts_i l = first; l <= last; l += step) {
                         ts_i id;
                         if (l < 0 || l >= dim[2]) continue;
                         id = (i * dim[1] + j) * dim[2] + l;

@@ -276,3 +276,18 @@ def test_the_sweeps_relabel_on_slices_is_the_relabel_of_its_alive_slots(sweep_fr
         )
         moved += int(np.count_nonzero(by_slots[1] != saved[1]))
     assert moved > 0  # the threshold moved labels
+
+
+def test_a_query_far_from_the_points_walks_only_the_grids_cells():
+    # a query 2 km from a 1 m cluster on a 1 cm grid: thousands of rings lie between them, and
+    # only the grid's own cells are visited (else this test would not finish); the trees' answer
+    if outlier_module.prepare_native() is not None:
+        pytest.skip(f"no compiled search: {outlier_module.native_error()}")
+    rng = np.random.default_rng(8)
+    pts = rng.uniform(0.0, 1.0, (300, 3)).astype(np.float32)
+    queries = np.array([[2000.0, -1500.0, 3.0], [-0.5, 0.5, 0.5], [0.5, 0.5, 900.0]], np.float32)
+    for float32 in (False, True):
+        idx, dist, tie = outlier_module._native_knn()(pts, queries, 21, int(float32), 0.01)
+        r_idx, r_dist = _reference_query(pts, queries, 21, float32=float32)
+        assert dist.tobytes() == r_dist.tobytes() and not tie.any()
+        assert [set(a) for a in idx.tolist()] == [set(b) for b in r_idx.tolist()]
