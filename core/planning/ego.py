@@ -344,6 +344,10 @@ def _compiled_cost(
     for bit. The element-wise work runs in C; the four sums of squares stay numpy's ``np.sum``
     over the arrays it writes (numpy's pairwise summation), added up as the reference does."""
     m = base.shape[0]
+    if base.shape != (m, 3) or m < 7:
+        raise ValueError(f"base: expected (m >= 7, 3) control points (one free at least), got {base.shape}")
+    if len(idx) and (int(idx.min()) < 0 or int(idx.max()) >= m):
+        raise ValueError(f"idx: pair control point indices must lie in 0..{m - 1}")
     base = np.ascontiguousarray(base, dtype=np.float64)
     idx = np.ascontiguousarray(idx, dtype=np.int64)
     pp = np.ascontiguousarray(pp, dtype=np.float64)
@@ -937,7 +941,7 @@ class EgoPlanner:
         base = q.copy()
         free = slice(3, m - 3)
         options = {"sf": sf, "ks": ks, "kc": kc, "kd": kd, "dt": dt, "vm2": vm2, "am2": am2}
-        compiled = _native_cost() if self._native else None
+        compiled = _native_cost() if self._native and m >= 7 else None  # 7: a free control point at least
         if compiled is not None:
             cost = _compiled_cost(compiled, base, idx, pp, pv, **options)
         else:

@@ -178,7 +178,7 @@ def test_own_lbfgs_minimises_the_rosenbrock_function():
 
 @settings(max_examples=80, deadline=None)
 @given(
-    st.integers(6, 80),
+    st.integers(7, 80),
     st.integers(0, 120),
     st.floats(0.05, 1.0),
     st.floats(0.1, 2.0),
@@ -192,8 +192,8 @@ def test_the_compiled_optimiser_cost_is_the_numpy_cost_bit_for_bit(m, n_pairs, s
         pytest.skip(f"no compiled cost: {ego_module.native_error()}")
     rng = np.random.default_rng(seed)
     base = np.cumsum(rng.normal(scale=1.0 if fast else 0.1, size=(m, 3)), axis=0)
-    idx = rng.integers(3, max(m - 3, 4), n_pairs) if m > 6 else np.zeros(0, np.int64)
-    pp = base[np.minimum(idx, m - 1)] + rng.normal(scale=sf, size=(len(idx), 3))
+    idx = rng.integers(3, m - 3, n_pairs)
+    pp = base[idx] + rng.normal(scale=sf, size=(len(idx), 3))
     pv = rng.normal(size=(len(idx), 3))
     pv /= np.linalg.norm(pv, axis=1, keepdims=True)
     options = {"sf": sf, "ks": 6.25, "kc": 2.0 * (1 + seed % 7), "kd": 50.0 if seed % 2 else 0.5, "dt": dt}
@@ -221,6 +221,13 @@ def test_a_compiled_cost_that_rounds_otherwise_is_refused():
     ego_module._check_native(fn)
     with pytest.raises(ego_module.CodegenError, match="disagrees"):
         ego_module._check_native(off_by_one_ulp)
+    # what the C cannot check, its wrapper does: no write beyond the buffers
+    base = np.zeros((6, 3))
+    options = {"sf": 0.3, "ks": 1.0, "kc": 1.0, "kd": 1.0, "dt": 0.5, "vm2": 1.0, "am2": 1.0}
+    with pytest.raises(ValueError, match="base"):
+        ego_module._compiled_cost(fn, base, np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3)), **options)
+    with pytest.raises(ValueError, match="idx"):
+        ego_module._compiled_cost(fn, np.zeros((9, 3)), np.array([9]), np.zeros((1, 3)), np.ones((1, 3)), **options)
 
 
 def test_compiled_and_numpy_costs_plan_the_same_trajectories(build):
