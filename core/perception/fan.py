@@ -337,15 +337,10 @@ class FanRenderer:
         self._tables = self._native_tables() if self._kernel is not None else None
         if self._tables is None:
             self._kernel = None
-        self._padded = np.empty((spec.n_bins + 1) * (spec.n_beams + 1), dtype=np.uint8)  # fan.c's work space
         # the tables' addresses, taken once (ndarray.ctypes.data costs microseconds)
         self._tables_at: tuple[int, ...] = ()
         if self._tables is not None:
-            self._tables_at = (
-                self._tables[0].shape[0],
-                *(t.ctypes.data for t in self._tables),
-                self._padded.ctypes.data,
-            )
+            self._tables_at = (self._tables[0].shape[0], *(t.ctypes.data for t in self._tables))
 
     @property
     def geometry(self) -> FanGeometry:
@@ -426,8 +421,17 @@ class FanRenderer:
         if self._kernel is not None and src.dtype == np.uint8:
             h, w = self._shape
             out = np.empty((h, w), dtype=np.uint8)
+            # fan.c's work space, per call: a renderer may draw in several threads at once
+            padded = np.empty((self._spec.n_bins + 1) * (self._spec.n_beams + 1), dtype=np.uint8)
             self._kernel(
-                src.ctypes.data, self._spec.n_bins, self._spec.n_beams, h, w, *self._tables_at, out.ctypes.data
+                src.ctypes.data,
+                self._spec.n_bins,
+                self._spec.n_beams,
+                h,
+                w,
+                *self._tables_at,
+                padded.ctypes.data,
+                out.ctypes.data,
             )
             return out
         fan = cv2.remap(

@@ -443,3 +443,29 @@ def test_without_a_compiler_cv2_draws_and_says_so(tmp_path, monkeypatch, caplog)
     assert any("cv2.remap" in r.getMessage() for r in caplog.records)
     image = _images(SPEC, 0)[0]
     assert np.array_equal(fallback.render(image), FanRenderer(SPEC, height_px=HEIGHT, native=False).render(image))
+
+
+def test_compiled_render_draws_in_several_threads_at_once():
+    """A renderer is shared (the Oculus decoder caches one per geometry): the compiled render keeps
+    no state between calls, so threads drawing different images at once each get their own."""
+    import threading
+
+    _require_compiled_render()
+    compiled, reference = FanRenderer(SPEC, height_px=HEIGHT), FanRenderer(SPEC, height_px=HEIGHT, native=False)
+    images = [
+        np.random.default_rng(seed).integers(0, 256, (SPEC.n_bins, SPEC.n_beams), dtype=np.uint8) for seed in range(4)
+    ]
+    expected = [reference.render(image) for image in images]
+    wrong: list[int] = []
+
+    def draw(k: int) -> None:
+        for _ in range(200):
+            if not np.array_equal(compiled.render(images[k]), expected[k]):
+                wrong.append(k)
+
+    threads = [threading.Thread(target=draw, args=(k,)) for k in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not wrong
