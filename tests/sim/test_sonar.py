@@ -781,3 +781,45 @@ def test_compiled_accumulation_refuses_rays_out_of_beam_order(client):
         beam = np.array(beam, dtype=np.int64)
         assert kernels.accumulate(2, *args, beam.ctypes.data, 16, 40, acc.ctypes.data, echo.ctypes.data) == rc
     assert echo[3:5, 2].tolist() == [1.0, 1.0] and echo[5, 2] == 0.0 and echo[4:6, 30].tolist() == [2.0, 2.0]
+
+
+def test_the_portable_c_paths_give_the_same_images_as_the_sse2_ones(client):
+    """acoustic.c and fan.c take four or eight pixels at a time with SSE2 (x86-64's baseline) and
+    fall back to plain C elsewhere: the same source built without __SSE2__ gives the same pings."""
+    import ctypes
+    from importlib import resources
+
+    from core import native
+    from core.perception import fan as fan_module
+    from sim import sonar as sonar_module
+
+    _require_compiled()
+
+    def scalar_build(package: str, source: str, name: str):
+        text = resources.files(package).joinpath(source).read_text(encoding="utf-8")
+        return ctypes.CDLL(str(native.build_shared_library("#undef __SSE2__\n" + text, name=name)))
+
+    def rebind(lib, fn):
+        scalar = getattr(lib, fn.__name__)
+        scalar.restype, scalar.argtypes = fn.restype, fn.argtypes
+        return scalar
+
+    kernels = sonar_module._native_kernels()
+    lib = scalar_build("sim", "acoustic.c", "tiltscan_acoustic_portable")
+    portable_kernels = sonar_module._Kernels(*(rebind(lib, fn) for fn in kernels))
+    fan_lib = scalar_build("core.perception", "fan.c", "tiltscan_fan_portable")
+    _golden_world(client)
+    floor = add_box(client, [30.0, 30.0, 0.1], [0.0, 0.0, -8.3])
+    for fields in ({}, {"noise_bank": 0, "floor_texture_db": 4.0, "tvg_db_per_decade": 10.0, "range_blur_bins": 0.0}):
+        config = dataclasses.replace(RaycastConfig(), **fields)
+        sse2 = make(client, config=config, seed=4, textured_body_ids=(floor,), spec=SonarSpec(n_beams=130, n_bins=250))
+        portable = make(
+            client, config=config, seed=4, textured_body_ids=(floor,), spec=SonarSpec(n_beams=130, n_bins=250)
+        )
+        portable._kernels = portable_kernels
+        portable.renderer._kernel = rebind(fan_lib, fan_module._native_kernel())
+        for tilt_deg in (0.0, -20.0, -40.0):
+            q = tilt_quaternion(math.radians(tilt_deg))
+            (pa, fa), (pb, fb) = sse2.ping(SONAR_AT, q), portable.ping(SONAR_AT, q)
+            assert np.array_equal(pa, pb) and np.array_equal(fa, fb)
+            assert pa.max() > 200
