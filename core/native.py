@@ -1,7 +1,10 @@
 """C compiled at first use with the system compiler and cached per user: the one build helper
 behind the compiled parts of the pipeline (the NMPC's RTI step in :mod:`core.control.codegen`,
-the A* search in :mod:`core.planning.astar`). Every caller has an interpreted fallback, taken
-when :class:`CodegenError` says the compiled code is not available.
+the A* search in :mod:`core.planning.astar`, the EGO optimiser's cost in :mod:`core.planning.ego`,
+the frontier's relative mode, the map's k-NN search and neighbourhood gather and the fan render
+in :mod:`core.perception`, the simulator's acoustic model and Embree read-out in :mod:`sim`).
+Every caller has an interpreted fallback, taken when :class:`CodegenError` says the compiled code
+is not available.
 
 Cache: shared libraries live in ``$TILTSCAN_CACHE_DIR``, else ``$XDG_CACHE_HOME/tiltscan``, else
 ``~/.cache/tiltscan`` (never inside the repository), named by a SHA-256 of everything that
