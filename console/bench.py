@@ -19,7 +19,9 @@ full detail everywhere (the view before its level of detail), in the same run. T
 complete cloud (the Legend's cloud line, :func:`console.ui.legend.cloud_html`, at the scene's
 serial of the moment of the goto or later, with nothing left to draw), with the websocket bytes
 of the scene's replay to that tab; at the level of detail and (``reference``) at full detail,
-alternately, then (``reference``) on a second console with an empty map: the page's own start.
+alternately, then (``reference``) on a second console with an empty map: the page's own start;
+the same number of newcomers is timed first, before any other tab is open (``lod_alone``: no
+other page drawing on this machine, as when the pilots' browsers are on their own machines).
 Then ``cycles`` connect/drop cycles of raw clients (every third dropped with a TCP reset), and
 what the console and viser still hold afterwards (panels, clients, connections): all of it
 should be the one tab's. The references are in the result beside each figure: the loop's
@@ -386,7 +388,7 @@ def bench_console(
     received: list[tuple[float, int]] = []
     phases: dict[str, tuple[float, float]] = {}
     churn_counts: dict[str, int] = {}
-    first_views: dict[str, list[dict]] = {"lod": [], "full_detail": [], "empty_map": []}
+    first_views: dict[str, list[dict]] = {"lod_alone": [], "lod": [], "full_detail": [], "empty_map": []}
     cpu: dict[str, tuple[dict, dict]] = {}
     try:
         app.start()
@@ -406,6 +408,9 @@ def bench_console(
             cpu[f"{tabs}_raw_clients"] = (c, _cpu_s())
         _settle(app, 0)
         with open_chromium() as browser:
+            for _ in range(newcomers):  # a newcomer with no other tab drawing on this machine
+                first_views["lod_alone"].append(first_complete_view(browser, app))
+                time.sleep(1.0)
             page = browser.new_page(viewport={"width": 1280, "height": 900})
 
             def on_ws(ws):
