@@ -28,19 +28,19 @@ from collections.abc import Callable
 from functools import lru_cache
 from importlib import resources
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any, Generic, TypeVar
 
 import casadi as ca
 
 __all__ = [
     "CFLAGS",
     "CodegenError",
+    "CompiledPart",
     "build_shared_library",
     "cache_dir",
     "find_compiler",
     "load_c_function",
     "load_library",
-    "load_once",
 ]
 
 CFLAGS = ("-O2", "-fPIC", "-shared", "-std=c99")
@@ -169,27 +169,54 @@ def load_c_function(*, package: str, source: str, library: str, symbol: str, res
     return fn
 
 
-def load_once(
-    state: dict[str, Any],
-    key: str,
-    load: Callable[[], _T],
-    *,
-    lock: threading.Lock,
-    on_error: Callable[[str], None] | None = None,
-) -> _T | None:
-    """``state[key]``, set by ``load()`` the first time (under ``lock``), or None when ``load``
-    raised :class:`CodegenError`: then ``state["error"]`` says why (None after a good load),
-    ``on_error`` is called with it that once, and the caller runs its interpreted fallback. Once
-    per ``state``: a module's compiled parts."""
-    with lock:
-        if key not in state:
-            try:
-                state[key] = load()
-                state["error"] = None
-            except CodegenError as exc:
-                state[key] = None
-                state["error"] = str(exc)
-                if on_error is not None:
-                    on_error(str(exc))
-        value: _T | None = state[key]
-        return value
+class CompiledPart(Generic[_T]):
+    """A module's compiled part, loaded once per process.
+
+    ``load`` builds and loads it (usually :func:`load_c_function`), raising :class:`CodegenError`
+    when it cannot; :meth:`get` calls it the first time it is asked for (under a lock) and then
+    returns what it gave, or None, and the caller runs its interpreted fallback. ``fallback``
+    names that fallback: it is logged once as a warning to ``logger``, with the reason."""
+
+    def __init__(self, load: Callable[[], _T], *, fallback: str | None = None, logger: Any = None) -> None:
+        self._load = load
+        self._fallback = fallback
+        self._logger = logger
+        self._lock = threading.Lock()
+        self._decided = False
+        self._value: _T | None = None
+        self._error: str | None = None
+
+    def get(self) -> _T | None:
+        """The compiled part (loaded the first time), or None when it cannot be had: then
+        :attr:`error` says why."""
+        with self._lock:
+            if not self._decided:
+                try:
+                    self._value = self._load()
+                except CodegenError as exc:
+                    self._value, self._error = None, str(exc)
+                    if self._fallback is not None and self._logger is not None:
+                        self._logger.warning("%s: %s", self._fallback, exc)
+                self._decided = True
+            return self._value
+
+    @property
+    def error(self) -> str | None:
+        """Why the part is not in use (None while it is, or before it was first asked for)."""
+        return self._error
+
+    @property
+    def decided(self) -> bool:
+        """True once the first :meth:`get` has run, whatever it gave."""
+        return self._decided
+
+    def prepare(self) -> str | None:
+        """Build (or load from the cache) the part now, rather than when a loop first needs it;
+        returns :attr:`error`."""
+        self.get()
+        return self._error
+
+    def fresh(self) -> CompiledPart[_T]:
+        """A part with the same loader and warning that has not been asked for yet (a test's
+        way to see the first load again)."""
+        return CompiledPart(self._load, fallback=self._fallback, logger=self._logger)

@@ -35,7 +35,6 @@ import ctypes
 import itertools
 import logging
 import math
-import threading
 from collections.abc import Mapping
 from operator import itemgetter
 from types import MappingProxyType
@@ -44,7 +43,7 @@ from typing import Any, NamedTuple
 import numpy as np
 import pybullet
 
-from core.native import load_c_function, load_once
+from core.native import CompiledPart, load_c_function
 
 __all__ = [
     "MAX_RAYS_PER_BATCH",
@@ -120,8 +119,11 @@ def mesh_in_world(client_id: int, body_id: int, vertices, triangles) -> BodyMesh
 # ------------------------------------------------------------------ the compiled rays and hits (raycast.c)
 
 _log = logging.getLogger(__name__)
-_native_lock = threading.Lock()
-_native_state: dict[str, Any] = {}
+_NATIVE: CompiledPart[_Kernels] = CompiledPart(
+    lambda: _load_native(),
+    fallback="raycast: the Embree scene's hits run their numpy path (slower)",
+    logger=_log,
+)
 _I = ctypes.c_longlong
 _D = ctypes.c_double
 _P = ctypes.c_void_p
@@ -135,23 +137,16 @@ class _Kernels(NamedTuple):
 def native_error() -> str | None:
     """Why the compiled rays and hits of :class:`EmbreeScene` are not in use (None while they
     are, or before they were first needed)."""
-    return _native_state.get("error")
+    return _NATIVE.error
 
 
 def prepare_native() -> str | None:
     """Build (or load from the cache) the compiled rays and hits now; returns :func:`native_error`."""
-    _native_kernels()
-    return native_error()
+    return _NATIVE.prepare()
 
 
 def _native_kernels() -> _Kernels | None:
-    return load_once(
-        _native_state,
-        "kernels",
-        _load_native,
-        lock=_native_lock,
-        on_error=lambda why: _log.warning("raycast: the Embree scene's hits run their numpy path (slower): %s", why),
-    )
+    return _NATIVE.get()
 
 
 def _load_native() -> _Kernels:

@@ -102,7 +102,6 @@ import ctypes
 import dataclasses
 import logging
 import math
-import threading
 import time
 from collections.abc import Collection, Mapping
 from typing import Any, NamedTuple
@@ -113,7 +112,7 @@ import pybullet
 
 from core.config import RAYCAST_BACKENDS, RaycastConfig
 from core.geometry import quat_to_matrix
-from core.native import load_c_function, load_once
+from core.native import CompiledPart, load_c_function
 from core.perception.fan import FanRenderer
 from core.types import QUATERNION_NORM_TOLERANCE, SonarSpec, as_array
 from sim.raycast import MAX_RAYS_PER_BATCH, MeshSet, RayHits, cast_pybullet
@@ -155,8 +154,11 @@ _SCALE10_F = float(np.float32(2550.0 / (DISPLAY_TOP_DB - DISPLAY_FLOOR_DB)))  # 
 # ------------------------------------------------------------------ the compiled acoustic model
 
 _log = logging.getLogger(__name__)
-_native_lock = threading.Lock()
-_native_state: dict[str, Any] = {}
+_NATIVE: CompiledPart[_Kernels] = CompiledPart(
+    lambda: _load_native(),
+    fallback="sonar: the acoustic model runs its numpy path (slower)",
+    logger=_log,
+)
 _ACC_BLOCK_BEAMS = 16  # acoustic.c's ACC_BLOCK: beams per block of its difference array
 _I = ctypes.c_longlong
 _D = ctypes.c_double
@@ -189,27 +191,20 @@ class _Kernels(NamedTuple):
 
 def native_error() -> str | None:
     """Why the compiled acoustic model is not in use (None while it is, or before it was first needed)."""
-    return _native_state.get("error")
+    return _NATIVE.error
 
 
 def prepare_native() -> str | None:
     """Build (or load from the cache) the compiled acoustic model now; returns :func:`native_error`.
     Once per process; :class:`SonarRaycaster` calls it when it is made with ``native=True``."""
-    _native_kernels()
-    return native_error()
+    return _NATIVE.prepare()
 
 
 def _native_kernels() -> _Kernels | None:
     """The functions of ``sim/acoustic.c`` (built at first use, cached per user by
     :mod:`core.native`), or None when they cannot be built: then the numpy path runs, a warning is
     logged once, and :func:`native_error` says why."""
-    return load_once(
-        _native_state,
-        "kernels",
-        _load_native,
-        lock=_native_lock,
-        on_error=lambda why: _log.warning("sonar: the acoustic model runs its numpy path (slower): %s", why),
-    )
+    return _NATIVE.get()
 
 
 def _load_native() -> _Kernels:

@@ -28,14 +28,13 @@ import ctypes
 import dataclasses
 import logging
 import math
-import threading
 from typing import Any
 
 import cv2
 import numpy as np
 import numpy.typing as npt
 
-from core.native import load_c_function, load_once
+from core.native import CompiledPart, load_c_function
 from core.types import SonarSpec
 
 __all__ = ["FanGeometry", "FanRenderer", "native_error", "prepare_native"]
@@ -46,8 +45,11 @@ _OUTSIDE = -16.0
 
 # The compiled render of uint8 polar images (fan.c), built at first use by core.native.
 _log = logging.getLogger(__name__)
-_native_lock = threading.Lock()
-_native_state: dict[str, Any] = {}
+_NATIVE: CompiledPart[Any] = CompiledPart(
+    lambda: _load_native(),
+    fallback="fan: uint8 images are drawn by cv2.remap (slower)",
+    logger=_log,
+)
 _I = ctypes.c_longlong
 _P = ctypes.c_void_p
 _TAB_BITS = 5  # cv2's INTER_BITS: map2 holds fy * 32 + fx
@@ -55,24 +57,17 @@ _TAB_BITS = 5  # cv2's INTER_BITS: map2 holds fy * 32 + fx
 
 def native_error() -> str | None:
     """Why the compiled fan render is not in use (None while it is, or before it was first needed)."""
-    return _native_state.get("error")
+    return _NATIVE.error
 
 
 def prepare_native() -> str | None:
     """Build (or load from the cache) the compiled fan render now; returns :func:`native_error`."""
-    _native_kernel()
-    return native_error()
+    return _NATIVE.prepare()
 
 
 def _native_kernel() -> Any:
     """``ts_fan_render`` of ``fan.c``, or None when it cannot be built (a warning is logged once)."""
-    return load_once(
-        _native_state,
-        "kernel",
-        _load_native,
-        lock=_native_lock,
-        on_error=lambda why: _log.warning("fan: uint8 images are drawn by cv2.remap (slower): %s", why),
-    )
+    return _NATIVE.get()
 
 
 def _load_native() -> Any:

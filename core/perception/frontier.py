@@ -121,7 +121,6 @@ import dataclasses
 import functools
 import logging
 import math
-import threading
 import time
 from collections.abc import Callable
 from typing import Any, NamedTuple
@@ -131,7 +130,7 @@ import numpy as np
 import numpy.typing as npt
 
 from core.config import FRONTIER_METHODS, Config, FrontierConfig
-from core.native import load_c_function, load_once
+from core.native import CompiledPart, load_c_function
 from core.perception.fan import FanGeometry
 from core.types import FrontierPoints, SonarFrame, SonarSpec
 
@@ -864,8 +863,11 @@ def _consistent(found: np.ndarray, range_m: np.ndarray, *, beams: int, min_agree
 # --------------------------------------------------------------------------------------------
 
 _log = logging.getLogger(__name__)
-_native_lock = threading.Lock()
-_native_state: dict[str, Any] = {}
+_NATIVE: CompiledPart[Callable[..., int]] = CompiledPart(
+    lambda: _load_native(),
+    fallback="frontier: the relative mode runs its numpy path (slower)",
+    logger=_log,
+)
 _I = ctypes.c_longlong
 _D = ctypes.c_double
 _P = ctypes.c_void_p
@@ -876,27 +878,20 @@ _KERNEL_ARGS += [_I, _I, _I, _I, _D, _D, _I, _P, _I, _P, _P]
 
 def native_error() -> str | None:
     """Why the compiled relative mode is not in use (None while it is, or before it was first needed)."""
-    return _native_state.get("error")
+    return _NATIVE.error
 
 
 def prepare_native() -> str | None:
     """Build (or load from the cache) the compiled relative mode now; returns :func:`native_error`.
     Once per process; :class:`FrontierExtractor` calls it when it is made for the relative mode."""
-    _native_kernel()
-    return native_error()
+    return _NATIVE.prepare()
 
 
 def _native_kernel() -> Callable[..., int] | None:
     """``ts_frontier_relative`` of ``frontier.c`` (built at first use, cached per user by
     :mod:`core.native`), or None when it cannot be built: then the numpy path runs, a warning is
     logged once, and :func:`native_error` says why."""
-    return load_once(
-        _native_state,
-        "kernel",
-        _load_native,
-        lock=_native_lock,
-        on_error=lambda why: _log.warning("frontier: the relative mode runs its numpy path (slower): %s", why),
-    )
+    return _NATIVE.get()
 
 
 def _load_native() -> Callable[..., int]:

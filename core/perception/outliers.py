@@ -55,7 +55,6 @@ from __future__ import annotations
 import ctypes
 import logging
 import math
-import threading
 import time
 from collections.abc import Callable
 from typing import Any
@@ -67,7 +66,7 @@ import open3d.core as o3c
 from scipy.spatial import cKDTree
 
 from core.config import MappingConfig
-from core.native import CodegenError, load_c_function, load_once
+from core.native import CodegenError, CompiledPart, load_c_function
 from core.perception.voxels import VoxelStore, cube_offsets, pack_keys, sorted_unique
 
 __all__ = ["OutlierFilter", "filter_full", "native_error", "prepare_native"]
@@ -151,22 +150,24 @@ def _knn_distances(support: np.ndarray, queries: np.ndarray, knn: int, *, native
 # ------------------------------------------------------------------ the compiled search (outliers.c)
 
 _log = logging.getLogger(__name__)
-_native_lock = threading.Lock()
-_native_state: dict[str, Any] = {}
+_NATIVE: CompiledPart[Callable[..., tuple[np.ndarray, np.ndarray, np.ndarray]]] = CompiledPart(
+    lambda: _load_native(),
+    fallback="map: the k-NN search runs its trees (slower)",
+    logger=_log,
+)
 _P = ctypes.c_void_p
 _I = ctypes.c_longlong
 
 
 def native_error() -> str | None:
     """Why the compiled k-NN search is not in use (None while it is, or before it was first needed)."""
-    return _native_state.get("error")
+    return _NATIVE.error
 
 
 def prepare_native() -> str | None:
     """Build (or load from the cache) the compiled k-NN search now; returns :func:`native_error`.
     Once per process; :class:`OutlierFilter` calls it when it is made."""
-    _native_knn()
-    return native_error()
+    return _NATIVE.prepare()
 
 
 def _native_knn() -> Callable[..., tuple[np.ndarray, np.ndarray, np.ndarray]] | None:
@@ -174,13 +175,7 @@ def _native_knn() -> Callable[..., tuple[np.ndarray, np.ndarray, np.ndarray]] | 
     :mod:`core.native`) behind a numpy call, or None when it cannot be built or disagrees with
     the trees on a check set: then the trees run, a warning is logged once, and
     :func:`native_error` says why."""
-    return load_once(
-        _native_state,
-        "knn",
-        _load_native,
-        lock=_native_lock,
-        on_error=lambda why: _log.warning("map: the k-NN search runs its trees (slower): %s", why),
-    )
+    return _NATIVE.get()
 
 
 def _load_native() -> Callable[..., tuple[np.ndarray, np.ndarray, np.ndarray]]:

@@ -34,14 +34,12 @@ from __future__ import annotations
 import ctypes
 import logging
 import math
-import threading
 from collections.abc import Callable
 from functools import lru_cache
-from typing import Any
 
 import numpy as np
 
-from core.native import load_c_function, load_once
+from core.native import CompiledPart, load_c_function
 from core.types import Cloud
 
 __all__ = ["MAX_BLOCK_VOXELS", "VoxelStore", "cube_offsets", "native_error", "pack_keys", "sorted_unique"]
@@ -368,26 +366,23 @@ class VoxelStore:
 # ------------------------------------------------------------------ the compiled gather (voxels.c)
 
 _log = logging.getLogger(__name__)
-_native_lock = threading.Lock()
-_native_state: dict[str, Any] = {}
+_NATIVE: CompiledPart[Callable[..., int]] = CompiledPart(
+    lambda: _load_native(),
+    fallback="map: the neighbourhood gather runs its numpy walk (slower)",
+    logger=_log,
+)
 
 
 def native_error() -> str | None:
     """Why the compiled neighbourhood gather is not in use (None while it is, or before it was first needed)."""
-    return _native_state.get("error")
+    return _NATIVE.error
 
 
 def _native_walk() -> Callable[..., int] | None:
     """``ts_support`` of ``voxels.c`` (built at first use, cached per user by :mod:`core.native`), or
     None when it cannot be built: then the numpy walk runs, a warning is logged once, and
     :func:`native_error` says why."""
-    return load_once(
-        _native_state,
-        "walk",
-        _load_native,
-        lock=_native_lock,
-        on_error=lambda why: _log.warning("map: the neighbourhood gather runs its numpy walk (slower): %s", why),
-    )
+    return _NATIVE.get()
 
 
 def _load_native() -> Callable[..., int]:

@@ -26,12 +26,11 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from functools import lru_cache
-from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
-from core.native import load_c_function, load_once
+from core.native import CompiledPart, load_c_function
 from core.planning.occupancy import BLOCKED, Occupancy
 from core.types import as_array
 
@@ -235,27 +234,25 @@ def _search(
 _C2, _C3 = math.sqrt(2.0) - 1.0, math.sqrt(3.0) - math.sqrt(2.0)
 _I64 = ctypes.POINTER(ctypes.c_longlong)
 _F64 = ctypes.POINTER(ctypes.c_double)
-_native_lock = threading.Lock()
-_native_state: dict[str, Any] = {}
+_NATIVE: CompiledPart[Callable[..., tuple[int, int, np.ndarray]]] = CompiledPart(lambda: _load_native())
 _work = threading.local()  # the compiled search's per-cell arrays (see astar.c), per thread
 
 
 def native_error() -> str | None:
     """Why the compiled search is not in use (None while it is, or before the first search)."""
-    return _native_state.get("error")
+    return _NATIVE.error
 
 
 def prepare_native() -> str | None:
     """Build (or load from the cache) the compiled search now rather than at the first search,
     which a control loop would wait for; returns :func:`native_error`. Once per process."""
-    _native_search()
-    return native_error()
+    return _NATIVE.prepare()
 
 
 def _native_search() -> Callable[..., tuple[int, int, np.ndarray]] | None:
     """The compiled search loop (``astar.c``, built at first use, cached per user), or None when
     it cannot be built: then the Python loop runs and :func:`native_error` says why."""
-    return load_once(_native_state, "search", _load_native, lock=_native_lock)
+    return _NATIVE.get()
 
 
 def _load_native() -> Callable[..., tuple[int, int, np.ndarray]]:

@@ -69,7 +69,6 @@ from __future__ import annotations
 import ctypes
 import logging
 import math
-import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -79,7 +78,7 @@ import numpy as np
 import numpy.typing as npt
 
 from core.config import PlannerConfig
-from core.native import CodegenError, load_c_function, load_once
+from core.native import CodegenError, CompiledPart, load_c_function
 from core.planning import bspline
 from core.planning.astar import AStarResult, astar
 from core.planning.occupancy import Occupancy
@@ -379,34 +378,30 @@ def _compiled_cost(
     return cost
 
 
-_native_lock = threading.Lock()
-_native_state: dict[str, Any] = {}
 _log = logging.getLogger(__name__)
+_NATIVE: CompiledPart[Callable[..., None]] = CompiledPart(
+    lambda: _load_native(),
+    fallback="planner: the optimiser runs its numpy cost (slower)",
+    logger=_log,
+)
 
 
 def native_error() -> str | None:
     """Why the compiled optimiser cost is not in use (None while it is, or before it was first needed)."""
-    return _native_state.get("error")
+    return _NATIVE.error
 
 
 def prepare_native() -> str | None:
     """Build (or load from the cache) the compiled optimiser cost now; returns :func:`native_error`.
     Once per process; :class:`EgoPlanner` calls it when it is made."""
-    _native_cost()
-    return native_error()
+    return _NATIVE.prepare()
 
 
 def _native_cost() -> Callable[..., None] | None:
     """``ts_ego_cost`` of ``ego.c`` (built at first use, cached per user by :mod:`core.native`), or
     None when it cannot be built or disagrees with :func:`_numpy_cost` on a check set: then the
     numpy cost runs, a warning is logged once, and :func:`native_error` says why."""
-    return load_once(
-        _native_state,
-        "cost",
-        _load_native,
-        lock=_native_lock,
-        on_error=lambda why: _log.warning("planner: the optimiser runs its numpy cost (slower): %s", why),
-    )
+    return _NATIVE.get()
 
 
 def _load_native() -> Callable[..., None]:

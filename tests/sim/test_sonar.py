@@ -741,10 +741,10 @@ def test_without_a_compiler_the_numpy_model_runs_and_says_so(client, tmp_path, m
     from sim import sonar as sonar_module
 
     monkeypatch.setenv("CC", str(tmp_path / "no-such-compiler"))
-    monkeypatch.setattr(sonar_module, "_native_state", {})
+    monkeypatch.setattr(sonar_module, "_NATIVE", sonar_module._NATIVE.fresh())
     add_wall_ahead(client, 5.0)
     assert make(client, native=False).native is False
-    assert native_error() is None and sonar_module._native_state == {}
+    assert native_error() is None and not sonar_module._NATIVE.decided
     with caplog.at_level("WARNING", logger="sim.sonar"):
         fallback = make(client, config=RaycastConfig(), seed=2)
         make(client, config=RaycastConfig(), seed=2)
@@ -753,7 +753,7 @@ def test_without_a_compiler_the_numpy_model_runs_and_says_so(client, tmp_path, m
     warnings = [r for r in caplog.records if "numpy path" in r.getMessage()]
     assert len(warnings) == 1 and "no C compiler" in warnings[0].getMessage()
     got = fallback.ping(SONAR_AT, IDENTITY)
-    monkeypatch.setattr(sonar_module, "_native_state", {})
+    monkeypatch.setattr(sonar_module, "_NATIVE", sonar_module._NATIVE.fresh())
     monkeypatch.delenv("CC")
     if prepare_native() is None:
         expected = make(client, config=RaycastConfig(), seed=2).ping(SONAR_AT, IDENTITY)

@@ -436,7 +436,7 @@ def test_without_a_compiler_cv2_draws_and_says_so(tmp_path, monkeypatch, caplog)
     from core.perception import fan as fan_module
 
     monkeypatch.setenv("CC", str(tmp_path / "no-such-compiler"))
-    monkeypatch.setattr(fan_module, "_native_state", {})
+    monkeypatch.setattr(fan_module, "_NATIVE", fan_module._NATIVE.fresh())
     with caplog.at_level("WARNING", logger="core.perception.fan"):
         fallback = FanRenderer(SPEC, height_px=HEIGHT)
     assert not fallback.native and "no C compiler" in (fan_module.native_error() or "")

@@ -1192,9 +1192,9 @@ def test_without_a_compiler_the_relative_mode_runs_numpy_and_says_so(tmp_path, m
     from core.perception.frontier import native_error, preset_config
 
     monkeypatch.setenv("CC", str(tmp_path / "no-such-compiler"))
-    monkeypatch.setattr(frontier_module, "_native_state", {})
+    monkeypatch.setattr(frontier_module, "_NATIVE", frontier_module._NATIVE.fresh())
     assert FrontierExtractor(FrontierConfig()).native is False  # threshold mode: nothing built
-    assert native_error() is None and frontier_module._native_state == {}
+    assert native_error() is None and not frontier_module._NATIVE.decided
     image = _speckle_fan(120, 160, seed=3, scale=30.0)
     rho = _rho(120, 160)
     ys, xs = np.mgrid[0:120, 0:160]

@@ -127,7 +127,7 @@ def test_compiled_search_is_the_python_search_step_for_step(cluttered, which, st
 
 def test_without_a_compiler_the_python_search_runs(build, monkeypatch, tmp_path):
     monkeypatch.setenv("CC", str(tmp_path / "no-such-compiler"))
-    monkeypatch.setattr(astar_module, "_native_state", {})
+    monkeypatch.setattr(astar_module, "_NATIVE", astar_module._NATIVE.fresh())
     occ = Occupancy(build.config())
     occ.add(build.pillar(0.0, 0.0, 0.5))
     r = astar(occ, [-4.0, 0.0, -5.0], [4.0, 0.0, -5.0], heuristic_weight=1.5, time_budget_ms=None)
@@ -145,14 +145,14 @@ def test_the_planner_builds_the_compiled_search_before_its_first_replan(build, m
     builds (or loads) the search when it is made, and says so when the Python loop must run."""
     from core.planning.replan import Planner
 
-    monkeypatch.setattr(astar_module, "_native_state", {})
+    monkeypatch.setattr(astar_module, "_NATIVE", astar_module._NATIVE.fresh())
     planner = Planner(build.config())
-    assert "search" in astar_module._native_state  # decided before any search ran
+    assert astar_module._NATIVE.decided  # decided before any search ran
     assert planner.native_error == astar_module.native_error()
     if native.find_compiler() is not None:
-        assert planner.native_error is None and astar_module._native_state["search"] is not None
+        assert planner.native_error is None and astar_module._NATIVE.get() is not None
     monkeypatch.setenv("CC", str(tmp_path / "no-such-compiler"))
-    monkeypatch.setattr(astar_module, "_native_state", {})
+    monkeypatch.setattr(astar_module, "_NATIVE", astar_module._NATIVE.fresh())
     with caplog.at_level("WARNING", logger="core.planning.replan"):
         planner = Planner(build.config())
     assert "no C compiler" in (planner.native_error or "")

@@ -65,7 +65,7 @@ def test_frontier_native_bench_refuses_to_run_without_the_compiled_kernel(tmp_pa
     from core.perception import frontier as frontier_module
 
     monkeypatch.setenv("CC", str(tmp_path / "no-such-compiler"))
-    monkeypatch.setattr(frontier_module, "_native_state", {})
+    monkeypatch.setattr(frontier_module, "_NATIVE", frontier_module._NATIVE.fresh())
     with pytest.raises(RuntimeError, match="no C compiler"):
         bench_frontier_native(repeats=1)
 
