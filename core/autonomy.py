@@ -287,7 +287,7 @@ class Autonomy:
             out.cloud_delta = delta
             self._cloud_parts.append(delta)
         if self.config.registration.enabled and result.world_points_m is not None:
-            self.registration.on_points(result.world_points_m)
+            self.registration.on_points(result.world_points_m, t_s=frame.t_s)
             if delta is not None:
                 self.registration.on_kept(delta.points_m)
 

@@ -75,6 +75,7 @@ from scipy.spatial import cKDTree
 
 from core.config import RegistrationConfig
 from core.geometry import quat_from_euler, quat_to_euler, wrap_angle
+from core.perception.sweep_graph import SweepHistory
 from core.perception.voxels import pack_keys
 from core.types import Odometry, Pose, RegistrationResult, RegistrationState, RegistrationStatus
 
@@ -562,6 +563,16 @@ class ScanRegistration:
         self._sweep_start_t: float | None = None
         self._last_angle: float | None = None
         self._direction = 0
+        self.history: SweepHistory | None = None
+
+    def keep_history(self) -> SweepHistory:
+        """From now on, keep each sweep's points in the odometry's frame and the correction each
+        odometry message was given (:class:`core.perception.sweep_graph.SweepHistory`): what
+        :func:`core.perception.sweep_graph.smooth_history` re-lays the map with afterwards. Off
+        until called (it grows with the run); a :meth:`reset` starts it again empty."""
+        self.history = SweepHistory(voxel_m=self.config.voxel_m)
+        self.history.start_covariance = self.correction.covariance.copy()
+        return self.history
 
     def set_config(self, config: RegistrationConfig) -> None:
         self.config = config
@@ -581,6 +592,8 @@ class ScanRegistration:
         self._sweep_start_t = None
         self._last_angle = None
         self._direction = 0
+        if self.history is not None:
+            self.keep_history()
 
     def state(self) -> RegistrationState:
         """The correction, the sweep in progress and the counts, as they are now (copies): what a
@@ -638,11 +651,14 @@ class ScanRegistration:
         self._last_angle = angle_rad
         return ended
 
-    def on_points(self, points_m: np.ndarray) -> None:
+    def on_points(self, points_m: np.ndarray, *, t_s: float | None = None) -> None:
         """World points of one frame of the sweep in progress (projected with the corrected poses):
-        the scan that is matched."""
+        the scan that is matched. With the frame's time ``t_s`` [s], also kept in the
+        :attr:`history` when one is kept (:meth:`keep_history`)."""
         if len(points_m):
             self._parts.append(np.asarray(points_m, dtype=np.float64))
+            if self.history is not None and t_s is not None:
+                self.history.on_frame(t_s, self._parts[-1])
 
     def on_kept(self, points_m: np.ndarray) -> None:
         """The points the map kept of one frame of the sweep in progress (its outlier filter
@@ -655,6 +671,10 @@ class ScanRegistration:
         and, with ``t_s`` [s] and ``yaw_rad`` (the corrected heading), the drift rate's motion
         (:meth:`FrameCorrection.drift`, when ``drift_rate_std_m_s`` is above 0)."""
         c = self.config
+        if self.history is not None and t_s is not None:  # the correction this message was given
+            self.history.on_odometry(
+                t_s, position_m=position_m, t_m=self.correction.t_m, psi_rad=self.correction.psi_rad
+            )
         self.correction.predict(
             position_m, drift_m_rt_m=c.drift_m_rt_m, heading_drift_rad_rt_m=math.radians(c.heading_drift_deg_rt_m)
         )
@@ -683,6 +703,8 @@ class ScanRegistration:
         # anchored unless the sweep disagreed with the anchors (refused), or while the position is still well known
         if kept and (result.status != "refused" or self.correction.position_std_m <= self.config.anchor_sigma_m):
             self.anchors.add(_moved(np.concatenate(kept), pivot, result.step))
+        if self.history is not None:
+            self.history.end_sweep(start, t_s)
         result = result.with_duration(1e3 * (time.perf_counter() - t0))
         self.counts[result.status] += 1
         self.last = result

@@ -31,6 +31,7 @@ from core.config import Config
 from core.geometry import wrap_angle
 from core.perception.structures import add_unmatched, fit_vertical_cylinders, seen_from_options
 from core.perception.survey import compare_with_truth
+from core.perception.sweep_graph import smooth_history
 from core.types import Cloud, Mission
 from sim.experiments.campaign import (
     Executor,
@@ -247,6 +248,19 @@ def _fit_options(cloud: Cloud, config: Config, seed: int | None, one_station: bo
     return options
 
 
+def _measure(cloud: Cloud, stored: Cloud | None, config: Config, seed: int | None) -> list:
+    """The piers fitted to a map's ``cloud``; from one station (``stored``: the map's points
+    before its statistical filter) a second fit to those adds the piers the first did not find:
+    the filter has one threshold for the whole cloud, so it can thin a far pier's sparse points
+    away beside near, dense ones."""
+    one_station = stored is not None
+    structures = fit_vertical_cylinders(cloud.points_m, **_fit_options(cloud, config, seed, one_station))
+    if stored is not None:
+        more = fit_vertical_cylinders(stored.points_m, **_fit_options(stored, config, seed, one_station))
+        structures = add_unmatched(structures, more)
+    return structures
+
+
 def run_piers(
     scenario: Scenario, *, seed: int | None = None, config: Config | None = None, settle_tolerance_deg: float = 3.0
 ) -> dict:
@@ -262,6 +276,7 @@ def run_piers(
     stations = [np.array(scenario.start_m, dtype=float)] + [np.array(s, dtype=float) for s in scenario.scan_stations_m]
     control_dt = 1.0 / config.mpc.rate_hz
     sweep_s = _sweep_period_s(config)
+    history = autonomy.registration.keep_history() if config.registration.enabled else None
 
     def tick(station, yaw: float) -> None:
         autonomy.set_mission(Mission(sim.time_s, hold_m=station, hold_yaw_rad=yaw))
@@ -293,16 +308,17 @@ def run_piers(
                     if sim.time_s - t_heading > 60.0 + sweep_s:
                         break  # could not settle: go on with what the map has
         perception = autonomy.perception
-        cloud = perception.cloud()
         one_station = len(stations) == 1
-        structures = fit_vertical_cylinders(cloud.points_m, **_fit_options(cloud, config, seed, one_station))
-        if one_station:
-            # The map's statistical filter (eq. 10-11) has one threshold for the whole cloud, so
-            # it can thin a far pier's sparse points away beside near, dense ones: a second fit
-            # to the points before it adds the piers the first did not find.
-            stored = perception.map.stored()
-            more = fit_vertical_cylinders(stored.points_m, **_fit_options(stored, config, seed, one_station))
-            structures = add_unmatched(structures, more)
+        cloud = perception.cloud()
+        stored = perception.map.stored() if one_station else None
+        as_laid = None
+        if history is not None:
+            # the map re-laid with the poses the whole run gives (the pose graph over its sweeps)
+            track = smooth_history(history, config=config.registration)
+            as_laid = _measure(cloud, stored, config, seed)
+            cloud = track.reproject(cloud)
+            stored = None if stored is None else track.reproject(stored)
+        structures = _measure(cloud, stored, config, seed)
         sim_time = sim.time_s
         collisions = sim.collisions
         dropped = perception.projector.dropped_total
@@ -310,9 +326,14 @@ def run_piers(
     finally:
         sim.close()
 
+    laid: dict[str, Any] = {}
+    if as_laid is not None:
+        before = compare_with_truth(truth, as_laid)
+        laid = {"as_laid": {"max_error_m": before["max_error_m"], "all_found": before["all_found"]}}
     return {
         "scenario": scenario.name,
         **compare_with_truth(truth, structures),
+        **laid,
         "cloud_points": len(cloud),
         "map_counts": perception.map.counts,
         "frames": perception.frames,
@@ -382,6 +403,7 @@ def _layout(trial: dict) -> dict:
         "extra_structures": result["extra_structures"],
         "cloud_points": result["cloud_points"],
         "sim_time_s": result["sim_time_s"],
+        **({"as_laid": result["as_laid"]} if "as_laid" in result else {}),
         **extra,
     }
 

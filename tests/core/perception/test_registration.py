@@ -577,3 +577,44 @@ def test_the_heading_uncertainty_grows_with_time_at_rest_and_widens_the_heading_
     assert outcomes[0].status == "refused" and "1.00 deg)" in outcomes[0].reason
     assert outcomes[1].status == "accepted", outcomes[1].reason
     assert math.degrees(outcomes[1].step[2]) == pytest.approx(1.5, abs=0.5)  # and mostly taken
+
+
+def test_a_kept_history_holds_each_sweep_in_the_odometrys_frame_and_the_corrections_given():
+    """keep_history(): a frame's points given with their time, laid with the correction in force,
+    are kept in the odometry's frame (that correction taken off again) and thinned at the sweep's
+    end, with the correction each odometry message was given; the corrections and the counts are
+    those of a stage without a history; reset() starts it again empty."""
+
+    def run(keep):
+        rng = np.random.default_rng(21)
+        reg = _stage()
+        history = reg.keep_history() if keep else None
+        _anchor(reg, rng)
+        given, frames = [], []
+        for k in range(2):
+            reg.on_position(np.array([20.0, 0.5 * k, 0.0]), t_s=10.0 * k, yaw_rad=0.0)
+            given.append((reg.correction.t_m.copy(), reg.correction.psi_rad))
+            _sweep(reg, rng, np.array([0.15, -0.1, 0.002]), t0=10.0 * k + 1.0)
+            frame = _pool(rng, 500, walls=False, pillar=False)
+            reg.on_points(frame, t_s=10.0 * k + 6.5)
+            frames.append(frame)
+            reg.on_kept(_pool(rng, 1000))
+            reg.on_sweep_end(10.0 * k + 7.0, pivot_m=PIVOT)
+        return reg, history, given, frames
+
+    plain, *_ = run(False)
+    reg, history, given, frames = run(True)
+    assert np.array_equal(plain.correction.t_m, reg.correction.t_m) and plain.counts == reg.counts
+    assert history is not None and reg.correction.updates == 2
+    assert [(s.start_s, s.end_s) for s in history.sweeps] == [(0.0, 7.0), (7.0, 17.0)]
+    for k, (t_m, psi) in enumerate(given):
+        got_t, got_psi = history.corrections_at(np.array([10.0 * k + 6.5]))
+        assert np.array_equal(got_t[0], t_m) and got_psi[0] == psi
+        c, s = math.cos(psi), math.sin(psi)
+        d = frames[k][:, :2] - t_m
+        odom = np.c_[c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], frames[k][:, 2]]
+        np.testing.assert_allclose(history.sweeps[k].points_m, thin(odom, voxel_m=reg.config.voxel_m), atol=1e-9)
+        assert np.all(history.sweeps[k].t_s == 10.0 * k + 6.5)
+    assert np.any(given[1][0])  # the second frame was laid with the first sweep's correction
+    reg.reset()
+    assert reg.history is not None and reg.history.sweeps == [] and reg.history is not history
