@@ -61,6 +61,8 @@ sweeps (the head turning back), :meth:`~ScanRegistration.on_points` collects a s
 points and :meth:`~ScanRegistration.on_kept` the map's kept ones, and
 :meth:`~ScanRegistration.on_sweep_end` registers the sweep against the anchors, updates the
 correction and anchors the sweep; it returns a :class:`core.types.RegistrationResult`.
+:meth:`~ScanRegistration.keep_history` keeps what :mod:`core.perception.sweep_graph` needs to
+re-lay the map afterwards with the poses the whole run gives (the piers experiment's corrected map).
 """
 
 from __future__ import annotations

@@ -24,9 +24,10 @@ once, ``G_k = (tx, ty, psi)`` (``p = Rz(psi) p_odom + t``), linear in time betwe
   sonar's errors are correlated along a beam and across a sweep).
 
 Gauss-Newton, coarse to fine (the pairs' distance shrinking from ``start_correspondence_m`` to
-``max_correspondence_m``). The result, a :class:`FrameTrack`, moves any point seen at a known
-time from where it was laid to where the whole run says it is (:meth:`FrameTrack.reproject`:
-the map's points and their sonar origins; bearings, in the sonar's frame, stay).
+``max_correspondence_m``), until no offset moves by 1e-4 (m, rad) or after ``iterations``. The
+result, a :class:`FrameTrack`, moves any point seen at a known time from where it was laid to
+where the whole run says it is (:meth:`FrameTrack.reproject`: the map's points and their sonar
+origins; bearings, in the sonar's frame, stay).
 """
 
 from __future__ import annotations
@@ -374,6 +375,6 @@ def smooth_history(
         offsets = offsets + step
         shrinking = radius > max_correspondence_m * (1.0 + 1e-9)
         radius = max(max_correspondence_m, 0.6 * radius)
-        if not shrinking and float(np.max(np.abs(step))) < 1e-5:
+        if not shrinking and float(np.max(np.abs(step))) < 1e-4:
             break
     return FrameTrack(times, offsets, history, iterations=done, pairs=used)

@@ -224,3 +224,18 @@ def test_from_one_station_a_pier_at_the_fans_edge_is_measured_within_ten_centime
     assert result["max_error_m"] <= 0.10
     (far,) = [p for p in result["pier_errors"] if abs(p["true_diameter_m"] - 1.033) < 0.001]
     assert far["error_m"] <= 2.0 * far["sigma_m"]
+
+
+@pytest.mark.slow
+def test_with_dead_reckoning_the_re_laid_map_measures_the_piers_the_as_laid_one_smears():
+    """Layout 1 of seed 0 (four piers, a station abeam of each) under dead reckoning with
+    registration on: the map as laid reads its 1.0 m pier 0.15 m off (each arc laid with the drift
+    of its moment); re-laid with the pose graph over the sweeps, every error is within 0.10 m."""
+    from sim.experiments.piers import _layout, layout_trials
+
+    trial = layout_trials(count=2, seed=0, noise="dead_reckoning", registration=[True])[1]
+    result = _layout(trial)
+    assert result["all_found"] and result["as_laid"]["all_found"]
+    assert result["as_laid"]["max_error_m"] > 0.12
+    assert result["max_error_m"] <= 0.10
+    assert result["registration"]["accepted"] >= 1
