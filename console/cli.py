@@ -925,9 +925,19 @@ def _piers_layouts_by_registration(args, registration: list[bool], options: dict
             print(
                 f"registration {row['registration']}: {len(row['layouts'])} layouts, worst error per layout: "
                 f"min {row['min_max_error_m']} m, median {row['median_max_error_m']} m, max {row['max_error_m']} m "
-                f"(target <= {result['target_max_error_m']} m){crashed}"
+                f"(target <= {result['target_max_error_m']} m){_as_laid(row)}{crashed}"
             )
     return _interrupted(result, args) if result["interrupted"] else 0
+
+
+def _as_laid(row: dict) -> str:
+    """A registration row's worst errors on the maps as laid (before the pose graph re-laid them)."""
+    laid = row.get("as_laid_max_error_m")
+    return (
+        ""
+        if laid is None
+        else f"; the maps as laid: min {laid['min']} m, median {laid['median']} m, max {laid['max']} m"
+    )
 
 
 def _cmd_bench(args) -> int:

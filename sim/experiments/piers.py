@@ -501,7 +501,10 @@ def run_random_layouts(
     ``noise``: the odometry noise model of every layout (default: the layout's, white with sigma 0).
     ``registration`` (e.g. ``(True, False)``): every layout measured once per value, same seed,
     and the summary given per value in ``rows`` (each as above, with its ``registration``: "on"
-    or "off", and the final position error's min / median / max over the layouts)."""
+    or "off", and the final position error's min / median / max over the layouts). With
+    registration on, the map is measured re-laid by the pose graph over its sweeps
+    (:mod:`core.perception.sweep_graph`); ``as_laid_max_error_m`` gives the min / median / max
+    of the worst errors measured on the same maps as laid."""
     if isinstance(count, bool) or not isinstance(count, int) or count < 1:
         raise ValueError(f"count: must be an integer >= 1, got {count!r}")
     base = Config() if noise is None else Config().updated({"odometry": {"noise": noise}}, source="noise")
@@ -549,6 +552,9 @@ def run_random_layouts(
         row["final_position_error_m"] = (
             {"min": min(finals), "median": round(float(np.median(finals)), 4), "max": max(finals)} if finals else None
         )
+        laid = _as_laid_summary(row["layouts"], count)
+        if laid is not None:
+            row["as_laid_max_error_m"] = laid
         rows.append({"registration": "on" if enabled else "off", **row})
     return {
         "noise": noise,
@@ -564,6 +570,22 @@ def run_random_layouts(
 def _describe_layout(trial: dict) -> str:
     setting = "" if "registration" not in trial else f", registration {'on' if trial['registration'] else 'off'}"
     return f"layout {trial['layout']} (seed {trial['seed']}, {trial['piers']} piers{setting})"
+
+
+def _as_laid_summary(layouts: list[dict], count: int) -> dict | None:
+    """The min / median / max over ``layouts`` of each one's worst error on its map as laid
+    (``as_laid``: registration on, before the pose graph re-laid the map), None without any; the
+    min and max stay unset unless all ``count`` layouts have one with every pier found."""
+    laid = [la["as_laid"]["max_error_m"] for la in layouts if "as_laid" in la]
+    if not laid:
+        return None
+    known = [v for v in laid if v is not None]
+    complete = len(laid) == count and len(known) == count
+    return {
+        "min": min(known) if complete else None,
+        "median": round(float(np.median(known)), 4) if known else None,
+        "max": max(known) if complete else None,
+    }
 
 
 def _layouts_summary(results, crashes, count: int) -> dict:

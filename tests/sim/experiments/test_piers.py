@@ -239,3 +239,15 @@ def test_with_dead_reckoning_the_re_laid_map_measures_the_piers_the_as_laid_one_
     assert result["as_laid"]["max_error_m"] > 0.12
     assert result["max_error_m"] <= 0.10
     assert result["registration"]["accepted"] >= 1
+
+
+def test_the_as_laid_summary_needs_every_layout_for_its_min_and_max():
+    from sim.experiments.piers import _as_laid_summary
+
+    def layout(v):
+        return {"as_laid": {"max_error_m": v, "all_found": v is not None}}
+
+    assert _as_laid_summary([{"max_error_m": 0.1}], 1) is None  # registration off: no as-laid map
+    assert _as_laid_summary([layout(0.2), layout(0.1), layout(0.15)], 3) == {"min": 0.1, "median": 0.15, "max": 0.2}
+    assert _as_laid_summary([layout(0.2), layout(None)], 2) == {"min": None, "median": 0.2, "max": None}
+    assert _as_laid_summary([layout(0.2)], 2) == {"min": None, "median": 0.2, "max": None}
