@@ -20,6 +20,13 @@ once, ``G_k = (tx, ty, psi)`` (``p = Rz(psi) p_odom + t``), linear in time betwe
   vehicle's position: the registration's ``drift_m_rt_m`` over the distance, its drift rate's
   ``drift_rate_std_m_s`` and ``drift_m_rt_s`` over the time, and the heading's walks), and the
   first node by the correction in force when the history began (the identity at the origin);
+- only points seen within ``max_incidence_deg`` of face-on (the angle between the surface's
+  normal and the line of sight from the vehicle, in plan view) take part, in both sweeps of a
+  pair: the beam width smears a strong echo past a silhouette, so a flank's points lie outside
+  the surface by an amount that depends on where it was seen from. Matched against another
+  view's face-on points, they move the views apart, and the arcs of a pier seen from several
+  stations are then laid concentric with the flare's larger radius (a 1.08 m pier: 0.057 m as
+  laid, 0.107 m re-laid with every point matched, 0.087 m with 70 deg);
 - each sweep's pairs count as at most ``independent_points`` independent measurements (the
   sonar's errors are correlated along a beam and across a sweep).
 
@@ -221,12 +228,14 @@ def smooth_history(
     independent_points: int = 200,
     noise_m: float = 0.05,
     iterations: int = 12,
+    max_incidence_deg: float | None = 70.0,
 ) -> FrameTrack:
     """The :class:`FrameTrack` of ``history`` (see the module docstring): the drift priors from
     ``config`` (a :class:`core.config.RegistrationConfig`), the pairs' distance from
     ``start_correspondence_m`` down to ``max_correspondence_m`` [m] over the first iterations,
     ``huber_m`` [m] the robust weight's knee, ``noise_m`` [m] a pair's standard deviation, at most
-    ``independent_points`` independent pairs per sweep, at most ``iterations`` Gauss-Newton steps.
+    ``independent_points`` independent pairs per sweep, at most ``iterations`` Gauss-Newton steps;
+    only points seen within ``max_incidence_deg`` of face-on are matched (None: all).
     With fewer than two sweeps, the corrections the odometry was given, unchanged."""
     if not isinstance(history, SweepHistory):
         raise ValueError(f"history: expected a SweepHistory, got {type(history).__name__}")
@@ -238,6 +247,8 @@ def smooth_history(
     for name, value in (("huber_m", huber_m), ("noise_m", noise_m)):
         if not value > 0.0:
             raise ValueError(f"{name}: must be > 0, got {value}")
+    if max_incidence_deg is not None and not 0.0 < max_incidence_deg <= 90.0:
+        raise ValueError(f"max_incidence_deg: must be in (0, 90] or None, got {max_incidence_deg}")
     if independent_points < 1 or iterations < 0:
         raise ValueError(f"independent_points, iterations: need >= 1 and >= 0, got {independent_points}, {iterations}")
     sweeps = history.sweeps
@@ -254,6 +265,10 @@ def smooth_history(
     t_pts = np.concatenate([s.t_s for s in sweeps])
     sweep_id = np.concatenate([np.full(len(s.points_m), i) for i, s in enumerate(sweeps)])
     k_pt, a_pt = _interp_weights(times, t_pts)
+    # the horizontal direction each point was seen in, from the vehicle (the odometry's frame)
+    look = pts[:, :2] - history.positions_at(t_pts)
+    look /= np.maximum(np.hypot(look[:, 0], look[:, 1]), 1e-9)[:, None]
+    min_cos = -1.0 if max_incidence_deg is None else math.cos(math.radians(max_incidence_deg))
     n_nodes = len(times)
 
     # the priors between consecutive nodes: the drift the dead reckoning may make, at the vehicle
@@ -292,6 +307,10 @@ def smooth_history(
         j = cand_safe[i, first[i]]
         n = normals[j]
         vertical = np.abs(n[:, 2]) < MAX_NORMAL_Z
+        if min_cos > -1.0:  # seen near face-on from both sweeps: a flank's echo is smeared past the surface
+            flat = np.maximum(np.hypot(normals[:, 0], normals[:, 1]), 1e-9)
+            facing = np.abs(np.einsum("ij,ij->i", normals[:, :2], look)) / flat >= min_cos
+            vertical &= facing[i] & facing[j]
         i, j, n = i[vertical], j[vertical], n[vertical]
         used = len(i)
         rows: list[np.ndarray] = []

@@ -44,8 +44,8 @@ def _seen(rng, position, *, piers=True, n=90):
             to = position[:2] - c
             if np.hypot(*to) > 8.0:
                 continue
-            a = math.atan2(to[1], to[0]) + rng.uniform(-math.radians(70), math.radians(70), n // 3)
-            parts.append(np.c_[c[0] + RADIUS * np.cos(a), c[1] + RADIUS * np.sin(a), rng.uniform(-8, 0, n // 3)])
+            a = math.atan2(to[1], to[0]) + rng.uniform(-math.radians(70), math.radians(70), n)
+            parts.append(np.c_[c[0] + RADIUS * np.cos(a), c[1] + RADIUS * np.sin(a), rng.uniform(-8, 0, n)])
     pts = np.vstack(parts)
     return pts + rng.normal(0.0, 0.02, pts.shape)
 
@@ -175,8 +175,46 @@ def test_bad_arguments_are_refused():
         smooth_history("not a history", config=RegistrationConfig())  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="max_correspondence_m"):
         smooth_history(h, config=RegistrationConfig(), max_correspondence_m=0.5, start_correspondence_m=0.2)
+    with pytest.raises(ValueError, match="max_incidence_deg"):
+        smooth_history(h, config=RegistrationConfig(), max_incidence_deg=95.0)
     with pytest.raises(ValueError, match="huber_m"):
         smooth_history(h, config=RegistrationConfig(), huber_m=0.0)
     track = FrameTrack(np.array([0.0, 1.0]), np.zeros((2, 3)), h)
     with pytest.raises(ValueError, match="t_s"):
         track.move(np.zeros((2, 3)), np.zeros(3))
+
+
+def _flared(rng, position, *, n=90):
+    """As :func:`_seen`, with every pier's flanks smeared outward as the beam width smears a
+    strong echo past the silhouette: from nothing 65 deg round the pier from the line of sight to
+    0.15 m at 85 deg."""
+    parts = [np.c_[position[:2] + rng.uniform(-6, 6, (n // 3, 2)), np.full(n // 3, -8.0)]]
+    for c in PIERS:
+        to = position[:2] - c
+        if np.hypot(*to) > 8.0:
+            continue
+        off = rng.uniform(-math.radians(85), math.radians(85), n // 3)
+        a = math.atan2(to[1], to[0]) + off
+        r = RADIUS + 0.15 * np.clip((np.abs(off) - math.radians(65)) / math.radians(20), 0.0, 1.0)
+        parts.append(np.c_[c[0] + r * np.cos(a), c[1] + r * np.sin(a), rng.uniform(-8, 0, n // 3)])
+    pts = np.vstack(parts)
+    return pts + rng.normal(0.0, 0.01, pts.shape)
+
+
+def test_flanks_seen_at_grazing_incidence_do_not_pull_the_views_apart(monkeypatch):
+    """Without drift, but with each view's flanks flared outward: the flanks of one view lie off
+    the surface another view sees face-on, and matched, they move the views by centimetres; only
+    the points seen within ``max_incidence_deg`` of face-on are matched, and the map stays put."""
+    import tests.core.perception.test_sweep_graph as here
+
+    monkeypatch.setattr(here, "_seen", lambda rng, position, piers=True: _flared(rng, position))
+    still = lambda t: np.zeros((*np.shape(t), 3))  # noqa: E731
+    history, _, laid, times = _history(np.random.default_rng(8), seconds=40.0, drift=still)
+    moved = {
+        limit: _horizontal_error(
+            smooth_history(history, config=RegistrationConfig(), max_incidence_deg=limit).move(laid, times), laid
+        )
+        for limit in (None, 70.0)
+    }
+    assert np.percentile(moved[None], 95) > 0.12
+    assert np.percentile(moved[70.0], 95) < 0.05
