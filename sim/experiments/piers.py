@@ -560,7 +560,7 @@ def run_random_layouts(
         "noise": noise,
         "registration": ["on" if r else "off" for r in registration],
         "rows": rows,
-        "target_max_error_m": 0.15,
+        "target_max_error_m": 0.10,  # piers measured under odometry noise, registration on (re-laid map)
         "paper_max_error_m": 0.203,
         "set": flat_overrides(overrides),
         **campaign.report(),
