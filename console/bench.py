@@ -393,6 +393,10 @@ def bench_console(
     try:
         app.start()
         session.commands.set_speed(1.0, role="pilot")
+        # the preloaded map's first drawing (binned and sent within each publish's budget) is
+        # not the steady loop: the phases start once it is drawn
+        wait_until(lambda: app.scene.cloud_complete and app.scene.points_drawn > 0, 300.0, "the preloaded map drawn")
+        time.sleep(2.0)
         n0, c = time.perf_counter(), _cpu_s()
         time.sleep(alone_s)  # the console serving no one: the loop's own ticks, as a reference
         phases["no_tab"] = (n0, time.perf_counter())
