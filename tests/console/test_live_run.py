@@ -19,7 +19,7 @@ from core.io.reader import check_recording
 from core.io.replay import run_replay
 from sim.emulator.process import start_emulator
 from sim.runner import mission_config
-from sim.scenario import load_scenario
+from sim.scenario import SCENARIO_DIR, load_scenario
 
 pytestmark = [pytest.mark.timeout(600), pytest.mark.serial]
 
@@ -70,20 +70,38 @@ def test_the_nmpc_bounds_shrink_to_what_the_sticks_can_ask():
     assert narrowed.mpc.u_min == [max(a, -b) for a, b in zip(config.mpc.u_min, [170.0, 50.0, 120.0, 70.0], strict=True)]
 
 
+def _first_leg_scenario(tmp_path):
+    """The pool scenario with its mission cut to the first leg: 16 m at 2 m depth, pillar A standing
+    on the straight line (the headless golden tests fly all four legs; here it is the same avoidance
+    in a third of the real time)."""
+    text = SCENARIO_DIR.joinpath("pool.toml").read_text(encoding="utf-8")
+    head, _, rest = text.partition("waypoints_m = [")
+    _, _, tail = rest.partition("]\n]\n")
+    path = tmp_path / "pool_first_leg.toml"
+    path.write_text(head + "waypoints_m = [[8.0, -3.0, -2.0]]\n" + tail, encoding="utf-8")
+    scenario = load_scenario(path)
+    assert scenario.waypoints_m == ((8.0, -3.0, -2.0),) and len(scenario.obstacles) == 2
+    return path, scenario
+
+
 @pytest.mark.slow
-def test_the_pool_mission_flies_through_the_live_link(emulator, tmp_path):
-    scenario = load_scenario("pool")
+def test_the_pool_missions_first_leg_past_pillar_a_flies_through_the_live_link(tmp_path):
+    path, scenario = _first_leg_scenario(tmp_path)
+    port = free_udp_port()
+    emulator = start_emulator(mavlink_url=f"udpout:127.0.0.1:{port}", scenario=str(path), report_path=tmp_path / "t.json")
     latencies: list[float] = []
-    result = run_live_mission(
-        scenario,
-        vehicle=f"mavlink:udpin:127.0.0.1:{emulator.topside_port}",
-        sonar=emulator.sonar_address,
-        config=mission_config(scenario),
-        max_s=240.0,
-        truth_report=emulator.report_path,
-        latencies_out=latencies,
-    )
-    truth = emulator.stop()
+    try:
+        result = run_live_mission(
+            scenario,
+            vehicle=f"mavlink:udpin:127.0.0.1:{port}",
+            sonar=emulator.sonar_address,
+            config=mission_config(scenario),
+            max_s=120.0,
+            truth_report=emulator.report_path,
+            latencies_out=latencies,
+        )
+    finally:
+        truth = emulator.stop()
     assert result["outcome"] == "mission complete", result["events"]
     assert result["success"] and result["collisions"] == 0
     assert truth["mission_complete"] and truth["collisions"] == 0
