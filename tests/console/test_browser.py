@@ -5,7 +5,6 @@ update, the masked passcode field, observer vs pilot, the threshold slider, e-st
 and fsync toggles, measuring piers; screenshots are taken on the way
 (``TILTSCAN_UPDATE_SCREENSHOT=1`` writes them to the README's ``docs/images/console*.png``)."""
 
-import contextlib
 import math
 import os
 import re
@@ -231,12 +230,9 @@ def test_the_record_toggle_records_the_session_to_a_file(console, workspace):
 
 
 def _close_notifications(page) -> None:
-    """Close every notification on screen; one that closes itself meanwhile (auto-close) is skipped."""
-    from playwright.sync_api import Error as PlaywrightError
-
-    for close in page.locator(".mantine-Notification-closeButton").all():
-        with contextlib.suppress(PlaywrightError):  # detached: it went by itself
-            close.click(timeout=3_000)
+    """Close every notification on screen by its close button (clicked in the page, all at once:
+    a button that leaves meanwhile, closed or auto-closed, is not waited on)."""
+    page.eval_on_selector_all(".mantine-Notification-closeButton", "els => els.forEach((e) => e.click())")
 
 
 def _notification(page, title: str) -> str:
@@ -380,7 +376,9 @@ def test_measure_piers_fits_and_draws_the_cylinders(console, tmp_path):
     page.get_by_text("Mission", exact=True).first.click()  # fold what this and earlier tests opened
     page.get_by_text("Recording", exact=True).first.click()
     page.get_by_text("Perception", exact=True).first.click()
-    page.wait_for_timeout(6500)  # the notifications close themselves
+    _close_notifications(page)  # a clear view for the screenshot
+    toasts = page.locator(".mantine-Notification-root")
+    wait_until(lambda: toasts.count() == 0 or _close_notifications(page), 15, "no notifications on screen")
     page.get_by_text("spacings [m]").first.scroll_into_view_if_needed()
     page.wait_for_timeout(1000)
     shot = README_SCREENSHOT.with_name("console_piers.png") if UPDATE_SCREENSHOT else tmp_path / "console_piers.png"

@@ -88,7 +88,8 @@ def _first_leg_scenario(tmp_path):
 def test_the_pool_missions_first_leg_past_pillar_a_flies_through_the_live_link(tmp_path):
     path, scenario = _first_leg_scenario(tmp_path)
     port = free_udp_port()
-    emulator = start_emulator(mavlink_url=f"udpout:127.0.0.1:{port}", scenario=str(path), report_path=tmp_path / "t.json")
+    url = f"udpout:127.0.0.1:{port}"
+    emulator = start_emulator(mavlink_url=url, scenario=str(path), report_path=tmp_path / "truth.json")
     latencies: list[float] = []
     try:
         result = run_live_mission(
