@@ -34,9 +34,10 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from core.arrays import sorted_unique
 from core.config import Config, MappingConfig
 from core.perception.outliers import OutlierFilter
-from core.perception.voxels import VoxelStore, sorted_unique
+from core.perception.voxels import VoxelStore
 from core.types import Cloud
 
 __all__ = ["Map"]

@@ -65,9 +65,10 @@ import open3d as o3d
 import open3d.core as o3c
 from scipy.spatial import cKDTree
 
+from core.arrays import sorted_unique
 from core.config import MappingConfig
 from core.native import CodegenError, CompiledPart, load_c_function
-from core.perception.voxels import VoxelStore, cube_offsets, pack_keys, sorted_unique
+from core.perception.voxels import VoxelStore, cube_offsets, pack_keys
 
 __all__ = ["OutlierFilter", "filter_full", "native_error", "prepare_native"]
 

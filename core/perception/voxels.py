@@ -39,10 +39,11 @@ from functools import lru_cache
 
 import numpy as np
 
+from core.arrays import sorted_unique
 from core.native import CompiledPart, load_c_function
 from core.types import Cloud
 
-__all__ = ["MAX_BLOCK_VOXELS", "VoxelStore", "cube_offsets", "native_error", "pack_keys", "sorted_unique"]
+__all__ = ["MAX_BLOCK_VOXELS", "VoxelStore", "cube_offsets", "native_error", "pack_keys"]
 
 _BITS = 21
 _BIAS = 1 << (_BITS - 1)  # voxel coordinates must lie in [-_BIAS, _BIAS)
@@ -55,19 +56,6 @@ def pack_keys(ijk: np.ndarray) -> np.ndarray:
     u = ijk + _BIAS
     keys: np.ndarray = (u[:, 0] << (2 * _BITS)) | (u[:, 1] << _BITS) | u[:, 2]
     return keys
-
-
-def sorted_unique(a: np.ndarray) -> np.ndarray:
-    """``np.unique(a)`` of an integer array (the sorted distinct values), by a sort: numpy 2's
-    hash-table path of ``np.unique`` costs several times more on the map's arrays (hundreds to
-    thousands of slot or key numbers)."""
-    out = np.sort(a, axis=None)
-    if len(out) > 1:
-        keep = np.empty(len(out), bool)
-        keep[0] = True
-        np.not_equal(out[1:], out[:-1], out=keep[1:])
-        out = out[keep]
-    return out
 
 
 @lru_cache(maxsize=16)

@@ -41,6 +41,7 @@ import math
 import numpy as np
 import numpy.typing as npt
 
+from core.arrays import sorted_unique
 from core.config import PlannerConfig
 
 __all__ = ["BLOCKED", "FREE", "NEAR", "Occupancy"]
@@ -67,18 +68,6 @@ def _upsample(blocks: np.ndarray, b: int, shape: tuple[int, ...]) -> np.ndarray:
     """Block mask -> cell mask of ``shape`` (each block is ``b`` cells a side)."""
     full = np.repeat(np.repeat(np.repeat(blocks, b, axis=0), b, axis=1), b, axis=2)
     return full[: shape[0], : shape[1], : shape[2]]
-
-
-def _sorted_unique(a: np.ndarray) -> np.ndarray:
-    """``np.unique`` of a 1-D integer array by a sort (numpy 2's hash-table path of ``np.unique``
-    costs several times more on the planner's cell lists)."""
-    out = np.sort(a)
-    if len(out) > 1:
-        keep = np.empty(len(out), bool)
-        keep[0] = True
-        np.not_equal(out[1:], out[:-1], out=keep[1:])
-        out = out[keep]
-    return out
 
 
 def _points(name: str, points: npt.ArrayLike) -> np.ndarray:
@@ -230,7 +219,7 @@ class Occupancy:
         idx = idx[inside]
         if idx.shape[0] == 0:
             return np.zeros(0, dtype=np.int64)
-        return _sorted_unique(np.ravel_multi_index(idx.T, self.shape))
+        return sorted_unique(np.ravel_multi_index(idx.T, self.shape))
 
     def _dilate(self, flat: np.ndarray) -> None:
         """Raise the classes around occupied cells ``flat`` (unpadded flat indices): the near

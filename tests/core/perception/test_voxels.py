@@ -6,10 +6,9 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from hypothesis.extra import numpy as hnp
 
 from core.perception import voxels as voxel_module
-from core.perception.voxels import MAX_BLOCK_VOXELS, VoxelStore, sorted_unique
+from core.perception.voxels import MAX_BLOCK_VOXELS, VoxelStore
 
 
 def _insert(store: VoxelStore, pts, t_s: float = 0.0):
@@ -79,17 +78,6 @@ def test_blocks_gather_every_near_point_and_keep_their_summaries():
     store.reindex_blocks(2)
     assert store.block == 2
     _check_blocks(store, rng)
-
-
-@settings(max_examples=200, deadline=None)
-@given(hnp.arrays(np.int64, st.integers(0, 300), elements=st.integers(-(2**62), 2**62)), st.booleans())
-def test_sorted_unique_is_numpys_unique(values, narrow):
-    if narrow:
-        values = values % 17  # many repeats
-    got = sorted_unique(values)
-    want = np.unique(values)
-    assert got.dtype == want.dtype and np.array_equal(got, want)
-    assert np.array_equal(sorted_unique(values.reshape(-1, 1)), want)  # flattened, as np.unique does
 
 
 @settings(max_examples=40, deadline=None)

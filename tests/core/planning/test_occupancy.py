@@ -187,12 +187,3 @@ def test_the_inside_mask_and_padded_indices_are_the_reference_formulas(build, id
     assert np.array_equal(occ._inside(idx), want)
     inside = idx[want]
     assert np.array_equal(occ._padded_flat(inside), (inside + occ.pad) @ np.asarray(occ.strides))
-
-
-@settings(max_examples=100, deadline=None)
-@given(arrays(np.int64, st.integers(0, 300), elements=st.integers(0, 10**7)))
-def test_sorted_unique_is_numpys_unique(values):
-    from core.planning.occupancy import _sorted_unique
-
-    got = _sorted_unique(values)
-    assert got.dtype == values.dtype and np.array_equal(got, np.unique(values))
