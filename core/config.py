@@ -1037,7 +1037,8 @@ class Config:
         try:
             return Config.from_dict(data)
         except ConfigError as exc:
-            raise ConfigError(f"{source}: {exc}") from None
+            message = str(exc)  # a field's own check names it: "section.field: ..."
+            raise ConfigError(message if message.startswith(f"{source}:") else f"{source}: {message}") from None
 
     def set(self, path: str, value: Any) -> Config:
         """A validated copy with one ``"section.field"`` changed (what a console control does)."""

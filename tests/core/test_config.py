@@ -49,6 +49,7 @@ def test_bad_values_name_the_field(path, value, words):
         Config().set(path, value)
     for w in words:
         assert w in str(err.value)
+    assert str(err.value).count(path) == 1  # named once, not once by the field and again by set()
 
 
 def test_unknown_key_and_section_in_file_are_named(tmp_path):
