@@ -146,10 +146,10 @@ def _sim(quick: bool, stages: dict, details: dict) -> None:
     stages["physics_step"]["note"] = "mean over the run (steps are too short to time one by one)"
 
 
-def _loop(quick: bool, stages: dict, details: dict) -> None:
+def _loop(quick: bool, stages: dict, details: dict, *, max_sim_s: float | None = None) -> None:
     from sim.bench.simulation import bench_closed_loop
 
-    result = bench_closed_loop(quick=quick)
+    result = bench_closed_loop(quick=quick, max_sim_s=max_sim_s)
     rtf = result["realtime_factor"]
     details["closed_loop"] = result
     stages["closed_loop"] = {
@@ -160,7 +160,7 @@ def _loop(quick: bool, stages: dict, details: dict) -> None:
         "ratio": rtf,
         "target_ratio": CLOSED_LOOP_TARGET,
         "meets_target": bool(rtf >= CLOSED_LOOP_TARGET),
-        "complete_mission": not quick,
+        "complete_mission": not quick and max_sim_s is None,
         "backend": result["backend"],
         "realtime_factor_by_backend": {b: r["realtime_factor"] for b, r in result["backends"].items()},
         "embree_realtime_ratio": result.get("embree_realtime_ratio"),
@@ -171,10 +171,12 @@ def _loop(quick: bool, stages: dict, details: dict) -> None:
 _RUNNERS = {"perception": _perception, "planner": _planner, "control": _control, "sim": _sim, "loop": _loop}
 
 
-def bench(*, parts=PARTS, quick: bool = False) -> dict:
+def bench(*, parts=PARTS, quick: bool = False, loop_max_sim_s: float | None = None) -> dict:
     """Run the chosen ``parts`` (of :data:`PARTS`); returns ``{"stages", "details", "machine",
     "wall_s"}`` plus, for the perception part, the ``frontier`` and ``map`` summaries at the top
-    level (the keys the perception benchmark has always printed)."""
+    level (the keys the perception benchmark has always printed). ``loop_max_sim_s`` stops the
+    loop part's missions after that much simulated time [s] (None: the ``quick`` or full length
+    of :func:`sim.bench.simulation.bench_closed_loop`)."""
     parts = tuple(parts)
     for p in parts:
         if p not in _RUNNERS:
@@ -183,7 +185,10 @@ def bench(*, parts=PARTS, quick: bool = False) -> dict:
     stages: dict = {}
     details: dict = {}
     for p in parts:
-        _RUNNERS[p](quick, stages, details)
+        if p == "loop":
+            _loop(quick, stages, details, max_sim_s=loop_max_sim_s)
+        else:
+            _RUNNERS[p](quick, stages, details)
     out = {"stages": stages, "details": details}
     if "frontier" in details:
         f = details["frontier"]

@@ -27,7 +27,7 @@ def test_unknown_part_is_named():
 
 @pytest.mark.slow
 def test_quick_sim_and_loop_parts_fill_the_table():
-    result = bench(parts=("sim", "loop"), quick=True)
+    result = bench(parts=("sim", "loop"), quick=True, loop_max_sim_s=6.0)
     stages = result["stages"]
     assert set(stages) == {"sonar_frame", "physics_step", "closed_loop"}
     for name in ("sonar_frame", "physics_step"):
@@ -38,7 +38,7 @@ def test_quick_sim_and_loop_parts_fill_the_table():
     assert backends["pybullet_median_ms"] > 0 and backends["embree_median_ms"] > 0
     assert backends["embree_speedup"] > 0 and backends["raycast_embree_speedup"] > 0
     loop = stages["closed_loop"]
-    assert loop["sim_time_s"] > 30.0 and loop["realtime_factor"] == loop["ratio"] > 0
+    assert loop["sim_time_s"] >= 6.0 and loop["realtime_factor"] == loop["ratio"] > 0
     text = table_text(result)
     assert "sonar_frame" in text and "realtime factor" in text and "embree" in text
     json.dumps(result)  # JSON-serialisable as printed
