@@ -103,28 +103,27 @@ def _axes_at(page, t_s: float) -> list[dict] | None:
 
 
 def test_the_emergency_stop_is_in_view_at_1000_and_700_px_and_while_the_panel_scrolls(console):
-    app, page = console
-    pages = {1000: page, 700: page.context.browser.new_page(viewport={"width": 1600, "height": 700})}
+    _app, page = console
+    width = page.viewport_size["width"]
     try:
-        pages[700].set_default_timeout(TIMEOUT_MS)
-        pages[700].goto(app.url)
-        for height, p in pages.items():
-            stop = _stop_button(p)
-            wait_until(lambda p=p: _stop_button(p).count() == 1, 60, f"the stop at {height} px")
+        for height in (1000, 700):  # the same page resized, as a pilot's window is
+            page.set_viewport_size({"width": width, "height": height})
+            stop = _stop_button(page)
+            wait_until(lambda: _stop_button(page).count() == 1, 60, f"the stop at {height} px")
             assert stop.is_disabled()  # an observer's: shown, not usable
             wait_until(
-                lambda p=p, h=height: _in_view_and_on_top(p, _stop_button(p), h), 30, f"the stop in view at {height}"
+                lambda h=height: _in_view_and_on_top(page, _stop_button(page), h), 30, f"the stop in view at {height}"
             )
-            strip = _strip_box(p)
+            strip = _strip_box(page)
             assert strip["top"] >= stop.bounding_box()["y"] and strip["bottom"] <= height
-            assert _scroll_panel_to_end(p) > 200  # the panel is much taller than the screen ...
-            p.wait_for_timeout(300)
-            assert _in_view_and_on_top(p, stop, height), f"the stop scrolled away at {height} px"  # ... the stop stays
-            strip = _strip_box(p)
+            assert _scroll_panel_to_end(page) > 200  # the panel is much taller than the screen ...
+            page.wait_for_timeout(300)
+            assert _in_view_and_on_top(page, stop, height), f"the stop scrolled away at {height} px"  # ... it stays
+            strip = _strip_box(page)
             box = stop.bounding_box()
             assert box["y"] + box["height"] <= strip["top"] + 1 and strip["bottom"] <= height  # and the strip below it
     finally:
-        pages[700].close()
+        page.set_viewport_size({"width": width, "height": 1000})
 
 
 def _unlock_pilot(page) -> None:
