@@ -118,28 +118,66 @@ def _descendants(pid: int) -> set[int]:
 
 
 def _renice_browsers(niceness: int = BROWSER_NICE) -> int:
-    """Lower the CPU priority of the chromium processes this benchmark started: in the field the
-    browsers run on the pilots' and clients' own machines, not beside the loop; here they share
-    its two cores. Returns how many processes were reniced."""
+    """Lower the CPU priority of every thread of the chromium processes this benchmark started: in
+    the field the browsers run on the pilots' and clients' own machines, not beside the loop; here
+    they share its two cores. On Linux a nice value belongs to a thread (``setpriority`` on a pid
+    changes its main thread only), and chromium run as root raises its own display and compositor
+    threads (nice -8, above the loop's 0), so each thread (/proc/PID/task) is set. A thread starts
+    with its creator's value, so threads made afterwards by a reniced one are reniced too; the
+    phases renice again as they go (:func:`_pump`) for the rest. Returns how many threads were
+    changed."""
     import os
 
-    count = 0
+    changed = 0
     for pid in _descendants(os.getpid()):
         try:
             with open(f"/proc/{pid}/comm", encoding="utf-8") as fh:
-                name = fh.read().strip()
-            if name.startswith("chrom"):
-                os.setpriority(os.PRIO_PROCESS, pid, niceness)
-                count += 1
-        except (OSError, ValueError):
+                if not fh.read().startswith("chrom"):
+                    continue
+            tids = os.listdir(f"/proc/{pid}/task")
+        except OSError:
             continue  # gone
-    return count
+        for tid in tids:
+            try:
+                if os.getpriority(os.PRIO_PROCESS, int(tid)) != niceness:
+                    os.setpriority(os.PRIO_PROCESS, int(tid), niceness)
+                    changed += 1
+            except (OSError, ValueError):
+                continue  # gone
+    return changed
+
+
+def browser_threads_by_nice() -> dict[int, int]:
+    """How many threads of this process's chromium descendants run at each nice value."""
+    import os
+
+    counts: dict[int, int] = {}
+    for pid in _descendants(os.getpid()):
+        try:
+            with open(f"/proc/{pid}/comm", encoding="utf-8") as fh:
+                if not fh.read().startswith("chrom"):
+                    continue
+            tids = os.listdir(f"/proc/{pid}/task")
+        except OSError:
+            continue
+        for tid in tids:
+            try:
+                nice = os.getpriority(os.PRIO_PROCESS, int(tid))
+            except OSError:
+                continue
+            counts[nice] = counts.get(nice, 0) + 1
+    return dict(sorted(counts.items()))
 
 
 def _pump(page, seconds: float) -> None:
-    """Wait while letting Playwright deliver the websocket events (time.sleep would hold them)."""
+    """Wait while letting Playwright deliver the websocket events (time.sleep would hold them);
+    the browsers' threads are reniced once a second (:func:`_renice_browsers`)."""
     end = time.perf_counter() + seconds
-    while time.perf_counter() < end:
+    last = -math.inf
+    while (now := time.perf_counter()) < end:
+        if now - last >= 1.0:
+            _renice_browsers()
+            last = now
         page.wait_for_timeout(200)
 
 
@@ -447,6 +485,7 @@ def bench_console(
             _pump(page, tabs_s)
             phases[f"{tabs}_tabs"] = (t0, time.perf_counter())
             cpu[f"{tabs}_tabs"] = (c, _cpu_s())
+            threads_nice = browser_threads_by_nice()
             if reference:  # the same tabs with the cloud at full detail everywhere
                 _set_lod(app, full_detail)
                 _pump(page, 3.0)
@@ -522,6 +561,7 @@ def bench_console(
             if ms
         },
         "browser_niceness": BROWSER_NICE,
+        "browser_threads_by_nice": {str(k): v for k, v in threads_nice.items()},
         "phases": {},
         "churn": {
             **churn_counts,
