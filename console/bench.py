@@ -117,33 +117,40 @@ def _descendants(pid: int) -> set[int]:
     return found
 
 
-def _renice_browsers(niceness: int = BROWSER_NICE) -> int:
-    """Lower the CPU priority of every thread of the chromium processes this benchmark started: in
-    the field the browsers run on the pilots' and clients' own machines, not beside the loop; here
-    they share its two cores. On Linux a nice value belongs to a thread (``setpriority`` on a pid
-    changes its main thread only), and chromium run as root raises its own display and compositor
-    threads (nice -8, above the loop's 0), so each thread (/proc/PID/task) is set. A thread starts
-    with its creator's value, so threads made afterwards by a reniced one are reniced too; the
-    phases renice again as they go (:func:`_pump`) for the rest. Returns how many threads were
-    changed."""
+def _browser_threads() -> list[int]:
+    """The thread ids (/proc/PID/task) of this process's chromium descendants."""
     import os
 
-    changed = 0
+    tids: list[int] = []
     for pid in _descendants(os.getpid()):
         try:
             with open(f"/proc/{pid}/comm", encoding="utf-8") as fh:
                 if not fh.read().startswith("chrom"):
                     continue
-            tids = os.listdir(f"/proc/{pid}/task")
+            tids.extend(int(t) for t in os.listdir(f"/proc/{pid}/task"))
+        except (OSError, ValueError):
+            continue  # gone
+    return tids
+
+
+def _renice_browsers(niceness: int = BROWSER_NICE) -> int:
+    """Lower the CPU priority of every thread of the chromium processes this benchmark started: in
+    the field the browsers run on the pilots' and clients' own machines, not beside the loop; here
+    they share its two cores. On Linux a nice value belongs to a thread (``setpriority`` on a pid
+    changes its main thread only), and chromium run as root raises its own display and compositor
+    threads (nice -8, above the loop's 0), so each thread is set. A thread starts with its
+    creator's value, so threads made afterwards by a reniced one are reniced too; the phases
+    renice again as they go (:func:`_pump`) for the rest. Returns how many threads were changed."""
+    import os
+
+    changed = 0
+    for tid in _browser_threads():
+        try:
+            if os.getpriority(os.PRIO_PROCESS, tid) != niceness:
+                os.setpriority(os.PRIO_PROCESS, tid, niceness)
+                changed += 1
         except OSError:
             continue  # gone
-        for tid in tids:
-            try:
-                if os.getpriority(os.PRIO_PROCESS, int(tid)) != niceness:
-                    os.setpriority(os.PRIO_PROCESS, int(tid), niceness)
-                    changed += 1
-            except (OSError, ValueError):
-                continue  # gone
     return changed
 
 
@@ -152,20 +159,12 @@ def browser_threads_by_nice() -> dict[int, int]:
     import os
 
     counts: dict[int, int] = {}
-    for pid in _descendants(os.getpid()):
+    for tid in _browser_threads():
         try:
-            with open(f"/proc/{pid}/comm", encoding="utf-8") as fh:
-                if not fh.read().startswith("chrom"):
-                    continue
-            tids = os.listdir(f"/proc/{pid}/task")
+            nice = os.getpriority(os.PRIO_PROCESS, tid)
         except OSError:
-            continue
-        for tid in tids:
-            try:
-                nice = os.getpriority(os.PRIO_PROCESS, int(tid))
-            except OSError:
-                continue
-            counts[nice] = counts.get(nice, 0) + 1
+            continue  # gone
+        counts[nice] = counts.get(nice, 0) + 1
     return dict(sorted(counts.items()))
 
 
