@@ -306,6 +306,12 @@ def tls_files(tmp_path_factory):
     return cert_file, key_file, client
 
 
+# Serial: websockets' asyncio server over TLS, beside CPU-bound work on the other core, now and
+# then leaves a connection's upgrade request unread until its 10 s opening timeout (then closes it:
+# "did not receive a valid HTTP response"). Measured without the console, a bare websockets TLS
+# server and client: 4 of 300 connections with three CPU-bound processes beside them, 0 of 400 in
+# another such run (docs/architecture.md, Pitfalls). A browser reconnects; this test connects once.
+@pytest.mark.serial
 def test_tls_serves_https_and_wss_and_plain_http_fails(pool, tls_files):
     cert, key, client = tls_files
     with _console(pool, tls_cert=cert, tls_key=key) as app:
