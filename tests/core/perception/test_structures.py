@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from core.config import MappingConfig
@@ -496,11 +496,14 @@ def test_per_point_origins_and_bearings_are_checked_naming_the_argument():
     fraction=st.floats(0.0, 1.0),
     up=st.booleans(),
 )
+@example(eps_deg=39.0, vfov_deg=20.0, hfov_deg=121.0, fraction=0.0, up=False)  # its worst inside the edge
 def test_the_cone_spread_at_a_points_own_bearing(eps_deg, vfov_deg, hfov_deg, fraction, up):
     """With each point's bearing known, the spread is the one at that bearing: the plan-view
     azimuths of that beam's rays differ from its edge ray's by at most it, and reach it; none on
-    the fan's centre line, the fan's worst at its edge, never above the worst, the same for
-    either sign of the bearing."""
+    the fan's centre line, never above the worst, the same for either sign of the bearing. The
+    worst is at the fan's edge or, at steep tilts and wide fans, a few degrees inside it: at the
+    box's corner (eps 40, vfov 20, hfov 130 deg) the spread peaks at 55 of 65 deg, 0.47 % above
+    the edge's (a scan of 4001 bearings over the whole box), so the edge is within 1 % of it."""
     from core.perception.structures import elevation_azimuth_spread_rad
 
     eps, half_v, half_h = math.radians(eps_deg), 0.5 * math.radians(vfov_deg), 0.5 * math.radians(hfov_deg)
@@ -513,7 +516,8 @@ def test_the_cone_spread_at_a_points_own_bearing(eps_deg, vfov_deg, hfov_deg, fr
     )
     worst = float(elevation_azimuth_spread_rad(point[:1], np.zeros((1, 3)), **kw)[0])
     edge_of_fan = elevation_azimuth_spread_rad(point[:1], np.zeros((1, 3)), bearing_rad=[half_h], **kw)
-    assert at[0] == at[1] and at[2] == 0.0 and at[0] <= worst + 1e-12 and float(edge_of_fan[0]) == pytest.approx(worst)
+    assert at[0] == at[1] and at[2] == 0.0 and at[0] <= worst + 1e-12
+    assert 0.99 * worst <= float(edge_of_fan[0]) <= worst + 1e-12
     tilt = sign * (eps + half_v)
     e = np.linspace(-half_v, half_v, 401)
     rays = _tilted_ray(tilt, np.full_like(e, bearing), e)
