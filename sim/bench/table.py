@@ -27,6 +27,7 @@ and :mod:`sim.bench.simulation` are its parts; their full reports stay beside th
 
 from __future__ import annotations
 
+import functools
 import math
 import platform
 import time
@@ -184,11 +185,9 @@ def bench(*, parts=PARTS, quick: bool = False, loop_max_sim_s: float | None = No
     wall0 = time.perf_counter()
     stages: dict = {}
     details: dict = {}
+    runners = {**_RUNNERS, "loop": functools.partial(_loop, max_sim_s=loop_max_sim_s)}
     for p in parts:
-        if p == "loop":
-            _loop(quick, stages, details, max_sim_s=loop_max_sim_s)
-        else:
-            _RUNNERS[p](quick, stages, details)
+        runners[p](quick, stages, details)
     out = {"stages": stages, "details": details}
     if "frontier" in details:
         f = details["frontier"]
