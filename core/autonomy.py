@@ -337,7 +337,7 @@ class Autonomy:
             cloud = Cloud.concatenate(parts)
         if t >= self._next_rebuild_t:
             self._next_rebuild_t = t + self.config.autonomy.map_rebuild_s
-            self.planner.reset_map(self.perception.cloud())
+            self.planner.reset_map(self.perception.kept_points_m())
             cloud = None
         return cloud
 

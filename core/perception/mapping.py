@@ -163,6 +163,11 @@ class Map:
         idx = np.flatnonzero(self._filter.kept[: self._store.n_slots])
         return self._store.cloud_of(idx)
 
+    def kept_points_m(self) -> np.ndarray:
+        """The filtered cloud's points alone, (N, 3) float32 in W in store order (a copy): what
+        :meth:`cloud` would give as ``points_m``, without gathering and checking the other fields."""
+        return self._store.points[np.flatnonzero(self._filter.kept[: self._store.n_slots])]
+
     def stored(self) -> Cloud:
         """Every stored point (before the filters), in store order."""
         return self._store.cloud_of(self._store.alive_slots())

@@ -11,6 +11,8 @@ from __future__ import annotations
 import math
 import time
 
+import numpy as np
+
 from core.config import Config
 from core.perception.flare import refine_flanks
 from core.perception.frontier import FrontierExtractor
@@ -91,3 +93,7 @@ class Perception:
     def cloud(self) -> Cloud:
         """The whole filtered cloud."""
         return self.map.cloud()
+
+    def kept_points_m(self) -> np.ndarray:
+        """The whole filtered cloud's points alone, (N, 3) float32 [m] in W."""
+        return self.map.kept_points_m()

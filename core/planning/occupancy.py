@@ -170,12 +170,12 @@ class Occupancy:
         blocks of ``block`` cells (``block >= pad``) next to them, from the occupied cells of the
         blocks next to those; newly occupied cells are dilated as :meth:`add` does. When more
         than half of the blocks would be recomputed it rebuilds the whole grid instead."""
-        flat = self._cells(_points("points_m", points_m))
+        flat = self._cells(_points("points_m", points_m), unique=False)
         occ_flat = self._occ.reshape(-1)
         wanted = np.zeros(occ_flat.size, dtype=bool)
-        wanted[flat] = True
+        wanted[flat] = True  # a cell's repeats are one: no sort of the whole cloud's cells
         removed = np.flatnonzero(occ_flat & ~wanted)
-        added = flat[~occ_flat[flat]]
+        added = np.flatnonzero(wanted & ~occ_flat)
         if removed.size == 0:
             if added.size:
                 occ_flat[added] = True
@@ -208,18 +208,27 @@ class Occupancy:
     def _block(self) -> int:
         return max(8, self.pad)
 
-    def _cells(self, p: np.ndarray) -> np.ndarray:
-        """Unique flat (unpadded) indices of the cells of points ``p`` inside the map; the others
-        are counted in ``dropped_points``."""
+    def _cells(self, p: np.ndarray, *, unique: bool = True) -> np.ndarray:
+        """Flat (unpadded) indices of the cells of points ``p`` inside the map, sorted and unique
+        (``unique``) or one per point in ``p``'s order; the others are counted in
+        ``dropped_points``."""
         if p.shape[0] == 0:
             return np.zeros(0, dtype=np.int64)
-        idx = np.floor((p - self.origin_m) / self.resolution_m).astype(np.int64)
-        inside = np.all((idx >= 0) & (idx < np.asarray(self.shape)), axis=1)
-        self.dropped_points += int(p.shape[0] - np.count_nonzero(inside))
-        idx = idx[inside]
-        if idx.shape[0] == 0:
-            return np.zeros(0, dtype=np.int64)
-        return sorted_unique(np.ravel_multi_index(idx.T, self.shape))
+        # axis by axis, the same float64 floor((p - origin) / resolution) as over the (N, 3) array
+        # at once but on contiguous columns (6x faster at 200k points)
+        n = p.shape[0]
+        flat = np.zeros(n, dtype=np.int64)
+        inside = np.ones(n, dtype=bool)
+        stride = 1
+        for k in (2, 1, 0):
+            c = np.floor((p[:, k] - self.origin_m[k]) / self.resolution_m)
+            inside &= (c >= 0.0) & (c < self.shape[k])
+            np.clip(c, 0.0, self.shape[k] - 1, out=c)  # the cast of a point far outside stays defined
+            flat += c.astype(np.int64) * stride
+            stride *= self.shape[k]
+        self.dropped_points += int(n - np.count_nonzero(inside))
+        flat = flat[inside]
+        return sorted_unique(flat) if unique else flat
 
     def _dilate(self, flat: np.ndarray) -> None:
         """Raise the classes around occupied cells ``flat`` (unpadded flat indices): the near

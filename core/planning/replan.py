@@ -169,17 +169,20 @@ class Planner:
         self.ego.set_config(config, self.occupancy)
         self._replan_requested = True
 
-    def reset_map(self, cloud: Cloud | None = None) -> None:
+    def reset_map(self, cloud: Cloud | npt.ArrayLike | None = None) -> None:
         """Make the map exactly a whole cloud's (the perception map rejects points over time;
-        deltas only add), or forget it when ``cloud`` is None. Only the cells that changed, and
-        the blocks next to removed ones, are recomputed (:meth:`Occupancy.sync`). Replans at the
-        next step."""
-        if cloud is not None and not isinstance(cloud, Cloud):
-            raise ValueError(f"cloud: expected Cloud, got {type(cloud).__name__}")
+        deltas only add), or forget it when ``cloud`` is None. ``cloud``: a :class:`Cloud` or its
+        points alone, (N, 3) [m] in W. Only the cells that changed, and the blocks next to
+        removed ones, are recomputed (:meth:`Occupancy.sync`). Replans at the next step."""
         if cloud is None:
             self.occupancy.clear()
-        else:
+        elif isinstance(cloud, Cloud):
             self.occupancy.sync(cloud.points_m)
+        else:
+            try:
+                self.occupancy.sync(cloud)
+            except ValueError as exc:
+                raise ValueError(f"cloud: expected a Cloud or points (N, 3) [m]: {exc}") from None
         self._replan_requested = True
 
     def add_cloud(self, cloud: Cloud) -> int:

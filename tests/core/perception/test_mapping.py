@@ -34,6 +34,8 @@ def test_bounded_memory_and_keep_newest():
         m.add(pts, t_s=float(i))
         c = m.counts
         assert c["stored"] <= c["voxels"] * cfg.max_points_per_voxel
+        kept = m.kept_points_m()  # the filtered cloud's points without its other fields
+        assert kept.dtype == np.float32 and np.array_equal(kept, m.cloud().points_m)
         assert c["voxels"] <= 10 * 10 * 3
     assert m.counts["raw"] == 40 * 600
     # keep the newest: a dense last batch replaces every older point of the voxels it fills

@@ -187,3 +187,22 @@ def test_the_inside_mask_and_padded_indices_are_the_reference_formulas(build, id
     assert np.array_equal(occ._inside(idx), want)
     inside = idx[want]
     assert np.array_equal(occ._padded_flat(inside), (inside + occ.pad) @ np.asarray(occ.strides))
+
+
+@settings(max_examples=100, deadline=None)
+@given(
+    arrays(
+        np.float64,
+        st.tuples(st.integers(0, 80), st.just(3)),
+        elements=st.one_of(st.floats(-12.0, 12.0), st.floats(-1e30, 1e30)),
+    ),
+    st.booleans(),
+)
+def test_the_cells_of_points_are_the_reference_formula_axis_by_axis(build, points, unique):
+    occ = Occupancy(build.config())
+    idx = np.floor((points - occ.origin_m) / occ.resolution_m)
+    inside = np.all((idx >= 0) & (idx < np.asarray(occ.shape)), axis=1)
+    want = np.ravel_multi_index(idx[inside].astype(np.int64).T, occ.shape)
+    got = occ._cells(points, unique=unique)
+    assert np.array_equal(got, np.unique(want) if unique else want)
+    assert occ.dropped_points == points.shape[0] - np.count_nonzero(inside)

@@ -302,3 +302,14 @@ def test_an_edited_mission_keeps_its_progress(build):
     for bad in (5, -1, 1.5, True):
         with pytest.raises(ValueError, match="reached"):
             edit(moved, bad)
+
+
+def test_reset_map_takes_a_cloud_or_its_points_alone(build):
+    cloud = build.cloud(build.pillar(0.0, 0.0, 0.5))
+    from_cloud, from_points = Planner(build.config()), Planner(build.config())
+    from_cloud.reset_map(cloud)
+    from_points.reset_map(np.asarray(cloud.points_m))
+    assert from_points.occupancy.occupied_count == from_cloud.occupancy.occupied_count > 0
+    assert np.array_equal(from_points.occupancy._cls_pad, from_cloud.occupancy._cls_pad)
+    with pytest.raises(ValueError, match=r"cloud: expected a Cloud or points \(N, 3\)"):
+        from_points.reset_map(np.zeros((4, 2)))
