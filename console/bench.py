@@ -133,6 +133,15 @@ def _browser_threads() -> list[int]:
     return tids
 
 
+def _own_autogroup() -> str | None:
+    """This process's scheduling autogroup (``/autogroup-N``), or None without autogroups."""
+    try:
+        with open("/proc/self/autogroup", encoding="utf-8") as fh:
+            return fh.read().split()[0]
+    except (OSError, IndexError):
+        return None
+
+
 def _renice_browsers(niceness: int = BROWSER_NICE) -> int:
     """Lower the CPU priority of every thread of the chromium processes this benchmark started: in
     the field the browsers run on the pilots' and clients' own machines, not beside the loop; here
@@ -140,7 +149,13 @@ def _renice_browsers(niceness: int = BROWSER_NICE) -> int:
     changes its main thread only), and chromium run as root raises its own display and compositor
     threads (nice -8, above the loop's 0), so each thread is set. A thread starts with its
     creator's value, so threads made afterwards by a reniced one are reniced too; the phases
-    renice again as they go (:func:`_pump`) for the rest. Returns how many threads were changed."""
+    renice again as they go (:func:`_pump`) for the rest.
+
+    A thread's nice value only weighs against threads of its own scheduling autogroup (one per
+    session, ``sched_autogroup_enabled``), and Playwright starts chromium in a session of its own:
+    its group competes with the console's as an equal whatever its threads' values. So the
+    browsers' autogroup is set to ``niceness`` too (``/proc/PID/autogroup``; never this process's
+    own group). Returns how many threads and groups were changed."""
     import os
 
     changed = 0
@@ -151,7 +166,42 @@ def _renice_browsers(niceness: int = BROWSER_NICE) -> int:
                 changed += 1
         except OSError:
             continue  # gone
+    own = _own_autogroup()
+    for pid, (group, nice) in _browser_autogroups().items():
+        if group == own or nice == niceness:
+            continue
+        try:
+            with open(f"/proc/{pid}/autogroup", "w", encoding="utf-8") as fh:
+                fh.write(str(niceness))
+            changed += 1
+        except OSError:
+            continue  # gone, or autogroups off
     return changed
+
+
+def _browser_autogroups() -> dict[int, tuple[str, int]]:
+    """``{pid: (autogroup, its nice value)}`` of this process's chromium descendants (empty
+    without autogroups)."""
+    import os
+
+    found: dict[int, tuple[str, int]] = {}
+    for pid in _descendants(os.getpid()):
+        try:
+            with open(f"/proc/{pid}/comm", encoding="utf-8") as fh:
+                if not fh.read().startswith("chrom"):
+                    continue
+            with open(f"/proc/{pid}/autogroup", encoding="utf-8") as fh:
+                group, _, nice = fh.read().split()
+            found[pid] = (group, int(nice))
+        except (OSError, ValueError):
+            continue  # gone, or no autogroups
+    return found
+
+
+def browser_autogroups_by_nice() -> dict[str, int]:
+    """Each scheduling autogroup of this process's chromium processes with its nice value
+    (``{"/autogroup-N": nice}``; empty without autogroups)."""
+    return dict(sorted(set(_browser_autogroups().values())))
 
 
 def browser_threads_by_nice() -> dict[int, int]:
@@ -485,6 +535,7 @@ def bench_console(
             phases[f"{tabs}_tabs"] = (t0, time.perf_counter())
             cpu[f"{tabs}_tabs"] = (c, _cpu_s())
             threads_nice = browser_threads_by_nice()
+            groups_nice = browser_autogroups_by_nice()
             if reference:  # the same tabs with the cloud at full detail everywhere
                 _set_lod(app, full_detail)
                 _pump(page, 3.0)
@@ -561,6 +612,8 @@ def bench_console(
         },
         "browser_niceness": BROWSER_NICE,
         "browser_threads_by_nice": {str(k): v for k, v in threads_nice.items()},
+        "browser_autogroups_by_nice": groups_nice,
+        "console_autogroup": _own_autogroup(),
         "phases": {},
         "churn": {
             **churn_counts,
