@@ -118,14 +118,16 @@ def _descendants(pid: int) -> set[int]:
 
 
 def _browser_threads() -> list[int]:
-    """The thread ids (/proc/PID/task) of this process's chromium descendants."""
+    """The thread ids (/proc/PID/task) of this process's chromium descendants and of Playwright's
+    driver (the node process between this process and chromium, which carries every page event
+    and websocket frame the benchmark listens to: harness, not console)."""
     import os
 
     tids: list[int] = []
     for pid in _descendants(os.getpid()):
         try:
             with open(f"/proc/{pid}/comm", encoding="utf-8") as fh:
-                if not fh.read().startswith("chrom"):
+                if not fh.read().startswith(("chrom", "node")):
                     continue
             tids.extend(int(t) for t in os.listdir(f"/proc/{pid}/task"))
         except (OSError, ValueError):
@@ -205,7 +207,8 @@ def browser_autogroups_by_nice() -> dict[str, int]:
 
 
 def browser_threads_by_nice() -> dict[int, int]:
-    """How many threads of this process's chromium descendants run at each nice value."""
+    """How many threads of this process's chromium descendants and Playwright's driver run at
+    each nice value."""
     import os
 
     counts: dict[int, int] = {}
@@ -328,9 +331,9 @@ def _settle(app: ConsoleApp, clients: int, timeout_s: float = 30.0) -> dict:
 
 def _cpu_s() -> dict[str, float]:
     """CPU seconds (user + system) used so far by the session's loop thread, the publisher
-    thread, the rest of this process (viser's event loop and thread pool, Playwright's client)
-    and the chromium processes this benchmark started: where the machine's time goes, whatever
-    else runs on it (from /proc)."""
+    thread, the rest of this process (viser's event loop and thread pool, Playwright's client),
+    the chromium processes this benchmark started and Playwright's driver (node): where the
+    machine's time goes, whatever else runs on it (from /proc)."""
     import os
 
     tick = os.sysconf("SC_CLK_TCK")
@@ -347,16 +350,24 @@ def _cpu_s() -> dict[str, float]:
     loop = cpu(f"/proc/self/task/{threads['tiltscan-session']}/stat") if "tiltscan-session" in threads else 0.0
     views = cpu(f"/proc/self/task/{threads['tiltscan-views']}/stat") if "tiltscan-views" in threads else 0.0
     total = sum(os.times()[:2])
-    browsers = 0.0
+    browsers = driver = 0.0
     for pid in _descendants(os.getpid()):
         try:
             with open(f"/proc/{pid}/comm", encoding="utf-8") as fh:
-                if not fh.read().startswith("chrom"):
-                    continue
+                comm = fh.read()
         except OSError:
             continue
-        browsers += cpu(f"/proc/{pid}/stat")
-    return {"loop": loop, "views": views, "rest_of_console": total - loop - views, "browsers": browsers}
+        if comm.startswith("chrom"):
+            browsers += cpu(f"/proc/{pid}/stat")
+        elif comm.startswith("node"):
+            driver += cpu(f"/proc/{pid}/stat")
+    return {
+        "loop": loop,
+        "views": views,
+        "rest_of_console": total - loop - views,
+        "browsers": browsers,
+        "browser_driver": driver,
+    }
 
 
 def _spread(values) -> dict:

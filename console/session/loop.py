@@ -717,6 +717,8 @@ class Session:
         from core.autonomy import step_closed_loop
 
         t_wall0 = time.perf_counter()
+        cpu0 = time.thread_time()
+        stages: dict[str, float] = {}
         self._collect_structures()
         dt = self.dt_s
         recording = self._rec.current
@@ -725,6 +727,8 @@ class Session:
         odometry_m = None  # the last odometry message's position, uncorrected
         for message, out in step_closed_loop(self.vehicle, self.autonomy, dt, recorder=recording, on_control=controls):
             run.on_step(message, out)
+            for name, ms in out.timings_ms.items():
+                stages[name] = stages.get(name, 0.0) + ms
             if isinstance(message, Odometry):
                 odometry_m = message.pose.position_m
             if isinstance(message, VehicleEvent):  # a live vehicle's statustext, link, sonar, autonomy, ...
@@ -761,7 +765,7 @@ class Session:
                 truth=truth,
                 tilt_rad=run.tilt_rad,
             )
-        self._ticks.add(t_wall0, time.perf_counter(), t)
+        self._ticks.add(t_wall0, time.perf_counter(), t, cpu_ms=1e3 * (time.thread_time() - cpu0), stages_ms=stages)
         if self._rec.failed:
             self._close_recording(None)
 

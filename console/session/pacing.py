@@ -74,21 +74,37 @@ class TickTimes:
     (the command line reads them on Ctrl-C, the benchmark between phases): both read a copy taken
     under a lock, since iterating a deque that another thread appends to raises RuntimeError."""
 
-    def __init__(self, maxlen: int = 100_000):
+    def __init__(self, maxlen: int = 100_000, *, detail_maxlen: int = 4_000):
         self._lock = threading.Lock()
         self.ms: collections.deque[float] = collections.deque(maxlen=maxlen)
         self.wall_s: collections.deque[float] = collections.deque(maxlen=maxlen)
+        # (end wall time, ms, thread CPU ms, stages [ms]) of the last ``detail_maxlen`` ticks
+        self._detail: collections.deque[tuple[float, float, float | None, dict[str, float]]] = collections.deque(
+            maxlen=detail_maxlen
+        )
         self._window: collections.deque[tuple[float, float]] = collections.deque(maxlen=50)  # (wall, vehicle time)
 
     def restart_window(self) -> None:
         """A new run: the realtime factor counts from its first tick."""
         self._window.clear()
 
-    def add(self, wall0_s: float, wall_s: float, t_s: float) -> None:
-        """A tick that began at ``wall0_s``, ended at ``wall_s`` and reached vehicle time ``t_s``."""
+    def add(
+        self,
+        wall0_s: float,
+        wall_s: float,
+        t_s: float,
+        *,
+        cpu_ms: float | None = None,
+        stages_ms: dict[str, float] | None = None,
+    ) -> None:
+        """A tick that began at ``wall0_s``, ended at ``wall_s`` and reached vehicle time ``t_s``;
+        ``cpu_ms`` the loop thread's CPU time in it (below the wall time: it waited, for a core
+        or for the interpreter) and ``stages_ms`` where its time went (the Autonomy's stages)."""
+        ms = 1e3 * (wall_s - wall0_s)
         with self._lock:
-            self.ms.append(1e3 * (wall_s - wall0_s))
+            self.ms.append(ms)
             self.wall_s.append(wall_s)
+            self._detail.append((wall_s, ms, cpu_ms, stages_ms or {}))
         self._window.append((wall_s, t_s))
 
     def copy(self) -> tuple[list[float], list[float]]:
@@ -123,4 +139,21 @@ class TickTimes:
             "p99_ms": round(float(np.percentile(ms, 99)), 3),
             "budget_ms": round(budget_ms, 3),
             "over_budget": int((ms > budget_ms).sum()),
+            "slowest": self._slowest(since_wall_s, until_wall_s),
         }
+
+    def _slowest(self, since_wall_s: float, until_wall_s: float, count: int = 5) -> list[dict]:
+        """The ``count`` slowest ticks of the window among the last ones kept in detail: each
+        one's ``ms``, ``cpu_ms`` (the loop thread's CPU time) and ``stages_ms`` (those of at
+        least 1 ms)."""
+        with self._lock:
+            detail = [d for d in self._detail if since_wall_s <= d[0] <= until_wall_s]
+        detail.sort(key=lambda d: d[1], reverse=True)
+        return [
+            {
+                "ms": round(ms, 1),
+                "cpu_ms": None if cpu is None else round(cpu, 1),
+                "stages_ms": {k: round(v, 1) for k, v in sorted(stages.items(), key=lambda kv: -kv[1]) if v >= 1.0},
+            }
+            for _, ms, cpu, stages in detail[:count]
+        ]

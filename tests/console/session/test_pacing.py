@@ -77,3 +77,20 @@ def test_a_speed_choice_is_one_of_the_table_by_name():
     for bad in ("bogus", "2", 2.0, None, True):
         with pytest.raises(ValueError, match=r"speed: must be one of \['pause'"):
             speed_of_choice(bad)
+
+
+def test_the_slowest_ticks_of_a_window_say_where_their_time_went():
+    ticks = TickTimes(maxlen=1000, detail_maxlen=100)
+    for i in range(200):  # 2 ms ticks, every 40th 60 ms in the planner, and one that waited
+        slow = i % 40 == 0
+        ms = 60.0 if slow else 2.0
+        cpu = 10.0 if i == 120 else ms
+        ticks.add(float(i), i + ms / 1e3, 0.05 * i, cpu_ms=cpu, stages_ms={"planner": ms - 1.0, "nmpc": 0.5})
+    stats = ticks.stats(budget_ms=50.0, since_wall_s=100.0)
+    slowest = stats["slowest"]
+    assert len(slowest) == 5 and stats["over_budget"] == 2  # ticks 120 and 160 (0, 40, 80: before the window)
+    assert [s["ms"] for s in slowest[:3]] == [60.0, 60.0, 2.0]
+    assert slowest[0]["stages_ms"] == {"planner": 59.0}  # stages under 1 ms left out
+    assert sorted(s["cpu_ms"] for s in slowest[:2]) == [10.0, 60.0]  # the one that waited shows it
+    # the detail is kept for the last ticks only: an older window has none
+    assert ticks.stats(budget_ms=50.0, until_wall_s=50.0)["slowest"] == []
