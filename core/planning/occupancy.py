@@ -9,8 +9,8 @@ Three layers (one uint8 array, :meth:`Occupancy.cell_classes`, for the last two)
 
 - *occupied*: a cell holding at least one cloud point. The cloud carries no free-space evidence
   (no rays), so occupancy only grows with deltas; :meth:`Occupancy.sync` makes it a whole
-  cloud's again (for points the perception map has since rejected), recomputing only the blocks
-  next to the cells that emptied, and :meth:`Occupancy.rebuild` starts from scratch.
+  cloud's again (for points the perception map has since rejected), touching only the balls and
+  shells of the cells that changed, and :meth:`Occupancy.rebuild` starts from scratch.
 - *inflated* (``BLOCKED``): the cells the planner must keep out of. A cell is inflated when some
   point of it lies closer than ``inflation_m`` to some point of an occupied cell (the distance
   between the two cubes), so any point of a free cell is at least ``inflation_m`` from every cloud point: the
@@ -23,10 +23,12 @@ Three layers (one uint8 array, :meth:`Occupancy.cell_classes`, for the last two)
   astar_near_margin_m`` by the same cube distance.
 
 Incremental update (:meth:`Occupancy.add`): the new points' cells are deduplicated, the cells that
-were not yet occupied are marked, and only those are dilated: one vectorised scatter of
-(new cells x ball offsets) flat indices into a padded array per layer (the pad, ``R`` cells wide, is marked
-blocked once, so neither the scatter nor A* needs a bounds check). Cost per delta is proportional
-to the newly occupied cells, not to the map.
+were not yet occupied are marked, and only those are dilated: each one's ball and near-shell
+offsets are counted into two coverage counts per padded cell and raise those cells' classes (the
+pad, ``R`` cells wide, is blocked once, so neither the dilation nor A* needs a bounds check). A
+cell that empties (:meth:`Occupancy.sync`) is counted out the same way, and the cells it
+uncovered fall back to their empty class. Compiled (``cover.c``), with a numpy fallback that
+computes the same counts. Cost per delta is proportional to the cells that changed, not to the map.
 
 Queries are vectorised: :meth:`inflated` / :meth:`occupied` of many points, :meth:`first_hit` (the
 nearest inflated point along many segments), :meth:`nearest_free`. For the views:
@@ -36,38 +38,22 @@ the mapped surface under a point, for an altitude readout).
 
 from __future__ import annotations
 
+import ctypes
+import logging
 import math
+from collections.abc import Callable
 
 import numpy as np
 import numpy.typing as npt
 
 from core.arrays import sorted_unique
 from core.config import PlannerConfig
+from core.native import CompiledPart, load_c_function
 
-__all__ = ["BLOCKED", "FREE", "NEAR", "Occupancy"]
+__all__ = ["BLOCKED", "FREE", "NEAR", "Occupancy", "native_error"]
 
 _SCATTER_CHUNK = 2_000_000  # flat indices per scatter call (bounds the temporary memory)
 FREE, NEAR, BLOCKED = 0, 1, 2  # cell classes of the padded grid
-
-
-def _grow(blocks: np.ndarray) -> np.ndarray:
-    """A 3D bool array grown by one element along every axis and diagonal (3 x 3 x 3)."""
-    out = blocks.copy()
-    for axis in range(3):
-        grown = out.copy()
-        lo = [slice(None)] * 3
-        hi = [slice(None)] * 3
-        lo[axis], hi[axis] = slice(0, -1), slice(1, None)
-        grown[tuple(lo)] |= out[tuple(hi)]
-        grown[tuple(hi)] |= out[tuple(lo)]
-        out = grown
-    return out
-
-
-def _upsample(blocks: np.ndarray, b: int, shape: tuple[int, ...]) -> np.ndarray:
-    """Block mask -> cell mask of ``shape`` (each block is ``b`` cells a side)."""
-    full = np.repeat(np.repeat(np.repeat(blocks, b, axis=0), b, axis=1), b, axis=2)
-    return full[: shape[0], : shape[1], : shape[2]]
 
 
 def _points(name: str, points: npt.ArrayLike) -> np.ndarray:
@@ -125,6 +111,12 @@ class Occupancy:
         self._band_classes = np.where(self._band, BLOCKED, np.where(self._near_band, NEAR, FREE)).astype(np.uint8)
         self._occ = np.zeros(self.shape, dtype=bool)
         self._cls_pad = np.full(self.padded_shape, BLOCKED, dtype=np.uint8)
+        # each padded cell's class with nothing occupied (the pad blocked, the bands by depth), and
+        # by how many occupied cells' balls and near shells it is covered
+        self._empty_pad = np.full(self.padded_shape, BLOCKED, dtype=np.uint8)
+        self._empty_pad[r:-r, r:-r, r:-r] = self._band_classes[None, None, :]
+        self._ball_count = np.zeros(self.padded_shape, dtype=np.uint16)
+        self._near_count = np.zeros(self.padded_shape, dtype=np.uint16)
         self.version = 0
         self.dropped_points = 0
         self._layer_cache: tuple[object, np.ndarray] = (None, np.zeros((0, 3)))
@@ -136,9 +128,9 @@ class Occupancy:
     def clear(self) -> None:
         """Forget every point (the floor and ceiling bands stay)."""
         self._occ[:] = False
-        r = self.pad
-        self._cls_pad[:] = BLOCKED
-        self._cls_pad[r:-r, r:-r, r:-r] = self._band_classes[None, None, :]
+        self._cls_pad[:] = self._empty_pad
+        self._ball_count[:] = 0
+        self._near_count[:] = 0
         self.version += 1
 
     def rebuild(self, points_m: npt.ArrayLike) -> int:
@@ -158,55 +150,32 @@ class Occupancy:
         if new.size == 0:
             return 0
         occ_flat[new] = True
-        self._dilate(new)
+        self._cover(new, +1)
         self.version += 1
         return int(new.size)
 
     def sync(self, points_m: npt.ArrayLike) -> tuple[int, int]:
         """Make the grid exactly what :meth:`rebuild` of these points (N, 3) [m] would make, but
-        touch only what changed: returns ``(added, removed)`` occupied-cell counts.
-
-        Cells that are no longer occupied are cleared, and the classes are recomputed only in the
-        blocks of ``block`` cells (``block >= pad``) next to them, from the occupied cells of the
-        blocks next to those; newly occupied cells are dilated as :meth:`add` does. When more
-        than half of the blocks would be recomputed it rebuilds the whole grid instead."""
+        touch only what changed: returns ``(added, removed)`` occupied-cell counts. A cell that
+        empties uncovers its own ball and near shell (the coverage counts), so the cost is
+        proportional to the cells that changed, not to the map."""
         flat = self._cells(_points("points_m", points_m), unique=False)
         occ_flat = self._occ.reshape(-1)
         wanted = np.zeros(occ_flat.size, dtype=bool)
         wanted[flat] = True  # a cell's repeats are one: no sort of the whole cloud's cells
         removed = np.flatnonzero(occ_flat & ~wanted)
         added = np.flatnonzero(wanted & ~occ_flat)
-        if removed.size == 0:
-            if added.size:
-                occ_flat[added] = True
-                self._dilate(added)
-                self.version += 1
-            return int(added.size), 0
-        b = self._block
-        nb = tuple(-(-n // b) for n in self.shape)
-        hit = np.zeros(nb, dtype=bool)
-        cells = np.stack(np.unravel_index(removed, self.shape), axis=1) // b
-        hit[cells[:, 0], cells[:, 1], cells[:, 2]] = True
-        reset_b = _grow(hit)  # every cell within pad of a removed one lies in these blocks
-        occ_flat[removed] = False
-        occ_flat[added] = True
-        if np.count_nonzero(reset_b) * 2 > reset_b.size:
-            self._reclassify(np.ones(self.shape, dtype=bool), self._occ.reshape(-1))
-        else:
-            source_b = _grow(reset_b)  # every occupied cell within pad of a reset one
-            reset = _upsample(reset_b, b, self.shape)
-            source = _upsample(source_b, b, self.shape)
-            self._reclassify(reset, (self._occ & source).reshape(-1))
-            if added.size:
-                self._dilate(added)
-        self.version += 1
+        if removed.size:
+            occ_flat[removed] = False
+            self._cover(removed, -1)
+        if added.size:
+            occ_flat[added] = True
+            self._cover(added, +1)
+        if removed.size or added.size:
+            self.version += 1
         return int(added.size), int(removed.size)
 
     # -- internals of building -----------------------------------------------------------------
-
-    @property
-    def _block(self) -> int:
-        return max(8, self.pad)
 
     def _cells(self, p: np.ndarray, *, unique: bool = True) -> np.ndarray:
         """Flat (unpadded) indices of the cells of points ``p`` inside the map, sorted and unique
@@ -230,30 +199,40 @@ class Occupancy:
         flat = flat[inside]
         return sorted_unique(flat) if unique else flat
 
-    def _dilate(self, flat: np.ndarray) -> None:
-        """Raise the classes around occupied cells ``flat`` (unpadded flat indices): the near
-        shell first (never lowering a cell), then the inflated core."""
+    def _cover(self, flat: np.ndarray, sign: int) -> None:
+        """Cells ``flat`` (unpadded flat indices) became occupied (``sign`` +1) or emptied (-1):
+        count them in (or out of) the coverage of their balls and near shells and set the classes
+        of the cells those cover (compiled, ``cover.c``; the numpy fallback below is the same)."""
         cells = np.stack(np.unravel_index(flat, self.shape), axis=1) + self.pad
-        base = cells @ np.asarray(self.strides)
+        base = np.ascontiguousarray(cells @ np.asarray(self.strides), dtype=np.int64)
+        fn = _native_cover()
+        if fn is not None:
+            counts = (self._ball_count, self._near_count)
+            fn(base, self._ball_flat, self._near_flat, *counts, self._cls_pad, self._empty_pad, sign)
+            return
         cls = self._cls_pad.reshape(-1)
-        if self._near_flat.size:
-            chunk = max(1, _SCATTER_CHUNK // self._near_flat.size)
+        ball_count, near_count = self._ball_count.reshape(-1), self._near_count.reshape(-1)
+        touched = []
+        for offsets, count in ((self._ball_flat, ball_count), (self._near_flat, near_count)):
+            if offsets.size == 0:
+                continue
+            chunk = max(1, _SCATTER_CHUNK // offsets.size)
             for i in range(0, base.size, chunk):
-                idx_near = (base[i : i + chunk, None] + self._near_flat[None, :]).reshape(-1)
-                cls[idx_near] = np.maximum(cls[idx_near], NEAR)
-        chunk = max(1, _SCATTER_CHUNK // self._ball_flat.size)
-        for i in range(0, base.size, chunk):
-            cls[(base[i : i + chunk, None] + self._ball_flat[None, :]).reshape(-1)] = BLOCKED
-
-    def _reclassify(self, reset: np.ndarray, sources_flat_mask: np.ndarray) -> None:
-        """Set the cells of ``reset`` (bool, map shape) back to the floor and ceiling bands, then
-        dilate the occupied cells marked in ``sources_flat_mask`` (flat bool)."""
-        r = self.pad
-        inner = self._cls_pad[r:-r, r:-r, r:-r]
-        inner[reset] = np.broadcast_to(self._band_classes, self.shape)[reset]
-        sources = np.flatnonzero(sources_flat_mask)
-        if sources.size:
-            self._dilate(sources)
+                idx = (base[i : i + chunk, None] + offsets[None, :]).reshape(-1)
+                if sign > 0:
+                    np.add.at(count, idx, 1)
+                    if count is ball_count:
+                        cls[idx] = BLOCKED
+                    else:
+                        cls[idx] = np.maximum(cls[idx], NEAR)
+                else:
+                    np.subtract.at(count, idx, 1)
+                    touched.append(idx)
+        if touched:
+            idx = np.concatenate(touched)
+            empty = self._empty_pad.reshape(-1)[idx]
+            near = np.where(near_count[idx] > 0, np.maximum(empty, NEAR), empty)
+            cls[idx] = np.where(ball_count[idx] > 0, BLOCKED, near)
 
     # -- queries -------------------------------------------------------------------------------
 
@@ -474,3 +453,65 @@ class Occupancy:
         i, rem = np.divmod(f, self.strides[0])
         j, k = np.divmod(rem, self.strides[1])
         return self.cell_centre(np.stack([i, j, k], axis=-1) - self.pad)
+
+
+# ------------------------------------------------------------------ the compiled coverage (cover.c)
+
+_log = logging.getLogger(__name__)
+_I64 = np.ctypeslib.ndpointer(np.int64, flags="C_CONTIGUOUS")
+_U16 = np.ctypeslib.ndpointer(np.uint16, flags="C_CONTIGUOUS")
+_U8 = np.ctypeslib.ndpointer(np.uint8, flags="C_CONTIGUOUS")
+
+
+def _load_native() -> Callable[..., None]:
+    fn = load_c_function(
+        package="core.planning",
+        source="cover.c",
+        library="tiltscan_cover",
+        symbol="ts_cover",
+        restype=None,
+        argtypes=[
+            _I64,  # base: padded flat indices of the cells that changed
+            ctypes.c_longlong,
+            _I64,  # ball offsets
+            ctypes.c_longlong,
+            _I64,  # near-shell offsets
+            ctypes.c_longlong,
+            _U16,  # ball coverage counts
+            _U16,  # near coverage counts
+            _U8,  # classes
+            _U8,  # empty classes
+            ctypes.c_int,  # +1 occupied, -1 emptied
+        ],
+    )
+
+    def cover(
+        base: np.ndarray,
+        ball: np.ndarray,
+        near: np.ndarray,
+        ball_count: np.ndarray,
+        near_count: np.ndarray,
+        cls: np.ndarray,
+        empty: np.ndarray,
+        sign: int,
+    ) -> None:
+        fn(base, base.size, ball, ball.size, near, near.size, ball_count, near_count, cls, empty, sign)
+
+    return cover
+
+
+_NATIVE: CompiledPart[Callable[..., None]] = CompiledPart(
+    _load_native, fallback="planner map: the coverage counts run in numpy (slower)", logger=_log
+)
+
+
+def _native_cover() -> Callable[..., None] | None:
+    """``ts_cover`` of ``cover.c`` (built at first use, cached per user by :mod:`core.native`), or
+    None when it cannot be built: then numpy counts (``np.add.at``), a warning is logged once, and
+    :func:`native_error` says why."""
+    return _NATIVE.get()
+
+
+def native_error() -> str | None:
+    """Why the compiled coverage is not in use (None while it is, or before it was first needed)."""
+    return _NATIVE.error

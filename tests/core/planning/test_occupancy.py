@@ -9,7 +9,8 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 from scipy.spatial import cKDTree
 
-from core.planning.occupancy import Occupancy
+import core.planning.occupancy as occupancy_module
+from core.planning.occupancy import Occupancy, native_error
 
 points_in_box = arrays(
     np.float64, st.tuples(st.integers(1, 40), st.just(3)), elements=st.floats(-3.0, 3.0, allow_nan=False, width=64)
@@ -35,9 +36,9 @@ def test_incremental_updates_equal_a_rebuild(build, points, cuts):
 @settings(max_examples=40, deadline=None)
 @given(points_in_box, points_in_box, st.floats(-8.0, 8.0, allow_nan=False), st.booleans())
 def test_sync_equals_a_rebuild_of_the_new_cloud(build, before, after, shift_x, keep_some):
-    """sync() touches only the blocks next to removed cells, yet gives exactly what a rebuild
-    from scratch gives, whether cells were removed, added or both (and, past half of the
-    blocks, through its own full rebuild)."""
+    """sync() touches only the balls and shells of the cells that changed (their coverage
+    counts), yet gives exactly what a rebuild from scratch gives, whether cells were removed,
+    added or both."""
     cfg = build.config()
     old = before + np.array([0.0, 0.0, -5.0])
     new = after + np.array([shift_x, 0.0, -5.0])
@@ -206,3 +207,26 @@ def test_the_cells_of_points_are_the_reference_formula_axis_by_axis(build, point
     got = occ._cells(points, unique=unique)
     assert np.array_equal(got, np.unique(want) if unique else want)
     assert occ.dropped_points == points.shape[0] - np.count_nonzero(inside)
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.lists(points_in_box, min_size=1, max_size=4))
+def test_the_numpy_coverage_is_the_compiled_one(build, clouds):
+    """The numpy fallback (np.add.at counts) and cover.c give the same counts and classes through
+    a sequence of syncs that add and remove cells."""
+    cfg = build.config()
+    compiled, fallback = Occupancy(cfg), Occupancy(cfg)
+    for cloud in clouds:
+        compiled.sync(cloud + np.array([0.0, 0.0, -5.0]))
+    assert native_error() is None, native_error()
+    with pytest.MonkeyPatch.context() as m:
+        m.setattr(occupancy_module, "_native_cover", lambda: None)
+        for cloud in clouds:
+            fallback.sync(cloud + np.array([0.0, 0.0, -5.0]))
+    assert np.array_equal(compiled._ball_count, fallback._ball_count)
+    assert np.array_equal(compiled._near_count, fallback._near_count)
+    assert np.array_equal(compiled.cell_classes(), fallback.cell_classes())
+    ref = Occupancy(cfg)
+    ref.rebuild(clouds[-1] + np.array([0.0, 0.0, -5.0]))
+    assert np.array_equal(compiled.cell_classes(), ref.cell_classes())
+    assert np.array_equal(compiled._ball_count, ref._ball_count)  # the counts too: nothing left over
