@@ -597,7 +597,12 @@ class _Published:
     cloud_serial: int = -1
 
 
-GIL_SWITCH_INTERVAL_S = 0.001
+GIL_SWITCH_INTERVAL_S = 0.0001
+"""The interpreter's switch interval while a console runs [s] (Python's default: 5 ms). Every time
+the loop thread lets go of the interpreter lock (numpy's larger operations, each compiled kernel)
+a busy view or server thread takes it, and the loop waits up to this long to get it back, tens of
+times a tick: with one CPU-bound Python thread beside a session, the tick's median was 345 ms at
+5 ms, 77 ms at 1 ms, 28.5 ms at 0.2 ms and 22 ms at 0.1 ms, against 12 ms alone."""
 
 
 class ConsoleApp:
@@ -716,6 +721,7 @@ class ConsoleApp:
         self.server.scene.on_click()(self._on_click)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        self._switch_interval_before: float | None = None  # the interpreter's, while this console runs
         self.pushes = 0
         self.push_ms: collections.deque[float] = collections.deque(maxlen=100_000)
         self.view_ms: dict[str, collections.deque[float]] = {}  # [ms] of each view's draws (the last 10 000)
@@ -839,9 +845,10 @@ class ConsoleApp:
 
     def start(self) -> None:
         # The loop, this module's publisher and viser's server threads share one interpreter: a
-        # 1 ms GIL switch interval (Python's default is 5 ms) gives the loop thread the lock back
-        # sooner after a view thread took it, which cut the slowest loop ticks by about a third
-        # with a 200k-point map and a browser on the same two cores.
+        # short switch interval gives the loop thread the lock back soon after a view or server
+        # thread took it (GIL_SWITCH_INTERVAL_S); the process's own value comes back at close()
+        if self._switch_interval_before is None:
+            self._switch_interval_before = sys.getswitchinterval()
         sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
         self.session.start()
         self._thread = threading.Thread(target=self._publish_loop, name="tiltscan-views", daemon=True)
@@ -853,6 +860,9 @@ class ConsoleApp:
             self._thread.join(timeout=10.0)
         self.session.close()
         self.server.stop()
+        if self._switch_interval_before is not None:
+            sys.setswitchinterval(self._switch_interval_before)
+            self._switch_interval_before = None
 
     def _publish_loop(self) -> None:
         seq = 0

@@ -247,6 +247,25 @@ def test_the_level_of_detail_is_set_from_the_view_settings(pool):
         app.close()
 
 
+def test_the_interpreters_switch_interval_is_short_while_a_console_runs_and_given_back_after(pool):
+    import sys
+
+    from console.app import GIL_SWITCH_INTERVAL_S
+
+    outer = sys.getswitchinterval()
+    sys.setswitchinterval(0.005)  # Python's default, whatever an earlier test left
+    try:
+        app = ConsoleApp(Session(pool, speed=0.0), host="127.0.0.1", port=free_port())
+        try:
+            app.start()
+            assert sys.getswitchinterval() == pytest.approx(GIL_SWITCH_INTERVAL_S)
+        finally:
+            app.close()
+        assert sys.getswitchinterval() == pytest.approx(0.005)
+    finally:
+        sys.setswitchinterval(outer)
+
+
 def _send_value(client, handle, value):
     from viser import _messages
 
