@@ -780,6 +780,15 @@ class ConsoleApp:
         except ClientGone:
             self.session.release_garbage(pending=self._dropped_panels_alive)
             return
+        except Exception:
+            # viser wakes its per-client sender from this thread (an asyncio.Event set outside its
+            # loop), which can fail while the client's connection is being torn down. For a client
+            # that left, that is the same as ClientGone; for one still here, a bug to report.
+            if self.connected(client):
+                raise
+            logger.debug("client %s left while its panel was built", client.client_id, exc_info=True)
+            self.session.release_garbage(pending=self._dropped_panels_alive)
+            return
         with self._lock:
             if self.connected(client):
                 self._panels[client.client_id] = panel

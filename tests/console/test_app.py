@@ -266,6 +266,30 @@ def test_the_interpreters_switch_interval_is_short_while_a_console_runs_and_give
         sys.setswitchinterval(outer)
 
 
+def test_a_panel_build_that_fails_for_a_client_that_left_is_dropped_and_for_one_still_here_raises(pool, monkeypatch):
+    import types
+
+    import console.app as app_module
+
+    class Failing:
+        def __init__(self, app, client):
+            raise RuntimeError("invalid state")  # as viser's sender wake-up fails during a teardown
+
+    app = ConsoleApp(Session(pool, speed=0.0), host="127.0.0.1", port=free_port())
+    try:
+        monkeypatch.setattr(app_module, "ClientPanel", Failing)
+        client = types.SimpleNamespace(client_id=987654)  # admitted at the door, unknown to viser: gone
+        with app.edge._lock:
+            app.edge._admitted.add(client.client_id)
+        app._on_connect(client)  # no error: the client left
+        assert app.panels() == []
+        monkeypatch.setattr(app, "connected", lambda c: True)  # the same failure for a client still here
+        with pytest.raises(RuntimeError, match="invalid state"):
+            app._on_connect(client)
+    finally:
+        app.close()
+
+
 def _send_value(client, handle, value):
     from viser import _messages
 
