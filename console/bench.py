@@ -117,18 +117,33 @@ def _descendants(pid: int) -> set[int]:
     return found
 
 
-def _browser_threads() -> list[int]:
-    """The thread ids (/proc/PID/task) of this process's chromium descendants and of Playwright's
+def _browser_processes() -> dict[int, str]:
+    """``{pid: "chromium" | "driver"}``: this process's chromium descendants and Playwright's
     driver (the node process between this process and chromium, which carries every page event
     and websocket frame the benchmark listens to: harness, not console)."""
     import os
 
-    tids: list[int] = []
+    found: dict[int, str] = {}
     for pid in _descendants(os.getpid()):
         try:
             with open(f"/proc/{pid}/comm", encoding="utf-8") as fh:
-                if not fh.read().startswith(("chrom", "node")):
-                    continue
+                comm = fh.read()
+        except OSError:
+            continue  # gone
+        if comm.startswith("chrom"):
+            found[pid] = "chromium"
+        elif comm.startswith("node"):
+            found[pid] = "driver"
+    return found
+
+
+def _browser_threads() -> list[int]:
+    """The thread ids (/proc/PID/task) of :func:`_browser_processes`."""
+    import os
+
+    tids: list[int] = []
+    for pid in _browser_processes():
+        try:
             tids.extend(int(t) for t in os.listdir(f"/proc/{pid}/task"))
         except (OSError, ValueError):
             continue  # gone
@@ -145,7 +160,8 @@ def _own_autogroup() -> str | None:
 
 
 def _renice_browsers(niceness: int = BROWSER_NICE) -> int:
-    """Lower the CPU priority of every thread of the chromium processes this benchmark started: in
+    """Lower the CPU priority of every thread of the chromium processes this benchmark started (and
+    of Playwright's driver, :func:`_browser_processes`): in
     the field the browsers run on the pilots' and clients' own machines, not beside the loop; here
     they share its two cores. On Linux a nice value belongs to a thread (``setpriority`` on a pid
     changes its main thread only), and chromium run as root raises its own display and compositor
@@ -184,14 +200,11 @@ def _renice_browsers(niceness: int = BROWSER_NICE) -> int:
 def _browser_autogroups() -> dict[int, tuple[str, int]]:
     """``{pid: (autogroup, its nice value)}`` of this process's chromium descendants (empty
     without autogroups)."""
-    import os
-
     found: dict[int, tuple[str, int]] = {}
-    for pid in _descendants(os.getpid()):
+    for pid, kind in _browser_processes().items():
+        if kind != "chromium":
+            continue
         try:
-            with open(f"/proc/{pid}/comm", encoding="utf-8") as fh:
-                if not fh.read().startswith("chrom"):
-                    continue
             with open(f"/proc/{pid}/autogroup", encoding="utf-8") as fh:
                 group, _, nice = fh.read().split()
             found[pid] = (group, int(nice))
@@ -350,23 +363,15 @@ def _cpu_s() -> dict[str, float]:
     loop = cpu(f"/proc/self/task/{threads['tiltscan-session']}/stat") if "tiltscan-session" in threads else 0.0
     views = cpu(f"/proc/self/task/{threads['tiltscan-views']}/stat") if "tiltscan-views" in threads else 0.0
     total = sum(os.times()[:2])
-    browsers = driver = 0.0
-    for pid in _descendants(os.getpid()):
-        try:
-            with open(f"/proc/{pid}/comm", encoding="utf-8") as fh:
-                comm = fh.read()
-        except OSError:
-            continue
-        if comm.startswith("chrom"):
-            browsers += cpu(f"/proc/{pid}/stat")
-        elif comm.startswith("node"):
-            driver += cpu(f"/proc/{pid}/stat")
+    by_kind = {"chromium": 0.0, "driver": 0.0}
+    for pid, kind in _browser_processes().items():
+        by_kind[kind] += cpu(f"/proc/{pid}/stat")
     return {
         "loop": loop,
         "views": views,
         "rest_of_console": total - loop - views,
-        "browsers": browsers,
-        "browser_driver": driver,
+        "browsers": by_kind["chromium"],
+        "browser_driver": by_kind["driver"],
     }
 
 

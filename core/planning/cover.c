@@ -19,8 +19,7 @@ static unsigned char ts_class(const uint16_t *ball_count, const uint16_t *near_c
 
 /* base: n padded flat indices of cells that became occupied (sign +1) or emptied (sign -1);
    ball (nb) and near (nn): the flat offsets of a cell's ball and of its shell. Counts and classes
-   are updated in place; a removal never takes a count below zero (the caller removes only cells
-   it added). */
+   are updated in place; the caller removes only cells it added, so no count goes below zero. */
 void ts_cover(const ts_i *base, ts_i n, const ts_i *ball, ts_i nb, const ts_i *near, ts_i nn,
               uint16_t *ball_count, uint16_t *near_count, unsigned char *cls, const unsigned char *empty, int sign) {
   ts_i j, k, i;
@@ -44,12 +43,12 @@ void ts_cover(const ts_i *base, ts_i n, const ts_i *ball, ts_i nb, const ts_i *n
     const ts_i b = base[j];
     for (k = 0; k < nb; ++k) {
       i = b + ball[k];
-      if (ball_count[i]) ball_count[i] -= 1;
+      ball_count[i] -= 1;
       cls[i] = ts_class(ball_count, near_count, empty, i);
     }
     for (k = 0; k < nn; ++k) {
       i = b + near[k];
-      if (near_count[i]) near_count[i] -= 1;
+      near_count[i] -= 1;
       cls[i] = ts_class(ball_count, near_count, empty, i);
     }
   }

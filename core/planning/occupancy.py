@@ -203,8 +203,7 @@ class Occupancy:
         """Cells ``flat`` (unpadded flat indices) became occupied (``sign`` +1) or emptied (-1):
         count them in (or out of) the coverage of their balls and near shells and set the classes
         of the cells those cover (compiled, ``cover.c``; the numpy fallback below is the same)."""
-        cells = np.stack(np.unravel_index(flat, self.shape), axis=1) + self.pad
-        base = np.ascontiguousarray(cells @ np.asarray(self.strides), dtype=np.int64)
+        base = np.ascontiguousarray(self._padded_flat(np.stack(np.unravel_index(flat, self.shape), axis=1)), np.int64)
         fn = _native_cover()
         if fn is not None:
             counts = (self._ball_count, self._near_count)
